@@ -4,7 +4,7 @@
 # Features come from a local Valhalla built by `just tiles`; they are cached
 # in data/cache, so a run with the committed cache sends no request.
 name: urban_vs_hilly
-description: Urban vs hilly vs fastest road, reference velocity → PID → VT-CPEM
+description: Urban vs hilly vs fastest road, reference velocity → PID → driver models → VT-CPEM
 output:
   dir: ../out/urban_vs_hilly
 valhalla:
@@ -15,6 +15,14 @@ sources:
   - id: demo
     type: geojson
     path: ../data/routes/*.geojson   # urban_helsinki, hilly_synthetic, fastest_road
+# Two drivers. models/calm.onnx and models/brisk.onnx are ANALYTIC persona
+# models in the driver-model contract (first-order followers of the tracked
+# speed with persona braking), not learned ones: see README, "Driver models".
+drivers:
+  - id: calm
+    model: ../models/calm.onnx
+  - id: brisk
+    model: ../models/brisk.onnx
 vehicles:
   - id: leaf
     preset: nissan_leaf_2016
@@ -40,3 +48,16 @@ stages:
     type: energy
     after: [kinematics]
     profile: pid
+  - id: driver
+    type: driver
+    after: [pid]
+    cutoff_per_m: 0.1
+    batch_size: 512
+  - id: kinematics_predicted
+    type: kinematics
+    after: [driver]
+    profile: predicted
+  - id: energy_predicted
+    type: energy
+    after: [kinematics_predicted]
+    profile: predicted

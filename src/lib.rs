@@ -4,9 +4,11 @@
 //! Layout: `config` (YAML → validated pipeline), `pipeline` (DAG, work items,
 //! rayon execution), `sources` (where an item's first columns come from),
 //! `stages` (pure columnar computations), `output` (Parquet, manifest),
-//! `vehicle` (VT-CPEM parameters), `report` (terminal tables).
+//! `vehicle` (VT-CPEM parameters), `report` (terminal tables), `driver`
+//! (ONNX driver models: contract, sessions, windows, filtering).
 
 pub mod config;
+pub mod driver;
 pub mod dynamics;
 pub mod features;
 pub mod valhalla;

@@ -80,6 +80,8 @@ impl RouteKind {
 #[derive(Clone, Debug)]
 pub struct DriverSpec {
     pub id: String,
+    /// The driver's ONNX model, resolved against the pipeline file.
+    pub model: Option<PathBuf>,
 }
 
 #[derive(Clone, Debug)]
@@ -206,6 +208,8 @@ struct RawDriveCycle {
 #[serde(deny_unknown_fields)]
 struct RawDriver {
     id: String,
+    /// ONNX driver model (the driver-model contract); run by a `driver` stage.
+    model: Option<PathBuf>,
 }
 
 #[derive(Deserialize)]
@@ -331,10 +335,15 @@ pub fn compile(file: &Path) -> Result<Pipeline, ConfigErrors> {
 
     let mut inputs = vec![InputFile { role: "pipeline".into(), path: file.to_path_buf() }];
     let routes = compile_sources(&mut cx, &mut inputs);
-    let drivers = compile_drivers(&mut cx);
+    let drivers = compile_drivers(&mut cx, &mut inputs);
     let vehicles = compile_vehicles(&mut cx, &mut inputs);
     let (stages, broken) = compile_stages(&mut cx);
     let stages = dag::check(&mut cx.errors, &doc, stages, &routes, &broken);
+    check_driver_models(&mut cx, &drivers, &stages);
+    let mut drivers: Vec<DriverSpec> = drivers.into_iter().map(|(_, d)| d).collect();
+    if drivers.is_empty() {
+        drivers.push(DriverSpec { id: NO_DRIVER.to_string(), model: None });
+    }
     let valhalla = compile_valhalla(&mut cx);
     let cache_dir = match doc.get(&root.key("cache")) {
         None => cx.resolve(Path::new("cache")),
@@ -606,22 +615,47 @@ fn expand(pattern: &Path) -> Result<Vec<PathBuf>, String> {
     Ok(files)
 }
 
-fn compile_drivers(cx: &mut Ctx<'_>) -> Vec<DriverSpec> {
+fn compile_drivers(cx: &mut Ctx<'_>, inputs: &mut Vec<InputFile>) -> Vec<(NodePath, DriverSpec)> {
     let mut seen = HashSet::new();
     let mut out = Vec::new();
     for (at, v) in cx.seq("drivers", false) {
-        match cx.doc.deserialize::<RawDriver>(&v, &at) {
-            Ok(d) => {
-                cx.check_id(&at.key("id"), &d.id, &mut seen, "driver");
-                out.push(DriverSpec { id: d.id });
+        let Some(d) = cx.ok(cx.doc.deserialize::<RawDriver>(&v, &at)) else { continue };
+        cx.check_id(&at.key("id"), &d.id, &mut seen, "driver");
+        let model = d.model.as_ref().map(|m| cx.resolve(m));
+        if let (Some(raw), Some(m)) = (&d.model, &model) {
+            if m.is_file() {
+                inputs.push(InputFile { role: format!("driver_model:{}", d.id), path: m.clone() });
+            } else {
+                cx.err(&at.key("model"), format!("driver model file `{}` not found (at {})", raw.display(), m.display()));
             }
-            Err(e) => cx.errors.push(e),
         }
-    }
-    if out.is_empty() {
-        out.push(DriverSpec { id: NO_DRIVER.to_string() });
+        out.push((at, DriverSpec { id: d.id, model }));
     }
     out
+}
+
+/// A `driver` stage needs a model for every driver; a model needs a `driver` stage.
+fn check_driver_models(cx: &mut Ctx<'_>, drivers: &[(NodePath, DriverSpec)], stages: &[StageSpec]) {
+    let stage = stages.iter().find(|s| s.config.type_name() == "driver");
+    match stage {
+        Some(st) if drivers.is_empty() => cx.err(
+            &NodePath::root(),
+            format!("stage `{}` (type driver) needs `drivers:`, each with a `model:`", st.id),
+        ),
+        Some(st) => {
+            for (at, d) in drivers.iter().filter(|(_, d)| d.model.is_none()) {
+                cx.err(at, format!("driver `{}` has no `model:`; stage `{}` (type driver) needs one per driver", d.id, st.id));
+            }
+        }
+        None => {
+            for (at, d) in drivers.iter().filter(|(_, d)| d.model.is_some()) {
+                cx.err(
+                    &at.key("model"),
+                    format!("driver `{}` has a model but no stage of type `driver` runs it (add one after `pid`)", d.id),
+                );
+            }
+        }
+    }
 }
 
 fn compile_vehicles(cx: &mut Ctx<'_>, inputs: &mut Vec<InputFile>) -> Vec<VehicleSpec> {

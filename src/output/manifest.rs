@@ -24,7 +24,29 @@ pub struct Manifest {
     pub valhalla_requests: u64,
     pub inputs: Vec<InputHash>,
     pub vehicles: Vec<VehicleEntry>,
+    pub drivers: Vec<DriverEntry>,
     pub stages: Vec<StageTiming>,
+    /// Batched driver-model inference, when the pipeline has a driver stage.
+    pub inference: Option<InferenceEntry>,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct DriverEntry {
+    pub id: String,
+    pub model: Option<String>,
+    pub model_sha256: Option<String>,
+    /// `analytic`, `learned`, … (the model's `bev_batch.kind`).
+    pub kind: Option<String>,
+    pub training: Option<String>,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct InferenceEntry {
+    pub windows: u64,
+    pub calls: u64,
+    pub intra_op_threads: usize,
+    pub model_s: f64,
+    pub prep_s: f64,
 }
 
 #[derive(Clone, Debug, Serialize)]

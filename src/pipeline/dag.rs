@@ -53,8 +53,32 @@ pub fn check(
         })
         .collect();
     check_columns(errors, doc, &stages, &ancestors, routes, &tainted);
+    check_driver_placement(errors, doc, &stages, &ancestors);
     let mut stages: Vec<Option<(NodePath, StageSpec)>> = stages.into_iter().map(Some).collect();
     order.into_iter().filter_map(|i| stages[i].take().map(|(_, s)| s)).collect()
+}
+
+/// The driver stage runs batched between the per-route stages and the
+/// per-vehicle stages, so everything upstream of it must be per-route.
+fn check_driver_placement(errors: &mut Vec<ConfigError>, doc: &YamlDoc, stages: &[(NodePath, StageSpec)], ancestors: &[HashSet<usize>]) {
+    for (i, (at, s)) in stages.iter().enumerate() {
+        if s.config.type_name() != "driver" {
+            continue;
+        }
+        let mut anc: Vec<usize> = ancestors[i].iter().copied().collect();
+        anc.sort();
+        if let Some(&k) = anc.iter().find(|&&k| !stages[k].1.config.per_route()) {
+            errors.push(doc.error(
+                &at.key("after"),
+                format!(
+                    "stage `{}` (type driver) runs once per route and driver, before the per-vehicle stages; it cannot come after stage `{}` (type {})",
+                    s.id,
+                    stages[k].1.id,
+                    stages[k].1.config.type_name()
+                ),
+            ));
+        }
+    }
 }
 
 /// A cycle as a closed chain of indices (`a, b, a`), if there is one.

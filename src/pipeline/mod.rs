@@ -31,6 +31,8 @@ pub enum RunError {
     Output(#[from] OutputError),
     #[error("building aggregates: {0}")]
     Polars(#[from] polars::prelude::PolarsError),
+    #[error("{}", .0.iter().map(|e| e.to_string()).collect::<Vec<_>>().join("\n"))]
+    Models(Vec<crate::driver::DriverError>),
 }
 
 #[derive(Clone, Debug, Default)]
@@ -97,9 +99,71 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
         }
     }
     let phase = route_phase(p);
+    // Driver models: one ONNX Runtime session per driver, loaded (and checked)
+    // before any route runs. Its calls run while the rayon workers wait, so
+    // it gets every core as intra-op threads.
+    let driver_stage = p.stages.iter().enumerate().find_map(|(i, s)| match &s.config {
+        crate::stages::StageConfig::Driver(dp) => Some((i, dp)),
+        _ => None,
+    });
+    let models = match driver_stage {
+        Some(_) => crate::driver::load_models(p, jobs).map_err(RunError::Models)?,
+        None => Vec::new(),
+    };
     let rc = RunCtx { p, out_dir: &out_dir, busy: &busy, services: &services, phase: &phase };
-    let per_item: Vec<Vec<AggregateRow>> =
-        pool.install(|| groups.par_iter().map(|(ri, its)| rc.route_items(*ri, its, &bar)).collect());
+    let mut inference = crate::driver::batch::BatchStats::default();
+    // Routes go through in chunks: the route stages of a chunk in parallel,
+    // then the chunk's windows in batched model calls, then its items in
+    // parallel. Memory is bounded by the chunk, not by the number of routes.
+    let chunk = (jobs * 8).max(16);
+    let mut per_item: Vec<Vec<AggregateRow>> = Vec::with_capacity(groups.len());
+    for part in groups.chunks(chunk) {
+        let bases: Vec<Result<crate::frames::ItemData, String>> =
+            pool.install(|| part.par_iter().map(|(ri, _)| rc.route_base(*ri)).collect());
+        // [driver][route of the chunk]: the route data with the driver's prediction.
+        let mut by_driver: Vec<Vec<Result<crate::frames::ItemData, String>>> = Vec::new();
+        if let Some((si, dp)) = driver_stage {
+            let t0 = Instant::now();
+            for (d, model) in models.iter().enumerate() {
+                let Some(model) = model else {
+                    let id = &p.drivers[d].id;
+                    by_driver.push(bases.iter().map(|_| Err(format!("driver `{id}` has no model"))).collect());
+                    continue;
+                };
+                let ok: Vec<&crate::frames::ItemData> = bases.iter().filter_map(|b| b.as_ref().ok()).collect();
+                let (mut preds, stats) = pool.install(|| crate::stages::driver::run_batched(dp, model, &ok));
+                inference.add(&stats);
+                let mut preds = preds.drain(..);
+                let stage_id = &p.stages[si].id;
+                by_driver.push(
+                    bases
+                        .iter()
+                        .map(|b| match b {
+                            Err(e) => Err(e.clone()),
+                            Ok(_) => preds.next().unwrap_or_else(|| Err("internal: prediction missing".into()))
+                                .map_err(|e| format!("stage `{stage_id}`: {e}")),
+                        })
+                        .collect(),
+                );
+            }
+            busy[si].fetch_add(t0.elapsed().as_nanos() as u64, Ordering::Relaxed);
+        }
+        let rows: Vec<Vec<AggregateRow>> = pool.install(|| {
+            part.par_iter()
+                .enumerate()
+                .map(|(k, (_, its))| {
+                    let mut rows = Vec::new();
+                    for it in its {
+                        let data = if by_driver.is_empty() { &bases[k] } else { &by_driver[it.driver][k] };
+                        rows.extend(rc.item(it, data));
+                        bar.inc(1);
+                    }
+                    rows
+                })
+                .collect()
+        });
+        per_item.extend(rows);
+    }
     bar.finish_and_clear();
     services.shutdown();
     let valhalla_requests = services.valhalla_requests();
@@ -147,6 +211,28 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
                 ),
             })
             .collect(),
+        drivers: p
+            .drivers
+            .iter()
+            .enumerate()
+            .map(|(d, spec)| {
+                let m = models.get(d).and_then(|m| m.as_ref());
+                manifest::DriverEntry {
+                    id: spec.id.clone(),
+                    model: spec.model.as_ref().map(|m| m.display().to_string()),
+                    model_sha256: m.map(|m| m.sha256.clone()),
+                    kind: m.map(|m| m.contract.kind.clone()),
+                    training: m.map(|m| m.contract.training.clone()).filter(|t| !t.is_empty()),
+                }
+            })
+            .collect(),
+        inference: driver_stage.map(|_| manifest::InferenceEntry {
+            windows: inference.windows,
+            calls: inference.calls,
+            intra_op_threads: jobs,
+            model_s: inference.model_s,
+            prep_s: inference.prep_s,
+        }),
         stages: p
             .stages
             .iter()
@@ -225,26 +311,19 @@ impl RunCtx<'_> {
         .unwrap_or_else(|panic| Err(panic_message(panic)))
     }
 
-    /// All items of one route, in order.
-    fn route_items(&self, ri: usize, items: &[WorkItem], bar: &ProgressBar) -> Vec<AggregateRow> {
-        let mut base = self.route_data(ri);
-        // The per-metre route table (features, reference velocity, PID on the
-        // 1 m grid) is an output of its own, shared by the route's items.
-        if let (Ok(data), true) = (&base, self.p.output.trajectories) {
-            if let Some(grid) = data.frames.get(crate::stages::features::GRID) {
+    /// The route's data through the route-phase stages, with its 1 m grid
+    /// written to `routes/<route>.parquet` (shared by the route's items).
+    fn route_base(&self, ri: usize) -> Result<crate::frames::ItemData, String> {
+        let base = self.route_data(ri)?;
+        if self.p.output.trajectories {
+            if let Some(grid) = base.frames.get(crate::stages::features::GRID) {
                 let route = &self.p.routes[ri];
                 let mut df = grid.clone();
-                if let Err(e) = output::write_parquet(&route_grid_path(self.out_dir, &route.id), &mut df) {
-                    base = Err(format!("writing the route grid: {e}"));
-                }
+                output::write_parquet(&route_grid_path(self.out_dir, &route.id), &mut df)
+                    .map_err(|e| format!("writing the route grid: {e}"))?;
             }
         }
-        let mut rows = Vec::new();
-        for it in items {
-            rows.extend(self.item(it, &base));
-            bar.inc(1);
-        }
-        rows
+        Ok(base)
     }
 
     fn item(&self, it: &WorkItem, base: &Result<crate::frames::ItemData, String>) -> Vec<AggregateRow> {

@@ -5,6 +5,7 @@
 //! so the pipeline compiler can check that every read has a producer before
 //! anything runs. Stages never call the engine and do no I/O.
 
+pub mod driver;
 pub mod energy;
 pub mod features;
 pub mod kinematics;
@@ -69,7 +70,7 @@ impl fmt::Display for ColumnSpec {
 }
 
 /// The valid values of a stage's `type:`.
-pub const STAGE_TYPES: &[&str] = &["features", "reference", "pid", "kinematics", "energy"];
+pub const STAGE_TYPES: &[&str] = &["features", "reference", "pid", "driver", "kinematics", "energy"];
 
 /// A stage's typed configuration.
 #[derive(Clone, Debug, PartialEq)]
@@ -79,6 +80,7 @@ pub enum StageConfig {
     Features(features::FeatureParams),
     Kinematics(kinematics::KinematicsParams),
     Energy(energy::EnergyParams),
+    Driver(driver::DriverParams),
 }
 
 /// What a stage may look at besides the item's columns.
@@ -112,6 +114,7 @@ impl StageConfig {
             "pid" => Ok(StageConfig::Pid(pid::PidStageParams::parse(doc, params, at)?)),
             "kinematics" => Ok(StageConfig::Kinematics(doc.deserialize(&params, at)?)),
             "energy" => Ok(StageConfig::Energy(doc.deserialize(&params, at)?)),
+            "driver" => Ok(StageConfig::Driver(doc.deserialize(&params, at)?)),
             other => Err(doc.error(
                 &at.key("type"),
                 format!(
@@ -125,7 +128,7 @@ impl StageConfig {
     /// Does the stage depend only on the route (not on the driver or vehicle)?
     /// Such stages run once per route and their columns are shared.
     pub fn per_route(&self) -> bool {
-        !matches!(self, StageConfig::Energy(_))
+        !matches!(self, StageConfig::Energy(_) | StageConfig::Driver(_))
     }
 
     pub fn type_name(&self) -> &'static str {
@@ -135,6 +138,7 @@ impl StageConfig {
             StageConfig::Pid(_) => "pid",
             StageConfig::Kinematics(_) => "kinematics",
             StageConfig::Energy(_) => "energy",
+            StageConfig::Driver(_) => "driver",
         }
     }
 
@@ -146,6 +150,7 @@ impl StageConfig {
             StageConfig::Pid(p) => p.check(),
             StageConfig::Kinematics(_) => Vec::new(),
             StageConfig::Energy(p) => p.check(),
+            StageConfig::Driver(p) => p.check(),
         }
     }
 
@@ -156,6 +161,7 @@ impl StageConfig {
             StageConfig::Pid(p) => p.reads(),
             StageConfig::Kinematics(p) => p.reads(),
             StageConfig::Energy(p) => p.reads(),
+            StageConfig::Driver(p) => p.reads(),
         }
     }
 
@@ -166,6 +172,7 @@ impl StageConfig {
             StageConfig::Pid(p) => p.writes(),
             StageConfig::Kinematics(p) => p.writes(),
             StageConfig::Energy(p) => p.writes(),
+            StageConfig::Driver(p) => p.writes(),
         }
     }
 
@@ -176,6 +183,9 @@ impl StageConfig {
             StageConfig::Pid(p) => pid::run(p, item),
             StageConfig::Kinematics(p) => kinematics::run(p, item),
             StageConfig::Energy(p) => energy::run(p, ctx, item),
+            // Runs batched across routes in the engine (`driver::run_batched`);
+            // here only its output is checked for.
+            StageConfig::Driver(_) => item.frame(driver::PREDICTED).map(|_| ()).map_err(StageError::from),
         }
     }
 }

@@ -1,0 +1,261 @@
+//! The driver-model contract: what an ONNX file must declare to be a complete
+//! driver model (README, "Driver models").
+//!
+//! Inputs `past` (N, s_P + 1, 2 + n_r) — vehicle states `v_mps, a_mps2` then
+//! the road features, metres i − s_P … i — and `future` (N, s_F, n_r), the
+//! road features of metres i + 1 … i + s_F; output (N, s_F, 1): the future
+//! speed in the standardized units of the `v_mps` scaler. Everything else is
+//! in the model's metadata (`bev_batch.*` keys), so one file carries its own
+//! feature order, scaler and window geometry and cannot be run with another
+//! model's preprocessing by mistake.
+
+use std::collections::HashMap;
+
+/// The contract version this engine implements.
+pub const CONTRACT: &str = "driver-v1";
+
+/// Vehicle states at the front of `past`, in this order.
+pub const VEHICLE_FEATURES: [&str; 2] = ["v_mps", "a_mps2"];
+
+/// Where a road feature comes from on the 1 m grid.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Source {
+    F64,
+    Bool,
+    I64,
+    /// Distance to the next stop point (limit type 3), capped at
+    /// [`DIST_NEXT_STOP_CAP_M`]; computed by the driver stage.
+    DistNextStop,
+    /// Distance since the previous stop point (or the route start), capped.
+    DistPrevStop,
+}
+
+/// Cap of `dist_next_stop_m` and `dist_prev_stop_m`: beyond it a stop does
+/// not shape the speed.
+pub const DIST_NEXT_STOP_CAP_M: f64 = 500.0;
+
+/// The road features a model may ask for: (name, source, categorical).
+/// Categorical features are passed as they are (0/1 flags, limit type);
+/// continuous ones are standardized with the model's scaler.
+pub const ROAD_FEATURES: &[(&str, Source, bool, &str)] = &[
+    ("speed_limit_kph", Source::F64, false, "km/h"),
+    ("edge_speed_kph", Source::F64, false, "km/h"),
+    ("curvature", Source::F64, false, "0-15"),
+    ("grade", Source::F64, false, "rise/run"),
+    ("elevation_m", Source::F64, false, "m"),
+    ("heading_change_deg", Source::F64, false, "deg"),
+    ("v_ref_mps", Source::F64, false, "m/s"),
+    ("v_track_mps", Source::F64, false, "m/s"),
+    ("dist_next_stop_m", Source::DistNextStop, false, "m"),
+    ("dist_prev_stop_m", Source::DistPrevStop, false, "m"),
+    ("traffic_signal", Source::Bool, true, "-"),
+    ("stop_sign", Source::Bool, true, "-"),
+    ("yield_sign", Source::Bool, true, "-"),
+    ("intersection", Source::Bool, true, "-"),
+    ("roundabout", Source::Bool, true, "-"),
+    ("link", Source::Bool, true, "-"),
+    ("limit_type", Source::I64, true, "1-3"),
+];
+
+pub fn road_feature(name: &str) -> Option<(Source, bool)> {
+    ROAD_FEATURES.iter().find(|r| r.0 == name).map(|r| (r.1, r.2))
+}
+
+/// Mean and standard deviation of a continuous feature.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Scale {
+    pub mean: f64,
+    pub std: f64,
+}
+
+/// A model's declared preprocessing and window geometry.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Contract {
+    pub driver_id: String,
+    /// s_P: metres of history; `past` has s_P + 1 rows (the current metre last).
+    pub past_m: usize,
+    /// s_F: metres predicted per window.
+    pub future_m: usize,
+    /// Window stride; the first `stride_m` predictions of each window are kept.
+    pub stride_m: usize,
+    pub road_features: Vec<String>,
+    /// Per `past` column (vehicle states then road features): `None` = categorical.
+    pub past_scales: Vec<Option<Scale>>,
+    /// The `v_mps` scale, used to undo the output's standardization.
+    pub speed_scale: Scale,
+    /// `bev_batch.kind` / `bev_batch.training`, for the manifest.
+    pub kind: String,
+    pub training: String,
+    /// Informational: multiply-adds × 2 per window, when the builder declared it.
+    pub flops_per_window: Option<f64>,
+}
+
+impl Contract {
+    pub fn n_road(&self) -> usize {
+        self.road_features.len()
+    }
+    pub fn n_past(&self) -> usize {
+        VEHICLE_FEATURES.len() + self.n_road()
+    }
+    /// Scales of the `future` columns (the road-feature part of `past_scales`).
+    pub fn road_scales(&self) -> &[Option<Scale>] {
+        &self.past_scales[VEHICLE_FEATURES.len()..]
+    }
+
+    /// Read the contract from a model's custom metadata; every problem is listed.
+    pub fn from_metadata(meta: &HashMap<String, String>) -> Result<Contract, Vec<String>> {
+        let mut errs = Vec::new();
+        let get = |k: &str, errs: &mut Vec<String>| -> Option<String> {
+            let v = meta.get(&format!("bev_batch.{k}")).cloned();
+            if v.is_none() {
+                errs.push(format!("metadata key `bev_batch.{k}` is missing"));
+            }
+            v
+        };
+        let contract = get("contract", &mut errs);
+        if let Some(c) = &contract {
+            if c != CONTRACT {
+                errs.push(format!("`bev_batch.contract` is `{c}`, this engine reads `{CONTRACT}`"));
+            }
+        }
+        let driver_id = get("driver_id", &mut errs).unwrap_or_default();
+        let int = |k: &str, range: std::ops::RangeInclusive<usize>, errs: &mut Vec<String>| -> usize {
+            match get(k, errs).map(|s| s.trim().parse::<usize>()) {
+                Some(Ok(n)) if range.contains(&n) => n,
+                Some(Ok(n)) => {
+                    errs.push(format!("`bev_batch.{k}` = {n}: expected {}–{}", range.start(), range.end()));
+                    0
+                }
+                Some(Err(_)) => {
+                    errs.push(format!("`bev_batch.{k}`: expected an integer number of metres"));
+                    0
+                }
+                None => 0,
+            }
+        };
+        let past_m = int("past_m", 1..=1000, &mut errs);
+        let future_m = int("future_m", 1..=1000, &mut errs);
+        let stride_m = int("stride_m", 1..=1000, &mut errs);
+        if stride_m > future_m && future_m > 0 {
+            errs.push(format!("`bev_batch.stride_m` = {stride_m} exceeds `future_m` = {future_m}: metres would go unpredicted"));
+        }
+        if let Some(v) = get("vehicle_features", &mut errs) {
+            let want = VEHICLE_FEATURES.join(",");
+            if v.replace(' ', "") != want {
+                errs.push(format!("`bev_batch.vehicle_features` is `{v}`, expected `{want}`"));
+            }
+        }
+        if let Some(o) = get("output", &mut errs) {
+            if o != "v_mps" {
+                errs.push(format!("`bev_batch.output` is `{o}`, expected `v_mps`"));
+            }
+        }
+        let road_features: Vec<String> = get("road_features", &mut errs)
+            .map(|s| s.split(',').map(|f| f.trim().to_string()).filter(|f| !f.is_empty()).collect())
+            .unwrap_or_default();
+        for f in &road_features {
+            if road_feature(f).is_none() {
+                let known: Vec<&str> = ROAD_FEATURES.iter().map(|r| r.0).collect();
+                errs.push(format!("unknown road feature `{f}`; known: {}", known.join(", ")));
+            }
+        }
+        if road_features.is_empty() && meta.contains_key("bev_batch.road_features") {
+            errs.push("`bev_batch.road_features` lists no feature".into());
+        }
+        let scaler: HashMap<String, Vec<f64>> = match get("scaler", &mut errs).map(|s| serde_json::from_str(&s)) {
+            Some(Ok(m)) => m,
+            Some(Err(e)) => {
+                errs.push(format!("`bev_batch.scaler`: expected JSON {{\"feature\": [mean, std], …}}: {e}"));
+                HashMap::new()
+            }
+            None => HashMap::new(),
+        };
+        let scale_of = |name: &str, categorical: bool, errs: &mut Vec<String>| -> Option<Scale> {
+            match (scaler.get(name), categorical) {
+                (Some(_), true) => {
+                    errs.push(format!("`bev_batch.scaler` has `{name}`, a categorical feature (passed as it is)"));
+                    None
+                }
+                (None, true) => None,
+                (None, false) => {
+                    errs.push(format!("`bev_batch.scaler` has no entry for continuous feature `{name}`"));
+                    Some(Scale { mean: 0.0, std: 1.0 })
+                }
+                (Some(v), false) => match v.as_slice() {
+                    [m, s] if m.is_finite() && s.is_finite() && *s > 0.0 => Some(Scale { mean: *m, std: *s }),
+                    _ => {
+                        errs.push(format!("`bev_batch.scaler.{name}`: expected [mean, std] with finite mean and std > 0, found {v:?}"));
+                        Some(Scale { mean: 0.0, std: 1.0 })
+                    }
+                },
+            }
+        };
+        let mut past_scales = Vec::new();
+        for v in VEHICLE_FEATURES {
+            past_scales.push(scale_of(v, false, &mut errs));
+        }
+        for f in &road_features {
+            let cat = road_feature(f).map(|r| r.1).unwrap_or(false);
+            past_scales.push(scale_of(f, cat, &mut errs));
+        }
+        let speed_scale = past_scales[0].unwrap_or(Scale { mean: 0.0, std: 1.0 });
+        let flops_per_window = meta.get("bev_batch.flops_per_window").and_then(|s| s.parse().ok());
+        if !errs.is_empty() {
+            return Err(errs);
+        }
+        Ok(Contract {
+            driver_id,
+            past_m,
+            future_m,
+            stride_m,
+            road_features,
+            past_scales,
+            speed_scale,
+            kind: meta.get("bev_batch.kind").cloned().unwrap_or_else(|| "learned".into()),
+            training: meta.get("bev_batch.training").cloned().unwrap_or_default(),
+            flops_per_window,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn meta() -> HashMap<String, String> {
+        [
+            ("contract", CONTRACT),
+            ("driver_id", "d1"),
+            ("past_m", "50"),
+            ("future_m", "100"),
+            ("stride_m", "10"),
+            ("vehicle_features", "v_mps,a_mps2"),
+            ("road_features", "grade,traffic_signal"),
+            ("scaler", r#"{"v_mps":[8,4],"a_mps2":[0,1],"grade":[0,0.05]}"#),
+            ("output", "v_mps"),
+        ]
+        .into_iter()
+        .map(|(k, v)| (format!("bev_batch.{k}"), v.to_string()))
+        .collect()
+    }
+
+    #[test]
+    fn reads_a_complete_contract() {
+        let c = Contract::from_metadata(&meta()).unwrap();
+        assert_eq!((c.past_m, c.future_m, c.stride_m, c.n_past()), (50, 100, 10, 4));
+        assert_eq!(c.past_scales[3], None, "traffic_signal is categorical");
+        assert_eq!(c.speed_scale, Scale { mean: 8.0, std: 4.0 });
+    }
+
+    #[test]
+    fn lists_every_problem() {
+        let mut m = meta();
+        m.remove("bev_batch.stride_m");
+        m.insert("bev_batch.road_features".into(), "grade,warp,traffic_signal".into());
+        m.insert("bev_batch.scaler".into(), r#"{"v_mps":[8,0],"a_mps2":[0,1],"traffic_signal":[0,1]}"#.into());
+        let e = Contract::from_metadata(&m).unwrap_err().join("\n");
+        for want in ["`bev_batch.stride_m` is missing", "unknown road feature `warp`", "v_mps", "no entry for continuous feature `grade`", "categorical feature"] {
+            assert!(e.contains(want), "{want} not in:\n{e}");
+        }
+    }
+}

@@ -1,0 +1,60 @@
+//! Driver models (paper module 5, inference): a per-driver ONNX model turns
+//! the PID profile and the road ahead into that driver's speed.
+//!
+//! - [`contract`]: what a model file must declare (inputs, metadata).
+//! - [`model`]: ONNX Runtime sessions, built once per driver and shared.
+//! - [`windows`]: stride-s windows on the 1 m grid and stitching.
+//! - [`batch`]: windows of many routes gathered into batched calls.
+//! - [`filter`]: first-order Butterworth, zero-phase forward–backward.
+
+pub mod batch;
+pub mod contract;
+pub mod filter;
+pub mod model;
+pub mod windows;
+
+use std::path::PathBuf;
+
+pub use model::DriverModel;
+
+#[derive(Debug, thiserror::Error)]
+pub enum DriverError {
+    #[error("{0}")]
+    Runtime(String),
+    #[error("driver model {}: {message}", path.display())]
+    Load { path: PathBuf, message: String },
+    #[error("driver model {}: does not follow the driver-model contract:\n  - {}", path.display(), problems.join("\n  - "))]
+    Contract { path: PathBuf, problems: Vec<String> },
+    #[error("driver `{driver}`: inference failed: {message}")]
+    Inference { driver: String, message: String },
+}
+
+/// Load every driver's model (`None` for drivers without one), each once.
+/// All problems are reported together, before any route runs.
+pub fn load_models(
+    p: &crate::config::Pipeline,
+    intra_threads: usize,
+) -> Result<Vec<Option<std::sync::Arc<DriverModel>>>, Vec<DriverError>> {
+    let mut out = Vec::new();
+    let mut errs = Vec::new();
+    for d in &p.drivers {
+        match &d.model {
+            None => out.push(None),
+            Some(path) => match DriverModel::load(path, intra_threads) {
+                Ok(m) => out.push(Some(std::sync::Arc::new(m))),
+                Err(e) => {
+                    out.push(None);
+                    errs.push(e);
+                }
+            },
+        }
+        if matches!(errs.last(), Some(DriverError::Runtime(_))) {
+            break; // no library: every model would say the same
+        }
+    }
+    if errs.is_empty() {
+        Ok(out)
+    } else {
+        Err(errs)
+    }
+}

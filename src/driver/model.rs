@@ -1,0 +1,170 @@
+//! Loading a driver model into ONNX Runtime and running batches through it.
+//!
+//! ONNX Runtime is loaded at run time (`ort` with `load-dynamic`) from the
+//! library `just setup` unpacks from the onnxruntime wheel, or from
+//! `ORT_DYLIB_PATH`. One [`DriverModel`] (one session) per driver is built
+//! before any route runs and shared by every worker; a model whose inputs,
+//! outputs or metadata break the contract is refused there, with its file name.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::{Mutex, OnceLock};
+
+use ort::environment::Environment;
+use ort::session::Session;
+use ort::value::{TensorElementType, TensorRef, ValueType};
+
+use super::contract::Contract;
+use super::DriverError;
+
+/// The ONNX Runtime release `just setup` fetches.
+pub const ORT_VERSION: &str = "1.31.1";
+
+/// Where the ONNX Runtime library is looked for: `ORT_DYLIB_PATH`, else the
+/// copy `just setup` puts under `$BEV_BATCH_HOME` (default `~/.cache/bev-batch`).
+pub fn library_path() -> PathBuf {
+    if let Some(p) = std::env::var_os("ORT_DYLIB_PATH") {
+        return PathBuf::from(p);
+    }
+    let home = std::env::var_os("BEV_BATCH_HOME").map(PathBuf::from).unwrap_or_else(|| {
+        PathBuf::from(std::env::var_os("HOME").unwrap_or_default()).join(".cache").join("bev-batch")
+    });
+    home.join(format!("onnxruntime-{ORT_VERSION}")).join(format!("libonnxruntime.so.{ORT_VERSION}"))
+}
+
+static ENV: OnceLock<Result<Environment, String>> = OnceLock::new();
+
+/// The process-wide ONNX Runtime environment (loaded once).
+pub fn environment() -> Result<&'static Environment, DriverError> {
+    ENV.get_or_init(|| {
+        let lib = library_path();
+        if !lib.is_file() {
+            return Err(format!(
+                "ONNX Runtime library not found at {} (run `just setup`, or set ORT_DYLIB_PATH)",
+                lib.display()
+            ));
+        }
+        let builder = ort::init_from(&lib).map_err(|e| format!("loading ONNX Runtime from {}: {e}", lib.display()))?;
+        builder.with_name("bev-batch").build().map_err(|e| format!("starting ONNX Runtime: {e}"))
+    })
+    .as_ref()
+    .map_err(|e| DriverError::Runtime(e.clone()))
+}
+
+/// One driver's model: its contract and its ONNX Runtime session.
+pub struct DriverModel {
+    pub path: PathBuf,
+    pub contract: Contract,
+    pub sha256: String,
+    /// `Session::run` takes `&mut self`; batches of one model run one at a
+    /// time (each already uses every intra-op thread).
+    session: Mutex<Session>,
+}
+
+impl std::fmt::Debug for DriverModel {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("DriverModel").field("path", &self.path).field("driver", &self.contract.driver_id).finish()
+    }
+}
+
+fn dims(vt: &ValueType) -> Option<(TensorElementType, Vec<i64>)> {
+    Some((vt.tensor_type()?, vt.tensor_shape()?.iter().copied().collect()))
+}
+
+/// `[-1 or want…]` as text for error messages.
+fn shape_text(want: &[Option<i64>]) -> String {
+    let d: Vec<String> = want.iter().map(|w| w.map_or("N".to_string(), |v| v.to_string())).collect();
+    format!("({})", d.join(", "))
+}
+
+/// Check a declared shape against the contract: `None` = must be dynamic.
+fn check_shape(what: &str, vt: &ValueType, want: &[Option<i64>], errs: &mut Vec<String>) {
+    let Some((ty, shape)) = dims(vt) else {
+        errs.push(format!("{what}: expected a float32 tensor {}", shape_text(want)));
+        return;
+    };
+    if ty != TensorElementType::Float32 {
+        errs.push(format!("{what}: expected float32, found {ty:?}"));
+    }
+    let ok = shape.len() == want.len()
+        && shape.iter().zip(want).all(|(&d, w)| match w {
+            None => d < 0,
+            Some(v) => d < 0 || d == *v,
+        });
+    if !ok {
+        errs.push(format!(
+            "{what}: expected shape {} (N = a dynamic batch dimension), found {:?} (-1 = dynamic)",
+            shape_text(want),
+            shape
+        ));
+    }
+}
+
+impl DriverModel {
+    /// Load and check a model; `intra_threads` ONNX Runtime threads per call.
+    pub fn load(path: &Path, intra_threads: usize) -> Result<DriverModel, DriverError> {
+        let env = environment()?;
+        let load = |message: String| DriverError::Load { path: path.to_path_buf(), message };
+        let bytes = std::fs::read(path).map_err(|e| load(format!("cannot read: {e}")))?;
+        let sha256 = crate::output::manifest::sha256_hex(&bytes);
+        let session = Session::builder(env)
+            .and_then(|b| Ok(b.with_intra_threads(intra_threads.max(1))?))
+            .and_then(|b| Ok(b.with_inter_threads(1)?))
+            .and_then(|mut b| b.commit_from_memory(&bytes))
+            .map_err(|e| load(format!("not a loadable ONNX model: {e}")))?;
+        let meta: HashMap<String, String> = {
+            let m = session.metadata().map_err(|e| load(format!("reading metadata: {e}")))?;
+            let keys = m.custom_keys().map_err(|e| load(format!("reading metadata: {e}")))?;
+            keys.into_iter().filter_map(|k| m.custom(&k).map(|v| (k, v))).collect()
+        };
+        let contract = Contract::from_metadata(&meta)
+            .map_err(|problems| DriverError::Contract { path: path.to_path_buf(), problems })?;
+        let mut errs = Vec::new();
+        let names: Vec<&str> = session.inputs().iter().map(|i| i.name()).collect();
+        if names.len() != 2 || !names.contains(&"past") || !names.contains(&"future") {
+            errs.push(format!("inputs: expected exactly `past` and `future`, found {names:?}"));
+        }
+        let (sp, sf) = (contract.past_m as i64 + 1, contract.future_m as i64);
+        for i in session.inputs() {
+            match i.name() {
+                "past" => check_shape("input `past`", i.dtype(), &[None, Some(sp), Some(contract.n_past() as i64)], &mut errs),
+                "future" => check_shape("input `future`", i.dtype(), &[None, Some(sf), Some(contract.n_road() as i64)], &mut errs),
+                _ => {}
+            }
+        }
+        match session.outputs() {
+            [o] => check_shape(&format!("output `{}`", o.name()), o.dtype(), &[None, Some(sf), Some(1)], &mut errs),
+            outs => errs.push(format!("outputs: expected one, found {}", outs.len())),
+        }
+        if !errs.is_empty() {
+            return Err(DriverError::Contract { path: path.to_path_buf(), problems: errs });
+        }
+        let model = DriverModel { path: path.to_path_buf(), contract, sha256, session: Mutex::new(session) };
+        // A dry run catches graphs whose declared shapes do not hold.
+        let c = &model.contract;
+        let past = vec![0f32; 2 * (c.past_m + 1) * c.n_past()];
+        let future = vec![0f32; 2 * c.future_m * c.n_road()];
+        model.predict(&past, &future, 2).map_err(|e| load(format!("trial run on zeros failed: {e}")))?;
+        Ok(model)
+    }
+
+    /// Run `n` windows (row-major `past` (n, s_P+1, n_past) and `future`
+    /// (n, s_F, n_road), already scaled); returns the (n, s_F) raw outputs.
+    pub fn predict(&self, past: &[f32], future: &[f32], n: usize) -> Result<Vec<f32>, DriverError> {
+        let c = &self.contract;
+        let fail = |message: String| DriverError::Inference { driver: c.driver_id.clone(), message };
+        let tp = TensorRef::from_array_view(([n, c.past_m + 1, c.n_past()], past)).map_err(|e| fail(e.to_string()))?;
+        let tf = TensorRef::from_array_view(([n, c.future_m, c.n_road()], future)).map_err(|e| fail(e.to_string()))?;
+        let mut session = self.session.lock().unwrap_or_else(|p| p.into_inner());
+        let outputs = session.run(ort::inputs!["past" => tp, "future" => tf]).map_err(|e| fail(e.to_string()))?;
+        let (shape, data) = outputs[0].try_extract_tensor::<f32>().map_err(|e| fail(e.to_string()))?;
+        let want = [n as i64, c.future_m as i64, 1];
+        if shape.iter().copied().ne(want) {
+            return Err(fail(format!("output shape {:?}, expected {want:?}", shape.iter().collect::<Vec<_>>())));
+        }
+        if let Some(bad) = data.iter().position(|v| !v.is_finite()) {
+            return Err(fail(format!("non-finite output at window {}, step {}", bad / c.future_m, bad % c.future_m)));
+        }
+        Ok(data.to_vec())
+    }
+}

@@ -1,0 +1,197 @@
+//! Driver stage (paper module 5, inference): each driver's model run on the
+//! PID profile and the road features, batched across routes.
+//!
+//! Reads  `grid.distance_m` (m), `grid.v_pid_mps` (m/s), `grid.a_pid_mps2`
+//!        (m/s²) — the past vehicle states — and the road features a model
+//!        may ask for ([`ROAD_FEATURES`], each in its grid unit).
+//! Writes frame `predicted`, one row per metre: `predicted.v_stitched_mps`
+//!        (window predictions before filtering), `predicted.v_pred_mps` and
+//!        `predicted.speed_mps` (filtered, m/s), `predicted.a_pred_mps2`
+//!        (v·dv/ds, m/s²), `predicted.time_s` (s, from Δs/v̄),
+//!        `predicted.grade` (rise/run), `predicted.distance_grid_m` (m).
+//!
+//! Unlike the other stages it runs on many routes at once (the engine calls
+//! [`run_batched`] between the route stages and the per-vehicle stages), so
+//! the windows of short routes share ONNX Runtime calls.
+
+use polars::prelude::*;
+use serde::Deserialize;
+
+use super::features::GRID;
+use super::{ColumnSpec, DType, StageError};
+use crate::config::yaml::NodePath;
+use crate::driver::batch::{accel_and_time, predict_routes, BatchStats, Prediction};
+use crate::driver::contract::{Contract, Source, DIST_NEXT_STOP_CAP_M, ROAD_FEATURES};
+use crate::driver::windows::{dist_next_stop, dist_prev_stop, RouteInputs};
+use crate::driver::DriverModel;
+use crate::frames::ItemData;
+
+pub const PREDICTED: &str = "predicted";
+
+#[derive(Clone, Debug, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DriverParams {
+    /// Cutoff of the first-order Butterworth low-pass, cycles per metre
+    /// (Nyquist: 0.5 /m on the 1 m grid).
+    #[serde(default = "d_cutoff")]
+    pub cutoff_per_m: f64,
+    /// Windows per ONNX Runtime call.
+    #[serde(default = "d_batch")]
+    pub batch_size: usize,
+    /// Speed below which a metre counts as crossed at this speed in the time base, m/s.
+    #[serde(default = "d_floor")]
+    pub v_floor_mps: f64,
+    /// Around a predicted standstill the filtered speed is capped by the
+    /// stitched one within this many metres (0: filter only); see
+    /// `driver::batch::keep_standstills`.
+    #[serde(default = "d_standstill")]
+    pub standstill_radius_m: usize,
+}
+
+fn d_cutoff() -> f64 {
+    0.1
+}
+fn d_batch() -> usize {
+    512
+}
+fn d_floor() -> f64 {
+    0.1
+}
+fn d_standstill() -> usize {
+    15
+}
+
+impl Default for DriverParams {
+    fn default() -> Self {
+        DriverParams { cutoff_per_m: d_cutoff(), batch_size: d_batch(), v_floor_mps: d_floor(), standstill_radius_m: d_standstill() }
+    }
+}
+
+impl DriverParams {
+    pub fn check(&self) -> Vec<(NodePath, String)> {
+        let r = NodePath::root();
+        let mut e = Vec::new();
+        if !(self.cutoff_per_m > 0.0 && self.cutoff_per_m < 0.5) {
+            e.push((r.key("cutoff_per_m"), format!("expected 0 < cutoff < 0.5 cycles/m (Nyquist), found {}", self.cutoff_per_m)));
+        }
+        if !(1..=65_536).contains(&self.batch_size) {
+            e.push((r.key("batch_size"), format!("expected 1–65536 windows, found {}", self.batch_size)));
+        }
+        if !(self.v_floor_mps > 0.0 && self.v_floor_mps <= 5.0) {
+            e.push((r.key("v_floor_mps"), format!("expected 0 < v_floor ≤ 5 m/s, found {}", self.v_floor_mps)));
+        }
+        if self.standstill_radius_m > 200 {
+            e.push((r.key("standstill_radius_m"), format!("expected 0–200 m, found {}", self.standstill_radius_m)));
+        }
+        e
+    }
+
+    pub fn reads(&self) -> Vec<ColumnSpec> {
+        let mut r = vec![
+            ColumnSpec::f64(GRID, "distance_m", "m"),
+            ColumnSpec::f64(GRID, "v_pid_mps", "m/s"),
+            ColumnSpec::f64(GRID, "a_pid_mps2", "m/s²"),
+        ];
+        for &(name, src, _, unit) in ROAD_FEATURES {
+            match src {
+                Source::F64 if name == "grade" => {}
+                Source::F64 => r.push(ColumnSpec::f64(GRID, name, unit)),
+                Source::Bool => r.push(ColumnSpec::new(GRID, name, DType::Bool, unit)),
+                Source::I64 => r.push(ColumnSpec::new(GRID, name, DType::I64, unit)),
+                Source::DistNextStop | Source::DistPrevStop => {}
+            }
+        }
+        r.push(ColumnSpec::f64(GRID, "grade", "rise/run"));
+        r
+    }
+
+    pub fn writes(&self) -> Vec<ColumnSpec> {
+        let p = PREDICTED;
+        vec![
+            ColumnSpec::f64(p, "distance_grid_m", "m"),
+            ColumnSpec::f64(p, "v_stitched_mps", "m/s"),
+            ColumnSpec::f64(p, "v_pred_mps", "m/s"),
+            ColumnSpec::f64(p, "a_pred_mps2", "m/s²"),
+            ColumnSpec::f64(p, "time_s", "s"),
+            ColumnSpec::f64(p, "speed_mps", "m/s"),
+            ColumnSpec::f64(p, "grade", "rise/run"),
+        ]
+    }
+}
+
+/// One route's model inputs in the model's feature order; non-finite values
+/// are an error naming the column and metre.
+pub fn route_inputs(item: &ItemData, c: &Contract) -> Result<RouteInputs, StageError> {
+    let finite = |name: &str, v: Vec<f64>| -> Result<Vec<f64>, StageError> {
+        match v.iter().position(|x| !x.is_finite()) {
+            Some(i) => Err(StageError::Invalid(format!("`{GRID}.{name}` is {} at metre {i}", v[i]))),
+            None => Ok(v),
+        }
+    };
+    let v_mps = finite("v_pid_mps", item.f64s(GRID, "v_pid_mps")?)?;
+    let a_mps2 = finite("a_pid_mps2", item.f64s(GRID, "a_pid_mps2")?)?;
+    let mut road = Vec::with_capacity(c.n_road());
+    for f in &c.road_features {
+        let (src, _) = crate::driver::contract::road_feature(f)
+            .ok_or_else(|| StageError::Invalid(format!("unknown road feature `{f}`")))?;
+        let col = match src {
+            Source::F64 => finite(f, item.f64s(GRID, f)?)?,
+            Source::Bool => item.bools(GRID, f)?.into_iter().map(|b| b as u8 as f64).collect(),
+            Source::I64 => item.i64s(GRID, f)?.into_iter().map(|x| x as f64).collect(),
+            Source::DistNextStop => {
+                dist_next_stop(&item.f64s(GRID, "distance_m")?, &item.i64s(GRID, "limit_type")?, DIST_NEXT_STOP_CAP_M)
+            }
+            Source::DistPrevStop => {
+                dist_prev_stop(&item.f64s(GRID, "distance_m")?, &item.i64s(GRID, "limit_type")?, DIST_NEXT_STOP_CAP_M)
+            }
+        };
+        road.push(col);
+    }
+    Ok(RouteInputs { v_mps, a_mps2, road })
+}
+
+/// The `predicted` frame of one route and driver.
+pub fn apply(p: &DriverParams, item: &mut ItemData, pred: Prediction) -> Result<(), StageError> {
+    let d = item.f64s(GRID, "distance_m")?;
+    let grade = item.f64s(GRID, "grade")?;
+    let (a, t) = accel_and_time(&d, &pred.v_pred_mps, p.v_floor_mps);
+    let n = d.len();
+    let df = DataFrame::new(
+        n,
+        vec![
+            Column::new("distance_grid_m".into(), d),
+            Column::new("v_stitched_mps".into(), pred.v_stitched_mps),
+            Column::new("v_pred_mps".into(), pred.v_pred_mps.clone()),
+            Column::new("a_pred_mps2".into(), a),
+            Column::new("time_s".into(), t),
+            Column::new("speed_mps".into(), pred.v_pred_mps),
+            Column::new("grade".into(), grade),
+        ],
+    )
+    .map_err(|e| StageError::Invalid(format!("building `{PREDICTED}`: {e}")))?;
+    item.frames.insert(PREDICTED.to_string(), df);
+    Ok(())
+}
+
+/// Run one driver's model on a set of routes' route-stage data: returns, per
+/// route, that data with the `predicted` frame added (or the route's error).
+pub fn run_batched(
+    p: &DriverParams,
+    model: &DriverModel,
+    routes: &[&ItemData],
+) -> (Vec<Result<ItemData, String>>, BatchStats) {
+    let c = &model.contract;
+    let inputs: Vec<Result<RouteInputs, String>> = routes.iter().map(|r| route_inputs(r, c).map_err(|e| e.to_string())).collect();
+    let (preds, stats) = predict_routes(model, &inputs, p.batch_size, p.cutoff_per_m, p.standstill_radius_m);
+    let out = routes
+        .iter()
+        .zip(preds)
+        .map(|(r, pred)| {
+            let pred = pred?;
+            let mut item = (*r).clone();
+            apply(p, &mut item, pred).map_err(|e| e.to_string())?;
+            Ok(item)
+        })
+        .collect();
+    (out, stats)
+}
