@@ -37,9 +37,10 @@ test: setup build tiles
     {{python}} tests/python/check_outputs.py {{bin}}
 
 # Benchmarks: throughput and ratios, printed.
-bench:
+bench: setup
     cargo bench --bench energy
     cargo bench --bench pid
+    cargo bench --bench driver
 
 # Check a pipeline file.
 validate FILE:

@@ -264,8 +264,8 @@ def save(m, path):
 
 def main():
     fx = os.path.join(ROOT, "tests", "fixtures", "models")
-    save(persona("calm", 0.92, 0.04, 1.0, 1.2,
-                 "8 % under the tracked speed, adapts over ~25 m, accelerates at 1.0 and brakes at 1.2 m/s²"),
+    save(persona("calm", 0.92, 0.1, 1.0, 1.2,
+                 "8 % under the tracked speed, adapts over ~10 m, accelerates at 1.0 and brakes at 1.2 m/s²"),
          os.path.join(ROOT, "models", "calm.onnx"))
     save(persona("brisk", 1.04, 0.15, 2.2, 2.8,
                  "4 % over the tracked speed, adapts over ~7 m, accelerates at 2.2 and brakes late at 2.8 m/s²"),

@@ -126,6 +126,17 @@ fn main() -> ExitCode {
     match cli.command {
         Command::Validate { file } => match load_pipeline(&file) {
             Ok(p) => {
+                // Driver models are checked against their contract here too,
+                // so a bad model is found without starting a run.
+                if p.drivers.iter().any(|d| d.model.is_some()) {
+                    if let Err(errs) = bev_batch::driver::load_models(&p, 1) {
+                        for e in &errs {
+                            eprintln!("error: {e}");
+                        }
+                        eprintln!("{}: {} error(s)", file.display(), errs.len());
+                        return ExitCode::from(EXIT_INVALID);
+                    }
+                }
                 println!(
                     "{}: ok — {} routes, {} drivers, {} vehicles, {} stages",
                     file.display(),

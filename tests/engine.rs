@@ -186,7 +186,7 @@ fn cli_validate_names_the_line_and_plan_shows_the_dag() {
     let out = bin().arg("validate").arg(&bad).output().unwrap();
     assert_eq!(out.status.code(), Some(1));
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("02_unknown_stage_type.yaml:8:11:") && err.contains("valid types are: features, reference, pid, kinematics, energy"), "{err}");
+    assert!(err.contains("02_unknown_stage_type.yaml:8:11:") && err.contains("valid types are: features, reference, pid, driver, kinematics, energy"), "{err}");
 
     let good = root().join("pipelines/epa_cycles.yaml");
     let out = bin().arg("validate").arg(&good).output().unwrap();
@@ -226,9 +226,14 @@ fn the_demo_pipeline_runs_from_the_committed_cache_and_does_not_depend_on_jobs()
     let fa = read_parquet(&a.path().join("aggregates.parquet")).unwrap();
     let fb = read_parquet(&b.path().join("aggregates.parquet")).unwrap();
     assert!(fa.equals_missing(&fb));
-    let ta = read_parquet(&a.path().join("trajectories/hilly_synthetic+none+leaf.parquet")).unwrap();
-    let tb = read_parquet(&b.path().join("trajectories/hilly_synthetic+none+leaf.parquet")).unwrap();
+    let ta = read_parquet(&a.path().join("trajectories/hilly_synthetic+calm+leaf.parquet")).unwrap();
+    let tb = read_parquet(&b.path().join("trajectories/hilly_synthetic+calm+leaf.parquet")).unwrap();
     assert!(ta.equals_missing(&tb));
+    // Two drivers × two profiles per route and vehicle; trajectories carry both profiles.
+    assert_eq!(fa.height(), 3 * 2 * 2 * 2);
+    let pc = ta.column("profile").unwrap().str().unwrap();
+    let profiles: std::collections::BTreeSet<String> = (0..pc.len()).filter_map(|i| pc.get(i).map(String::from)).collect();
+    assert_eq!(profiles.into_iter().collect::<Vec<_>>(), vec!["pid", "predicted"]);
     // The per-metre route table carries features, reference velocity and PID.
     let g = read_parquet(&a.path().join("routes/hilly_synthetic.parquet")).unwrap();
     for c in ["distance_m", "grade", "speed_limit_kph", "v_ref_mps", "limit_type", "time_s", "v_pid_mps", "a_pid_mps2", "jerk_pid_mps3"] {
@@ -239,11 +244,27 @@ fn the_demo_pipeline_runs_from_the_committed_cache_and_does_not_depend_on_jobs()
     let t = g.column("time_s").unwrap().f64().unwrap();
     assert!(t.get(g.height() - 1).unwrap() > 100.0);
     // The hilly route costs more per km than the flat urban one, for both vehicles.
-    let whkm = |route: &str, veh: &str| {
-        ra.rows.iter().find(|r| r.route_id == route && r.vehicle_id == veh).unwrap().summary.as_ref().unwrap().wh_per_km.unwrap()
+    let whkm = |route: &str, drv: &str, veh: &str, prof: &str| {
+        ra.rows
+            .iter()
+            .find(|r| r.route_id == route && r.driver_id == drv && r.vehicle_id == veh && r.profile.as_deref() == Some(prof))
+            .unwrap()
+            .summary
+            .as_ref()
+            .unwrap()
+            .wh_per_km
+            .unwrap()
     };
     for v in ["leaf", "model3"] {
-        assert!(whkm("hilly_synthetic", v) > whkm("urban_helsinki", v), "{v}");
+        for d in ["calm", "brisk"] {
+            for prof in ["pid", "predicted"] {
+                assert!(whkm("hilly_synthetic", d, v, prof) > whkm("urban_helsinki", d, v, prof), "{d} {v} {prof}");
+            }
+        }
+        // The PID profile does not depend on the driver; the predicted one does,
+        // and the brisk persona spends more on the urban route than the calm one.
+        assert_eq!(whkm("urban_helsinki", "calm", v, "pid"), whkm("urban_helsinki", "brisk", v, "pid"));
+        assert!(whkm("urban_helsinki", "brisk", v, "predicted") > whkm("urban_helsinki", "calm", v, "predicted"), "{v}");
     }
     let s = &ra.rows.iter().find(|r| r.route_id == "hilly_synthetic").unwrap().summary.as_ref().unwrap();
     assert!(s.grade_wh.abs() < s.energy_wh && s.soc_end < s.soc_start);

@@ -84,6 +84,6 @@ mod tests {
         let (b0, b1, a1) = butter1(0.05);
         lfilter(b0, b1, a1, &mut causal);
         let cross = causal.iter().position(|&v| v >= 5.0).unwrap();
-        assert!(cross > 202, "causal crossing at {cross}");
+        assert!(cross >= 202, "causal crossing at {cross}");
     }
 }

@@ -65,13 +65,23 @@ with tempfile.TemporaryDirectory() as out:
     check("demo run exits 0 from the committed cache", r.returncode == 0 and "0 Valhalla requests" in r.stdout,
           r.stdout + r.stderr)
     agg = pl.read_parquet(f"{out}/aggregates.parquet")
-    check("demo: 3 routes x 2 vehicles, profile pid", agg.height == 6 and set(agg["profile"]) == {"pid"})
+    check("demo: 3 routes x 2 drivers x 2 vehicles x 2 profiles",
+          agg.height == 24 and set(agg["profile"]) == {"pid", "predicted"} and set(agg["driver_id"]) == {"calm", "brisk"})
     hilly = duckdb.connect().execute(
         f"select avg(wh_per_km) from '{out}/aggregates.parquet' where route_id = 'hilly_synthetic'").fetchone()[0]
     urban = agg.filter(pl.col("route_id") == "urban_helsinki")["wh_per_km"].mean()
     check("demo: hilly costs more per km than urban", hilly > urban, f"{hilly} vs {urban}")
-    traj = pl.read_parquet(f"{out}/trajectories/urban_helsinki+none+leaf.parquet")
-    check("demo trajectory: time series at 0.1 s", abs(traj["time_s"][1] - traj["time_s"][0] - 0.1) < 1e-9)
+    traj = pl.read_parquet(f"{out}/trajectories/urban_helsinki+calm+leaf.parquet")
+    pid = traj.filter(pl.col("profile") == "pid")
+    check("demo trajectory: PID time series at 0.1 s", abs(pid["time_s"][1] - pid["time_s"][0] - 0.1) < 1e-9)
+    pred = traj.filter(pl.col("profile") == "predicted")
+    check("demo trajectory: predicted profile per metre, same length as the route",
+          pred.height > 500 and abs(pred["distance_m"][-1] - pid["distance_m"][-1]) < 0.02 * pid["distance_m"][-1],
+          f"{pred['distance_m'][-1]} vs {pid['distance_m'][-1]}")
+    m = json.loads(pathlib.Path(out, "manifest.json").read_text())
+    check("demo manifest: driver models hashed, inference counted",
+          [d["id"] for d in m["drivers"]] == ["calm", "brisk"] and all(len(d["model_sha256"]) == 64 for d in m["drivers"])
+          and m["inference"]["windows"] > 0, str(m.get("inference")))
 
 print(f"{passed} passed, {failed} failed")
 sys.exit(1 if failed else 0)

@@ -1,0 +1,155 @@
+//! Driver models through a real ONNX Runtime (the library `just setup`
+//! fetches): the contract checks at load time, window stitching, batching
+//! across routes, and the paper's architecture end to end.
+
+use std::path::{Path, PathBuf};
+
+use bev_batch::driver::batch::{predict_routes, STANDSTILL_MPS};
+use bev_batch::driver::windows::RouteInputs;
+use bev_batch::driver::{DriverError, DriverModel};
+
+fn fixture(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/models").join(name)
+}
+
+fn load(name: &str) -> DriverModel {
+    DriverModel::load(&fixture(name), 1).unwrap_or_else(|e| panic!("{name}: {e}"))
+}
+
+/// A route of `n` metres with a speed profile and every road feature `model` asks for.
+fn route(model: &DriverModel, v: impl Fn(usize) -> f64, n: usize) -> RouteInputs {
+    let road = model
+        .contract
+        .road_features
+        .iter()
+        .map(|f| {
+            (0..n)
+                .map(|i| match f.as_str() {
+                    "speed_limit_kph" | "edge_speed_kph" => 50.0,
+                    "grade" => 0.02 * ((i as f64) / 80.0).sin(),
+                    "curvature" => (i % 7) as f64,
+                    "dist_next_stop_m" | "dist_prev_stop_m" => ((i * 13) % 400) as f64,
+                    "limit_type" => 1.0,
+                    "traffic_signal" => (i % 97 == 0) as u8 as f64,
+                    _ => 0.0,
+                })
+                .collect()
+        })
+        .collect();
+    RouteInputs { v_mps: (0..n).map(&v).collect(), a_mps2: vec![0.0; n], road }
+}
+
+#[test]
+fn contract_violations_are_refused_at_load_time_with_the_file_named() {
+    let cases = [
+        ("bad_no_metadata.onnx", "metadata key `bev_batch.contract` is missing"),
+        ("bad_unknown_feature.onnx", "unknown road feature `warp_factor`"),
+        ("bad_scaler.onnx", "`bev_batch.scaler.v_track_mps`: expected [mean, std] with finite mean and std > 0"),
+        ("bad_past_shape.onnx", "input `past`: expected shape (N, 51, 4)"),
+        ("sgemm_1024.onnx", "metadata key `bev_batch.driver_id` is missing"),
+    ];
+    for (file, want) in cases {
+        let err = DriverModel::load(&fixture(file), 1).expect_err(file).to_string();
+        assert!(err.contains(file), "{file}: the error must name the file: {err}");
+        assert!(err.contains(want), "{file}: expected `{want}` in:\n{err}");
+    }
+    let err = DriverModel::load(&fixture("no_such_model.onnx"), 1).unwrap_err().to_string();
+    assert!(err.contains("no_such_model.onnx") && err.contains("cannot read"), "{err}");
+    // Not an ONNX file at all.
+    let dir = tempfile::tempdir().unwrap();
+    let junk = dir.path().join("junk.onnx");
+    std::fs::write(&junk, b"this is not a protobuf").unwrap();
+    let err = DriverModel::load(&junk, 1).unwrap_err();
+    assert!(matches!(err, DriverError::Load { .. }) && err.to_string().contains("junk.onnx"), "{err}");
+}
+
+#[test]
+fn hold_last_reproduces_a_constant_profile_exactly() {
+    let m = load("hold_last.onnx");
+    let v0 = 13.25; // exact in f32
+    let inputs = vec![Ok(route(&m, |_| v0, 777))];
+    let (out, stats) = predict_routes(&m, &inputs, 64, 0.1, 15);
+    let p = out.into_iter().next().unwrap().unwrap();
+    assert!(p.v_stitched_mps.iter().all(|&v| v == v0), "stitched not constant");
+    assert!(p.v_pred_mps.iter().all(|&v| (v - v0).abs() < 1e-12), "filtered not constant");
+    // windows at 50, 60, …, 770: 73 windows, in ⌈73/64⌉ = 2 calls
+    assert_eq!((stats.windows, stats.calls), (73, 2));
+}
+
+#[test]
+fn windows_keep_their_first_stride_predictions() {
+    // hold_last predicts the speed at the window start for the next 100 m:
+    // metre j > 50 must get the speed at the last window start before it.
+    let m = load("hold_last.onnx");
+    let v = |i: usize| (i as f64 * 0.25).floor();
+    let inputs = vec![Ok(route(&m, v, 305))];
+    let (out, _) = predict_routes(&m, &inputs, 8, 0.1, 0);
+    let p = out.into_iter().next().unwrap().unwrap();
+    for j in 0..305 {
+        let want = if j <= 50 { v(j) } else { v(50 + (j - 51) / 10 * 10) };
+        assert!((p.v_stitched_mps[j] - want).abs() < 1e-5, "metre {j}: {} vs {want}", p.v_stitched_mps[j]);
+    }
+}
+
+#[test]
+fn batching_across_routes_does_not_change_predictions_and_bad_routes_stay_alone() {
+    let m = load("paper_arch.onnx");
+    let inputs = vec![
+        Ok(route(&m, |i| 8.0 + 3.0 * (i as f64 / 40.0).sin(), 420)),
+        Err("route b: features missing".to_string()),
+        Ok(route(&m, |i| (i as f64 / 10.0).min(14.0), 1234)),
+        Ok(route(&m, |_| 5.0, 40)), // shorter than the past window: PID only
+    ];
+    let (one_call, s1) = predict_routes(&m, &inputs, 4096, 0.1, 15);
+    let (small, s2) = predict_routes(&m, &inputs, 7, 0.1, 15);
+    assert_eq!(s1.calls, 1);
+    assert_eq!(s1.windows, s2.windows);
+    assert!(s2.calls > 20);
+    assert_eq!(one_call[1].as_ref().unwrap_err(), "route b: features missing");
+    for (a, b) in one_call.iter().zip(&small) {
+        if let (Ok(a), Ok(b)) = (a, b) {
+            assert_eq!(a.v_pred_mps.len(), b.v_pred_mps.len());
+            for (x, y) in a.v_pred_mps.iter().zip(&b.v_pred_mps) {
+                assert!((x - y).abs() < 1e-4, "{x} vs {y}");
+            }
+        }
+    }
+    let short = one_call[3].as_ref().unwrap();
+    assert!(short.v_pred_mps.iter().all(|&v| (v - 5.0).abs() < 1e-12));
+}
+
+#[test]
+fn the_papers_architecture_runs_end_to_end() {
+    let m = load("paper_arch.onnx");
+    let c = &m.contract;
+    assert_eq!((c.past_m, c.future_m, c.stride_m), (50, 100, 10));
+    assert!(c.n_road() >= 10, "{:?}", c.road_features);
+    assert!(c.flops_per_window.unwrap() > 1e7);
+    let inputs = vec![Ok(route(&m, |i| 10.0 + (i as f64 / 30.0).cos(), 600))];
+    let (out, stats) = predict_routes(&m, &inputs, 256, 0.1, 15);
+    let p = out.into_iter().next().unwrap().unwrap();
+    assert_eq!(stats.windows, 55);
+    assert!(p.v_pred_mps.iter().all(|v| v.is_finite() && *v >= 0.0));
+    // Untrained weights: the prediction differs from the PID input after 50 m.
+    let moved = p.v_stitched_mps[51..].iter().zip(&inputs[0].as_ref().unwrap().v_mps[51..]).filter(|(a, b)| (*a - *b).abs() > 1e-3).count();
+    assert!(moved > 400, "{moved}");
+}
+
+#[test]
+fn persona_models_stop_at_stop_points() {
+    let calm = DriverModel::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("models/calm.onnx"), 1).unwrap();
+    assert_eq!(calm.contract.kind, "analytic");
+    // A 600 m road at 12 m/s tracked speed with a stop at metre 300.
+    let n = 600;
+    let d_next: Vec<f64> = (0..n).map(|i| if i <= 300 { (300 - i) as f64 } else { 500.0 }).collect();
+    let d_prev: Vec<f64> = (0..n).map(|i| if i >= 300 { (i - 300) as f64 } else { i as f64 }).collect();
+    let pid: Vec<f64> = (0..n).map(|i| (2.0 * 1.5 * (i as f64 - 300.0).abs()).sqrt().min(12.0)).collect();
+    let inp = RouteInputs { v_mps: pid, a_mps2: vec![0.0; n], road: vec![vec![12.0; n], d_next, d_prev] };
+    let (out, _) = predict_routes(&calm, &[Ok(inp)], 512, 0.1, 15);
+    let p = out.into_iter().next().unwrap().unwrap();
+    assert!(p.v_pred_mps[300] < STANDSTILL_MPS, "no standstill at the stop: {}", p.v_pred_mps[300]);
+    // Each window starts from the PID speed (12 m/s here) and relaxes towards
+    // 0.92 × 12 m/s over the 10 m it keeps: the cruise lies between the two.
+    let cruise = p.v_pred_mps[150];
+    assert!(cruise > 0.92 * 12.0 && cruise < 11.9, "calm cruise {cruise}");
+}
