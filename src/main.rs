@@ -72,6 +72,8 @@ enum Command {
         #[arg(long)]
         url: Option<String>,
     },
+    /// Check driver models against the contract and print what they declare.
+    Model { files: Vec<PathBuf> },
     /// Build and serve local Valhalla tiles.
     Valhalla {
         #[command(subcommand)]
@@ -174,6 +176,7 @@ fn main() -> ExitCode {
         }
         Command::Route { from, to, output, tiles, url } => route_cmd(from, to, &output, tiles, url),
         Command::Valhalla { command } => valhalla_cmd(command),
+        Command::Model { files } => model_cmd(&files),
         Command::Run { file, out, jobs, only, quiet, refresh } => {
             let p = match load_pipeline(&file) {
                 Ok(p) => p,
@@ -248,6 +251,42 @@ fn route_cmd(from: (f64, f64), to: (f64, f64), output: &std::path::Path, tiles: 
             ExitCode::SUCCESS
         }
         Err(e) => fail(e),
+    }
+}
+
+/// `bev-batch model FILE…`: the contract of each driver model, or why it has none.
+fn model_cmd(files: &[PathBuf]) -> ExitCode {
+    let mut bad = 0;
+    for f in files {
+        match bev_batch::driver::DriverModel::load(f, 1) {
+            Ok(m) => {
+                let c = &m.contract;
+                println!("{}: driver `{}` ({}), sha256 {}…", f.display(), c.driver_id, c.kind, &m.sha256[..12]);
+                println!("  windows: past {} m, future {} m, stride {} m", c.past_m, c.future_m, c.stride_m);
+                let names = bev_batch::driver::contract::VEHICLE_FEATURES.iter().map(|s| s.to_string()).chain(c.road_features.iter().cloned());
+                for (name, sc) in names.zip(&c.past_scales) {
+                    match sc {
+                        Some(s) => println!("  {name:<20} standardized (mean {}, std {})", s.mean, s.std),
+                        None => println!("  {name:<20} categorical (as is)"),
+                    }
+                }
+                if let Some(fl) = c.flops_per_window {
+                    println!("  {:.1} MFLOP per window", fl / 1e6);
+                }
+                if !c.training.is_empty() {
+                    println!("  training: {}", c.training);
+                }
+            }
+            Err(e) => {
+                bad += 1;
+                eprintln!("error: {e}");
+            }
+        }
+    }
+    if bad > 0 {
+        ExitCode::from(EXIT_INVALID)
+    } else {
+        ExitCode::SUCCESS
     }
 }
 

@@ -153,3 +153,87 @@ fn persona_models_stop_at_stop_points() {
     let cruise = p.v_pred_mps[150];
     assert!(cruise > 0.92 * 12.0 && cruise < 11.9, "calm cruise {cruise}");
 }
+
+/// The demo's stages with two drivers, on the committed feature cache.
+fn pipeline(dir: &Path) -> PathBuf {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let r = root.display();
+    let text = format!(
+        r#"name: drivers_e2e
+output: {{dir: {out}}}
+valhalla: {{tiles: {r}/data/valhalla/helsinki, dataset: 0154bf4c968ebf07}}
+cache: {r}/data/cache
+sources:
+  - {{id: demo, type: geojson, path: "{r}/data/routes/urban_helsinki.geojson"}}
+drivers:
+  - {{id: paper, model: {r}/tests/fixtures/models/paper_arch.onnx}}
+  - {{id: hold, model: {r}/tests/fixtures/models/hold_last.onnx}}
+vehicles:
+  - {{id: leaf, preset: nissan_leaf_2016}}
+stages:
+  - {{id: features, type: features}}
+  - {{id: reference, type: reference, after: [features]}}
+  - {{id: pid, type: pid, after: [reference]}}
+  - {{id: k_pid, type: kinematics, after: [pid], profile: pid}}
+  - {{id: e_pid, type: energy, after: [k_pid], profile: pid}}
+  - {{id: driver, type: driver, after: [pid], batch_size: 100}}
+  - {{id: k_pred, type: kinematics, after: [driver], profile: predicted}}
+  - {{id: e_pred, type: energy, after: [k_pred], profile: predicted}}
+"#,
+        out = dir.join("out").display()
+    );
+    let path = dir.join("p.yaml");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+#[test]
+fn the_engine_runs_both_profiles_for_each_driver_and_writes_predictions() {
+    use polars::prelude::*;
+    let dir = tempfile::tempdir().unwrap();
+    let p = bev_batch::config::load_pipeline(&pipeline(dir.path())).unwrap();
+    let rep = bev_batch::pipeline::run(&p, &bev_batch::pipeline::RunOptions::default()).unwrap();
+    assert_eq!(rep.items_failed, 0, "{:?}", rep.rows);
+    assert_eq!(rep.valhalla_requests, 0);
+    assert_eq!(rep.rows.len(), 4, "2 drivers × (pid, predicted)");
+    let out = dir.path().join("out");
+    let read = |f: &str| {
+        ParquetReader::new(std::fs::File::open(out.join(f)).unwrap()).finish().unwrap()
+    };
+    let col = |df: &DataFrame, c: &str| df.column(c).unwrap().f64().unwrap().into_no_null_iter().collect::<Vec<f64>>();
+    let hold = read("predictions/urban_helsinki+hold.parquet");
+    let (v_pid, v_st) = (col(&hold, "v_pid_mps"), col(&hold, "v_stitched_mps"));
+    for j in 51..v_pid.len() {
+        let start = 50 + (j - 51) / 10 * 10;
+        assert!((v_st[j] - v_pid[start]).abs() < 1e-5, "metre {j}");
+    }
+    let paper = read("predictions/urban_helsinki+paper.parquet");
+    for c in ["v_pred_mps", "a_pred_mps2", "time_s"] {
+        assert!(col(&paper, c).iter().all(|v| v.is_finite()), "{c}");
+    }
+    let t = col(&paper, "time_s");
+    assert!(t.windows(2).all(|w| w[1] > w[0]), "time base strictly increases");
+    // The trajectory carries both profiles, and the predicted one is the model's.
+    let traj = read("trajectories/urban_helsinki+paper+leaf.parquet");
+    let prof = traj.column("profile").unwrap().str().unwrap().clone();
+    let n_pred = (0..prof.len()).filter(|&i| prof.get(i) == Some("predicted")).count();
+    assert_eq!(n_pred, paper.height());
+    let whkm = |d: &str, prof: &str| {
+        rep.rows.iter().find(|r| r.driver_id == d && r.profile.as_deref() == Some(prof)).unwrap().summary.as_ref().unwrap().wh_per_km.unwrap()
+    };
+    assert_eq!(whkm("paper", "pid"), whkm("hold", "pid"));
+    assert_ne!(whkm("paper", "predicted"), whkm("hold", "predicted"));
+}
+
+#[test]
+fn cli_model_prints_the_contract_or_why_not() {
+    let bin = env!("CARGO_BIN_EXE_bev-batch");
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let ok = std::process::Command::new(bin).arg("model").arg(root.join("models/brisk.onnx")).output().unwrap();
+    let text = String::from_utf8_lossy(&ok.stdout);
+    assert!(ok.status.success() && text.contains("driver `brisk` (analytic)") && text.contains("stride 10 m"), "{text}");
+    let bad = std::process::Command::new(bin).arg("model").arg(fixture("bad_past_shape.onnx")).output().unwrap();
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert_eq!(bad.status.code(), Some(1));
+    assert!(err.contains("bad_past_shape.onnx") && err.contains("input `past`"), "{err}");
+}

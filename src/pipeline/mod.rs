@@ -2,6 +2,7 @@
 //! each item's columns flowing through the stages in DAG order.
 
 pub mod dag;
+mod driver_phase;
 pub mod plan;
 
 use std::panic::{catch_unwind, AssertUnwindSafe};
@@ -121,33 +122,17 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
         let bases: Vec<Result<crate::frames::ItemData, String>> =
             pool.install(|| part.par_iter().map(|(ri, _)| rc.route_base(*ri)).collect());
         // [driver][route of the chunk]: the route data with the driver's prediction.
-        let mut by_driver: Vec<Vec<Result<crate::frames::ItemData, String>>> = Vec::new();
-        if let Some((si, dp)) = driver_stage {
-            let t0 = Instant::now();
-            for (d, model) in models.iter().enumerate() {
-                let Some(model) = model else {
-                    let id = &p.drivers[d].id;
-                    by_driver.push(bases.iter().map(|_| Err(format!("driver `{id}` has no model"))).collect());
-                    continue;
-                };
-                let ok: Vec<&crate::frames::ItemData> = bases.iter().filter_map(|b| b.as_ref().ok()).collect();
-                let (mut preds, stats) = pool.install(|| crate::stages::driver::run_batched(dp, model, &ok));
+        let by_driver = match driver_stage {
+            Some((si, dp)) => {
+                let t0 = Instant::now();
+                let routes: Vec<usize> = part.iter().map(|(ri, _)| *ri).collect();
+                let (by_driver, stats) = pool.install(|| driver_phase::run(&rc, si, dp, &models, &routes, &bases));
                 inference.add(&stats);
-                let mut preds = preds.drain(..);
-                let stage_id = &p.stages[si].id;
-                by_driver.push(
-                    bases
-                        .iter()
-                        .map(|b| match b {
-                            Err(e) => Err(e.clone()),
-                            Ok(_) => preds.next().unwrap_or_else(|| Err("internal: prediction missing".into()))
-                                .map_err(|e| format!("stage `{stage_id}`: {e}")),
-                        })
-                        .collect(),
-                );
+                busy[si].fetch_add(t0.elapsed().as_nanos() as u64, Ordering::Relaxed);
+                by_driver
             }
-            busy[si].fetch_add(t0.elapsed().as_nanos() as u64, Ordering::Relaxed);
-        }
+            None => Vec::new(),
+        };
         let rows: Vec<Vec<AggregateRow>> = pool.install(|| {
             part.par_iter()
                 .enumerate()
@@ -276,7 +261,7 @@ fn panic_message(panic: Box<dyn std::any::Any + Send>) -> String {
     format!("internal error (please report): {msg}")
 }
 
-struct RunCtx<'a> {
+pub(crate) struct RunCtx<'a> {
     p: &'a Pipeline,
     out_dir: &'a std::path::Path,
     busy: &'a [AtomicU64],
