@@ -110,7 +110,7 @@ fn batching_across_routes_does_not_change_predictions_and_bad_routes_stay_alone(
         if let (Ok(a), Ok(b)) = (a, b) {
             assert_eq!(a.v_pred_mps.len(), b.v_pred_mps.len());
             for (x, y) in a.v_pred_mps.iter().zip(&b.v_pred_mps) {
-                assert!((x - y).abs() < 1e-4, "{x} vs {y}");
+                assert_eq!(x, y, "batch composition changed a prediction");
             }
         }
     }
@@ -236,4 +236,16 @@ fn cli_model_prints_the_contract_or_why_not() {
     let err = String::from_utf8_lossy(&bad.stderr);
     assert_eq!(bad.status.code(), Some(1));
     assert!(err.contains("bad_past_shape.onnx") && err.contains("input `past`"), "{err}");
+}
+
+#[test]
+fn predictions_do_not_depend_on_the_intra_op_thread_count() {
+    let m1 = DriverModel::load(&fixture("paper_arch.onnx"), 1).unwrap();
+    let m2 = DriverModel::load(&fixture("paper_arch.onnx"), 2).unwrap();
+    let inputs = vec![Ok(route(&m1, |i| 9.0 + 2.0 * (i as f64 / 25.0).sin(), 900))];
+    let (a, _) = predict_routes(&m1, &inputs, 256, 0.1, 15);
+    let (b, _) = predict_routes(&m2, &inputs, 256, 0.1, 15);
+    let (a, b) = (a[0].as_ref().unwrap(), b[0].as_ref().unwrap());
+    let worst = a.v_pred_mps.iter().zip(&b.v_pred_mps).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
+    assert!(worst == 0.0, "1 vs 2 intra-op threads differ by {worst} m/s");
 }
