@@ -19,7 +19,7 @@ Models:
   trained drivers until recorded-trip training lands; their parameters are in
   their metadata.
 - tests/fixtures/models/hold_last.onnx: repeats the last past speed (window
-  stitching test).
+  stitching test); nan_probe.onnx: the same, NaN where a future grade < 0.
 - tests/fixtures/models/paper_arch.onnx: the paper's architecture with seeded
   random weights (end-to-end and benchmark model).
 - tests/fixtures/models/sgemm_1024.onnx: a 1024³ MatMul (machine peak in the bench).
@@ -98,6 +98,27 @@ def hold_last():
     }
     scaler = {"v_mps": [8.0, 4.0], "a_mps2": [0.0, 1.0], "v_track_mps": [10.0, 5.0], "grade": [0.0, 0.05]}
     return model(nodes, inits, road, scaler, {"bev_batch.driver_id": "hold_last"}, "hold_last")
+
+
+def nan_probe():
+    """hold_last, but NaN wherever a future `grade` is negative (0·sqrt(−x)):
+    a model that fails on one route only, for the isolation test."""
+    m = hold_last()
+    g = m.graph
+    out = g.node[-1]
+    out.output[0] = "held"
+    g.node.extend([
+        helper.make_node("Slice", ["future", "f_end", "g_end", "f_axes"], ["fg"]),
+        helper.make_node("Sqrt", ["fg"], ["fg_sqrt"]),
+        helper.make_node("Mul", ["fg_sqrt", "zero"], ["poison"]),
+        helper.make_node("Add", ["held", "poison"], ["speed"]),
+    ])
+    g.initializer.append(numpy_helper.from_array(np.array([2], np.int64), "g_end"))
+    for p in m.metadata_props:
+        if p.key == "bev_batch.driver_id":
+            p.value = "nan_probe"
+    onnx.checker.check_model(m)
+    return m
 
 
 def persona(driver_id, gain, response_per_m, accel_mps2, decel_mps2, note):
@@ -271,6 +292,7 @@ def main():
                  "4 % over the tracked speed, adapts over ~7 m, accelerates at 2.2 and brakes late at 2.8 m/s²"),
          os.path.join(ROOT, "models", "brisk.onnx"))
     save(hold_last(), os.path.join(fx, "hold_last.onnx"))
+    save(nan_probe(), os.path.join(fx, "nan_probe.onnx"))
     save(paper_arch(), os.path.join(fx, "paper_arch.onnx"))
     save(sgemm(), os.path.join(fx, "sgemm_1024.onnx"))
     for name, m in bad_models().items():

@@ -249,3 +249,26 @@ fn predictions_do_not_depend_on_the_intra_op_thread_count() {
     let worst = a.v_pred_mps.iter().zip(&b.v_pred_mps).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
     assert!(worst == 0.0, "1 vs 2 intra-op threads differ by {worst} m/s");
 }
+
+#[test]
+fn a_model_failing_on_one_route_fails_that_route_alone() {
+    // nan_probe returns NaN where a future grade is negative: only route 1 has one.
+    let m = load("nan_probe.onnx");
+    assert_eq!(m.contract.road_features, vec!["v_track_mps", "grade"]);
+    let mk = |n: usize, bad_from: Option<usize>| RouteInputs {
+        v_mps: (0..n).map(|i| 5.0 + (i % 40) as f64 * 0.1).collect(),
+        a_mps2: vec![0.0; n],
+        road: vec![vec![10.0; n], (0..n).map(|i| if bad_from.is_some_and(|b| i >= b) { -0.01 } else { 0.01 }).collect()],
+    };
+    let inputs = vec![Ok(mk(700, None)), Ok(mk(2500, Some(300))), Ok(mk(900, None))];
+    let (out, stats) = predict_routes(&m, &inputs, 64, 0.1, 15);
+    let err = out[1].as_ref().unwrap_err();
+    assert!(err.contains("non-finite") && err.contains("window at metre 200"), "{err}");
+    // The others equal a run without the bad route.
+    let clean = vec![inputs[0].clone(), inputs[2].clone()];
+    let (ref_out, _) = predict_routes(&m, &clean, 64, 0.1, 15);
+    assert_eq!(out[0].as_ref().unwrap(), ref_out[0].as_ref().unwrap());
+    assert_eq!(out[2].as_ref().unwrap(), ref_out[1].as_ref().unwrap());
+    // Route 1's 245 windows after the failing batch are not sent again.
+    assert!(stats.windows == 65 + 245 + 85 && stats.calls < 12, "{stats:?}");
+}

@@ -45,13 +45,19 @@ pub struct Prediction {
     pub v_pred_mps: Vec<f64>,
 }
 
-/// Run `windows` (route index, start metre) as one call; `Err` keeps the message.
+/// A failed call: the message, and the (window, step) of a non-finite output.
+struct CallError {
+    message: String,
+    window: Option<(usize, usize)>,
+}
+
+/// Run `windows` (route index, start metre) as one call.
 fn call(
     model: &DriverModel,
     routes: &[Result<RouteInputs, String>],
     windows: &[(usize, usize)],
     stats: &mut BatchStats,
-) -> Result<Vec<f32>, String> {
+) -> Result<Vec<f32>, CallError> {
     let c = &model.contract;
     let (sp, sf) = ((c.past_m + 1) * c.n_past(), c.future_m * c.n_road());
     let t0 = Instant::now();
@@ -64,7 +70,13 @@ fn call(
     });
     let t1 = Instant::now();
     stats.prep_s += (t1 - t0).as_secs_f64();
-    let out = model.predict(&past, &future, windows.len()).map_err(|e| e.to_string());
+    let out = model.predict(&past, &future, windows.len()).map_err(|e| CallError {
+        window: match &e {
+            super::DriverError::NonFinite { window, step, .. } => Some((*window, *step)),
+            _ => None,
+        },
+        message: e.to_string(),
+    });
     stats.model_s += t1.elapsed().as_secs_f64();
     stats.calls += 1;
     out
@@ -91,6 +103,12 @@ pub fn predict_routes(
     stats.windows = windows.len() as u64;
     let sf = c.future_m;
     for batch in windows.chunks(batch_size.max(1)) {
+        // Windows of a route that already failed are not sent again.
+        let batch: Vec<(usize, usize)> = batch.iter().copied().filter(|w| stitched[w.0].is_ok()).collect();
+        if batch.is_empty() {
+            continue;
+        }
+        let batch = &batch[..];
         match call(model, routes, batch, &mut stats) {
             Ok(out) => {
                 let t = Instant::now();
@@ -115,7 +133,11 @@ pub fn predict_routes(
                                 }
                             }
                         }
-                        Err(e) => stitched[r] = Err(e),
+                        Err(CallError { message, window: Some((k, step)) }) => {
+                            let metre = own[k].1 + 1 + step;
+                            stitched[r] = Err(format!("{message} (window at metre {}, predicting metre {metre})", own[k].1))
+                        }
+                        Err(CallError { message, window: None }) => stitched[r] = Err(message),
                     }
                 }
             }
@@ -149,22 +171,22 @@ pub fn keep_standstills(stitched: &[f64], filtered: &mut [f64], radius_m: usize)
         return;
     }
     let n = stitched.len();
-    let mut last_stop: Option<usize> = None;
-    let mut next_stop = vec![usize::MAX; n];
-    let mut nxt = usize::MAX;
-    for i in (0..n).rev() {
-        if stitched[i] < STANDSTILL_MPS {
-            nxt = i;
+    for s in (0..n).filter(|&i| stitched[i] < STANDSTILL_MPS) {
+        filtered[s] = filtered[s].min(stitched[s]);
+        // Outwards from the standstill, only while the filtered speed is
+        // above the stitched one: the cap ends where the two cross, so the
+        // result stays continuous even where a window seam meets the radius.
+        for i in (s + 1..n).take(radius_m) {
+            if filtered[i] <= stitched[i] {
+                break;
+            }
+            filtered[i] = stitched[i];
         }
-        next_stop[i] = nxt;
-    }
-    for i in 0..n {
-        if stitched[i] < STANDSTILL_MPS {
-            last_stop = Some(i);
-        }
-        let near = last_stop.is_some_and(|s| i - s <= radius_m) || (next_stop[i] != usize::MAX && next_stop[i] - i <= radius_m);
-        if near {
-            filtered[i] = filtered[i].min(stitched[i]);
+        for i in (0..s).rev().take(radius_m) {
+            if filtered[i] <= stitched[i] {
+                break;
+            }
+            filtered[i] = stitched[i];
         }
     }
 }
@@ -189,4 +211,40 @@ pub fn accel_and_time(distance_m: &[f64], v: &[f64], v_floor_mps: f64) -> (Vec<f
         }
     }
     (a, t)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn standstills_are_kept_and_the_cap_ends_where_the_profiles_cross() {
+        // A √-shaped stop at metre 40, and a 0.5 m/s seam at metre 54.
+        let mut stitched: Vec<f64> = (0..100).map(|i| (2.4 * (i as f64 - 40.0).abs()).sqrt().min(8.0)).collect();
+        for v in stitched.iter_mut().skip(54) {
+            *v = (*v - 0.5).max(0.0);
+        }
+        let mut f = filtfilt(&stitched, 0.1);
+        let before = f.clone();
+        keep_standstills(&stitched, &mut f, 15);
+        assert_eq!(f[40], 0.0);
+        assert!(before[40] > 0.5, "the filter alone fills the cusp: {}", before[40]);
+        for i in 1..100 {
+            assert!((f[i] - f[i - 1]).abs() < 1.6, "jump at {i}: {} → {}", f[i - 1], f[i]);
+            assert!(f[i] <= before[i] + 1e-12);
+        }
+        let mut off = before.clone();
+        keep_standstills(&stitched, &mut off, 0);
+        assert_eq!(off, before);
+    }
+
+    #[test]
+    fn accel_and_time_of_a_constant_speed() {
+        let d: Vec<f64> = (0..5).map(|i| i as f64).collect();
+        let (a, t) = accel_and_time(&d, &[2.0; 5], 0.1);
+        assert_eq!(a, vec![0.0; 5]);
+        assert_eq!(t, vec![0.0, 0.5, 1.0, 1.5, 2.0]);
+        let (_, t) = accel_and_time(&d, &[0.0; 5], 0.1);
+        assert_eq!(t[4], 40.0, "standstill crossed at the 0.1 m/s floor");
+    }
 }

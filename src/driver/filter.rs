@@ -28,14 +28,18 @@ fn lfilter(b0: f64, b1: f64, a1: f64, x: &mut [f64]) {
     }
 }
 
+/// scipy's default padding for a first-order section: 3·max(len(a), len(b)).
+const PAD: usize = 6;
+
 /// Zero-phase low-pass of `x` (sampled every metre) at `fc_per_m`.
 pub fn filtfilt(x: &[f64], fc_per_m: f64) -> Vec<f64> {
     let n = x.len();
-    if n < 2 {
+    // scipy refuses signals not longer than its padding; they pass unfiltered.
+    if n <= PAD {
         return x.to_vec();
     }
     let (b0, b1, a1) = butter1(fc_per_m);
-    let pad = 6.min(n - 1);
+    let pad = PAD;
     let mut ext = Vec::with_capacity(n + 2 * pad);
     ext.extend((1..=pad).rev().map(|j| 2.0 * x[0] - x[j]));
     ext.extend_from_slice(x);

@@ -27,6 +27,8 @@ pub enum DriverError {
     Contract { path: PathBuf, problems: Vec<String> },
     #[error("driver `{driver}`: inference failed: {message}")]
     Inference { driver: String, message: String },
+    #[error("driver `{driver}`: the model returned a non-finite speed (window {window} of the call, step {step})")]
+    NonFinite { driver: String, window: usize, step: usize },
 }
 
 /// Load every driver's model (`None` for drivers without one), each once.

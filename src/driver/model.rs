@@ -163,7 +163,7 @@ impl DriverModel {
             return Err(fail(format!("output shape {:?}, expected {want:?}", shape.iter().collect::<Vec<_>>())));
         }
         if let Some(bad) = data.iter().position(|v| !v.is_finite()) {
-            return Err(fail(format!("non-finite output at window {}, step {}", bad / c.future_m, bad % c.future_m)));
+            return Err(DriverError::NonFinite { driver: c.driver_id.clone(), window: bad / c.future_m, step: bad % c.future_m });
         }
         Ok(data.to_vec())
     }

@@ -2,6 +2,7 @@
 //! chunk's routes at once (batched windows), between the route stages and
 //! the per-vehicle stages. Also writes `predictions/<route>+<driver>.parquet`.
 
+use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -67,7 +68,12 @@ pub(super) fn run(
             continue;
         };
         let ok: Vec<&ItemData> = bases.iter().filter_map(|b| b.as_ref().ok()).collect();
-        let (preds, s) = crate::stages::driver::run_batched(params, model, &ok);
+        // A panic here (a bug) fails this driver's routes of the chunk, not the run.
+        let (preds, s) = catch_unwind(AssertUnwindSafe(|| crate::stages::driver::run_batched(params, model, &ok)))
+            .unwrap_or_else(|panic| {
+                let msg = super::panic_message(panic);
+                (ok.iter().map(|_| Err(msg.clone())).collect(), BatchStats::default())
+            });
         stats.add(&s);
         let mut preds = preds.into_iter();
         let data: Vec<Data> = bases
