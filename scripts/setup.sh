@@ -36,6 +36,16 @@ with zipfile.ZipFile(whl) as z:
 PY
 }
 
+# Download one manylinux cp312 wheel (no dependencies) into a new temp dir
+# and print the dir: the wheels below are unpacked, not installed (their
+# binaries need no Python, and pip on Python 3.11 refuses cp312 abi3 wheels).
+fetch_wheel() {
+  local dir; dir=$(mktemp -d)
+  python3 -m pip download --quiet --disable-pip-version-check --no-deps --only-binary=:all: \
+    --python-version 3.12 --platform manylinux_2_28_x86_64 "$1" -d "$dir" >&2
+  printf '%s' "$dir"
+}
+
 # Valhalla binaries from the pyvalhalla wheel (a cp312 abi3 wheel: pip on
 # Python 3.11 will not install it, so it is downloaded and unpacked; the
 # executables need no Python).
@@ -43,9 +53,7 @@ VALHALLA_VERSION=3.9.1
 VDIR="$HOME_DIR/valhalla-$VALHALLA_VERSION"
 if [ ! -x "$VDIR/valhalla/bin/valhalla_service" ]; then
   log "Valhalla $VALHALLA_VERSION binaries (pyvalhalla wheel) → $VDIR"
-  tmp=$(mktemp -d)
-  python3 -m pip download --quiet --disable-pip-version-check --no-deps --only-binary=:all: \
-    --python-version 3.12 --platform manylinux_2_28_x86_64 "pyvalhalla==$VALHALLA_VERSION" -d "$tmp"
+  tmp=$(fetch_wheel "pyvalhalla==$VALHALLA_VERSION")
   rm -rf "$VDIR.partial" && mkdir -p "$VDIR.partial"
   py_unzip "$tmp"/pyvalhalla-*.whl "$VDIR.partial" valhalla/ pyvalhalla.libs/
   rm -rf "$VDIR" && mv "$VDIR.partial" "$VDIR" && rm -rf "$tmp"
@@ -66,9 +74,7 @@ ORT_VERSION=1.31.1
 ODIR="$HOME_DIR/onnxruntime-$ORT_VERSION"
 if [ ! -f "$ODIR/libonnxruntime.so.$ORT_VERSION" ]; then
   log "ONNX Runtime $ORT_VERSION (onnxruntime wheel) → $ODIR"
-  tmp=$(mktemp -d)
-  python3 -m pip download --quiet --disable-pip-version-check --no-deps --only-binary=:all: \
-    --python-version 3.12 --platform manylinux_2_28_x86_64 "onnxruntime==$ORT_VERSION" -d "$tmp"
+  tmp=$(fetch_wheel "onnxruntime==$ORT_VERSION")
   py_unzip "$tmp"/onnxruntime-*.whl "$tmp/x" onnxruntime/capi/libonnxruntime.so
   rm -rf "$ODIR.partial" && mkdir -p "$ODIR.partial"
   mv "$tmp"/x/onnxruntime/capi/libonnxruntime.so* "$ODIR.partial/"

@@ -36,53 +36,49 @@ impl ItemData {
         self.frames.get(name).ok_or_else(|| FrameError::MissingFrame(name.to_string()))
     }
 
-    /// A float column as a contiguous vector (nulls are an error, not zeros).
-    pub fn f64s(&self, frame: &str, column: &str) -> Result<Vec<f64>, FrameError> {
+    /// A column's values through `cast` (the typed view, or why not), with
+    /// nulls an error rather than silently zeros.
+    fn values<T>(
+        &self,
+        frame: &str,
+        column: &str,
+        cast: impl FnOnce(&Column) -> Result<(usize, Vec<T>), String>,
+    ) -> Result<Vec<T>, FrameError> {
         let df = self.frame(frame)?;
         let col = df.column(column).map_err(|_| FrameError::MissingColumn {
             frame: frame.to_string(),
             column: column.to_string(),
         })?;
-        let bad = |message: String| FrameError::BadColumn {
-            frame: frame.to_string(),
-            column: column.to_string(),
-            message,
-        };
-        let ca = col.f64().map_err(|_| bad(format!("expected f64, found {}", col.dtype())))?;
-        if ca.null_count() > 0 {
-            return Err(bad(format!("{} null values", ca.null_count())));
+        let bad = |message: String| FrameError::BadColumn { frame: frame.to_string(), column: column.to_string(), message };
+        match cast(col) {
+            Err(m) => Err(bad(m)),
+            Ok((nulls, _)) if nulls > 0 => Err(bad(format!("{nulls} null values"))),
+            Ok((_, v)) => Ok(v),
         }
-        Ok(ca.into_no_null_iter().collect())
+    }
+
+    /// A float column as a contiguous vector (nulls are an error, not zeros).
+    pub fn f64s(&self, frame: &str, column: &str) -> Result<Vec<f64>, FrameError> {
+        self.values(frame, column, |c| {
+            let ca = c.f64().map_err(|_| format!("expected f64, found {}", c.dtype()))?;
+            Ok((ca.null_count(), ca.into_no_null_iter().collect()))
+        })
     }
 
     /// An integer column (nulls are an error).
     pub fn i64s(&self, frame: &str, column: &str) -> Result<Vec<i64>, FrameError> {
-        let df = self.frame(frame)?;
-        let col = df.column(column).map_err(|_| FrameError::MissingColumn {
-            frame: frame.to_string(),
-            column: column.to_string(),
-        })?;
-        let bad = |message: String| FrameError::BadColumn { frame: frame.to_string(), column: column.to_string(), message };
-        let ca = col.i64().map_err(|_| bad(format!("expected i64, found {}", col.dtype())))?;
-        if ca.null_count() > 0 {
-            return Err(bad(format!("{} null values", ca.null_count())));
-        }
-        Ok(ca.into_no_null_iter().collect())
+        self.values(frame, column, |c| {
+            let ca = c.i64().map_err(|_| format!("expected i64, found {}", c.dtype()))?;
+            Ok((ca.null_count(), ca.into_no_null_iter().collect()))
+        })
     }
 
     /// A boolean column (nulls are an error).
     pub fn bools(&self, frame: &str, column: &str) -> Result<Vec<bool>, FrameError> {
-        let df = self.frame(frame)?;
-        let col = df.column(column).map_err(|_| FrameError::MissingColumn {
-            frame: frame.to_string(),
-            column: column.to_string(),
-        })?;
-        let bad = |message: String| FrameError::BadColumn { frame: frame.to_string(), column: column.to_string(), message };
-        let ca = col.bool().map_err(|_| bad(format!("expected bool, found {}", col.dtype())))?;
-        if ca.null_count() > 0 {
-            return Err(bad(format!("{} null values", ca.null_count())));
-        }
-        Ok(ca.iter().map(|b| b.unwrap_or(false)).collect())
+        self.values(frame, column, |c| {
+            let ca = c.bool().map_err(|_| format!("expected bool, found {}", c.dtype()))?;
+            Ok((ca.null_count(), ca.iter().map(|b| b.unwrap_or(false)).collect()))
+        })
     }
 
     /// Add (or replace) columns of a frame; all must have the frame's height.

@@ -82,6 +82,14 @@ fn epa_run_writes_aggregates_trajectories_and_manifest() {
     }
 }
 
+/// The same Parquet tables (values and nulls) under two output dirs.
+fn assert_same_tables(a: &Path, b: &Path, files: &[&str]) {
+    for f in files {
+        let (ta, tb) = (read_parquet(&a.join(f)).unwrap(), read_parquet(&b.join(f)).unwrap());
+        assert!(ta.equals_missing(&tb), "{f} differs");
+    }
+}
+
 fn walk(d: &Path) -> Vec<PathBuf> {
     let mut out = Vec::new();
     for e in std::fs::read_dir(d).unwrap() {
@@ -101,12 +109,7 @@ fn results_do_not_depend_on_jobs() {
     let b = tempfile::tempdir().unwrap();
     run_epa(a.path(), 1);
     run_epa(b.path(), 2);
-    let fa = read_parquet(&a.path().join("aggregates.parquet")).unwrap();
-    let fb = read_parquet(&b.path().join("aggregates.parquet")).unwrap();
-    assert!(fa.equals_missing(&fb));
-    let ta = read_parquet(&a.path().join("trajectories/us06+none+bolt.parquet")).unwrap();
-    let tb = read_parquet(&b.path().join("trajectories/us06+none+bolt.parquet")).unwrap();
-    assert!(ta.equals_missing(&tb));
+    assert_same_tables(a.path(), b.path(), &["aggregates.parquet", "trajectories/us06+none+bolt.parquet"]);
 }
 
 /// A pipeline in a temp dir with one good and one broken cycle.
@@ -223,12 +226,9 @@ fn the_demo_pipeline_runs_from_the_committed_cache_and_does_not_depend_on_jobs()
     let rb = run(&p, &RunOptions { out: Some(b.path().to_path_buf()), jobs: Some(2), ..Default::default() }).unwrap();
     assert_eq!((ra.items_failed, rb.items_failed), (0, 0), "{:?}", ra.rows);
     assert_eq!(ra.valhalla_requests + rb.valhalla_requests, 0, "the committed cache covers the demo");
+    assert_same_tables(a.path(), b.path(), &["aggregates.parquet", "trajectories/hilly_synthetic+calm+leaf.parquet"]);
     let fa = read_parquet(&a.path().join("aggregates.parquet")).unwrap();
-    let fb = read_parquet(&b.path().join("aggregates.parquet")).unwrap();
-    assert!(fa.equals_missing(&fb));
     let ta = read_parquet(&a.path().join("trajectories/hilly_synthetic+calm+leaf.parquet")).unwrap();
-    let tb = read_parquet(&b.path().join("trajectories/hilly_synthetic+calm+leaf.parquet")).unwrap();
-    assert!(ta.equals_missing(&tb));
     // Two drivers × two profiles per route and vehicle; trajectories carry both profiles.
     assert_eq!(fa.height(), 3 * 2 * 2 * 2);
     let pc = ta.column("profile").unwrap().str().unwrap();

@@ -261,7 +261,7 @@ fn panic_message(panic: Box<dyn std::any::Any + Send>) -> String {
     format!("internal error (please report): {msg}")
 }
 
-pub(crate) struct RunCtx<'a> {
+struct RunCtx<'a> {
     p: &'a Pipeline,
     out_dir: &'a std::path::Path,
     busy: &'a [AtomicU64],

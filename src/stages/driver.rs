@@ -130,6 +130,12 @@ pub fn route_inputs(item: &ItemData, c: &Contract) -> Result<RouteInputs, StageE
     };
     let v_mps = finite("v_pid_mps", item.f64s(GRID, "v_pid_mps")?)?;
     let a_mps2 = finite("a_pid_mps2", item.f64s(GRID, "a_pid_mps2")?)?;
+    // Distances and limit types, read once, when a stop-distance feature needs them.
+    let needs_stops = c.road_features.iter().any(|f| {
+        matches!(crate::driver::contract::road_feature(f), Some((Source::DistNextStop | Source::DistPrevStop, _)))
+    });
+    let (dist, limit) =
+        if needs_stops { (item.f64s(GRID, "distance_m")?, item.i64s(GRID, "limit_type")?) } else { (Vec::new(), Vec::new()) };
     let mut road = Vec::with_capacity(c.n_road());
     for f in &c.road_features {
         let (src, _) = crate::driver::contract::road_feature(f)
@@ -138,12 +144,8 @@ pub fn route_inputs(item: &ItemData, c: &Contract) -> Result<RouteInputs, StageE
             Source::F64 => finite(f, item.f64s(GRID, f)?)?,
             Source::Bool => item.bools(GRID, f)?.into_iter().map(|b| b as u8 as f64).collect(),
             Source::I64 => item.i64s(GRID, f)?.into_iter().map(|x| x as f64).collect(),
-            Source::DistNextStop => {
-                dist_next_stop(&item.f64s(GRID, "distance_m")?, &item.i64s(GRID, "limit_type")?, DIST_NEXT_STOP_CAP_M)
-            }
-            Source::DistPrevStop => {
-                dist_prev_stop(&item.f64s(GRID, "distance_m")?, &item.i64s(GRID, "limit_type")?, DIST_NEXT_STOP_CAP_M)
-            }
+            Source::DistNextStop => dist_next_stop(&dist, &limit, DIST_NEXT_STOP_CAP_M),
+            Source::DistPrevStop => dist_prev_stop(&dist, &limit, DIST_NEXT_STOP_CAP_M),
         };
         road.push(col);
     }
