@@ -156,6 +156,11 @@ fn persona_models_stop_at_stop_points() {
 
 /// The demo's stages with two drivers, on the committed feature cache.
 fn pipeline(dir: &Path) -> PathBuf {
+    pipeline_with(dir, "tests/fixtures/models/paper_arch.onnx")
+}
+
+/// The same with driver `paper`'s model at `model` (relative to the repository).
+fn pipeline_with(dir: &Path, model: &str) -> PathBuf {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let r = root.display();
     let text = format!(
@@ -166,7 +171,7 @@ cache: {r}/data/cache
 sources:
   - {{id: demo, type: geojson, path: "{r}/data/routes/urban_helsinki.geojson"}}
 drivers:
-  - {{id: paper, model: {r}/tests/fixtures/models/paper_arch.onnx}}
+  - {{id: paper, model: {r}/{model}}}
   - {{id: hold, model: {r}/tests/fixtures/models/hold_last.onnx}}
 vehicles:
   - {{id: leaf, preset: nissan_leaf_2016}}
@@ -271,4 +276,14 @@ fn a_model_failing_on_one_route_fails_that_route_alone() {
     assert_eq!(out[2].as_ref().unwrap(), ref_out[1].as_ref().unwrap());
     // Route 1's 245 windows after the failing batch are not sent again.
     assert!(stats.windows == 65 + 245 + 85 && stats.calls < 12, "{stats:?}");
+}
+
+#[test]
+fn a_bad_model_stops_the_run_before_any_route_runs() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = bev_batch::config::load_pipeline(&pipeline_with(dir.path(), "tests/fixtures/models/bad_scaler.onnx")).unwrap();
+    let err = bev_batch::pipeline::run(&p, &bev_batch::pipeline::RunOptions::default()).unwrap_err().to_string();
+    assert!(err.contains("bad_scaler.onnx") && err.contains("bev_batch.scaler.v_track_mps"), "{err}");
+    let out = dir.path().join("out");
+    assert!(!out.join("aggregates.parquet").exists() && !out.join("routes").exists(), "nothing may run");
 }
