@@ -35,12 +35,17 @@ epa: build
 test: setup build tiles
     cargo test --no-fail-fast
     {{python}} tests/python/check_outputs.py {{bin}}
+    {{python}} tests/python/check_visuals.py {{bin}}
 
 # Benchmarks: throughput and ratios, printed.
 bench: setup
     cargo bench --bench energy
     cargo bench --bench pid
     cargo bench --bench driver
+
+# Remake report.html / report.md of a run directory.
+report DIR:
+    {{bin}} report {{DIR}}
 
 # Check a pipeline file.
 validate FILE:

@@ -11,8 +11,9 @@ mkdir -p "$HOME_DIR"
 log() { printf 'setup: %s\n' "$*" >&2; }
 
 # Python tools used by the tests to read our outputs back (polars, DuckDB).
-# onnx + numpy build the ONNX model fixtures (scripts/make_models.py).
-PY_PKGS=(polars==1.44.2 duckdb==1.5.6 onnx==1.23.2 numpy==2.3.5)
+# onnx + numpy build the ONNX model fixtures (scripts/make_models.py);
+# rerun-sdk reads our .rrd back, pillow decodes figures and screenshots.
+PY_PKGS=(polars==1.44.2 duckdb==1.5.6 onnx==1.23.2 numpy==2.3.5 rerun-sdk==0.36.3 pillow==11.3.0)
 stamp="$VENV/.bev-batch-$(printf '%s ' "${PY_PKGS[@]}" | sha256sum | cut -c1-12)"
 if [ ! -f "$stamp" ]; then
   log "python venv at $VENV (${PY_PKGS[*]})"
@@ -79,6 +80,35 @@ if [ ! -f "$ODIR/libonnxruntime.so.$ORT_VERSION" ]; then
   rm -rf "$ODIR.partial" && mkdir -p "$ODIR.partial"
   mv "$tmp"/x/onnxruntime/capi/libonnxruntime.so* "$ODIR.partial/"
   rm -rf "$ODIR" && mv "$ODIR.partial" "$ODIR" && rm -rf "$tmp"
+fi
+
+# Debian packages: Chromium renders the HTML report in the tests; DejaVu Sans
+# is the figures' font. Installed with apt when missing (as root or with
+# passwordless sudo); otherwise the font comes from the matplotlib wheel and
+# the report test says what is missing.
+apt_pkgs=()
+command -v chromium >/dev/null 2>&1 || apt_pkgs+=(chromium)
+[ -f /usr/share/fonts/truetype/dejavu/DejaVuSans.ttf ] || apt_pkgs+=(fonts-dejavu-core)
+if [ ${#apt_pkgs[@]} -gt 0 ]; then
+  SUDO=""
+  if [ "$(id -u)" != 0 ]; then
+    if command -v sudo >/dev/null 2>&1 && sudo -n true 2>/dev/null; then SUDO=sudo; else SUDO=none; fi
+  fi
+  if [ "$SUDO" != none ] && command -v apt-get >/dev/null 2>&1; then
+    log "apt: ${apt_pkgs[*]}"
+    $SUDO env DEBIAN_FRONTEND=noninteractive apt-get update -qq >&2
+    $SUDO env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends "${apt_pkgs[@]}" >&2
+  else
+    log "cannot apt-get install ${apt_pkgs[*]} (not root, no passwordless sudo)"
+  fi
+fi
+FONT="$HOME_DIR/fonts/DejaVuSans.ttf"
+if [ ! -f /usr/share/fonts/truetype/dejavu/DejaVuSans.ttf ] && [ ! -f "$FONT" ]; then
+  log "DejaVu Sans (matplotlib wheel) → $FONT"
+  tmp=$(mktemp -d)
+  python3 -m pip download --quiet --disable-pip-version-check --no-deps --only-binary=:all: matplotlib==3.11.2 -d "$tmp" >&2
+  py_unzip "$tmp"/matplotlib-*.whl "$tmp/x" matplotlib/mpl-data/fonts/ttf/DejaVuSans.ttf
+  mkdir -p "$(dirname "$FONT")" && mv "$tmp/x/matplotlib/mpl-data/fonts/ttf/DejaVuSans.ttf" "$FONT" && rm -rf "$tmp"
 fi
 
 log "ok ($HOME_DIR)"

@@ -53,6 +53,9 @@ enum Command {
         /// Recompute cached features and routes (the cache is rewritten).
         #[arg(long)]
         refresh: bool,
+        /// Do not write report.html / report.md at the end.
+        #[arg(long)]
+        no_report: bool,
     },
     /// Route an O-D pair with Valhalla and write it as GeoJSON.
     Route {
@@ -72,6 +75,10 @@ enum Command {
         #[arg(long)]
         url: Option<String>,
     },
+    /// Write report.html and report.md for a run directory.
+    Report { dir: PathBuf },
+    /// List the entities, components and row counts of a Rerun .rrd file.
+    Inspect { file: PathBuf },
     /// Check driver models against the contract and print what they declare.
     Model { files: Vec<PathBuf> },
     /// Build and serve local Valhalla tiles.
@@ -177,7 +184,36 @@ fn main() -> ExitCode {
         Command::Route { from, to, output, tiles, url } => route_cmd(from, to, &output, tiles, url),
         Command::Valhalla { command } => valhalla_cmd(command),
         Command::Model { files } => model_cmd(&files),
-        Command::Run { file, out, jobs, only, quiet, refresh } => {
+        Command::Report { dir } => match bev_batch::output::fleet_report::write(&dir) {
+            Ok(()) => {
+                println!("{}", dir.join("report.html").display());
+                println!("{}", dir.join("report.md").display());
+                ExitCode::SUCCESS
+            }
+            Err(e) => {
+                eprintln!("error: {e}");
+                ExitCode::from(EXIT_INVALID)
+            }
+        },
+        Command::Inspect { file } => match bev_batch::output::recording::inspect(&file) {
+            Ok(entities) => {
+                use std::fmt::Write as _;
+                let rows: usize = entities.values().map(|e| e.rows).sum();
+                let mut text = format!("{}: {} entities, {rows} rows\n", file.display(), entities.len());
+                for (path, e) in &entities {
+                    let kind = if e.is_static { "static" } else { "temporal" };
+                    let _ = writeln!(text, "  {path:<60} {:>7} rows  {kind:<8}  {}  [{}]", e.rows, e.components.join(", "), e.timelines.join(", "));
+                }
+                // A closed pipe (`| head`) is not an error worth a panic.
+                let _ = std::io::Write::write_all(&mut std::io::stdout(), text.as_bytes());
+                ExitCode::SUCCESS
+            }
+            Err(e) => {
+                eprintln!("error: {e}");
+                ExitCode::from(EXIT_INVALID)
+            }
+        },
+        Command::Run { file, out, jobs, only, quiet, refresh, no_report } => {
             let p = match load_pipeline(&file) {
                 Ok(p) => p,
                 Err(e) => {
@@ -185,7 +221,7 @@ fn main() -> ExitCode {
                     return ExitCode::from(EXIT_INVALID);
                 }
             };
-            let opts = RunOptions { out, jobs, only, progress: !quiet && std::io::stderr().is_terminal(), refresh };
+            let opts = RunOptions { out, jobs, only, progress: !quiet && std::io::stderr().is_terminal(), refresh, report: !no_report };
             match pipeline::run(&p, &opts) {
                 Ok(r) => {
                     print!("{}", report::wh_per_km_table(&r.rows));

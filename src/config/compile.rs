@@ -52,6 +52,12 @@ pub enum ValhallaTarget {
 pub struct OutputSpec {
     pub dir: PathBuf,
     pub trajectories: bool,
+    /// Per-item figures (PNG + SVG) in `figures/`.
+    pub figures: bool,
+    /// `report.html` + `report.md` at the end of the run.
+    pub report: bool,
+    /// `recording.rrd` (Rerun).
+    pub recording: bool,
 }
 
 #[derive(Clone, Debug)]
@@ -186,6 +192,12 @@ struct RawOutput {
     dir: Option<PathBuf>,
     #[serde(default = "yes")]
     trajectories: bool,
+    #[serde(default = "yes")]
+    figures: bool,
+    #[serde(default = "yes")]
+    report: bool,
+    #[serde(default = "yes")]
+    recording: bool,
 }
 
 fn yes() -> bool {
@@ -320,15 +332,18 @@ pub fn compile(file: &Path) -> Result<Pipeline, ConfigErrors> {
     }
 
     let output = match doc.get(&root.key("output")) {
-        None => OutputSpec { dir: cx.resolve(&Path::new("out").join(&name)), trajectories: true },
+        None => OutputSpec { dir: cx.resolve(&Path::new("out").join(&name)), trajectories: true, figures: true, report: true, recording: true },
         Some(v) => match doc.deserialize::<RawOutput>(v, &root.key("output")) {
             Ok(o) => OutputSpec {
                 dir: cx.resolve(&o.dir.unwrap_or_else(|| Path::new("out").join(&name))),
                 trajectories: o.trajectories,
+                figures: o.figures,
+                report: o.report,
+                recording: o.recording,
             },
             Err(e) => {
                 cx.errors.push(e);
-                OutputSpec { dir: PathBuf::new(), trajectories: true }
+                OutputSpec { dir: PathBuf::new(), trajectories: true, figures: true, report: true, recording: true }
             }
         },
     };

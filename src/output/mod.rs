@@ -1,9 +1,13 @@
-//! Run outputs: `aggregates.parquet`, `trajectories/`, `manifest.json`.
+//! Run outputs: `aggregates.parquet`, `trajectories/`, `figures/`,
+//! `recording.rrd`, `report.html`/`report.md`, `manifest.json`.
 //! Every file is written to a temporary name and renamed into place, so a
 //! reader (or a rerun after a crash) never sees a partial file.
 
 pub mod aggregates;
+pub mod figures;
+pub mod fleet_report;
 pub mod manifest;
+pub mod recording;
 pub mod trajectories;
 
 use std::fs::{self, File};

@@ -36,7 +36,7 @@ pub enum RunError {
     Models(Vec<crate::driver::DriverError>),
 }
 
-#[derive(Clone, Debug, Default)]
+#[derive(Clone, Debug)]
 pub struct RunOptions {
     /// Overrides the pipeline's `output.dir`.
     pub out: Option<PathBuf>,
@@ -47,6 +47,14 @@ pub struct RunOptions {
     pub progress: bool,
     /// Recompute cached features and routes.
     pub refresh: bool,
+    /// Write the fleet report at the end (when the pipeline's `output.report` allows).
+    pub report: bool,
+}
+
+impl Default for RunOptions {
+    fn default() -> Self {
+        RunOptions { out: None, jobs: None, only: Vec::new(), progress: false, refresh: false, report: true }
+    }
 }
 
 /// What a run did.
@@ -82,6 +90,9 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
             crate::stages::pid::lut_for(&pp.pid);
         }
     }
+    if p.output.figures {
+        output::figures::register_font().map_err(RunError::Plan)?;
+    }
     let busy: Vec<AtomicU64> = p.stages.iter().map(|_| AtomicU64::new(0)).collect();
     let bar = if opts.progress { ProgressBar::new(items.len() as u64) } else { ProgressBar::hidden() };
     bar.set_style(
@@ -111,7 +122,11 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
         Some(_) => crate::driver::load_models(p, jobs).map_err(RunError::Models)?,
         None => Vec::new(),
     };
-    let rc = RunCtx { p, out_dir: &out_dir, busy: &busy, services: &services, phase: &phase };
+    let recording = match p.output.recording {
+        true => Some(output::recording::Recording::create(&out_dir, &p.name).map_err(RunError::Plan)?),
+        false => None,
+    };
+    let rc = RunCtx { p, out_dir: &out_dir, busy: &busy, services: &services, phase: &phase, recording: recording.as_ref() };
     let mut inference = crate::driver::batch::BatchStats::default();
     // Routes go through in chunks: the route stages of a chunk in parallel,
     // then the chunk's windows in batched model calls, then its items in
@@ -151,6 +166,9 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
     }
     bar.finish_and_clear();
     services.shutdown();
+    if let Some(r) = recording {
+        r.close().map_err(RunError::Plan)?;
+    }
     let valhalla_requests = services.valhalla_requests();
 
     let rows: Vec<AggregateRow> = per_item.into_iter().flatten().collect();
@@ -230,6 +248,9 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
             .collect(),
     };
     manifest::write(&out_dir.join("manifest.json"), &m)?;
+    if p.output.report && opts.report {
+        output::fleet_report::write(&out_dir)?;
+    }
     Ok(RunReport { out_dir, rows, items_total: items.len(), items_failed: failed_items, wall_s, valhalla_requests })
 }
 
@@ -267,6 +288,7 @@ struct RunCtx<'a> {
     busy: &'a [AtomicU64],
     services: &'a Services,
     phase: &'a [bool],
+    recording: Option<&'a output::recording::Recording>,
 }
 
 impl RunCtx<'_> {
@@ -308,6 +330,9 @@ impl RunCtx<'_> {
                     .map_err(|e| format!("writing the route grid: {e}"))?;
             }
         }
+        if let Some(r) = self.recording {
+            r.log_route(&self.p.routes[ri].id, &base)?;
+        }
         Ok(base)
     }
 
@@ -336,6 +361,13 @@ impl RunCtx<'_> {
                             .map_err(|e| e.to_string())?;
                     }
                 }
+                if let Some(r) = self.recording {
+                    r.log_item(&item, &route.id, &driver.id, &vehicle.id)?;
+                }
+                if p.output.figures && !item.summaries.is_empty() {
+                    output::figures::write(&item, self.out_dir, &route.id, &driver.id, &vehicle.id)
+                        .map_err(|e| format!("writing the figure: {e}"))?;
+                }
                 Ok(item)
             }))
             .unwrap_or_else(|panic| Err(panic_message(panic))),
@@ -347,6 +379,9 @@ impl RunCtx<'_> {
                 tracing::warn!(route = %route.id, driver = %driver.id, vehicle = %vehicle.id, "item failed: {error}");
                 // A stale trajectory from an earlier run must not pass for this run's.
                 let _ = std::fs::remove_file(trajectories::path(self.out_dir, &route.id, &driver.id, &vehicle.id));
+                for ext in ["png", "svg"] {
+                    let _ = std::fs::remove_file(output::figures::path(self.out_dir, &route.id, &driver.id, &vehicle.id, ext));
+                }
                 vec![row(None, None, Some(error))]
             }
         }

@@ -15,18 +15,9 @@ import duckdb
 import polars as pl
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(pathlib.Path(__file__).parent))
+from checks import check, finish  # noqa: E402
 BIN = sys.argv[1]
-passed = failed = 0
-
-
-def check(name, cond, detail=""):
-    global passed, failed
-    if cond:
-        passed += 1
-        print(f"ok   {name}")
-    else:
-        failed += 1
-        print(f"FAIL {name} {detail}")
 
 
 with tempfile.TemporaryDirectory() as out:
@@ -83,5 +74,4 @@ with tempfile.TemporaryDirectory() as out:
           [d["id"] for d in m["drivers"]] == ["calm", "brisk"] and all(len(d["model_sha256"]) == 64 for d in m["drivers"])
           and m["inference"]["windows"] > 0, str(m.get("inference")))
 
-print(f"{passed} passed, {failed} failed")
-sys.exit(1 if failed else 0)
+finish()

@@ -1,0 +1,341 @@
+//! `report.html` and `report.md`: the fleet report of a run directory.
+//!
+//! Built from what the run wrote (`aggregates.parquet`, `manifest.json`,
+//! `figures/`), so `bev-batch report DIR` can remake it at any time. The
+//! HTML page is self-contained: inline CSS and inline SVG charts, no script,
+//! nothing fetched; it links the per-item figures and trajectories by
+//! relative path.
+//!
+//! Sections: the run; per driver and per vehicle (items, km, Wh/km mean,
+//! min, median, max with a strip chart of the distribution, SOC at arrival);
+//! routes compared (Wh/km per route for each vehicle, driver and profile —
+//! the urban vs hilly comparison); failed items; every item with its links.
+
+use std::collections::BTreeMap;
+use std::fmt::Write;
+use std::path::Path;
+
+use polars::prelude::*;
+
+use super::{read_parquet, write_atomic, OutputError};
+
+/// Long lists stop here (the page stays readable for a fleet run; every row
+/// is in aggregates.parquet).
+pub const MAX_LISTED: usize = 500;
+
+/// One aggregates row, as the report needs it.
+#[derive(Clone, Debug)]
+struct Row {
+    route: String,
+    driver: String,
+    vehicle: String,
+    profile: String,
+    distance_km: Option<f64>,
+    wh_per_km: Option<f64>,
+    soc_end: Option<f64>,
+    error: Option<String>,
+}
+
+fn strs(df: &DataFrame, c: &str) -> PolarsResult<Vec<Option<String>>> {
+    let ca = df.column(c)?.str()?.clone();
+    Ok((0..ca.len()).map(|i| ca.get(i).map(String::from)).collect())
+}
+
+fn f64s(df: &DataFrame, c: &str) -> PolarsResult<Vec<Option<f64>>> {
+    let ca = df.column(c)?.f64()?.clone();
+    Ok((0..ca.len()).map(|i| ca.get(i)).collect())
+}
+
+fn rows(df: &DataFrame) -> PolarsResult<Vec<Row>> {
+    let (r, d, v, p, e) = (strs(df, "route_id")?, strs(df, "driver_id")?, strs(df, "vehicle_id")?, strs(df, "profile")?, strs(df, "error")?);
+    let (km, wh, soc) = (f64s(df, "distance_km")?, f64s(df, "wh_per_km")?, f64s(df, "soc_end")?);
+    Ok((0..df.height())
+        .map(|i| Row {
+            route: r[i].clone().unwrap_or_default(),
+            driver: d[i].clone().unwrap_or_default(),
+            vehicle: v[i].clone().unwrap_or_default(),
+            profile: p[i].clone().unwrap_or_else(|| "-".into()),
+            distance_km: km[i],
+            wh_per_km: wh[i],
+            soc_end: soc[i],
+            error: e[i].clone(),
+        })
+        .collect())
+}
+
+fn esc(s: &str) -> String {
+    s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;").replace('"', "&quot;")
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    let n = v.len();
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    }
+}
+
+/// Summary of one group of ok rows.
+struct Stats {
+    items: usize,
+    km: f64,
+    mean: f64,
+    min: f64,
+    median: f64,
+    max: f64,
+    soc_mean: f64,
+    soc_min: f64,
+    values: Vec<f64>,
+}
+
+fn stats(rows: &[&Row]) -> Option<Stats> {
+    let mut values: Vec<f64> = rows.iter().filter_map(|r| r.wh_per_km).collect();
+    if values.is_empty() {
+        return None;
+    }
+    let socs: Vec<f64> = rows.iter().filter_map(|r| r.soc_end).collect();
+    let mut sorted = values.clone();
+    let n = values.len() as f64;
+    let st = Stats {
+        items: rows.len(),
+        km: rows.iter().filter_map(|r| r.distance_km).sum(),
+        mean: values.iter().sum::<f64>() / n,
+        min: values.iter().copied().fold(f64::INFINITY, f64::min),
+        median: median(&mut sorted),
+        max: values.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+        soc_mean: socs.iter().sum::<f64>() / socs.len().max(1) as f64,
+        soc_min: socs.iter().copied().fold(f64::INFINITY, f64::min),
+        values: std::mem::take(&mut values),
+    };
+    Some(st)
+}
+
+/// A strip chart of values on a shared axis, as inline SVG.
+fn strip_svg(values: &[f64], lo: f64, hi: f64) -> String {
+    let (w, h) = (220.0, 18.0);
+    let x = |v: f64| 4.0 + (w - 8.0) * if hi > lo { (v - lo) / (hi - lo) } else { 0.5 };
+    let mut s = format!(r##"<svg class="strip" width="{w}" height="{h}" viewBox="0 0 {w} {h}"><line x1="4" y1="9" x2="{}" y2="9" stroke="#ccc"/>"##, w - 4.0);
+    for &v in values {
+        let _ = write!(s, r##"<circle cx="{:.1}" cy="9" r="3" fill="#1f77b4" fill-opacity="0.6"/>"##, x(v));
+    }
+    s.push_str("</svg>");
+    s
+}
+
+/// Group ok rows by a key, in first-seen order.
+fn group<'a>(rows: &'a [Row], key: impl Fn(&Row) -> String) -> Vec<(String, Vec<&'a Row>)> {
+    let mut out: Vec<(String, Vec<&Row>)> = Vec::new();
+    for r in rows.iter().filter(|r| r.error.is_none()) {
+        let k = key(r);
+        match out.iter_mut().find(|(g, _)| *g == k) {
+            Some((_, v)) => v.push(r),
+            None => out.push((k, vec![r])),
+        }
+    }
+    out
+}
+
+/// What the report is made of, computed once for both formats.
+struct Model {
+    title: String,
+    facts: Vec<(String, String)>,
+    by: Vec<(&'static str, Vec<(String, Stats)>)>,
+    /// vehicle → (route → (driver/profile → Wh/km)), with the column order.
+    routes: Vec<(String, Vec<String>, BTreeMap<String, BTreeMap<String, f64>>)>,
+    rows: Vec<Row>,
+}
+
+fn model(dir: &Path) -> Result<Model, OutputError> {
+    let df = read_parquet(&dir.join("aggregates.parquet"))?;
+    let bad = |source: PolarsError| OutputError::Polars { path: dir.join("aggregates.parquet"), source };
+    let rows = rows(&df).map_err(bad)?;
+    let mpath = dir.join("manifest.json");
+    let m: serde_json::Value = std::fs::read_to_string(&mpath)
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok())
+        .unwrap_or(serde_json::Value::Null);
+    let get = |k: &str| m.get(k).map(|v| v.to_string().trim_matches('"').to_string()).unwrap_or_else(|| "?".into());
+    let title = format!("bev-batch fleet report — {}", get("pipeline"));
+    let mut facts = vec![
+        ("pipeline file".to_string(), get("pipeline_file")),
+        ("items".into(), format!("{} ok, {} failed of {}", get("items_ok"), get("items_failed"), get("items_total"))),
+        ("wall time".into(), format!("{:.1} s on {} workers", m.get("wall_s").and_then(|v| v.as_f64()).unwrap_or(f64::NAN), get("jobs"))),
+        ("Valhalla requests".into(), get("valhalla_requests")),
+    ];
+    if let Some(inf) = m.get("inference").filter(|v| !v.is_null()) {
+        facts.push(("driver inference".into(), format!("{} windows in {} calls", inf["windows"], inf["calls"])));
+    }
+    let by = vec![
+        ("driver", group(&rows, |r| format!("{} / {}", r.driver, r.profile))),
+        ("vehicle", group(&rows, |r| format!("{} / {}", r.vehicle, r.profile))),
+    ]
+    .into_iter()
+    .map(|(what, g)| (what, g.into_iter().filter_map(|(k, rs)| stats(&rs).map(|s| (k, s))).collect()))
+    .collect();
+    let mut routes: Vec<(String, Vec<String>, BTreeMap<String, BTreeMap<String, f64>>)> = Vec::new();
+    for r in rows.iter().filter(|r| r.error.is_none()) {
+        let Some(x) = r.wh_per_km else { continue };
+        let col = format!("{} / {}", r.driver, r.profile);
+        let i = match routes.iter().position(|(v, _, _)| *v == r.vehicle) {
+            Some(i) => i,
+            None => {
+                routes.push((r.vehicle.clone(), Vec::new(), BTreeMap::new()));
+                routes.len() - 1
+            }
+        };
+        let (_, cols, table) = &mut routes[i];
+        if !cols.contains(&col) {
+            cols.push(col.clone());
+        }
+        table.entry(r.route.clone()).or_default().insert(col, x);
+    }
+    Ok(Model { title, facts, by, routes, rows })
+}
+
+const CSS: &str = "body{font-family:sans-serif;margin:24px;color:#222;max-width:1300px}\
+table{border-collapse:collapse;margin:8px 0 24px}td,th{border:1px solid #ddd;padding:4px 8px;font-size:13px;text-align:right}\
+th{background:#f3f3f3}td.l,th.l{text-align:left}.bad{color:#b00}.bar{display:inline-block;height:9px;background:#ff7f0e;margin-left:6px}\
+.gallery{display:flex;flex-wrap:wrap;gap:12px}.gallery figure{margin:0;width:290px}.gallery img{width:290px;border:1px solid #ddd}\
+figcaption{font-size:12px}h1{font-size:22px}h2{font-size:18px;margin-top:28px}";
+
+/// The note under a list cut at [`MAX_LISTED`].
+fn more(n: usize, what: &str) -> String {
+    if n > MAX_LISTED {
+        format!("<p>First {MAX_LISTED} of {n} {what}; all of them are in <code>aggregates.parquet</code>.</p>")
+    } else {
+        String::new()
+    }
+}
+
+fn figure_name(r: &Row) -> String {
+    format!("{}+{}+{}", r.route, r.driver, r.vehicle)
+}
+
+fn html(m: &Model, dir: &Path) -> String {
+    let mut s = String::new();
+    let _ = write!(s, "<!DOCTYPE html><html><head><meta charset=\"utf-8\"><title>{}</title><style>{CSS}</style></head><body><h1>{}</h1><table>", esc(&m.title), esc(&m.title));
+    for (k, v) in &m.facts {
+        let _ = write!(s, "<tr><th class=\"l\">{}</th><td class=\"l\">{}</td></tr>", esc(k), esc(v));
+    }
+    s.push_str("</table>");
+    for (what, groups) in &m.by {
+        let (lo, hi) = groups.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), (_, st)| (a.min(st.min), b.max(st.max)));
+        let _ = write!(s, "<h2>Per {what} and profile</h2><table><tr><th class=\"l\">{what} / profile</th><th>items</th><th>km</th><th>Wh/km mean</th><th>min</th><th>median</th><th>max</th><th class=\"l\">distribution ({lo:.0}–{hi:.0} Wh/km)</th><th>SOC at arrival mean</th><th>min</th></tr>");
+        for (k, st) in groups {
+            let _ = write!(
+                s,
+                "<tr><td class=\"l\">{}</td><td>{}</td><td>{:.1}</td><td>{:.1}</td><td>{:.1}</td><td>{:.1}</td><td>{:.1}</td><td class=\"l\">{}</td><td>{:.1} %</td><td>{:.1} %</td></tr>",
+                esc(k), st.items, st.km, st.mean, st.min, st.median, st.max, strip_svg(&st.values, lo, hi), 100.0 * st.soc_mean, 100.0 * st.soc_min
+            );
+        }
+        s.push_str("</table>");
+    }
+    s.push_str("<h2>Routes compared (Wh/km)</h2>");
+    for (vehicle, cols, table) in &m.routes {
+        let hi = table.values().flat_map(|r| r.values()).copied().fold(0.0, f64::max);
+        let _ = write!(s, "<h3>{}</h3><table><tr><th class=\"l\">route</th>", esc(vehicle));
+        for c in cols {
+            let _ = write!(s, "<th>{}</th>", esc(c));
+        }
+        s.push_str("</tr>");
+        for (route, vals) in table.iter().take(MAX_LISTED) {
+            let _ = write!(s, "<tr><td class=\"l\">{}</td>", esc(route));
+            for c in cols {
+                match vals.get(c) {
+                    Some(x) => {
+                        let _ = write!(s, "<td>{x:.1}<span class=\"bar\" style=\"width:{:.0}px\"></span></td>", 60.0 * x / hi.max(1e-9));
+                    }
+                    None => s.push_str("<td>–</td>"),
+                }
+            }
+            s.push_str("</tr>");
+        }
+        s.push_str("</table>");
+        s.push_str(&more(table.len(), "routes"));
+    }
+    let failed: Vec<&Row> = m.rows.iter().filter(|r| r.error.is_some()).collect();
+    if !failed.is_empty() {
+        s.push_str("<h2>Failed items</h2><table><tr><th class=\"l\">route</th><th class=\"l\">driver</th><th class=\"l\">vehicle</th><th class=\"l\">error</th></tr>");
+        for r in failed.iter().take(MAX_LISTED) {
+            let _ = write!(s, "<tr><td class=\"l\">{}</td><td class=\"l\">{}</td><td class=\"l\">{}</td><td class=\"l bad\">{}</td></tr>", esc(&r.route), esc(&r.driver), esc(&r.vehicle), esc(r.error.as_deref().unwrap_or("")));
+        }
+        s.push_str("</table>");
+    }
+    s.push_str("<h2>All items</h2><table><tr><th class=\"l\">route</th><th class=\"l\">driver</th><th class=\"l\">vehicle</th><th class=\"l\">profile</th><th>km</th><th>Wh/km</th><th>SOC at arrival</th><th class=\"l\">files</th></tr>");
+    for r in m.rows.iter().take(MAX_LISTED) {
+        let name = figure_name(r);
+        let mut links = Vec::new();
+        for (label, rel) in [("figure", format!("figures/{name}.svg")), ("trajectory", format!("trajectories/{name}.parquet"))] {
+            if dir.join(&rel).is_file() {
+                links.push(format!("<a href=\"{}\">{label}</a>", esc(&rel)));
+            }
+        }
+        let f = |x: Option<f64>, k: f64| x.map_or("–".to_string(), |v| format!("{:.1}", v * k));
+        let _ = write!(s, "<tr><td class=\"l\">{}</td><td class=\"l\">{}</td><td class=\"l\">{}</td><td class=\"l\">{}</td><td>{}</td><td>{}</td><td>{} %</td><td class=\"l\">{}</td></tr>",
+            esc(&r.route), esc(&r.driver), esc(&r.vehicle), esc(&r.profile), f(r.distance_km, 1.0), f(r.wh_per_km, 1.0), f(r.soc_end, 100.0), links.join(" · "));
+    }
+    s.push_str("</table>");
+    s.push_str(&more(m.rows.len(), "rows"));
+    let mut seen = Vec::new();
+    s.push_str("<h2>Figures</h2><div class=\"gallery\">");
+    for r in &m.rows {
+        let name = figure_name(r);
+        if seen.len() >= MAX_LISTED || seen.contains(&name) || !dir.join(format!("figures/{name}.png")).is_file() {
+            continue;
+        }
+        let _ = write!(s, "<figure><a href=\"figures/{0}.svg\"><img src=\"figures/{0}.png\" alt=\"{0}\"></a><figcaption>{0}</figcaption></figure>", esc(&name));
+        seen.push(name);
+    }
+    s.push_str("</div></body></html>\n");
+    s
+}
+
+fn markdown(m: &Model, dir: &Path) -> String {
+    let mut s = format!("# {}\n\n", m.title);
+    for (k, v) in &m.facts {
+        let _ = writeln!(s, "- **{k}**: {v}");
+    }
+    for (what, groups) in &m.by {
+        let _ = write!(s, "\n## Per {what} and profile\n\n| {what} / profile | items | km | Wh/km mean | min | median | max | SOC at arrival mean | min |\n|---|---|---|---|---|---|---|---|---|\n");
+        for (k, st) in groups {
+            let _ = writeln!(s, "| {k} | {} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} % | {:.1} % |", st.items, st.km, st.mean, st.min, st.median, st.max, 100.0 * st.soc_mean, 100.0 * st.soc_min);
+        }
+    }
+    s.push_str("\n## Routes compared (Wh/km)\n");
+    for (vehicle, cols, table) in &m.routes {
+        let _ = write!(s, "\n### {vehicle}\n\n| route | {} |\n|---|{}\n", cols.join(" | "), "---|".repeat(cols.len()));
+        for (route, vals) in table.iter().take(MAX_LISTED) {
+            let cells: Vec<String> = cols.iter().map(|c| vals.get(c).map_or("–".into(), |x| format!("{x:.1}"))).collect();
+            let _ = writeln!(s, "| {route} | {} |", cells.join(" | "));
+        }
+    }
+    let failed: Vec<&Row> = m.rows.iter().filter(|r| r.error.is_some()).collect();
+    if !failed.is_empty() {
+        s.push_str("\n## Failed items\n\n| route | driver | vehicle | error |\n|---|---|---|---|\n");
+        for r in failed.iter().take(MAX_LISTED) {
+            let _ = writeln!(s, "| {} | {} | {} | {} |", r.route, r.driver, r.vehicle, r.error.as_deref().unwrap_or("").replace('|', "\\|"));
+        }
+    }
+    s.push_str("\n## Figures\n\n");
+    let mut seen = Vec::new();
+    for r in &m.rows {
+        let name = figure_name(r);
+        if seen.len() < MAX_LISTED && !seen.contains(&name) && dir.join(format!("figures/{name}.png")).is_file() {
+            let _ = writeln!(s, "- [{name}](figures/{name}.png) ([SVG](figures/{name}.svg))");
+            seen.push(name);
+        }
+    }
+    s
+}
+
+/// Write `report.html` and `report.md` into the run directory `dir`.
+pub fn write(dir: &Path) -> Result<(), OutputError> {
+    let m = model(dir)?;
+    for (name, text) in [("report.html", html(&m, dir)), ("report.md", markdown(&m, dir))] {
+        let path = dir.join(name);
+        write_atomic(&path, |f| std::io::Write::write_all(f, text.as_bytes()).map_err(|source| OutputError::Io { path: path.clone(), source }))?;
+    }
+    Ok(())
+}

@@ -1,0 +1,170 @@
+//! `recording.rrd`: one Rerun recording per run (open it with `rerun
+//! recording.rrd`), and `bev-batch inspect` to list what an `.rrd` holds.
+//!
+//! Entities:
+//! - `routes/<route>/path` — the matched route as `GeoPoints` (every 10 m);
+//!   `routes/<route>/signals`, `stop_signs`, `yield_signs` — `GeoPoints` of
+//!   the map features (one entity per kind: `GeoPoints` carry no labels);
+//!   `routes/<route>/events` — a `TextLog` per feature on the distance timeline;
+//!   `routes/<route>/v_ref_mps`, `grade` — `Scalars` per metre.
+//! - `items/<route>/<driver>/<vehicle>/<profile>/<series>` — `Scalars` for
+//!   `speed_mps, accel_mps2, p_wheel_w, p_motor_w, p_batt_w, energy_wh, soc`,
+//!   one row per sample, on the timelines `distance_m` (sequence, whole metres)
+//!   and `time` (duration).
+//!
+//! Logged column-wise (`send_columns`), one call per series. The file is
+//! written under a temporary name and renamed when the recording is closed.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use rerun::external::re_log_encoding::DecoderApp;
+use rerun::log::{Chunk, LogMsg};
+use rerun::{GeoPoints, RecordingStream, Scalars, TextLog, TimeColumn};
+
+use crate::frames::ItemData;
+use crate::stages::features::GRID;
+
+pub const FILE: &str = "recording.rrd";
+
+/// Series logged per profile.
+pub const SERIES: &[&str] = &["speed_mps", "accel_mps2", "p_wheel_w", "p_motor_w", "p_batt_w", "energy_wh", "soc"];
+
+/// A run's recording, shared by all workers (`RecordingStream` is thread-safe).
+pub struct Recording {
+    rec: RecordingStream,
+    tmp: PathBuf,
+    path: PathBuf,
+}
+
+fn err(e: impl std::fmt::Display) -> String {
+    format!("recording: {e}")
+}
+
+impl Recording {
+    pub fn create(out_dir: &Path, pipeline: &str) -> Result<Recording, String> {
+        std::fs::create_dir_all(out_dir).map_err(err)?;
+        let path = out_dir.join(FILE);
+        let tmp = out_dir.join(format!(".{FILE}.{}.tmp", std::process::id()));
+        // Application ids take letters, digits, `_` and `-` (no `.` or `/`).
+        let name: String = pipeline.chars().map(|c| if c.is_ascii_alphanumeric() || c == '_' || c == '-' { c } else { '_' }).collect();
+        let app = rerun::ApplicationId::try_from(format!("bev-batch_{name}")).map_err(err)?;
+        let rec = rerun::RecordingStreamBuilder::new(app).save(&tmp).map_err(err)?;
+        Ok(Recording { rec, tmp, path })
+    }
+
+    /// The route's map and features (once per route).
+    pub fn log_route(&self, route: &str, item: &ItemData) -> Result<(), String> {
+        if !item.frames.contains_key(GRID) {
+            return Ok(());
+        }
+        let col = |c: &str| item.f64s(GRID, c).map_err(err);
+        let (d, lat, lon) = (col("distance_m")?, col("lat")?, col("lon")?);
+        let base = format!("routes/{route}");
+        let every: Vec<[f64; 2]> = lat.iter().zip(&lon).step_by(10).map(|(&a, &b)| [a, b]).collect();
+        self.rec
+            .log_static(format!("{base}/path"), &GeoPoints::from_lat_lon(every).with_radii([rerun::components::Radius::new_ui_points(2.0)]).with_colors([rerun::Color::from_rgb(31, 119, 180)]))
+            .map_err(err)?;
+        let seq: Vec<i64> = d.iter().map(|x| x.round() as i64).collect();
+        let mut events: Vec<(i64, String)> = Vec::new();
+        for (c, name, rgb) in [("traffic_signal", "signals", (220, 30, 30)), ("stop_sign", "stop_signs", (140, 0, 0)), ("yield_sign", "yield_signs", (230, 140, 0))] {
+            let flags = item.bools(GRID, c).map_err(err)?;
+            let at: Vec<usize> = (0..flags.len()).filter(|&i| flags[i]).collect();
+            if at.is_empty() {
+                continue;
+            }
+            let pts: Vec<[f64; 2]> = at.iter().map(|&i| [lat[i], lon[i]]).collect();
+            self.rec
+                .log_static(format!("{base}/{name}"), &GeoPoints::from_lat_lon(pts).with_radii([rerun::components::Radius::new_ui_points(6.0)]).with_colors([rerun::Color::from_rgb(rgb.0, rgb.1, rgb.2)]))
+                .map_err(err)?;
+            events.extend(at.iter().map(|&i| (seq[i], format!("{} at {:.0} m", c.replace('_', " "), d[i]))));
+        }
+        events.sort();
+        for (s, text) in events {
+            self.rec.set_time_sequence("distance_m", s);
+            self.rec.log(format!("{base}/events"), &TextLog::new(text)).map_err(err)?;
+        }
+        self.rec.reset_time();
+        for c in ["v_ref_mps", "grade"] {
+            if let Ok(v) = item.f64s(GRID, c) {
+                self.rec
+                    .send_columns(format!("{base}/{c}"), [TimeColumn::new_sequence("distance_m", seq.clone())], Scalars::new(v).columns_of_unit_batches().map_err(err)?)
+                    .map_err(err)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Every profile with energy results of one item.
+    pub fn log_item(&self, item: &ItemData, route: &str, driver: &str, vehicle: &str) -> Result<(), String> {
+        for profile in item.summaries.keys() {
+            let col = |c: &str| item.f64s(profile, c).map_err(err);
+            let seq: Vec<i64> = col("distance_m")?.iter().map(|x| x.round() as i64).collect();
+            let t = col("time_s")?;
+            for s in SERIES {
+                let idx = [TimeColumn::new_sequence("distance_m", seq.clone()), TimeColumn::new_duration_secs("time", t.clone())];
+                self.rec
+                    .send_columns(format!("items/{route}/{driver}/{vehicle}/{profile}/{s}"), idx, Scalars::new(col(s)?).columns_of_unit_batches().map_err(err)?)
+                    .map_err(err)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Flush, write the footer and put the file in place.
+    pub fn close(self) -> Result<PathBuf, String> {
+        let Recording { rec, tmp, path } = self;
+        rec.flush_blocking().map_err(err)?;
+        drop(rec); // the last handle: the file sink writes its footer and joins
+        std::fs::rename(&tmp, &path).map_err(err)?;
+        Ok(path)
+    }
+}
+
+/// Per entity: rows, component names and whether it is static.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct EntitySummary {
+    pub rows: usize,
+    pub components: Vec<String>,
+    pub timelines: Vec<String>,
+    pub is_static: bool,
+}
+
+/// Read an `.rrd` and summarize it by entity path.
+pub fn inspect(path: &Path) -> Result<BTreeMap<String, EntitySummary>, String> {
+    let fail = |e: &dyn std::fmt::Display| format!("{}: {e}", path.display());
+    let f = std::fs::File::open(path).map_err(|e| fail(&e))?;
+    let len = f.metadata().map_err(|e| fail(&e))?.len();
+    let mut out: BTreeMap<String, EntitySummary> = BTreeMap::new();
+    let mut msgs = DecoderApp::decode_eager(std::io::BufReader::new(f)).map_err(|e| fail(&e))?;
+    for msg in msgs.by_ref() {
+        let LogMsg::ArrowMsg(_, arrow) = msg.map_err(|e| fail(&e))? else { continue };
+        let chunk = Chunk::from_arrow_msg(&arrow).map_err(|e| fail(&e))?;
+        let e = out.entry(chunk.entity_path().to_string()).or_default();
+        e.rows += chunk.num_rows();
+        e.is_static |= chunk.is_static();
+        for d in chunk.component_descriptors() {
+            let s = d.to_string();
+            if !e.components.contains(&s) {
+                e.components.push(s);
+            }
+        }
+        for t in chunk.timelines().keys() {
+            let s = t.to_string();
+            if !e.timelines.contains(&s) {
+                e.timelines.push(s);
+            }
+        }
+    }
+    // A complete recording ends with a footer (written when the recording is
+    // closed); a cut-off file ends without one, or mid-message.
+    let footers = msgs.rrd_manifests().map_err(|e| fail(&e))?;
+    if footers.is_empty() || msgs.num_bytes_processed() < len {
+        return Err(fail(&format!(
+            "incomplete recording ({} of {len} bytes decoded, {} footer(s)): the writer did not finish",
+            msgs.num_bytes_processed(),
+            footers.len()
+        )));
+    }
+    Ok(out)
+}
