@@ -85,7 +85,7 @@ fn the_report_summarizes_and_links_what_the_run_wrote() {
     let cli = std::process::Command::new(env!("CARGO_BIN_EXE_bev-batch")).arg("report").arg(dir.path()).output().unwrap();
     assert!(cli.status.success());
     let md = std::fs::read_to_string(dir.path().join("report.md")).unwrap();
-    assert!(md.contains("| urban_helsinki |") && md.contains("## Per vehicle and profile"));
+    assert!(md.contains("| urban_helsinki |") && md.contains("## Per vehicle and profile") && md.contains("## All items"));
     let missing = std::process::Command::new(env!("CARGO_BIN_EXE_bev-batch")).arg("report").arg(dir.path().join("nope")).output().unwrap();
     assert_eq!(missing.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&missing.stderr).contains("aggregates.parquet"));

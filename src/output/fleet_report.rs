@@ -31,6 +31,8 @@ struct Row {
     vehicle: String,
     profile: String,
     distance_km: Option<f64>,
+    duration_s: Option<f64>,
+    energy_wh: Option<f64>,
     wh_per_km: Option<f64>,
     soc_end: Option<f64>,
     error: Option<String>,
@@ -49,6 +51,7 @@ fn f64s(df: &DataFrame, c: &str) -> PolarsResult<Vec<Option<f64>>> {
 fn rows(df: &DataFrame) -> PolarsResult<Vec<Row>> {
     let (r, d, v, p, e) = (strs(df, "route_id")?, strs(df, "driver_id")?, strs(df, "vehicle_id")?, strs(df, "profile")?, strs(df, "error")?);
     let (km, wh, soc) = (f64s(df, "distance_km")?, f64s(df, "wh_per_km")?, f64s(df, "soc_end")?);
+    let (dur, en) = (f64s(df, "duration_s")?, f64s(df, "energy_wh")?);
     Ok((0..df.height())
         .map(|i| Row {
             route: r[i].clone().unwrap_or_default(),
@@ -56,6 +59,8 @@ fn rows(df: &DataFrame) -> PolarsResult<Vec<Row>> {
             vehicle: v[i].clone().unwrap_or_default(),
             profile: p[i].clone().unwrap_or_else(|| "-".into()),
             distance_km: km[i],
+            duration_s: dur[i],
+            energy_wh: en[i],
             wh_per_km: wh[i],
             soc_end: soc[i],
             error: e[i].clone(),
@@ -263,7 +268,7 @@ fn html(m: &Model, dir: &Path) -> String {
         }
         s.push_str("</table>");
     }
-    s.push_str("<h2>All items</h2><table><tr><th class=\"l\">route</th><th class=\"l\">driver</th><th class=\"l\">vehicle</th><th class=\"l\">profile</th><th>km</th><th>Wh/km</th><th>SOC at arrival</th><th class=\"l\">files</th></tr>");
+    s.push_str("<h2>All items</h2><table><tr><th class=\"l\">route</th><th class=\"l\">driver</th><th class=\"l\">vehicle</th><th class=\"l\">profile</th><th>km</th><th>duration (s)</th><th>energy (Wh)</th><th>Wh/km</th><th>SOC at arrival</th><th class=\"l\">files</th></tr>");
     for r in m.rows.iter().take(MAX_LISTED) {
         let name = figure_name(r);
         let mut links = Vec::new();
@@ -273,8 +278,8 @@ fn html(m: &Model, dir: &Path) -> String {
             }
         }
         let f = |x: Option<f64>, k: f64| x.map_or("–".to_string(), |v| format!("{:.1}", v * k));
-        let _ = write!(s, "<tr><td class=\"l\">{}</td><td class=\"l\">{}</td><td class=\"l\">{}</td><td class=\"l\">{}</td><td>{}</td><td>{}</td><td>{} %</td><td class=\"l\">{}</td></tr>",
-            esc(&r.route), esc(&r.driver), esc(&r.vehicle), esc(&r.profile), f(r.distance_km, 1.0), f(r.wh_per_km, 1.0), f(r.soc_end, 100.0), links.join(" · "));
+        let _ = write!(s, "<tr><td class=\"l\">{}</td><td class=\"l\">{}</td><td class=\"l\">{}</td><td class=\"l\">{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{} %</td><td class=\"l\">{}</td></tr>",
+            esc(&r.route), esc(&r.driver), esc(&r.vehicle), esc(&r.profile), f(r.distance_km, 1.0), f(r.duration_s, 1.0), f(r.energy_wh, 1.0), f(r.wh_per_km, 1.0), f(r.soc_end, 100.0), links.join(" · "));
     }
     s.push_str("</table>");
     s.push_str(&more(m.rows.len(), "rows"));
@@ -317,6 +322,14 @@ fn markdown(m: &Model, dir: &Path) -> String {
         for r in failed.iter().take(MAX_LISTED) {
             let _ = writeln!(s, "| {} | {} | {} | {} |", r.route, r.driver, r.vehicle, r.error.as_deref().unwrap_or("").replace('|', "\\|"));
         }
+    }
+    s.push_str("\n## All items\n\n| route | driver | vehicle | profile | km | duration (s) | energy (Wh) | Wh/km | SOC at arrival |\n|---|---|---|---|---|---|---|---|---|\n");
+    let f = |x: Option<f64>, k: f64| x.map_or("–".to_string(), |v| format!("{:.1}", v * k));
+    for r in m.rows.iter().take(MAX_LISTED) {
+        let _ = writeln!(s, "| {} | {} | {} | {} | {} | {} | {} | {} | {} % |", r.route, r.driver, r.vehicle, r.profile, f(r.distance_km, 1.0), f(r.duration_s, 1.0), f(r.energy_wh, 1.0), f(r.wh_per_km, 1.0), f(r.soc_end, 100.0));
+    }
+    if m.rows.len() > MAX_LISTED {
+        let _ = writeln!(s, "\nFirst {MAX_LISTED} of {} rows; all of them are in `aggregates.parquet`.", m.rows.len());
     }
     s.push_str("\n## Figures\n\n");
     let mut seen = Vec::new();
