@@ -56,6 +56,15 @@ enum Command {
         /// Do not write report.html / report.md at the end.
         #[arg(long)]
         no_report: bool,
+        /// Recompute every item. By default a rerun into the same output
+        /// directory reuses the items an earlier run finished (journal/) and
+        /// computes only the failed and missing ones.
+        #[arg(long)]
+        fresh: bool,
+        /// Routes per chunk: held in memory together and journaled together
+        /// (default: 8 × jobs, at least 16).
+        #[arg(long, value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
+        chunk_routes: Option<u64>,
     },
     /// Route an O-D pair with Valhalla and write it as GeoJSON.
     Route {
@@ -213,7 +222,7 @@ fn main() -> ExitCode {
                 ExitCode::from(EXIT_INVALID)
             }
         },
-        Command::Run { file, out, jobs, only, quiet, refresh, no_report } => {
+        Command::Run { file, out, jobs, only, quiet, refresh, no_report, fresh, chunk_routes } => {
             let p = match load_pipeline(&file) {
                 Ok(p) => p,
                 Err(e) => {
@@ -221,12 +230,16 @@ fn main() -> ExitCode {
                     return ExitCode::from(EXIT_INVALID);
                 }
             };
-            let opts = RunOptions { out, jobs, only, progress: !quiet && std::io::stderr().is_terminal(), refresh, report: !no_report };
+            let opts = RunOptions { out, jobs, only, progress: !quiet && std::io::stderr().is_terminal(), refresh, report: !no_report, fresh, chunk_routes: chunk_routes.map(|n| n as usize) };
             match pipeline::run(&p, &opts) {
                 Ok(r) => {
                     print!("{}", report::wh_per_km_table(&r.rows));
+                    let reused = match r.items_reused {
+                        0 => String::new(),
+                        n => format!(", {n} reused from an earlier run"),
+                    };
                     println!(
-                        "{} items ({} failed) in {:.2} s, {} Valhalla requests → {}",
+                        "{} items ({} failed{reused}) in {:.2} s, {} Valhalla requests → {}",
                         r.items_total,
                         r.items_failed,
                         r.wall_s,

@@ -67,7 +67,8 @@ fn route_text(name: &str) -> String {
 
 fn run_in(p: &Path, refresh: bool) -> RunReport {
     let pl = load_pipeline(p).unwrap_or_else(|e| panic!("{e}"));
-    run(&pl, &RunOptions { refresh, ..Default::default() }).unwrap()
+    // `fresh`: every run computes its items, so the cache is what is tested.
+    run(&pl, &RunOptions { refresh, fresh: true, ..Default::default() }).unwrap()
 }
 
 /// The one features entry of a cache dir.

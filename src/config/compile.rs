@@ -196,8 +196,9 @@ struct RawOutput {
     figures: bool,
     #[serde(default = "yes")]
     report: bool,
-    #[serde(default = "yes")]
-    recording: bool,
+    /// Defaults to `trajectories`: the recording is built from them.
+    #[serde(default)]
+    recording: Option<bool>,
 }
 
 fn yes() -> bool {
@@ -296,7 +297,16 @@ pub fn valid_id(id: &str) -> bool {
 }
 
 pub fn compile(file: &Path) -> Result<Pipeline, ConfigErrors> {
-    let doc = YamlDoc::load(file)?;
+    compile_doc(file, YamlDoc::load(file)?)
+}
+
+/// Compile pipeline text as if read from `file` (relative paths resolve
+/// against its directory). The fuzz target's entry point.
+pub fn compile_str(file: &Path, text: &str) -> Result<Pipeline, ConfigErrors> {
+    compile_doc(file, YamlDoc::parse(file, text)?)
+}
+
+fn compile_doc(file: &Path, doc: YamlDoc) -> Result<Pipeline, ConfigErrors> {
     let dir = file.parent().map(Path::to_path_buf).unwrap_or_default();
     let dir = if dir.as_os_str().is_empty() { PathBuf::from(".") } else { dir };
     let mut cx = Ctx { doc: &doc, dir, errors: Vec::new() };
@@ -334,13 +344,21 @@ pub fn compile(file: &Path) -> Result<Pipeline, ConfigErrors> {
     let output = match doc.get(&root.key("output")) {
         None => OutputSpec { dir: cx.resolve(&Path::new("out").join(&name)), trajectories: true, figures: true, report: true, recording: true },
         Some(v) => match doc.deserialize::<RawOutput>(v, &root.key("output")) {
-            Ok(o) => OutputSpec {
-                dir: cx.resolve(&o.dir.unwrap_or_else(|| Path::new("out").join(&name))),
-                trajectories: o.trajectories,
-                figures: o.figures,
-                report: o.report,
-                recording: o.recording,
-            },
+            Ok(o) => {
+                if o.recording == Some(true) && !o.trajectories {
+                    cx.err(
+                        &root.key("output").key("recording"),
+                        "the recording is built from the trajectories and route grids: with `trajectories: false`, set `recording: false` (or leave it out)",
+                    );
+                }
+                OutputSpec {
+                    dir: cx.resolve(&o.dir.unwrap_or_else(|| Path::new("out").join(&name))),
+                    trajectories: o.trajectories,
+                    figures: o.figures,
+                    report: o.report,
+                    recording: o.recording.unwrap_or(o.trajectories),
+                }
+            }
             Err(e) => {
                 cx.errors.push(e);
                 OutputSpec { dir: PathBuf::new(), trajectories: true, figures: true, report: true, recording: true }

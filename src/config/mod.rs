@@ -11,6 +11,7 @@ use std::fmt;
 use std::path::{Path, PathBuf};
 
 pub use compile::{
+    compile_str,
     DriverSpec, InputFile, OutputSpec, Pipeline, RouteKind, RouteSpec, StageSpec, ValhallaSpec, ValhallaTarget,
     VehicleSpec,
 };

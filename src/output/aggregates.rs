@@ -61,3 +61,68 @@ pub fn to_frame(rows: &[AggregateRow]) -> PolarsResult<DataFrame> {
     ];
     DataFrame::new(rows.len(), columns)
 }
+
+/// Read rows back from a table written by [`to_frame`] (journal parts,
+/// `bev-batch merge`). Extra columns are ignored; a missing or mistyped one
+/// is an error naming it.
+pub fn from_frame(df: &DataFrame) -> Result<Vec<AggregateRow>, String> {
+    let strs = |n: &str| -> Result<Vec<Option<String>>, String> {
+        let c = df.column(n).map_err(|_| format!("no column `{n}`"))?;
+        let c = c.str().map_err(|_| format!("column `{n}`: expected strings"))?;
+        Ok(c.iter().map(|v| v.map(str::to_string)).collect())
+    };
+    let nums = |n: &str| -> Result<Vec<Option<f64>>, String> {
+        let c = df.column(n).map_err(|_| format!("no column `{n}`"))?;
+        Ok(c.f64().map_err(|_| format!("column `{n}`: expected f64"))?.iter().collect())
+    };
+    let flags = |n: &str| -> Result<Vec<Option<bool>>, String> {
+        let c = df.column(n).map_err(|_| format!("no column `{n}`"))?;
+        Ok(c.bool().map_err(|_| format!("column `{n}`: expected booleans"))?.iter().collect())
+    };
+    let (route, driver, vehicle, profile, error) =
+        (strs("route_id")?, strs("driver_id")?, strs("vehicle_id")?, strs("profile")?, strs("error")?);
+    let f: Vec<Vec<Option<f64>>> = [
+        "distance_km", "duration_s", "energy_wh", "wh_per_km", "regen_wh", "aero_wh", "rolling_wh", "grade_wh",
+        "inertia_wh", "aux_wh", "soc_start", "soc_end", "soc_min",
+    ]
+    .iter()
+    .map(|n| nums(n))
+    .collect::<Result<_, _>>()?;
+    let (hit_min, hit_max) = (flags("soc_hit_min")?, flags("soc_hit_max")?);
+    let mut rows = Vec::with_capacity(df.height());
+    for i in 0..df.height() {
+        let id = |v: &[Option<String>], n: &str| v[i].clone().ok_or_else(|| format!("row {i}: `{n}` is null"));
+        let summary = match (profile[i].is_some() && error[i].is_none(), f[0][i]) {
+            (true, Some(distance_km)) => {
+                let g = |k: usize, n: &str| f[k][i].ok_or_else(|| format!("row {i}: `{n}` is null"));
+                Some(EnergySummary {
+                    distance_km,
+                    duration_s: g(1, "duration_s")?,
+                    energy_wh: g(2, "energy_wh")?,
+                    wh_per_km: f[3][i],
+                    regen_wh: g(4, "regen_wh")?,
+                    aero_wh: g(5, "aero_wh")?,
+                    rolling_wh: g(6, "rolling_wh")?,
+                    grade_wh: g(7, "grade_wh")?,
+                    inertia_wh: g(8, "inertia_wh")?,
+                    aux_wh: g(9, "aux_wh")?,
+                    soc_start: g(10, "soc_start")?,
+                    soc_end: g(11, "soc_end")?,
+                    soc_min: g(12, "soc_min")?,
+                    soc_hit_min: hit_min[i].ok_or_else(|| format!("row {i}: `soc_hit_min` is null"))?,
+                    soc_hit_max: hit_max[i].ok_or_else(|| format!("row {i}: `soc_hit_max` is null"))?,
+                })
+            }
+            _ => None,
+        };
+        rows.push(AggregateRow {
+            route_id: id(&route, "route_id")?,
+            driver_id: id(&driver, "driver_id")?,
+            vehicle_id: id(&vehicle, "vehicle_id")?,
+            profile: profile[i].clone(),
+            summary,
+            error: error[i].clone(),
+        });
+    }
+    Ok(rows)
+}

@@ -21,6 +21,8 @@ pub struct Manifest {
     pub items_total: usize,
     pub items_ok: usize,
     pub items_failed: usize,
+    /// Items reused from the journal of an earlier run into this directory.
+    pub items_reused: usize,
     pub valhalla_requests: u64,
     pub inputs: Vec<InputHash>,
     pub vehicles: Vec<VehicleEntry>,

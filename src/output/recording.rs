@@ -95,10 +95,23 @@ impl Recording {
         Ok(())
     }
 
-    /// Every profile with energy results of one item.
-    pub fn log_item(&self, item: &ItemData, route: &str, driver: &str, vehicle: &str) -> Result<(), String> {
-        for profile in item.summaries.keys() {
-            let col = |c: &str| item.f64s(profile, c).map_err(err);
+    /// Every profile of one item's trajectory table (profiles stacked, as
+    /// `trajectories/` writes them).
+    pub fn log_trajectory(&self, traj: &polars::prelude::DataFrame, route: &str, driver: &str, vehicle: &str) -> Result<(), String> {
+        let profiles: Vec<String> = traj
+            .column("profile")
+            .and_then(|c| c.str().cloned())
+            .map_err(err)?
+            .iter()
+            .map(|v| v.unwrap_or_default().to_string())
+            .collect();
+        let mut start = 0;
+        while start < profiles.len() {
+            let profile = &profiles[start];
+            let len = profiles[start..].iter().take_while(|p| *p == profile).count();
+            let mut data = ItemData::default();
+            data.frames.insert("t".into(), traj.slice(start as i64, len));
+            let col = |c: &str| data.f64s("t", c).map_err(err);
             let seq: Vec<i64> = col("distance_m")?.iter().map(|x| x.round() as i64).collect();
             let t = col("time_s")?;
             for s in SERIES {
@@ -107,8 +120,34 @@ impl Recording {
                     .send_columns(format!("items/{route}/{driver}/{vehicle}/{profile}/{s}"), idx, Scalars::new(col(s)?).columns_of_unit_batches().map_err(err)?)
                     .map_err(err)?;
             }
+            start += len;
         }
         Ok(())
+    }
+
+    /// The run's recording, built from what the run directory holds: each
+    /// route's grid (`routes/`) and each finished item's trajectory, in plan
+    /// order. Built at the end of a run from files, it is the same whether
+    /// the items were computed now or by an earlier, interrupted run.
+    pub fn write_from_dir(out_dir: &Path, pipeline: &str, routes: &[(String, Vec<(String, String)>)]) -> Result<PathBuf, String> {
+        let rec = Recording::create(out_dir, pipeline)?;
+        for (route, items) in routes {
+            let grid = crate::pipeline::route_grid_path(out_dir, route);
+            if grid.is_file() {
+                let df = super::read_parquet(&grid).map_err(err)?;
+                let mut data = ItemData::default();
+                data.frames.insert(GRID.into(), df);
+                rec.log_route(route, &data)?;
+            }
+            for (driver, vehicle) in items {
+                let path = super::trajectories::path(out_dir, route, driver, vehicle);
+                if path.is_file() {
+                    let df = super::read_parquet(&path).map_err(err)?;
+                    rec.log_trajectory(&df, route, driver, vehicle)?;
+                }
+            }
+        }
+        rec.close()
     }
 
     /// Flush, write the footer and put the file in place.

@@ -3,8 +3,10 @@
 
 pub mod dag;
 mod driver_phase;
+pub mod journal;
 pub mod plan;
 
+use std::collections::HashMap;
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -34,6 +36,8 @@ pub enum RunError {
     Polars(#[from] polars::prelude::PolarsError),
     #[error("{}", .0.iter().map(|e| e.to_string()).collect::<Vec<_>>().join("\n"))]
     Models(Vec<crate::driver::DriverError>),
+    #[error("{0}: another bev-batch run is writing to this output directory (wait for it, or use --out)")]
+    Locked(PathBuf),
 }
 
 #[derive(Clone, Debug)]
@@ -49,11 +53,18 @@ pub struct RunOptions {
     pub refresh: bool,
     /// Write the fleet report at the end (when the pipeline's `output.report` allows).
     pub report: bool,
+    /// Compute every item, ignoring finished items journaled by an earlier
+    /// run into the same output directory.
+    pub fresh: bool,
+    /// Routes per chunk (default 8 × workers, at least 16). A chunk's
+    /// route data is held in memory at once, and its finished items are
+    /// journaled together when it ends.
+    pub chunk_routes: Option<usize>,
 }
 
 impl Default for RunOptions {
     fn default() -> Self {
-        RunOptions { out: None, jobs: None, only: Vec::new(), progress: false, refresh: false, report: true }
+        RunOptions { out: None, jobs: None, only: Vec::new(), progress: false, refresh: false, report: true, fresh: false, chunk_routes: None }
     }
 }
 
@@ -64,6 +75,8 @@ pub struct RunReport {
     pub rows: Vec<AggregateRow>,
     pub items_total: usize,
     pub items_failed: usize,
+    /// Items taken from the journal of an earlier run, not computed again.
+    pub items_reused: usize,
     pub wall_s: f64,
     /// Requests sent to Valhalla during the run.
     pub valhalla_requests: u64,
@@ -80,12 +93,24 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
         .build()
         .map_err(|e| RunError::Pool(jobs, e.to_string()))?;
     std::fs::create_dir_all(&out_dir).map_err(|source| OutputError::Io { path: out_dir.clone(), source })?;
+    let _lock = lock(&out_dir)?;
+    journal::remove_stale_temps(&out_dir);
+    // Items an earlier run into this directory finished (same inputs, same
+    // configuration, files all present) are reused, not recomputed.
+    let keys = journal::ItemKeys::new(p)?;
+    let item_keys: Vec<String> = items.iter().map(|it| keys.key(it)).collect();
+    let jr = journal::Journal::new(&out_dir);
+    let done: HashMap<String, journal::Done> =
+        if opts.fresh || opts.refresh { HashMap::new() } else { jr.load(&item_keys.iter().cloned().collect()) };
+    let items_reused = item_keys.iter().filter(|k| done.contains_key(*k)).count();
 
     let services = Services::new(p.valhalla.as_ref(), p.cache_dir.clone(), opts.refresh);
     // Tables shared by all items are built here, outside the worker pool: a
     // worker waiting on a lazily-initialised table could otherwise steal an
     // item that waits on the same initialisation (a rayon/OnceLock deadlock).
-    for s in &p.stages {
+    // (Skipped when every item is reused: nothing will ask for them.)
+    let to_compute = items.len() - items_reused;
+    for s in p.stages.iter().filter(|_| to_compute > 0) {
         if let crate::stages::StageConfig::Pid(pp) = &s.config {
             crate::stages::pid::lut_for(&pp.pid);
         }
@@ -94,20 +119,24 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
         output::figures::register_font().map_err(RunError::Plan)?;
     }
     let busy: Vec<AtomicU64> = p.stages.iter().map(|_| AtomicU64::new(0)).collect();
-    let bar = if opts.progress { ProgressBar::new(items.len() as u64) } else { ProgressBar::hidden() };
+    let bar = if opts.progress { ProgressBar::new((items.len() - items_reused) as u64) } else { ProgressBar::hidden() };
     bar.set_style(
         ProgressStyle::with_template("{bar:40} {pos}/{len} items  {elapsed_precise} (eta {eta})")
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
-    tracing::info!(items = items.len(), jobs, out = %out_dir.display(), "run {}", p.name);
+    tracing::info!(items = items.len(), reused = items_reused, jobs, out = %out_dir.display(), "run {}", p.name);
 
-    // Items grouped by route (routes in plan order): each worker takes a route,
-    // computes its route-phase stages once, then runs its drivers × vehicles.
-    let mut groups: Vec<(usize, Vec<WorkItem>)> = Vec::new();
-    for it in &items {
+    // Items still to compute, grouped by route (routes in plan order): each
+    // worker takes a route, computes its route-phase stages once, then runs
+    // its drivers × vehicles. Entries are (index into `items`, item).
+    let mut groups: Vec<(usize, Vec<(usize, WorkItem)>)> = Vec::new();
+    for (k, it) in items.iter().enumerate() {
+        if done.contains_key(&item_keys[k]) {
+            continue;
+        }
         match groups.last_mut() {
-            Some((r, v)) if *r == it.route => v.push(*it),
-            _ => groups.push((it.route, vec![*it])),
+            Some((r, v)) if *r == it.route => v.push((k, *it)),
+            _ => groups.push((it.route, vec![(k, *it)])),
         }
     }
     let phase = route_phase(p);
@@ -122,17 +151,13 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
         Some(_) => crate::driver::load_models(p, jobs).map_err(RunError::Models)?,
         None => Vec::new(),
     };
-    let recording = match p.output.recording {
-        true => Some(output::recording::Recording::create(&out_dir, &p.name).map_err(RunError::Plan)?),
-        false => None,
-    };
-    let rc = RunCtx { p, out_dir: &out_dir, busy: &busy, services: &services, phase: &phase, recording: recording.as_ref() };
+    let rc = RunCtx { p, out_dir: &out_dir, busy: &busy, services: &services, phase: &phase };
     let mut inference = crate::driver::batch::BatchStats::default();
     // Routes go through in chunks: the route stages of a chunk in parallel,
     // then the chunk's windows in batched model calls, then its items in
     // parallel. Memory is bounded by the chunk, not by the number of routes.
-    let chunk = (jobs * 8).max(16);
-    let mut per_item: Vec<Vec<AggregateRow>> = Vec::with_capacity(groups.len());
+    let chunk = opts.chunk_routes.unwrap_or((jobs * 8).max(16)).max(1);
+    let mut computed: Vec<Option<Vec<AggregateRow>>> = vec![None; items.len()];
     for part in groups.chunks(chunk) {
         let bases: Vec<Result<crate::frames::ItemData, String>> =
             pool.install(|| part.par_iter().map(|(ri, _)| rc.route_base(*ri)).collect());
@@ -148,30 +173,58 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
             }
             None => Vec::new(),
         };
-        let rows: Vec<Vec<AggregateRow>> = pool.install(|| {
+        let rows: Vec<Vec<(usize, Vec<AggregateRow>)>> = pool.install(|| {
             part.par_iter()
                 .enumerate()
                 .map(|(k, (_, its))| {
                     let mut rows = Vec::new();
-                    for it in its {
+                    for (ix, it) in its {
                         let data = if by_driver.is_empty() { &bases[k] } else { &by_driver[it.driver][k] };
-                        rows.extend(rc.item(it, data));
+                        rows.push((*ix, rc.item(it, data)));
                         bar.inc(1);
                     }
                     rows
                 })
                 .collect()
         });
-        per_item.extend(rows);
+        // The chunk's finished items go to the journal as one part, after
+        // their files: a run killed from here on keeps them.
+        let mut entries = Vec::new();
+        for (ix, r) in rows.into_iter().flatten() {
+            if r.iter().all(|x| x.error.is_none()) {
+                let artifacts = rc.artifacts(&items[ix], driver_stage.is_some());
+                entries.push((item_keys[ix].clone(), journal::Done { rows: r.clone(), artifacts }));
+            }
+            computed[ix] = Some(r);
+        }
+        jr.append(&entries)?;
     }
     bar.finish_and_clear();
     services.shutdown();
-    if let Some(r) = recording {
-        r.close().map_err(RunError::Plan)?;
-    }
     let valhalla_requests = services.valhalla_requests();
 
-    let rows: Vec<AggregateRow> = per_item.into_iter().flatten().collect();
+    // Every item in plan order, computed now or reused.
+    let mut rows: Vec<AggregateRow> = Vec::new();
+    let mut finished: Vec<(String, journal::Done)> = Vec::new();
+    for (ix, r) in computed.into_iter().enumerate() {
+        let r = match r {
+            Some(r) => {
+                if r.iter().all(|x| x.error.is_none()) {
+                    let artifacts = rc.artifacts(&items[ix], driver_stage.is_some());
+                    finished.push((item_keys[ix].clone(), journal::Done { rows: r.clone(), artifacts }));
+                }
+                r
+            }
+            None => match done.get(&item_keys[ix]) {
+                Some(d) => {
+                    finished.push((item_keys[ix].clone(), d.clone()));
+                    d.rows.clone()
+                }
+                None => Vec::new(),
+            },
+        };
+        rows.extend(r);
+    }
     let failed_items: usize = {
         let mut keys: Vec<(&str, &str, &str)> = rows
             .iter()
@@ -183,6 +236,22 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
     };
     let mut df = aggregates::to_frame(&rows)?;
     output::write_parquet(&out_dir.join("aggregates.parquet"), &mut df)?;
+    if p.output.recording {
+        let mut routes: Vec<(String, Vec<(String, String)>)> = Vec::new();
+        for r in rows.iter().filter(|r| r.error.is_none()) {
+            let pair = (r.driver_id.clone(), r.vehicle_id.clone());
+            match routes.last_mut() {
+                Some((id, v)) if *id == r.route_id => {
+                    if v.last() != Some(&pair) {
+                        v.push(pair)
+                    }
+                }
+                _ => routes.push((r.route_id.clone(), vec![pair])),
+            }
+        }
+        output::recording::Recording::write_from_dir(&out_dir, &p.name, &routes).map_err(RunError::Plan)?;
+    }
+    jr.compact(&finished, &item_keys)?;
 
     let mut inputs = Vec::new();
     for f in &p.inputs {
@@ -201,6 +270,7 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
         items_total: items.len(),
         items_ok: items.len() - failed_items,
         items_failed: failed_items,
+        items_reused,
         valhalla_requests,
         inputs,
         vehicles: p
@@ -251,7 +321,7 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
     if p.output.report && opts.report {
         output::fleet_report::write(&out_dir)?;
     }
-    Ok(RunReport { out_dir, rows, items_total: items.len(), items_failed: failed_items, wall_s, valhalla_requests })
+    Ok(RunReport { out_dir, rows, items_total: items.len(), items_failed: failed_items, items_reused, wall_s, valhalla_requests })
 }
 
 /// `routes/<route>.parquet`: the route's 1 m grid with every column the
@@ -288,7 +358,24 @@ struct RunCtx<'a> {
     busy: &'a [AtomicU64],
     services: &'a Services,
     phase: &'a [bool],
-    recording: Option<&'a output::recording::Recording>,
+}
+
+/// Hold `<out>/.lock` for the run: two runs writing one directory would
+/// interleave their journals and outputs. The OS releases it when the
+/// process ends, killed or not.
+fn lock(out_dir: &std::path::Path) -> Result<std::fs::File, RunError> {
+    let path = out_dir.join(".lock");
+    let f = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(&path)
+        .map_err(|source| OutputError::Io { path: path.clone(), source })?;
+    match f.try_lock() {
+        Ok(()) => Ok(f),
+        Err(std::fs::TryLockError::WouldBlock) => Err(RunError::Locked(out_dir.to_path_buf())),
+        Err(std::fs::TryLockError::Error(source)) => Err(OutputError::Io { path, source }.into()),
+    }
 }
 
 impl RunCtx<'_> {
@@ -330,10 +417,25 @@ impl RunCtx<'_> {
                     .map_err(|e| format!("writing the route grid: {e}"))?;
             }
         }
-        if let Some(r) = self.recording {
-            r.log_route(&self.p.routes[ri].id, &base)?;
-        }
         Ok(base)
+    }
+
+    /// The files an item's results live in (relative to the output
+    /// directory): those of its route grid, prediction, trajectory and
+    /// figures that exist.
+    fn artifacts(&self, it: &WorkItem, driver_stage: bool) -> Vec<String> {
+        let (r, d, v) = (&self.p.routes[it.route].id, &self.p.drivers[it.driver].id, &self.p.vehicles[it.vehicle].id);
+        let mut c = vec![route_grid_path(self.out_dir, r), trajectories::path(self.out_dir, r, d, v)];
+        if driver_stage {
+            c.push(driver_phase::predictions_path(self.out_dir, r, d));
+        }
+        for ext in ["png", "svg"] {
+            c.push(output::figures::path(self.out_dir, r, d, v, ext));
+        }
+        c.into_iter()
+            .filter(|f| f.is_file())
+            .filter_map(|f| f.strip_prefix(self.out_dir).ok().map(|x| x.to_string_lossy().into_owned()))
+            .collect()
     }
 
     fn item(&self, it: &WorkItem, base: &Result<crate::frames::ItemData, String>) -> Vec<AggregateRow> {
@@ -360,9 +462,6 @@ impl RunCtx<'_> {
                         output::write_parquet(&trajectories::path(self.out_dir, &route.id, &driver.id, &vehicle.id), &mut df)
                             .map_err(|e| e.to_string())?;
                     }
-                }
-                if let Some(r) = self.recording {
-                    r.log_item(&item, &route.id, &driver.id, &vehicle.id)?;
                 }
                 if p.output.figures && !item.summaries.is_empty() {
                     output::figures::write(&item, self.out_dir, &route.id, &driver.id, &vehicle.id)

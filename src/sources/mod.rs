@@ -87,15 +87,8 @@ pub fn geometry(route: &RouteSpec, services: &Services) -> Result<Option<Vec<(f6
                 )
                 .map_err(|e| SourceError::Route(format!("routing {from:?} → {to:?}: {e}")))?;
             let mut df = route_frame(&pts).map_err(|e| SourceError::Route(e.to_string()))?;
-            let meta = cache::EntryMeta {
-                key: key.clone(),
-                kind: "route".into(),
-                schema: cache::FEATURE_SCHEMA.into(),
-                dataset: v.dataset().into(),
-                params: "auto".into(),
-                route_hint: route.id.clone(),
-            };
-            services.cache.put(&meta, &mut df).map_err(|e| SourceError::Route(e.to_string()))?;
+            let k = cache::EntryKey::new("route", v.dataset(), "auto", &[*from, *to]);
+            services.cache.put(&k, &route.id, &mut df).map_err(|e| SourceError::Route(e.to_string()))?;
             Ok(Some(pts))
         }
     }

@@ -14,7 +14,7 @@ use polars::prelude::*;
 use serde::Deserialize;
 
 use super::{ColumnSpec, DType, StageContext, StageError};
-use crate::features::cache::{self, EntryMeta};
+use crate::features::cache;
 use crate::features::geometry::{check_point, haversine_m};
 use crate::features::grid::{self, Grid, GridParams};
 use crate::frames::ItemData;
@@ -190,15 +190,9 @@ pub fn run(p: &FeatureParams, ctx: &StageContext<'_>, item: &mut ItemData) -> Re
     let g = grid::build(&trace, &m, &signs, &heights, &p.grid_params())
         .map_err(|e| StageError::Invalid(format!("building the feature grid: {e}")))?;
     let mut df = to_frame(g).map_err(|e| StageError::Invalid(e.to_string()))?;
-    let meta = EntryMeta {
-        key: key.clone(),
-        kind: "features".into(),
-        schema: cache::FEATURE_SCHEMA.into(),
-        dataset: svc.dataset().into(),
-        params: p.key_params(),
-        route_hint: format!("{} points from ({:.6}, {:.6})", pts.len(), pts[0].0, pts[0].1),
-    };
-    ctx.services.cache.put(&meta, &mut df).map_err(|e| StageError::Invalid(e.to_string()))?;
+    let k = cache::EntryKey::new("features", svc.dataset(), &p.key_params(), &pts);
+    let hint = format!("{} points from ({:.6}, {:.6})", pts.len(), pts[0].0, pts[0].1);
+    ctx.services.cache.put(&k, &hint, &mut df).map_err(|e| StageError::Invalid(e.to_string()))?;
     item.frames.insert(GRID.into(), df);
     Ok(())
 }

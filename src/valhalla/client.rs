@@ -140,19 +140,7 @@ impl Client {
     pub fn route(&self, from: LatLon, to: LatLon) -> Result<Vec<(f64, f64)>, ValhallaError> {
         let body = json!({"locations": [from, to], "costing": "auto", "units": "km"});
         let r: RouteResponse = self.post("route", &body)?;
-        let mut pts = Vec::new();
-        for leg in &r.trip.legs {
-            let mut p = polyline::decode(&leg.shape)
-                .map_err(|m| ValhallaError::BadResponse { endpoint: "route".into(), message: m })?;
-            if !pts.is_empty() && !p.is_empty() {
-                p.remove(0);
-            }
-            pts.extend(p);
-        }
-        if pts.len() < 2 {
-            return Err(ValhallaError::BadResponse { endpoint: "route".into(), message: "route shape has < 2 points".into() });
-        }
-        Ok(pts)
+        route_points(&r)
     }
 
     /// Map-match a shape and get per-edge attributes.
@@ -201,4 +189,22 @@ impl Client {
         }
         Ok(out)
     }
+}
+
+/// The route's shape as (lat, lon): the legs' polylines joined (each leg
+/// starts where the last one ended, so that point is not repeated).
+pub fn route_points(r: &RouteResponse) -> Result<Vec<(f64, f64)>, ValhallaError> {
+    let mut pts = Vec::new();
+    for leg in &r.trip.legs {
+        let mut p = polyline::decode(&leg.shape)
+            .map_err(|m| ValhallaError::BadResponse { endpoint: "route".into(), message: m })?;
+        if !pts.is_empty() && !p.is_empty() {
+            p.remove(0);
+        }
+        pts.extend(p);
+    }
+    if pts.len() < 2 {
+        return Err(ValhallaError::BadResponse { endpoint: "route".into(), message: "route shape has < 2 points".into() });
+    }
+    Ok(pts)
 }
