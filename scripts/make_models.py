@@ -24,6 +24,9 @@ Models:
   random weights (end-to-end and benchmark model).
 - tests/fixtures/models/sgemm_1024.onnx: a 1024³ MatMul (machine peak in the bench).
 - tests/fixtures/models/bad_*.onnx: contract violations for the load-time checks.
+- tests/bad_inputs/models/*.onnx: the bad-input corpus's models (wrong shapes,
+  dtypes, names, metadata; junk and truncated files), expected errors in
+  tests/bad_inputs/models/expect.yaml.
 """
 import json
 import os
@@ -277,6 +280,78 @@ def bad_models():
     return out
 
 
+def with_props(m, **changes):
+    """`m` with metadata keys (without the `bev_batch.` prefix) replaced or, for None, removed."""
+    keep = []
+    for p in m.metadata_props:
+        k = p.key.removeprefix("bev_batch.")
+        if k in changes:
+            if changes[k] is not None:
+                keep.append((p.key, changes[k]))
+        else:
+            keep.append((p.key, p.value))
+    del m.metadata_props[:]
+    for k, v in keep:
+        e = m.metadata_props.add()
+        e.key, e.value = k, v
+    return m
+
+
+def bad_input_models():
+    """The corpus: name → bytes."""
+    road = ["v_track_mps", "grade"]
+    out = {}
+    out["01_empty"] = b""
+    out["02_text"] = b"this is not an ONNX model\n"
+    out["03_truncated"] = hold_last().SerializeToString()[:300]
+    out["04_no_metadata"] = bad_models()["bad_no_metadata"].SerializeToString()
+    out["05_wrong_contract"] = with_props(hold_last(), contract="driver-v9").SerializeToString()
+    out["06_unknown_feature"] = bad_models()["bad_unknown_feature"].SerializeToString()
+    out["07_zero_std_scaler"] = bad_models()["bad_scaler"].SerializeToString()
+    out["08_past_steps"] = bad_models()["bad_past_shape"].SerializeToString()
+    out["09_missing_road_features"] = with_props(hold_last(), road_features=None).SerializeToString()
+    out["10_past_m_not_a_number"] = with_props(hold_last(), past_m="fifty").SerializeToString()
+    out["11_scaler_not_json"] = with_props(hold_last(), scaler="{v_mps: [8, 4]").SerializeToString()
+    out["12_categorical_scaled"] = with_props(
+        hold_last(), road_features="v_track_mps,traffic_signal",
+        scaler=json.dumps({"v_mps": [8.0, 4.0], "a_mps2": [0.0, 1.0], "v_track_mps": [10.0, 5.0],
+                           "traffic_signal": [0.1, 0.3]})).SerializeToString()
+    # Graph-level violations: build on a model whose output is a Slice of `future`.
+    nodes = [helper.make_node("Slice", ["future", "c0", "c1", "ax2"], ["speed"])]
+    inits = {"c0": np.array([0], np.int64), "c1": np.array([1], np.int64), "ax2": np.array([2], np.int64)}
+    meta = {"bev_batch.driver_id": "bad"}
+    out["13_future_steps"] = model(nodes, inits, road, identity_scaler(road), meta, "bad", fut_steps=60,
+                                   out_shape=["N", 60, 1]).SerializeToString()
+    out["14_output_steps"] = model(
+        [helper.make_node("Slice", ["future", "c0", "c1", "ax2"], ["s0"]),
+         helper.make_node("Slice", ["s0", "t0", "t1", "ax1"], ["speed"])],
+        dict(inits, t0=np.array([0], np.int64), t1=np.array([50], np.int64), ax1=np.array([1], np.int64)),
+        road, identity_scaler(road), meta, "bad", out_shape=["N", 50, 1]).SerializeToString()
+    m = model(nodes, inits, road, identity_scaler(road), meta, "bad")
+    m.graph.input[0].name = "history"
+    m.graph.node[0].input[0] = "future"
+    out["15_input_names"] = m.SerializeToString()
+    m = model(nodes, inits, road, identity_scaler(road), meta, "bad")
+    for d in list(m.graph.input) + list(m.graph.output):
+        d.type.tensor_type.shape.dim[0].ClearField("dim_param")
+        d.type.tensor_type.shape.dim[0].dim_value = 1
+    out["16_static_batch"] = m.SerializeToString()
+    m = model([helper.make_node("Slice", ["future", "c0", "c1", "ax2"], ["s64"]),
+               helper.make_node("Cast", ["s64"], ["speed"], to=TensorProto.FLOAT)],
+              inits, road, identity_scaler(road), meta, "bad")
+    m.graph.input[1].type.tensor_type.elem_type = TensorProto.DOUBLE
+    out["17_double_inputs"] = m.SerializeToString()
+    # Valid shapes, but the graph fails when run: a Reshape to a size that
+    # does not divide the input.
+    out["18_fails_when_run"] = model(
+        [helper.make_node("Reshape", ["future", "shape7"], ["r"]),
+         helper.make_node("Slice", ["r", "z0", "z1", "zax"], ["speed"])],
+        {"shape7": np.array([-1, 7, 1], np.int64), "z0": np.array([0], np.int64),
+         "z1": np.array([100], np.int64), "zax": np.array([1], np.int64)},
+        road, identity_scaler(road), meta, "bad").SerializeToString()
+    return out
+
+
 def save(m, path):
     os.makedirs(os.path.dirname(path), exist_ok=True)
     onnx.save(m, path)
@@ -297,6 +372,13 @@ def main():
     save(sgemm(), os.path.join(fx, "sgemm_1024.onnx"))
     for name, m in bad_models().items():
         save(m, os.path.join(fx, f"{name}.onnx"))
+    corpus = os.path.join(ROOT, "tests", "bad_inputs", "models")
+    os.makedirs(corpus, exist_ok=True)
+    for name, data in bad_input_models().items():
+        path = os.path.join(corpus, f"{name}.onnx")
+        with open(path, "wb") as f:
+            f.write(data)
+        print(f"wrote {os.path.relpath(path, ROOT)} ({len(data)} bytes)")
     return 0
 
 

@@ -102,6 +102,18 @@ impl Vehicle {
                 errs.push((key, format!("expected a finite number ≥ 0, found {v}")));
             }
         };
+        // Beyond these a value is a unit slip (g for kg, kWh for Wh), not a car.
+        for (key, v, max, unit) in [
+            ("mass_kg", self.mass_kg, 100_000.0, "kg"),
+            ("frontal_area_m2", self.frontal_area_m2, 50.0, "m²"),
+            ("battery_capacity_wh", self.battery_capacity_wh, 10_000_000.0, "Wh"),
+            ("aux_power_w", self.aux_power_w, 1_000_000.0, "W"),
+            ("drag_coefficient", self.drag_coefficient, 5.0, ""),
+        ] {
+            if v.is_finite() && v > max {
+                errs.push((r.key(key), format!("{v} is above {max} {unit}; check the unit")));
+            }
+        }
         nonneg(r.key("drag_coefficient"), self.drag_coefficient, &mut errs);
         nonneg(r.key("aux_power_w"), self.aux_power_w, &mut errs);
         nonneg(r.key("rolling").key("cr"), self.rolling.cr, &mut errs);

@@ -1,4 +1,4 @@
-//! Every file in tests/bad_pipelines/ must fail validation with the errors its
+//! Every file in tests/bad_inputs/pipelines/ must fail validation with the errors its
 //! `# expect: LINE:COL: MESSAGE` header lines name (a prefix of the message),
 //! and never panic.
 
@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use bev_batch::config::load_pipeline;
 
 fn cases() -> Vec<PathBuf> {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/bad_pipelines");
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/bad_inputs/pipelines");
     let mut files: Vec<PathBuf> = std::fs::read_dir(&dir)
         .unwrap()
         .map(|e| e.unwrap().path())

@@ -185,7 +185,7 @@ fn only_restricts_routes_and_rejects_unknown_ids() {
 
 #[test]
 fn cli_validate_names_the_line_and_plan_shows_the_dag() {
-    let bad = root().join("tests/bad_pipelines/02_unknown_stage_type.yaml");
+    let bad = root().join("tests/bad_inputs/pipelines/02_unknown_stage_type.yaml");
     let out = bin().arg("validate").arg(&bad).output().unwrap();
     assert_eq!(out.status.code(), Some(1));
     let err = String::from_utf8_lossy(&out.stderr);

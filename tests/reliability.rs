@@ -326,7 +326,7 @@ fn bin_run(p: &Path) -> Command {
 
 fn files(dir: &Path) -> Vec<(String, Vec<u8>)> {
     let mut v: Vec<(String, Vec<u8>)> = std::fs::read_dir(dir)
-        .map(|rd| rd.flatten().map(|e| (e.file_name().to_string_lossy().into_owned(), std::fs::read(e.path()).unwrap())).collect())
+        .map(|rd| rd.flatten().filter(|e| e.path().is_file()).map(|e| (e.file_name().to_string_lossy().into_owned(), std::fs::read(e.path()).unwrap())).collect())
         .unwrap_or_default();
     v.sort();
     v
@@ -431,4 +431,48 @@ fn demo_rerun_reuses_finished_items_and_recomputes_those_whose_files_are_gone() 
     q.vehicles[1].vehicle.mass_kg += 100.0;
     let changed = run(&q, &opts).unwrap();
     assert_eq!(changed.items_reused, 6, "only the leaf's items are still valid");
+}
+
+/// Every file of a run directory that must not depend on scheduling: all
+/// but the manifest and report (wall times) and the recording (Rerun stamps
+/// each recording with a fresh id; its contents are compared via `inspect`).
+fn deterministic_files(dir: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut v = Vec::new();
+    for sub in ["", "routes", "trajectories", "predictions", "figures"] {
+        for (name, bytes) in files(&dir.join(sub)) {
+            let skip = ["manifest.json", "report.html", "report.md", "recording.rrd", ".lock"].contains(&name.as_str());
+            if !skip && !dir.join(sub).join(&name).is_dir() {
+                v.push((format!("{sub}/{name}"), bytes));
+            }
+        }
+    }
+    v
+}
+
+#[test]
+fn outputs_are_byte_identical_for_one_and_two_workers_and_across_reruns() {
+    let p = load_pipeline(&root().join("pipelines/urban_vs_hilly.yaml")).unwrap();
+    let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let opts = |d: &Path, jobs| RunOptions { out: Some(d.to_path_buf()), jobs: Some(jobs), fresh: true, ..Default::default() };
+    run(&p, &opts(a.path(), 1)).unwrap();
+    run(&p, &opts(b.path(), 2)).unwrap();
+    let (fa, fb) = (deterministic_files(a.path()), deterministic_files(b.path()));
+    assert!(fa.len() > 40, "{} files", fa.len());
+    let names = |f: &[(String, Vec<u8>)]| f.iter().map(|x| x.0.clone()).collect::<Vec<_>>();
+    assert_eq!(names(&fa), names(&fb));
+    for ((n, x), (_, y)) in fa.iter().zip(&fb) {
+        assert!(x == y, "{n} differs between --jobs 1 and --jobs 2");
+    }
+    // A rerun (computing everything again) writes the same bytes.
+    run(&p, &opts(b.path(), 2)).unwrap();
+    for ((n, x), (_, y)) in fa.iter().zip(&deterministic_files(b.path())) {
+        assert!(x == y, "{n} differs across reruns");
+    }
+    let listing = |d: &Path| {
+        let o = Command::new(env!("CARGO_BIN_EXE_bev-batch")).arg("inspect").arg(d.join("recording.rrd")).output().unwrap();
+        assert!(o.status.success());
+        // Without the first line, which names the file.
+        String::from_utf8(o.stdout).unwrap().split_once('\n').unwrap().1.to_string()
+    };
+    assert_eq!(listing(a.path()), listing(b.path()), "recording contents differ");
 }

@@ -204,7 +204,7 @@ fn bad_routes_fail_clearly_and_the_others_complete() {
     let e = err("outside").unwrap();
     assert!(e.contains("trace_attributes") && e.contains("HTTP 400"), "{e}");
     let e = err("one_point").unwrap();
-    assert!(e.contains("at least 2 points, found 1"), "{e}");
+    assert!(e.contains("one_point.geojson") && e.contains("at least 2 positions, found 1"), "{e}");
     assert!(err("urban").is_none());
 }
 

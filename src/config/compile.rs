@@ -421,6 +421,12 @@ fn compile_valhalla(cx: &mut Ctx<'_>) -> Option<ValhallaSpec> {
     if !(raw.timeout_s.is_finite() && raw.timeout_s > 0.0 && raw.timeout_s <= 3600.0) {
         cx.err(&at.key("timeout_s"), format!("expected 0 < seconds ≤ 3600, found {}", raw.timeout_s));
     }
+    if !(1..=64).contains(&raw.concurrency) {
+        cx.err(&at.key("concurrency"), format!("expected 1 to 64 requests in flight, found {}", raw.concurrency));
+    }
+    if !(1..=64).contains(&raw.server_threads) {
+        cx.err(&at.key("server_threads"), format!("expected 1 to 64 server threads, found {}", raw.server_threads));
+    }
     if raw.retries > 10 {
         cx.err(&at.key("retries"), format!("expected at most 10 retries, found {}", raw.retries));
     }
@@ -528,10 +534,14 @@ fn compile_sources(cx: &mut Ctx<'_>, inputs: &mut Vec<InputFile>) -> Vec<RouteSp
                     let stem = f.file_stem().and_then(|s| s.to_str()).unwrap_or_default().to_string();
                     // A readable file with several lines gives one route each; an
                     // unreadable one stays one route that fails when it runs.
-                    match crate::sources::geojson::read(&f) {
+                    match crate::sources::geojson::read_lines(&f) {
                         Ok(rs) if rs.len() > 1 => {
                             for (i, r) in rs.iter().enumerate() {
-                                let id = r.id.clone().filter(|x| valid_id(x)).unwrap_or_else(|| format!("{stem}-{i}"));
+                                let named = match r {
+                                    Ok(r) => r.id.clone(),
+                                    Err(b) => b.id.clone(),
+                                };
+                                let id = named.filter(|x| valid_id(x)).unwrap_or_else(|| format!("{stem}-{i}"));
                                 add(cx, id, &raw.id, RouteKind::GeoJson { path: f.clone(), index: Some(i) }, &at.key("path"));
                             }
                         }
@@ -726,6 +736,12 @@ fn compile_vehicles(cx: &mut Ctx<'_>, inputs: &mut Vec<InputFile>) -> Vec<Vehicl
                 continue;
             }
         };
+        if !vdoc.value.is_mapping() {
+            let what = if vdoc.value.is_null() { "the file is empty" } else { "this is not a mapping" };
+            let e = vdoc.error(&NodePath::root(), format!("{what}; expected vehicle parameters (name, mass_kg, drag_coefficient, …, battery_capacity_wh)"));
+            cx.errors.push(e);
+            continue;
+        }
         // Overrides: each key must exist in the file; errors about it point at `set:`.
         let mut overridden: Vec<String> = Vec::new();
         if let Some(base) = vdoc.value.as_mapping_mut() {

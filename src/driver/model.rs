@@ -45,7 +45,20 @@ pub fn environment() -> Result<&'static Environment, DriverError> {
             ));
         }
         let builder = ort::init_from(&lib).map_err(|e| format!("loading ONNX Runtime from {}: {e}", lib.display()))?;
-        builder.with_name("bev-batch").build().map_err(|e| format!("starting ONNX Runtime: {e}"))
+        // ONNX Runtime's own log goes to `tracing` (RUST_LOG=debug shows
+        // it): its errors reach the user through our error for the model or
+        // window, so they are not also printed raw to stderr.
+        let logger: ort::logging::LoggerFunction =
+            std::sync::Arc::new(|level: ort::logging::LogLevel, _cat: &str, _id: &str, at: &str, message: &str| {
+                if level >= ort::logging::LogLevel::Warning {
+                    tracing::debug!(target: "onnxruntime", "{level:?} at {at}: {message}");
+                }
+            });
+        builder
+            .with_name("bev-batch")
+            .with_logger(logger)
+            .build()
+            .map_err(|e| format!("starting ONNX Runtime: {e}"))
     })
     .as_ref()
     .map_err(|e| DriverError::Runtime(e.clone()))
@@ -106,6 +119,9 @@ impl DriverModel {
         let env = environment()?;
         let load = |message: String| DriverError::Load { path: path.to_path_buf(), message };
         let bytes = std::fs::read(path).map_err(|e| load(format!("cannot read: {e}")))?;
+        if bytes.is_empty() {
+            return Err(load("the file is empty (0 bytes); expected an ONNX model".into()));
+        }
         let sha256 = crate::output::manifest::sha256_hex(&bytes);
         let session = Session::builder(env)
             .and_then(|b| Ok(b.with_intra_threads(intra_threads.max(1))?))

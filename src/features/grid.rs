@@ -91,7 +91,12 @@ pub fn matched(t: &TraceResponse) -> Result<Matched, String> {
             ));
         }
         if i > 0 && e.begin_shape_index != t.edges[i - 1].end_shape_index {
-            return Err(format!("edge {i} does not start where edge {} ends", i - 1));
+            return Err(format!(
+                "edge {i} starts at shape point {} but edge {} ends at {}: the matched path is discontinuous (part of the trace could not be matched, e.g. against a one-way street or across a gap in the map)",
+                e.begin_shape_index,
+                i - 1,
+                t.edges[i - 1].end_shape_index
+            ));
         }
     }
     if t.edges[0].begin_shape_index != 0 || t.edges[t.edges.len() - 1].end_shape_index != last {

@@ -175,9 +175,13 @@ pub fn inspect(path: &Path) -> Result<BTreeMap<String, EntitySummary>, String> {
     let f = std::fs::File::open(path).map_err(|e| fail(&e))?;
     let len = f.metadata().map_err(|e| fail(&e))?.len();
     let mut out: BTreeMap<String, EntitySummary> = BTreeMap::new();
-    let mut msgs = DecoderApp::decode_eager(std::io::BufReader::new(f)).map_err(|e| fail(&e))?;
+    if len == 0 {
+        return Err(fail(&"the file is empty (0 bytes); expected a Rerun recording (.rrd)"));
+    }
+    let not_rrd = |e: &dyn std::fmt::Display| fail(&format!("not a readable Rerun recording: {e}"));
+    let mut msgs = DecoderApp::decode_eager(std::io::BufReader::new(f)).map_err(|e| not_rrd(&e))?;
     for msg in msgs.by_ref() {
-        let LogMsg::ArrowMsg(_, arrow) = msg.map_err(|e| fail(&e))? else { continue };
+        let LogMsg::ArrowMsg(_, arrow) = msg.map_err(|e| not_rrd(&e))? else { continue };
         let chunk = Chunk::from_arrow_msg(&arrow).map_err(|e| fail(&e))?;
         let e = out.entry(chunk.entity_path().to_string()).or_default();
         e.rows += chunk.num_rows();

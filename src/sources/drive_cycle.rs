@@ -66,6 +66,9 @@ fn at(file: &str, w: &Where, i: usize, message: String) -> SourceError {
     }
 }
 
+/// Largest gap between two samples, s.
+const MAX_STEP_S: f64 = 3600.0;
+
 fn check(file: &str, t: &[f64], v: &[f64], g: &[f64], w: &Where) -> Result<(), SourceError> {
     if t.len() < 2 {
         return Err(SourceError::File {
@@ -88,6 +91,16 @@ fn check(file: &str, t: &[f64], v: &[f64], g: &[f64], w: &Where) -> Result<(), S
         }
         if i > 0 && t[i] <= t[i - 1] {
             return Err(at(file, w, i, format!("time_s must strictly increase, found {} after {}", t[i], t[i - 1])));
+        }
+        // Samples are integrated step by step: an hour without a sample is
+        // a broken log (or a unit mix-up), not a drive.
+        if i > 0 && t[i] - t[i - 1] > MAX_STEP_S {
+            return Err(at(
+                file,
+                w,
+                i,
+                format!("time_s jumps by {:e} s after {} (at most {MAX_STEP_S} s between samples); is the unit ms?", t[i] - t[i - 1], t[i - 1]),
+            ));
         }
     }
     Ok(())

@@ -22,17 +22,50 @@ fn err(file: &Path, message: String) -> SourceError {
     SourceError::File { file: file.display().to_string(), message }
 }
 
-/// Parse a file into its routes (each feature with a line geometry).
+/// One line of a file: the route, or why that feature cannot be one. A bad
+/// feature of a collection fails alone, so one broken line in a file of
+/// many never loses the others.
+pub type Line = Result<GeoRoute, BadLine>;
+
+/// A feature that is not a usable route, with its id when it has one.
+#[derive(Debug)]
+pub struct BadLine {
+    pub id: Option<String>,
+    pub error: SourceError,
+}
+
+/// Parse a file into its routes (each feature with a line geometry); the
+/// first bad line is the error.
 pub fn read(file: &Path) -> Result<Vec<GeoRoute>, SourceError> {
-    let text = std::fs::read_to_string(file).map_err(|e| err(file, format!("cannot read: {e}")))?;
-    parse(file, &text)
+    read_lines(file)?.into_iter().map(|l| l.map_err(|b| b.error)).collect()
 }
 
 pub fn parse(file: &Path, text: &str) -> Result<Vec<GeoRoute>, SourceError> {
-    let v: Value = serde_json::from_str(text).map_err(|e| SourceError::AtLine {
-        file: file.display().to_string(),
-        line: e.line(),
-        message: format!("column {}: invalid JSON: {e}", e.column()),
+    parse_lines(file, text)?.into_iter().map(|l| l.map_err(|b| b.error)).collect()
+}
+
+/// Parse a file into its lines. The outer error is the whole file's (not
+/// JSON, no line geometry at all); inner errors are per feature.
+pub fn read_lines(file: &Path) -> Result<Vec<Line>, SourceError> {
+    let text = std::fs::read_to_string(file).map_err(|e| err(file, format!("cannot read: {e}")))?;
+    parse_lines(file, &text)
+}
+
+pub fn parse_lines(file: &Path, text: &str) -> Result<Vec<Line>, SourceError> {
+    // A byte-order mark is what some Windows editors put first; not an error.
+    let text = text.strip_prefix('\u{feff}').unwrap_or(text);
+    if text.trim().is_empty() {
+        return Err(err(file, "the file is empty; expected GeoJSON (a LineString, Feature or FeatureCollection)".into()));
+    }
+    let v: Value = serde_json::from_str(text).map_err(|e| {
+        // serde_json appends "at line L column C"; we lead with the position instead.
+        let msg = e.to_string();
+        let msg = msg.split(" at line ").next().unwrap_or(&msg).to_string();
+        SourceError::AtLine {
+            file: file.display().to_string(),
+            line: e.line(),
+            message: format!("column {}: invalid JSON: {msg}", e.column()),
+        }
     })?;
     let mut out = Vec::new();
     collect(file, &v, "$", None, &mut out)?;
@@ -42,7 +75,7 @@ pub fn parse(file: &Path, text: &str) -> Result<Vec<GeoRoute>, SourceError> {
     Ok(out)
 }
 
-fn collect(file: &Path, v: &Value, at: &str, id: Option<String>, out: &mut Vec<GeoRoute>) -> Result<(), SourceError> {
+fn collect(file: &Path, v: &Value, at: &str, id: Option<String>, out: &mut Vec<Line>) -> Result<(), SourceError> {
     let ty = v.get("type").and_then(Value::as_str).ok_or_else(|| {
         err(file, format!("{at}.type: expected a GeoJSON type (FeatureCollection, Feature, LineString, MultiLineString)"))
     })?;
@@ -50,14 +83,15 @@ fn collect(file: &Path, v: &Value, at: &str, id: Option<String>, out: &mut Vec<G
         "FeatureCollection" => {
             let fs = v.get("features").and_then(Value::as_array).ok_or_else(|| err(file, format!("{at}.features: expected an array")))?;
             for (i, f) in fs.iter().enumerate() {
-                collect(file, f, &format!("{at}.features[{i}]"), None, out)?;
+                let mut lines = Vec::new();
+                match collect(file, f, &format!("{at}.features[{i}]"), None, &mut lines) {
+                    Ok(()) => out.extend(lines),
+                    Err(error) => out.push(Err(BadLine { id: feature_id(f), error })),
+                }
             }
         }
         "Feature" => {
-            let props = v.get("properties");
-            let id = props
-                .and_then(|p| p.get("id").or_else(|| p.get("name")))
-                .and_then(|x| x.as_str().map(str::to_string).or_else(|| x.as_i64().map(|n| n.to_string())));
+            let id = feature_id(v);
             match v.get("geometry") {
                 Some(g) if !g.is_null() => collect(file, g, &format!("{at}.geometry"), id, out)?,
                 _ => return Err(err(file, format!("{at}.geometry: missing"))),
@@ -65,7 +99,7 @@ fn collect(file: &Path, v: &Value, at: &str, id: Option<String>, out: &mut Vec<G
         }
         "LineString" => {
             let pts = line(file, v.get("coordinates"), &format!("{at}.coordinates"))?;
-            out.push(GeoRoute { id, points: pts });
+            out.push(Ok(GeoRoute { id, points: routable(file, &format!("{at}.coordinates"), pts)? }));
         }
         "MultiLineString" => {
             let parts = v
@@ -78,12 +112,36 @@ fn collect(file: &Path, v: &Value, at: &str, id: Option<String>, out: &mut Vec<G
                 let skip = usize::from(pts.last().is_some() && pts.last() == l.first());
                 pts.extend(l.into_iter().skip(skip));
             }
-            out.push(GeoRoute { id, points: pts });
+            out.push(Ok(GeoRoute { id, points: routable(file, &format!("{at}.coordinates"), pts)? }));
         }
         "Point" | "MultiPoint" | "Polygon" | "MultiPolygon" => {} // markers beside the route are fine
-        other => return Err(err(file, format!("{at}.type: unsupported GeoJSON type `{other}`"))),
+        other => {
+            return Err(err(
+                file,
+                format!("{at}.type: unsupported GeoJSON type `{other}`; expected FeatureCollection, Feature, LineString or MultiLineString (case matters)"),
+            ))
+        }
     }
     Ok(())
+}
+
+/// `properties.id` or `properties.name` of a feature.
+fn feature_id(v: &Value) -> Option<String> {
+    v.get("properties")
+        .and_then(|p| p.get("id").or_else(|| p.get("name")))
+        .and_then(|x| x.as_str().map(str::to_string).or_else(|| x.as_i64().map(|n| n.to_string())))
+}
+
+/// A line the engine can drive: at least two points, and not all in one place.
+fn routable(file: &Path, at: &str, pts: Vec<(f64, f64)>) -> Result<Vec<(f64, f64)>, SourceError> {
+    if pts.len() < 2 {
+        return Err(err(file, format!("{at}: a route needs at least 2 positions, found {}", pts.len())));
+    }
+    let len: f64 = pts.windows(2).map(|w| crate::features::geometry::haversine_m(w[0], w[1])).sum();
+    if len < 1.0 {
+        return Err(err(file, format!("{at}: the line is {len:.2} m long (zero-length route); expected distinct positions")));
+    }
+    Ok(pts)
 }
 
 fn line(file: &Path, v: Option<&Value>, at: &str) -> Result<Vec<(f64, f64)>, SourceError> {

@@ -55,13 +55,16 @@ pub fn geometry(route: &RouteSpec, services: &Services) -> Result<Option<Vec<(f6
     match &route.kind {
         RouteKind::DriveCycle { .. } => Ok(None),
         RouteKind::GeoJson { path, index } => {
-            let rs = geojson::read(path)?;
+            let mut rs = geojson::read_lines(path)?;
             let r = match index {
-                Some(i) => rs.get(*i).cloned().ok_or_else(|| SourceError::File {
-                    file: path.display().to_string(),
-                    message: format!("feature {i} is gone (the file changed after validation)"),
-                })?,
-                None if rs.len() == 1 => rs[0].clone(),
+                Some(i) if *i < rs.len() => rs.swap_remove(*i).map_err(|b| b.error)?,
+                Some(i) => {
+                    return Err(SourceError::File {
+                        file: path.display().to_string(),
+                        message: format!("line {i} is gone (the file changed after validation)"),
+                    })
+                }
+                None if rs.len() == 1 => rs.swap_remove(0).map_err(|b| b.error)?,
                 None => {
                     return Err(SourceError::File {
                         file: path.display().to_string(),

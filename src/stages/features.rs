@@ -170,7 +170,20 @@ pub fn run(p: &FeatureParams, ctx: &StageContext<'_>, item: &mut ItemData) -> Re
     }
     let client = svc.client().map_err(StageError::Invalid)?;
     let v = |e: crate::valhalla::ValhallaError| StageError::Invalid(e.to_string());
-    let trace = client.trace_attributes(&pts, p.shape_match.as_str()).map_err(v)?;
+    let trace = client.trace_attributes(&pts, p.shape_match.as_str()).map_err(|e| {
+        // Valhalla's words for "nothing of this map is near these points".
+        let off_map = matches!(&e, crate::valhalla::ValhallaError::Api { code: 171 | 442 | 443 | 444, .. });
+        let mut m = e.to_string();
+        if off_map {
+            m.push_str(&format!(
+                " (is the route inside the map data, dataset {}? GeoJSON positions are [lon, lat]; the first point read is lat {:.6}, lon {:.6})",
+                svc.dataset(),
+                pts[0].0,
+                pts[0].1
+            ));
+        }
+        StageError::Invalid(m)
+    })?;
     let m = grid::matched(&trace).map_err(|e| StageError::Invalid(format!("Valhalla trace_attributes: inconsistent response: {e}")))?;
     let mids = grid::edge_midpoints(&trace, &m);
     let headings = grid::edge_headings(&trace, &m);

@@ -1,0 +1,63 @@
+# The paper's comparison: an urban Helsinki route through traffic signals, a
+# hilly route over the SYNTHETIC terrain (a generated 50 m hill: no real DEM
+# can be fetched here), and the fastest road of the region (40 km/h).
+# Features come from a local Valhalla built by `just tiles`; they are cached
+# in data/cache, so a run with the committed cache sends no request.
+name: urban_vs_hilly
+description: Urban vs hilly vs fastest road, reference velocity → PID → driver models → VT-CPEM
+output:
+  dir: ../out/urban_vs_hilly
+valhalla:
+  tiles: ../data/valhalla/helsinki
+  dataset: 0154bf4c968ebf07
+cache: ../data/cache
+sources:
+  - id: demo
+    type: geojson
+    path: ../data/routes/*.geojson   # urban_helsinki, hilly_synthetic, fastest_road
+# Two drivers. models/calm.onnx and models/brisk.onnx are ANALYTIC persona
+# models in the driver-model contract (first-order followers of the tracked
+# speed with persona braking), not learned ones: see README, "Driver models".
+drivers:
+  - id: calm
+    model: ../models/calm.onnx
+  - id: brisk
+    model: ../models/brisk.onnx
+vehicles:
+  - id: leaf
+    preset: nissan_leaf_2016
+  - id: model3
+    preset: tesla_model3_sr_2019
+stages:
+  - id: features
+    type: features
+  - id: reference
+    type: reference
+    after: [features]
+    turn_angle_deg: 60
+    curvature_threshold: 11
+  - id: pid
+    type: pid
+    after: [reference]
+    h_s: 0.01
+  - id: kinematics
+    type: kinematics
+    after: [pid]
+    profile: pid
+  - id: energy
+    type: energy
+    after: [kinematics]
+    profile: pid
+  - id: driver
+    type: driver
+    after: [pid]
+    cutoff_per_m: 0.1
+    batch_size: 512
+  - id: kinematics_predicted
+    type: kinematics
+    after: [driver]
+    profile: predicted
+  - id: energy_predicted
+    type: energy
+    after: [kinematics_predicted]
+    profile: predicted

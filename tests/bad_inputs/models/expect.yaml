@@ -1,0 +1,21 @@
+# Driver models, each given to a one-driver pipeline with a driver stage and
+# validated (exit code 1, every fragment in the output); `bev-batch model`
+# must refuse each too.
+01_empty.onnx: ["01_empty.onnx: the file is empty (0 bytes); expected an ONNX model"]
+02_text.onnx: ["02_text.onnx: not a loadable ONNX model: Failed to load model because protobuf parsing failed"]
+03_truncated.onnx: ["03_truncated.onnx: not a loadable ONNX model"]
+04_no_metadata.onnx: ["04_no_metadata.onnx: does not follow the driver-model contract", "metadata key `bev_batch.contract` is missing", "metadata key `bev_batch.scaler` is missing"]
+05_wrong_contract.onnx: ["`bev_batch.contract` is `driver-v9`, this engine reads `driver-v1`"]
+06_unknown_feature.onnx: ["unknown road feature `warp_factor`; known: speed_limit_kph"]
+07_zero_std_scaler.onnx: ["`bev_batch.scaler.v_track_mps`: expected [mean, std] with finite mean and std > 0, found [10.0, 0.0]"]
+08_past_steps.onnx: ["input `past`: expected shape (N, 51, 4)", "found [-1, 41, 4]"]
+09_missing_road_features.onnx: ["metadata key `bev_batch.road_features` is missing"]
+10_past_m_not_a_number.onnx: ["`bev_batch.past_m`: expected an integer number of metres"]
+11_scaler_not_json.onnx: ["`bev_batch.scaler`: expected JSON"]
+12_categorical_scaled.onnx: ["`bev_batch.scaler` has `traffic_signal`, a categorical feature"]
+13_future_steps.onnx: ["input `future`: expected shape (N, 100, 2)", "output `speed`: expected shape (N, 100, 1)"]
+14_output_steps.onnx: ["output `speed`: expected shape (N, 100, 1)", "found [-1, 50, 1]"]
+15_input_names.onnx: ["inputs: expected exactly `past` and `future`, found [\"history\", \"future\"]"]
+16_static_batch.onnx: ["input `past`: expected shape (N, 51, 4) (N = a dynamic batch dimension), found [1, 51, 4]"]
+17_double_inputs.onnx: ["input `future`: expected float32, found Float64"]
+18_fails_when_run.onnx: ["18_fails_when_run.onnx: trial run on zeros failed", "The input tensor cannot be reshaped to the requested shape"]

@@ -1,0 +1,2 @@
+# expect: 1:1: (document): expected a mapping
+# (nothing but comments)

@@ -1,0 +1,3 @@
+# expect: 2:1: (document): expected a mapping
+- sources
+- stages

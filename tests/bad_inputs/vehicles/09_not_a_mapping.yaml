@@ -1,0 +1,2 @@
+- mass_kg: 1521
+- drag_coefficient: 0.28
