@@ -3,6 +3,7 @@
 //! first cache miss and stopped at the end) and the feature cache.
 
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicU32, Ordering};
 use std::sync::{Arc, Mutex};
 
 use crate::config::{ValhallaSpec, ValhallaTarget};
@@ -19,12 +20,24 @@ pub struct Services {
 pub struct ValhallaService {
     pub spec: ValhallaSpec,
     state: Mutex<Option<Result<(Arc<Client>, Option<ManagedServer>), String>>>,
+    restarts: AtomicU32,
+    /// Requests of clients replaced after a restart.
+    retired_requests: std::sync::atomic::AtomicU64,
 }
+
+/// Restarts of a server this run started, at most, per run: a server that
+/// keeps dying is a problem to report, not to hide.
+pub const MAX_RESTARTS: u32 = 3;
 
 impl Services {
     pub fn new(valhalla: Option<&ValhallaSpec>, cache_dir: PathBuf, refresh: bool) -> Services {
         Services {
-            valhalla: valhalla.map(|s| ValhallaService { spec: s.clone(), state: Mutex::new(None) }),
+            valhalla: valhalla.map(|s| ValhallaService {
+                spec: s.clone(),
+                state: Mutex::new(None),
+                restarts: AtomicU32::new(0),
+                retired_requests: std::sync::atomic::AtomicU64::new(0),
+            }),
             cache: FeatureCache::new(&cache_dir),
             refresh,
         }
@@ -33,6 +46,11 @@ impl Services {
     /// Requests sent to Valhalla so far.
     pub fn valhalla_requests(&self) -> u64 {
         self.valhalla.as_ref().map(|v| v.requests()).unwrap_or(0)
+    }
+
+    /// Restarts of the server this run started.
+    pub fn valhalla_restarts(&self) -> u32 {
+        self.valhalla.as_ref().map(|v| v.restarts()).unwrap_or(0)
     }
 
     /// Stop a server this run started.
@@ -85,10 +103,40 @@ impl ValhallaService {
 
     pub fn requests(&self) -> u64 {
         let st = self.state.lock().unwrap_or_else(|e| e.into_inner());
+        let retired = self.retired_requests.load(Ordering::Relaxed);
         match st.as_ref() {
-            Some(Ok((c, _))) => c.requests(),
-            _ => 0,
+            Some(Ok((c, _))) => retired + c.requests(),
+            _ => retired,
         }
+    }
+
+    /// Times the server this run started was restarted after dying.
+    pub fn restarts(&self) -> u32 {
+        self.restarts.load(Ordering::Relaxed)
+    }
+
+    /// After a transport failure with `failed`: is a retry worth it? Yes if
+    /// another worker already replaced the client, or if the server this
+    /// run started has died and could be started again (at most
+    /// [`MAX_RESTARTS`] times). A server we do not manage (`url:`) is never
+    /// restarted.
+    pub fn recover(&self, failed: &Arc<Client>) -> bool {
+        let mut st = self.state.lock().unwrap_or_else(|e| e.into_inner());
+        let Some(Ok((current, srv))) = st.as_mut() else { return false };
+        if !Arc::ptr_eq(current, failed) {
+            return true;
+        }
+        let Some(srv) = srv.as_mut() else { return false };
+        if srv.is_alive() || self.restarts.load(Ordering::Relaxed) >= MAX_RESTARTS {
+            return false;
+        }
+        tracing::warn!("the Valhalla server this run started (pid {}) has died; starting it again", srv.pid());
+        self.restarts.fetch_add(1, Ordering::Relaxed);
+        self.retired_requests.fetch_add(current.requests(), Ordering::Relaxed);
+        let next = self.connect();
+        let ok = next.is_ok();
+        *st = Some(next);
+        ok
     }
 
     pub fn shutdown(&self) {

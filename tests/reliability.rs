@@ -115,6 +115,14 @@ fn assert_same(a: &DataFrame, b: &DataFrame, what: &str) {
 
 static SERVER: OnceLock<std::sync::Mutex<ManagedServer>> = OnceLock::new();
 
+/// Held by the tests that start, use or kill Valhalla servers: one of them
+/// kills servers it finds by process name, which must not hit another's.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 /// One real Valhalla shared by the proxy tests that do not kill it.
 fn shared_server_url() -> String {
     SERVER.get_or_init(|| std::sync::Mutex::new(start_valhalla())).lock().unwrap().url.clone()
@@ -122,6 +130,7 @@ fn shared_server_url() -> String {
 
 #[test]
 fn each_kind_of_valhalla_fault_fails_only_the_affected_route_with_its_reason() {
+    let _serial = serial();
     let proxy = Proxy::start(&shared_server_url());
     let dir = tempfile::tempdir().unwrap();
     let p = map_pipeline(dir.path(), &proxy.url, false);
@@ -165,6 +174,7 @@ fn each_kind_of_valhalla_fault_fails_only_the_affected_route_with_its_reason() {
 
 #[test]
 fn valhalla_killed_mid_run_then_rerun_completes_only_the_failed_items() {
+    let _serial = serial();
     let server = std::sync::Arc::new(std::sync::Mutex::new(Some(start_valhalla())));
     let proxy = Proxy::start(&server.lock().unwrap().as_ref().unwrap().url);
     let dir = tempfile::tempdir().unwrap();
@@ -216,6 +226,7 @@ fn valhalla_killed_mid_run_then_rerun_completes_only_the_failed_items() {
 
 #[test]
 fn corrupted_cache_entry_is_detected_and_refetched() {
+    let _serial = serial();
     let dir = tempfile::tempdir().unwrap();
     let url = shared_server_url();
     let p = map_pipeline(dir.path(), &url, false);
@@ -284,6 +295,7 @@ fn listeners(port: u16) -> Vec<String> {
 
 #[test]
 fn the_valhalla_we_start_listens_on_loopback_only() {
+    let _serial = serial();
     let s = start_valhalla();
     assert!(s.url.starts_with("http://127.0.0.1:"), "{}", s.url);
     let l = listeners(s.port);
@@ -475,4 +487,49 @@ fn outputs_are_byte_identical_for_one_and_two_workers_and_across_reruns() {
         String::from_utf8(o.stdout).unwrap().split_once('\n').unwrap().1.to_string()
     };
     assert_eq!(listing(a.path()), listing(b.path()), "recording contents differ");
+}
+
+#[test]
+fn the_valhalla_a_run_started_is_restarted_when_it_dies() {
+    let _serial = serial();
+    let shared = shared_server_url();
+    let shared_port = shared.rsplit(':').next().unwrap().to_string();
+    for attempt in 0..3 {
+        let dir = tempfile::tempdir().unwrap();
+        let p = map_pipeline(dir.path(), "http://unused", false);
+        let text = std::fs::read_to_string(&p).unwrap().replace(
+            &format!("  url: http://unused\n  dataset: {}\n", dataset_id()),
+            &format!("  tiles: {}\n", tiles().display()),
+        );
+        std::fs::write(&p, text).unwrap();
+        let pl = load_pipeline(&p).unwrap_or_else(|e| panic!("{e}"));
+        let worker = std::thread::spawn(move || run(&pl, &jobs1()).unwrap());
+        // When the first route's features are cached, kill the server the
+        // run started (SIGKILL), found by its work dir name.
+        let cache = dir.path().join("cache");
+        let t0 = Instant::now();
+        while std::fs::read_dir(&cache).map(|d| d.count()).unwrap_or(0) < 2 && t0.elapsed() < Duration::from_secs(60) {
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        let pat = format!("bev-batch-valhalla-{}-", std::process::id());
+        let out = Command::new("pgrep").args(["-af", &pat]).output().unwrap();
+        let victims: Vec<String> = String::from_utf8_lossy(&out.stdout)
+            .lines()
+            .filter(|l| !l.contains(&format!("-{shared_port}/")))
+            .filter_map(|l| l.split_whitespace().next().map(str::to_string))
+            .collect();
+        let in_time = !worker.is_finished() && !victims.is_empty();
+        for v in &victims {
+            Command::new("kill").args(["-9", v]).status().unwrap();
+        }
+        let r = worker.join().unwrap();
+        if !in_time {
+            eprintln!("attempt {attempt}: the run finished before the kill; again");
+            continue;
+        }
+        assert_eq!(r.items_failed, 0, "{:?}", r.rows);
+        assert_eq!(r.valhalla_restarts, 1);
+        return;
+    }
+    panic!("could not kill the server mid-run in three attempts");
 }

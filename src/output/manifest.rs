@@ -24,6 +24,8 @@ pub struct Manifest {
     /// Items reused from the journal of an earlier run into this directory.
     pub items_reused: usize,
     pub valhalla_requests: u64,
+    /// Restarts of the Valhalla server this run started, after it died.
+    pub valhalla_restarts: u32,
     pub inputs: Vec<InputHash>,
     pub vehicles: Vec<VehicleEntry>,
     pub drivers: Vec<DriverEntry>,

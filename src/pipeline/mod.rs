@@ -80,6 +80,8 @@ pub struct RunReport {
     pub wall_s: f64,
     /// Requests sent to Valhalla during the run.
     pub valhalla_requests: u64,
+    /// Restarts of the Valhalla server the run started, after it died.
+    pub valhalla_restarts: u32,
 }
 
 pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
@@ -202,6 +204,7 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
     bar.finish_and_clear();
     services.shutdown();
     let valhalla_requests = services.valhalla_requests();
+    let valhalla_restarts = services.valhalla_restarts();
 
     // Every item in plan order, computed now or reused.
     let mut rows: Vec<AggregateRow> = Vec::new();
@@ -272,6 +275,7 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
         items_failed: failed_items,
         items_reused,
         valhalla_requests,
+        valhalla_restarts,
         inputs,
         vehicles: p
             .vehicles
@@ -321,7 +325,7 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
     if p.output.report && opts.report {
         output::fleet_report::write(&out_dir)?;
     }
-    Ok(RunReport { out_dir, rows, items_total: items.len(), items_failed: failed_items, items_reused, wall_s, valhalla_requests })
+    Ok(RunReport { out_dir, rows, items_total: items.len(), items_failed: failed_items, items_reused, wall_s, valhalla_requests, valhalla_restarts })
 }
 
 /// `routes/<route>.parquet`: the route's 1 m grid with every column the

@@ -168,23 +168,55 @@ pub fn run(p: &FeatureParams, ctx: &StageContext<'_>, item: &mut ItemData) -> Re
             tracing::warn!("cache entry {key} lacks grid columns; recomputing");
         }
     }
-    let client = svc.client().map_err(StageError::Invalid)?;
-    let v = |e: crate::valhalla::ValhallaError| StageError::Invalid(e.to_string());
-    let trace = client.trace_attributes(&pts, p.shape_match.as_str()).map_err(|e| {
+    // A transport failure may be the server this run started dying; then it
+    // is restarted (a bounded number of times) and the route fetched again.
+    let mut client = svc.client().map_err(StageError::Invalid)?;
+    let g = loop {
+        match fetch(p, svc, &client, &pts) {
+            Ok(g) => break g,
+            Err((e, true)) if svc.recover(&client) => {
+                tracing::warn!("refetching a route after the Valhalla failure: {e}");
+                client = svc.client().map_err(StageError::Invalid)?;
+            }
+            Err((e, _)) => return Err(e),
+        }
+    };
+    let mut df = to_frame(g).map_err(|e| StageError::Invalid(e.to_string()))?;
+    let k = cache::EntryKey::new("features", svc.dataset(), &p.key_params(), &pts);
+    let hint = format!("{} points from ({:.6}, {:.6})", pts.len(), pts[0].0, pts[0].1);
+    ctx.services.cache.put(&k, &hint, &mut df).map_err(|e| StageError::Invalid(e.to_string()))?;
+    item.frames.insert(GRID.into(), df);
+    Ok(())
+}
+
+/// The route's grid from Valhalla; an error says whether it was a transport
+/// failure (worth a retry on a restarted server).
+fn fetch(
+    p: &FeatureParams,
+    svc: &crate::services::ValhallaService,
+    client: &crate::valhalla::Client,
+    pts: &[(f64, f64)],
+) -> Result<Grid, (StageError, bool)> {
+    use crate::valhalla::ValhallaError;
+    let v = |e: ValhallaError| {
+        let transport = matches!(e, ValhallaError::Transport { .. });
+        (StageError::Invalid(e.to_string()), transport)
+    };
+    let invalid = |m: String| (StageError::Invalid(m), false);
+    let trace = client.trace_attributes(pts, p.shape_match.as_str()).map_err(|e| {
         // Valhalla's words for "nothing of this map is near these points".
-        let off_map = matches!(&e, crate::valhalla::ValhallaError::Api { code: 171 | 442 | 443 | 444, .. });
-        let mut m = e.to_string();
-        if off_map {
-            m.push_str(&format!(
-                " (is the route inside the map data, dataset {}? GeoJSON positions are [lon, lat]; the first point read is lat {:.6}, lon {:.6})",
+        if matches!(&e, ValhallaError::Api { code: 171 | 442 | 443 | 444, .. }) {
+            invalid(format!(
+                "{e} (is the route inside the map data, dataset {}? GeoJSON positions are [lon, lat]; the first point read is lat {:.6}, lon {:.6})",
                 svc.dataset(),
                 pts[0].0,
                 pts[0].1
-            ));
+            ))
+        } else {
+            v(e)
         }
-        StageError::Invalid(m)
     })?;
-    let m = grid::matched(&trace).map_err(|e| StageError::Invalid(format!("Valhalla trace_attributes: inconsistent response: {e}")))?;
+    let m = grid::matched(&trace).map_err(|e| invalid(format!("Valhalla trace_attributes: inconsistent response: {e}")))?;
     let mids = grid::edge_midpoints(&trace, &m);
     let headings = grid::edge_headings(&trace, &m);
     let located = client.locate(&mids).map_err(v)?;
@@ -200,14 +232,7 @@ pub fn run(p: &FeatureParams, ctx: &StageContext<'_>, item: &mut ItemData) -> Re
         tracing::debug!("{unmatched} of {} edges had no matching /locate edge (no sign data for them)", signs.len());
     }
     let heights = client.height(&grid::height_points(&m, p.height_stride_m.max(1))).map_err(v)?;
-    let g = grid::build(&trace, &m, &signs, &heights, &p.grid_params())
-        .map_err(|e| StageError::Invalid(format!("building the feature grid: {e}")))?;
-    let mut df = to_frame(g).map_err(|e| StageError::Invalid(e.to_string()))?;
-    let k = cache::EntryKey::new("features", svc.dataset(), &p.key_params(), &pts);
-    let hint = format!("{} points from ({:.6}, {:.6})", pts.len(), pts[0].0, pts[0].1);
-    ctx.services.cache.put(&k, &hint, &mut df).map_err(|e| StageError::Invalid(e.to_string()))?;
-    item.frames.insert(GRID.into(), df);
-    Ok(())
+    grid::build(&trace, &m, &signs, &heights, &p.grid_params()).map_err(|e| invalid(format!("building the feature grid: {e}")))
 }
 
 fn to_frame(g: Grid) -> PolarsResult<DataFrame> {

@@ -100,6 +100,11 @@ impl ManagedServer {
         Err(ValhallaError::NotReady { url: self.url.clone(), secs: limit.as_secs(), log: self.log_tail() })
     }
 
+    /// Is the process still running?
+    pub fn is_alive(&mut self) -> bool {
+        matches!(self.child.try_wait(), Ok(None))
+    }
+
     pub fn pid(&self) -> u32 {
         self.child.id()
     }
