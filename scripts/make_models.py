@@ -366,6 +366,9 @@ def main():
     save(persona("brisk", 1.04, 0.15, 2.2, 2.8,
                  "4 % over the tracked speed, adapts over ~7 m, accelerates at 2.2 and brakes late at 2.8 m/s²"),
          os.path.join(ROOT, "models", "brisk.onnx"))
+    save(persona("normal", 0.98, 0.12, 1.5, 2.0,
+                 "2 % under the tracked speed, adapts over ~8 m, accelerates at 1.5 and brakes at 2.0 m/s²"),
+         os.path.join(ROOT, "models", "normal.onnx"))
     save(hold_last(), os.path.join(fx, "hold_last.onnx"))
     save(nan_probe(), os.path.join(fx, "nan_probe.onnx"))
     save(paper_arch(), os.path.join(fx, "paper_arch.onnx"))

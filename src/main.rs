@@ -65,6 +65,11 @@ enum Command {
         /// (default: 8 × jobs, at least 16).
         #[arg(long, value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
         chunk_routes: Option<u64>,
+        /// Compute only shard I of N (every N-th route from the I-th; 0 ≤ I < N),
+        /// into `<output.dir>/shard-I-of-N` unless --out is given. Combine
+        /// the shards with `bev-batch merge`.
+        #[arg(long, value_parser = plan::parse_shard)]
+        shard: Option<(usize, usize)>,
     },
     /// Route an O-D pair with Valhalla and write it as GeoJSON.
     Route {
@@ -86,6 +91,15 @@ enum Command {
     },
     /// Write report.html and report.md for a run directory.
     Report { dir: PathBuf },
+    /// Combine the output directories of `run --shard I/N` (all N shards of
+    /// one plan) into the files a single run writes.
+    Merge {
+        #[arg(required = true, num_args = 1..)]
+        dirs: Vec<PathBuf>,
+        /// The merged output directory.
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// List the entities, components and row counts of a Rerun .rrd file.
     Inspect { file: PathBuf },
     /// Check driver models against the contract and print what they declare.
@@ -204,6 +218,21 @@ fn main() -> ExitCode {
                 ExitCode::from(EXIT_INVALID)
             }
         },
+        Command::Merge { dirs, out } => match bev_batch::output::merge::merge(&dirs, &out) {
+            Ok(r) => {
+                print!("{}", report::wh_per_km_table(&r.rows));
+                println!(
+                    "{} shards, {} items ({} failed), {} files → {}",
+                    r.shards,
+                    r.items_total,
+                    r.items_failed,
+                    r.files,
+                    out.display()
+                );
+                items_exit(r.items_failed as usize)
+            }
+            Err(e) => fail(e),
+        },
         Command::Inspect { file } => match bev_batch::output::recording::inspect(&file) {
             Ok(entities) => {
                 use std::fmt::Write as _;
@@ -222,7 +251,7 @@ fn main() -> ExitCode {
                 ExitCode::from(EXIT_INVALID)
             }
         },
-        Command::Run { file, out, jobs, only, quiet, refresh, no_report, fresh, chunk_routes } => {
+        Command::Run { file, out, jobs, only, quiet, refresh, no_report, fresh, chunk_routes, shard } => {
             let p = match load_pipeline(&file) {
                 Ok(p) => p,
                 Err(e) => {
@@ -230,7 +259,7 @@ fn main() -> ExitCode {
                     return ExitCode::from(EXIT_INVALID);
                 }
             };
-            let opts = RunOptions { out, jobs, only, progress: !quiet && std::io::stderr().is_terminal(), refresh, report: !no_report, fresh, chunk_routes: chunk_routes.map(|n| n as usize) };
+            let opts = RunOptions { out, jobs, only, progress: !quiet && std::io::stderr().is_terminal(), refresh, report: !no_report, fresh, chunk_routes: chunk_routes.map(|n| n as usize), shard };
             match pipeline::run(&p, &opts) {
                 Ok(r) => {
                     print!("{}", report::wh_per_km_table(&r.rows));
@@ -246,18 +275,20 @@ fn main() -> ExitCode {
                         r.valhalla_requests,
                         r.out_dir.display()
                     );
-                    if r.items_failed > 0 {
-                        ExitCode::from(EXIT_ITEMS_FAILED)
-                    } else {
-                        ExitCode::SUCCESS
-                    }
+                    items_exit(r.items_failed)
                 }
-                Err(e) => {
-                    eprintln!("error: {e}");
-                    ExitCode::from(EXIT_INVALID)
-                }
+                Err(e) => fail(e),
             }
         }
+    }
+}
+
+/// 3 when some items failed (their rows say why), else 0.
+fn items_exit(failed: usize) -> ExitCode {
+    if failed > 0 {
+        ExitCode::from(EXIT_ITEMS_FAILED)
+    } else {
+        ExitCode::SUCCESS
     }
 }
 

@@ -18,6 +18,8 @@ pub struct Manifest {
     pub wall_s: f64,
     pub jobs: usize,
     pub only: Vec<String>,
+    /// Which shard of the plan this run computed (`--shard I/N`).
+    pub shard: Option<ShardEntry>,
     pub items_total: usize,
     pub items_ok: usize,
     pub items_failed: usize,
@@ -32,6 +34,12 @@ pub struct Manifest {
     pub stages: Vec<StageTiming>,
     /// Batched driver-model inference, when the pipeline has a driver stage.
     pub inference: Option<InferenceEntry>,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, serde::Deserialize)]
+pub struct ShardEntry {
+    pub index: usize,
+    pub count: usize,
 }
 
 #[derive(Clone, Debug, Serialize)]

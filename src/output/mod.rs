@@ -7,6 +7,7 @@ pub mod aggregates;
 pub mod figures;
 pub mod fleet_report;
 pub mod manifest;
+pub mod merge;
 pub mod recording;
 pub mod trajectories;
 

@@ -143,6 +143,20 @@ impl Journal {
         done
     }
 
+    /// Every entry of every readable part (an item in several parts once).
+    pub fn entries(&self) -> Vec<(String, Done)> {
+        let mut seen = std::collections::HashSet::new();
+        let mut out = Vec::new();
+        for part in self.parts() {
+            for (k, d) in read_part(&part).unwrap_or_default() {
+                if seen.insert(k.clone()) {
+                    out.push((k, d));
+                }
+            }
+        }
+        out
+    }
+
     /// Record finished items (one new part).
     pub fn append(&self, entries: &[(String, Done)]) -> Result<(), OutputError> {
         if entries.is_empty() {

@@ -60,11 +60,13 @@ pub struct RunOptions {
     /// route data is held in memory at once, and its finished items are
     /// journaled together when it ends.
     pub chunk_routes: Option<usize>,
+    /// Run only shard `(index, count)` of the plan (see [`plan::shard`]).
+    pub shard: Option<(usize, usize)>,
 }
 
 impl Default for RunOptions {
     fn default() -> Self {
-        RunOptions { out: None, jobs: None, only: Vec::new(), progress: false, refresh: false, report: true, fresh: false, chunk_routes: None }
+        RunOptions { out: None, jobs: None, only: Vec::new(), progress: false, refresh: false, report: true, fresh: false, chunk_routes: None, shard: None }
     }
 }
 
@@ -87,8 +89,18 @@ pub struct RunReport {
 pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
     let started = Instant::now();
     let started_unix = SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
-    let out_dir = opts.out.clone().unwrap_or_else(|| p.output.dir.clone());
+    // Shards of one plan write to their own directories (`bev-batch merge`
+    // combines them); by default beside each other under `output.dir`.
+    let out_dir = match (&opts.out, opts.shard) {
+        (Some(o), _) => o.clone(),
+        (None, Some((i, n))) => p.output.dir.join(format!("shard-{i}-of-{n}")),
+        (None, None) => p.output.dir.clone(),
+    };
     let items = work_items(p, &opts.only).map_err(RunError::Plan)?;
+    let items = match opts.shard {
+        Some((i, n)) => plan::shard(items, i, n),
+        None => items,
+    };
     let jobs = opts.jobs.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)).max(1);
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(jobs)
@@ -240,19 +252,7 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
     let mut df = aggregates::to_frame(&rows)?;
     output::write_parquet(&out_dir.join("aggregates.parquet"), &mut df)?;
     if p.output.recording {
-        let mut routes: Vec<(String, Vec<(String, String)>)> = Vec::new();
-        for r in rows.iter().filter(|r| r.error.is_none()) {
-            let pair = (r.driver_id.clone(), r.vehicle_id.clone());
-            match routes.last_mut() {
-                Some((id, v)) if *id == r.route_id => {
-                    if v.last() != Some(&pair) {
-                        v.push(pair)
-                    }
-                }
-                _ => routes.push((r.route_id.clone(), vec![pair])),
-            }
-        }
-        output::recording::Recording::write_from_dir(&out_dir, &p.name, &routes).map_err(RunError::Plan)?;
+        output::recording::Recording::write_for_rows(&out_dir, &p.name, &rows).map_err(RunError::Plan)?;
     }
     jr.compact(&finished, &item_keys)?;
 
@@ -270,6 +270,7 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
         wall_s,
         jobs,
         only: opts.only.clone(),
+        shard: opts.shard.map(|(index, count)| manifest::ShardEntry { index, count }),
         items_total: items.len(),
         items_ok: items.len() - failed_items,
         items_failed: failed_items,
@@ -367,7 +368,7 @@ struct RunCtx<'a> {
 /// Hold `<out>/.lock` for the run: two runs writing one directory would
 /// interleave their journals and outputs. The OS releases it when the
 /// process ends, killed or not.
-fn lock(out_dir: &std::path::Path) -> Result<std::fs::File, RunError> {
+pub fn lock(out_dir: &std::path::Path) -> Result<std::fs::File, RunError> {
     let path = out_dir.join(".lock");
     let f = std::fs::OpenOptions::new()
         .create(true)

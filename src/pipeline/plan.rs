@@ -35,6 +35,36 @@ pub fn work_items(p: &Pipeline, only: &[String]) -> Result<Vec<WorkItem>, String
     Ok(items)
 }
 
+/// Shard `index` of `count`: the items of every `count`-th route (by
+/// position in the plan, from `index`), so shards are disjoint, cover the
+/// plan, and stay balanced whatever the route ids are. A route's items
+/// never split across shards (its route-phase stages run once).
+pub fn shard(items: Vec<WorkItem>, index: usize, count: usize) -> Vec<WorkItem> {
+    let mut pos = 0usize;
+    let mut last = None;
+    items
+        .into_iter()
+        .filter(|it| {
+            if last.is_some_and(|r| r != it.route) {
+                pos += 1;
+            }
+            last = Some(it.route);
+            pos % count.max(1) == index
+        })
+        .collect()
+}
+
+/// Parse `I/N` (0 ≤ I < N).
+pub fn parse_shard(s: &str) -> Result<(usize, usize), String> {
+    let bad = || format!("expected I/N with 0 ≤ I < N (e.g. 0/4), found `{s}`");
+    let (i, n) = s.split_once('/').ok_or_else(bad)?;
+    let (i, n): (usize, usize) = (i.trim().parse().map_err(|_| bad())?, n.trim().parse().map_err(|_| bad())?);
+    if n == 0 || i >= n || n > 100_000 {
+        return Err(bad());
+    }
+    Ok((i, n))
+}
+
 /// The DAG, the item count and the cache state, as text.
 pub fn describe(p: &Pipeline, only: &[String]) -> Result<String, String> {
     let items = work_items(p, only)?;
@@ -126,4 +156,30 @@ fn cache_state(p: &Pipeline, r: &crate::config::RouteSpec) -> Option<&'static st
     };
     let key = crate::stages::features::cache_key(fp, &v.dataset, &pts);
     Some(if cache.contains(&key) { "features cached" } else { "features missing" })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shards_are_disjoint_cover_the_plan_and_keep_routes_whole() {
+        let items: Vec<WorkItem> = (0..7)
+            .flat_map(|r| (0..2).flat_map(move |d| (0..3).map(move |v| WorkItem { route: r * 2, driver: d, vehicle: v })))
+            .collect();
+        let mut seen = Vec::new();
+        for i in 0..3 {
+            let s = shard(items.clone(), i, 3);
+            let routes: std::collections::BTreeSet<usize> = s.iter().map(|x| x.route).collect();
+            assert_eq!(s.len(), routes.len() * 6, "routes stay whole");
+            seen.extend(s);
+        }
+        seen.sort_by_key(|x| (x.route, x.driver, x.vehicle));
+        assert_eq!(seen, items);
+        assert_eq!(shard(items.clone(), 0, 1), items);
+        assert_eq!(parse_shard("2/4"), Ok((2, 4)));
+        for bad in ["4/4", "1", "a/2", "0/0", "-1/3"] {
+            assert!(parse_shard(bad).is_err(), "{bad}");
+        }
+    }
 }

@@ -1,0 +1,238 @@
+//! `bev-batch merge DIR… --out DIR`: the output directories of the shards of
+//! one plan (`run --shard I/N`) combined into the files a single run writes
+//! — `aggregates.parquet` in plan order, the per-item and per-route files,
+//! the journal (so a rerun into the merged directory has nothing to do),
+//! the recording, the report and a manifest that sums the shards'.
+//!
+//! The shards must come from the same pipeline file (same SHA-256), the
+//! same `--only` and the same N, every index exactly once, each finished
+//! (a manifest is written last). Shard I holds every N-th route from the
+//! I-th, in plan order, so the plan order is restored by interleaving.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use serde_json::{json, Value};
+
+use super::aggregates::{self, AggregateRow};
+use super::{read_parquet, write_atomic, write_parquet, OutputError};
+use crate::pipeline::journal::Journal;
+
+#[derive(Debug)]
+pub struct MergeReport {
+    pub rows: Vec<AggregateRow>,
+    pub shards: usize,
+    pub items_total: u64,
+    pub items_failed: u64,
+    pub files: usize,
+}
+
+/// Subdirectories holding per-item and per-route files.
+const FILE_DIRS: &[&str] = &["routes", "trajectories", "predictions", "figures"];
+
+struct Shard {
+    dir: PathBuf,
+    manifest: Value,
+    index: usize,
+    count: usize,
+}
+
+fn read_shard(dir: &Path) -> Result<Shard, String> {
+    let mpath = dir.join("manifest.json");
+    let text = std::fs::read_to_string(&mpath)
+        .map_err(|e| format!("{}: {e} (not a finished run: the manifest is written last)", mpath.display()))?;
+    let manifest: Value = serde_json::from_str(&text).map_err(|e| format!("{}: not a bev-batch manifest: {e}", mpath.display()))?;
+    let sh = manifest.get("shard").filter(|v| !v.is_null()).ok_or_else(|| {
+        format!("{}: this run was not a shard (run with --shard I/N to make shards to merge)", dir.display())
+    })?;
+    let num = |k: &str| sh.get(k).and_then(Value::as_u64).map(|n| n as usize);
+    match (num("index"), num("count")) {
+        (Some(index), Some(count)) => Ok(Shard { dir: dir.to_path_buf(), manifest, index, count }),
+        _ => Err(format!("{}: `shard` must have `index` and `count`", mpath.display())),
+    }
+}
+
+fn pipeline_sha(m: &Value) -> Option<&str> {
+    m.get("inputs")?.as_array()?.iter().find(|i| i["role"] == "pipeline")?.get("sha256")?.as_str()
+}
+
+/// Check that the shards belong together; every problem at once.
+fn check(shards: &[Shard]) -> Result<(), String> {
+    let mut errs = Vec::new();
+    let first = &shards[0];
+    for s in &shards[1..] {
+        for (what, a, b) in [
+            ("pipeline", first.manifest.get("pipeline"), s.manifest.get("pipeline")),
+            ("--only", first.manifest.get("only"), s.manifest.get("only")),
+        ] {
+            if a != b {
+                errs.push(format!("{}: {what} {} differs from {}'s {}", s.dir.display(), fmt(b), first.dir.display(), fmt(a)));
+            }
+        }
+        if pipeline_sha(&s.manifest) != pipeline_sha(&first.manifest) {
+            errs.push(format!("{}: made from a different pipeline file than {} (SHA-256 differs)", s.dir.display(), first.dir.display()));
+        }
+        if s.count != first.count {
+            errs.push(format!("{}: shard of {} but {} is a shard of {}", s.dir.display(), s.count, first.dir.display(), first.count));
+        }
+    }
+    let mut by_index: BTreeMap<usize, Vec<&Path>> = BTreeMap::new();
+    for s in shards {
+        by_index.entry(s.index).or_default().push(&s.dir);
+    }
+    for (i, dirs) in &by_index {
+        if dirs.len() > 1 {
+            let list: Vec<String> = dirs.iter().map(|d| d.display().to_string()).collect();
+            errs.push(format!("shard {i} given {} times: {}", dirs.len(), list.join(", ")));
+        }
+    }
+    let missing: Vec<String> = (0..first.count).filter(|i| !by_index.contains_key(i)).map(|i| format!("{i}/{}", first.count)).collect();
+    if !missing.is_empty() {
+        errs.push(format!("missing shard(s) {}", missing.join(", ")));
+    }
+    if errs.is_empty() {
+        Ok(())
+    } else {
+        Err(errs.join("\n"))
+    }
+}
+
+fn fmt(v: Option<&Value>) -> String {
+    v.map(|v| v.to_string()).unwrap_or_else(|| "(none)".into())
+}
+
+/// Rows grouped by route, in order.
+fn route_groups(rows: Vec<AggregateRow>) -> Vec<Vec<AggregateRow>> {
+    let mut groups: Vec<Vec<AggregateRow>> = Vec::new();
+    for r in rows {
+        match groups.last_mut() {
+            Some(g) if g[0].route_id == r.route_id => g.push(r),
+            _ => groups.push(vec![r]),
+        }
+    }
+    groups
+}
+
+/// Hard link (same file system), else copy; atomically either way.
+fn place(src: &Path, dst: &Path) -> Result<(), OutputError> {
+    let _ = std::fs::remove_file(dst);
+    if std::fs::hard_link(src, dst).is_ok() {
+        return Ok(());
+    }
+    let bytes = std::fs::read(src).map_err(|source| OutputError::Io { path: src.to_path_buf(), source })?;
+    write_atomic(dst, |f| {
+        use std::io::Write;
+        f.write_all(&bytes).map_err(|source| OutputError::Io { path: dst.to_path_buf(), source })
+    })
+}
+
+pub fn merge(dirs: &[PathBuf], out: &Path) -> Result<MergeReport, String> {
+    if dirs.is_empty() {
+        return Err("no shard directories given".into());
+    }
+    let mut shards = dirs.iter().map(|d| read_shard(d)).collect::<Result<Vec<_>, _>>()?;
+    check(&shards)?;
+    shards.sort_by_key(|s| s.index);
+    let out_abs = std::fs::canonicalize(out).ok();
+    if shards.iter().any(|s| std::fs::canonicalize(&s.dir).ok() == out_abs && out_abs.is_some()) {
+        return Err(format!("--out {} is one of the shards", out.display()));
+    }
+    let e = |e: OutputError| e.to_string();
+    std::fs::create_dir_all(out).map_err(|err| format!("{}: {err}", out.display()))?;
+    let _lock = crate::pipeline::lock(out).map_err(|err| err.to_string())?;
+
+    // Aggregates in plan order: route j of shard i is route i + j·N.
+    let n = shards.len();
+    let mut groups: Vec<Vec<Vec<AggregateRow>>> = Vec::with_capacity(n);
+    for s in &shards {
+        let df = read_parquet(&s.dir.join("aggregates.parquet")).map_err(e)?;
+        let rows = aggregates::from_frame(&df).map_err(|m| format!("{}: {m}", s.dir.join("aggregates.parquet").display()))?;
+        groups.push(route_groups(rows));
+    }
+    let total_routes: usize = groups.iter().map(Vec::len).sum();
+    let mut rows = Vec::new();
+    for pos in 0..total_routes {
+        let (i, j) = (pos % n, pos / n);
+        let have = groups[i].len();
+        let g = groups[i].get_mut(j).ok_or_else(|| {
+            format!("shard {i}/{n} has {have} routes where the plan puts route {pos} in it; were the shards run with the same inputs?")
+        })?;
+        rows.append(g);
+    }
+
+    // Per-item and per-route files; a name in two shards is an error.
+    let mut files = 0;
+    let mut seen: BTreeMap<String, usize> = BTreeMap::new();
+    for s in &shards {
+        for sub in FILE_DIRS {
+            let Ok(rd) = std::fs::read_dir(s.dir.join(sub)) else { continue };
+            std::fs::create_dir_all(out.join(sub)).map_err(|err| format!("{}: {err}", out.join(sub).display()))?;
+            for entry in rd.flatten() {
+                let name = entry.file_name().to_string_lossy().into_owned();
+                if name.starts_with('.') || !entry.path().is_file() {
+                    continue;
+                }
+                let rel = format!("{sub}/{name}");
+                if let Some(prev) = seen.insert(rel.clone(), s.index) {
+                    return Err(format!("{rel} is in shard {prev} and shard {}; the shards overlap", s.index));
+                }
+                place(&entry.path(), &out.join(&rel)).map_err(e)?;
+                files += 1;
+            }
+        }
+    }
+    let mut df = aggregates::to_frame(&rows).map_err(|err| err.to_string())?;
+    write_parquet(&out.join("aggregates.parquet"), &mut df).map_err(e)?;
+    let entries: Vec<_> = shards.iter().flat_map(|s| Journal::new(&s.dir).entries()).collect();
+    Journal::new(out).compact(&entries, &[]).map_err(e)?;
+
+    let name = shards[0].manifest.get("pipeline").and_then(Value::as_str).unwrap_or("merged").to_string();
+    if shards.iter().any(|s| s.dir.join(super::recording::FILE).is_file()) {
+        super::recording::Recording::write_for_rows(out, &name, &rows)?;
+    }
+    let manifest = merged_manifest(&shards);
+    let text = serde_json::to_string_pretty(&manifest).unwrap_or_default();
+    let mpath = out.join("manifest.json");
+    write_atomic(&mpath, |f| {
+        use std::io::Write;
+        f.write_all(text.as_bytes()).map_err(|source| OutputError::Io { path: mpath.clone(), source })
+    })
+    .map_err(e)?;
+    if shards.iter().any(|s| s.dir.join("report.html").is_file()) {
+        super::fleet_report::write(out).map_err(e)?;
+    }
+    let u = |k: &str| manifest.get(k).and_then(Value::as_u64).unwrap_or(0);
+    Ok(MergeReport { rows, shards: n, items_total: u("items_total"), items_failed: u("items_failed"), files })
+}
+
+/// Shard 0's manifest with counts summed, wall time the longest shard's,
+/// per-stage busy time and inference summed, and the shards listed.
+fn merged_manifest(shards: &[Shard]) -> Value {
+    let mut m = shards[0].manifest.clone();
+    let sum = |k: &str| -> u64 { shards.iter().map(|s| s.manifest.get(k).and_then(Value::as_u64).unwrap_or(0)).sum() };
+    for k in ["items_total", "items_ok", "items_failed", "items_reused", "valhalla_requests", "valhalla_restarts"] {
+        m[k] = json!(sum(k));
+    }
+    let wall = shards.iter().filter_map(|s| s.manifest.get("wall_s").and_then(Value::as_f64)).fold(0.0, f64::max);
+    m["wall_s"] = json!(wall);
+    m["shard"] = Value::Null;
+    if let Some(stages) = m.get_mut("stages").and_then(Value::as_array_mut) {
+        for (k, st) in stages.iter_mut().enumerate() {
+            let busy: f64 = shards.iter().filter_map(|s| s.manifest["stages"].get(k)?.get("busy_s")?.as_f64()).sum();
+            st["busy_s"] = json!(busy);
+        }
+    }
+    if m.get("inference").is_some_and(|v| !v.is_null()) {
+        for k in ["windows", "calls"] {
+            m["inference"][k] = json!(shards.iter().filter_map(|s| s.manifest["inference"].get(k)?.as_u64()).sum::<u64>());
+        }
+        for k in ["model_s", "prep_s"] {
+            m["inference"][k] = json!(shards.iter().filter_map(|s| s.manifest["inference"].get(k)?.as_f64()).sum::<f64>());
+        }
+    }
+    m["merged_from"] = json!(shards
+        .iter()
+        .map(|s| json!({"dir": s.dir.display().to_string(), "shard": format!("{}/{}", s.index, s.count), "wall_s": s.manifest["wall_s"], "jobs": s.manifest["jobs"]}))
+        .collect::<Vec<_>>());
+    m
+}
