@@ -37,11 +37,17 @@ test: setup build tiles
     {{python}} tests/python/check_outputs.py {{bin}}
     {{python}} tests/python/check_visuals.py {{bin}}
 
-# Benchmarks: throughput and ratios, printed.
-bench: setup
+# Benchmarks: throughput and ratios, printed (release builds).
+bench: setup tiles
     cargo bench --bench energy
     cargo bench --bench pid
     cargo bench --bench driver
+    cargo bench --bench kernels
+    cargo bench --bench fleet
+
+# Fuzz the parsers, each target SECONDS (needs nightly and cargo-fuzz).
+fuzz SECONDS="600":
+    scripts/fuzz.sh {{SECONDS}}
 
 # Remake report.html / report.md of a run directory.
 report DIR:
