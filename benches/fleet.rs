@@ -49,6 +49,7 @@ fn run(p: &Path, out: &Path, jobs: usize) -> Run {
         .args(["run", "--quiet", "--fresh", "--no-report", "--jobs", &jobs.to_string()])
         .arg(p)
         .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
         .spawn()
         .unwrap();
     let t0 = Instant::now();
@@ -138,4 +139,6 @@ fn main() {
             println!("    stage {:<20} {:>6.2} CPU-s", st["id"].as_str().unwrap(), st["busy_s"].as_f64().unwrap_or(0.0));
         }
     }
+    let r1 = run(&p, &out("paper"), 1);
+    println!("  1 worker {:.2} s, 2 workers {:.2} s: speed-up {:.2}×", r1.wall_s, r.wall_s, r1.wall_s / r.wall_s);
 }

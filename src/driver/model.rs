@@ -126,6 +126,10 @@ impl DriverModel {
         let session = Session::builder(env)
             .and_then(|b| Ok(b.with_intra_threads(intra_threads.max(1))?))
             .and_then(|b| Ok(b.with_inter_threads(1)?))
+            // ONNX Runtime's idle threads would otherwise spin after each call
+            // and take the cores from the rayon workers that run next.
+            .and_then(|b| Ok(b.with_intra_op_spinning(false)?))
+            .and_then(|b| Ok(b.with_inter_op_spinning(false)?))
             .and_then(|mut b| b.commit_from_memory(&bytes))
             .map_err(|e| load(format!("not a loadable ONNX model: {e}")))?;
         let meta: HashMap<String, String> = {

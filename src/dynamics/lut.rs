@@ -14,6 +14,7 @@
 //! Built once per parameter set and shared by all workers.
 
 use rayon::prelude::*;
+use sha2::Digest;
 
 use super::controller::{step, State};
 use super::PidParams;
@@ -36,6 +37,12 @@ pub fn aim(v_f: f64, v_t: f64) -> f64 {
     v_t - AIM_MARGIN_MPS.max(0.15 * (v_f - v_t))
 }
 
+/// Bump when the law, the grid or the solver change: stored tables are
+/// then rebuilt instead of read.
+pub const TABLE_VERSION: &str = "required-distance-v1";
+const MAGIC: &[u8] = b"BEVBATCH-LUT\n";
+
+#[derive(Debug, PartialEq)]
 pub struct RequiredDistance {
     nv: usize,
     nt: usize,
@@ -149,6 +156,51 @@ impl RequiredDistance {
         lerp_v(ai) * (1.0 - wa) + lerp_v(ai + 1) * wa
     }
 
+    /// What a stored table must have been built from: the table format and
+    /// solver version, the grid, and the controller's parameters.
+    pub fn key(p: &PidParams) -> String {
+        let params = serde_json::to_string(p).unwrap_or_default();
+        let text = format!("{TABLE_VERSION}|{V_STEP}|{VT_STEP}|{V_MAX}|{AIM_MARGIN_MPS}|{params}");
+        crate::output::manifest::sha256_hex(text.as_bytes())
+    }
+
+    /// `MAGIC, key (64 hex), nv, nt (u64 LE), a_levels, table (f64 LE), SHA-256 of all before`.
+    pub fn to_bytes(&self, key: &str) -> Vec<u8> {
+        let mut b = Vec::with_capacity(128 + 8 * self.table.len());
+        b.extend_from_slice(MAGIC);
+        b.extend_from_slice(key.as_bytes());
+        b.extend_from_slice(&(self.nv as u64).to_le_bytes());
+        b.extend_from_slice(&(self.nt as u64).to_le_bytes());
+        for x in self.a_levels.iter().chain(&self.table) {
+            b.extend_from_slice(&x.to_le_bytes());
+        }
+        let digest = sha2::Sha256::digest(&b);
+        b.extend_from_slice(&digest);
+        b
+    }
+
+    /// A stored table, if it is intact and was built for `key`.
+    pub fn from_bytes(bytes: &[u8], key: &str) -> Result<RequiredDistance, String> {
+        let head = MAGIC.len() + 64 + 16;
+        if bytes.len() < head + 24 + 32 || !bytes.starts_with(MAGIC) {
+            return Err("not a stored table".into());
+        }
+        let (body, digest) = bytes.split_at(bytes.len() - 32);
+        if sha2::Sha256::digest(body).as_slice() != digest {
+            return Err("checksum mismatch".into());
+        }
+        if &body[MAGIC.len()..MAGIC.len() + 64] != key.as_bytes() {
+            return Err("built for other parameters".into());
+        }
+        let u = |o: usize| u64::from_le_bytes(body[o..o + 8].try_into().unwrap_or([0; 8])) as usize;
+        let (nv, nt) = (u(MAGIC.len() + 64), u(MAGIC.len() + 72));
+        let floats: Vec<f64> = body[head..].chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap_or([0; 8]))).collect();
+        if nv != (V_MAX / V_STEP) as usize + 1 || nt != (V_MAX / VT_STEP) as usize + 1 || floats.len() != 3 + 3 * nv * nt {
+            return Err("wrong dimensions".into());
+        }
+        Ok(RequiredDistance { nv, nt, a_levels: [floats[0], floats[1], floats[2]], table: floats[3..].to_vec() })
+    }
+
     /// Look-ahead horizon: the worst-case (a0 = a_max) distance to halt from v.
     pub fn horizon(&self, v: f64) -> f64 {
         self.required(v, self.a_levels[2], 0.0) + 5.0
@@ -176,6 +228,16 @@ mod tests {
             assert!(d > 10.0 && d < 1.5 * d20, "{vt}: {d}");
         }
         assert_eq!(lut.required(5.0, 0.0, 8.0), 0.0);
+        // Stored and read back: identical; damaged or for other parameters: refused.
+        let key = RequiredDistance::key(&p);
+        let bytes = lut.to_bytes(&key);
+        assert_eq!(RequiredDistance::from_bytes(&bytes, &key).unwrap(), lut);
+        let mut bad = bytes.clone();
+        bad[bytes.len() / 2] ^= 1;
+        assert!(RequiredDistance::from_bytes(&bad, &key).unwrap_err().contains("checksum"));
+        let other = RequiredDistance::key(&PidParams { h_s: 0.005, ..p.clone() });
+        assert!(RequiredDistance::from_bytes(&bytes, &other).unwrap_err().contains("other parameters"));
+        assert!(RequiredDistance::from_bytes(&bytes[..100], &key).is_err());
         // The table entry really is enough: simulate at the interpolated distance.
         for (v0, vt) in [(13.9, 0.0), (22.2, 8.3), (8.0, 3.0)] {
             let d = lut.required(v0, 0.0, vt);

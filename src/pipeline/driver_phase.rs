@@ -59,53 +59,61 @@ pub(super) fn run(
 ) -> (Vec<Vec<Data>>, BatchStats) {
     let p = rc.p;
     let stage_id = &p.stages[stage].id;
-    let mut stats = BatchStats::default();
-    let mut out = Vec::with_capacity(models.len());
-    for (d, model) in models.iter().enumerate() {
-        let driver = &p.drivers[d].id;
-        let Some(model) = model else {
-            out.push(bases.iter().map(|_| Err(format!("driver `{driver}` has no model"))).collect());
-            continue;
-        };
-        let ok: Vec<&ItemData> = bases.iter().filter_map(|b| b.as_ref().ok()).collect();
-        // A panic here (a bug) fails this driver's routes of the chunk, not the run.
-        let (preds, s) = catch_unwind(AssertUnwindSafe(|| crate::stages::driver::run_batched(params, model, &ok)))
-            .unwrap_or_else(|panic| {
-                let msg = super::panic_message(panic);
-                (ok.iter().map(|_| Err(msg.clone())).collect(), BatchStats::default())
-            });
-        stats.add(&s);
-        let mut preds = preds.into_iter();
-        let data: Vec<Data> = bases
-            .iter()
-            .map(|b| match b {
-                Err(e) => Err(e.clone()),
-                Ok(_) => preds
-                    .next()
-                    .unwrap_or_else(|| Err("internal: prediction missing".into()))
-                    .map_err(|e| format!("stage `{stage_id}`: {e}")),
-            })
-            .collect();
-        let data: Vec<Data> = data
-            .into_par_iter()
-            .zip(routes.par_iter())
-            .map(|(item, &ri)| {
-                let path = predictions_path(rc.out_dir, &p.routes[ri].id, driver);
-                let written = item.and_then(|item| {
-                    if p.output.trajectories {
-                        let mut df = predictions_frame(&item, &p.routes[ri].id, driver)
-                            .map_err(|e| format!("building predictions: {e}"))?;
-                        output::write_parquet(&path, &mut df).map_err(|e| format!("writing predictions: {e}"))?;
-                    }
-                    Ok(item)
+    // Drivers run side by side: each has its own session, and a small
+    // model's call is mostly fixed cost that one core would serialise.
+    let per_driver: Vec<(Vec<Data>, BatchStats)> = models
+        .par_iter()
+        .enumerate()
+        .map(|(d, model)| {
+            let driver = &p.drivers[d].id;
+            let Some(model) = model else {
+                return (bases.iter().map(|_| Err(format!("driver `{driver}` has no model"))).collect(), BatchStats::default());
+            };
+            let ok: Vec<&ItemData> = bases.iter().filter_map(|b| b.as_ref().ok()).collect();
+            // A panic here (a bug) fails this driver's routes of the chunk, not the run.
+            let (preds, s) = catch_unwind(AssertUnwindSafe(|| crate::stages::driver::run_batched(params, model, &ok)))
+                .unwrap_or_else(|panic| {
+                    let msg = super::panic_message(panic);
+                    (ok.iter().map(|_| Err(msg.clone())).collect(), BatchStats::default())
                 });
-                if written.is_err() {
-                    // A stale file from an earlier run must not pass for this run's.
-                    let _ = std::fs::remove_file(&path);
-                }
-                written
-            })
-            .collect();
+            let mut preds = preds.into_iter();
+            let data: Vec<Data> = bases
+                .iter()
+                .map(|b| match b {
+                    Err(e) => Err(e.clone()),
+                    Ok(_) => preds
+                        .next()
+                        .unwrap_or_else(|| Err("internal: prediction missing".into()))
+                        .map_err(|e| format!("stage `{stage_id}`: {e}")),
+                })
+                .collect();
+            let data: Vec<Data> = data
+                .into_par_iter()
+                .zip(routes.par_iter())
+                .map(|(item, &ri)| {
+                    let path = predictions_path(rc.out_dir, &p.routes[ri].id, driver);
+                    let written = item.and_then(|item| {
+                        if p.output.trajectories {
+                            let mut df = predictions_frame(&item, &p.routes[ri].id, driver)
+                                .map_err(|e| format!("building predictions: {e}"))?;
+                            output::write_parquet(&path, &mut df).map_err(|e| format!("writing predictions: {e}"))?;
+                        }
+                        Ok(item)
+                    });
+                    if written.is_err() {
+                        // A stale file from an earlier run must not pass for this run's.
+                        let _ = std::fs::remove_file(&path);
+                    }
+                    written
+                })
+                .collect();
+            (data, s)
+        })
+        .collect();
+    let mut stats = BatchStats::default();
+    let mut out = Vec::with_capacity(per_driver.len());
+    for (data, s) in per_driver {
+        stats.add(&s);
         out.push(data);
     }
     (out, stats)

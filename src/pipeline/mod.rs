@@ -126,7 +126,7 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
     let to_compute = items.len() - items_reused;
     for s in p.stages.iter().filter(|_| to_compute > 0) {
         if let crate::stages::StageConfig::Pid(pp) = &s.config {
-            crate::stages::pid::lut_for(&pp.pid);
+            crate::stages::pid::lut_stored(&pp.pid, Some(&p.cache_dir));
         }
     }
     if p.output.figures {

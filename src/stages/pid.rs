@@ -60,13 +60,41 @@ impl Default for PidStageParams {
 
 /// One table per parameter set, for the whole process.
 pub fn lut_for(p: &PidParams) -> Arc<RequiredDistance> {
+    lut_stored(p, None)
+}
+
+/// [`lut_for`], read from `<dir>/lut/<key>.bin` when a table for these
+/// parameters is stored there intact, else built and stored. Building takes
+/// seconds (bisection over simulations of the controller); a fleet of short
+/// runs or shards should not pay it each time.
+pub fn lut_stored(p: &PidParams, dir: Option<&std::path::Path>) -> Arc<RequiredDistance> {
     static TABLES: OnceLock<Mutex<HashMap<String, Arc<OnceLock<Arc<RequiredDistance>>>>>> = OnceLock::new();
-    let key = serde_json::to_string(p).unwrap_or_default();
+    let key = RequiredDistance::key(p);
     let cell = {
         let mut m = TABLES.get_or_init(Default::default).lock().unwrap_or_else(|e| e.into_inner());
-        m.entry(key).or_default().clone()
+        m.entry(key.clone()).or_default().clone()
     };
-    cell.get_or_init(|| Arc::new(RequiredDistance::build(p))).clone()
+    cell.get_or_init(|| {
+        let Some(dir) = dir else { return Arc::new(RequiredDistance::build(p)) };
+        let path = dir.join("lut").join(format!("{key}.bin"));
+        if let Ok(bytes) = std::fs::read(&path) {
+            match RequiredDistance::from_bytes(&bytes, &key) {
+                Ok(t) => return Arc::new(t),
+                Err(e) => tracing::warn!("stored table {} rejected ({e}); rebuilding it", path.display()),
+            }
+        }
+        let t = RequiredDistance::build(p);
+        let bytes = t.to_bytes(&key);
+        let written = crate::output::write_atomic(&path, |f| {
+            use std::io::Write;
+            f.write_all(&bytes).map_err(|source| crate::output::OutputError::Io { path: path.clone(), source })
+        });
+        if let Err(e) = written {
+            tracing::warn!("could not store the required-distance table: {e}");
+        }
+        Arc::new(t)
+    })
+    .clone()
 }
 
 impl PidStageParams {

@@ -22,8 +22,18 @@ pub fn decode(s: &str) -> Result<Vec<(f64, f64)>, String> {
         Ok(if result & 1 != 0 { !(result >> 1) } else { result >> 1 })
     };
     while i < b.len() {
+        // Each delta is below 2^62 and the sums stay within ±180·10⁶ (checked
+        // below), so the additions cannot overflow.
         lat += next(&mut i)?;
         lon += next(&mut i)?;
+        if lat.abs() > 90_000_000 || lon.abs() > 180_000_000 {
+            return Err(format!(
+                "point {} out of range (lat {:.6}, lon {:.6}): not a polyline6 shape",
+                out.len(),
+                lat as f64 / 1e6,
+                lon as f64 / 1e6
+            ));
+        }
         out.push((lat as f64 / 1e6, lon as f64 / 1e6));
     }
     Ok(out)
@@ -63,5 +73,24 @@ mod tests {
             assert!((a.0 - b.0).abs() < 1e-6 && (a.1 - b.1).abs() < 1e-6);
         }
         assert!(decode("_").is_err());
+    }
+
+    #[test]
+    fn huge_deltas_are_an_error_not_an_overflow() {
+        // Four deltas of 2^61 would overflow the running sum; a coordinate
+        // outside ±90/±180 is refused at the first point.
+        let big = |v: i64| {
+            let mut s = String::new();
+            let mut v = v << 1;
+            while v >= 0x20 {
+                s.push((((v & 0x1f) | 0x20) as u8 + 63) as char);
+                v >>= 5;
+            }
+            s.push((v as u8 + 63) as char);
+            s
+        };
+        let text = [big(1 << 61), big(0), big(1 << 61), big(0), big(1 << 61), big(0), big(1 << 61), big(0)].concat();
+        let e = decode(&text).unwrap_err();
+        assert!(e.contains("out of range"), "{e}");
     }
 }
