@@ -125,13 +125,14 @@ fn main() {
     let r = run(&p, &out("paper"), 2);
     let (_, km) = route_km(&r);
     let inf = &r.manifest["inference"];
-    let model_s = inf["model_s"].as_f64().unwrap_or(0.0);
+    // Wall time with a model call in flight (drivers run side by side).
+    let model_s = inf["model_wall_s"].as_f64().unwrap_or(0.0);
     let prep_s = inf["prep_s"].as_f64().unwrap_or(0.0);
     let wall = r.manifest["wall_s"].as_f64().unwrap_or(r.wall_s);
     println!("\nwith the paper's BiLSTM for all 3 drivers ({n} routes, {km:.1} route-km, 2 workers, {} windows in {} calls):", inf["windows"], inf["calls"]);
     println!("  process wall           {:>7.2} s", r.wall_s);
     println!("  engine wall (manifest) {:>7.2} s", wall);
-    println!("  inside ONNX Runtime    {:>7.2} s  {:>5.1} % of the engine wall", model_s, 100.0 * model_s / wall);
+    println!("  a model call running   {:>7.2} s  {:>5.1} % of the engine wall ({:.2} s summed over drivers)", model_s, 100.0 * model_s / wall, inf["model_s"].as_f64().unwrap_or(0.0));
     println!("  everything else        {:>7.2} s  {:>5.1} %", wall - model_s, 100.0 * (wall - model_s) / wall);
     println!("    of which: window inputs + stitching {:.2} s", prep_s);
     for st in r.manifest["stages"].as_array().unwrap() {

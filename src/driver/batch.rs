@@ -4,9 +4,9 @@
 //! batches of `batch_size`: one ONNX Runtime call per batch, whatever the
 //! route lengths, so short routes do not leave calls half empty. Filling a
 //! batch's input tensors runs on the rayon pool; the call itself uses ONNX
-//! Runtime's intra-op threads while the pool waits, so the two never compete
-//! for the cores. A batch that fails is rerun route by route, so one bad
-//! route cannot fail the others that shared its batch.
+//! Runtime's intra-op threads (drivers run side by side, each with its own
+//! session). A batch that fails is rerun route by route, so one bad route
+//! cannot fail the others that shared its batch.
 
 use std::time::Instant;
 
@@ -17,14 +17,23 @@ use super::windows::{fill_window, stitch, window_starts, RouteInputs};
 use super::DriverModel;
 
 /// What the batched stage did, for the manifest and the benchmark.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[derive(Clone, Debug, Default, PartialEq)]
 pub struct BatchStats {
     pub windows: u64,
     pub calls: u64,
-    /// Filling input tensors and stitching, s.
+    /// Filling input tensors and stitching, s (summed over drivers).
     pub prep_s: f64,
-    /// Inside ONNX Runtime, s.
+    /// Inside ONNX Runtime, s (summed over drivers, which run side by side).
     pub model_s: f64,
+    /// Each call's (start, end), s since [`epoch`]: their union is the wall
+    /// time during which a model was running.
+    pub spans: Vec<(f64, f64)>,
+}
+
+/// A fixed instant the call spans are measured from.
+pub fn epoch() -> Instant {
+    static E: std::sync::OnceLock<Instant> = std::sync::OnceLock::new();
+    *E.get_or_init(Instant::now)
 }
 
 impl BatchStats {
@@ -33,6 +42,25 @@ impl BatchStats {
         self.calls += o.calls;
         self.prep_s += o.prep_s;
         self.model_s += o.model_s;
+        self.spans.extend_from_slice(&o.spans);
+    }
+
+    /// Wall seconds during which at least one model call was running.
+    pub fn model_wall_s(&self) -> f64 {
+        let mut s = self.spans.clone();
+        s.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let (mut total, mut cur): (f64, Option<(f64, f64)>) = (0.0, None);
+        for (a, b) in s {
+            cur = match cur {
+                Some((ca, cb)) if a <= cb => Some((ca, cb.max(b))),
+                Some((ca, cb)) => {
+                    total += cb - ca;
+                    Some((a, b))
+                }
+                None => Some((a, b)),
+            };
+        }
+        total + cur.map(|(a, b)| b - a).unwrap_or(0.0)
     }
 }
 
@@ -78,6 +106,8 @@ fn call(
         message: e.to_string(),
     });
     stats.model_s += t1.elapsed().as_secs_f64();
+    let e = epoch();
+    stats.spans.push(((t1 - e).as_secs_f64(), e.elapsed().as_secs_f64()));
     stats.calls += 1;
     out
 }
@@ -156,6 +186,18 @@ pub fn predict_routes(
         .collect();
     stats.prep_s += t.elapsed().as_secs_f64();
     (preds, stats)
+}
+
+#[cfg(test)]
+mod span_tests {
+    use super::*;
+
+    #[test]
+    fn model_wall_is_the_union_of_the_call_spans() {
+        let s = BatchStats { spans: vec![(0.0, 1.0), (0.5, 2.0), (3.0, 4.0), (3.5, 3.6)], ..Default::default() };
+        assert!((s.model_wall_s() - 3.0).abs() < 1e-12);
+        assert_eq!(BatchStats::default().model_wall_s(), 0.0);
+    }
 }
 
 /// Speed below which a stitched metre counts as a predicted standstill, m/s.

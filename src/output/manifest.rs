@@ -57,7 +57,10 @@ pub struct InferenceEntry {
     pub windows: u64,
     pub calls: u64,
     pub intra_op_threads: usize,
+    /// Inside ONNX Runtime, summed over drivers (which run side by side).
     pub model_s: f64,
+    /// Wall time during which some model call was running.
+    pub model_wall_s: f64,
     pub prep_s: f64,
 }
 

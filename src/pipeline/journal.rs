@@ -166,25 +166,34 @@ impl Journal {
         self.write_part(&self.dir.join(name), entries)
     }
 
-    /// Replace every part by one: `entries` (this run's finished items) and
-    /// the entries of items outside this run (other `--only` subsets), but
-    /// nothing else of this run's items: they are done as `entries` says.
+    /// Replace every part by one: `entries` and the entries of items outside
+    /// `this_run` (other `--only` subsets), but nothing else of this run's
+    /// items: they are done as `entries` says.
     pub fn compact(&self, entries: &[(String, Done)], this_run: &[String]) -> Result<(), OutputError> {
+        let path = self.dir.join("entries");
+        self.compact_frame(entries_frame(&path, entries)?, this_run)
+    }
+
+    /// [`compact`](Self::compact) for a table of finished items' rows (the
+    /// aggregates columns plus `item_key` and `artifacts`, see
+    /// [`with_keys`]). Old parts are read one at a time, so memory holds this
+    /// run's table and one part.
+    pub fn compact_frame(&self, mut ours: DataFrame, this_run: &[String]) -> Result<(), OutputError> {
         let old = self.parts();
-        let ours: std::collections::HashSet<&str> = this_run.iter().map(String::as_str).collect();
-        let mut all: Vec<(String, Done)> = Vec::new();
-        let mut seen = std::collections::HashSet::new();
+        let keys: std::collections::HashSet<&str> = this_run.iter().map(String::as_str).collect();
         for part in &old {
-            for (k, d) in read_part(part).unwrap_or_default() {
-                if !ours.contains(k.as_str()) && seen.insert(k.clone()) {
-                    all.push((k, d));
+            let Ok(df) = output::read_parquet(part) else { continue };
+            let Ok(k) = df.column("item_key").and_then(|c| c.str().cloned()) else { continue };
+            let mask: BooleanChunked = k.iter().map(|v| Some(v.is_some_and(|v| !keys.contains(v)))).collect();
+            if let Ok(keep) = df.filter(&mask) {
+                if keep.height() > 0 && keep.schema() == ours.schema() {
+                    let polars = |source| OutputError::Polars { path: part.clone(), source };
+                    ours.vstack_mut_owned(keep).map_err(polars)?;
                 }
             }
         }
-        all.extend(entries.iter().cloned());
-        let name = format!("run-{:020}-{}.parquet", now_ns(), std::process::id());
-        let new = self.dir.join(name);
-        self.write_part(&new, &all)?;
+        let new = self.dir.join(format!("run-{:020}-{}.parquet", now_ns(), std::process::id()));
+        output::write_parquet(&new, &mut ours)?;
         for p in old {
             if p != new {
                 let _ = std::fs::remove_file(p);
@@ -194,21 +203,34 @@ impl Journal {
     }
 
     fn write_part(&self, path: &Path, entries: &[(String, Done)]) -> Result<(), OutputError> {
-        let rows: Vec<AggregateRow> = entries.iter().flat_map(|(_, d)| d.rows.iter().cloned()).collect();
-        let mut keys = Vec::with_capacity(rows.len());
-        let mut arts = Vec::with_capacity(rows.len());
-        for (k, d) in entries {
-            for _ in &d.rows {
-                keys.push(k.as_str());
-                arts.push(d.artifacts.join("\n"));
-            }
-        }
-        let polars = |source| OutputError::Polars { path: path.to_path_buf(), source };
-        let mut df = aggregates::to_frame(&rows).map_err(polars)?;
-        df.with_column(Column::new("item_key".into(), keys)).map_err(polars)?;
-        df.with_column(Column::new("artifacts".into(), arts)).map_err(polars)?;
-        output::write_parquet(path, &mut df)
+        output::write_parquet(path, &mut entries_frame(path, entries)?)
     }
+}
+
+/// The aggregates table `df` with the journal's columns: a row's item key
+/// (`None`: its item failed, it is left out) and its item's files.
+pub fn with_keys(df: DataFrame, keys: Vec<Option<String>>, artifacts: Vec<String>) -> Result<DataFrame, OutputError> {
+    let path = PathBuf::from(DIR);
+    let polars = |source| OutputError::Polars { path: path.clone(), source };
+    let mut df = df;
+    let mask: BooleanChunked = keys.iter().map(|k| Some(k.is_some())).collect();
+    df.with_column(Column::new("item_key".into(), keys)).map_err(polars)?;
+    df.with_column(Column::new("artifacts".into(), artifacts)).map_err(polars)?;
+    df.filter(&mask).map_err(polars)
+}
+
+fn entries_frame(path: &Path, entries: &[(String, Done)]) -> Result<DataFrame, OutputError> {
+    let rows: Vec<AggregateRow> = entries.iter().flat_map(|(_, d)| d.rows.iter().cloned()).collect();
+    let mut keys = Vec::with_capacity(rows.len());
+    let mut arts = Vec::with_capacity(rows.len());
+    for (k, d) in entries {
+        for _ in &d.rows {
+            keys.push(Some(k.clone()));
+            arts.push(d.artifacts.join("\n"));
+        }
+    }
+    let df = aggregates::to_frame(&rows).map_err(|source| OutputError::Polars { path: path.to_path_buf(), source })?;
+    with_keys(df, keys, arts)
 }
 
 fn now_ns() -> u128 {

@@ -219,25 +219,28 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
     let valhalla_restarts = services.valhalla_restarts();
 
     // Every item in plan order, computed now or reused.
+    // Rows move (not copy) into the final table; each row of a finished item
+    // carries its item's key and files for the journal.
+    let mut done = done;
     let mut rows: Vec<AggregateRow> = Vec::new();
-    let mut finished: Vec<(String, journal::Done)> = Vec::new();
+    let mut row_keys: Vec<Option<String>> = Vec::new();
+    let mut row_artifacts: Vec<String> = Vec::new();
     for (ix, r) in computed.into_iter().enumerate() {
-        let r = match r {
+        let (r, artifacts) = match r {
             Some(r) => {
-                if r.iter().all(|x| x.error.is_none()) {
-                    let artifacts = rc.artifacts(&items[ix], driver_stage.is_some());
-                    finished.push((item_keys[ix].clone(), journal::Done { rows: r.clone(), artifacts }));
-                }
-                r
+                let ok = r.iter().all(|x| x.error.is_none());
+                let a = ok.then(|| rc.artifacts(&items[ix], driver_stage.is_some()).join("\n"));
+                (r, a)
             }
-            None => match done.get(&item_keys[ix]) {
-                Some(d) => {
-                    finished.push((item_keys[ix].clone(), d.clone()));
-                    d.rows.clone()
-                }
-                None => Vec::new(),
+            None => match done.remove(&item_keys[ix]) {
+                Some(d) => (d.rows, Some(d.artifacts.join("\n"))),
+                None => (Vec::new(), None),
             },
         };
+        for _ in &r {
+            row_keys.push(artifacts.as_ref().map(|_| item_keys[ix].clone()));
+            row_artifacts.push(artifacts.clone().unwrap_or_default());
+        }
         rows.extend(r);
     }
     let failed_items: usize = {
@@ -254,7 +257,7 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
     if p.output.recording {
         output::recording::Recording::write_for_rows(&out_dir, &p.name, &rows).map_err(RunError::Plan)?;
     }
-    jr.compact(&finished, &item_keys)?;
+    jr.compact_frame(journal::with_keys(df, row_keys, row_artifacts)?, &item_keys)?;
 
     let mut inputs = Vec::new();
     for f in &p.inputs {
@@ -309,6 +312,7 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
             calls: inference.calls,
             intra_op_threads: jobs,
             model_s: inference.model_s,
+            model_wall_s: inference.model_wall_s(),
             prep_s: inference.prep_s,
         }),
         stages: p
