@@ -13,6 +13,8 @@ use bev_batch::report;
 /// Exit codes: 0 ok, 1 invalid pipeline or fatal error, 3 run finished with failed items.
 const EXIT_INVALID: u8 = 1;
 const EXIT_ITEMS_FAILED: u8 = 3;
+/// Above this many routes `run` prints no per-route table.
+const TABLE_MAX_ROUTES: usize = 100;
 
 #[derive(Parser)]
 #[command(name = "bev-batch", version, about = "Driver-specific BEV energy estimation for many routes at once")]
@@ -259,10 +261,28 @@ fn main() -> ExitCode {
                     return ExitCode::from(EXIT_INVALID);
                 }
             };
-            let opts = RunOptions { out, jobs, only, progress: !quiet && std::io::stderr().is_terminal(), refresh, report: !no_report, fresh, chunk_routes: chunk_routes.map(|n| n as usize), shard };
+            // The terminal table is for studies one can read; a fleet's rows
+            // stay on disk (memory stays flat in the number of routes).
+            let keep_rows = p.routes.len() <= TABLE_MAX_ROUTES;
+            let opts = RunOptions {
+                out,
+                jobs,
+                only,
+                progress: !quiet && std::io::stderr().is_terminal(),
+                refresh,
+                report: !no_report,
+                fresh,
+                chunk_routes: chunk_routes.map(|n| n as usize),
+                shard,
+                keep_rows,
+            };
             match pipeline::run(&p, &opts) {
                 Ok(r) => {
-                    print!("{}", report::wh_per_km_table(&r.rows));
+                    if keep_rows {
+                        print!("{}", report::wh_per_km_table(&r.rows));
+                    } else {
+                        println!("(more than {TABLE_MAX_ROUTES} routes: see aggregates.parquet and report.html)");
+                    }
                     let reused = match r.items_reused {
                         0 => String::new(),
                         n => format!(", {n} reused from an earlier run"),

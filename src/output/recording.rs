@@ -41,6 +41,29 @@ fn err(e: impl std::fmt::Display) -> String {
     format!("recording: {e}")
 }
 
+/// Append the items that succeeded in an aggregates table (in its order) to
+/// `routes` (route → its (driver, vehicle) pairs), as
+/// [`Recording::write_from_dir`] takes them.
+pub fn items_of(df: &polars::prelude::DataFrame, routes: &mut Vec<(String, Vec<(String, String)>)>) -> Result<(), String> {
+    let col = |n: &str| -> Result<Vec<Option<String>>, String> {
+        let c = df.column(n).map_err(err)?.str().map_err(err)?.clone();
+        Ok(c.iter().map(|v| v.map(str::to_string)).collect())
+    };
+    let (r, d, v, st) = (col("route_id")?, col("driver_id")?, col("vehicle_id")?, col("status")?);
+    for i in (0..df.height()).filter(|&i| st[i].as_deref() == Some("ok")) {
+        let (route, pair) = (r[i].clone().unwrap_or_default(), (d[i].clone().unwrap_or_default(), v[i].clone().unwrap_or_default()));
+        match routes.last_mut() {
+            Some((id, items)) if *id == route => {
+                if items.last() != Some(&pair) {
+                    items.push(pair)
+                }
+            }
+            _ => routes.push((route, vec![pair])),
+        }
+    }
+    Ok(())
+}
+
 impl Recording {
     pub fn create(out_dir: &Path, pipeline: &str) -> Result<Recording, String> {
         std::fs::create_dir_all(out_dir).map_err(err)?;

@@ -143,6 +143,55 @@ impl Journal {
         done
     }
 
+    /// [`load`](Self::load) as a table: the rows of the journaled items
+    /// whose key is in `index` (key → plan position) and whose files all
+    /// exist, with a `plan_index` column; and the set of those keys. Parts
+    /// are read one at a time and rows stay columnar, so a long run resumed
+    /// does not hold its earlier results as structs.
+    pub fn load_frame(&self, index: &HashMap<&str, u32>) -> (Option<DataFrame>, std::collections::HashSet<String>) {
+        let mut taken: HashMap<String, usize> = HashMap::new();
+        let mut files_ok: HashMap<String, bool> = HashMap::new();
+        let mut frames: Vec<DataFrame> = Vec::new();
+        for (pi, part) in self.parts().iter().enumerate() {
+            let df = match output::read_parquet(part) {
+                Ok(df) => df,
+                Err(e) => {
+                    tracing::warn!("ignoring journal part {}: {e}", part.display());
+                    continue;
+                }
+            };
+            let (Ok(keys), Ok(arts)) = (df.column("item_key").and_then(|c| c.str().cloned()), df.column("artifacts").and_then(|c| c.str().cloned())) else {
+                tracing::warn!("ignoring journal part {}: no item_key/artifacts", part.display());
+                continue;
+            };
+            let mut mask = Vec::with_capacity(df.height());
+            let mut plan = Vec::with_capacity(df.height());
+            for (k, a) in keys.iter().zip(arts.iter()) {
+                let Some((k, &ix)) = k.and_then(|k| index.get_key_value(k)) else {
+                    mask.push(false);
+                    continue;
+                };
+                let ok = *files_ok
+                    .entry(k.to_string())
+                    .or_insert_with(|| a.unwrap_or("").split('\n').filter(|x| !x.is_empty()).all(|x| self.out_dir.join(x).is_file()));
+                let first = *taken.entry(k.to_string()).or_insert(pi) == pi;
+                mask.push(ok && first);
+                if ok && first {
+                    plan.push(ix);
+                }
+            }
+            let mask: BooleanChunked = mask.into_iter().map(Some).collect();
+            if let Ok(mut keep) = df.filter(&mask) {
+                if keep.height() > 0 && keep.with_column(Column::new("plan_index".into(), plan)).is_ok() {
+                    frames.push(keep);
+                }
+            }
+        }
+        let done: std::collections::HashSet<String> =
+            taken.into_iter().filter(|(k, _)| files_ok.get(k).copied().unwrap_or(false)).map(|(k, _)| k).collect();
+        (concat(frames), done)
+    }
+
     /// Every entry of every readable part (an item in several parts once).
     pub fn entries(&self) -> Vec<(String, Done)> {
         let mut seen = std::collections::HashSet::new();
@@ -155,6 +204,53 @@ impl Journal {
             }
         }
         out
+    }
+
+    /// [`compact`](Self::compact) at the end of a run, in batches: this
+    /// run's finished rows (from its spills and the reused rows), then the
+    /// entries of items outside this run from the old parts, one part at a
+    /// time. Then the old parts and the spills are removed.
+    pub fn compact_batches(&self, spills: &[Spill], reused: Option<&DataFrame>, this_run: &[String]) -> Result<(), OutputError> {
+        let old = self.parts();
+        let keys: std::collections::HashSet<&str> = this_run.iter().map(String::as_str).collect();
+        let empty = with_keys_all(aggregates::to_frame(&[]).map_err(|source| OutputError::Polars { path: self.dir.clone(), source })?, Vec::new(), Vec::new())?;
+        let new = self.dir.join(format!("run-{:020}-{}.parquet", now_ns(), std::process::id()));
+        write_batches(&new, &empty, |write| {
+            for_each_batch(spills, reused, |batch| {
+                let polars = |source| OutputError::Polars { path: self.dir.clone(), source };
+                let batch = batch.drop("plan_index").map_err(polars)?;
+                write(&finished_only(&batch)?)
+            })?;
+            for part in &old {
+                let Ok(df) = output::read_parquet(part) else { continue };
+                let Ok(k) = df.column("item_key").and_then(|c| c.str().cloned()) else { continue };
+                let mask: BooleanChunked = k.iter().map(|v| Some(v.is_some_and(|v| !keys.contains(v)))).collect();
+                if let Ok(keep) = df.filter(&mask) {
+                    if keep.height() > 0 && keep.schema() == empty.schema() {
+                        write(&keep)?;
+                    }
+                }
+            }
+            Ok(())
+        })?;
+        for p in old {
+            if p != new {
+                let _ = std::fs::remove_file(p);
+            }
+        }
+        let _ = std::fs::remove_dir_all(self.spill_dir());
+        Ok(())
+    }
+
+    /// Record a chunk's finished items (one new part) from its table
+    /// (aggregates columns, `item_key`, `artifacts`; failed rows dropped).
+    pub fn append_frame(&self, df: &DataFrame) -> Result<(), OutputError> {
+        let mut part = finished_only(df)?;
+        if part.height() == 0 {
+            return Ok(());
+        }
+        let name = format!("part-{:020}-{}.parquet", now_ns(), std::process::id());
+        output::write_parquet(&self.dir.join(name), &mut part)
     }
 
     /// Record finished items (one new part).
@@ -208,14 +304,24 @@ impl Journal {
 }
 
 /// The aggregates table `df` with the journal's columns: a row's item key
-/// (`None`: its item failed, it is left out) and its item's files.
-pub fn with_keys(df: DataFrame, keys: Vec<Option<String>>, artifacts: Vec<String>) -> Result<DataFrame, OutputError> {
-    let path = PathBuf::from(DIR);
-    let polars = |source| OutputError::Polars { path: path.clone(), source };
+/// (`None`: its item failed) and its item's files; every row kept.
+pub fn with_keys_all(df: DataFrame, keys: Vec<Option<String>>, artifacts: Vec<String>) -> Result<DataFrame, OutputError> {
+    let polars = |source| OutputError::Polars { path: PathBuf::from(DIR), source };
     let mut df = df;
-    let mask: BooleanChunked = keys.iter().map(|k| Some(k.is_some())).collect();
     df.with_column(Column::new("item_key".into(), keys)).map_err(polars)?;
     df.with_column(Column::new("artifacts".into(), artifacts)).map_err(polars)?;
+    Ok(df)
+}
+
+/// [`with_keys_all`] without the rows of failed items (what a part keeps).
+pub fn with_keys(df: DataFrame, keys: Vec<Option<String>>, artifacts: Vec<String>) -> Result<DataFrame, OutputError> {
+    let df = with_keys_all(df, keys, artifacts)?;
+    finished_only(&df)
+}
+
+fn finished_only(df: &DataFrame) -> Result<DataFrame, OutputError> {
+    let polars = |source| OutputError::Polars { path: PathBuf::from(DIR), source };
+    let mask = df.column("item_key").map_err(polars)?.is_not_null();
     df.filter(&mask).map_err(polars)
 }
 
@@ -260,8 +366,26 @@ fn read_part(path: &Path) -> Result<Vec<(String, Done)>, String> {
     Ok(out)
 }
 
-/// Remove temporary files a killed run left behind (`.<name>.<pid>.<n>.tmp`).
+/// Stack frames of one schema (None for none).
+pub fn concat(frames: Vec<DataFrame>) -> Option<DataFrame> {
+    let mut it = frames.into_iter();
+    let mut acc = it.next()?;
+    for f in it {
+        if acc.vstack_mut_owned(f).is_err() {
+            tracing::warn!("journal frames of different schemas; one left out");
+        }
+    }
+    Some(acc)
+}
+
+/// Remove temporary files a killed run left behind (`.<name>.<pid>.<n>.tmp`,
+/// `journal/.spill-<pid>/`). Only ever called with the directory's lock held.
 pub fn remove_stale_temps(out_dir: &Path) {
+    for e in std::fs::read_dir(out_dir.join(DIR)).into_iter().flatten().flatten() {
+        if e.file_name().to_string_lossy().starts_with(".spill-") {
+            let _ = std::fs::remove_dir_all(e.path());
+        }
+    }
     for sub in ["", DIR, "routes", "trajectories", "figures", "predictions"] {
         let dir = out_dir.join(sub);
         for e in std::fs::read_dir(&dir).into_iter().flatten().flatten() {
@@ -272,4 +396,112 @@ pub fn remove_stale_temps(out_dir: &Path) {
             }
         }
     }
+}
+
+/// A chunk's rows as computed this run (ok and failed), spilled to disk in
+/// plan order so the end of the run can assemble the final tables in
+/// batches instead of holding every row.
+pub struct Spill {
+    pub path: PathBuf,
+    /// Largest `plan_index` in the file.
+    pub hi: u32,
+}
+
+impl Journal {
+    /// `journal/.spill-<pid>/`: this run's spills (a dot name: never a part).
+    pub fn spill_dir(&self) -> PathBuf {
+        self.dir.join(format!(".spill-{}", std::process::id()))
+    }
+
+    /// Write a chunk's table (with `plan_index`) as spill `n`.
+    pub fn spill(&self, n: usize, df: &mut DataFrame) -> Result<Option<Spill>, OutputError> {
+        let polars = |source| OutputError::Polars { path: self.spill_dir(), source };
+        let hi = df.column("plan_index").map_err(polars)?.u32().map_err(polars)?.max();
+        let Some(hi) = hi else { return Ok(None) };
+        let path = self.spill_dir().join(format!("chunk-{n:08}.parquet"));
+        output::write_parquet(&path, df)?;
+        Ok(Some(Spill { path, hi }))
+    }
+}
+
+/// Feed `f` the run's rows in plan order, one batch per spill (with the
+/// reused rows that fall in its plan range), then the reused rows after the
+/// last spill. Memory: one spill and the reused rows.
+pub fn for_each_batch(
+    spills: &[Spill],
+    reused: Option<&DataFrame>,
+    mut f: impl FnMut(DataFrame) -> Result<(), OutputError>,
+) -> Result<(), OutputError> {
+    let sort = |df: DataFrame, path: &Path| -> Result<DataFrame, OutputError> {
+        df.sort(["plan_index"], SortMultipleOptions::default().with_maintain_order(true))
+            .map_err(|source| OutputError::Polars { path: path.to_path_buf(), source })
+    };
+    let range = |lo: Option<u32>, hi: Option<u32>| -> Result<Option<DataFrame>, OutputError> {
+        let Some(r) = reused else { return Ok(None) };
+        let polars = |source| OutputError::Polars { path: PathBuf::from(DIR), source };
+        let ix = r.column("plan_index").map_err(polars)?.u32().map_err(polars)?.clone();
+        let mask: BooleanChunked = ix.iter().map(|v| Some(v.is_some_and(|v| lo.is_none_or(|lo| v > lo) && hi.is_none_or(|hi| v <= hi)))).collect();
+        let part = r.filter(&mask).map_err(polars)?;
+        Ok((part.height() > 0).then_some(part))
+    };
+    let mut prev: Option<u32> = None;
+    for s in spills {
+        let mut df = output::read_parquet(&s.path)?;
+        if let Some(extra) = range(prev, Some(s.hi))? {
+            df.vstack_mut_owned(extra).map_err(|source| OutputError::Polars { path: s.path.clone(), source })?;
+        }
+        f(sort(df, &s.path)?)?;
+        prev = Some(s.hi);
+    }
+    if let Some(rest) = range(prev, None)? {
+        f(sort(rest, Path::new(DIR))?)?;
+    }
+    Ok(())
+}
+
+/// Rows per row group of the tables written in batches.
+const ROW_GROUP: usize = 8192;
+
+/// Write `path` atomically from batches of one schema (`schema_of` an empty
+/// frame of it, used when no batch comes).
+pub fn write_batches(
+    path: &Path,
+    empty: &DataFrame,
+    mut feed: impl FnMut(&mut dyn FnMut(&DataFrame) -> Result<(), OutputError>) -> Result<(), OutputError>,
+) -> Result<(), OutputError> {
+    let polars = |source| OutputError::Polars { path: path.to_path_buf(), source };
+    output::write_atomic(path, |f| {
+        let mut w = ParquetWriter::new(&mut *f)
+            .with_compression(ParquetCompression::Zstd(None))
+            .batched(&empty.schema())
+            .map_err(polars)?;
+        // Batches are gathered into row groups of about ROW_GROUP rows: the
+        // writer keeps metadata per row group, so one per spill would make
+        // its memory grow with the run.
+        let mut rows = 0usize;
+        let mut pending: Option<DataFrame> = None;
+        feed(&mut |df: &DataFrame| {
+            rows += df.height();
+            match pending.as_mut() {
+                Some(acc) => {
+                    acc.vstack_mut(df).map_err(polars)?;
+                }
+                None if df.height() > 0 => pending = Some(df.clone()),
+                None => {}
+            }
+            if pending.as_ref().is_some_and(|p| p.height() >= ROW_GROUP) {
+                let mut group = pending.take().unwrap_or_default();
+                group.rechunk_mut();
+                w.write_batch(&group).map_err(polars)?;
+            }
+            Ok(())
+        })?;
+        if let Some(mut group) = pending.take() {
+            group.rechunk_mut();
+            w.write_batch(&group).map_err(polars)?;
+        } else if rows == 0 {
+            w.write_batch(empty).map_err(polars)?;
+        }
+        w.finish().map(|_| ()).map_err(polars)
+    })
 }

@@ -6,13 +6,14 @@ mod driver_phase;
 pub mod journal;
 pub mod plan;
 
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Instant, SystemTime, UNIX_EPOCH};
 
 use indicatif::{ProgressBar, ProgressStyle};
+use polars::prelude::{Column, SortMultipleOptions};
 use rayon::prelude::*;
 
 use crate::config::Pipeline;
@@ -62,11 +63,14 @@ pub struct RunOptions {
     pub chunk_routes: Option<usize>,
     /// Run only shard `(index, count)` of the plan (see [`plan::shard`]).
     pub shard: Option<(usize, usize)>,
+    /// Return every aggregate row in [`RunReport::rows`] (the library's
+    /// default). A fleet run from the command line leaves them on disk.
+    pub keep_rows: bool,
 }
 
 impl Default for RunOptions {
     fn default() -> Self {
-        RunOptions { out: None, jobs: None, only: Vec::new(), progress: false, refresh: false, report: true, fresh: false, chunk_routes: None, shard: None }
+        RunOptions { out: None, jobs: None, only: Vec::new(), progress: false, refresh: false, report: true, fresh: false, chunk_routes: None, shard: None, keep_rows: true }
     }
 }
 
@@ -74,6 +78,7 @@ impl Default for RunOptions {
 #[derive(Clone, Debug)]
 pub struct RunReport {
     pub out_dir: PathBuf,
+    /// The aggregate rows in plan order (empty unless `keep_rows`).
     pub rows: Vec<AggregateRow>,
     pub items_total: usize,
     pub items_failed: usize,
@@ -114,9 +119,13 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
     let keys = journal::ItemKeys::new(p)?;
     let item_keys: Vec<String> = items.iter().map(|it| keys.key(it)).collect();
     let jr = journal::Journal::new(&out_dir);
-    let done: HashMap<String, journal::Done> =
-        if opts.fresh || opts.refresh { HashMap::new() } else { jr.load(&item_keys.iter().cloned().collect()) };
-    let items_reused = item_keys.iter().filter(|k| done.contains_key(*k)).count();
+    let (reused_rows, done) = if opts.fresh || opts.refresh {
+        (None, HashSet::new())
+    } else {
+        let index: HashMap<&str, u32> = item_keys.iter().enumerate().map(|(i, k)| (k.as_str(), i as u32)).collect();
+        jr.load_frame(&index)
+    };
+    let items_reused = item_keys.iter().filter(|k| done.contains(*k)).count();
 
     let services = Services::new(p.valhalla.as_ref(), p.cache_dir.clone(), opts.refresh);
     // Tables shared by all items are built here, outside the worker pool: a
@@ -145,7 +154,7 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
     // its drivers × vehicles. Entries are (index into `items`, item).
     let mut groups: Vec<(usize, Vec<(usize, WorkItem)>)> = Vec::new();
     for (k, it) in items.iter().enumerate() {
-        if done.contains_key(&item_keys[k]) {
+        if done.contains(&item_keys[k]) {
             continue;
         }
         match groups.last_mut() {
@@ -171,7 +180,11 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
     // then the chunk's windows in batched model calls, then its items in
     // parallel. Memory is bounded by the chunk, not by the number of routes.
     let chunk = opts.chunk_routes.unwrap_or((jobs * 8).max(16)).max(1);
-    let mut computed: Vec<Option<Vec<AggregateRow>>> = vec![None; items.len()];
+    // Each chunk's rows (aggregates columns, `plan_index`, and for finished
+    // items `item_key` and `artifacts`) are spilled to disk in plan order;
+    // the final tables are assembled from the spills in batches at the end.
+    let mut spills: Vec<journal::Spill> = Vec::new();
+    let mut failed_items = 0usize;
     for part in groups.chunks(chunk) {
         let bases: Vec<Result<crate::frames::ItemData, String>> =
             pool.install(|| part.par_iter().map(|(ri, _)| rc.route_base(*ri)).collect());
@@ -203,61 +216,51 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
         });
         // The chunk's finished items go to the journal as one part, after
         // their files: a run killed from here on keeps them.
-        let mut entries = Vec::new();
+        let (mut chunk_rows, mut keys, mut arts, mut plan) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         for (ix, r) in rows.into_iter().flatten() {
-            if r.iter().all(|x| x.error.is_none()) {
-                let artifacts = rc.artifacts(&items[ix], driver_stage.is_some());
-                entries.push((item_keys[ix].clone(), journal::Done { rows: r.clone(), artifacts }));
+            let ok = r.iter().all(|x| x.error.is_none());
+            failed_items += usize::from(!ok);
+            let a = if ok { rc.artifacts(&items[ix], driver_stage.is_some()).join("\n") } else { String::new() };
+            for _ in &r {
+                keys.push(ok.then(|| item_keys[ix].clone()));
+                arts.push(a.clone());
+                plan.push(ix as u32);
             }
-            computed[ix] = Some(r);
+            chunk_rows.extend(r);
         }
-        jr.append(&entries)?;
+        let mut frame = journal::with_keys_all(aggregates::to_frame(&chunk_rows)?, keys, arts)?;
+        drop(chunk_rows);
+        jr.append_frame(&frame)?;
+        frame.with_column(Column::new("plan_index".into(), plan))?;
+        spills.extend(jr.spill(spills.len(), &mut frame)?);
     }
     bar.finish_and_clear();
     services.shutdown();
     let valhalla_requests = services.valhalla_requests();
     let valhalla_restarts = services.valhalla_restarts();
 
-    // Every item in plan order, computed now or reused.
-    // Rows move (not copy) into the final table; each row of a finished item
-    // carries its item's key and files for the journal.
-    let mut done = done;
+    // Every item in plan order, computed now or reused, batch by batch.
+    let reused_rows = reused_rows.map(|df| df.sort(["plan_index"], SortMultipleOptions::default().with_maintain_order(true))).transpose()?;
+    let empty = aggregates::to_frame(&[])?;
     let mut rows: Vec<AggregateRow> = Vec::new();
-    let mut row_keys: Vec<Option<String>> = Vec::new();
-    let mut row_artifacts: Vec<String> = Vec::new();
-    for (ix, r) in computed.into_iter().enumerate() {
-        let (r, artifacts) = match r {
-            Some(r) => {
-                let ok = r.iter().all(|x| x.error.is_none());
-                let a = ok.then(|| rc.artifacts(&items[ix], driver_stage.is_some()).join("\n"));
-                (r, a)
+    let mut ok_items: Vec<(String, Vec<(String, String)>)> = Vec::new();
+    journal::write_batches(&out_dir.join("aggregates.parquet"), &empty, |write| {
+        journal::for_each_batch(&spills, reused_rows.as_ref(), |batch| {
+            let agg = batch.drop_many(["plan_index", "item_key", "artifacts"]);
+            if opts.keep_rows {
+                rows.extend(aggregates::from_frame(&agg).map_err(|m| OutputError::Io { path: out_dir.join("aggregates.parquet"), source: std::io::Error::other(m) })?);
             }
-            None => match done.remove(&item_keys[ix]) {
-                Some(d) => (d.rows, Some(d.artifacts.join("\n"))),
-                None => (Vec::new(), None),
-            },
-        };
-        for _ in &r {
-            row_keys.push(artifacts.as_ref().map(|_| item_keys[ix].clone()));
-            row_artifacts.push(artifacts.clone().unwrap_or_default());
-        }
-        rows.extend(r);
-    }
-    let failed_items: usize = {
-        let mut keys: Vec<(&str, &str, &str)> = rows
-            .iter()
-            .filter(|r| r.error.is_some())
-            .map(|r| (r.route_id.as_str(), r.driver_id.as_str(), r.vehicle_id.as_str()))
-            .collect();
-        keys.dedup();
-        keys.len()
-    };
-    let mut df = aggregates::to_frame(&rows)?;
-    output::write_parquet(&out_dir.join("aggregates.parquet"), &mut df)?;
+            if p.output.recording {
+                output::recording::items_of(&agg, &mut ok_items).map_err(|m| OutputError::Io { path: out_dir.join("recording.rrd"), source: std::io::Error::other(m) })?;
+            }
+            write(&agg)
+        })
+    })?;
     if p.output.recording {
-        output::recording::Recording::write_for_rows(&out_dir, &p.name, &rows).map_err(RunError::Plan)?;
+        output::recording::Recording::write_from_dir(&out_dir, &p.name, &ok_items).map_err(RunError::Plan)?;
     }
-    jr.compact_frame(journal::with_keys(df, row_keys, row_artifacts)?, &item_keys)?;
+    jr.compact_batches(&spills, reused_rows.as_ref(), &item_keys)?;
+    drop(reused_rows);
 
     let mut inputs = Vec::new();
     for f in &p.inputs {
