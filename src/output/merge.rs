@@ -183,12 +183,27 @@ pub fn merge(dirs: &[PathBuf], out: &Path) -> Result<MergeReport, String> {
     }
     let mut df = aggregates::to_frame(&rows).map_err(|err| err.to_string())?;
     write_parquet(&out.join("aggregates.parquet"), &mut df).map_err(e)?;
-    let entries: Vec<_> = shards.iter().flat_map(|s| Journal::new(&s.dir).entries()).collect();
-    Journal::new(out).compact(&entries, &[]).map_err(e)?;
+    // The shards' journal parts, put side by side and compacted into one, so
+    // a rerun into the merged directory reuses every item.
+    let journal = Journal::new(out);
+    for old in journal.parts() {
+        let _ = std::fs::remove_file(old);
+    }
+    let jdir = out.join(crate::pipeline::journal::DIR);
+    std::fs::create_dir_all(&jdir).map_err(|err| format!("{}: {err}", jdir.display()))?;
+    for s in &shards {
+        for part in Journal::new(&s.dir).parts() {
+            let name = part.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            place(&part, &jdir.join(format!("shard{}-{name}", s.index))).map_err(e)?;
+        }
+    }
+    journal.compact_batches(&[], None, &[]).map_err(e)?;
 
     let name = shards[0].manifest.get("pipeline").and_then(Value::as_str).unwrap_or("merged").to_string();
     if shards.iter().any(|s| s.dir.join(super::recording::FILE).is_file()) {
-        super::recording::Recording::write_for_rows(out, &name, &rows)?;
+        let mut items = Vec::new();
+        super::recording::items_of(&df, &mut items)?;
+        super::recording::Recording::write_from_dir(out, &name, &items)?;
     }
     let manifest = merged_manifest(&shards);
     let text = serde_json::to_string_pretty(&manifest).unwrap_or_default();

@@ -148,24 +148,6 @@ impl Recording {
         Ok(())
     }
 
-    /// [`write_from_dir`](Self::write_from_dir) for the items that succeeded
-    /// among aggregate rows in plan order.
-    pub fn write_for_rows(out_dir: &Path, pipeline: &str, rows: &[super::aggregates::AggregateRow]) -> Result<PathBuf, String> {
-        let mut routes: Vec<(String, Vec<(String, String)>)> = Vec::new();
-        for r in rows.iter().filter(|r| r.error.is_none()) {
-            let pair = (r.driver_id.clone(), r.vehicle_id.clone());
-            match routes.last_mut() {
-                Some((id, v)) if *id == r.route_id => {
-                    if v.last() != Some(&pair) {
-                        v.push(pair)
-                    }
-                }
-                _ => routes.push((r.route_id.clone(), vec![pair])),
-            }
-        }
-        Self::write_from_dir(out_dir, pipeline, &routes)
-    }
-
     /// The run's recording, built from what the run directory holds: each
     /// route's grid (`routes/`) and each finished item's trajectory, in plan
     /// order. Built at the end of a run from files, it is the same whether

@@ -10,6 +10,12 @@
 //! files, so a journaled item's files are complete; on reading, an item counts
 //! as done only if its key still matches the pipeline and every artifact
 //! still exists. Failed items are never journaled: a rerun retries them.
+//!
+//! Every chunk's rows (failed ones too) are also spilled to
+//! `journal/.spill-<pid>/` while the run goes on; the final
+//! `aggregates.parquet` and the compacted journal are assembled from the
+//! spills in batches ([`for_each_batch`], [`write_batches`]), so no run holds
+//! all its rows in memory.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -18,18 +24,11 @@ use polars::prelude::*;
 
 use super::WorkItem;
 use crate::config::Pipeline;
-use crate::output::aggregates::{self, AggregateRow};
+use crate::output::aggregates;
 use crate::output::manifest::sha256_hex;
 use crate::output::{self, OutputError};
 
 pub const DIR: &str = "journal";
-
-/// An item recorded as done.
-#[derive(Clone, Debug, PartialEq)]
-pub struct Done {
-    pub rows: Vec<AggregateRow>,
-    pub artifacts: Vec<String>,
-}
 
 /// The key of every item of a pipeline: SHA-256 over the tool version, the
 /// stages' resolved configuration, the map dataset, the output switches,
@@ -108,7 +107,8 @@ impl Journal {
         Journal { dir: out_dir.join(DIR), out_dir: out_dir.to_path_buf() }
     }
 
-    fn parts(&self) -> Vec<PathBuf> {
+    /// The parts, in name order (dot names are never parts).
+    pub fn parts(&self) -> Vec<PathBuf> {
         let mut v: Vec<PathBuf> = std::fs::read_dir(&self.dir)
             .into_iter()
             .flatten()
@@ -123,27 +123,7 @@ impl Journal {
         v
     }
 
-    /// Items recorded as done whose key is in `wanted` and whose artifacts
-    /// all exist. An unreadable part is skipped with a warning (its items
-    /// are computed again), never trusted.
-    pub fn load(&self, wanted: &std::collections::HashSet<String>) -> HashMap<String, Done> {
-        let mut done: HashMap<String, Done> = HashMap::new();
-        for part in self.parts() {
-            match read_part(&part) {
-                Ok(entries) => {
-                    for (key, d) in entries {
-                        if wanted.contains(&key) && d.artifacts.iter().all(|a| self.out_dir.join(a).is_file()) {
-                            done.insert(key, d);
-                        }
-                    }
-                }
-                Err(e) => tracing::warn!("ignoring journal part {}: {e}", part.display()),
-            }
-        }
-        done
-    }
-
-    /// [`load`](Self::load) as a table: the rows of the journaled items
+    /// The rows of the journaled items
     /// whose key is in `index` (key → plan position) and whose files all
     /// exist, with a `plan_index` column; and the set of those keys. Parts
     /// are read one at a time and rows stay columnar, so a long run resumed
@@ -192,21 +172,7 @@ impl Journal {
         (concat(frames), done)
     }
 
-    /// Every entry of every readable part (an item in several parts once).
-    pub fn entries(&self) -> Vec<(String, Done)> {
-        let mut seen = std::collections::HashSet::new();
-        let mut out = Vec::new();
-        for part in self.parts() {
-            for (k, d) in read_part(&part).unwrap_or_default() {
-                if seen.insert(k.clone()) {
-                    out.push((k, d));
-                }
-            }
-        }
-        out
-    }
-
-    /// [`compact`](Self::compact) at the end of a run, in batches: this
+    /// Replace every part by one, in batches: this
     /// run's finished rows (from its spills and the reused rows), then the
     /// entries of items outside this run from the old parts, one part at a
     /// time. Then the old parts and the spills are removed.
@@ -252,55 +218,6 @@ impl Journal {
         let name = format!("part-{:020}-{}.parquet", now_ns(), std::process::id());
         output::write_parquet(&self.dir.join(name), &mut part)
     }
-
-    /// Record finished items (one new part).
-    pub fn append(&self, entries: &[(String, Done)]) -> Result<(), OutputError> {
-        if entries.is_empty() {
-            return Ok(());
-        }
-        let name = format!("part-{:020}-{}.parquet", now_ns(), std::process::id());
-        self.write_part(&self.dir.join(name), entries)
-    }
-
-    /// Replace every part by one: `entries` and the entries of items outside
-    /// `this_run` (other `--only` subsets), but nothing else of this run's
-    /// items: they are done as `entries` says.
-    pub fn compact(&self, entries: &[(String, Done)], this_run: &[String]) -> Result<(), OutputError> {
-        let path = self.dir.join("entries");
-        self.compact_frame(entries_frame(&path, entries)?, this_run)
-    }
-
-    /// [`compact`](Self::compact) for a table of finished items' rows (the
-    /// aggregates columns plus `item_key` and `artifacts`, see
-    /// [`with_keys`]). Old parts are read one at a time, so memory holds this
-    /// run's table and one part.
-    pub fn compact_frame(&self, mut ours: DataFrame, this_run: &[String]) -> Result<(), OutputError> {
-        let old = self.parts();
-        let keys: std::collections::HashSet<&str> = this_run.iter().map(String::as_str).collect();
-        for part in &old {
-            let Ok(df) = output::read_parquet(part) else { continue };
-            let Ok(k) = df.column("item_key").and_then(|c| c.str().cloned()) else { continue };
-            let mask: BooleanChunked = k.iter().map(|v| Some(v.is_some_and(|v| !keys.contains(v)))).collect();
-            if let Ok(keep) = df.filter(&mask) {
-                if keep.height() > 0 && keep.schema() == ours.schema() {
-                    let polars = |source| OutputError::Polars { path: part.clone(), source };
-                    ours.vstack_mut_owned(keep).map_err(polars)?;
-                }
-            }
-        }
-        let new = self.dir.join(format!("run-{:020}-{}.parquet", now_ns(), std::process::id()));
-        output::write_parquet(&new, &mut ours)?;
-        for p in old {
-            if p != new {
-                let _ = std::fs::remove_file(p);
-            }
-        }
-        Ok(())
-    }
-
-    fn write_part(&self, path: &Path, entries: &[(String, Done)]) -> Result<(), OutputError> {
-        output::write_parquet(path, &mut entries_frame(path, entries)?)
-    }
 }
 
 /// The aggregates table `df` with the journal's columns: a row's item key
@@ -313,57 +230,14 @@ pub fn with_keys_all(df: DataFrame, keys: Vec<Option<String>>, artifacts: Vec<St
     Ok(df)
 }
 
-/// [`with_keys_all`] without the rows of failed items (what a part keeps).
-pub fn with_keys(df: DataFrame, keys: Vec<Option<String>>, artifacts: Vec<String>) -> Result<DataFrame, OutputError> {
-    let df = with_keys_all(df, keys, artifacts)?;
-    finished_only(&df)
-}
-
 fn finished_only(df: &DataFrame) -> Result<DataFrame, OutputError> {
     let polars = |source| OutputError::Polars { path: PathBuf::from(DIR), source };
     let mask = df.column("item_key").map_err(polars)?.is_not_null();
     df.filter(&mask).map_err(polars)
 }
 
-fn entries_frame(path: &Path, entries: &[(String, Done)]) -> Result<DataFrame, OutputError> {
-    let rows: Vec<AggregateRow> = entries.iter().flat_map(|(_, d)| d.rows.iter().cloned()).collect();
-    let mut keys = Vec::with_capacity(rows.len());
-    let mut arts = Vec::with_capacity(rows.len());
-    for (k, d) in entries {
-        for _ in &d.rows {
-            keys.push(Some(k.clone()));
-            arts.push(d.artifacts.join("\n"));
-        }
-    }
-    let df = aggregates::to_frame(&rows).map_err(|source| OutputError::Polars { path: path.to_path_buf(), source })?;
-    with_keys(df, keys, arts)
-}
-
 fn now_ns() -> u128 {
     std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0)
-}
-
-fn read_part(path: &Path) -> Result<Vec<(String, Done)>, String> {
-    let df = output::read_parquet(path).map_err(|e| e.to_string())?;
-    let rows = aggregates::from_frame(&df)?;
-    let col = |n: &str| -> Result<Vec<String>, String> {
-        let c = df.column(n).map_err(|_| format!("no column `{n}`"))?;
-        let c = c.str().map_err(|_| format!("column `{n}`: expected strings"))?;
-        Ok(c.iter().map(|v| v.unwrap_or_default().to_string()).collect())
-    };
-    let (keys, arts) = (col("item_key")?, col("artifacts")?);
-    // Rows of one item are adjacent (written together).
-    let mut out: Vec<(String, Done)> = Vec::new();
-    for ((row, key), art) in rows.into_iter().zip(keys).zip(arts) {
-        match out.last_mut() {
-            Some((k, d)) if *k == key => d.rows.push(row),
-            _ => {
-                let artifacts = art.split('\n').filter(|s| !s.is_empty()).map(str::to_string).collect();
-                out.push((key, Done { rows: vec![row], artifacts }));
-            }
-        }
-    }
-    Ok(out)
 }
 
 /// Stack frames of one schema (None for none).
