@@ -111,4 +111,26 @@ if [ ! -f /usr/share/fonts/truetype/dejavu/DejaVuSans.ttf ] && [ ! -f "$FONT" ];
   mkdir -p "$(dirname "$FONT")" && mv "$tmp/x/matplotlib/mpl-data/fonts/ttf/DejaVuSans.ttf" "$FONT" && rm -rf "$tmp"
 fi
 
+# Eclipse SUMO for the driver traces (`just drivers`), only when asked:
+# `scripts/setup.sh sumo`. The wheel (~150 MB) carries sumo, netconvert and
+# randomTrips.py; osmium (Debian's osmium-tool) turns the .pbf into the
+# .osm that netconvert reads.
+if [ "${1:-}" = sumo ]; then
+  SUMO_VERSION=1.28.0
+  SVENV="$HOME_DIR/sumo-venv"
+  if [ ! -f "$SVENV/.eclipse-sumo-$SUMO_VERSION" ]; then
+    log "Eclipse SUMO $SUMO_VERSION → $SVENV"
+    python3 -m venv "$SVENV"
+    "$SVENV/bin/python" -m pip install --quiet --disable-pip-version-check "eclipse-sumo==$SUMO_VERSION"
+    touch "$SVENV/.eclipse-sumo-$SUMO_VERSION"
+  fi
+  if ! command -v osmium >/dev/null 2>&1; then
+    SUDO=""; [ "$(id -u)" != 0 ] && SUDO=sudo
+    log "apt: osmium-tool"
+    $SUDO env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends osmium-tool >&2 \
+      || { $SUDO env DEBIAN_FRONTEND=noninteractive apt-get update -qq >&2 && \
+           $SUDO env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends osmium-tool >&2; }
+  fi
+fi
+
 log "ok ($HOME_DIR)"

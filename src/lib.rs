@@ -19,4 +19,5 @@ pub mod report;
 pub mod services;
 pub mod sources;
 pub mod stages;
+pub mod training;
 pub mod vehicle;

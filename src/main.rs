@@ -10,6 +10,8 @@ use bev_batch::config::load_pipeline;
 use bev_batch::pipeline::{self, plan, RunOptions};
 use bev_batch::report;
 
+mod train_cmd;
+
 /// Exit codes: 0 ok, 1 invalid pipeline or fatal error, 3 run finished with failed items.
 const EXIT_INVALID: u8 = 1;
 const EXIT_ITEMS_FAILED: u8 = 3;
@@ -106,6 +108,13 @@ enum Command {
     Inspect { file: PathBuf },
     /// Check driver models against the contract and print what they declare.
     Model { files: Vec<PathBuf> },
+    /// Recorded trips (CSV / Parquet GPS traces with speed, SUMO FCD) →
+    /// map-matched training data on the 1 m grid, split by route.
+    Ingest(train_cmd::IngestArgs),
+    /// Train a driver model (the paper's BiLSTM) and export it to ONNX.
+    Train(train_cmd::TrainArgs),
+    /// Evaluate driver models on their drivers' held-out test trips.
+    Evaluate(train_cmd::EvaluateArgs),
     /// Build and serve local Valhalla tiles.
     Valhalla {
         #[command(subcommand)]
@@ -209,6 +218,9 @@ fn main() -> ExitCode {
         Command::Route { from, to, output, tiles, url } => route_cmd(from, to, &output, tiles, url),
         Command::Valhalla { command } => valhalla_cmd(command),
         Command::Model { files } => model_cmd(&files),
+        Command::Ingest(a) => train_cmd::ingest_cmd(a),
+        Command::Train(a) => train_cmd::train_cmd(a),
+        Command::Evaluate(a) => train_cmd::evaluate_cmd(a),
         Command::Report { dir } => match bev_batch::output::fleet_report::write(&dir) {
             Ok(()) => {
                 println!("{}", dir.join("report.html").display());

@@ -115,7 +115,7 @@ pub fn od_key(dataset: &str, from: (f64, f64), to: (f64, f64)) -> String {
     cache::key("route", dataset, "auto", &[from, to])
 }
 
-fn route_frame(pts: &[(f64, f64)]) -> PolarsResult<DataFrame> {
+pub fn route_frame(pts: &[(f64, f64)]) -> PolarsResult<DataFrame> {
     DataFrame::new(
         pts.len(),
         vec![

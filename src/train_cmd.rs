@@ -1,0 +1,300 @@
+//! The training commands of the CLI: `ingest`, `train`, `evaluate`.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use clap::Args;
+
+use bev_batch::config::load_pipeline;
+use bev_batch::training::{evaluate, ingest, recorded, train};
+
+#[derive(Args)]
+pub struct IngestArgs {
+    /// A pipeline whose `valhalla:`, `cache:` and route-phase stages
+    /// (features, reference, pid) process the trips (its routes are ignored).
+    pipeline: PathBuf,
+    /// Recorded trips, `[DRIVER=]PATH` (.csv or .parquet; ours or SUMO FCD).
+    /// DRIVER names the driver when the file has no driver column.
+    #[arg(long, required = true, num_args = 1..)]
+    trips: Vec<String>,
+    /// Output directory: `<driver>.parquet` per driver and `trips.csv`.
+    #[arg(long)]
+    out: PathBuf,
+    /// Seed of the train / validation / test split (by trip id).
+    #[arg(long, default_value_t = 7)]
+    seed: u64,
+    #[arg(long, short)]
+    jobs: Option<usize>,
+    #[arg(long)]
+    quiet: bool,
+}
+
+#[derive(Args)]
+pub struct TrainArgs {
+    /// Datasets written by `bev-batch ingest` (files, or directories of them).
+    #[arg(long, required = true, num_args = 1..)]
+    data: Vec<PathBuf>,
+    /// The ONNX model to write (the best epoch, in the driver-model contract).
+    #[arg(long)]
+    out: PathBuf,
+    /// Train on these drivers only (default: every driver in the data).
+    #[arg(long, num_args = 1..)]
+    drivers: Vec<String>,
+    /// `bev_batch.driver_id` of the model (default: the file stem of --out).
+    #[arg(long)]
+    driver_id: Option<String>,
+    /// Fine-tune from this model (one written by `bev-batch train`).
+    #[arg(long)]
+    init: Option<PathBuf>,
+    #[arg(long, default_value_t = 30)]
+    epochs: usize,
+    /// Epochs without a better validation loss before stopping.
+    #[arg(long, default_value_t = 3)]
+    patience: usize,
+    #[arg(long, default_value_t = 64)]
+    batch: usize,
+    #[arg(long, default_value_t = 1e-4)]
+    lr: f64,
+    /// Windows drawn per epoch (default: all training windows).
+    #[arg(long)]
+    windows_per_epoch: Option<usize>,
+    /// Validation windows, a fixed seeded subset (default: all).
+    #[arg(long)]
+    val_windows: Option<usize>,
+    /// Use only each driver's first N training trips.
+    #[arg(long)]
+    max_train_trips: Option<usize>,
+    #[arg(long, default_value_t = 7)]
+    seed: u64,
+    /// Continue from the checkpoint of an interrupted run.
+    #[arg(long)]
+    resume: bool,
+    /// Where checkpoints go (default: `<out>.ckpt/`).
+    #[arg(long)]
+    checkpoint_dir: Option<PathBuf>,
+    /// Stop after the epoch that crosses this many minutes.
+    #[arg(long)]
+    time_budget_min: Option<f64>,
+    #[arg(long)]
+    quiet: bool,
+}
+
+#[derive(Args)]
+pub struct EvaluateArgs {
+    /// A pipeline naming the drivers (id → personalized model), the vehicle
+    /// (its first) and the driver / energy stage settings.
+    pipeline: PathBuf,
+    /// Datasets written by `bev-batch ingest` (files, or directories of them).
+    #[arg(long, required = true, num_args = 1..)]
+    data: Vec<PathBuf>,
+    /// The generic model every driver is also evaluated with.
+    #[arg(long)]
+    generic: PathBuf,
+    /// Markdown report to write.
+    #[arg(long)]
+    out: PathBuf,
+    /// Per-trip metrics as Parquet.
+    #[arg(long)]
+    table: Option<PathBuf>,
+}
+
+fn fail(msg: impl std::fmt::Display) -> ExitCode {
+    eprintln!("error: {msg}");
+    ExitCode::from(1)
+}
+
+/// Dataset files: the given files, and the `.parquet` files of given dirs.
+fn data_files(paths: &[PathBuf]) -> Result<Vec<PathBuf>, String> {
+    let mut out = Vec::new();
+    for p in paths {
+        if p.is_dir() {
+            let mut v: Vec<PathBuf> = std::fs::read_dir(p)
+                .map_err(|e| format!("{}: {e}", p.display()))?
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|f| f.extension().is_some_and(|x| x == "parquet"))
+                .collect();
+            v.sort();
+            if v.is_empty() {
+                return Err(format!("{}: no .parquet datasets in this directory", p.display()));
+            }
+            out.extend(v);
+        } else if p.exists() {
+            out.push(p.clone());
+        } else {
+            return Err(format!("{}: no such file", p.display()));
+        }
+    }
+    Ok(out)
+}
+
+pub fn ingest_cmd(a: IngestArgs) -> ExitCode {
+    let p = match load_pipeline(&a.pipeline) {
+        Ok(p) => p,
+        Err(e) => return fail(e),
+    };
+    let mut trips = Vec::new();
+    let mut unreadable = 0;
+    for spec in &a.trips {
+        let (driver, path) = match spec.split_once('=') {
+            Some((d, f)) if !d.is_empty() && !d.contains('/') => (Some(d), Path::new(f)),
+            _ => (None, Path::new(spec.as_str())),
+        };
+        match recorded::read(path, driver) {
+            Ok(t) => trips.extend(t),
+            Err(e) => {
+                eprintln!("error: {e}");
+                unreadable += 1;
+            }
+        }
+    }
+    if trips.is_empty() {
+        return fail("no trips read");
+    }
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(a.jobs.unwrap_or(0)).build();
+    let run = || ingest::ingest(&p, &trips, &ingest::MatchLimits::default(), a.seed, &a.out, !a.quiet && std::io::IsTerminal::is_terminal(&std::io::stderr()));
+    let res = match pool {
+        Ok(pool) => pool.install(run),
+        Err(e) => return fail(e),
+    };
+    match res {
+        Ok(outcomes) => {
+            let mut by: BTreeMap<(String, &str), usize> = BTreeMap::new();
+            let mut reasons: BTreeMap<String, usize> = BTreeMap::new();
+            for o in &outcomes {
+                *by.entry((o.driver.clone(), if o.rejected.is_some() { "rejected" } else { "accepted" })).or_default() += 1;
+                if let Some(r) = &o.rejected {
+                    // Group reasons by their text before the first number.
+                    let key: String = r.split(|c: char| c.is_ascii_digit()).next().unwrap_or(r).trim().to_string();
+                    *reasons.entry(key).or_default() += 1;
+                }
+            }
+            let drivers: std::collections::BTreeSet<&String> = outcomes.iter().map(|o| &o.driver).collect();
+            for d in drivers {
+                let acc = by.get(&(d.clone(), "accepted")).copied().unwrap_or(0);
+                let rej = by.get(&(d.clone(), "rejected")).copied().unwrap_or(0);
+                println!("{d}: {acc} trips accepted, {rej} rejected → {}", a.out.join(format!("{d}.parquet")).display());
+            }
+            for (r, n) in reasons {
+                println!("  rejected {n}×: {r}…");
+            }
+            println!("per trip: {}", a.out.join("trips.csv").display());
+            if unreadable > 0 {
+                ExitCode::from(3)
+            } else {
+                ExitCode::SUCCESS
+            }
+        }
+        Err(e) => fail(e),
+    }
+}
+
+pub fn train_cmd(a: TrainArgs) -> ExitCode {
+    let data = match data_files(&a.data) {
+        Ok(d) => d,
+        Err(e) => return fail(e),
+    };
+    let mut o = train::TrainOptions::new(data, a.out.clone());
+    if let Some(d) = a.driver_id {
+        o.driver_id = d;
+    }
+    o.drivers = a.drivers;
+    o.init = a.init;
+    o.epochs = a.epochs;
+    o.patience = a.patience.max(1);
+    o.batch = a.batch.max(1);
+    o.lr = a.lr;
+    o.windows_per_epoch = a.windows_per_epoch;
+    o.val_windows = a.val_windows;
+    o.max_train_trips = a.max_train_trips;
+    o.seed = a.seed;
+    o.resume = a.resume;
+    o.time_budget_min = a.time_budget_min;
+    o.progress = !a.quiet && std::io::IsTerminal::is_terminal(&std::io::stderr());
+    if let Some(c) = a.checkpoint_dir {
+        o.checkpoint_dir = c;
+    }
+    match train::train(&o) {
+        Ok(s) => {
+            println!(
+                "{}: best epoch {} of {} (validation loss {:.4}, RMSE {:.2} km/h; {}), {} training windows, {:.0} s",
+                o.out.display(),
+                s.best_epoch,
+                s.epochs_run,
+                s.best_val_loss,
+                s.best_val_rmse_kph,
+                s.stopped,
+                s.windows_train,
+                s.wall_s
+            );
+            ExitCode::SUCCESS
+        }
+        Err(e) => fail(e),
+    }
+}
+
+pub fn evaluate_cmd(a: EvaluateArgs) -> ExitCode {
+    let p = match load_pipeline(&a.pipeline) {
+        Ok(p) => p,
+        Err(e) => return fail(e),
+    };
+    let data = match data_files(&a.data) {
+        Ok(d) => d,
+        Err(e) => return fail(e),
+    };
+    let trips = match evaluate::load(&data) {
+        Ok(t) => t,
+        Err(e) => return fail(e),
+    };
+    let load = |path: &Path| bev_batch::driver::DriverModel::load(path, 2);
+    let mut models = BTreeMap::new();
+    for d in &p.drivers {
+        let Some(m) = &d.model else { continue };
+        match load(m) {
+            Ok(x) => {
+                models.insert(d.id.clone(), x);
+            }
+            Err(e) => return fail(e),
+        }
+    }
+    let generic = match load(&a.generic) {
+        Ok(g) => g,
+        Err(e) => return fail(e),
+    };
+    let params = p
+        .stages
+        .iter()
+        .find_map(|s| match &s.config {
+            bev_batch::stages::StageConfig::Driver(d) => Some(d.clone()),
+            _ => None,
+        })
+        .unwrap_or_default();
+    let rows = match evaluate::evaluate(&p, &trips, &models, &generic, &params) {
+        Ok(r) => r,
+        Err(e) => return fail(e),
+    };
+    let vehicle = p.vehicles.first().map(|v| v.id.clone()).unwrap_or_default();
+    let header = format!(
+        "Test split of {} ({} trips), vehicle `{vehicle}`, models: {}; generic {}.\n",
+        data.iter().map(|d| d.display().to_string()).collect::<Vec<_>>().join(", "),
+        rows.len(),
+        p.drivers.iter().filter_map(|d| d.model.as_ref().map(|m| format!("{} = {}", d.id, m.display()))).collect::<Vec<_>>().join(", "),
+        a.generic.display()
+    );
+    let md = evaluate::report(&rows, &header);
+    print!("{md}");
+    if let Err(e) = std::fs::write(&a.out, &md) {
+        return fail(format!("{}: {e}", a.out.display()));
+    }
+    if let Some(t) = &a.table {
+        match evaluate::table(&rows) {
+            Ok(mut df) => {
+                if let Err(e) = bev_batch::output::write_parquet(t, &mut df) {
+                    return fail(e);
+                }
+            }
+            Err(e) => return fail(e),
+        }
+    }
+    ExitCode::SUCCESS
+}

@@ -1,0 +1,292 @@
+//! `bev-batch evaluate`: driver models against the drivers' own held-out
+//! trips (the `test` split, routes never seen in training).
+//!
+//! Per driver and profile (the driver's personalized model, the generic
+//! model, the PID profile; the true trace as reference): speed MAE and RMSE
+//! in km/h over the metres a model predicts (from metre s_P on), Wh/km of the
+//! profile through the *same* kinematics and VT-CPEM stages and vehicle, the
+//! minimum speed within 20 m of each traffic signal, and whether the drivers'
+//! predicted Wh/km rank as their true Wh/km do.
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+
+use polars::prelude::*;
+
+use super::dataset::{self, Split, Trip};
+use crate::config::Pipeline;
+use crate::driver::batch::accel_and_time;
+use crate::driver::DriverModel;
+use crate::frames::ItemData;
+use crate::stages::driver::{run_batched, DriverParams, PREDICTED};
+use crate::stages::features::GRID;
+use crate::stages::{StageConfig, StageContext};
+
+/// Radius around a signal in which the minimum speed is taken, m.
+pub const SIGNAL_RADIUS_M: usize = 20;
+
+/// Metrics of one profile on one trip.
+#[derive(Clone, Debug, Default)]
+pub struct ProfileMetrics {
+    pub mae_kph: f64,
+    pub rmse_kph: f64,
+    pub wh_per_km: f64,
+    /// Minimum speed near each signal, km/h.
+    pub signal_min_kph: Vec<f64>,
+    pub metres: usize,
+}
+
+/// One row of the per-trip table.
+#[derive(Clone, Debug)]
+pub struct TripEval {
+    pub driver: String,
+    pub trip: String,
+    /// "true", "personalized", "generic", "pid".
+    pub profiles: BTreeMap<&'static str, ProfileMetrics>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum EvalError {
+    #[error("{0}")]
+    Invalid(String),
+}
+
+pub const PROFILES: [&str; 4] = ["true", "personalized", "generic", "pid"];
+
+/// Energy of a speed profile on a trip's grid, through the pipeline's
+/// `kinematics` and `energy` stages with `profile: predicted`.
+fn energy_of(p: &Pipeline, item: &ItemData, v: &[f64], time_s: Option<Vec<f64>>, ctx: &StageContext<'_>) -> Result<f64, String> {
+    let mut it = ItemData::default();
+    let d = item.f64s(GRID, "distance_m").map_err(|e| e.to_string())?;
+    let grade = item.f64s(GRID, "grade").map_err(|e| e.to_string())?;
+    let (_, t) = accel_and_time(&d, v, 0.1);
+    let df = DataFrame::new(
+        d.len(),
+        vec![
+            Column::new("time_s".into(), time_s.unwrap_or(t)),
+            Column::new("speed_mps".into(), v.to_vec()),
+            Column::new("grade".into(), grade),
+            Column::new("distance_grid_m".into(), d),
+        ],
+    )
+    .map_err(|e| e.to_string())?;
+    it.frames.insert(PREDICTED.into(), df);
+    let kin = StageConfig::Kinematics(serde_json::from_value(serde_json::json!({"profile": PREDICTED})).map_err(|e| e.to_string())?);
+    let energy = p
+        .stages
+        .iter()
+        .find_map(|s| match &s.config {
+            StageConfig::Energy(e) => {
+                let mut e = e.clone();
+                e.profile = PREDICTED.into();
+                Some(StageConfig::Energy(e))
+            }
+            _ => None,
+        })
+        .ok_or("the pipeline has no energy stage")?;
+    kin.run(ctx, &mut it).map_err(|e| e.to_string())?;
+    energy.run(ctx, &mut it).map_err(|e| e.to_string())?;
+    it.summaries.get(PREDICTED).and_then(|s| s.wh_per_km).ok_or_else(|| "no Wh/km (zero distance?)".to_string())
+}
+
+fn metrics(v: &[f64], truth: &[f64], from: usize, signals: &[usize]) -> ProfileMetrics {
+    let (mut ae, mut se, mut n) = (0.0, 0.0, 0usize);
+    for i in from..v.len().min(truth.len()) {
+        let e = (v[i] - truth[i]) * 3.6;
+        ae += e.abs();
+        se += e * e;
+        n += 1;
+    }
+    let near = |i: usize| {
+        let (lo, hi) = (i.saturating_sub(SIGNAL_RADIUS_M), (i + SIGNAL_RADIUS_M).min(v.len() - 1));
+        v[lo..=hi].iter().cloned().fold(f64::INFINITY, f64::min) * 3.6
+    };
+    ProfileMetrics {
+        mae_kph: ae / n.max(1) as f64,
+        rmse_kph: (se / n.max(1) as f64).sqrt(),
+        wh_per_km: f64::NAN,
+        signal_min_kph: signals.iter().map(|&i| near(i)).collect(),
+        metres: n,
+    }
+}
+
+/// Signal positions: the first metre of each run of `traffic_signal`.
+fn signals(item: &ItemData) -> Vec<usize> {
+    let s = item.bools(GRID, "traffic_signal").unwrap_or_default();
+    (0..s.len()).filter(|&i| s[i] && (i == 0 || !s[i - 1])).collect()
+}
+
+/// Evaluate every test trip of the drivers the pipeline names. `models`
+/// maps driver id → personalized model; `generic` runs for all.
+pub fn evaluate(
+    p: &Pipeline,
+    trips: &[Trip],
+    models: &BTreeMap<String, DriverModel>,
+    generic: &DriverModel,
+    params: &DriverParams,
+) -> Result<Vec<TripEval>, EvalError> {
+    let vehicle = &p.vehicles.first().ok_or_else(|| EvalError::Invalid("the pipeline names no vehicle".into()))?.vehicle;
+    let services = crate::services::Services::new(None, p.cache_dir.clone(), false);
+    let ctx = StageContext { vehicle: Some(vehicle), services: &services };
+    let mut out = Vec::new();
+    for (driver, model) in models {
+        let test: Vec<&Trip> = trips.iter().filter(|t| &t.driver == driver && t.split == Split::Test).collect();
+        if test.is_empty() {
+            tracing::warn!("no test trips of driver `{driver}` in the data; not evaluated");
+            continue;
+        }
+        let items: Vec<&ItemData> = test.iter().map(|t| &t.item).collect();
+        let (own, _) = run_batched(params, model, &items);
+        let (gen, _) = run_batched(params, generic, &items);
+        let from = model.contract.past_m;
+        for (k, t) in test.iter().enumerate() {
+            let sig = signals(&t.item);
+            let mut profiles = BTreeMap::new();
+            let time_true = t.item.f64s(GRID, "time_true_s").ok();
+            let pid = t.item.f64s(GRID, "v_pid_mps").map_err(|e| EvalError::Invalid(e.to_string()))?;
+            let pred = |r: &Result<ItemData, String>| -> Result<Vec<f64>, EvalError> {
+                let it = r.as_ref().map_err(|e| EvalError::Invalid(format!("trip {}: {e}", t.trip)))?;
+                it.f64s(PREDICTED, "speed_mps").map_err(|e| EvalError::Invalid(e.to_string()))
+            };
+            let series: [(&'static str, Vec<f64>, Option<Vec<f64>>); 4] = [
+                ("true", t.v_true_mps.clone(), time_true),
+                ("personalized", pred(&own[k])?, None),
+                ("generic", pred(&gen[k])?, None),
+                ("pid", pid, None),
+            ];
+            for (name, v, time) in series {
+                let mut m = metrics(&v, &t.v_true_mps, from, &sig);
+                m.wh_per_km = energy_of(p, &t.item, &v, time, &ctx).map_err(|e| EvalError::Invalid(format!("trip {}: {e}", t.trip)))?;
+                profiles.insert(name, m);
+            }
+            out.push(TripEval { driver: driver.clone(), trip: t.trip.clone(), profiles });
+        }
+    }
+    if out.is_empty() {
+        let known: std::collections::BTreeSet<&str> = trips.iter().map(|t| t.driver.as_str()).collect();
+        return Err(EvalError::Invalid(format!(
+            "none of the pipeline's drivers ({}) has test trips in the data (drivers there: {})",
+            models.keys().cloned().collect::<Vec<_>>().join(", "),
+            known.into_iter().collect::<Vec<_>>().join(", ")
+        )));
+    }
+    Ok(out)
+}
+
+fn mean(xs: impl Iterator<Item = f64>) -> f64 {
+    let (mut s, mut n) = (0.0, 0usize);
+    for x in xs {
+        s += x;
+        n += 1;
+    }
+    if n == 0 {
+        f64::NAN
+    } else {
+        s / n as f64
+    }
+}
+
+/// Per driver and profile: (MAE, RMSE, Wh/km, Wh/km error %, mean signal min, share of signals stopped at).
+pub fn summarize(rows: &[TripEval]) -> BTreeMap<String, BTreeMap<&'static str, [f64; 6]>> {
+    let mut out: BTreeMap<String, BTreeMap<&'static str, [f64; 6]>> = BTreeMap::new();
+    let drivers: Vec<String> = rows.iter().map(|r| r.driver.clone()).collect::<std::collections::BTreeSet<_>>().into_iter().collect();
+    for d in drivers {
+        let rs: Vec<&TripEval> = rows.iter().filter(|r| r.driver == d).collect();
+        let truth = mean(rs.iter().map(|r| r.profiles["true"].wh_per_km));
+        for name in PROFILES {
+            let ms: Vec<&ProfileMetrics> = rs.iter().map(|r| &r.profiles[name]).collect();
+            let whk = mean(ms.iter().map(|m| m.wh_per_km));
+            let sig: Vec<f64> = ms.iter().flat_map(|m| m.signal_min_kph.iter().cloned()).collect();
+            out.entry(d.clone()).or_default().insert(
+                name,
+                [
+                    mean(ms.iter().map(|m| m.mae_kph)),
+                    // RMSE over all metres of all trips.
+                    (ms.iter().map(|m| m.rmse_kph.powi(2) * m.metres as f64).sum::<f64>() / ms.iter().map(|m| m.metres as f64).sum::<f64>().max(1.0)).sqrt(),
+                    whk,
+                    mean(rs.iter().map(|r| (r.profiles[name].wh_per_km - r.profiles["true"].wh_per_km) / r.profiles["true"].wh_per_km * 100.0)),
+                    mean(sig.iter().cloned()),
+                    if sig.is_empty() { f64::NAN } else { sig.iter().filter(|&&x| x < 1.8).count() as f64 / sig.len() as f64 },
+                ],
+            );
+            let _ = truth;
+        }
+    }
+    out
+}
+
+/// Order of drivers by a profile's mean Wh/km (lowest first).
+pub fn ranking(s: &BTreeMap<String, BTreeMap<&'static str, [f64; 6]>>, profile: &str) -> Vec<String> {
+    let mut v: Vec<(String, f64)> = s.iter().map(|(d, m)| (d.clone(), m[profile][2])).collect();
+    v.sort_by(|a, b| a.1.total_cmp(&b.1));
+    v.into_iter().map(|x| x.0).collect()
+}
+
+/// The Markdown report.
+pub fn report(rows: &[TripEval], header: &str) -> String {
+    let s = summarize(rows);
+    let mut md = String::new();
+    let _ = writeln!(md, "{header}");
+    let _ = writeln!(md, "| driver | profile | test trips | speed MAE km/h | speed RMSE km/h | Wh/km | Wh/km vs true | min speed near signals km/h | signals stopped at |");
+    let _ = writeln!(md, "|---|---|---|---|---|---|---|---|---|");
+    for (d, m) in &s {
+        let n = rows.iter().filter(|r| &r.driver == d).count();
+        for name in PROFILES {
+            let x = m[name];
+            let (mae, rmse, err) = if name == "true" {
+                ("–".into(), "–".into(), "–".into())
+            } else {
+                (format!("{:.2}", x[0]), format!("{:.2}", x[1]), format!("{:+.1} %", x[3]))
+            };
+            let _ = writeln!(md, "| {d} | {name} | {n} | {mae} | {rmse} | {:.1} | {err} | {:.1} | {:.0} % |", x[2], x[4], x[5] * 100.0);
+        }
+    }
+    let _ = writeln!(md);
+    let truth = ranking(&s, "true");
+    let _ = writeln!(md, "Drivers by true Wh/km (lowest first): {}.", truth.join(" < "));
+    for name in ["personalized", "generic", "pid"] {
+        let r = ranking(&s, name);
+        let _ = writeln!(
+            md,
+            "- {name}: {} — {}",
+            r.join(" < "),
+            if r == truth { "same order as the true traces" } else { "**differs** from the true order" }
+        );
+    }
+    md
+}
+
+/// The per-trip table (one row per trip and profile).
+pub fn table(rows: &[TripEval]) -> PolarsResult<DataFrame> {
+    let (mut d, mut t, mut p, mut mae, mut rmse, mut whk, mut sig) = (vec![], vec![], vec![], vec![], vec![], vec![], vec![]);
+    for r in rows {
+        for name in PROFILES {
+            let m = &r.profiles[name];
+            d.push(r.driver.clone());
+            t.push(r.trip.clone());
+            p.push(name.to_string());
+            mae.push(m.mae_kph);
+            rmse.push(m.rmse_kph);
+            whk.push(m.wh_per_km);
+            sig.push(mean(m.signal_min_kph.iter().cloned()));
+        }
+    }
+    let n = d.len();
+    DataFrame::new(
+        n,
+        vec![
+            Column::new("driver_id".into(), d),
+            Column::new("trip_id".into(), t),
+            Column::new("profile".into(), p),
+            Column::new("speed_mae_kph".into(), mae),
+            Column::new("speed_rmse_kph".into(), rmse),
+            Column::new("wh_per_km".into(), whk),
+            Column::new("signal_min_speed_kph".into(), sig),
+        ],
+    )
+}
+
+/// Re-exported for the CLI: load datasets.
+pub fn load(paths: &[std::path::PathBuf]) -> Result<Vec<Trip>, dataset::DataError> {
+    dataset::load(paths)
+}

@@ -1,0 +1,388 @@
+//! Recorded trips → training data on the 1 m feature grid.
+//!
+//! Each trip's GPS points are map-matched by the pipeline's own route-phase
+//! stages (features → reference → PID), so a training row holds exactly the
+//! columns the driver stage reads at inference, plus the driver's recorded
+//! speed aligned to the grid:
+//!
+//! Writes `<out>/<driver>.parquet`, one row per metre of each accepted trip:
+//! every `grid` column of the route phase (`distance_m` m, `v_pid_mps` m/s,
+//! `a_pid_mps2` m/s², the road features …) and `trip_id`, `driver_id`,
+//! `split` (`train` / `validation` / `test`), `v_true_mps` (m/s),
+//! `a_true_mps2` (v·dv/ds, m/s²), `time_true_s` (s); and `<out>/trips.csv`,
+//! one line per trip read, accepted or rejected with the reason.
+//!
+//! Each recorded sample is placed on the grid where its position projects
+//! onto the matched route (searched forward from the previous sample, and
+//! never backwards, so a standstill stays at one metre); its speed is the
+//! recorded one, never a difference of positions, so GPS noise moves a
+//! sample by metres but cannot make the speed jump. The integral of the
+//! recorded speed (odometer) checks the match: its total against the
+//! matched length, and its course against the projections.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use polars::prelude::*;
+use rayon::prelude::*;
+use sha2::{Digest, Sha256};
+
+use super::recorded::RecordedTrip;
+use crate::config::Pipeline;
+use crate::driver::batch::accel_and_time;
+use crate::features::geometry::haversine_m;
+use crate::frames::ItemData;
+use crate::services::Services;
+use crate::stages::features::GRID;
+use crate::stages::StageContext;
+
+/// Acceptance thresholds of a match.
+#[derive(Clone, Debug)]
+pub struct MatchLimits {
+    /// Largest median distance of the points from the matched route, m.
+    pub median_offset_m: f64,
+    /// Largest distance of any point from the matched route, m.
+    pub max_offset_m: f64,
+    /// Largest relative difference of recorded and matched length.
+    pub length_tolerance: f64,
+    /// Largest disagreement of projected and integrated distance, m.
+    pub max_slip_m: f64,
+    /// Shortest usable trip, m (a window needs past + future metres).
+    pub min_length_m: f64,
+    /// Spacing of the points handed to map matching, m.
+    pub point_spacing_m: f64,
+}
+
+impl Default for MatchLimits {
+    fn default() -> Self {
+        MatchLimits { median_offset_m: 8.0, max_offset_m: 50.0, length_tolerance: 0.08, max_slip_m: 100.0, min_length_m: 200.0, point_spacing_m: std::env::var("BEV_SPACING").ok().and_then(|s| s.parse().ok()).unwrap_or(5.0) }
+    }
+}
+
+/// What happened to one trip.
+#[derive(Clone, Debug, Default)]
+pub struct TripOutcome {
+    pub driver: String,
+    pub trip: String,
+    pub file: String,
+    pub split: String,
+    pub samples: usize,
+    pub duration_s: f64,
+    pub recorded_m: f64,
+    pub matched_m: f64,
+    pub median_offset_m: f64,
+    pub max_offset_m: f64,
+    /// `None` when accepted.
+    pub rejected: Option<String>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum IngestError {
+    #[error("{0}")]
+    Input(String),
+    #[error("{path}: {message}")]
+    Write { path: PathBuf, message: String },
+}
+
+/// Train / validation / test by route: the distinct trip ids, ordered by a
+/// seeded hash, split 70 / 15 / 15. Every driver who drove a trip gets the
+/// same split for it, so test routes are never seen in training.
+pub fn splits(trips: &[RecordedTrip], seed: u64) -> BTreeMap<String, &'static str> {
+    let mut ids: Vec<&str> = trips.iter().map(|t| t.trip.as_str()).collect();
+    ids.sort_unstable();
+    ids.dedup();
+    let h = |id: &str| Sha256::digest(format!("bev-batch split {seed} {id}").as_bytes());
+    ids.sort_by_cached_key(|id| h(id));
+    let n = ids.len();
+    let n_train = (n as f64 * 0.70).round() as usize;
+    let n_val = (n as f64 * 0.15).round() as usize;
+    ids.iter()
+        .enumerate()
+        .map(|(k, id)| (id.to_string(), if k < n_train { "train" } else if k < n_train + n_val { "validation" } else { "test" }))
+        .collect()
+}
+
+/// Points handed to map matching: one every `spacing_m` of travel.
+fn match_points(t: &RecordedTrip, spacing_m: f64) -> Vec<(f64, f64)> {
+    let mut pts: Vec<(f64, f64)> = Vec::new();
+    for i in 0..t.lat.len() {
+        let p = (t.lat[i], t.lon[i]);
+        match pts.last() {
+            Some(&q) if haversine_m(q, p) < spacing_m => {}
+            _ => pts.push(p),
+        }
+    }
+    pts
+}
+
+/// Trapezoidal distance of the recorded speed, m, per sample.
+fn odometer(t: &RecordedTrip) -> Vec<f64> {
+    let mut s = vec![0.0; t.time_s.len()];
+    for i in 1..s.len() {
+        s[i] = s[i - 1] + 0.5 * (t.speed_mps[i] + t.speed_mps[i - 1]) * (t.time_s[i] - t.time_s[i - 1]);
+    }
+    s
+}
+
+/// Distance along the grid of each point, searched forward from the last
+/// one (a route may pass a place twice), and the point's offset, m.
+fn project(lat: &[f64], lon: &[f64], pts: &[(f64, f64)], window_m: usize) -> Vec<(f64, f64)> {
+    let mut from = 0usize;
+    pts.iter()
+        .map(|&p| {
+            let to = (from + window_m).min(lat.len());
+            let (mut best, mut bd) = (from, f64::INFINITY);
+            for k in from..to {
+                let d = haversine_m(p, (lat[k], lon[k]));
+                if d < bd {
+                    bd = d;
+                    best = k;
+                }
+            }
+            from = best;
+            (best as f64 + refine(lat, lon, best, p), bd)
+        })
+        .collect()
+}
+
+/// Sub-metre offset of `p` from grid point `k` along the route: its
+/// projection onto the neighbouring segments, in a local flat frame.
+fn refine(lat: &[f64], lon: &[f64], k: usize, p: (f64, f64)) -> f64 {
+    let kx = (p.0.to_radians().cos()) * 111_320.0;
+    let xy = |i: usize| ((lon[i] - p.1) * kx, (lat[i] - p.0) * 110_540.0);
+    let along = |a: usize, b: usize| {
+        let ((ax, ay), (bx, by)) = (xy(a), xy(b));
+        let (dx, dy) = (bx - ax, by - ay);
+        let l2 = dx * dx + dy * dy;
+        if l2 > 0.0 { (-(ax * dx + ay * dy) / l2).clamp(0.0, 1.0) } else { 0.0 }
+    };
+    if k + 1 < lat.len() && along(k, k + 1) > 0.0 {
+        along(k, k + 1)
+    } else if k > 0 {
+        along(k - 1, k) - 1.0
+    } else {
+        0.0
+    }
+}
+
+/// Run the pipeline's route-phase stages on one trip and align its speed.
+fn one_trip(p: &Pipeline, services: &Services, lim: &MatchLimits, trip: &RecordedTrip, split: &str) -> (TripOutcome, Option<DataFrame>) {
+    let mut o = TripOutcome {
+        driver: trip.driver.clone(),
+        trip: trip.trip.clone(),
+        file: trip.file.clone(),
+        split: split.to_string(),
+        samples: trip.time_s.len(),
+        duration_s: trip.time_s.last().copied().unwrap_or(0.0) - trip.time_s.first().copied().unwrap_or(0.0),
+        ..Default::default()
+    };
+    let reject = |mut o: TripOutcome, why: String| {
+        o.rejected = Some(why);
+        (o, None)
+    };
+    if let Some(pr) = &trip.problem {
+        return reject(o, pr.clone());
+    }
+    let odo = odometer(trip);
+    o.recorded_m = *odo.last().unwrap_or(&0.0);
+    if o.recorded_m < lim.min_length_m {
+        let why = format!("{:.0} m driven; a trip needs at least {:.0} m", o.recorded_m, lim.min_length_m);
+        return reject(o, why);
+    }
+    let pts = match_points(trip, lim.point_spacing_m);
+    let mut item = ItemData::default();
+    match crate::sources::route_frame(&pts) {
+        Ok(df) => item.frames.insert(crate::sources::ROUTE_FRAME.into(), df),
+        Err(e) => return reject(o, e.to_string()),
+    };
+    let ctx = StageContext { vehicle: None, services };
+    for (s, on) in p.stages.iter().zip(crate::pipeline::route_phase(p)) {
+        if on {
+            if let Err(e) = s.config.run(&ctx, &mut item) {
+                return reject(o, format!("stage `{}`: {e}", s.id));
+            }
+        }
+    }
+    let grid = |c: &str| item.f64s(GRID, c);
+    let (Ok(d), Ok(glat), Ok(glon)) = (grid("distance_m"), grid("lat"), grid("lon")) else {
+        return reject(o, "the route phase wrote no grid with distance_m, lat, lon".into());
+    };
+    o.matched_m = *d.last().unwrap_or(&0.0);
+    if (o.recorded_m - o.matched_m).abs() > lim.length_tolerance * o.matched_m.max(1.0) {
+        return reject(o.clone(), format!(
+            "recorded {:.0} m, matched route {:.0} m (more than {:.0} % apart): the match does not follow the trace",
+            o.recorded_m, o.matched_m, lim.length_tolerance * 100.0
+        ));
+    }
+    let all: Vec<(f64, f64)> = trip.lat.iter().zip(&trip.lon).map(|(a, b)| (*a, *b)).collect();
+    let proj = project(&glat, &glon, &all, 100);
+    let mut off: Vec<f64> = proj.iter().map(|x| x.1).collect();
+    off.sort_by(f64::total_cmp);
+    o.median_offset_m = off[off.len() / 2];
+    o.max_offset_m = *off.last().unwrap();
+    if o.median_offset_m > lim.median_offset_m || o.max_offset_m > lim.max_offset_m {
+        return reject(o.clone(), format!(
+            "points lie {:.1} m (median) and up to {:.1} m from the matched route (limits {} / {} m)",
+            o.median_offset_m, o.max_offset_m, lim.median_offset_m, lim.max_offset_m
+        ));
+    }
+    let scale = o.matched_m / o.recorded_m;
+    let odo_s: Vec<f64> = odo.iter().map(|x| x * scale).collect();
+    if let Some((k, slip)) = proj.iter().zip(&odo_s).map(|(p, s)| (p.0 - s).abs()).enumerate().max_by(|a, b| a.1.total_cmp(&b.1)) {
+        if slip > lim.max_slip_m {
+            return reject(o.clone(), format!(
+                "at t = {:.1} s the trace is {slip:.0} m from where its integrated speed puts it on the matched route (limit {} m)",
+                trip.time_s[k], lim.max_slip_m
+            ));
+        }
+    }
+    let mut s: Vec<f64> = Vec::with_capacity(proj.len());
+    for p in &proj {
+        s.push(p.0.max(s.last().copied().unwrap_or(0.0)));
+    }
+    let (v, t) = on_grid(&d, &s, &trip.speed_mps, &trip.time_s);
+    let (a, _) = accel_and_time(&d, &v, 0.1);
+    let n = d.len();
+    let mut df = item.frames.shift_remove(GRID).unwrap();
+    let extra = [
+        Column::new("trip_id".into(), vec![trip.trip.clone(); n]),
+        Column::new("driver_id".into(), vec![trip.driver.clone(); n]),
+        Column::new("split".into(), vec![split.to_string(); n]),
+        Column::new("v_true_mps".into(), v),
+        Column::new("a_true_mps2".into(), a),
+        Column::new("time_true_s".into(), t),
+    ];
+    for c in extra {
+        if let Err(e) = df.with_column(c) {
+            return reject(o, e.to_string());
+        }
+    }
+    (o, Some(df))
+}
+
+/// Speed and time at each grid metre, linear in distance between samples.
+/// Standing samples (no distance) keep their speed, 0, at that metre.
+fn on_grid(d: &[f64], s: &[f64], v: &[f64], t: &[f64]) -> (Vec<f64>, Vec<f64>) {
+    let (mut vo, mut to) = (Vec::with_capacity(d.len()), Vec::with_capacity(d.len()));
+    let mut k = 0usize;
+    for &x in d {
+        while k + 1 < s.len() && s[k + 1] < x {
+            k += 1;
+        }
+        if k + 1 >= s.len() {
+            vo.push(*v.last().unwrap());
+            to.push(*t.last().unwrap());
+            continue;
+        }
+        // The first sample at or past x, and the last one before it.
+        let (s0, s1) = (s[k], s[k + 1]);
+        let w = if s1 > s0 { ((x - s0) / (s1 - s0)).clamp(0.0, 1.0) } else { 1.0 };
+        vo.push(v[k] + w * (v[k + 1] - v[k]));
+        to.push(t[k] + w * (t[k + 1] - t[k]));
+    }
+    (vo, to)
+}
+
+/// Ingest every trip: returns the outcomes in input order, and writes the
+/// per-driver datasets and `trips.csv` into `out`.
+pub fn ingest(
+    p: &Pipeline,
+    trips: &[RecordedTrip],
+    lim: &MatchLimits,
+    seed: u64,
+    out: &Path,
+    progress: bool,
+) -> Result<Vec<TripOutcome>, IngestError> {
+    std::fs::create_dir_all(out).map_err(|e| IngestError::Write { path: out.into(), message: e.to_string() })?;
+    let services = Services::new(p.valhalla.as_ref(), p.cache_dir.clone(), false);
+    // Start (or reach) the server before the workers need it.
+    if let Some(v) = &services.valhalla {
+        v.client().map_err(IngestError::Input)?;
+    }
+    let split = splits(trips, seed);
+    let bar = crate::report::progress_bar(trips.len() as u64, progress, "trips");
+    let results: Vec<(TripOutcome, Option<DataFrame>)> = trips
+        .par_iter()
+        .map(|t| {
+            let r = one_trip(p, &services, lim, t, split.get(&t.trip).copied().unwrap_or("train"));
+            bar.inc(1);
+            r
+        })
+        .collect();
+    bar.finish_and_clear();
+    services.shutdown();
+    let mut by_driver: BTreeMap<String, Vec<DataFrame>> = BTreeMap::new();
+    let mut outcomes = Vec::with_capacity(results.len());
+    for (o, df) in results {
+        if let Some(df) = df {
+            by_driver.entry(o.driver.clone()).or_default().push(df);
+        }
+        outcomes.push(o);
+    }
+    for (driver, frames) in by_driver {
+        let path = out.join(format!("{driver}.parquet"));
+        let mut df = crate::pipeline::journal::concat(frames).unwrap_or_default();
+        crate::output::write_parquet(&path, &mut df).map_err(|e| IngestError::Write { path: path.clone(), message: e.to_string() })?;
+    }
+    write_report(&out.join("trips.csv"), &outcomes)?;
+    Ok(outcomes)
+}
+
+fn write_report(path: &Path, outcomes: &[TripOutcome]) -> Result<(), IngestError> {
+    let mut s = String::from("driver_id,trip_id,split,status,samples,duration_s,recorded_m,matched_m,median_offset_m,max_offset_m,file,reason\n");
+    for o in outcomes {
+        let q = |x: &str| format!("\"{}\"", x.replace('"', "\"\""));
+        s.push_str(&format!(
+            "{},{},{},{},{},{:.1},{:.1},{:.1},{:.2},{:.2},{},{}\n",
+            q(&o.driver),
+            q(&o.trip),
+            o.split,
+            if o.rejected.is_some() { "rejected" } else { "accepted" },
+            o.samples,
+            o.duration_s,
+            o.recorded_m,
+            o.matched_m,
+            o.median_offset_m,
+            o.max_offset_m,
+            q(&o.file),
+            q(o.rejected.as_deref().unwrap_or(""))
+        ));
+    }
+    crate::output::write_atomic(path, |f| {
+        use std::io::Write;
+        f.write_all(s.as_bytes()).map_err(|e| crate::output::OutputError::Io { path: path.to_path_buf(), source: e })
+    })
+    .map_err(|e| IngestError::Write { path: path.into(), message: e.to_string() })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn splits_are_by_route_and_70_15_15() {
+        let trips: Vec<RecordedTrip> = ["calm", "brisk"]
+            .iter()
+            .flat_map(|d| (0..100).map(move |k| RecordedTrip { driver: d.to_string(), trip: format!("t{k}"), ..Default::default() }))
+            .collect();
+        let s = splits(&trips, 7);
+        assert_eq!(s.len(), 100);
+        let count = |w: &str| s.values().filter(|v| **v == w).count();
+        assert_eq!((count("train"), count("validation"), count("test")), (70, 15, 15));
+        assert_ne!(splits(&trips, 8), s, "the seed changes the split");
+    }
+
+    #[test]
+    fn speed_goes_on_the_grid_by_distance_and_keeps_stops() {
+        // 0 → 10 m/s over 50 m, a stop at 50 m, then on to 100 m.
+        let s = [0.0, 50.0, 50.0, 50.0, 100.0];
+        let v = [0.0, 10.0, 0.0, 0.0, 10.0];
+        let t = [0.0, 10.0, 12.0, 20.0, 30.0];
+        let d: Vec<f64> = (0..=100).map(|i| i as f64).collect();
+        let (vg, tg) = on_grid(&d, &s, &v, &t);
+        assert!((vg[25] - 5.0).abs() < 1e-9);
+        assert_eq!(vg[50], 10.0, "arriving at the stop metre");
+        assert!(vg[51] < 1.0, "leaving from standstill: {}", vg[51]);
+        assert!(tg[100] == 30.0 && tg[25] == 5.0);
+    }
+}

@@ -1,0 +1,260 @@
+//! Driver training end to end on a small fixture (tests/fixtures/trips: 8
+//! SUMO trips × 2 personas at 1 Hz, and a CSV of one good and five broken
+//! trips): ingest through a real Valhalla started on a free 127.0.0.1 port,
+//! a few training steps with burn, export to ONNX, the trainer against ONNX
+//! Runtime on the same windows, resume from a checkpoint, fine-tuning from a
+//! base model, and the evaluation report.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::OnceLock;
+
+use bev_batch::driver::contract::Contract;
+use bev_batch::driver::DriverModel;
+use bev_batch::training::{dataset, export, model::DriverNet};
+use bev_batch::valhalla::build;
+use burn::module::Module;
+use burn::tensor::{Device, Tensor, TensorData};
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+fn bin() -> PathBuf {
+    PathBuf::from(env!("CARGO_BIN_EXE_bev-batch"))
+}
+
+/// The tiles `just tiles` builds (`just test` makes them first).
+fn tiles() -> PathBuf {
+    let t = root().join("data/valhalla/helsinki");
+    assert!(build::read_dataset(&t).is_ok(), "no tiles in {}: run `just tiles`", t.display());
+    t
+}
+
+/// A pipeline for ingest / evaluate in `dir` (drivers given as YAML lines).
+fn pipeline(dir: &Path, drivers: &str) -> PathBuf {
+    std::fs::write(dir.join("r.geojson"), std::fs::read_to_string(root().join("data/routes/urban_helsinki.geojson")).unwrap()).unwrap();
+    let yaml = format!(
+        r#"
+sources:
+  - {{id: r, type: geojson, path: r.geojson}}
+{drivers}
+vehicles:
+  - {{id: leaf, preset: nissan_leaf_2016}}
+valhalla:
+  tiles: {}
+  timeout_s: 30
+  retries: 1
+cache: cache
+output: {{dir: out}}
+stages:
+  - {{id: features, type: features}}
+  - {{id: reference, type: reference, after: [features]}}
+  - {{id: pid, type: pid, after: [reference], h_s: 0.01}}
+  - {{id: kinematics, type: kinematics, after: [pid], profile: pid}}
+  - {{id: energy, type: energy, after: [kinematics], profile: pid}}
+{}"#,
+        tiles().display(),
+        if drivers.is_empty() { "" } else { "  - {id: driver, type: driver, after: [pid]}\n" }
+    );
+    std::fs::write(dir.join("p.yaml"), yaml).unwrap();
+    dir.join("p.yaml")
+}
+
+fn run(args: &[&str]) -> (bool, String, String) {
+    let o = Command::new(bin()).args(args).output().unwrap();
+    (o.status.success(), String::from_utf8_lossy(&o.stdout).into(), String::from_utf8_lossy(&o.stderr).into())
+}
+
+/// The fixture ingested once (shared by the tests below).
+fn ingested() -> PathBuf {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("training-ingest");
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = pipeline(&dir, "");
+        let fx = root().join("tests/fixtures/trips");
+        let calm = format!("calm={}", fx.join("calm.fcd.parquet").display());
+        let aggr = format!("aggressive={}", fx.join("aggressive.fcd.parquet").display());
+        let csv = fx.join("recorded.csv").display().to_string();
+        let out = dir.join("data");
+        let (ok, so, se) = run(&["ingest", p.to_str().unwrap(), "--trips", &calm, &aggr, &csv, "--out", out.to_str().unwrap()]);
+        assert!(ok, "ingest failed:\n{so}\n{se}");
+        out
+    })
+    .clone()
+}
+
+#[test]
+fn ingest_accepts_sumo_trips_and_rejects_broken_ones_with_reasons() {
+    let out = ingested();
+    let report = std::fs::read_to_string(out.join("trips.csv")).unwrap();
+    let line = |trip: &str| report.lines().find(|l| l.contains(&format!("\"{trip}\""))).unwrap_or_else(|| panic!("{trip} not in\n{report}")).to_string();
+    for (trip, why) in [
+        ("nan_speed", "speed must be finite"),
+        ("gap", "without a sample"),
+        ("too_short", "12 m driven; a trip needs at least 200 m"),
+        ("speed_scaled", "the match does not follow the trace"),
+        ("off_map", "stage `features`"),
+    ] {
+        let l = line(trip);
+        assert!(l.contains("rejected") && l.contains(why), "{trip}: expected rejection `{why}`:\n{l}");
+    }
+    assert!(line("good").contains("accepted"), "{}", line("good"));
+    let accepted = report.lines().filter(|l| l.contains(",accepted,")).count();
+    assert!(accepted >= 15, "at least 15 of the 17 good trips should match:\n{report}");
+    // Splits are by route: a trip id has one split for every driver.
+    let trips = dataset::load(&[out.join("calm.parquet"), out.join("aggressive.parquet")]).unwrap();
+    for t in &trips {
+        for u in &trips {
+            if t.trip == u.trip {
+                assert_eq!(t.split, u.split, "{} split differs between drivers", t.trip);
+            }
+        }
+        // The recorded speed sits on the grid: same length, stops at the start and end.
+        assert_eq!(t.v_true_mps.len(), t.item.f64s("grid", "distance_m").unwrap().len());
+        // (The matched route may begin a few metres after the parked car.)
+        assert!(t.v_true_mps[0] < 3.0, "{}: starts from standstill: {:?}", t.trip, &t.v_true_mps[..5]);
+        let vmax = t.v_true_mps.iter().cloned().fold(0.0, f64::max);
+        assert!(vmax > 5.0 && vmax < 20.0, "{}: top speed {vmax}", t.trip);
+    }
+    let splits: std::collections::BTreeSet<_> = trips.iter().map(|t| format!("{:?}", t.split)).collect();
+    assert_eq!(splits.len(), 3, "train, validation and test: {splits:?}");
+    // The aggressive persona drives faster than the calm one on the same routes.
+    let mean = |d: &str| {
+        let v: Vec<f64> = trips.iter().filter(|t| t.driver == d).flat_map(|t| t.v_true_mps.clone()).collect();
+        v.iter().sum::<f64>() / v.len() as f64
+    };
+    assert!(mean("aggressive") > mean("calm") * 1.1, "calm {} aggressive {}", mean("calm"), mean("aggressive"));
+}
+
+/// The trainer's forward pass and ONNX Runtime on the exported file agree.
+#[test]
+fn exported_model_matches_the_trainer_within_1e_4() {
+    let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("training-agree");
+    std::fs::create_dir_all(&dir).unwrap();
+    let device = Device::flex();
+    let ad = device.clone().autodiff();
+    ad.seed(11);
+    let road: Vec<String> = dataset::TRAIN_ROAD.iter().map(|s| s.to_string()).collect();
+    let net = DriverNet::new(road.len(), &ad).valid();
+    let mut c = dataset::fit_contract("agree", &road, &[]);
+    c.training = "{}".into();
+    let meta = dataset::contract_metadata(&c);
+    let path = dir.join("agree.onnx");
+    export::write(&path, &export::to_onnx(&net, c.past_m + 1, c.future_m, &meta)).unwrap();
+    let ort = DriverModel::load(&path, 1).unwrap();
+    assert_eq!(Contract::from_metadata(&meta.into_iter().collect()).unwrap().road_features, road);
+    // Realistic scaled inputs: 5 windows of random values in [-2, 2].
+    let n = 5;
+    let (pp, fp) = ((c.past_m + 1) * c.n_past(), c.future_m * c.n_road());
+    let mut x = 0x1234_5678u64;
+    let mut rnd = || {
+        x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        ((x >> 33) as f64 / (1u64 << 31) as f64 * 4.0 - 2.0) as f32
+    };
+    let past: Vec<f32> = (0..n * pp).map(|_| rnd()).collect();
+    let fut: Vec<f32> = (0..n * fp).map(|_| rnd()).collect();
+    let want = ort.predict(&past, &fut, n).unwrap();
+    let p = Tensor::<3>::from_data(TensorData::new(past, [n, c.past_m + 1, c.n_past()]), &device);
+    let f = Tensor::<3>::from_data(TensorData::new(fut, [n, c.future_m, c.n_road()]), &device);
+    let got: Vec<f32> = net.forward(p, f).into_data().to_vec().unwrap();
+    assert_eq!(got.len(), want.len());
+    let worst = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+    assert!(worst < 1e-4, "trainer vs ONNX Runtime: largest difference {worst}");
+    let spread = want.iter().cloned().fold(f32::MIN, f32::max) - want.iter().cloned().fold(f32::MAX, f32::min);
+    assert!(spread > 1e-3, "outputs should depend on the inputs (spread {spread})");
+    // And back: the weights read from the ONNX file give the same outputs.
+    let back = export::from_onnx(&path, &device).unwrap();
+    let p = Tensor::<3>::from_data(TensorData::new(vec![0.5f32; pp], [1, c.past_m + 1, c.n_past()]), &device);
+    let f = Tensor::<3>::from_data(TensorData::new(vec![-0.5f32; fp], [1, c.future_m, c.n_road()]), &device);
+    let a: Vec<f32> = net.forward(p.clone(), f.clone()).into_data().to_vec().unwrap();
+    let b: Vec<f32> = back.forward(p, f).into_data().to_vec().unwrap();
+    assert!(a.iter().zip(&b).all(|(x, y)| (x - y).abs() < 1e-6));
+}
+
+#[test]
+fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
+    let data = ingested();
+    let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("training-tiny");
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let out = dir.join("tiny.onnx");
+    let ck = dir.join("ck");
+    let common = ["--batch", "8", "--windows-per-epoch", "16", "--val-windows", "16", "--quiet", "--checkpoint-dir", ck.to_str().unwrap()];
+    let d = data.to_str().unwrap();
+    let mut args = vec!["train", "--data", d, "--out", out.to_str().unwrap(), "--epochs", "2", "--patience", "5"];
+    args.extend(common);
+    let (ok, so, se) = run(&args);
+    assert!(ok, "train failed:\n{so}\n{se}");
+    assert!(se.contains("epoch 1/2") && se.contains("epoch 2/2"), "a loss line per epoch:\n{se}");
+    // The model is a contract model the engine accepts, with its training summary.
+    let (ok, so, se) = run(&["model", out.to_str().unwrap()]);
+    assert!(ok, "bev-batch model refused the trained model:\n{so}\n{se}");
+    let meta = export::metadata(&out).unwrap();
+    let summary: serde_json::Value = serde_json::from_str(&meta["bev_batch.training"]).unwrap();
+    assert_eq!(summary["epochs_run"], 2);
+    let drivers = summary["drivers"].as_array().unwrap();
+    assert!(drivers.contains(&"calm".into()) && drivers.contains(&"aggressive".into()), "{drivers:?}");
+    assert!(summary["best_val_loss"].as_f64().unwrap().is_finite());
+    assert_eq!(summary["val_loss"].as_array().unwrap().len(), 2);
+    // Resume: 2 more epochs continue from the checkpoint (epoch 3 and 4).
+    let mut args = vec!["train", "--data", d, "--out", out.to_str().unwrap(), "--epochs", "4", "--patience", "5", "--resume"];
+    args.extend(common);
+    let (ok, so, se) = run(&args);
+    assert!(ok, "resume failed:\n{so}\n{se}");
+    assert!(se.contains("resuming after epoch 2") && se.contains("epoch 3/4") && !se.contains("epoch 1/4"), "{se}");
+    let summary: serde_json::Value = serde_json::from_str(&export::metadata(&out).unwrap()["bev_batch.training"]).unwrap();
+    assert_eq!(summary["epochs_run"], 4);
+    assert_eq!(summary["train_loss"].as_array().unwrap().len(), 4, "the resumed run keeps the first epochs' history");
+    // A checkpoint of other settings is refused, not silently mixed.
+    let mut args = vec!["train", "--data", d, "--out", out.to_str().unwrap(), "--epochs", "5", "--resume", "--lr", "0.01"];
+    args.extend(common);
+    let (ok, _, se) = run(&args);
+    assert!(!ok && se.contains("other data or settings"), "{se}");
+    // Fine-tuning from the model: epoch 0's validation loss is the base model's, not a random one's.
+    let tuned = dir.join("calm_tuned.onnx");
+    let ck2 = dir.join("ck2");
+    let (ok, so, se) = run(&[
+        "train", "--data", d, "--drivers", "calm", "--init", out.to_str().unwrap(), "--out", tuned.to_str().unwrap(), "--epochs", "1",
+        "--batch", "8", "--windows-per-epoch", "16", "--val-windows", "16", "--quiet", "--checkpoint-dir", ck2.to_str().unwrap(),
+    ]);
+    assert!(ok, "fine-tuning failed:\n{so}\n{se}");
+    let tuned_meta = export::metadata(&tuned).unwrap();
+    let scaler = |m: &std::collections::BTreeMap<String, String>| -> std::collections::BTreeMap<String, Vec<f64>> {
+        serde_json::from_str(&m["bev_batch.scaler"]).unwrap()
+    };
+    let (a, b) = (scaler(&tuned_meta), scaler(&meta));
+    assert_eq!(a.keys().collect::<Vec<_>>(), b.keys().collect::<Vec<_>>());
+    for (k, v) in &a {
+        assert!(v.iter().zip(&b[k]).all(|(x, y)| (x - y).abs() < 1e-9), "fine-tuning keeps the base model's scaler: {k}");
+    }
+    assert!(tuned_meta["bev_batch.kind"].contains("fine-tuned"));
+    // Refusing to fine-tune from a model of another architecture.
+    let (ok, _, se) = run(&["train", "--data", d, "--init", root().join("models/calm.onnx").to_str().unwrap(), "--out", dir.join("x.onnx").to_str().unwrap(), "--epochs", "1", "--quiet"]);
+    assert!(!ok && se.contains("models/calm.onnx"), "{se}");
+
+    // Evaluation on the test split: every driver × profile in the report.
+    let edir = dir.join("eval");
+    std::fs::create_dir_all(&edir).unwrap();
+    let drivers = format!(
+        "drivers:\n  - {{id: calm, model: {}}}\n  - {{id: aggressive, model: {}}}",
+        tuned.display(),
+        out.display()
+    );
+    let p = pipeline(&edir, &drivers);
+    let md = edir.join("eval.md");
+    let table = edir.join("eval.parquet");
+    let (ok, so, se) = run(&["evaluate", p.to_str().unwrap(), "--data", d, "--generic", out.to_str().unwrap(), "--out", md.to_str().unwrap(), "--table", table.to_str().unwrap()]);
+    assert!(ok, "evaluate failed:\n{so}\n{se}");
+    let text = std::fs::read_to_string(&md).unwrap();
+    for d in ["calm", "aggressive"] {
+        for prof in ["true", "personalized", "generic", "pid"] {
+            assert!(text.contains(&format!("| {d} | {prof} |")), "{d}/{prof} missing:\n{text}");
+        }
+    }
+    assert!(text.contains("Drivers by true Wh/km"), "{text}");
+    let df = bev_batch::output::read_parquet(&table).unwrap();
+    let whk = df.column("wh_per_km").unwrap().f64().unwrap().into_no_null_iter().collect::<Vec<_>>();
+    assert!(whk.iter().all(|w| w.is_finite() && *w > 50.0 && *w < 400.0), "{whk:?}");
+}
