@@ -6,8 +6,8 @@ export CARGO_TARGET_DIR := env_var_or_default("CARGO_TARGET_DIR", justfile_direc
 bin := CARGO_TARGET_DIR / "debug/bev-batch"
 python := BEV_BATCH_HOME / "venv/bin/python"
 # The budget the shipped models were trained with (README, "Driver training").
-train_budget := "--epochs 30 --patience 3"
-tune_budget := "--epochs 30 --patience 3"
+train_budget := "--epochs 30 --patience 3 --batch 64 --windows-per-epoch 4096 --val-windows 1536 --time-budget-min 25"
+tune_budget := "--epochs 30 --patience 3 --batch 64 --windows-per-epoch 2048 --val-windows 768 --time-budget-min 10"
 
 # List recipes.
 default:
@@ -52,20 +52,21 @@ bench: setup tiles
 fuzz SECONDS="600":
     scripts/fuzz.sh {{SECONDS}}
 
-# Driver traces from Eclipse SUMO (3 EIDM personas × 180 trips on the Helsinki
-# network) and their training data (map-matched, split by route 70/15/15).
+# SUMO driver traces (3 EIDM personas × 260 trips) → training data in data/drivers/.
 drivers: setup build tiles
     scripts/setup.sh sumo
     "$BEV_BATCH_HOME/sumo-venv/bin/python" scripts/make_drivers.py --out data/drivers/sumo
     {{bin}} ingest pipelines/driver_data.yaml --out data/drivers/dataset --trips calm=data/drivers/sumo/calm.fcd.parquet normal=data/drivers/sumo/normal.fcd.parquet aggressive=data/drivers/sumo/aggressive.fcd.parquet
 
-# Train the shipped models (generic on all personas, then each persona
-# fine-tuned from it) and write reports/driver_eval.md. Resumable: rerun
-# with RESUME=--resume after an interruption.
+# Resumable (`just train --resume`): generic model, per-persona fine-tunes, reports/driver_eval.md.
 train RESUME="": drivers
     {{bin}} train --data data/drivers/dataset --drivers calm normal aggressive --out models/generic.onnx {{train_budget}} {{RESUME}}
     for d in calm normal aggressive; do {{bin}} train --data data/drivers/dataset --drivers $d --init models/generic.onnx --out models/sumo_$d.onnx --driver-id $d {{tune_budget}} {{RESUME}}; done
     {{bin}} evaluate pipelines/drivers_helsinki.yaml --data data/drivers/dataset --generic models/generic.onnx --out reports/driver_eval.md
+
+# How many trips a new driver needs to beat the generic model (Markdown table).
+few-trips DRIVER="aggressive": build
+    scripts/few_trips.sh {{bin}} {{DRIVER}} "5 10 20 40" {{tune_budget}}
 
 # Remake report.html / report.md of a run directory.
 report DIR:

@@ -15,14 +15,15 @@ sources:
   - id: demo
     type: geojson
     path: ../data/routes/*.geojson   # urban_helsinki, hilly_synthetic, fastest_road
-# Two drivers. models/calm.onnx and models/brisk.onnx are ANALYTIC persona
-# models in the driver-model contract (first-order followers of the tracked
-# speed with persona braking), not learned ones: see README, "Driver models".
+# Two drivers: models trained by `bev-batch train` on SUMO persona traces
+# (EIDM calm and aggressive, fine-tuned from the generic model; README,
+# "Driver training"). The analytic personas of earlier versions are still
+# shipped (models/calm.onnx, brisk.onnx) and used by fleet_helsinki.yaml.
 drivers:
   - id: calm
-    model: ../models/calm.onnx
-  - id: brisk
-    model: ../models/brisk.onnx
+    model: ../models/sumo_calm.onnx
+  - id: aggressive
+    model: ../models/sumo_aggressive.onnx
 vehicles:
   - id: leaf
     preset: nissan_leaf_2016

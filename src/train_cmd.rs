@@ -97,6 +97,9 @@ pub struct EvaluateArgs {
     /// Per-trip metrics as Parquet.
     #[arg(long)]
     table: Option<PathBuf>,
+    /// Evaluate these `DRIVER=MODEL` pairs instead of the pipeline's drivers.
+    #[arg(long = "model", num_args = 1..)]
+    models: Vec<String>,
 }
 
 fn fail(msg: impl std::fmt::Display) -> ExitCode {
@@ -248,11 +251,20 @@ pub fn evaluate_cmd(a: EvaluateArgs) -> ExitCode {
     };
     let load = |path: &Path| bev_batch::driver::DriverModel::load(path, 2);
     let mut models = BTreeMap::new();
-    for d in &p.drivers {
-        let Some(m) = &d.model else { continue };
+    let mut named: Vec<(String, PathBuf)> = p.drivers.iter().filter_map(|d| d.model.clone().map(|m| (d.id.clone(), m))).collect();
+    if !a.models.is_empty() {
+        named.clear();
+        for s in &a.models {
+            match s.split_once('=') {
+                Some((d, m)) if !d.is_empty() && !m.is_empty() => named.push((d.to_string(), PathBuf::from(m))),
+                _ => return fail(format!("--model `{s}`: expected DRIVER=MODEL.onnx")),
+            }
+        }
+    }
+    for (id, m) in &named {
         match load(m) {
             Ok(x) => {
-                models.insert(d.id.clone(), x);
+                models.insert(id.clone(), x);
             }
             Err(e) => return fail(e),
         }
@@ -278,7 +290,7 @@ pub fn evaluate_cmd(a: EvaluateArgs) -> ExitCode {
         "Test split of {} ({} trips), vehicle `{vehicle}`, models: {}; generic {}.\n",
         data.iter().map(|d| d.display().to_string()).collect::<Vec<_>>().join(", "),
         rows.len(),
-        p.drivers.iter().filter_map(|d| d.model.as_ref().map(|m| format!("{} = {}", d.id, m.display()))).collect::<Vec<_>>().join(", "),
+        named.iter().map(|(d, m)| format!("{d} = {}", m.display())).collect::<Vec<_>>().join(", "),
         a.generic.display()
     );
     let md = evaluate::report(&rows, &header);

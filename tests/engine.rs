@@ -256,15 +256,15 @@ fn the_demo_pipeline_runs_from_the_committed_cache_and_does_not_depend_on_jobs()
             .unwrap()
     };
     for v in ["leaf", "model3"] {
-        for d in ["calm", "brisk"] {
+        for d in ["calm", "aggressive"] {
             for prof in ["pid", "predicted"] {
                 assert!(whkm("hilly_synthetic", d, v, prof) > whkm("urban_helsinki", d, v, prof), "{d} {v} {prof}");
             }
         }
         // The PID profile does not depend on the driver; the predicted one does,
-        // and the brisk persona spends more on the urban route than the calm one.
-        assert_eq!(whkm("urban_helsinki", "calm", v, "pid"), whkm("urban_helsinki", "brisk", v, "pid"));
-        assert!(whkm("urban_helsinki", "brisk", v, "predicted") > whkm("urban_helsinki", "calm", v, "predicted"), "{v}");
+        // and the aggressive persona spends more on the urban route than the calm one.
+        assert_eq!(whkm("urban_helsinki", "calm", v, "pid"), whkm("urban_helsinki", "aggressive", v, "pid"));
+        assert!(whkm("urban_helsinki", "aggressive", v, "predicted") > whkm("urban_helsinki", "calm", v, "predicted"), "{v}");
     }
     let s = &ra.rows.iter().find(|r| r.route_id == "hilly_synthetic").unwrap().summary.as_ref().unwrap();
     assert!(s.grade_wh.abs() < s.energy_wh && s.soc_end < s.soc_start);

@@ -426,12 +426,12 @@ fn demo_rerun_reuses_finished_items_and_recomputes_those_whose_files_are_gone() 
     assert_same(&agg(), &a1, "aggregates of a rerun with nothing to do");
     // One driver's prediction on one route is gone: its two items (two
     // vehicles) are computed again, nothing else.
-    std::fs::remove_file(dir.path().join("predictions/hilly_synthetic+brisk.parquet")).unwrap();
+    std::fs::remove_file(dir.path().join("predictions/hilly_synthetic+aggressive.parquet")).unwrap();
     // A figure of another item is gone: that item alone.
     std::fs::remove_file(dir.path().join("figures/urban_helsinki+calm+leaf.svg")).unwrap();
     let third = run(&p, &opts).unwrap();
     assert_eq!((third.items_failed, third.items_reused), (0, 9));
-    assert!(dir.path().join("predictions/hilly_synthetic+brisk.parquet").is_file());
+    assert!(dir.path().join("predictions/hilly_synthetic+aggressive.parquet").is_file());
     assert!(dir.path().join("figures/urban_helsinki+calm+leaf.svg").is_file());
     assert_same(&agg(), &a1, "aggregates after recomputing three items");
     // --fresh computes everything again, to the same result.

@@ -161,6 +161,7 @@ fn exported_model_matches_the_trainer_within_1e_4() {
     let got: Vec<f32> = net.forward(p, f).into_data().to_vec().unwrap();
     assert_eq!(got.len(), want.len());
     let worst = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+    eprintln!("trainer vs ONNX Runtime: largest difference {worst:e} over {} outputs", got.len());
     assert!(worst < 1e-4, "trainer vs ONNX Runtime: largest difference {worst}");
     let spread = want.iter().cloned().fold(f32::MIN, f32::max) - want.iter().cloned().fold(f32::MAX, f32::min);
     assert!(spread > 1e-3, "outputs should depend on the inputs (spread {spread})");

@@ -21,7 +21,7 @@ fn figures_are_real_images_with_content() {
     let dir = tempfile::tempdir().unwrap();
     demo(dir.path(), &["urban_helsinki"]);
     let figs = dir.path().join("figures");
-    for name in ["urban_helsinki+calm+leaf", "urban_helsinki+brisk+model3"] {
+    for name in ["urban_helsinki+calm+leaf", "urban_helsinki+aggressive+model3"] {
         let img = image::open(figs.join(format!("{name}.png"))).unwrap().to_rgb8();
         assert_eq!(img.dimensions(), (1200, 1500));
         let px: Vec<&image::Rgb<u8>> = img.pixels().collect();
@@ -70,7 +70,7 @@ fn the_report_summarizes_and_links_what_the_run_wrote() {
     let dir = tempfile::tempdir().unwrap();
     demo(dir.path(), &["urban_helsinki", "hilly_synthetic"]);
     let html = std::fs::read_to_string(dir.path().join("report.html")).unwrap();
-    for s in ["Per driver and profile", "Per vehicle and profile", "Routes compared", "hilly_synthetic", "brisk / predicted", "<svg class=\"strip\""] {
+    for s in ["Per driver and profile", "Per vehicle and profile", "Routes compared", "hilly_synthetic", "aggressive / predicted", "<svg class=\"strip\""] {
         assert!(html.contains(s), "report lacks {s}");
     }
     // Every relative link and image points at a file the run wrote.

@@ -96,6 +96,9 @@ fn call(
             fill_window(inp, c, i, p, f);
         }
     });
+    // The epoch is fixed before the call starts: set lazily after it, the
+    // first call's span would come out empty (Instant subtraction saturates).
+    let e = epoch();
     let t1 = Instant::now();
     stats.prep_s += (t1 - t0).as_secs_f64();
     let out = model.predict(&past, &future, windows.len()).map_err(|e| CallError {
@@ -106,7 +109,6 @@ fn call(
         message: e.to_string(),
     });
     stats.model_s += t1.elapsed().as_secs_f64();
-    let e = epoch();
     stats.spans.push(((t1 - e).as_secs_f64(), e.elapsed().as_secs_f64()));
     stats.calls += 1;
     out

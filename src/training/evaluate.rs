@@ -7,6 +7,11 @@
 //! profile through the *same* kinematics and VT-CPEM stages and vehicle, the
 //! minimum speed within 20 m of each traffic signal, and whether the drivers'
 //! predicted Wh/km rank as their true Wh/km do.
+//!
+//! Every profile, the true one included, gets its time base from its speed
+//! on the grid (Δs / v̄ with the driver stage's floor), so Wh/km differences
+//! come from the speed profiles alone, not from how long a car stood at a
+//! red light (which no speed-over-distance model predicts).
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -24,6 +29,9 @@ use crate::stages::{StageConfig, StageContext};
 
 /// Radius around a signal in which the minimum speed is taken, m.
 pub const SIGNAL_RADIUS_M: usize = 20;
+/// A signal counts as stopped at when the speed near it drops below this, km/h
+/// (the PID's stop, sampled on the 1 m grid, bottoms out at a few km/h).
+pub const STOPPED_KPH: f64 = 5.0;
 
 /// Metrics of one profile on one trip.
 #[derive(Clone, Debug, Default)]
@@ -142,14 +150,13 @@ pub fn evaluate(
         for (k, t) in test.iter().enumerate() {
             let sig = signals(&t.item);
             let mut profiles = BTreeMap::new();
-            let time_true = t.item.f64s(GRID, "time_true_s").ok();
             let pid = t.item.f64s(GRID, "v_pid_mps").map_err(|e| EvalError::Invalid(e.to_string()))?;
             let pred = |r: &Result<ItemData, String>| -> Result<Vec<f64>, EvalError> {
                 let it = r.as_ref().map_err(|e| EvalError::Invalid(format!("trip {}: {e}", t.trip)))?;
                 it.f64s(PREDICTED, "speed_mps").map_err(|e| EvalError::Invalid(e.to_string()))
             };
             let series: [(&'static str, Vec<f64>, Option<Vec<f64>>); 4] = [
-                ("true", t.v_true_mps.clone(), time_true),
+                ("true", t.v_true_mps.clone(), None),
                 ("personalized", pred(&own[k])?, None),
                 ("generic", pred(&gen[k])?, None),
                 ("pid", pid, None),
@@ -206,7 +213,7 @@ pub fn summarize(rows: &[TripEval]) -> BTreeMap<String, BTreeMap<&'static str, [
                     whk,
                     mean(rs.iter().map(|r| (r.profiles[name].wh_per_km - r.profiles["true"].wh_per_km) / r.profiles["true"].wh_per_km * 100.0)),
                     mean(sig.iter().cloned()),
-                    if sig.is_empty() { f64::NAN } else { sig.iter().filter(|&&x| x < 1.8).count() as f64 / sig.len() as f64 },
+                    if sig.is_empty() { f64::NAN } else { sig.iter().filter(|&&x| x < STOPPED_KPH).count() as f64 / sig.len() as f64 },
                 ],
             );
             let _ = truth;
@@ -227,7 +234,7 @@ pub fn report(rows: &[TripEval], header: &str) -> String {
     let s = summarize(rows);
     let mut md = String::new();
     let _ = writeln!(md, "{header}");
-    let _ = writeln!(md, "| driver | profile | test trips | speed MAE km/h | speed RMSE km/h | Wh/km | Wh/km vs true | min speed near signals km/h | signals stopped at |");
+    let _ = writeln!(md, "| driver | profile | test trips | speed MAE km/h | speed RMSE km/h | Wh/km | Wh/km vs true | min speed near signals km/h | signals passed below 5 km/h |");
     let _ = writeln!(md, "|---|---|---|---|---|---|---|---|---|");
     for (d, m) in &s {
         let n = rows.iter().filter(|r| &r.driver == d).count();

@@ -234,3 +234,56 @@ fn read_parquet(path: &Path) -> Result<Table, String> {
         fcd,
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn write(name: &str, text: &str) -> std::path::PathBuf {
+        let dir = std::env::temp_dir().join(format!("bev-batch-recorded-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join(name);
+        std::fs::write(&p, text).unwrap();
+        p
+    }
+
+    #[test]
+    fn file_level_problems_name_the_file_and_line() {
+        let p = write("no_speed.csv", "time_s,lat,lon\n0,60.17,24.94\n");
+        let e = read(&p, Some("d")).unwrap_err().to_string();
+        assert!(e.contains("no_speed.csv") && e.contains("line 1") && e.contains("missing column `speed_mps`"), "{e}");
+        let p = write("empty.csv", "");
+        assert!(read(&p, Some("d")).unwrap_err().to_string().contains("empty file"));
+        let p = write("trip.gpx", "<gpx/>");
+        assert!(read(&p, Some("d")).unwrap_err().to_string().contains("expected .csv or .parquet"));
+        let p = write("ragged.csv", "time_s,lat,lon,speed_mps\n0,60.17,24.94\n");
+        assert!(read(&p, Some("d")).unwrap_err().to_string().contains("line 2: expected 4 fields"));
+        let p = write("nodriver.csv", "time_s,lat,lon,speed_mps\n0,60.17,24.94,0\n");
+        assert!(read(&p, None).unwrap_err().to_string().contains("DRIVER=PATH"));
+    }
+
+    #[test]
+    fn a_bad_value_rejects_its_trip_only_and_trips_are_time_ordered() {
+        let mut s = String::from("driver_id,trip_id,time_s,lat,lon,speed_mps\n");
+        for i in (0..12).rev() {
+            s.push_str(&format!("a,t1,{i},60.17,24.94,{}\n", i as f64 * 0.5));
+            s.push_str(&format!("a,t2,{i},60.17,24.94,{}\n", if i == 5 { "fast".to_string() } else { "1".into() }));
+        }
+        let trips = read(&write("two.csv", &s), None).unwrap();
+        assert_eq!(trips.len(), 2);
+        assert!(trips[0].problem.is_none() && trips[0].time_s.windows(2).all(|w| w[0] < w[1]));
+        let why = trips[1].problem.as_deref().unwrap();
+        assert!(why.contains("line 15") && why.contains("speed must be finite"), "{why}");
+    }
+
+    #[test]
+    fn sumo_fcd_csv_is_read_with_semicolons() {
+        let mut s = String::from("timestep_time;vehicle_id;vehicle_x;vehicle_y;vehicle_speed\n");
+        for i in 0..12 {
+            s.push_str(&format!("{i}.0;v0;24.94;60.17;{}\n", i as f64));
+        }
+        let trips = read(&write("fcd.csv", &s), Some("calm")).unwrap();
+        assert_eq!((trips[0].driver.as_str(), trips[0].trip.as_str(), trips[0].lat[0]), ("calm", "v0", 60.17));
+        assert_eq!(trips[0].speed_mps[11], 11.0);
+    }
+}

@@ -273,11 +273,19 @@ pub fn train(o: &TrainOptions) -> Result<TrainSummary, TrainError> {
         summary = TrainSummary { wall_s: wall, ..s.summary };
         eprintln!("resuming after epoch {start} (best validation loss {best:.4})");
     }
+    let s = contract.speed_scale.std * 3.6;
     if start == 0 {
         let v0 = evaluate_loss(&net.valid(), &val_p, &contract, &val_w, 256, &device);
         eprintln!("epoch 0: validation loss {v0:.4} (before training)");
+        // Fine-tuning: the base model is the one to beat; if no epoch does,
+        // the result is the base model (with this training's summary).
+        if o.init.is_some() {
+            best = v0;
+            summary.best_val_loss = v0;
+            summary.best_val_rmse_kph = v0.sqrt() * s;
+            write_model(&net.valid(), &contract, &summary, o)?;
+        }
     }
-    let s = contract.speed_scale.std * 3.6;
     let mut stopped = "max_epochs".to_string();
     let run_start = Instant::now();
     for epoch in start + 1..=o.epochs {
@@ -351,8 +359,11 @@ pub fn train(o: &TrainOptions) -> Result<TrainSummary, TrainError> {
         }
     }
     summary.stopped = stopped;
-    if summary.best_epoch == 0 {
+    if summary.epochs_run == 0 {
         return Err(TrainError::Invalid("no epoch was trained (is --epochs above the checkpoint's epoch?)".into()));
+    }
+    if summary.best_epoch == 0 {
+        eprintln!("no epoch beat the base model's validation loss {best:.4}: {} is the base model", o.out.display());
     }
     // Rewrite the best model with the final summary (how training ended).
     let best_net = export::from_onnx(&o.out, &device)?;

@@ -57,7 +57,7 @@ with tempfile.TemporaryDirectory() as out:
           r.stdout + r.stderr)
     agg = pl.read_parquet(f"{out}/aggregates.parquet")
     check("demo: 3 routes x 2 drivers x 2 vehicles x 2 profiles",
-          agg.height == 24 and set(agg["profile"]) == {"pid", "predicted"} and set(agg["driver_id"]) == {"calm", "brisk"})
+          agg.height == 24 and set(agg["profile"]) == {"pid", "predicted"} and set(agg["driver_id"]) == {"calm", "aggressive"})
     hilly = duckdb.connect().execute(
         f"select avg(wh_per_km) from '{out}/aggregates.parquet' where route_id = 'hilly_synthetic'").fetchone()[0]
     urban = agg.filter(pl.col("route_id") == "urban_helsinki")["wh_per_km"].mean()
@@ -71,7 +71,7 @@ with tempfile.TemporaryDirectory() as out:
           f"{pred['distance_m'][-1]} vs {pid['distance_m'][-1]}")
     m = json.loads(pathlib.Path(out, "manifest.json").read_text())
     check("demo manifest: driver models hashed, inference counted",
-          [d["id"] for d in m["drivers"]] == ["calm", "brisk"] and all(len(d["model_sha256"]) == 64 for d in m["drivers"])
+          [d["id"] for d in m["drivers"]] == ["calm", "aggressive"] and all(len(d["model_sha256"]) == 64 for d in m["drivers"])
           and m["inference"]["windows"] > 0, str(m.get("inference")))
 
 finish()

@@ -58,11 +58,11 @@ with tempfile.TemporaryDirectory() as out:
     rows = Counter()
     for chunk in RrdReader(str(out / "recording.rrd")).stream():
         rows[chunk.entity_path] += chunk.num_rows
-    traj = pl.read_parquet(out / "trajectories/urban_helsinki+brisk+leaf.parquet")
+    traj = pl.read_parquet(out / "trajectories/urban_helsinki+aggressive+leaf.parquet")
     n_pred = traj.filter(pl.col("profile") == "predicted").height
     n_pid = traj.filter(pl.col("profile") == "pid").height
     check("rrd: predicted speed rows = trajectory rows",
-          rows.get("/items/urban_helsinki/brisk/leaf/predicted/speed_mps") == n_pred, f"{rows.get('/items/urban_helsinki/brisk/leaf/predicted/speed_mps')} vs {n_pred}")
+          rows.get("/items/urban_helsinki/aggressive/leaf/predicted/speed_mps") == n_pred, f"{rows.get('/items/urban_helsinki/aggressive/leaf/predicted/speed_mps')} vs {n_pred}")
     check("rrd: PID SOC rows = trajectory rows", rows.get("/items/urban_helsinki/calm/model3/pid/soc") == n_pid)
     items = {p for p in rows if p.startswith("/items/")}
     check("rrd: 2 routes x 2 drivers x 2 vehicles x 2 profiles x 7 series", len(items) == 2 * 2 * 2 * 2 * 7, str(len(items)))
