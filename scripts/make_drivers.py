@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Independent driver traces from Eclipse SUMO on the Helsinki network.
 
-    python scripts/make_drivers.py --out DIR [--trips 180] [--seed 7]
+    python scripts/make_drivers.py --out DIR [--trips 260] [--seed 7]
 
 Three personas (`calm`, `normal`, `aggressive`) drive the *same* random trips
 over the same routes on a network converted from the same OSM extract the
@@ -60,7 +60,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", required=True)
     ap.add_argument("--pbf", default=os.path.join(os.environ.get("BEV_BATCH_HOME", os.path.expanduser("~/.cache/bev-batch")), "osm/Helsinki.osm.pbf"))
-    ap.add_argument("--trips", type=int, default=180, help="random trips per persona (default 180)")
+    ap.add_argument("--trips", type=int, default=260, help="random trips per persona (default 260)")
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--min-distance-m", type=float, default=500)
     a = ap.parse_args()
