@@ -158,7 +158,7 @@ fn exported_model_matches_the_trainer_within_1e_4() {
     let want = ort.predict(&past, &fut, n).unwrap();
     let p = Tensor::<3>::from_data(TensorData::new(past, [n, c.past_m + 1, c.n_past()]), &device);
     let f = Tensor::<3>::from_data(TensorData::new(fut, [n, c.future_m, c.n_road()]), &device);
-    let got: Vec<f32> = net.forward(p, f).into_data().to_vec().unwrap();
+    let got: Vec<f32> = net.forward(p, f).into_data().try_to_vec().unwrap();
     assert_eq!(got.len(), want.len());
     let worst = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
     eprintln!("trainer vs ONNX Runtime: largest difference {worst:e} over {} outputs", got.len());
@@ -169,8 +169,8 @@ fn exported_model_matches_the_trainer_within_1e_4() {
     let back = export::from_onnx(&path, &device).unwrap();
     let p = Tensor::<3>::from_data(TensorData::new(vec![0.5f32; pp], [1, c.past_m + 1, c.n_past()]), &device);
     let f = Tensor::<3>::from_data(TensorData::new(vec![-0.5f32; fp], [1, c.future_m, c.n_road()]), &device);
-    let a: Vec<f32> = net.forward(p.clone(), f.clone()).into_data().to_vec().unwrap();
-    let b: Vec<f32> = back.forward(p, f).into_data().to_vec().unwrap();
+    let a: Vec<f32> = net.forward(p.clone(), f.clone()).into_data().try_to_vec().unwrap();
+    let b: Vec<f32> = back.forward(p, f).into_data().try_to_vec().unwrap();
     assert!(a.iter().zip(&b).all(|(x, y)| (x - y).abs() < 1e-6));
 }
 

@@ -199,7 +199,6 @@ pub fn summarize(rows: &[TripEval]) -> BTreeMap<String, BTreeMap<&'static str, [
     let drivers: Vec<String> = rows.iter().map(|r| r.driver.clone()).collect::<std::collections::BTreeSet<_>>().into_iter().collect();
     for d in drivers {
         let rs: Vec<&TripEval> = rows.iter().filter(|r| r.driver == d).collect();
-        let truth = mean(rs.iter().map(|r| r.profiles["true"].wh_per_km));
         for name in PROFILES {
             let ms: Vec<&ProfileMetrics> = rs.iter().map(|r| &r.profiles[name]).collect();
             let whk = mean(ms.iter().map(|m| m.wh_per_km));
@@ -216,7 +215,6 @@ pub fn summarize(rows: &[TripEval]) -> BTreeMap<String, BTreeMap<&'static str, [
                     if sig.is_empty() { f64::NAN } else { sig.iter().filter(|&&x| x < STOPPED_KPH).count() as f64 / sig.len() as f64 },
                 ],
             );
-            let _ = truth;
         }
     }
     out

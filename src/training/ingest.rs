@@ -55,7 +55,7 @@ pub struct MatchLimits {
 
 impl Default for MatchLimits {
     fn default() -> Self {
-        MatchLimits { median_offset_m: 8.0, max_offset_m: 50.0, length_tolerance: 0.08, max_slip_m: 100.0, min_length_m: 200.0, point_spacing_m: std::env::var("BEV_SPACING").ok().and_then(|s| s.parse().ok()).unwrap_or(5.0) }
+        MatchLimits { median_offset_m: 8.0, max_offset_m: 50.0, length_tolerance: 0.08, max_slip_m: 100.0, min_length_m: 200.0, point_spacing_m: 5.0 }
     }
 }
 

@@ -11,7 +11,7 @@
 //! leaves its best model.
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Instant;
 
 use burn::module::Module;
@@ -159,7 +159,6 @@ pub fn evaluate_loss(net: &DriverNet, trips: &[Prepared], c: &Contract, ws: &[Wi
 
 /// Train one model; returns its summary (also written into the model).
 pub fn train(o: &TrainOptions) -> Result<TrainSummary, TrainError> {
-    let t0 = Instant::now();
     let all = dataset::load(&o.data)?;
     let wanted = |d: &str| o.drivers.is_empty() || o.drivers.iter().any(|x| x == d);
     let mut per_driver: BTreeMap<String, usize> = BTreeMap::new();
@@ -368,7 +367,6 @@ pub fn train(o: &TrainOptions) -> Result<TrainSummary, TrainError> {
     // Rewrite the best model with the final summary (how training ended).
     let best_net = export::from_onnx(&o.out, &device)?;
     write_model(&best_net, &contract, &summary, o)?;
-    let _ = t0;
     Ok(summary)
 }
 
@@ -409,9 +407,4 @@ fn files_sha(paths: &[PathBuf]) -> Result<String, TrainError> {
         h.update(Sha256::digest(&bytes));
     }
     Ok(hex(&h.finalize()))
-}
-
-/// Path helper for callers: the default checkpoint directory of `out`.
-pub fn default_checkpoint_dir(out: &Path) -> PathBuf {
-    out.with_extension("ckpt")
 }
