@@ -5,9 +5,11 @@ export BEV_BATCH_HOME := env_var_or_default("BEV_BATCH_HOME", home_directory() /
 export CARGO_TARGET_DIR := env_var_or_default("CARGO_TARGET_DIR", justfile_directory() / "target")
 bin := CARGO_TARGET_DIR / "debug/bev-batch"
 python := BEV_BATCH_HOME / "venv/bin/python"
-# The budget the shipped models were trained with (README, "Driver training").
-train_budget := "--epochs 30 --patience 3 --batch 64 --windows-per-epoch 4096 --val-windows 1536 --time-budget-min 25"
-tune_budget := "--epochs 30 --patience 3 --batch 64 --windows-per-epoch 2048 --val-windows 768 --time-budget-min 10"
+# How the shipped models are trained (README, "Driver training"): full epochs
+# until early stopping (the epoch cap is a safety net, not a budget), the
+# generic model as the best of 2 restarts.
+train_budget := "--epochs 60 --patience 3 --batch 64 --restarts 2"
+tune_budget := "--epochs 60 --patience 3 --batch 64"
 
 # List recipes.
 default:
@@ -36,12 +38,13 @@ epa: build
 
 # Run the whole test suite (Rust, then the Python readers of our outputs).
 test: setup build tiles
-    cargo test --no-fail-fast
+    cargo test --workspace --no-fail-fast
     {{python}} tests/python/check_outputs.py {{bin}}
     {{python}} tests/python/check_visuals.py {{bin}}
 
 # Benchmarks: throughput and ratios, printed (release builds).
 bench: setup tiles
+    cargo bench -p bev-nn --bench lstm
     cargo bench --bench energy
     cargo bench --bench pid
     cargo bench --bench driver

@@ -1,9 +1,10 @@
-//! `just bench`: the BiLSTM driver stage against this machine's SGEMM peak.
+//! `just bench`: the BiLSTM driver stage on both runtimes (native kernels and
+//! ONNX Runtime) against this machine's SGEMM peak.
 //!
-//! Both are measured by this harness through the same ONNX Runtime: the peak
-//! is a 1024³ float32 MatMul (MLAS), the model is the paper's architecture
-//! (tests/fixtures/models/paper_arch.onnx), for batch sizes 64 … 4096 and 1–2
-//! intra-op threads. FLOPs per window come from the model's metadata (2 ×
+//! The peak is a 1024³ float32 MatMul through ONNX Runtime (MLAS); the model
+//! is the paper's architecture (tests/fixtures/models/paper_arch.onnx), for
+//! batch sizes 64 … 4096 and 1–2 threads (intra-op threads for ONNX Runtime,
+//! a rayon pool for the native kernels). FLOPs per window come from the model's metadata (2 ×
 //! multiply-adds of the LSTM gates and dense layers; element-wise gate
 //! activations are not counted). Prints windows/s, GFLOP/s and the ratio, and
 //! where the rest of a driver stage's time goes (input filling, stitching,
@@ -15,7 +16,7 @@ use std::time::Instant;
 use bev_batch::driver::batch::predict_routes;
 use bev_batch::driver::model::environment;
 use bev_batch::driver::windows::RouteInputs;
-use bev_batch::driver::DriverModel;
+use bev_batch::driver::{DriverModel, Runtime};
 use ort::session::Session;
 use ort::value::TensorRef;
 
@@ -54,23 +55,26 @@ fn sgemm_gflops(threads: usize) -> f64 {
 }
 
 fn main() {
-    println!("driver model inference (ONNX Runtime, paper architecture) vs SGEMM peak");
-    println!("{:>7} {:>6} {:>12} {:>10} {:>10} {:>8}", "threads", "batch", "windows/s", "GFLOP/s", "peak", "ratio");
+    println!("driver model inference (paper architecture), native kernels and ONNX Runtime, vs ONNX Runtime's SGEMM peak");
+    println!("{:>7} {:>7} {:>6} {:>12} {:>10} {:>10} {:>8}", "runtime", "threads", "batch", "windows/s", "GFLOP/s", "peak", "ratio");
     for threads in [1usize, 2] {
         let peak = sgemm_gflops(threads);
-        let m = DriverModel::load(&fixture("paper_arch.onnx"), threads).expect("paper_arch.onnx");
-        let c = &m.contract;
-        let flops = c.flops_per_window.expect("flops_per_window metadata");
-        for batch in [64usize, 256, 1024, 4096] {
-            let past: Vec<f32> = (0..batch * (c.past_m + 1) * c.n_past()).map(|i| ((i % 13) as f32 - 6.0) * 0.1).collect();
-            let future: Vec<f32> = (0..batch * c.future_m * c.n_road()).map(|i| ((i % 11) as f32 - 5.0) * 0.1).collect();
-            let reps = (8192 / batch).clamp(2, 16);
-            let secs = best(reps, || {
-                std::hint::black_box(m.predict(&past, &future, batch).unwrap());
-            });
-            let wps = batch as f64 / secs;
-            let gf = wps * flops / 1e9;
-            println!("{threads:>7} {batch:>6} {wps:>12.0} {gf:>10.1} {peak:>10.1} {:>7.1}%", 100.0 * gf / peak);
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        for rt in [Runtime::Ort, Runtime::Native] {
+            let m = DriverModel::load_with(&fixture("paper_arch.onnx"), threads, rt).expect("paper_arch.onnx");
+            let c = &m.contract;
+            let flops = c.flops_per_window.expect("flops_per_window metadata");
+            for batch in [64usize, 256, 1024, 4096] {
+                let past: Vec<f32> = (0..batch * (c.past_m + 1) * c.n_past()).map(|i| ((i % 13) as f32 - 6.0) * 0.1).collect();
+                let future: Vec<f32> = (0..batch * c.future_m * c.n_road()).map(|i| ((i % 11) as f32 - 5.0) * 0.1).collect();
+                let reps = (8192 / batch).clamp(2, 16);
+                let secs = best(reps, || {
+                    std::hint::black_box(pool.install(|| m.predict(&past, &future, batch).unwrap()));
+                });
+                let wps = batch as f64 / secs;
+                let gf = wps * flops / 1e9;
+                println!("{:>7} {threads:>7} {batch:>6} {wps:>12.0} {gf:>10.1} {peak:>10.1} {:>7.1}%", rt.name(), 100.0 * gf / peak);
+            }
         }
     }
 

@@ -375,6 +375,13 @@ fn model_cmd(files: &[PathBuf]) -> ExitCode {
                 let c = &m.contract;
                 println!("{}: driver `{}` ({}), sha256 {}…", f.display(), c.driver_id, c.kind, &m.sha256[..12]);
                 println!("  windows: past {} m, future {} m, stride {} m", c.past_m, c.future_m, c.stride_m);
+                println!(
+                    "  runtime (auto): {}",
+                    match m.runtime() {
+                        bev_batch::driver::Runtime::Native => "native kernels (the paper's architecture family)",
+                        _ => "ONNX Runtime (not the paper's architecture family)",
+                    }
+                );
                 let names = bev_batch::driver::contract::VEHICLE_FEATURES.iter().map(|s| s.to_string()).chain(c.road_features.iter().cloned());
                 for (name, sc) in names.zip(&c.past_scales) {
                     match sc {

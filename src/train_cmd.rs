@@ -67,6 +67,9 @@ pub struct TrainArgs {
     max_train_trips: Option<usize>,
     #[arg(long, default_value_t = 7)]
     seed: u64,
+    /// Train N times (seeds seed, seed+1, …) and keep the best validation loss.
+    #[arg(long, default_value_t = 1)]
+    restarts: usize,
     /// Continue from the checkpoint of an interrupted run.
     #[arg(long)]
     resume: bool,
@@ -211,6 +214,7 @@ pub fn train_cmd(a: TrainArgs) -> ExitCode {
     o.val_windows = a.val_windows;
     o.max_train_trips = a.max_train_trips;
     o.seed = a.seed;
+    o.restarts = a.restarts;
     o.resume = a.resume;
     o.time_budget_min = a.time_budget_min;
     o.progress = !a.quiet && std::io::IsTerminal::is_terminal(&std::io::stderr());
@@ -220,15 +224,18 @@ pub fn train_cmd(a: TrainArgs) -> ExitCode {
     match train::train(&o) {
         Ok(s) => {
             println!(
-                "{}: best epoch {} of {} (validation loss {:.4}, RMSE {:.2} km/h; {}), {} training windows, {:.0} s",
+                "{}: best epoch {} of {} (validation loss {:.4}, RMSE {:.2} km/h; {}), restart {} of {}, {} training windows, {:.0} s ({:.0} windows/s)",
                 o.out.display(),
                 s.best_epoch,
                 s.epochs_run,
                 s.best_val_loss,
                 s.best_val_rmse_kph,
                 s.stopped,
+                s.best_restart + 1,
+                s.restart_val_loss.len().max(1),
                 s.windows_train,
-                s.wall_s
+                s.wall_s,
+                s.windows_per_s
             );
             ExitCode::SUCCESS
         }

@@ -1,12 +1,13 @@
 //! Driver models through a real ONNX Runtime (the library `just setup`
-//! fetches): the contract checks at load time, window stitching, batching
-//! across routes, and the paper's architecture end to end.
+//! fetches) and the native kernels: the contract checks at load time, window
+//! stitching, batching across routes, the paper's architecture end to end,
+//! and native against ONNX Runtime on the shipped models and the fixtures.
 
 use std::path::{Path, PathBuf};
 
 use bev_batch::driver::batch::{predict_routes, STANDSTILL_MPS};
 use bev_batch::driver::windows::RouteInputs;
-use bev_batch::driver::{DriverError, DriverModel};
+use bev_batch::driver::{DriverError, DriverModel, Runtime};
 
 fn fixture(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/models").join(name)
@@ -286,4 +287,98 @@ fn a_bad_model_stops_the_run_before_any_route_runs() {
     assert!(err.contains("bad_scaler.onnx") && err.contains("bev_batch.scaler.v_track_mps"), "{err}");
     let out = dir.path().join("out");
     assert!(!out.join("aggregates.parquet").exists() && !out.join("routes").exists(), "nothing may run");
+}
+
+/// Seeded inputs in [-2, 2] (standardized units) for `n` windows of `m`.
+fn scaled_inputs(m: &DriverModel, n: usize, seed: u64) -> (Vec<f32>, Vec<f32>) {
+    let c = &m.contract;
+    let mut x = seed;
+    let mut rnd = || {
+        x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        ((x >> 33) as f64 / (1u64 << 31) as f64 * 4.0 - 2.0) as f32
+    };
+    let past = (0..n * (c.past_m + 1) * c.n_past()).map(|_| rnd()).collect();
+    let fut = (0..n * c.future_m * c.n_road()).map(|_| rnd()).collect();
+    (past, fut)
+}
+
+fn in_pool<T: Send>(threads: usize, f: impl FnOnce() -> T + Send) -> T {
+    rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap().install(f)
+}
+
+/// The native kernels against ONNX Runtime (the reference) on every shipped
+/// learned model and the paper-architecture fixture: within 1e-5 in the
+/// standardized output, for batches of 1, 7, 512 and 4096 windows on 1 and 2
+/// threads; and the native bits independent of the batch and the threads.
+#[test]
+fn native_kernels_match_onnx_runtime_on_the_shipped_models() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let files = [
+        root.join("models/generic.onnx"),
+        root.join("models/sumo_calm.onnx"),
+        root.join("models/sumo_normal.onnx"),
+        root.join("models/sumo_aggressive.onnx"),
+        fixture("paper_arch.onnx"),
+    ];
+    for f in &files {
+        let native = DriverModel::load_with(f, 1, Runtime::Native).unwrap_or_else(|e| panic!("{}: {e}", f.display()));
+        let ort = DriverModel::load_with(f, 2, Runtime::Ort).unwrap();
+        assert_eq!(native.runtime(), Runtime::Native);
+        assert_eq!(ort.runtime(), Runtime::Ort);
+        assert_eq!(DriverModel::load(f, 1).unwrap().runtime(), Runtime::Native, "auto picks native for {}", f.display());
+        let (past, fut) = scaled_inputs(&native, 4096, 0xBEEF);
+        let want = ort.predict(&past, &fut, 4096).unwrap();
+        let all = in_pool(2, || native.predict(&past, &fut, 4096).unwrap());
+        let worst = all.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+        eprintln!("{}: native vs ONNX Runtime, largest difference {worst:e} over {} outputs", f.display(), all.len());
+        assert!(worst < 1e-5, "{}: native vs ONNX Runtime differ by {worst}", f.display());
+        let spread = want.iter().cloned().fold(f32::MIN, f32::max) - want.iter().cloned().fold(f32::MAX, f32::min);
+        assert!(spread > 1e-2, "outputs should depend on the inputs (spread {spread})");
+        let c = &native.contract;
+        let (sp, sf, t) = ((c.past_m + 1) * c.n_past(), c.future_m * c.n_road(), c.future_m);
+        for threads in [1, 2] {
+            for (start, n) in [(0usize, 1usize), (1000, 7), (3000, 512), (0, 4096)] {
+                let got = in_pool(threads, || {
+                    native.predict(&past[start * sp..(start + n) * sp], &fut[start * sf..(start + n) * sf], n).unwrap()
+                });
+                assert_eq!(got, all[start * t..(start + n) * t], "{}: {n} windows from {start} on {threads} threads", f.display());
+                if threads == 1 {
+                    let o = ort.predict(&past[start * sp..(start + n) * sp], &fut[start * sf..(start + n) * sf], n).unwrap();
+                    let w = got.iter().zip(&o).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+                    assert!(w < 1e-5, "{}: batch {n}: native vs ONNX Runtime differ by {w}", f.display());
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn runtime_choice_auto_native_ort() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    // An analytic persona is not of the family: auto runs it on ONNX Runtime,
+    // native refuses it and says why.
+    let calm = root.join("models/calm.onnx");
+    assert_eq!(DriverModel::load(&calm, 1).unwrap().runtime(), Runtime::Ort);
+    let err = DriverModel::load_with(&calm, 1, Runtime::Native).unwrap_err().to_string();
+    assert!(err.contains("calm.onnx") && err.contains("runtime `native` cannot run it") && err.contains("not the paper's architecture family"), "{err}");
+    assert_eq!(DriverModel::load_with(&fixture("paper_arch.onnx"), 1, Runtime::Ort).unwrap().runtime(), Runtime::Ort);
+    // A contract violation in a model of the family is still a contract error.
+    assert_eq!(load("hold_last.onnx").runtime(), Runtime::Ort);
+}
+
+/// The same route through the driver stage's batching on both runtimes.
+#[test]
+fn native_and_ort_give_the_same_route_profile() {
+    let f = fixture("paper_arch.onnx");
+    let native = DriverModel::load_with(&f, 1, Runtime::Native).unwrap();
+    let ort = DriverModel::load_with(&f, 1, Runtime::Ort).unwrap();
+    let inputs = vec![Ok(route(&native, |i| 9.0 + 2.0 * (i as f64 / 25.0).sin(), 1500)), Ok(route(&native, |_| 12.0, 333))];
+    let (a, sa) = predict_routes(&native, &inputs, 100, 0.1, 15);
+    let (b, _) = predict_routes(&ort, &inputs, 100, 0.1, 15);
+    for (x, y) in a.iter().zip(&b) {
+        let (x, y) = (x.as_ref().unwrap(), y.as_ref().unwrap());
+        let worst = x.v_pred_mps.iter().zip(&y.v_pred_mps).map(|(p, q)| (p - q).abs()).fold(0.0, f64::max);
+        assert!(worst < 1e-4, "native vs ORT profile differ by {worst} m/s");
+    }
+    assert!(sa.windows > 0 && sa.calls >= 2);
 }

@@ -1,20 +1,20 @@
 //! Driver training end to end on a small fixture (tests/fixtures/trips: 8
 //! SUMO trips × 2 personas at 1 Hz, and a CSV of one good and five broken
 //! trips): ingest through a real Valhalla started on a free 127.0.0.1 port,
-//! a few training steps with burn, export to ONNX, the trainer against ONNX
-//! Runtime on the same windows, resume from a checkpoint, fine-tuning from a
-//! base model, and the evaluation report.
+//! a few training steps on the native kernels, export to ONNX, the trainer
+//! against ONNX Runtime on the same windows, the trainer's gradients against
+//! the burn trainer it replaced, resume from a checkpoint, restarts,
+//! fine-tuning from a base model, and the evaluation report.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::OnceLock;
 
 use bev_batch::driver::contract::Contract;
-use bev_batch::driver::DriverModel;
-use bev_batch::training::{dataset, export, model::DriverNet};
+use bev_batch::driver::{DriverModel, Runtime};
+use bev_batch::training::{dataset, export};
 use bev_batch::valhalla::build;
-use burn::module::Module;
-use burn::tensor::{Device, Tensor, TensorData};
+use bev_nn::{Arch, DriverNet};
 
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -130,20 +130,17 @@ fn ingest_accepts_sumo_trips_and_rejects_broken_ones_with_reasons() {
 
 /// The trainer's forward pass and ONNX Runtime on the exported file agree.
 #[test]
-fn exported_model_matches_the_trainer_within_1e_4() {
+fn exported_model_matches_the_trainer_within_1e_5() {
     let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("training-agree");
     std::fs::create_dir_all(&dir).unwrap();
-    let device = Device::flex();
-    let ad = device.clone().autodiff();
-    ad.seed(11);
     let road: Vec<String> = dataset::TRAIN_ROAD.iter().map(|s| s.to_string()).collect();
-    let net = DriverNet::new(road.len(), &ad).valid();
+    let net = DriverNet::init(Arch::paper(road.len()), 11);
     let mut c = dataset::fit_contract("agree", &road, &[]);
     c.training = "{}".into();
     let meta = dataset::contract_metadata(&c);
     let path = dir.join("agree.onnx");
     export::write(&path, &export::to_onnx(&net, c.past_m + 1, c.future_m, &meta)).unwrap();
-    let ort = DriverModel::load(&path, 1).unwrap();
+    let ort = DriverModel::load_with(&path, 1, Runtime::Ort).unwrap();
     assert_eq!(Contract::from_metadata(&meta.into_iter().collect()).unwrap().road_features, road);
     // Realistic scaled inputs: 5 windows of random values in [-2, 2].
     let n = 5;
@@ -156,22 +153,59 @@ fn exported_model_matches_the_trainer_within_1e_4() {
     let past: Vec<f32> = (0..n * pp).map(|_| rnd()).collect();
     let fut: Vec<f32> = (0..n * fp).map(|_| rnd()).collect();
     let want = ort.predict(&past, &fut, n).unwrap();
-    let p = Tensor::<3>::from_data(TensorData::new(past, [n, c.past_m + 1, c.n_past()]), &device);
-    let f = Tensor::<3>::from_data(TensorData::new(fut, [n, c.future_m, c.n_road()]), &device);
-    let got: Vec<f32> = net.forward(p, f).into_data().try_to_vec().unwrap();
+    let got = net.predict(&past, &fut, n, c.past_m + 1, c.future_m, 4);
     assert_eq!(got.len(), want.len());
     let worst = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
     eprintln!("trainer vs ONNX Runtime: largest difference {worst:e} over {} outputs", got.len());
-    assert!(worst < 1e-4, "trainer vs ONNX Runtime: largest difference {worst}");
+    assert!(worst < 1e-5, "trainer vs ONNX Runtime: largest difference {worst}");
     let spread = want.iter().cloned().fold(f32::MIN, f32::max) - want.iter().cloned().fold(f32::MAX, f32::min);
     assert!(spread > 1e-3, "outputs should depend on the inputs (spread {spread})");
-    // And back: the weights read from the ONNX file give the same outputs.
-    let back = export::from_onnx(&path, &device).unwrap();
-    let p = Tensor::<3>::from_data(TensorData::new(vec![0.5f32; pp], [1, c.past_m + 1, c.n_past()]), &device);
-    let f = Tensor::<3>::from_data(TensorData::new(vec![-0.5f32; fp], [1, c.future_m, c.n_road()]), &device);
-    let a: Vec<f32> = net.forward(p.clone(), f.clone()).into_data().try_to_vec().unwrap();
-    let b: Vec<f32> = back.forward(p, f).into_data().try_to_vec().unwrap();
-    assert!(a.iter().zip(&b).all(|(x, y)| (x - y).abs() < 1e-6));
+    // And back: the weights read from the ONNX file give the same bits.
+    let back = export::from_onnx(&path).unwrap();
+    assert_eq!(back.predict(&past, &fut, n, c.past_m + 1, c.future_m, 4), got);
+}
+
+/// The LCG inputs `tests/burn_reference.rs` fed the burn trainer (commit
+/// 982e19a, the last with burn in the tree): past, future, target.
+fn lcg_inputs(n: usize) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let mut x = 0x00C0_FFEEu64;
+    let mut rnd = || {
+        x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        ((x >> 33) as f64 / (1u64 << 31) as f64 * 4.0 - 2.0) as f32
+    };
+    let past = (0..n * 51 * 16).map(|_| rnd()).collect();
+    let fut = (0..n * 100 * 14).map(|_| rnd()).collect();
+    let tgt = (0..n * 100).map(|_| rnd()).collect();
+    (past, fut, tgt)
+}
+
+/// The native trainer's loss and gradients against the burn trainer's on
+/// the same weights (`tests/fixtures/nn/burn_generic.onnx`, the generic model
+/// burn trained) and batch, frozen in `tests/fixtures/nn/burn_reference.bin`:
+/// within 1e-4.
+#[test]
+fn gradients_match_the_burn_trainer_within_1e_4() {
+    let b = std::fs::read(root().join("tests/fixtures/nn/burn_reference.bin")).unwrap();
+    assert_eq!(&b[..8], b"BEVGRAD1");
+    let n = u64::from_le_bytes(b[8..16].try_into().unwrap()) as usize;
+    let loss_burn = f64::from_le_bytes(b[16..24].try_into().unwrap());
+    let len = u64::from_le_bytes(b[24..32].try_into().unwrap()) as usize;
+    let g_burn: Vec<f32> = b[32..].chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+    assert_eq!(g_burn.len(), len);
+    let net = export::from_onnx(&root().join("tests/fixtures/nn/burn_generic.onnx")).unwrap();
+    assert_eq!(net.p.len(), len, "the same parameter layout");
+    let (past, fut, tgt) = lcg_inputs(n);
+    let mut tape = net.forward_tape(&past, &fut, n, 51, 100, None);
+    let (sum, dout) = bev_nn::net::mse_grad(&tape.out, &tgt, n * 100);
+    let loss = sum / (n * 100) as f64;
+    let mut g = vec![0f32; len];
+    net.backward(&mut tape, &past, &fut, &dout, &mut g);
+    assert!((loss - loss_burn).abs() < 1e-4, "loss {loss} vs burn {loss_burn}");
+    let worst = g.iter().zip(&g_burn).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+    let scale = g_burn.iter().map(|x| x.abs()).fold(0f32, f32::max);
+    eprintln!("native vs burn: loss {loss:.6} vs {loss_burn:.6}; largest gradient difference {worst:e} (largest gradient {scale:e})");
+    assert!(worst < 1e-4, "gradients differ from burn's by up to {worst}");
+    assert!(scale > 1e-3, "the reference gradients are not trivially zero");
 }
 
 #[test]
@@ -204,7 +238,7 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
     args.extend(common);
     let (ok, so, se) = run(&args);
     assert!(ok, "resume failed:\n{so}\n{se}");
-    assert!(se.contains("resuming after epoch 2") && se.contains("epoch 3/4") && !se.contains("epoch 1/4"), "{se}");
+    assert!(se.contains("resuming restart 0 after epoch 2") && se.contains("epoch 3/4") && !se.contains("epoch 1/4"), "{se}");
     let summary: serde_json::Value = serde_json::from_str(&export::metadata(&out).unwrap()["bev_batch.training"]).unwrap();
     assert_eq!(summary["epochs_run"], 4);
     assert_eq!(summary["train_loss"].as_array().unwrap().len(), 4, "the resumed run keeps the first epochs' history");
@@ -213,6 +247,22 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
     args.extend(common);
     let (ok, _, se) = run(&args);
     assert!(!ok && se.contains("other data or settings"), "{se}");
+    // Restarts: two trainings from two seeds, the better one kept.
+    let two = dir.join("two.onnx");
+    let mut args = vec!["train", "--data", d, "--out", two.to_str().unwrap(), "--epochs", "1", "--restarts", "2"];
+    args.extend(["--batch", "8", "--windows-per-epoch", "16", "--val-windows", "16", "--quiet"]);
+    let ck3 = dir.join("ck3");
+    args.extend(["--checkpoint-dir", ck3.to_str().unwrap()]);
+    let (ok, so, se) = run(&args);
+    assert!(ok && se.contains("restart 2/2"), "restarts failed:\n{so}\n{se}");
+    let s2: serde_json::Value = serde_json::from_str(&export::metadata(&two).unwrap()["bev_batch.training"]).unwrap();
+    let losses: Vec<f64> = s2["restart_val_loss"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+    assert_eq!(losses.len(), 2);
+    assert_ne!(losses[0], losses[1], "restarts use different seeds");
+    let kept = s2["best_restart"].as_u64().unwrap() as usize;
+    assert_eq!(s2["best_val_loss"].as_f64().unwrap(), losses[kept]);
+    assert!(losses[kept] <= losses[1 - kept]);
+    assert!(s2["windows_per_s"].as_f64().unwrap() > 0.0);
     // Fine-tuning from the model: epoch 0's validation loss is the base model's, not a random one's.
     let tuned = dir.join("calm_tuned.onnx");
     let ck2 = dir.join("ck2");

@@ -2,7 +2,8 @@
 //! the PID profile and the road ahead into that driver's speed.
 //!
 //! - [`contract`]: what a model file must declare (inputs, metadata).
-//! - [`model`]: ONNX Runtime sessions, built once per driver and shared.
+//! - [`model`]: a model on the native kernels or an ONNX Runtime session,
+//!   built once per driver and shared.
 //! - [`windows`]: stride-s windows on the 1 m grid and stitching.
 //! - [`batch`]: windows of many routes gathered into batched calls.
 //! - [`filter`]: first-order Butterworth, zero-phase forward–backward.
@@ -15,7 +16,7 @@ pub mod windows;
 
 use std::path::PathBuf;
 
-pub use model::DriverModel;
+pub use model::{DriverModel, Runtime};
 
 #[derive(Debug, thiserror::Error)]
 pub enum DriverError {
@@ -31,18 +32,27 @@ pub enum DriverError {
     NonFinite { driver: String, window: usize, step: usize },
 }
 
-/// Load every driver's model (`None` for drivers without one), each once.
-/// All problems are reported together, before any route runs.
+/// Load every driver's model (`None` for drivers without one), each once,
+/// on the runtime the `driver` stage names. All problems are reported
+/// together, before any route runs.
 pub fn load_models(
     p: &crate::config::Pipeline,
     intra_threads: usize,
 ) -> Result<Vec<Option<std::sync::Arc<DriverModel>>>, Vec<DriverError>> {
+    let runtime = p
+        .stages
+        .iter()
+        .find_map(|s| match &s.config {
+            crate::stages::StageConfig::Driver(dp) => Some(dp.runtime),
+            _ => None,
+        })
+        .unwrap_or_default();
     let mut out = Vec::new();
     let mut errs = Vec::new();
     for d in &p.drivers {
         match &d.model {
             None => out.push(None),
-            Some(path) => match DriverModel::load(path, intra_threads) {
+            Some(path) => match DriverModel::load_with(path, intra_threads, runtime) {
                 Ok(m) => out.push(Some(std::sync::Arc::new(m))),
                 Err(e) => {
                     out.push(None);

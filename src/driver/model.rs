@@ -1,10 +1,19 @@
-//! Loading a driver model into ONNX Runtime and running batches through it.
+//! Loading a driver model and running batches through it, on one of two
+//! engines ([`Runtime`]):
 //!
-//! ONNX Runtime is loaded at run time (`ort` with `load-dynamic`) from the
-//! library `just setup` unpacks from the onnxruntime wheel, or from
-//! `ORT_DYLIB_PATH`. One [`DriverModel`] (one session) per driver is built
-//! before any route runs and shared by every worker; a model whose inputs,
-//! outputs or metadata break the contract is refused there, with its file name.
+//! - **native** (`bev-nn`): a model whose graph is the paper's architecture
+//!   family — recognised node by node from the ONNX graph, weights read from
+//!   its initializers — runs on our fused LSTM kernels, parallel over
+//!   windows on the rayon pool;
+//! - **ort**: any other model that meets the contract runs on ONNX Runtime,
+//!   loaded at run time (`ort` with `load-dynamic`) from the library `just
+//!   setup` unpacks from the onnxruntime wheel, or from `ORT_DYLIB_PATH`.
+//!   ONNX Runtime stays the reference the native engine is tested against.
+//!
+//! `auto` (the default) takes native when the graph is recognised. One
+//! [`DriverModel`] per driver is built before any route runs and shared by
+//! every worker; a model whose inputs, outputs or metadata break the
+//! contract is refused there, with its file name.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -13,6 +22,7 @@ use std::sync::{Mutex, OnceLock};
 use ort::environment::Environment;
 use ort::session::Session;
 use ort::value::{TensorElementType, TensorRef, ValueType};
+use serde::Deserialize;
 
 use super::contract::Contract;
 use super::DriverError;
@@ -64,19 +74,56 @@ pub fn environment() -> Result<&'static Environment, DriverError> {
     .map_err(|e| DriverError::Runtime(e.clone()))
 }
 
-/// One driver's model: its contract and its ONNX Runtime session.
+/// Which engine runs a driver model (`driver` stage, `runtime:`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Runtime {
+    /// Native when the graph is the paper's architecture family, else ONNX Runtime.
+    #[default]
+    Auto,
+    /// The native kernels; a model they cannot run is an error.
+    Native,
+    /// ONNX Runtime for every model.
+    Ort,
+}
+
+impl Runtime {
+    pub fn name(self) -> &'static str {
+        match self {
+            Runtime::Auto => "auto",
+            Runtime::Native => "native",
+            Runtime::Ort => "ort",
+        }
+    }
+}
+
+/// Windows per native task: small enough that a task's activations stay in
+/// the core's L2, large enough to amortise a step's GEMM. A window's result
+/// does not depend on it (nor on the thread count).
+pub const NATIVE_CHUNK: usize = 16;
+
+enum Engine {
+    /// `Session::run` takes `&mut self`; batches of one model run one at a
+    /// time (each already uses every intra-op thread).
+    Ort(Mutex<Session>),
+    Native(bev_nn::DriverNet),
+}
+
+/// One driver's model: its contract and the engine that runs it.
 pub struct DriverModel {
     pub path: PathBuf,
     pub contract: Contract,
     pub sha256: String,
-    /// `Session::run` takes `&mut self`; batches of one model run one at a
-    /// time (each already uses every intra-op thread).
-    session: Mutex<Session>,
+    engine: Engine,
 }
 
 impl std::fmt::Debug for DriverModel {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("DriverModel").field("path", &self.path).field("driver", &self.contract.driver_id).finish()
+        f.debug_struct("DriverModel")
+            .field("path", &self.path)
+            .field("driver", &self.contract.driver_id)
+            .field("runtime", &self.runtime())
+            .finish()
     }
 }
 
@@ -114,15 +161,87 @@ fn check_shape(what: &str, vt: &ValueType, want: &[Option<i64>], errs: &mut Vec<
 }
 
 impl DriverModel {
-    /// Load and check a model; `intra_threads` ONNX Runtime threads per call.
+    /// Load and check a model with the `auto` runtime; `intra_threads` ONNX
+    /// Runtime threads per call when it runs there.
     pub fn load(path: &Path, intra_threads: usize) -> Result<DriverModel, DriverError> {
-        let env = environment()?;
+        DriverModel::load_with(path, intra_threads, Runtime::Auto)
+    }
+
+    /// Load and check a model on the given runtime.
+    pub fn load_with(path: &Path, intra_threads: usize, runtime: Runtime) -> Result<DriverModel, DriverError> {
         let load = |message: String| DriverError::Load { path: path.to_path_buf(), message };
         let bytes = std::fs::read(path).map_err(|e| load(format!("cannot read: {e}")))?;
         if bytes.is_empty() {
             return Err(load("the file is empty (0 bytes); expected an ONNX model".into()));
         }
         let sha256 = crate::output::manifest::sha256_hex(&bytes);
+        let model = match runtime {
+            Runtime::Ort => DriverModel::load_ort(path, &bytes, sha256, intra_threads)?,
+            Runtime::Native | Runtime::Auto => match DriverModel::load_native(path, &bytes, &sha256) {
+                Ok(m) => m,
+                Err(NativeRefusal::Contract(e)) => return Err(e),
+                Err(NativeRefusal::NotFamily(why)) if runtime == Runtime::Native => {
+                    return Err(load(format!("runtime `native` cannot run it: {why} (use `runtime: ort` or `auto`)")))
+                }
+                Err(NativeRefusal::NotFamily(_)) => DriverModel::load_ort(path, &bytes, sha256, intra_threads)?,
+            },
+        };
+        // A dry run catches graphs whose declared shapes do not hold.
+        let c = &model.contract;
+        let past = vec![0f32; 2 * (c.past_m + 1) * c.n_past()];
+        let future = vec![0f32; 2 * c.future_m * c.n_road()];
+        model.predict(&past, &future, 2).map_err(|e| load(format!("trial run on zeros failed: {e}")))?;
+        Ok(model)
+    }
+
+    /// The engine this model runs on (`native` or `ort`).
+    pub fn runtime(&self) -> Runtime {
+        match self.engine {
+            Engine::Ort(_) => Runtime::Ort,
+            Engine::Native(_) => Runtime::Native,
+        }
+    }
+
+    /// The native network, when the model runs natively.
+    pub fn native(&self) -> Option<&bev_nn::DriverNet> {
+        match &self.engine {
+            Engine::Native(n) => Some(n),
+            Engine::Ort(_) => None,
+        }
+    }
+
+    /// The model on the native kernels, if its graph is of the family; the
+    /// contract is read from the file's metadata, as ONNX Runtime would.
+    fn load_native(path: &Path, bytes: &[u8], sha256: &str) -> Result<DriverModel, NativeRefusal> {
+        let not = |why: String| NativeRefusal::NotFamily(why);
+        let m = bev_nn::proto::decode(bytes).map_err(|e| not(format!("not an ONNX protobuf ({e})")))?;
+        let imported = bev_nn::onnx::import(&m).map_err(not)?;
+        let meta: HashMap<String, String> = m.metadata_props.iter().map(|e| (e.key.clone(), e.value.clone())).collect();
+        let contract = Contract::from_metadata(&meta)
+            .map_err(|problems| NativeRefusal::Contract(DriverError::Contract { path: path.to_path_buf(), problems }))?;
+        let net = imported.net;
+        let mut errs = Vec::new();
+        if imported.past_steps != contract.past_m + 1 || imported.future_steps != contract.future_m {
+            errs.push(format!(
+                "inputs take {} past and {} future rows; the metadata's window needs {} and {}",
+                imported.past_steps,
+                imported.future_steps,
+                contract.past_m + 1,
+                contract.future_m
+            ));
+        }
+        if net.arch.n_road != contract.n_road() {
+            errs.push(format!("inputs have {} road features; the metadata lists {}", net.arch.n_road, contract.n_road()));
+        }
+        if !errs.is_empty() {
+            return Err(NativeRefusal::Contract(DriverError::Contract { path: path.to_path_buf(), problems: errs }));
+        }
+        Ok(DriverModel { path: path.to_path_buf(), contract, sha256: sha256.to_string(), engine: Engine::Native(net) })
+    }
+
+    fn load_ort(path: &Path, bytes: &[u8], sha256: String, intra_threads: usize) -> Result<DriverModel, DriverError> {
+        let env = environment()?;
+        let load = |message: String| DriverError::Load { path: path.to_path_buf(), message };
         let session = Session::builder(env)
             .and_then(|b| Ok(b.with_intra_threads(intra_threads.max(1))?))
             .and_then(|b| Ok(b.with_inter_threads(1)?))
@@ -130,7 +249,7 @@ impl DriverModel {
             // and take the cores from the rayon workers that run next.
             .and_then(|b| Ok(b.with_intra_op_spinning(false)?))
             .and_then(|b| Ok(b.with_inter_op_spinning(false)?))
-            .and_then(|mut b| b.commit_from_memory(&bytes))
+            .and_then(|mut b| b.commit_from_memory(bytes))
             .map_err(|e| load(format!("not a loadable ONNX model: {e}")))?;
         let meta: HashMap<String, String> = {
             let m = session.metadata().map_err(|e| load(format!("reading metadata: {e}")))?;
@@ -159,32 +278,49 @@ impl DriverModel {
         if !errs.is_empty() {
             return Err(DriverError::Contract { path: path.to_path_buf(), problems: errs });
         }
-        let model = DriverModel { path: path.to_path_buf(), contract, sha256, session: Mutex::new(session) };
-        // A dry run catches graphs whose declared shapes do not hold.
-        let c = &model.contract;
-        let past = vec![0f32; 2 * (c.past_m + 1) * c.n_past()];
-        let future = vec![0f32; 2 * c.future_m * c.n_road()];
-        model.predict(&past, &future, 2).map_err(|e| load(format!("trial run on zeros failed: {e}")))?;
-        Ok(model)
+        Ok(DriverModel { path: path.to_path_buf(), contract, sha256, engine: Engine::Ort(Mutex::new(session)) })
     }
 
     /// Run `n` windows (row-major `past` (n, s_P+1, n_past) and `future`
     /// (n, s_F, n_road), already scaled); returns the (n, s_F) raw outputs.
     pub fn predict(&self, past: &[f32], future: &[f32], n: usize) -> Result<Vec<f32>, DriverError> {
         let c = &self.contract;
+        let (sp, sf) = ((c.past_m + 1) * c.n_past(), c.future_m * c.n_road());
+        if past.len() != n * sp || future.len() != n * sf {
+            return Err(DriverError::Inference {
+                driver: c.driver_id.clone(),
+                message: format!("{n} windows need {} past and {} future values, got {} and {}", n * sp, n * sf, past.len(), future.len()),
+            });
+        }
+        let data = match &self.engine {
+            Engine::Native(net) => net.predict(past, future, n, c.past_m + 1, c.future_m, NATIVE_CHUNK),
+            Engine::Ort(session) => self.predict_ort(session, past, future, n)?,
+        };
+        if let Some(bad) = data.iter().position(|v| !v.is_finite()) {
+            return Err(DriverError::NonFinite { driver: c.driver_id.clone(), window: bad / c.future_m, step: bad % c.future_m });
+        }
+        Ok(data)
+    }
+
+    fn predict_ort(&self, session: &Mutex<Session>, past: &[f32], future: &[f32], n: usize) -> Result<Vec<f32>, DriverError> {
+        let c = &self.contract;
         let fail = |message: String| DriverError::Inference { driver: c.driver_id.clone(), message };
         let tp = TensorRef::from_array_view(([n, c.past_m + 1, c.n_past()], past)).map_err(|e| fail(e.to_string()))?;
         let tf = TensorRef::from_array_view(([n, c.future_m, c.n_road()], future)).map_err(|e| fail(e.to_string()))?;
-        let mut session = self.session.lock().unwrap_or_else(|p| p.into_inner());
+        let mut session = session.lock().unwrap_or_else(|p| p.into_inner());
         let outputs = session.run(ort::inputs!["past" => tp, "future" => tf]).map_err(|e| fail(e.to_string()))?;
         let (shape, data) = outputs[0].try_extract_tensor::<f32>().map_err(|e| fail(e.to_string()))?;
         let want = [n as i64, c.future_m as i64, 1];
         if shape.iter().copied().ne(want) {
             return Err(fail(format!("output shape {:?}, expected {want:?}", shape.iter().collect::<Vec<_>>())));
         }
-        if let Some(bad) = data.iter().position(|v| !v.is_finite()) {
-            return Err(DriverError::NonFinite { driver: c.driver_id.clone(), window: bad / c.future_m, step: bad % c.future_m });
-        }
         Ok(data.to_vec())
     }
+}
+
+/// Why the native engine did not take a model: not of the family (ONNX
+/// Runtime may still run it), or of the family but breaking the contract.
+enum NativeRefusal {
+    NotFamily(String),
+    Contract(DriverError),
 }

@@ -49,6 +49,8 @@ pub struct DriverEntry {
     pub model_sha256: Option<String>,
     /// `analytic`, `learned`, … (the model's `bev_batch.kind`).
     pub kind: Option<String>,
+    /// The engine that ran it: `native` or `ort`.
+    pub runtime: Option<String>,
     pub training: Option<String>,
 }
 

@@ -306,6 +306,7 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
                     model: spec.model.as_ref().map(|m| m.display().to_string()),
                     model_sha256: m.map(|m| m.sha256.clone()),
                     kind: m.map(|m| m.contract.kind.clone()),
+                    runtime: m.map(|m| m.runtime().name().to_string()),
                     training: m.map(|m| m.contract.training.clone()).filter(|t| !t.is_empty()),
                 }
             })

@@ -12,7 +12,7 @@
 //!
 //! Unlike the other stages it runs on many routes at once (the engine calls
 //! [`run_batched`] between the route stages and the per-vehicle stages), so
-//! the windows of short routes share ONNX Runtime calls.
+//! the windows of short routes share model calls.
 
 use polars::prelude::*;
 use serde::Deserialize;
@@ -23,7 +23,7 @@ use crate::config::yaml::NodePath;
 use crate::driver::batch::{accel_and_time, predict_routes, BatchStats, Prediction};
 use crate::driver::contract::{Contract, Source, DIST_NEXT_STOP_CAP_M, ROAD_FEATURES};
 use crate::driver::windows::{dist_next_stop, dist_prev_stop, RouteInputs};
-use crate::driver::DriverModel;
+use crate::driver::{DriverModel, Runtime};
 use crate::frames::ItemData;
 
 pub const PREDICTED: &str = "predicted";
@@ -35,9 +35,13 @@ pub struct DriverParams {
     /// (Nyquist: 0.5 /m on the 1 m grid).
     #[serde(default = "d_cutoff")]
     pub cutoff_per_m: f64,
-    /// Windows per ONNX Runtime call.
+    /// Windows per model call.
     #[serde(default = "d_batch")]
     pub batch_size: usize,
+    /// The engine: `auto` (native kernels for the paper's architecture
+    /// family, ONNX Runtime otherwise), `native` or `ort`.
+    #[serde(default)]
+    pub runtime: Runtime,
     /// Speed below which a metre counts as crossed at this speed in the time base, m/s.
     #[serde(default = "d_floor")]
     pub v_floor_mps: f64,
@@ -63,7 +67,13 @@ fn d_standstill() -> usize {
 
 impl Default for DriverParams {
     fn default() -> Self {
-        DriverParams { cutoff_per_m: d_cutoff(), batch_size: d_batch(), v_floor_mps: d_floor(), standstill_radius_m: d_standstill() }
+        DriverParams {
+            cutoff_per_m: d_cutoff(),
+            batch_size: d_batch(),
+            runtime: Runtime::Auto,
+            v_floor_mps: d_floor(),
+            standstill_radius_m: d_standstill(),
+        }
     }
 }
 

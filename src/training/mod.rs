@@ -1,13 +1,12 @@
 //! Driver-model training (paper module 5, training): recorded trips →
 //! map-matched training data on the 1 m grid (`recorded`, `ingest`), the
-//! trainer's windows (`dataset`), the paper's network in burn (`model`),
-//! training with checkpoints (`train`), ONNX export in the driver-model
+//! trainer's windows (`dataset`), training with checkpoints and restarts on
+//! the native kernels of `bev-nn` (`train`), ONNX export in the driver-model
 //! contract (`export`) and held-out evaluation (`evaluate`).
 
 pub mod dataset;
 pub mod evaluate;
 pub mod export;
 pub mod ingest;
-pub mod model;
 pub mod recorded;
 pub mod train;

@@ -2,29 +2,40 @@
 //! MSE on the standardized speed, up to 30 epochs with early stopping on
 //! the validation loss (the best epoch's weights are kept), stride-10
 //! windows with end padding, continuous features standardized with the
-//! training set's statistics, categorical ones as they are.
+//! training set's statistics, categorical ones as they are — and the
+//! paper's "multiple retraining iterations" as `--restarts N` (each from
+//! its own seed; the best validation loss is kept).
 //!
-//! After every epoch the trainer writes a checkpoint (`model.bpk`,
-//! `optim.bpk`, `state.json`) into the checkpoint directory; `--resume`
-//! continues from it when the data and settings are the same. The best
-//! epoch is exported to `--out` as it happens, so a stopped run still
-//! leaves its best model.
+//! The network runs on `bev-nn`'s native kernels: each batch is cut into
+//! sub-batches of [`SUB_BATCH`] windows whose forward + backward run in
+//! parallel on the rayon pool; their gradients are added in a fixed order,
+//! so a run gives the same weights whatever the thread count.
+//!
+//! After every epoch the trainer writes a checkpoint (`model.onnx`,
+//! `adam.bin`, `state.json`) into `<checkpoint dir>/r<restart>/`;
+//! `--resume` continues from it when the data and settings are the same.
+//! The best model so far is exported to `--out` as it happens, so a
+//! stopped run still leaves its best model.
 
 use std::collections::BTreeMap;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use burn::module::Module;
-use burn::optim::{AdamConfig, GradientsParams};
-use burn::tensor::{Device, Tensor, TensorData};
+use bev_nn::adam::Adam;
+use bev_nn::{Arch, DriverNet, Dropout};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 use super::dataset::{self, Batch, Prepared, Split, Window};
 use super::export;
-use super::model::DriverNet;
 use crate::driver::contract::Contract;
 use crate::sources::od::SplitMix64;
+
+/// Windows per parallel forward + backward task (fixed: it sets the order
+/// in which gradients are added, not the thread count).
+pub const SUB_BATCH: usize = 16;
+/// Dropout after the fusion layer (the paper's 0.25).
+pub const DROPOUT: f32 = 0.25;
 
 #[derive(Clone, Debug)]
 pub struct TrainOptions {
@@ -47,6 +58,9 @@ pub struct TrainOptions {
     /// Use only the first N training trips of each driver (fine-tuning studies).
     pub max_train_trips: Option<usize>,
     pub seed: u64,
+    /// Independent trainings (seeds `seed`, `seed + 1`, …); the best
+    /// validation loss is kept.
+    pub restarts: usize,
     pub resume: bool,
     pub checkpoint_dir: PathBuf,
     /// Stop after the epoch that crosses this many minutes (checkpoint kept).
@@ -72,6 +86,7 @@ impl TrainOptions {
             val_windows: None,
             max_train_trips: None,
             seed: 7,
+            restarts: 1,
             resume: false,
             checkpoint_dir,
             time_budget_min: None,
@@ -112,29 +127,34 @@ pub struct TrainSummary {
     pub batch: usize,
     pub windows_per_epoch: Option<usize>,
     pub seed: u64,
+    /// Best validation loss of each restart, and the restart kept.
+    #[serde(default)]
+    pub restart_val_loss: Vec<f64>,
+    #[serde(default)]
+    pub best_restart: usize,
+    /// Training windows per second (forward + backward + Adam), over the run.
+    #[serde(default)]
+    pub windows_per_s: f64,
     pub wall_s: f64,
 }
 
-/// Checkpoint bookkeeping (`state.json`).
+/// Checkpoint bookkeeping of one restart (`r<k>/state.json`).
 #[derive(Clone, Debug, Serialize, Deserialize)]
 struct State {
     fingerprint: String,
     epoch: usize,
     best: f64,
     bad_epochs: usize,
+    /// The restart ended by early stopping or its time budget: nothing to
+    /// resume (one that reached `--epochs` continues under a higher one).
+    finished: bool,
     summary: TrainSummary,
 }
 
-fn mse(pred: Tensor<3>, target: Tensor<2>) -> Tensor<1> {
-    let [n, t, _] = pred.dims();
-    (pred.reshape([n, t]) - target).powi_scalar(2).mean()
-}
-
-fn tensors(b: &Batch, c: &Contract, device: &Device) -> (Tensor<3>, Tensor<3>, Tensor<2>) {
-    let past = Tensor::from_data(TensorData::new(b.past.clone(), [b.n, c.past_m + 1, c.n_past()]), device);
-    let fut = Tensor::from_data(TensorData::new(b.future.clone(), [b.n, c.future_m, c.n_road()]), device);
-    let tgt = Tensor::from_data(TensorData::new(b.target.clone(), [b.n, c.future_m]), device);
-    (past, fut, tgt)
+/// Mean squared error and its gradient over one batch (sub-batches of
+/// [`SUB_BATCH`] in parallel, added in a fixed order).
+fn loss_and_grad(net: &DriverNet, b: &Batch, c: &Contract, dropout: Dropout) -> (f64, Vec<f32>) {
+    net.loss_and_grad(&b.past, &b.future, &b.target, b.n, c.past_m + 1, c.future_m, Some(dropout), SUB_BATCH)
 }
 
 fn shuffle<T>(v: &mut [T], rng: &mut SplitMix64) {
@@ -145,16 +165,33 @@ fn shuffle<T>(v: &mut [T], rng: &mut SplitMix64) {
 }
 
 /// Mean loss of `net` (no dropout) over `ws`.
-pub fn evaluate_loss(net: &DriverNet, trips: &[Prepared], c: &Contract, ws: &[Window], batch: usize, device: &Device) -> f64 {
+pub fn evaluate_loss(net: &DriverNet, trips: &[Prepared], c: &Contract, ws: &[Window], batch: usize) -> f64 {
     let (mut sum, mut n) = (0.0, 0usize);
     for chunk in ws.chunks(batch.max(1)) {
         let b = dataset::batch(trips, c, chunk);
-        let (p, f, t) = tensors(&b, c, device);
-        let l: f32 = mse(net.forward(p, f), t).into_scalar();
-        sum += l as f64 * chunk.len() as f64;
-        n += chunk.len();
+        let out = net.predict(&b.past, &b.future, b.n, c.past_m + 1, c.future_m, SUB_BATCH);
+        sum += out.iter().zip(&b.target).map(|(o, t)| ((o - t) as f64).powi(2)).sum::<f64>();
+        n += b.target.len();
     }
     sum / n.max(1) as f64
+}
+
+/// Everything a restart trains on (shared by all restarts).
+struct Data {
+    contract: Contract,
+    base: Option<DriverNet>,
+    train_p: Vec<Prepared>,
+    val_p: Vec<Prepared>,
+    train_w: Vec<Window>,
+    val_w: Vec<Window>,
+    n_road: usize,
+    fingerprint: String,
+}
+
+/// The best of all restarts so far, written to `--out` whenever it improves.
+struct Best {
+    val: f64,
+    net: Option<DriverNet>,
 }
 
 /// Train one model; returns its summary (also written into the model).
@@ -185,15 +222,16 @@ pub fn train(o: &TrainOptions) -> Result<TrainSummary, TrainError> {
             if o.drivers.is_empty() { String::new() } else { format!(" for drivers {}", o.drivers.join(", ")) }
         )));
     }
+    if o.restarts == 0 {
+        return Err(TrainError::Invalid("--restarts must be at least 1".into()));
+    }
     let road: Vec<String> = dataset::TRAIN_ROAD.iter().map(|s| s.to_string()).collect();
-    let device = Device::flex();
-    let ad = device.clone().autodiff();
     // The contract: a base model's when fine-tuning (its scaler, so the
     // weights keep meaning what they meant), else fitted to this data.
     let provisional = dataset::fit_contract(&o.driver_id, &road, &[]);
     let train_p = dataset::prepare(&train_trips, &provisional)?;
     let val_p = dataset::prepare(&val_trips, &provisional)?;
-    let (mut contract, mut net) = match &o.init {
+    let (mut contract, base) = match &o.init {
         Some(base) => {
             let meta = export::metadata(base)?;
             let c = Contract::from_metadata(&meta.into_iter().collect())
@@ -204,16 +242,13 @@ pub fn train(o: &TrainOptions) -> Result<TrainSummary, TrainError> {
                     base.display(), c.past_m, c.future_m, c.road_features.join(",")
                 )));
             }
-            (c, export::from_onnx(base, &ad)?)
+            (c, Some(export::from_onnx(base)?))
         }
-        None => {
-            ad.seed(o.seed);
-            (dataset::fit_contract(&o.driver_id, &road, &train_p), DriverNet::new(road.len(), &ad))
-        }
+        None => (dataset::fit_contract(&o.driver_id, &road, &train_p), None),
     };
     contract.driver_id = o.driver_id.clone();
     contract.stride_m = dataset::STRIDE_M;
-    let mut train_w = dataset::windows(&train_p, &contract);
+    let train_w = dataset::windows(&train_p, &contract);
     let mut val_w = dataset::windows(&val_p, &contract);
     let mut rng = SplitMix64::new(o.seed ^ 0x5EED);
     if let Some(k) = o.val_windows {
@@ -228,7 +263,7 @@ pub fn train(o: &TrainOptions) -> Result<TrainSummary, TrainError> {
     for t in train_trips.iter().chain(&val_trips) {
         *trips.entry(format!("{}/{}", t.driver, if t.split == Split::Train { "train" } else { "validation" })).or_insert(0) += 1;
     }
-    let mut summary = TrainSummary {
+    let template = TrainSummary {
         data: o.data.iter().map(|p| p.display().to_string()).collect(),
         data_sha256: files_sha(&o.data)?,
         drivers,
@@ -243,53 +278,115 @@ pub fn train(o: &TrainOptions) -> Result<TrainSummary, TrainError> {
         ..Default::default()
     };
     let fingerprint = hex(&Sha256::digest(
-        format!("{}|{:?}|{:?}|{}|{}|{:?}|{:?}|{}", summary.data_sha256, o.drivers, o.init, o.batch, o.lr, o.windows_per_epoch, o.max_train_trips, o.seed)
-            .as_bytes(),
+        format!(
+            "native-1|{}|{:?}|{:?}|{}|{}|{:?}|{:?}|{}",
+            template.data_sha256, o.drivers, o.init, o.batch, o.lr, o.windows_per_epoch, o.max_train_trips, o.seed
+        )
+        .as_bytes(),
     ));
-    let mut optim = AdamConfig::new().with_epsilon(1e-7).init();
-    let (mut start, mut best, mut bad) = (0usize, f64::INFINITY, 0usize);
+    let data = Data { contract, base, train_p, val_p, train_w, val_w, n_road: road.len(), fingerprint };
     std::fs::create_dir_all(&o.checkpoint_dir).map_err(|e| TrainError::Invalid(format!("{}: {e}", o.checkpoint_dir.display())))?;
-    let state_path = o.checkpoint_dir.join("state.json");
+    let mut best = Best { val: f64::INFINITY, net: None };
+    if let Some(b) = &data.base {
+        // Fine-tuning: the base model is the one to beat; if no epoch of any
+        // restart does, the result is the base model (with this summary).
+        let v0 = evaluate_loss(b, &data.val_p, &data.contract, &data.val_w, 256);
+        eprintln!("epoch 0: validation loss {v0:.4} (the base model)");
+        best.val = v0;
+        let s = TrainSummary { best_val_loss: v0, best_val_rmse_kph: v0.sqrt() * data.contract.speed_scale.std * 3.6, ..template.clone() };
+        write_model(b, &data.contract, &s, o)?;
+        best.net = Some(b.clone());
+    }
+    let mut results = Vec::new();
+    for r in 0..o.restarts {
+        if o.restarts > 1 {
+            eprintln!("restart {}/{}", r + 1, o.restarts);
+        }
+        results.push(fit(o, &data, r, &template, &mut best)?);
+    }
+    let (k, kept) = results
+        .iter()
+        .enumerate()
+        .min_by(|a, b| a.1.best_val_loss.total_cmp(&b.1.best_val_loss))
+        .map(|(k, s)| (k, s.clone()))
+        .ok_or_else(|| TrainError::Invalid("no restart ran".into()))?;
+    let mut summary = kept;
+    summary.restart_val_loss = results.iter().map(|s| s.best_val_loss).collect();
+    summary.best_restart = k;
+    summary.wall_s = results.iter().map(|s| s.wall_s).sum();
+    let windows: f64 = results.iter().map(|s| s.windows_per_s * s.wall_s).sum();
+    summary.windows_per_s = if summary.wall_s > 0.0 { windows / summary.wall_s } else { 0.0 };
+    if summary.epochs_run == 0 {
+        return Err(TrainError::Invalid("no epoch was trained (is --epochs above the checkpoint's epoch?)".into()));
+    }
+    if summary.best_epoch == 0 || best.val < summary.best_val_loss {
+        eprintln!("no epoch beat the base model's validation loss {:.4}: {} is the base model", best.val, o.out.display());
+        summary.best_epoch = 0;
+        summary.best_val_loss = best.val;
+        summary.best_val_rmse_kph = best.val.sqrt() * data.contract.speed_scale.std * 3.6;
+    }
+    // Rewrite the best model with the final summary (how training ended).
+    let net = best.net.ok_or_else(|| TrainError::Invalid("no model was written".into()))?;
+    write_model(&net, &data.contract, &summary, o)?;
+    Ok(summary)
+}
+
+/// One restart: epochs until early stopping (or the epoch limit / budget),
+/// checkpointed after each; returns its summary.
+fn fit(o: &TrainOptions, d: &Data, restart: usize, template: &TrainSummary, best: &mut Best) -> Result<TrainSummary, TrainError> {
+    let dir = o.checkpoint_dir.join(format!("r{restart}"));
+    let ck = |e: String| TrainError::Invalid(format!("checkpoint in {}: {e}", dir.display()));
+    std::fs::create_dir_all(&dir).map_err(|e| ck(e.to_string()))?;
+    let state_path = dir.join("state.json");
+    let seed = o.seed.wrapping_add(restart as u64);
+    let mut net = d.base.clone().unwrap_or_else(|| DriverNet::init(Arch::paper(d.n_road), seed));
+    let mut adam = Adam::new(net.p.len(), o.lr, 1e-7);
+    let (mut start, mut best_r, mut bad) = (0usize, f64::INFINITY, 0usize);
+    let mut summary = TrainSummary { seed, ..template.clone() };
+    if d.base.is_some() {
+        best_r = best.val;
+    }
     if o.resume {
-        let s: State = std::fs::read_to_string(&state_path)
-            .ok()
-            .and_then(|t| serde_json::from_str(&t).ok())
-            .ok_or_else(|| TrainError::Invalid(format!("--resume: no readable checkpoint at {}", state_path.display())))?;
-        if s.fingerprint != fingerprint {
-            return Err(TrainError::Invalid(format!(
-                "--resume: the checkpoint in {} was made with other data or settings; start without --resume (or delete it)",
-                o.checkpoint_dir.display()
-            )));
+        if let Some(s) = std::fs::read_to_string(&state_path).ok().and_then(|t| serde_json::from_str::<State>(&t).ok()) {
+            if s.fingerprint != d.fingerprint {
+                return Err(TrainError::Invalid(format!(
+                    "--resume: the checkpoint in {} was made with other data or settings; start without --resume (or delete it)",
+                    o.checkpoint_dir.display()
+                )));
+            }
+            net = export::from_onnx(&dir.join("model.onnx"))?;
+            adam = read_adam(&dir.join("adam.bin"), o.lr).map_err(ck)?;
+            (start, best_r, bad) = (s.epoch, s.best, s.bad_epochs);
+            summary = s.summary;
+            if let Ok(b) = export::from_onnx(&dir.join("best.onnx")) {
+                if best_r < best.val {
+                    best.val = best_r;
+                    best.net = Some(b);
+                }
+            }
+            if s.finished {
+                eprintln!("restart {restart}: finished before (best validation loss {best_r:.4})");
+                return Ok(summary);
+            }
+            eprintln!("resuming restart {restart} after epoch {start} (best validation loss {best_r:.4})");
+        } else if restart == 0 {
+            return Err(TrainError::Invalid(format!("--resume: no readable checkpoint at {}", state_path.display())));
         }
-        net = net
-            .try_load_file(o.checkpoint_dir.join("model.bpk"))
-            .map_err(|e| TrainError::Invalid(format!("--resume: {}: {e:?}", o.checkpoint_dir.join("model.bpk").display())))?;
-        optim = optim
-            .load(o.checkpoint_dir.join("optim.bpk"))
-            .map_err(|e| TrainError::Invalid(format!("--resume: {}: {e:?}", o.checkpoint_dir.join("optim.bpk").display())))?;
-        (start, best, bad) = (s.epoch, s.best, s.bad_epochs);
-        let wall = s.summary.wall_s;
-        summary = TrainSummary { wall_s: wall, ..s.summary };
-        eprintln!("resuming after epoch {start} (best validation loss {best:.4})");
     }
-    let s = contract.speed_scale.std * 3.6;
-    if start == 0 {
-        let v0 = evaluate_loss(&net.valid(), &val_p, &contract, &val_w, 256, &device);
+    let c = &d.contract;
+    let s = c.speed_scale.std * 3.6;
+    if start == 0 && d.base.is_none() {
+        let v0 = evaluate_loss(&net, &d.val_p, c, &d.val_w, 256);
         eprintln!("epoch 0: validation loss {v0:.4} (before training)");
-        // Fine-tuning: the base model is the one to beat; if no epoch does,
-        // the result is the base model (with this training's summary).
-        if o.init.is_some() {
-            best = v0;
-            summary.best_val_loss = v0;
-            summary.best_val_rmse_kph = v0.sqrt() * s;
-            write_model(&net.valid(), &contract, &summary, o)?;
-        }
     }
+    let mut train_w = d.train_w.clone();
     let mut stopped = "max_epochs".to_string();
     let run_start = Instant::now();
+    let mut finished = false;
     for epoch in start + 1..=o.epochs {
         let te = Instant::now();
-        let mut erng = SplitMix64::new(o.seed.wrapping_mul(31).wrapping_add(epoch as u64));
+        let mut erng = SplitMix64::new(seed.wrapping_mul(31).wrapping_add(epoch as u64));
+        train_w.clone_from(&d.train_w);
         shuffle(&mut train_w, &mut erng);
         let ws: &[Window] = match o.windows_per_epoch {
             Some(k) => &train_w[..k.min(train_w.len())],
@@ -298,76 +395,108 @@ pub fn train(o: &TrainOptions) -> Result<TrainSummary, TrainError> {
         let steps = ws.len().div_ceil(o.batch.max(1));
         let bar = crate::report::progress_bar(steps as u64, o.progress, &format!("steps, epoch {epoch}/{}", o.epochs));
         let (mut sum, mut n) = (0.0, 0usize);
-        for chunk in ws.chunks(o.batch.max(1)) {
-            let b = dataset::batch(&train_p, &contract, chunk);
-            let (p, f, t) = tensors(&b, &contract, &ad);
-            let loss = mse(net.forward(p, f), t);
-            let l: f32 = loss.clone().into_scalar();
-            let grads = GradientsParams::from_grads(loss.backward(), &net);
-            net = optim.step(o.lr, net, grads);
-            sum += l as f64 * chunk.len() as f64;
+        for (step, chunk) in ws.chunks(o.batch.max(1)).enumerate() {
+            let b = dataset::batch(&d.train_p, c, chunk);
+            let dropout = Dropout { rate: DROPOUT, seed: erng.next_u64() ^ step as u64 };
+            let (l, g) = loss_and_grad(&net, &b, c, dropout);
+            adam.step(&mut net.p, &g);
+            sum += l * chunk.len() as f64;
             n += chunk.len();
             bar.set_message(format!("loss {:.4}", sum / n as f64));
             bar.inc(1);
         }
         bar.finish_and_clear();
         let train_loss = sum / n.max(1) as f64;
-        let val = evaluate_loss(&net.valid(), &val_p, &contract, &val_w, 256, &device);
+        let val = evaluate_loss(&net, &d.val_p, c, &d.val_w, 256);
         summary.train_loss.push(train_loss);
         summary.val_loss.push(val);
         summary.epochs_run = epoch;
-        let improved = val < best;
+        let improved = val < best_r;
+        let secs = te.elapsed().as_secs_f64();
         eprintln!(
-            "epoch {epoch}/{}: train loss {train_loss:.4}, validation loss {val:.4} (RMSE {:.2} km/h){}  [{:.0} s]",
+            "epoch {epoch}/{}: train loss {train_loss:.4}, validation loss {val:.4} (RMSE {:.2} km/h){}  [{secs:.1} s, {:.0} windows/s]",
             o.epochs,
             val.sqrt() * s,
             if improved { ", best so far" } else { "" },
-            te.elapsed().as_secs_f64()
+            ws.len() as f64 / secs
         );
+        let done = summary.windows_per_s * summary.wall_s + ws.len() as f64;
+        summary.wall_s += secs;
+        summary.windows_per_s = done / summary.wall_s;
         if improved {
-            best = val;
+            best_r = val;
             bad = 0;
             summary.best_epoch = epoch;
             summary.best_val_loss = val;
             summary.best_val_rmse_kph = val.sqrt() * s;
+            export::write(&dir.join("best.onnx"), &export::to_onnx(&net, c.past_m + 1, c.future_m, &BTreeMap::new()))?;
+            if val < best.val {
+                best.val = val;
+                best.net = Some(net.clone());
+                write_model(&net, c, &summary, o)?;
+            }
         } else {
             bad += 1;
         }
-        summary.wall_s += te.elapsed().as_secs_f64();
-        if improved {
-            write_model(&net.valid(), &contract, &summary, o)?;
+        if bad >= o.patience {
+            stopped = format!("early stopping: no improvement in {} epochs", o.patience);
+            finished = true;
+        } else if o.time_budget_min.is_some_and(|m| run_start.elapsed().as_secs_f64() > m * 60.0) {
+            stopped = format!("time budget of {} min reached", o.time_budget_min.unwrap_or(0.0));
+            finished = true;
         }
+        summary.stopped = stopped.clone();
         // Checkpoint after the epoch (model, optimizer, bookkeeping).
-        let ck = |e: String| TrainError::Invalid(format!("checkpoint in {}: {e}", o.checkpoint_dir.display()));
-        net.clone().save_file(o.checkpoint_dir.join("model.bpk")).map_err(|e| ck(format!("{e:?}")))?;
-        optim.save(o.checkpoint_dir.join("optim.bpk")).map_err(|e| ck(format!("{e:?}")))?;
-        let st = State { fingerprint: fingerprint.clone(), epoch, best, bad_epochs: bad, summary: summary.clone() };
+        export::write(&dir.join("model.onnx"), &export::to_onnx(&net, c.past_m + 1, c.future_m, &BTreeMap::new()))?;
+        write_adam(&dir.join("adam.bin"), &adam).map_err(ck)?;
+        let st = State { fingerprint: d.fingerprint.clone(), epoch, best: best_r, bad_epochs: bad, finished, summary: summary.clone() };
         crate::output::write_atomic(&state_path, |f| {
             use std::io::Write;
             f.write_all(serde_json::to_string_pretty(&st).unwrap_or_default().as_bytes())
                 .map_err(|e| crate::output::OutputError::Io { path: state_path.clone(), source: e })
         })
         .map_err(|e| ck(e.to_string()))?;
-        if bad >= o.patience {
-            stopped = format!("early stopping: no improvement in {} epochs", o.patience);
-            break;
-        }
-        if o.time_budget_min.is_some_and(|m| run_start.elapsed().as_secs_f64() > m * 60.0) {
-            stopped = format!("time budget of {} min reached", o.time_budget_min.unwrap_or(0.0));
+        if finished {
             break;
         }
     }
     summary.stopped = stopped;
-    if summary.epochs_run == 0 {
-        return Err(TrainError::Invalid("no epoch was trained (is --epochs above the checkpoint's epoch?)".into()));
-    }
-    if summary.best_epoch == 0 {
-        eprintln!("no epoch beat the base model's validation loss {best:.4}: {} is the base model", o.out.display());
-    }
-    // Rewrite the best model with the final summary (how training ended).
-    let best_net = export::from_onnx(&o.out, &device)?;
-    write_model(&best_net, &contract, &summary, o)?;
     Ok(summary)
+}
+
+/// Adam's state as `BEVADAM1`, step count, length, then m and v (f32 LE).
+fn write_adam(path: &Path, a: &Adam) -> Result<(), String> {
+    let mut b = Vec::with_capacity(24 + 8 * a.m.len());
+    b.extend_from_slice(b"BEVADAM1");
+    b.extend_from_slice(&a.t.to_le_bytes());
+    b.extend_from_slice(&(a.m.len() as u64).to_le_bytes());
+    for x in a.m.iter().chain(&a.v) {
+        b.extend_from_slice(&x.to_le_bytes());
+    }
+    crate::output::write_atomic(path, |f| {
+        use std::io::Write;
+        f.write_all(&b).map_err(|e| crate::output::OutputError::Io { path: path.into(), source: e })
+    })
+    .map_err(|e| e.to_string())
+}
+
+fn read_adam(path: &Path, lr: f64) -> Result<Adam, String> {
+    let b = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let bad = || format!("{}: not an optimizer state written by `bev-batch train`", path.display());
+    if b.len() < 24 || &b[..8] != b"BEVADAM1" {
+        return Err(bad());
+    }
+    let t = u64::from_le_bytes(b[8..16].try_into().map_err(|_| bad())?);
+    let n = u64::from_le_bytes(b[16..24].try_into().map_err(|_| bad())?) as usize;
+    if b.len() != 24 + 8 * n {
+        return Err(bad());
+    }
+    let f: Vec<f32> = b[24..].chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+    let mut a = Adam::new(n, lr, 1e-7);
+    a.t = t;
+    a.m.copy_from_slice(&f[..n]);
+    a.v.copy_from_slice(&f[n..]);
+    Ok(a)
 }
 
 fn write_model(net: &DriverNet, c: &Contract, summary: &TrainSummary, o: &TrainOptions) -> Result<(), TrainError> {
@@ -375,25 +504,10 @@ fn write_model(net: &DriverNet, c: &Contract, summary: &TrainSummary, o: &TrainO
     c.kind = format!("learned (bev-batch train, {})", if o.init.is_some() { "fine-tuned" } else { "from scratch" });
     c.training = serde_json::to_string(summary).unwrap_or_default();
     let mut meta = dataset::contract_metadata(&c);
-    meta.insert("bev_batch.flops_per_window".into(), format!("{:.0}", flops_per_window(net, &c)));
+    meta.insert("bev_batch.flops_per_window".into(), format!("{:.0}", net.flops_per_window(c.past_m + 1, c.future_m)));
     let m = export::to_onnx(net, c.past_m + 1, c.future_m, &meta);
     export::write(&o.out, &m)?;
     Ok(())
-}
-
-/// 2 × multiply-adds of one window (LSTM gates and dense layers).
-pub fn flops_per_window(net: &DriverNet, c: &Contract) -> f64 {
-    let lstm = |l: &super::model::Lstm, steps: usize| {
-        let [d, h4] = l.w.dims();
-        2.0 * steps as f64 * (d * h4 + (h4 / 4) * h4) as f64
-    };
-    let (tp, tf) = (c.past_m + 1, c.future_m);
-    lstm(&net.enc_p_fw, tp) * 2.0
-        + lstm(&net.enc_f_fw, tf) * 2.0
-        + lstm(&net.dec, tf)
-        + lstm(&net.post_fw, tf) * 2.0
-        + 2.0 * (net.fuse1.w.dims()[0] * net.fuse1.w.dims()[1] + net.fuse2.w.dims()[0] * net.fuse2.w.dims()[1]) as f64
-        + 2.0 * tf as f64 * net.td.w.dims()[0] as f64
 }
 
 fn hex(b: &[u8]) -> String {

@@ -1,0 +1,201 @@
+//! `just bench` (part): the driver model's compute, native kernels against
+//! ONNX Runtime, on the shipped model (`models/generic.onnx`, the paper's
+//! architecture), in one run on one machine:
+//!
+//! - the machine's FMA peak, measured (an AVX-512 / AVX2 FMA loop with
+//!   enough independent accumulators to fill the pipelines), 1 and 2 threads;
+//! - inference windows/s, native and ONNX Runtime, batch 64–4096, 1–2
+//!   threads, with native GFLOP/s (the graph's FLOPs per window) and its
+//!   share of the FMA peak;
+//! - training windows/s (forward + backward + Adam, batch 64 in sub-batches
+//!   of 16, as `bev-batch train`), 1–2 threads.
+//!
+//! Prints a table; nothing is asserted (these machines are noisy).
+//!
+//!     cargo bench -p bev-nn --bench lstm
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use bev_nn::adam::Adam;
+use bev_nn::{DriverNet, Dropout};
+use rayon::prelude::*;
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+fn ort_library() -> PathBuf {
+    if let Some(p) = std::env::var_os("ORT_DYLIB_PATH") {
+        return PathBuf::from(p);
+    }
+    let home = std::env::var_os("BEV_BATCH_HOME")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(std::env::var_os("HOME").unwrap_or_default()).join(".cache/bev-batch"));
+    home.join("onnxruntime-1.31.1/libonnxruntime.so.1.31.1")
+}
+
+/// Median seconds of `reps` runs of `f` (after one warm-up).
+fn time(reps: usize, mut f: impl FnMut()) -> f64 {
+    f();
+    let mut t: Vec<f64> = (0..reps)
+        .map(|_| {
+            let s = Instant::now();
+            f();
+            s.elapsed().as_secs_f64()
+        })
+        .collect();
+    t.sort_by(f64::total_cmp);
+    t[t.len() / 2]
+}
+
+/// GFLOP/s of a register-resident FMA loop on one thread.
+fn fma_peak_1() -> f64 {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx512f") {
+        #[target_feature(enable = "avx512f")]
+        fn run(iters: u64) -> f32 {
+            use std::arch::x86_64::*;
+            let mut a = [_mm512_set1_ps(1.0); 12];
+            let (m, c) = (_mm512_set1_ps(0.999_999), _mm512_set1_ps(1e-7));
+            for _ in 0..iters {
+                for x in a.iter_mut() {
+                    *x = _mm512_fmadd_ps(*x, m, c);
+                }
+            }
+            a.iter().map(|x| _mm512_reduce_add_ps(*x)).sum()
+        }
+        let iters = 20_000_000u64;
+        // SAFETY: the CPU has AVX-512F.
+        let s = time(3, || {
+            std::hint::black_box(unsafe { run(iters) });
+        });
+        return (iters * 12 * 16 * 2) as f64 / s / 1e9;
+    }
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+        #[target_feature(enable = "avx2,fma")]
+        fn run(iters: u64) -> f32 {
+            use std::arch::x86_64::*;
+            let mut a = [_mm256_set1_ps(1.0); 12];
+            let (m, c) = (_mm256_set1_ps(0.999_999), _mm256_set1_ps(1e-7));
+            for _ in 0..iters {
+                for x in a.iter_mut() {
+                    *x = _mm256_fmadd_ps(*x, m, c);
+                }
+            }
+            let mut o = [0f32; 8];
+            // SAFETY: o has 8 lanes.
+            unsafe { _mm256_storeu_ps(o.as_mut_ptr(), a[0]) };
+            o.iter().sum()
+        }
+        let iters = 20_000_000u64;
+        // SAFETY: the CPU has AVX2 and FMA.
+        let s = time(3, || {
+            std::hint::black_box(unsafe { run(iters) });
+        });
+        return (iters * 12 * 8 * 2) as f64 / s / 1e9;
+    }
+    f64::NAN
+}
+
+fn pool(t: usize) -> rayon::ThreadPool {
+    rayon::ThreadPoolBuilder::new().num_threads(t).build().expect("thread pool")
+}
+
+fn inputs(n: usize, tp: usize, np: usize, tf: usize, nr: usize) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let mut x = 0x1234_5678u64;
+    let mut rnd = || {
+        x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        ((x >> 33) as f64 / (1u64 << 31) as f64 * 4.0 - 2.0) as f32
+    };
+    let past = (0..n * tp * np).map(|_| rnd()).collect();
+    let fut = (0..n * tf * nr).map(|_| rnd()).collect();
+    let tgt = (0..n * tf).map(|_| rnd()).collect();
+    (past, fut, tgt)
+}
+
+fn main() {
+    let model = root().join("models/generic.onnx");
+    let bytes = std::fs::read(&model).expect("models/generic.onnx");
+    let imported = bev_nn::onnx::import(&bev_nn::proto::decode(&bytes).expect("ONNX")).expect("the paper's architecture");
+    let net: DriverNet = imported.net;
+    let (tp, tf, np, nr) = (imported.past_steps, imported.future_steps, net.arch.n_past(), net.arch.n_road);
+    let flops = net.flops_per_window(tp, tf);
+    println!("bev-nn bench: {} ({:.1} MFLOP per window), cell kernels: {}", model.display(), flops / 1e6, bev_nn::kernels::isa_name());
+
+    let peak1 = fma_peak_1();
+    let peak2 = pool(2).install(|| (0..2).into_par_iter().map(|_| fma_peak_1()).sum::<f64>());
+    println!("FMA peak (measured): {peak1:.0} GFLOP/s on 1 thread, {peak2:.0} GFLOP/s on 2");
+
+    // ONNX Runtime, as the engine loads it.
+    let ort_env = ort::init_from(ort_library()).ok().and_then(|b| b.with_name("bench").build().ok());
+    if ort_env.is_none() {
+        println!("ONNX Runtime not found at {} (run `just setup`): native figures only", ort_library().display());
+    }
+    println!("\n| threads | batch | native windows/s | ONNX Runtime windows/s | native / ORT | native GFLOP/s | % of FMA peak |");
+    println!("|---|---|---|---|---|---|---|");
+    let nmax = 4096;
+    let (past, fut, tgt) = inputs(nmax, tp, np, tf, nr);
+    for threads in [1usize, 2] {
+        let p = pool(threads);
+        let peak = if threads == 1 { peak1 } else { peak2 };
+        let mut session = ort_env.as_ref().and_then(|env| {
+            ort::session::Session::builder(env)
+                .and_then(|b| Ok(b.with_intra_threads(threads)?))
+                .and_then(|b| Ok(b.with_inter_threads(1)?))
+                .and_then(|mut b| b.commit_from_memory(&bytes))
+                .ok()
+        });
+        for batch in [64usize, 256, 1024, 4096] {
+            let reps = if batch >= 1024 { 3 } else { 5 };
+            let (pp, ff) = (&past[..batch * tp * np], &fut[..batch * tf * nr]);
+            let s = time(reps, || {
+                std::hint::black_box(p.install(|| net.predict(pp, ff, batch, tp, tf, 16)));
+            });
+            let native = batch as f64 / s;
+            let ort_wps = session.as_mut().map(|sess| {
+                let s = time(reps, || {
+                    let a = ort::value::TensorRef::from_array_view(([batch, tp, np], pp)).expect("past");
+                    let b = ort::value::TensorRef::from_array_view(([batch, tf, nr], ff)).expect("future");
+                    let out = sess.run(ort::inputs!["past" => a, "future" => b]).expect("ORT run");
+                    std::hint::black_box(out);
+                });
+                batch as f64 / s
+            });
+            let gf = native * flops / 1e9;
+            match ort_wps {
+                Some(o) => {
+                    println!("| {threads} | {batch} | {native:.0} | {o:.0} | {:.2}× | {gf:.0} | {:.0} % |", native / o, 100.0 * gf / peak)
+                }
+                None => println!("| {threads} | {batch} | {native:.0} | – | – | {gf:.0} | {:.0} % |", 100.0 * gf / peak),
+            }
+        }
+    }
+
+    println!("\n| threads | training windows/s (batch 64: forward + backward + Adam) |");
+    println!("|---|---|");
+    for threads in [1usize, 2] {
+        let p = pool(threads);
+        let mut n2 = net.clone();
+        let mut adam = Adam::new(n2.p.len(), 1e-4, 1e-7);
+        let b = 64;
+        let sub = 16;
+        let s = time(3, || {
+            p.install(|| {
+                let (_, g) = n2.loss_and_grad(
+                    &past[..b * tp * np],
+                    &fut[..b * tf * nr],
+                    &tgt[..b * tf],
+                    b,
+                    tp,
+                    tf,
+                    Some(Dropout { rate: 0.25, seed: 1 }),
+                    sub,
+                );
+                adam.step(&mut n2.p, &g);
+            })
+        });
+        println!("| {threads} | {:.0} |", b as f64 / s);
+    }
+}

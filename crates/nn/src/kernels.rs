@@ -1,0 +1,714 @@
+//! The two primitives everything else is built from: a strided f32 GEMM (the
+//! `gemm` crate, single-threaded per call: parallelism is over windows, one
+//! rayon task per chunk) and the fused LSTM cell (gate nonlinearities, cell
+//! and hidden update in one pass over a step's gates, in cache).
+//!
+//! On AVX-512 the cell and the forward GEMM are written with intrinsics;
+//! elsewhere they are plain loops (autovectorised where the compiler can).
+//! The nonlinearities use our own `exp` (Cody–Waite reduction, degree-6
+//! polynomial in fused multiply-adds, relative error ~1e-7); on AVX-512 the
+//! reciprocal in sigmoid and tanh is the 14-bit estimate refined by one
+//! Newton step instead of a division (a division is most of their cost).
+//! Results are deterministic on a machine — they depend on neither the
+//! thread count nor where a window sits in a batch — and agree across
+//! instruction sets within an ulp or two.
+
+use std::sync::OnceLock;
+
+/// `C (m×n) = A (m×k) · B (k×n) (+ C when `acc`)`, each matrix given by a
+/// pointer offset into its slice and (row, column) strides in elements.
+#[derive(Clone, Copy, Debug)]
+pub struct Mat {
+    pub off: usize,
+    pub rs: isize,
+    pub cs: isize,
+}
+
+impl Mat {
+    /// A row-major matrix with `ld` elements between rows.
+    pub const fn rows(off: usize, ld: usize) -> Mat {
+        Mat { off, rs: ld as isize, cs: 1 }
+    }
+    /// The transpose of a row-major matrix with leading dimension `ld`.
+    pub const fn t(off: usize, ld: usize) -> Mat {
+        Mat { off, rs: 1, cs: ld as isize }
+    }
+}
+
+/// Largest element touched by a (r × c) view.
+fn extent(m: Mat, r: usize, c: usize) -> usize {
+    if r == 0 || c == 0 {
+        return m.off;
+    }
+    m.off + (r - 1) * m.rs as usize + (c - 1) * m.cs as usize
+}
+
+/// `c[cm] (=|+=) a[am] · b[bm]`, bounds-checked against the slices (a bad
+/// view panics here, never reads out of bounds).
+#[allow(clippy::too_many_arguments)]
+pub fn gemm(m: usize, n: usize, k: usize, c: &mut [f32], cm: Mat, acc: bool, a: &[f32], am: Mat, b: &[f32], bm: Mat) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        if !acc {
+            for i in 0..m {
+                for j in 0..n {
+                    c[cm.off + i * cm.rs as usize + j * cm.cs as usize] = 0.0;
+                }
+            }
+        }
+        return;
+    }
+    assert!(extent(cm, m, n) < c.len(), "gemm: C view out of bounds");
+    assert!(extent(am, m, k) < a.len(), "gemm: A view out of bounds");
+    assert!(extent(bm, k, n) < b.len(), "gemm: B view out of bounds");
+    // SAFETY: every element the views address is inside its slice (checked
+    // above), `c` is borrowed mutably and so aliases neither input.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            c.as_mut_ptr().add(cm.off),
+            cm.cs,
+            cm.rs,
+            acc,
+            a.as_ptr().add(am.off),
+            am.cs,
+            am.rs,
+            b.as_ptr().add(bm.off),
+            bm.cs,
+            bm.rs,
+            1.0f32,
+            1.0f32,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        )
+    }
+}
+
+/// `C (m×n) (=|+=) A (m×k) · B (k×n)` for the forward pass, with a fixed
+/// reduction order: every element is its start value (C's, or 0) followed
+/// by one fused multiply-add per k in increasing k. Its bits therefore do
+/// not depend on m, on the row's position or on the tile it falls in —
+/// which makes a window's prediction independent of the batch it is in, a
+/// property the `gemm` crate does not promise (its small-m paths reorder).
+/// A has any strides; B is row-major (`b_ld`), C row-major (`c_rs`).
+#[allow(clippy::too_many_arguments)]
+pub fn matmul(
+    m: usize,
+    n: usize,
+    k: usize,
+    c: &mut [f32],
+    c_off: usize,
+    c_rs: usize,
+    acc: bool,
+    a: &[f32],
+    am: Mat,
+    b: &[f32],
+    b_off: usize,
+    b_ld: usize,
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    assert!(c_off + (m - 1) * c_rs + n <= c.len(), "matmul: C view out of bounds");
+    assert!(k == 0 || extent(am, m, k) < a.len(), "matmul: A view out of bounds");
+    assert!(k == 0 || b_off + (k - 1) * b_ld + n <= b.len(), "matmul: B view out of bounds");
+    let mm = Mm { m, n, k, c_off, c_rs, acc, a, ars: am.rs as usize, acs: am.cs as usize, aoff: am.off, b, b_off, b_ld };
+    #[cfg(target_arch = "x86_64")]
+    if isa() == Isa::Avx512 {
+        // SAFETY: the CPU has AVX-512F; the views were bounds-checked above.
+        return unsafe { mm512::matmul(c, &mm) };
+    }
+    mm.edge(c, 0..m, 0..n);
+}
+
+/// A checked [`matmul`] problem (C is passed beside it, mutably).
+struct Mm<'a> {
+    m: usize,
+    n: usize,
+    k: usize,
+    c_off: usize,
+    c_rs: usize,
+    acc: bool,
+    a: &'a [f32],
+    aoff: usize,
+    ars: usize,
+    acs: usize,
+    b: &'a [f32],
+    b_off: usize,
+    b_ld: usize,
+}
+
+impl Mm<'_> {
+    /// Rows × columns element by element: the reference order (the vector
+    /// tiles do the same `mul_add`s, so the bits agree).
+    fn edge(&self, c: &mut [f32], rows: std::ops::Range<usize>, cols: std::ops::Range<usize>) {
+        for r in rows {
+            for j in cols.clone() {
+                let ci = self.c_off + r * self.c_rs + j;
+                let mut x = if self.acc { c[ci] } else { 0.0 };
+                for kk in 0..self.k {
+                    x = self.a[self.aoff + r * self.ars + kk * self.acs].mul_add(self.b[self.b_off + kk * self.b_ld + j], x);
+                }
+                c[ci] = x;
+            }
+        }
+    }
+}
+
+/// The AVX-512 [`matmul`]: register tiles of up to 4 rows × 64 columns
+/// (16 accumulators), one `vfmadd` per (row, column, k) in increasing k.
+#[cfg(target_arch = "x86_64")]
+mod mm512 {
+    use super::Mm;
+    use std::arch::x86_64::*;
+
+    /// One tile: rows `R`, 16·`V` columns, at `c`/`a`/`b` (already offset).
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn tile<const R: usize, const V: usize>(
+        k: usize,
+        c: *mut f32,
+        c_rs: usize,
+        acc: bool,
+        a: *const f32,
+        ars: usize,
+        acs: usize,
+        b: *const f32,
+        b_ld: usize,
+    ) {
+        // SAFETY (whole body): the caller passes pointers whose R rows × 16V
+        // columns (C), R × k (A) and k × 16V (B) are in bounds.
+        unsafe {
+            let mut t = [[_mm512_setzero_ps(); V]; R];
+            if acc {
+                for (r, tr) in t.iter_mut().enumerate() {
+                    for (v, x) in tr.iter_mut().enumerate() {
+                        *x = _mm512_loadu_ps(c.add(r * c_rs + 16 * v));
+                    }
+                }
+            }
+            for kk in 0..k {
+                let bp = b.add(kk * b_ld);
+                let mut bv = [_mm512_setzero_ps(); V];
+                for (v, x) in bv.iter_mut().enumerate() {
+                    *x = _mm512_loadu_ps(bp.add(16 * v));
+                }
+                for (r, tr) in t.iter_mut().enumerate() {
+                    let av = _mm512_set1_ps(*a.add(r * ars + kk * acs));
+                    for (x, bb) in tr.iter_mut().zip(&bv) {
+                        *x = _mm512_fmadd_ps(av, *bb, *x);
+                    }
+                }
+            }
+            for (r, tr) in t.iter().enumerate() {
+                for (v, x) in tr.iter().enumerate() {
+                    _mm512_storeu_ps(c.add(r * c_rs + 16 * v), *x);
+                }
+            }
+        }
+    }
+
+    /// # Safety
+    /// The CPU has AVX-512F and `mm`'s views are in bounds of `c`, `a`, `b`.
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn matmul(c: &mut [f32], mm: &Mm) {
+        let (cp, ap, bp) = (c.as_mut_ptr(), mm.a.as_ptr(), mm.b.as_ptr());
+        // Column slabs outside, row tiles inside: a slab of B (k × 64) stays
+        // in L1 while every row tile uses it.
+        let mut j0 = 0;
+        while j0 + 16 <= mm.n {
+            let v = if j0 + 64 <= mm.n { 4 } else { 1 };
+            let mut i0 = 0;
+            while i0 < mm.m {
+                let rows = 4.min(mm.m - i0);
+                // SAFETY: i0 + rows <= m and j0 + 16·v <= n: the tile is in the views.
+                unsafe {
+                    let cc = cp.add(mm.c_off + i0 * mm.c_rs + j0);
+                    let aa = ap.add(mm.aoff + i0 * mm.ars);
+                    let bb = bp.add(mm.b_off + j0);
+                    let (k, c_rs, acc, ars, acs, b_ld) = (mm.k, mm.c_rs, mm.acc, mm.ars, mm.acs, mm.b_ld);
+                    macro_rules! go {
+                        ($v:literal) => {
+                            match rows {
+                                4 => tile::<4, $v>(k, cc, c_rs, acc, aa, ars, acs, bb, b_ld),
+                                3 => tile::<3, $v>(k, cc, c_rs, acc, aa, ars, acs, bb, b_ld),
+                                2 => tile::<2, $v>(k, cc, c_rs, acc, aa, ars, acs, bb, b_ld),
+                                _ => tile::<1, $v>(k, cc, c_rs, acc, aa, ars, acs, bb, b_ld),
+                            }
+                        };
+                    }
+                    if v == 4 {
+                        go!(4)
+                    } else {
+                        go!(1)
+                    }
+                }
+                i0 += 4;
+            }
+            j0 += 16 * v;
+        }
+        // The last columns (fewer than 16).
+        mm.edge(c, 0..mm.m, j0..mm.n);
+    }
+}
+
+// ---------------------------------------------------------------- math --
+
+/// e^x for x in about [-87, 88]; inputs are clamped there (the callers only
+/// need the saturated ends of sigmoid and tanh to be right). Branch-free and
+/// call-free so that it vectorises: the rounding of x·log2(e) to an integer
+/// n is done by adding 1.5·2^23 (whose low mantissa bits then hold n).
+#[inline(always)]
+fn exp(x: f32) -> f32 {
+    const MAGIC: f32 = 12_582_912.0;
+    // Clamps written so that a NaN passes through (as in the vector code).
+    let x = if x < -87.0 { -87.0 } else { x };
+    let x = if x > 88.0 { 88.0 } else { x };
+    let t = x.mul_add(std::f32::consts::LOG2_E, MAGIC);
+    let n = t - MAGIC;
+    // x = n ln2 + r, |r| <= ln2/2, with ln2 split in two (Cody–Waite).
+    let r = n.mul_add(-0.693_359_4, x);
+    let r = n.mul_add(2.121_944_4e-4, r);
+    let mut q = r.mul_add(0.001_388_889, 0.008_333_334);
+    for k in [0.041_666_668, 0.166_666_67, 0.5, 1.0, 1.0] {
+        q = q.mul_add(r, k);
+    }
+    // 2^n from the integer in t's low bits, moved into the exponent field.
+    let pow2 = f32::from_bits((t.to_bits().wrapping_sub(MAGIC.to_bits()).wrapping_add(127)) << 23);
+    q * pow2
+}
+
+#[inline(always)]
+pub fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + exp(-x))
+}
+
+#[inline(always)]
+pub fn tanh(x: f32) -> f32 {
+    // 1 - 2/(e^{2x}+1): exact at the saturated ends, and for small |x| the
+    // cancellation costs at most a few ulps of 1 (ample for 1e-5 parity).
+    let x = if x < -9.0 { -9.0 } else { x };
+    let x = if x > 9.0 { 9.0 } else { x };
+    1.0 - 2.0 / (exp(2.0 * x) + 1.0)
+}
+
+/// `x ← sigmoid(x)` over a slice: AVX-512 when the CPU has it, with the
+/// same operations in the same order as the scalar [`sigmoid`] (same bits).
+pub fn sigmoid_slice(xs: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if isa() == Isa::Avx512 {
+        // SAFETY: the CPU has AVX-512F (checked by `isa`).
+        return unsafe { avx512::map_sigmoid(xs) };
+    }
+    xs.iter_mut().for_each(|x| *x = sigmoid(*x));
+}
+
+/// `x ← tanh(x)` over a slice (see [`sigmoid_slice`]).
+pub fn tanh_slice(xs: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if isa() == Isa::Avx512 {
+        // SAFETY: as above.
+        return unsafe { avx512::map_tanh(xs) };
+    }
+    xs.iter_mut().for_each(|x| *x = tanh(*x));
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use std::arch::x86_64::*;
+
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    fn c(v: f32) -> __m512 {
+        _mm512_set1_ps(v)
+    }
+
+    /// [`super::exp`], 16 lanes, operation for operation (same bits).
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    pub fn exp16(x: __m512) -> __m512 {
+        const MAGIC: f32 = 12_582_912.0;
+        let x = _mm512_max_ps(c(-87.0), x);
+        let x = _mm512_min_ps(c(88.0), x);
+        let t = _mm512_fmadd_ps(x, c(std::f32::consts::LOG2_E), c(MAGIC));
+        let n = _mm512_sub_ps(t, c(MAGIC));
+        let r = _mm512_fmadd_ps(n, c(-0.693_359_4), x);
+        let r = _mm512_fmadd_ps(n, c(2.121_944_4e-4), r);
+        let mut q = _mm512_fmadd_ps(r, c(0.001_388_889), c(0.008_333_334));
+        for k in [0.041_666_668, 0.166_666_67, 0.5, 1.0, 1.0] {
+            q = _mm512_fmadd_ps(q, r, c(k));
+        }
+        let e = _mm512_sub_epi32(_mm512_castps_si512(t), _mm512_set1_epi32(MAGIC.to_bits() as i32));
+        let pow2 = _mm512_slli_epi32::<23>(_mm512_add_epi32(e, _mm512_set1_epi32(127)));
+        _mm512_mul_ps(q, _mm512_castsi512_ps(pow2))
+    }
+
+    /// 1/d: the 14-bit reciprocal estimate and one Newton step (error
+    /// ~2^-28, below f32's ulp), a fifth of a division's cost here.
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    fn recip16(d: __m512) -> __m512 {
+        let r = _mm512_rcp14_ps(d);
+        _mm512_fmadd_ps(r, _mm512_fnmadd_ps(d, r, c(1.0)), r)
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    pub fn sigmoid16(x: __m512) -> __m512 {
+        let neg = _mm512_castsi512_ps(_mm512_xor_si512(_mm512_castps_si512(x), _mm512_set1_epi32(i32::MIN)));
+        recip16(_mm512_add_ps(c(1.0), exp16(neg)))
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    pub fn tanh16(x: __m512) -> __m512 {
+        let x = _mm512_max_ps(c(-9.0), x);
+        let x = _mm512_min_ps(c(9.0), x);
+        let e = exp16(_mm512_mul_ps(c(2.0), x));
+        _mm512_fnmadd_ps(c(2.0), recip16(_mm512_add_ps(e, c(1.0))), c(1.0))
+    }
+
+    /// 16 lanes of the cell at `j` (mask `m`): activations stored in place,
+    /// c and y stored.
+    #[inline(always)]
+    unsafe fn lanes(gp: *mut f32, h: usize, j: usize, m: __mmask16, cp: Option<*const f32>, co: *mut f32, yo: *mut f32) {
+        // SAFETY: the caller keeps lanes j..j+16 (masked) inside each block.
+        unsafe {
+            let i = sigmoid16(_mm512_maskz_loadu_ps(m, gp.add(j)));
+            let o = sigmoid16(_mm512_maskz_loadu_ps(m, gp.add(h + j)));
+            let f = sigmoid16(_mm512_maskz_loadu_ps(m, gp.add(2 * h + j)));
+            let cc = tanh16(_mm512_maskz_loadu_ps(m, gp.add(3 * h + j)));
+            let c = match cp {
+                Some(p) => _mm512_add_ps(_mm512_mul_ps(f, _mm512_maskz_loadu_ps(m, p.add(j))), _mm512_mul_ps(i, cc)),
+                None => _mm512_mul_ps(i, cc),
+            };
+            _mm512_mask_storeu_ps(gp.add(j), m, i);
+            _mm512_mask_storeu_ps(gp.add(h + j), m, o);
+            _mm512_mask_storeu_ps(gp.add(2 * h + j), m, f);
+            _mm512_mask_storeu_ps(gp.add(3 * h + j), m, cc);
+            _mm512_mask_storeu_ps(co.add(j), m, c);
+            _mm512_mask_storeu_ps(yo.add(j), m, _mm512_mul_ps(tanh16(c), o));
+        }
+    }
+
+    /// One row of the LSTM cell (see `cell_body`): 32 lanes per iteration
+    /// (two independent dependency chains for the core to interleave), the
+    /// tail masked.
+    #[target_feature(enable = "avx512f")]
+    pub fn cell_row(h: usize, g: &mut [f32], c_prev: Option<&[f32]>, c_out: &mut [f32], y: &mut [f32]) {
+        assert!(g.len() >= 4 * h && c_out.len() >= h && y.len() >= h && c_prev.is_none_or(|c| c.len() >= h));
+        let gp = g.as_mut_ptr();
+        let cp = c_prev.map(|c| c.as_ptr());
+        let (co, yo) = (c_out.as_mut_ptr(), y.as_mut_ptr());
+        let mut j = 0;
+        // SAFETY: every lane touched is below h (full groups, then masked).
+        unsafe {
+            while j + 32 <= h {
+                lanes(gp, h, j, 0xFFFF, cp, co, yo);
+                lanes(gp, h, j + 16, 0xFFFF, cp, co, yo);
+                j += 32;
+            }
+            while j < h {
+                let m: __mmask16 = if j + 16 <= h { 0xFFFF } else { ((1u32 << (h - j)) - 1) as u16 };
+                lanes(gp, h, j, m, cp, co, yo);
+                j += 16;
+            }
+        }
+    }
+
+    macro_rules! map {
+        ($name:ident, $f:ident) => {
+            /// Apply the function to every element, 16 at a time (tail masked).
+            #[target_feature(enable = "avx512f")]
+            pub fn $name(xs: &mut [f32]) {
+                let n = xs.len();
+                let p = xs.as_mut_ptr();
+                let mut i = 0;
+                // SAFETY: every access is within xs (i + 16 <= n, or masked to n).
+                unsafe {
+                    while i + 16 <= n {
+                        _mm512_storeu_ps(p.add(i), $f(_mm512_loadu_ps(p.add(i))));
+                        i += 16;
+                    }
+                    if i < n {
+                        let m: __mmask16 = ((1u32 << (n - i)) - 1) as u16;
+                        let v = _mm512_maskz_loadu_ps(m, p.add(i));
+                        _mm512_mask_storeu_ps(p.add(i), m, $f(v));
+                    }
+                }
+            }
+        };
+    }
+    map!(map_sigmoid, sigmoid16);
+    map!(map_tanh, tanh16);
+}
+
+/// One step of the LSTM cell for `rows` windows: `g` holds each row's gate
+/// pre-activations (i, o, f, c blocks of `h`, row stride `g_rs`) and gets
+/// their activations; `c_prev` (`None`: zero) and `c_out` are the cell
+/// states (rows of `h`, contiguous), `y` the hidden output (row stride `y_rs`).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn cell_body(rows: usize, h: usize, g: &mut [f32], g_rs: usize, c_prev: Option<&[f32]>, c_out: &mut [f32], y: &mut [f32], y_rs: usize) {
+    #[cfg(target_arch = "x86_64")]
+    if isa() == Isa::Avx512 {
+        for r in 0..rows {
+            let cp = c_prev.map(|c| &c[r * h..r * h + h]);
+            // SAFETY: the CPU has AVX-512F.
+            unsafe {
+                avx512::cell_row(h, &mut g[r * g_rs..r * g_rs + 4 * h], cp, &mut c_out[r * h..r * h + h], &mut y[r * y_rs..r * y_rs + h])
+            };
+        }
+        return;
+    }
+    for r in 0..rows {
+        let gr = &mut g[r * g_rs..r * g_rs + 4 * h];
+        let (gi, rest) = gr.split_at_mut(h);
+        let (go, rest) = rest.split_at_mut(h);
+        let (gf, gc) = rest.split_at_mut(h);
+        let co = &mut c_out[r * h..r * h + h];
+        let yo = &mut y[r * y_rs..r * y_rs + h];
+        // Short passes over contiguous slices, each of which vectorises
+        // (one fused loop with five outputs does not).
+        sigmoid_slice(gi);
+        sigmoid_slice(go);
+        sigmoid_slice(gf);
+        tanh_slice(gc);
+        match c_prev {
+            Some(c) => {
+                for (((co, &f), &p), (&i, &cc)) in co.iter_mut().zip(&*gf).zip(&c[r * h..r * h + h]).zip(gi.iter().zip(&*gc)) {
+                    *co = f * p + i * cc;
+                }
+            }
+            None => {
+                for (co, (&i, &cc)) in co.iter_mut().zip(gi.iter().zip(&*gc)) {
+                    *co = i * cc;
+                }
+            }
+        }
+        yo.copy_from_slice(co);
+        tanh_slice(yo);
+        for (yo, &o) in yo.iter_mut().zip(&*go) {
+            *yo *= o;
+        }
+    }
+}
+
+/// The backward of [`cell_body`] for one step: `g` holds the activations and
+/// gets the pre-activation gradients; `c`/`c_prev` are the step's and the
+/// previous step's cell states (`None`: zero), `dy` dL/dh of the step (row
+/// stride `dy_rs`), `dc` the running dL/dc (in: from step t+1, out: to t-1).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn cell_back_body(
+    rows: usize,
+    h: usize,
+    g: &mut [f32],
+    g_rs: usize,
+    c: &[f32],
+    c_prev: Option<&[f32]>,
+    dy: &[f32],
+    dy_rs: usize,
+    dc: &mut [f32],
+) {
+    for r in 0..rows {
+        let gr = &mut g[r * g_rs..r * g_rs + 4 * h];
+        let (gi, rest) = gr.split_at_mut(h);
+        let (go, rest) = rest.split_at_mut(h);
+        let (gf, gc) = rest.split_at_mut(h);
+        let cr = &c[r * h..r * h + h];
+        let dyr = &dy[r * dy_rs..r * dy_rs + h];
+        let dcr = &mut dc[r * h..r * h + h];
+        let zeros = [0f32; 0];
+        let cp: &[f32] = match c_prev {
+            Some(c) => &c[r * h..r * h + h],
+            None => &zeros,
+        };
+        let mut tcs = [0f32; 64];
+        for l0 in (0..h).step_by(64) {
+            let len = 64.min(h - l0);
+            let tc = &mut tcs[..len];
+            tc.copy_from_slice(&cr[l0..l0 + len]);
+            tanh_slice(tc);
+            for (q, &tc) in tc.iter().enumerate() {
+                let l = l0 + q;
+                let (i, o, f, cc) = (gi[l], go[l], gf[l], gc[l]);
+                let dh = dyr[l];
+                let d_c = dcr[l] + dh * o * (1.0 - tc * tc);
+                let prev = if cp.is_empty() { 0.0 } else { cp[l] };
+                gi[l] = d_c * cc * (i * (1.0 - i));
+                go[l] = dh * tc * (o * (1.0 - o));
+                gf[l] = d_c * prev * (f * (1.0 - f));
+                gc[l] = d_c * i * (1.0 - cc * cc);
+                dcr[l] = d_c * f;
+            }
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Isa {
+    Avx512,
+    Avx2,
+    Base,
+}
+
+fn isa() -> Isa {
+    static I: OnceLock<Isa> = OnceLock::new();
+    *I.get_or_init(|| {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::is_x86_feature_detected!("avx512f") {
+                return Isa::Avx512;
+            }
+            if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+                return Isa::Avx2;
+            }
+        }
+        Isa::Base
+    })
+}
+
+/// The vector extension the cell kernels run with (`avx512f`, `avx2`, `baseline`).
+pub fn isa_name() -> &'static str {
+    match isa() {
+        Isa::Avx512 => "avx512f",
+        Isa::Avx2 => "avx2+fma",
+        Isa::Base => "baseline",
+    }
+}
+
+macro_rules! dispatch {
+    ($name:ident, $body:ident, ($($arg:ident : $ty:ty),*)) => {
+        #[allow(clippy::too_many_arguments)]
+        pub fn $name($($arg: $ty),*) {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f,fma")]
+                #[allow(clippy::too_many_arguments)]
+                unsafe fn wide($($arg: $ty),*) { $body($($arg),*) }
+                #[target_feature(enable = "avx2,fma")]
+                #[allow(clippy::too_many_arguments)]
+                unsafe fn mid($($arg: $ty),*) { $body($($arg),*) }
+                match isa() {
+                    // SAFETY: the CPU was checked to have the features.
+                    Isa::Avx512 => return unsafe { wide($($arg),*) },
+                    Isa::Avx2 => return unsafe { mid($($arg),*) },
+                    Isa::Base => {}
+                }
+            }
+            $body($($arg),*)
+        }
+    };
+}
+
+dispatch!(cell, cell_body, (rows: usize, h: usize, g: &mut [f32], g_rs: usize, c_prev: Option<&[f32]>, c_out: &mut [f32], y: &mut [f32], y_rs: usize));
+dispatch!(cell_back, cell_back_body, (rows: usize, h: usize, g: &mut [f32], g_rs: usize, c: &[f32], c_prev: Option<&[f32]>, dy: &[f32], dy_rs: usize, dc: &mut [f32]));
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exp_sigmoid_tanh_are_accurate() {
+        let mut worst = (0f64, 0f64, 0f64);
+        for i in -20000..=20000 {
+            let x = i as f32 * 1e-3;
+            let e = (x as f64).exp();
+            worst.0 = worst.0.max(((exp(x) as f64 - e) / e).abs());
+            worst.1 = worst.1.max((sigmoid(x) as f64 - 1.0 / (1.0 + (-x as f64).exp())).abs());
+            worst.2 = worst.2.max((tanh(x) as f64 - (x as f64).tanh()).abs());
+        }
+        assert!(worst.0 < 5e-7, "exp relative error {}", worst.0);
+        assert!(worst.1 < 3e-7, "sigmoid error {}", worst.1);
+        assert!(worst.2 < 6e-7, "tanh error {}", worst.2);
+        assert!(sigmoid(-200.0) >= 0.0 && sigmoid(200.0) == 1.0);
+        assert!((tanh(50.0) - 1.0).abs() < 1e-7 && (tanh(-50.0) + 1.0).abs() < 1e-7);
+    }
+
+    #[test]
+    fn gemm_views_transpose_and_accumulate() {
+        // A 2×3, B 3×2 → C 2×2, then C += Aᵀᵀ·B through transposed views.
+        let a = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0];
+        let b = [7.0, 8.0, 9.0, 10.0, 11.0, 12.0];
+        let mut c = [0f32; 4];
+        gemm(2, 2, 3, &mut c, Mat::rows(0, 2), false, &a, Mat::rows(0, 3), &b, Mat::rows(0, 2));
+        assert_eq!(c, [58.0, 64.0, 139.0, 154.0]);
+        let at = [1.0, 4.0, 2.0, 5.0, 3.0, 6.0]; // Aᵀ stored row-major (3×2)
+        gemm(2, 2, 3, &mut c, Mat::rows(0, 2), true, &at, Mat::t(0, 2), &b, Mat::rows(0, 2));
+        assert_eq!(c, [116.0, 128.0, 278.0, 308.0]);
+    }
+
+    #[test]
+    fn matmul_bits_do_not_depend_on_rows_or_tiles() {
+        let (m, n, k) = (9, 70, 13);
+        let a: Vec<f32> = (0..m * k).map(|i| ((i * 37) % 101) as f32 / 50.0 - 1.0).collect();
+        let b: Vec<f32> = (0..k * n).map(|i| ((i * 53) % 97) as f32 / 48.0 - 1.0).collect();
+        let c0: Vec<f32> = (0..m * n).map(|i| (i % 11) as f32 / 10.0).collect();
+        let mut all = c0.clone();
+        matmul(m, n, k, &mut all, 0, n, true, &a, Mat::rows(0, k), &b, 0, n);
+        for i in 0..m {
+            let mut one = c0[i * n..(i + 1) * n].to_vec();
+            matmul(1, n, k, &mut one, 0, n, true, &a, Mat::rows(i * k, k), &b, 0, n);
+            assert_eq!(one, all[i * n..(i + 1) * n], "row {i}");
+            // Against f64.
+            for j in 0..n {
+                let want: f64 = c0[i * n + j] as f64 + (0..k).map(|q| a[i * k + q] as f64 * b[q * n + j] as f64).sum::<f64>();
+                assert!((all[i * n + j] as f64 - want).abs() < 1e-5);
+            }
+        }
+        let mut base = c0.clone();
+        let mm = Mm { m, n, k, c_off: 0, c_rs: n, acc: true, a: &a, aoff: 0, ars: k, acs: 1, b: &b, b_off: 0, b_ld: n };
+        mm.edge(&mut base, 0..m, 0..n);
+        assert_eq!(base, all, "the scalar reference gives other bits");
+    }
+
+    #[test]
+    fn vector_sigmoid_and_tanh_agree_with_the_scalar_ones() {
+        let xs: Vec<f32> = (0..4001).map(|i| (i as f32 - 2000.0) * 0.013).chain([f32::NAN, 1e30, -1e30, 0.0, -0.0]).collect();
+        let (mut s, mut t) = (xs.clone(), xs.clone());
+        sigmoid_slice(&mut s);
+        tanh_slice(&mut t);
+        for (k, &x) in xs.iter().enumerate().filter(|(_, x)| !x.is_nan()) {
+            assert!((s[k] - sigmoid(x)).abs() <= 2.5e-7, "sigmoid({x}): {} vs {}", s[k], sigmoid(x));
+            assert!((t[k] - tanh(x)).abs() <= 4e-7, "tanh({x}): {} vs {}", t[k], tanh(x));
+        }
+        // Against f64.
+        for (k, &x) in xs.iter().enumerate().take(4001) {
+            assert!((s[k] as f64 - 1.0 / (1.0 + (-x as f64).exp())).abs() < 3e-7, "sigmoid({x})");
+            assert!((t[k] as f64 - (x as f64).tanh()).abs() < 6e-7, "tanh({x})");
+        }
+        assert!(s[4001].is_nan() && t[4001].is_nan(), "NaN must propagate");
+    }
+
+    #[test]
+    fn dispatched_cell_matches_the_scalar_definition() {
+        let h = 37; // a lane remainder too
+        let rows = 3;
+        let mut g: Vec<f32> = (0..rows * 4 * h).map(|i| ((i * 7919) % 1000) as f32 / 125.0 - 4.0).collect();
+        let cp: Vec<f32> = (0..rows * h).map(|i| ((i * 31) % 100) as f32 / 25.0 - 2.0).collect();
+        let mut g2 = g.clone();
+        let (mut c1, mut y1, mut c2, mut y2) = (vec![0.0; rows * h], vec![0.0; rows * h], vec![0.0; rows * h], vec![0.0; rows * h]);
+        cell(rows, h, &mut g, 4 * h, Some(&cp), &mut c1, &mut y1, h);
+        // The scalar definition, element by element.
+        for r in 0..rows {
+            for l in 0..h {
+                let b = r * 4 * h;
+                let (i, o, f, cc) = (sigmoid(g2[b + l]), sigmoid(g2[b + h + l]), sigmoid(g2[b + 2 * h + l]), tanh(g2[b + 3 * h + l]));
+                let c = f * cp[r * h + l] + i * cc;
+                (g2[b + l], g2[b + h + l], g2[b + 2 * h + l], g2[b + 3 * h + l]) = (i, o, f, cc);
+                c2[r * h + l] = c;
+                y2[r * h + l] = tanh(c) * o;
+            }
+        }
+        let close = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| (x - y).abs() <= 1e-6);
+        assert!(close(&g, &g2) && close(&c1, &c2) && close(&y1, &y2));
+    }
+}

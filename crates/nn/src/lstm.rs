@@ -1,0 +1,210 @@
+//! One LSTM direction over a chunk of windows, forward and backward (BPTT).
+//!
+//! Layout (row-major, `n` windows × `t` steps): gates `g` (n, t, 4H) and
+//! hidden states `y` (n, t, H) are window-major, like the inputs, so the
+//! input projection of every step is one GEMM over all n·t rows and the
+//! next layer reads `y` as it is; cell states `c` are step-major (t, n, H),
+//! so a step reads the previous step's block while writing its own. Per
+//! step the work is one recurrent GEMM (n × H · H × 4H, accumulated into
+//! the projected gates) and one fused cell pass: no allocation in the loop.
+//! Gate order is ONNX's: i, o, f, c.
+
+use crate::kernels::{cell, cell_back, gemm, matmul, Mat};
+
+/// Weights of one direction: `w` (d_in, 4H), `r` (H, 4H), `b` (4H).
+#[derive(Clone, Copy, Debug)]
+pub struct LstmRef<'a> {
+    pub d_in: usize,
+    pub h: usize,
+    pub w: &'a [f32],
+    pub r: &'a [f32],
+    pub b: &'a [f32],
+}
+
+/// Gradient buffers of one direction, same layout as [`LstmRef`].
+pub struct LstmGrad<'a> {
+    pub w: &'a mut [f32],
+    pub r: &'a mut [f32],
+    pub b: &'a mut [f32],
+}
+
+/// Step `s` of `t` in processing order → time index.
+#[inline]
+fn at(s: usize, t: usize, reverse: bool) -> usize {
+    if reverse {
+        t - 1 - s
+    } else {
+        s
+    }
+}
+
+/// `g (rows, 4H) = x (rows, k; row stride x_ld) · w[0..k] + b`: the input
+/// projection of every step at once (`k` ≤ d_in: the decoder's extra inputs
+/// are added separately).
+pub fn project(p: &LstmRef, rows: usize, x: &[f32], x_off: usize, x_ld: usize, k: usize, g: &mut [f32]) {
+    let h4 = 4 * p.h;
+    for row in g[..rows * h4].chunks_exact_mut(h4) {
+        row.copy_from_slice(p.b);
+    }
+    matmul(rows, h4, k, g, 0, h4, true, x, Mat::rows(x_off, x_ld), p.w, 0, h4);
+}
+
+/// Run the recurrence over projected gates `g` (n, t, 4H): `g` ends holding
+/// the gate activations, `c` (t, n, H) the cell states, `y` (n, t, H) the
+/// hidden states. `h0` (n, H) is the initial hidden state (zero if `None`);
+/// the cell starts at zero.
+#[allow(clippy::too_many_arguments)]
+pub fn forward(p: &LstmRef, n: usize, t: usize, g: &mut [f32], h0: Option<&[f32]>, y: &mut [f32], c: &mut [f32], reverse: bool) {
+    let (h, h4) = (p.h, 4 * p.h);
+    for s in 0..t {
+        let tt = at(s, t, reverse);
+        if s > 0 {
+            let prev = at(s - 1, t, reverse);
+            matmul(n, h4, h, g, tt * h4, t * h4, true, y, Mat { off: prev * h, rs: (t * h) as isize, cs: 1 }, p.r, 0, h4);
+        } else if let Some(h0) = h0 {
+            matmul(n, h4, h, g, tt * h4, t * h4, true, h0, Mat::rows(0, h), p.r, 0, h4);
+        }
+        let nh = n * h;
+        let (c_prev, c_out): (Option<&[f32]>, &mut [f32]) = if s == 0 {
+            (None, &mut c[tt * nh..(tt + 1) * nh])
+        } else {
+            let prev = at(s - 1, t, reverse);
+            if prev < tt {
+                let (lo, hi) = c.split_at_mut(tt * nh);
+                (Some(&lo[prev * nh..(prev + 1) * nh]), &mut hi[..nh])
+            } else {
+                let (lo, hi) = c.split_at_mut(prev * nh);
+                (Some(&hi[..nh]), &mut lo[tt * nh..(tt + 1) * nh])
+            }
+        };
+        cell(n, h, &mut g[tt * h4..], t * h4, c_prev, c_out, &mut y[tt * h..], t * h);
+    }
+}
+
+/// Backward of [`forward`]: `g` holds the activations and ends holding the
+/// pre-activation gradients dG (n, t, 4H); `dy` (n, t, H) holds dL/dy from
+/// the layer above and gets the recurrent part added (it is scratch after).
+/// Accumulates dR into `dr` and, with `h0`, dL/dh0 into `dh0`. dW, db and
+/// dx follow from dG by the caller (one GEMM each over all rows).
+#[allow(clippy::too_many_arguments)]
+pub fn backward(
+    p: &LstmRef,
+    n: usize,
+    t: usize,
+    g: &mut [f32],
+    c: &[f32],
+    y: &[f32],
+    h0: Option<&[f32]>,
+    dy: &mut [f32],
+    mut dh0: Option<&mut [f32]>,
+    dr: &mut [f32],
+    reverse: bool,
+    dc: &mut [f32],
+) {
+    let (h, h4, nh) = (p.h, 4 * p.h, n * p.h);
+    dc[..nh].fill(0.0);
+    for s in (0..t).rev() {
+        let tt = at(s, t, reverse);
+        let c_prev = (s > 0).then(|| {
+            let prev = at(s - 1, t, reverse);
+            &c[prev * nh..(prev + 1) * nh]
+        });
+        cell_back(n, h, &mut g[tt * h4..], t * h4, &c[tt * nh..(tt + 1) * nh], c_prev, &dy[tt * h..], t * h, dc);
+        let gv = Mat { off: tt * h4, rs: (t * h4) as isize, cs: 1 };
+        if s > 0 {
+            let prev = at(s - 1, t, reverse);
+            gemm(n, h, h4, dy, Mat { off: prev * h, rs: (t * h) as isize, cs: 1 }, true, g, gv, p.r, Mat::t(0, h4));
+        } else if let Some(d) = dh0.as_deref_mut() {
+            gemm(n, h, h4, d, Mat::rows(0, h), true, g, gv, p.r, Mat::t(0, h4));
+        }
+    }
+    // dR = Σ h_{t-1}ᵀ dG_t, one GEMM per window over its t-1 step pairs.
+    if t > 1 {
+        let (y0, g0) = if reverse { (h, 0) } else { (0, h4) };
+        for w in 0..n {
+            gemm(h, h4, t - 1, dr, Mat::rows(0, h4), true, y, Mat::t(w * t * h + y0, h), g, Mat::rows(w * t * h4 + g0, h4));
+        }
+    }
+    if let Some(h0) = h0 {
+        let first = at(0, t, reverse);
+        gemm(h, h4, n, dr, Mat::rows(0, h4), true, h0, Mat::t(0, h), g, Mat { off: first * h4, rs: (t * h4) as isize, cs: 1 });
+    }
+}
+
+/// `dw[0..k] += xᵀ · dG` and `db += Σ dG` over `rows` rows (the parameter
+/// gradients of the input projection [`project`] made).
+#[allow(clippy::too_many_arguments)]
+pub fn project_back(h4: usize, rows: usize, x: &[f32], x_off: usize, x_ld: usize, k: usize, dg: &[f32], dw: &mut [f32], db: &mut [f32]) {
+    gemm(k, h4, rows, dw, Mat::rows(0, h4), true, x, Mat::t(x_off, x_ld), dg, Mat::rows(0, h4));
+    col_sums(rows, h4, dg, db);
+}
+
+/// `out[j] += Σ_r m[r][j]` for a row-major (rows, cols) matrix.
+pub fn col_sums(rows: usize, cols: usize, m: &[f32], out: &mut [f32]) {
+    for row in m[..rows * cols].chunks_exact(cols) {
+        for (o, v) in out[..cols].iter_mut().zip(row) {
+            *o += v;
+        }
+    }
+}
+
+/// Inference form of [`project`] + [`forward`] in one: the input projection
+/// is done `block` steps at a time, just before the recurrence uses them, so
+/// the gates in flight are n × block × 4H (in L2) instead of n × t × 4H, and
+/// the cell states live in a two-step ring. Same operations in the same
+/// order as `project` then `forward` (same bits): per window the block's
+/// gates start from the bias, get x·W, then `extra` (the decoder's h^D
+/// part), then per step h·R and the cell.
+#[allow(clippy::too_many_arguments)]
+pub fn forward_blocked(
+    p: &LstmRef,
+    n: usize,
+    t: usize,
+    x: &[f32],
+    x_ld: usize,
+    k: usize,
+    extra: Option<&[f32]>,
+    h0: Option<&[f32]>,
+    y: &mut [f32],
+    ring: &mut [f32],
+    gb: &mut [f32],
+    reverse: bool,
+    block: usize,
+) {
+    let (h, h4, nh) = (p.h, 4 * p.h, n * p.h);
+    let block = block.max(1);
+    let mut s0 = 0;
+    while s0 < t {
+        let s1 = (s0 + block).min(t);
+        let len = s1 - s0;
+        let lo = if reverse { t - s1 } else { s0 };
+        for w in 0..n {
+            let rows = &mut gb[w * block * h4..(w * block + len) * h4];
+            for row in rows.chunks_exact_mut(h4) {
+                row.copy_from_slice(p.b);
+            }
+            matmul(len, h4, k, rows, 0, h4, true, x, Mat::rows((w * t + lo) * x_ld, x_ld), p.w, 0, h4);
+            if let Some(e) = extra {
+                let ew = &e[w * h4..(w + 1) * h4];
+                for row in rows.chunks_exact_mut(h4) {
+                    row.iter_mut().zip(ew).for_each(|(g, v)| *g += v);
+                }
+            }
+        }
+        for s in s0..s1 {
+            let tt = at(s, t, reverse);
+            let row = tt - lo;
+            if s > 0 {
+                let prev = at(s - 1, t, reverse);
+                matmul(n, h4, h, gb, row * h4, block * h4, true, y, Mat { off: prev * h, rs: (t * h) as isize, cs: 1 }, p.r, 0, h4);
+            } else if let Some(h0) = h0 {
+                matmul(n, h4, h, gb, row * h4, block * h4, true, h0, Mat::rows(0, h), p.r, 0, h4);
+            }
+            let (a, b) = ring[..2 * nh].split_at_mut(nh);
+            let (cur, prev) = if s % 2 == 0 { (a, b) } else { (b, a) };
+            let c_prev = (s > 0).then_some(&*prev);
+            cell(n, h, &mut gb[row * h4..], block * h4, c_prev, cur, &mut y[tt * h..], t * h);
+        }
+        s0 = s1;
+    }
+}
