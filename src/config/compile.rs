@@ -372,7 +372,7 @@ fn compile_doc(file: &Path, doc: YamlDoc) -> Result<Pipeline, ConfigErrors> {
     let vehicles = compile_vehicles(&mut cx, &mut inputs);
     let (stages, broken) = compile_stages(&mut cx);
     let stages = dag::check(&mut cx.errors, &doc, stages, &routes, &broken);
-    check_driver_models(&mut cx, &drivers, &stages);
+    check_driver_models(&mut cx, &drivers, &stages, !broken.is_empty());
     let mut drivers: Vec<DriverSpec> = drivers.into_iter().map(|(_, d)| d).collect();
     if drivers.is_empty() {
         drivers.push(DriverSpec { id: NO_DRIVER.to_string(), model: None });
@@ -677,8 +677,9 @@ fn compile_drivers(cx: &mut Ctx<'_>, inputs: &mut Vec<InputFile>) -> Vec<(NodePa
     out
 }
 
-/// A `driver` stage needs a model for every driver; a model needs a `driver` stage.
-fn check_driver_models(cx: &mut Ctx<'_>, drivers: &[(NodePath, DriverSpec)], stages: &[StageSpec]) {
+/// A `driver` stage needs a model for every driver; a model needs a `driver`
+/// stage (not said when a stage failed to parse: it may be that one).
+fn check_driver_models(cx: &mut Ctx<'_>, drivers: &[(NodePath, DriverSpec)], stages: &[StageSpec], some_unparsed: bool) {
     let stage = stages.iter().find(|s| s.config.type_name() == "driver");
     match stage {
         Some(st) if drivers.is_empty() => cx.err(
@@ -690,6 +691,7 @@ fn check_driver_models(cx: &mut Ctx<'_>, drivers: &[(NodePath, DriverSpec)], sta
                 cx.err(at, format!("driver `{}` has no `model:`; stage `{}` (type driver) needs one per driver", d.id, st.id));
             }
         }
+        None if some_unparsed => {}
         None => {
             for (at, d) in drivers.iter().filter(|(_, d)| d.model.is_some()) {
                 cx.err(
