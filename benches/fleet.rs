@@ -7,7 +7,8 @@
 //! - the speed-up from 1 to 2 workers;
 //! - where a run's time goes with the paper's BiLSTM as every driver's model
 //!   (`tests/fixtures/models/paper_arch.onnx`: the architecture with seeded
-//!   weights, the real cost), against everything else.
+//!   weights, the real cost), on ONNX Runtime and on the native kernels,
+//!   against everything else.
 //!
 //! The first run routes and map-matches the 5000 trips through the local
 //! Valhalla (`just tiles`) into data/cache/fleet; later runs read the cache.
@@ -23,6 +24,11 @@ fn root() -> PathBuf {
 /// The fleet pipeline with `n` trips, paths absolute, output in `out`;
 /// `paper` swaps every driver's model for the paper architecture.
 fn pipeline(dir: &Path, n: usize, out: &Path, paper: bool) -> PathBuf {
+    pipeline_on(dir, n, out, paper, "auto")
+}
+
+/// [`pipeline`] with the driver stage's `runtime:` set.
+fn pipeline_on(dir: &Path, n: usize, out: &Path, paper: bool, runtime: &str) -> PathBuf {
     let mut y = std::fs::read_to_string(root().join("pipelines/fleet_helsinki.yaml")).unwrap();
     y = y.replace("    n: 1200\n", &format!("    n: {n}\n"));
     y = y.replace("dir: ../out/fleet_helsinki", &format!("dir: {}", out.display()));
@@ -32,7 +38,8 @@ fn pipeline(dir: &Path, n: usize, out: &Path, paper: bool) -> PathBuf {
             y = y.replace(&format!("models/{d}.onnx"), "tests/fixtures/models/paper_arch.onnx");
         }
     }
-    let p = dir.join(format!("fleet_{n}{}.yaml", if paper { "_paper" } else { "" }));
+    y = y.replace("    type: driver\n", &format!("    type: driver\n    runtime: {runtime}\n"));
+    let p = dir.join(format!("fleet_{n}{}_{runtime}.yaml", if paper { "_paper" } else { "" }));
     std::fs::write(&p, y).unwrap();
     p
 }
@@ -119,27 +126,31 @@ fn main() {
     }
     println!("  {:<22} {:>10.1}   (wall {:.2} s × 2 workers)", "end to end", km / (r2.wall_s * 2.0), r2.wall_s);
 
-    // The paper architecture as the three drivers' model.
+    // The paper architecture as the three drivers' model, on both runtimes.
     let n = 200;
-    let p = pipeline(dir, n, &out("paper"), true);
-    let r = run(&p, &out("paper"), 2);
-    let (_, km) = route_km(&r);
-    let inf = &r.manifest["inference"];
-    // Wall time with a model call in flight (drivers run side by side).
-    let model_s = inf["model_wall_s"].as_f64().unwrap_or(0.0);
-    let prep_s = inf["prep_s"].as_f64().unwrap_or(0.0);
-    let wall = r.manifest["wall_s"].as_f64().unwrap_or(r.wall_s);
-    println!("\nwith the paper's BiLSTM for all 3 drivers ({n} routes, {km:.1} route-km, 2 workers, {} windows in {} calls):", inf["windows"], inf["calls"]);
-    println!("  process wall           {:>7.2} s", r.wall_s);
-    println!("  engine wall (manifest) {:>7.2} s", wall);
-    println!("  a model call running   {:>7.2} s  {:>5.1} % of the engine wall ({:.2} s summed over drivers)", model_s, 100.0 * model_s / wall, inf["model_s"].as_f64().unwrap_or(0.0));
-    println!("  everything else        {:>7.2} s  {:>5.1} %", wall - model_s, 100.0 * (wall - model_s) / wall);
-    println!("    of which: window inputs + stitching {:.2} s", prep_s);
-    for st in r.manifest["stages"].as_array().unwrap() {
-        if st["type"] != "driver" {
-            println!("    stage {:<20} {:>6.2} CPU-s", st["id"].as_str().unwrap(), st["busy_s"].as_f64().unwrap_or(0.0));
+    for runtime in ["ort", "native"] {
+        let p = pipeline_on(dir, n, &out("paper"), true, runtime);
+        let r = run(&p, &out("paper"), 2);
+        let (_, km) = route_km(&r);
+        let inf = &r.manifest["inference"];
+        // Wall time with a model call in flight (drivers run side by side).
+        let model_s = inf["model_wall_s"].as_f64().unwrap_or(0.0);
+        let prep_s = inf["prep_s"].as_f64().unwrap_or(0.0);
+        let wall = r.manifest["wall_s"].as_f64().unwrap_or(r.wall_s);
+        println!("\nwith the paper's BiLSTM for all 3 drivers on runtime `{runtime}` ({n} routes, {km:.1} route-km, 2 workers, {} windows in {} calls):", inf["windows"], inf["calls"]);
+        println!("  process wall           {:>7.2} s", r.wall_s);
+        println!("  engine wall (manifest) {:>7.2} s", wall);
+        println!("  a model call running   {:>7.2} s  {:>5.1} % of the engine wall ({:.2} s summed over drivers)", model_s, 100.0 * model_s / wall, inf["model_s"].as_f64().unwrap_or(0.0));
+        println!("  everything else        {:>7.2} s  {:>5.1} %", wall - model_s, 100.0 * (wall - model_s) / wall);
+        println!("    of which: window inputs + stitching {:.2} s", prep_s);
+        for st in r.manifest["stages"].as_array().unwrap() {
+            if st["type"] != "driver" {
+                println!("    stage {:<20} {:>6.2} CPU-s", st["id"].as_str().unwrap(), st["busy_s"].as_f64().unwrap_or(0.0));
+            }
+        }
+        if runtime == "native" {
+            let r1 = run(&p, &out("paper"), 1);
+            println!("  1 worker {:.2} s, 2 workers {:.2} s: speed-up {:.2}×", r1.wall_s, r.wall_s, r1.wall_s / r.wall_s);
         }
     }
-    let r1 = run(&p, &out("paper"), 1);
-    println!("  1 worker {:.2} s, 2 workers {:.2} s: speed-up {:.2}×", r1.wall_s, r.wall_s, r1.wall_s / r.wall_s);
 }
