@@ -118,13 +118,89 @@ pub fn matmul(
     assert!(c_off + (m - 1) * c_rs + n <= c.len(), "matmul: C view out of bounds");
     assert!(k == 0 || extent(am, m, k) < a.len(), "matmul: A view out of bounds");
     assert!(k == 0 || b_off + (k - 1) * b_ld + n <= b.len(), "matmul: B view out of bounds");
-    let mm = Mm { m, n, k, c_off, c_rs, acc, a, ars: am.rs as usize, acs: am.cs as usize, aoff: am.off, b, b_off, b_ld };
-    #[cfg(target_arch = "x86_64")]
-    if isa() == Isa::Avx512 {
-        // SAFETY: the CPU has AVX-512F; the views were bounds-checked above.
-        return unsafe { mm512::matmul(c, &mm) };
+    let mm = Mm {
+        m,
+        n,
+        k,
+        c_off,
+        c_rs,
+        acc,
+        a,
+        ars: am.rs as usize,
+        acs: am.cs as usize,
+        aoff: am.off,
+        b,
+        b_off,
+        b_ld,
+        packed: false,
+        init: None,
+    };
+    mm.run(c);
+}
+
+/// Columns per slab of a [`Packed`] matrix (the tile width).
+pub const SLAB: usize = 64;
+
+/// A constant B (k × n, n a multiple of [`SLAB`]) stored slab by slab: each
+/// 64-column slab is k rows of 64 contiguous floats. A row-major B whose row
+/// length is a multiple of 1 KiB puts a slab's rows 4 KiB-aliased in L1 (a
+/// quarter of the sets hold all of it); packed, a slab is 16 KiB of
+/// consecutive lines and stays in L1 across every row tile.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Packed {
+    pub k: usize,
+    pub n: usize,
+    pub data: Vec<f32>,
+}
+
+impl Packed {
+    /// Pack rows `b[b_off + kk·b_ld ..][..n]`, kk < k; `None` if n is not a
+    /// multiple of [`SLAB`].
+    pub fn new(b: &[f32], b_off: usize, b_ld: usize, k: usize, n: usize) -> Option<Packed> {
+        if n == 0 || !n.is_multiple_of(SLAB) {
+            return None;
+        }
+        let mut data = Vec::with_capacity(k * n);
+        for s in 0..n / SLAB {
+            for kk in 0..k {
+                data.extend_from_slice(&b[b_off + kk * b_ld + s * SLAB..][..SLAB]);
+            }
+        }
+        Some(Packed { k, n, data })
     }
-    mm.edge(c, 0..m, 0..n);
+}
+
+/// [`matmul`] with a packed B: the same operations in the same order (the
+/// same bits), B read slab by slab. With `init`, every row of C starts from
+/// that row (a bias) instead of from C (`acc`) or 0.
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_packed(m: usize, c: &mut [f32], c_off: usize, c_rs: usize, acc: bool, init: Option<&[f32]>, a: &[f32], am: Mat, b: &Packed) {
+    let (n, k) = (b.n, b.k);
+    if m == 0 || n == 0 {
+        return;
+    }
+    assert!(c_off + (m - 1) * c_rs + n <= c.len(), "matmul: C view out of bounds");
+    assert!(k == 0 || extent(am, m, k) < a.len(), "matmul: A view out of bounds");
+    assert_eq!(b.data.len(), k * n, "matmul: packed B of the wrong size");
+    assert!(init.is_none_or(|r| r.len() >= n), "matmul: init row shorter than C's");
+    let mm = Mm {
+        m,
+        n,
+        k,
+        c_off,
+        c_rs,
+        acc,
+        a,
+        ars: am.rs as usize,
+        acs: am.cs as usize,
+        aoff: am.off,
+        b: &b.data,
+        b_off: 0,
+        b_ld: SLAB,
+        packed: true,
+        init,
+    };
+    mm.run(c);
 }
 
 /// A checked [`matmul`] problem (C is passed beside it, mutably).
@@ -142,18 +218,78 @@ struct Mm<'a> {
     b: &'a [f32],
     b_off: usize,
     b_ld: usize,
+    /// B is [`Packed`] (slab-major, `b_ld` = [`SLAB`]).
+    packed: bool,
+    /// Every row of C starts from this row (length n) instead of C or 0.
+    init: Option<&'a [f32]>,
 }
 
 impl Mm<'_> {
+    fn run(&self, c: &mut [f32]) {
+        #[cfg(target_arch = "x86_64")]
+        if isa() == Isa::Avx512 {
+            // SAFETY: the CPU has AVX-512F; the views were bounds-checked by the caller.
+            return unsafe { mm512::matmul(c, self) };
+        }
+        self.edge(c, 0..self.m, 0..self.n);
+    }
+
+    /// Where B's element (kk, j) is.
+    #[inline(always)]
+    fn b_at(&self, kk: usize, j: usize) -> usize {
+        if self.packed {
+            self.b_off + (j / SLAB) * self.k * SLAB + kk * SLAB + j % SLAB
+        } else {
+            self.b_off + kk * self.b_ld + j
+        }
+    }
+
     /// Rows × columns element by element: the reference order (the vector
     /// tiles do the same `mul_add`s, so the bits agree).
     fn edge(&self, c: &mut [f32], rows: std::ops::Range<usize>, cols: std::ops::Range<usize>) {
-        for r in rows {
+        self.edge_body(c, rows, cols)
+    }
+
+    /// The body of [`Mm::edge`], inlined into callers compiled with FMA (so
+    /// `mul_add` is one instruction, not a libm call). Rows go 8 at a time:
+    /// eight independent accumulation chains (a column of one, as the time-
+    /// distributed output is, would otherwise wait on each FMA's latency).
+    #[inline(always)]
+    fn edge_body(&self, c: &mut [f32], rows: std::ops::Range<usize>, cols: std::ops::Range<usize>) {
+        let a = |r: usize, kk: usize| self.a[self.aoff + r * self.ars + kk * self.acs];
+        let mut r = rows.start;
+        while r + 8 <= rows.end {
+            for j in cols.clone() {
+                let mut x = [0f32; 8];
+                if let Some(row) = self.init {
+                    x = [row[j]; 8];
+                } else if self.acc {
+                    for (q, x) in x.iter_mut().enumerate() {
+                        *x = c[self.c_off + (r + q) * self.c_rs + j];
+                    }
+                }
+                for kk in 0..self.k {
+                    let bv = self.b[self.b_at(kk, j)];
+                    for (q, x) in x.iter_mut().enumerate() {
+                        *x = a(r + q, kk).mul_add(bv, *x);
+                    }
+                }
+                for (q, x) in x.iter().enumerate() {
+                    c[self.c_off + (r + q) * self.c_rs + j] = *x;
+                }
+            }
+            r += 8;
+        }
+        for r in r..rows.end {
             for j in cols.clone() {
                 let ci = self.c_off + r * self.c_rs + j;
-                let mut x = if self.acc { c[ci] } else { 0.0 };
+                let mut x = match self.init {
+                    Some(row) => row[j],
+                    None if self.acc => c[ci],
+                    None => 0.0,
+                };
                 for kk in 0..self.k {
-                    x = self.a[self.aoff + r * self.ars + kk * self.acs].mul_add(self.b[self.b_off + kk * self.b_ld + j], x);
+                    x = a(r, kk).mul_add(self.b[self.b_at(kk, j)], x);
                 }
                 c[ci] = x;
             }
@@ -165,7 +301,7 @@ impl Mm<'_> {
 /// (16 accumulators), one `vfmadd` per (row, column, k) in increasing k.
 #[cfg(target_arch = "x86_64")]
 mod mm512 {
-    use super::Mm;
+    use super::{Mm, SLAB};
     use std::arch::x86_64::*;
 
     /// One tile: rows `R`, 16·`V` columns, at `c`/`a`/`b` (already offset).
@@ -176,7 +312,8 @@ mod mm512 {
         k: usize,
         c: *mut f32,
         c_rs: usize,
-        acc: bool,
+        init: *const f32,
+        init_rs: usize,
         a: *const f32,
         ars: usize,
         acs: usize,
@@ -186,11 +323,12 @@ mod mm512 {
         // SAFETY (whole body): the caller passes pointers whose R rows × 16V
         // columns (C), R × k (A) and k × 16V (B) are in bounds.
         unsafe {
+            // Start values: C itself (accumulate), one row for all (a bias), or 0.
             let mut t = [[_mm512_setzero_ps(); V]; R];
-            if acc {
+            if !init.is_null() {
                 for (r, tr) in t.iter_mut().enumerate() {
                     for (v, x) in tr.iter_mut().enumerate() {
-                        *x = _mm512_loadu_ps(c.add(r * c_rs + 16 * v));
+                        *x = _mm512_loadu_ps(init.add(r * init_rs + 16 * v));
                     }
                 }
             }
@@ -224,7 +362,7 @@ mod mm512 {
         // in L1 while every row tile uses it.
         let mut j0 = 0;
         while j0 + 16 <= mm.n {
-            let v = if j0 + 64 <= mm.n { 4 } else { 1 };
+            let v = if j0 + SLAB <= mm.n { 4 } else { 1 };
             let mut i0 = 0;
             while i0 < mm.m {
                 let rows = 4.min(mm.m - i0);
@@ -232,15 +370,20 @@ mod mm512 {
                 unsafe {
                     let cc = cp.add(mm.c_off + i0 * mm.c_rs + j0);
                     let aa = ap.add(mm.aoff + i0 * mm.ars);
-                    let bb = bp.add(mm.b_off + j0);
-                    let (k, c_rs, acc, ars, acs, b_ld) = (mm.k, mm.c_rs, mm.acc, mm.ars, mm.acs, mm.b_ld);
+                    let bb = bp.add(mm.b_at(0, j0));
+                    let (k, c_rs, ars, acs, b_ld) = (mm.k, mm.c_rs, mm.ars, mm.acs, mm.b_ld);
+                    let (ip, irs) = match mm.init {
+                        Some(row) => (row.as_ptr().add(j0), 0),
+                        None if mm.acc => (cc as *const f32, c_rs),
+                        None => (std::ptr::null(), 0),
+                    };
                     macro_rules! go {
                         ($v:literal) => {
                             match rows {
-                                4 => tile::<4, $v>(k, cc, c_rs, acc, aa, ars, acs, bb, b_ld),
-                                3 => tile::<3, $v>(k, cc, c_rs, acc, aa, ars, acs, bb, b_ld),
-                                2 => tile::<2, $v>(k, cc, c_rs, acc, aa, ars, acs, bb, b_ld),
-                                _ => tile::<1, $v>(k, cc, c_rs, acc, aa, ars, acs, bb, b_ld),
+                                4 => tile::<4, $v>(k, cc, c_rs, ip, irs, aa, ars, acs, bb, b_ld),
+                                3 => tile::<3, $v>(k, cc, c_rs, ip, irs, aa, ars, acs, bb, b_ld),
+                                2 => tile::<2, $v>(k, cc, c_rs, ip, irs, aa, ars, acs, bb, b_ld),
+                                _ => tile::<1, $v>(k, cc, c_rs, ip, irs, aa, ars, acs, bb, b_ld),
                             }
                         };
                     }
@@ -254,8 +397,8 @@ mod mm512 {
             }
             j0 += 16 * v;
         }
-        // The last columns (fewer than 16).
-        mm.edge(c, 0..mm.m, j0..mm.n);
+        // The last columns (fewer than 16), with hardware FMA.
+        mm.edge_body(c, 0..mm.m, j0..mm.n);
     }
 }
 
@@ -375,50 +518,92 @@ mod avx512 {
         _mm512_fnmadd_ps(c(2.0), recip16(_mm512_add_ps(e, c(1.0))), c(1.0))
     }
 
-    /// 16 lanes of the cell at `j` (mask `m`): activations stored in place,
-    /// c and y stored.
+    /// Load 16 lanes (all, or masked by `m`).
     #[inline(always)]
-    unsafe fn lanes(gp: *mut f32, h: usize, j: usize, m: __mmask16, cp: Option<*const f32>, co: *mut f32, yo: *mut f32) {
-        // SAFETY: the caller keeps lanes j..j+16 (masked) inside each block.
+    unsafe fn ld<const FULL: bool>(m: __mmask16, p: *const f32) -> __m512 {
+        // SAFETY: the caller keeps the lanes read inside the buffer.
         unsafe {
-            let i = sigmoid16(_mm512_maskz_loadu_ps(m, gp.add(j)));
-            let o = sigmoid16(_mm512_maskz_loadu_ps(m, gp.add(h + j)));
-            let f = sigmoid16(_mm512_maskz_loadu_ps(m, gp.add(2 * h + j)));
-            let cc = tanh16(_mm512_maskz_loadu_ps(m, gp.add(3 * h + j)));
-            let c = match cp {
-                Some(p) => _mm512_add_ps(_mm512_mul_ps(f, _mm512_maskz_loadu_ps(m, p.add(j))), _mm512_mul_ps(i, cc)),
-                None => _mm512_mul_ps(i, cc),
-            };
-            _mm512_mask_storeu_ps(gp.add(j), m, i);
-            _mm512_mask_storeu_ps(gp.add(h + j), m, o);
-            _mm512_mask_storeu_ps(gp.add(2 * h + j), m, f);
-            _mm512_mask_storeu_ps(gp.add(3 * h + j), m, cc);
-            _mm512_mask_storeu_ps(co.add(j), m, c);
-            _mm512_mask_storeu_ps(yo.add(j), m, _mm512_mul_ps(tanh16(c), o));
+            if FULL {
+                _mm512_loadu_ps(p)
+            } else {
+                _mm512_maskz_loadu_ps(m, p)
+            }
         }
     }
 
-    /// One row of the LSTM cell (see `cell_body`): 32 lanes per iteration
-    /// (two independent dependency chains for the core to interleave), the
-    /// tail masked.
-    #[target_feature(enable = "avx512f")]
-    pub fn cell_row(h: usize, g: &mut [f32], c_prev: Option<&[f32]>, c_out: &mut [f32], y: &mut [f32]) {
-        assert!(g.len() >= 4 * h && c_out.len() >= h && y.len() >= h && c_prev.is_none_or(|c| c.len() >= h));
-        let gp = g.as_mut_ptr();
-        let cp = c_prev.map(|c| c.as_ptr());
-        let (co, yo) = (c_out.as_mut_ptr(), y.as_mut_ptr());
-        let mut j = 0;
-        // SAFETY: every lane touched is below h (full groups, then masked).
+    /// Store 16 lanes (all, or masked by `m`).
+    #[inline(always)]
+    unsafe fn st<const FULL: bool>(m: __mmask16, p: *mut f32, v: __m512) {
+        // SAFETY: as for `ld`.
         unsafe {
-            while j + 32 <= h {
-                lanes(gp, h, j, 0xFFFF, cp, co, yo);
-                lanes(gp, h, j + 16, 0xFFFF, cp, co, yo);
-                j += 32;
+            if FULL {
+                _mm512_storeu_ps(p, v)
+            } else {
+                _mm512_mask_storeu_ps(p, m, v)
             }
-            while j < h {
-                let m: __mmask16 = if j + 16 <= h { 0xFFFF } else { ((1u32 << (h - j)) - 1) as u16 };
-                lanes(gp, h, j, m, cp, co, yo);
-                j += 16;
+        }
+    }
+
+    /// 16 lanes of the cell at `j` (mask `m` unless `FULL`): activations
+    /// stored in place, c and y stored.
+    #[inline(always)]
+    unsafe fn lanes<const FULL: bool>(gp: *mut f32, h: usize, j: usize, m: __mmask16, cp: Option<*const f32>, co: *mut f32, yo: *mut f32) {
+        // SAFETY: the caller keeps lanes j..j+16 (masked) inside each block.
+        unsafe {
+            let i = sigmoid16(ld::<FULL>(m, gp.add(j)));
+            let o = sigmoid16(ld::<FULL>(m, gp.add(h + j)));
+            let f = sigmoid16(ld::<FULL>(m, gp.add(2 * h + j)));
+            let cc = tanh16(ld::<FULL>(m, gp.add(3 * h + j)));
+            let c = match cp {
+                Some(p) => _mm512_add_ps(_mm512_mul_ps(f, ld::<FULL>(m, p.add(j))), _mm512_mul_ps(i, cc)),
+                None => _mm512_mul_ps(i, cc),
+            };
+            st::<FULL>(m, gp.add(j), i);
+            st::<FULL>(m, gp.add(h + j), o);
+            st::<FULL>(m, gp.add(2 * h + j), f);
+            st::<FULL>(m, gp.add(3 * h + j), cc);
+            st::<FULL>(m, co.add(j), c);
+            st::<FULL>(m, yo.add(j), _mm512_mul_ps(tanh16(c), o));
+        }
+    }
+
+    /// The LSTM cell for `rows` rows (see `cell_body`), all in one call:
+    /// 16 lanes at a time, the tail of a row masked.
+    #[target_feature(enable = "avx512f")]
+    #[allow(clippy::too_many_arguments)]
+    pub fn cell_rows(
+        rows: usize,
+        h: usize,
+        g: &mut [f32],
+        g_rs: usize,
+        c_prev: Option<&[f32]>,
+        c_out: &mut [f32],
+        y: &mut [f32],
+        y_rs: usize,
+    ) {
+        if rows == 0 {
+            return;
+        }
+        let last = rows - 1;
+        assert!(g.len() >= last * g_rs + 4 * h && c_out.len() >= rows * h && y.len() >= last * y_rs + h);
+        assert!(c_prev.is_none_or(|c| c.len() >= rows * h));
+        let tail: __mmask16 = if h.is_multiple_of(16) { 0 } else { ((1u32 << (h % 16)) - 1) as u16 };
+        let full = h - h % 16;
+        for r in 0..rows {
+            // SAFETY: row r's blocks are inside the slices (asserted above);
+            // lanes run to `full`, then the masked tail.
+            unsafe {
+                let gp = g.as_mut_ptr().add(r * g_rs);
+                let cp = c_prev.map(|c| c.as_ptr().add(r * h));
+                let (co, yo) = (c_out.as_mut_ptr().add(r * h), y.as_mut_ptr().add(r * y_rs));
+                let mut j = 0;
+                while j < full {
+                    lanes::<true>(gp, h, j, 0xFFFF, cp, co, yo);
+                    j += 16;
+                }
+                if tail != 0 {
+                    lanes::<false>(gp, h, j, tail, cp, co, yo);
+                }
             }
         }
     }
@@ -459,14 +644,8 @@ mod avx512 {
 fn cell_body(rows: usize, h: usize, g: &mut [f32], g_rs: usize, c_prev: Option<&[f32]>, c_out: &mut [f32], y: &mut [f32], y_rs: usize) {
     #[cfg(target_arch = "x86_64")]
     if isa() == Isa::Avx512 {
-        for r in 0..rows {
-            let cp = c_prev.map(|c| &c[r * h..r * h + h]);
-            // SAFETY: the CPU has AVX-512F.
-            unsafe {
-                avx512::cell_row(h, &mut g[r * g_rs..r * g_rs + 4 * h], cp, &mut c_out[r * h..r * h + h], &mut y[r * y_rs..r * y_rs + h])
-            };
-        }
-        return;
+        // SAFETY: the CPU has AVX-512F.
+        return unsafe { avx512::cell_rows(rows, h, g, g_rs, c_prev, c_out, y, y_rs) };
     }
     for r in 0..rows {
         let gr = &mut g[r * g_rs..r * g_rs + 4 * h];
@@ -665,7 +844,23 @@ mod tests {
             }
         }
         let mut base = c0.clone();
-        let mm = Mm { m, n, k, c_off: 0, c_rs: n, acc: true, a: &a, aoff: 0, ars: k, acs: 1, b: &b, b_off: 0, b_ld: n };
+        let mm = Mm {
+            m,
+            n,
+            k,
+            c_off: 0,
+            c_rs: n,
+            acc: true,
+            a: &a,
+            aoff: 0,
+            ars: k,
+            acs: 1,
+            b: &b,
+            b_off: 0,
+            b_ld: n,
+            packed: false,
+            init: None,
+        };
         mm.edge(&mut base, 0..m, 0..n);
         assert_eq!(base, all, "the scalar reference gives other bits");
     }
@@ -686,6 +881,27 @@ mod tests {
             assert!((t[k] as f64 - (x as f64).tanh()).abs() < 6e-7, "tanh({x})");
         }
         assert!(s[4001].is_nan() && t[4001].is_nan(), "NaN must propagate");
+    }
+
+    #[test]
+    fn packed_b_gives_the_same_bits() {
+        let (m, n, k) = (11, 128, 9);
+        let a: Vec<f32> = (0..m * k).map(|i| ((i * 37) % 101) as f32 / 50.0 - 1.0).collect();
+        let b: Vec<f32> = (0..k * (n + 3)).map(|i| ((i * 53) % 97) as f32 / 48.0 - 1.0).collect();
+        let mut plain = vec![0.5f32; m * n];
+        let mut packed = plain.clone();
+        matmul(m, n, k, &mut plain, 0, n, true, &a, Mat::rows(0, k), &b, 3, n + 3);
+        let p = Packed::new(&b, 3, n + 3, k, n).unwrap();
+        matmul_packed(m, &mut packed, 0, n, true, None, &a, Mat::rows(0, k), &p);
+        assert_eq!(plain, packed);
+        // A bias row as the start value = the bias copied into C first.
+        let bias: Vec<f32> = (0..n).map(|j| j as f32 * 0.01).collect();
+        let mut copied: Vec<f32> = (0..m).flat_map(|_| bias.clone()).collect();
+        matmul(m, n, k, &mut copied, 0, n, true, &a, Mat::rows(0, k), &b, 3, n + 3);
+        let mut from_row = vec![f32::NAN; m * n];
+        matmul_packed(m, &mut from_row, 0, n, false, Some(&bias), &a, Mat::rows(0, k), &p);
+        assert_eq!(copied, from_row);
+        assert!(Packed::new(&b, 0, n, k, 100).is_none(), "100 columns are not whole slabs");
     }
 
     #[test]

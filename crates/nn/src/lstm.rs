@@ -9,7 +9,7 @@
 //! the projected gates) and one fused cell pass: no allocation in the loop.
 //! Gate order is ONNX's: i, o, f, c.
 
-use crate::kernels::{cell, cell_back, gemm, matmul, Mat};
+use crate::kernels::{cell, cell_back, gemm, matmul, matmul_packed, Mat, Packed};
 
 /// Weights of one direction: `w` (d_in, 4H), `r` (H, 4H), `b` (4H).
 #[derive(Clone, Copy, Debug)]
@@ -47,6 +47,21 @@ pub fn project(p: &LstmRef, rows: usize, x: &[f32], x_off: usize, x_ld: usize, k
         row.copy_from_slice(p.b);
     }
     matmul(rows, h4, k, g, 0, h4, true, x, Mat::rows(x_off, x_ld), p.w, 0, h4);
+}
+
+/// [`project`] for `n` windows of `t` steps whose gates start from the bias
+/// plus a per-window row `extra` (n, 4H) — the decoder's constant input h^D
+/// projected once — instead of the bias alone.
+#[allow(clippy::too_many_arguments)]
+pub fn project_from(p: &LstmRef, n: usize, t: usize, x: &[f32], x_ld: usize, k: usize, extra: &[f32], g: &mut [f32]) {
+    let h4 = 4 * p.h;
+    for (win, e) in g[..n * t * h4].chunks_exact_mut(t * h4).zip(extra.chunks_exact(h4)) {
+        let start: Vec<f32> = p.b.iter().zip(e).map(|(b, x)| b + x).collect();
+        for row in win.chunks_exact_mut(h4) {
+            row.copy_from_slice(&start);
+        }
+    }
+    matmul(n * t, h4, k, g, 0, h4, true, x, Mat::rows(0, x_ld), p.w, 0, h4);
 }
 
 /// Run the recurrence over projected gates `g` (n, t, 4H): `g` ends holding
@@ -152,9 +167,9 @@ pub fn col_sums(rows: usize, cols: usize, m: &[f32], out: &mut [f32]) {
 /// is done `block` steps at a time, just before the recurrence uses them, so
 /// the gates in flight are n × block × 4H (in L2) instead of n × t × 4H, and
 /// the cell states live in a two-step ring. Same operations in the same
-/// order as `project` then `forward` (same bits): per window the block's
-/// gates start from the bias, get x·W, then `extra` (the decoder's h^D
-/// part), then per step h·R and the cell.
+/// order as [`project_from`] then [`forward`] (same bits): per window the
+/// block's gates start from the bias plus `extra` (the decoder's h^D part),
+/// get x·W, then per step h·R and the cell.
 #[allow(clippy::too_many_arguments)]
 pub fn forward_blocked(
     p: &LstmRef,
@@ -170,9 +185,12 @@ pub fn forward_blocked(
     gb: &mut [f32],
     reverse: bool,
     block: usize,
+    packed: (Option<&Packed>, Option<&Packed>),
 ) {
     let (h, h4, nh) = (p.h, 4 * p.h, n * p.h);
     let block = block.max(1);
+    let (wp, rp) = packed;
+    let mut start_row = vec![0f32; if extra.is_some() { h4 } else { 0 }];
     let mut s0 = 0;
     while s0 < t {
         let s1 = (s0 + block).min(t);
@@ -180,25 +198,38 @@ pub fn forward_blocked(
         let lo = if reverse { t - s1 } else { s0 };
         for w in 0..n {
             let rows = &mut gb[w * block * h4..(w * block + len) * h4];
-            for row in rows.chunks_exact_mut(h4) {
-                row.copy_from_slice(p.b);
-            }
-            matmul(len, h4, k, rows, 0, h4, true, x, Mat::rows((w * t + lo) * x_ld, x_ld), p.w, 0, h4);
-            if let Some(e) = extra {
-                let ew = &e[w * h4..(w + 1) * h4];
-                for row in rows.chunks_exact_mut(h4) {
-                    row.iter_mut().zip(ew).for_each(|(g, v)| *g += v);
+            let xm = Mat::rows((w * t + lo) * x_ld, x_ld);
+            // The start value of window w's gates: the bias (+ its `extra`).
+            let start: &[f32] = match extra {
+                Some(e) => {
+                    start_row.iter_mut().zip(p.b).zip(&e[w * h4..(w + 1) * h4]).for_each(|((s, b), x)| *s = b + x);
+                    &start_row[..]
+                }
+                None => p.b,
+            };
+            match wp {
+                // Tiles start from that row: the same value as copying it in first.
+                Some(wp) => matmul_packed(len, rows, 0, h4, false, Some(start), x, xm, wp),
+                None => {
+                    for row in rows.chunks_exact_mut(h4) {
+                        row.copy_from_slice(start);
+                    }
+                    matmul(len, h4, k, rows, 0, h4, true, x, xm, p.w, 0, h4)
                 }
             }
         }
         for s in s0..s1 {
             let tt = at(s, t, reverse);
             let row = tt - lo;
+            let rec = |gb: &mut [f32], a: &[f32], am: Mat| match rp {
+                Some(rp) => matmul_packed(n, gb, row * h4, block * h4, true, None, a, am, rp),
+                None => matmul(n, h4, h, gb, row * h4, block * h4, true, a, am, p.r, 0, h4),
+            };
             if s > 0 {
                 let prev = at(s - 1, t, reverse);
-                matmul(n, h4, h, gb, row * h4, block * h4, true, y, Mat { off: prev * h, rs: (t * h) as isize, cs: 1 }, p.r, 0, h4);
+                rec(gb, y, Mat { off: prev * h, rs: (t * h) as isize, cs: 1 });
             } else if let Some(h0) = h0 {
-                matmul(n, h4, h, gb, row * h4, block * h4, true, h0, Mat::rows(0, h), p.r, 0, h4);
+                rec(gb, h0, Mat::rows(0, h));
             }
             let (a, b) = ring[..2 * nh].split_at_mut(nh);
             let (cur, prev) = if s % 2 == 0 { (a, b) } else { (b, a) };

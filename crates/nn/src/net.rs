@@ -17,7 +17,7 @@
 
 use rayon::prelude::*;
 
-use crate::kernels::{gemm, matmul, Mat};
+use crate::kernels::{gemm, matmul, Mat, Packed};
 use crate::lstm::{self, col_sums, LstmRef};
 
 /// Activation of a fusion layer.
@@ -206,6 +206,10 @@ impl Dir {
 /// `lstm::forward_blocked`).
 const BLOCK: usize = 8;
 
+/// One LSTM direction's input and recurrent weights, packed (when their
+/// width allows).
+type PackedLstm = (Option<Packed>, Option<Packed>);
+
 /// Per-thread buffers of [`DriverNet::forward_infer`].
 #[derive(Default)]
 struct Workspace {
@@ -290,14 +294,9 @@ impl DriverNet {
         let run = |slot: &LstmSlot, x: &[f32], ld: usize, k: usize, t: usize, h0: Option<&[f32]>, extra: Option<&[f32]>, rev: bool| {
             let w = lref(p, slot);
             let mut dir = Dir::new(n, t, slot.h);
-            lstm::project(&w, n * t, x, 0, ld, k, &mut dir.g);
-            if let Some(gh) = extra {
-                let h4 = 4 * slot.h;
-                for (row, win) in dir.g.chunks_exact_mut(t * h4).zip(gh.chunks_exact(h4)) {
-                    for step in row.chunks_exact_mut(h4) {
-                        step.iter_mut().zip(win).for_each(|(g, v)| *g += v);
-                    }
-                }
+            match extra {
+                Some(gh) => lstm::project_from(&w, n, t, x, ld, k, gh, &mut dir.g),
+                None => lstm::project(&w, n * t, x, 0, ld, k, &mut dir.g),
             }
             lstm::forward(&w, n, t, &mut dir.g, h0, &mut dir.y, &mut dir.c, rev);
             dir
@@ -362,15 +361,31 @@ impl DriverNet {
     pub fn predict(&self, past: &[f32], future: &[f32], n: usize, tp: usize, tf: usize, chunk: usize) -> Vec<f32> {
         let (np, nr) = (self.arch.n_past(), self.arch.n_road);
         let chunk = chunk.max(1);
+        let packs = self.packed();
         let mut out = vec![0f32; n * tf];
         out.par_chunks_mut(chunk * tf).enumerate().for_each(|(c, o)| {
             let (a, b) = (c * chunk, ((c + 1) * chunk).min(n));
             WS.with(|ws| {
                 let mut ws = ws.borrow_mut();
-                self.forward_infer(&past[a * tp * np..b * tp * np], &future[a * tf * nr..b * tf * nr], b - a, tp, tf, &mut ws, o)
+                self.forward_infer(&past[a * tp * np..b * tp * np], &future[a * tf * nr..b * tf * nr], b - a, tp, tf, &packs, &mut ws, o)
             })
         });
         out
+    }
+
+    /// The LSTM weights packed for the forward GEMM (per slot in the order
+    /// enc_p, enc_f, dec, post; the decoder's W only for its road inputs).
+    /// Packing all of them takes well under a millisecond, once per call.
+    fn packed(&self) -> Vec<PackedLstm> {
+        let (l, p, nr) = (&self.layout, &self.p, self.arch.n_road);
+        let pack = |s: &LstmSlot, k: usize| {
+            let h4 = 4 * s.h;
+            (Packed::new(p, s.w, h4, k, h4), Packed::new(p, s.r, h4, s.h, h4))
+        };
+        let mut v: Vec<PackedLstm> = l.enc_p.iter().chain(&l.enc_f).map(|s| pack(s, s.d_in)).collect();
+        v.push(pack(&l.dec, nr));
+        v.extend(l.post.iter().map(|s| pack(s, s.d_in)));
+        v
     }
 
     /// The inference forward of one chunk into `out` (n, tf): the same
@@ -378,7 +393,17 @@ impl DriverNet {
     /// intermediate buffers taken from a per-thread workspace (no
     /// allocation once it has grown) and no tape.
     #[allow(clippy::too_many_arguments)]
-    fn forward_infer(&self, past: &[f32], future: &[f32], n: usize, tp: usize, tf: usize, ws: &mut Workspace, out: &mut [f32]) {
+    fn forward_infer(
+        &self,
+        past: &[f32],
+        future: &[f32],
+        n: usize,
+        tp: usize,
+        tf: usize,
+        packs: &[PackedLstm],
+        ws: &mut Workspace,
+        out: &mut [f32],
+    ) {
         let (a, l, p) = (&self.arch, &self.layout, &self.p[..]);
         let (np, nr, e, d) = (a.n_past(), a.n_road, a.enc, a.dec);
         let t_max = tp.max(tf);
@@ -396,6 +421,7 @@ impl DriverNet {
         fn run(
             p: &[f32],
             slot: &LstmSlot,
+            pk: &PackedLstm,
             n: usize,
             x: &[f32],
             k: usize,
@@ -408,12 +434,12 @@ impl DriverNet {
             y: &mut [f32],
         ) {
             let w = lref(p, slot);
-            lstm::forward_blocked(&w, n, t, x, k, k, extra, h0, &mut y[..n * t * slot.h], c, g, rev, BLOCK);
+            lstm::forward_blocked(&w, n, t, x, k, k, extra, h0, &mut y[..n * t * slot.h], c, g, rev, BLOCK, (pk.0.as_ref(), pk.1.as_ref()));
         }
         // Encoders: only their final states are kept.
-        for (slots, x, k, t, col) in [(&l.enc_p, past, np, tp, 0), (&l.enc_f, future, nr, tf, 2)] {
+        for (e_i, (slots, x, k, t, col)) in [(&l.enc_p, past, np, tp, 0), (&l.enc_f, future, nr, tf, 2)].into_iter().enumerate() {
             for (j, s) in slots.iter().enumerate() {
-                run(p, s, n, x, k, t, None, None, j == 1, g, c, y);
+                run(p, s, &packs[2 * e_i + j], n, x, k, t, None, None, j == 1, g, c, y);
                 let step = if j == 0 { t - 1 } else { 0 };
                 for w in 0..n {
                     let o = w * 4 * e + (col + j) * e;
@@ -452,9 +478,9 @@ impl DriverNet {
             None
         };
         let dec = &mut dec[..n * tf * d];
-        run(p, &l.dec, n, future, nr, tf, Some(hd), gh, false, g, c, dec);
-        run(p, &l.post[0], n, dec, d, tf, None, None, false, g, c, &mut post_f[..n * tf * d]);
-        run(p, &l.post[1], n, dec, d, tf, None, None, true, g, c, &mut post_b[..n * tf * d]);
+        run(p, &l.dec, &packs[4], n, future, nr, tf, Some(hd), gh, false, g, c, dec);
+        run(p, &l.post[0], &packs[5], n, dec, d, tf, None, None, false, g, c, &mut post_f[..n * tf * d]);
+        run(p, &l.post[1], &packs[6], n, dec, d, tf, None, None, true, g, c, &mut post_b[..n * tf * d]);
         let td = &l.td;
         let out = &mut out[..n * tf];
         out.fill(p[td.b]);
