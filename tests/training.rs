@@ -281,6 +281,10 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
         assert!(v.iter().zip(&b[k]).all(|(x, y)| (x - y).abs() < 1e-9), "fine-tuning keeps the base model's scaler: {k}");
     }
     assert!(tuned_meta["bev_batch.kind"].contains("fine-tuned"));
+    // The restart's best is the base model's loss until an epoch beats it.
+    let ts: serde_json::Value = serde_json::from_str(&tuned_meta["bev_batch.training"]).unwrap();
+    let r0 = ts["restart_val_loss"][0].as_f64().unwrap();
+    assert!(r0 > 0.0 && r0 == ts["best_val_loss"].as_f64().unwrap(), "{ts}");
     // Refusing to fine-tune from a model of another architecture.
     let (ok, _, se) = run(&["train", "--data", d, "--init", root().join("models/calm.onnx").to_str().unwrap(), "--out", dir.join("x.onnx").to_str().unwrap(), "--epochs", "1", "--quiet"]);
     assert!(!ok && se.contains("models/calm.onnx"), "{se}");

@@ -344,7 +344,10 @@ fn fit(o: &TrainOptions, d: &Data, restart: usize, template: &TrainSummary, best
     let (mut start, mut best_r, mut bad) = (0usize, f64::INFINITY, 0usize);
     let mut summary = TrainSummary { seed, ..template.clone() };
     if d.base.is_some() {
+        // The base model is this restart's best until an epoch beats it.
         best_r = best.val;
+        summary.best_val_loss = best_r;
+        summary.best_val_rmse_kph = best_r.sqrt() * d.contract.speed_scale.std * 3.6;
     }
     if o.resume {
         if let Some(s) = std::fs::read_to_string(&state_path).ok().and_then(|t| serde_json::from_str::<State>(&t).ok()) {
