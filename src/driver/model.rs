@@ -106,7 +106,7 @@ enum Engine {
     /// `Session::run` takes `&mut self`; batches of one model run one at a
     /// time (each already uses every intra-op thread).
     Ort(Mutex<Session>),
-    Native(bev_nn::DriverNet),
+    Native(Box<bev_nn::DriverNet>),
 }
 
 /// One driver's model: its contract and the engine that runs it.
@@ -236,7 +236,7 @@ impl DriverModel {
         if !errs.is_empty() {
             return Err(NativeRefusal::Contract(DriverError::Contract { path: path.to_path_buf(), problems: errs }));
         }
-        Ok(DriverModel { path: path.to_path_buf(), contract, sha256: sha256.to_string(), engine: Engine::Native(net) })
+        Ok(DriverModel { path: path.to_path_buf(), contract, sha256: sha256.to_string(), engine: Engine::Native(Box::new(net)) })
     }
 
     fn load_ort(path: &Path, bytes: &[u8], sha256: String, intra_threads: usize) -> Result<DriverModel, DriverError> {
