@@ -118,24 +118,7 @@ pub fn matmul(
     assert!(c_off + (m - 1) * c_rs + n <= c.len(), "matmul: C view out of bounds");
     assert!(k == 0 || extent(am, m, k) < a.len(), "matmul: A view out of bounds");
     assert!(k == 0 || b_off + (k - 1) * b_ld + n <= b.len(), "matmul: B view out of bounds");
-    let mm = Mm {
-        m,
-        n,
-        k,
-        c_off,
-        c_rs,
-        acc,
-        a,
-        ars: am.rs as usize,
-        acs: am.cs as usize,
-        aoff: am.off,
-        b,
-        b_off,
-        b_ld,
-        packed: false,
-        init: None,
-    };
-    mm.run(c);
+    Mm::new(m, n, k, (c_off, c_rs, acc), a, am, (b, b_off, b_ld)).run(c);
 }
 
 /// Columns per slab of a [`Packed`] matrix (the tile width).
@@ -183,24 +166,7 @@ pub fn matmul_packed(m: usize, c: &mut [f32], c_off: usize, c_rs: usize, acc: bo
     assert!(k == 0 || extent(am, m, k) < a.len(), "matmul: A view out of bounds");
     assert_eq!(b.data.len(), k * n, "matmul: packed B of the wrong size");
     assert!(init.is_none_or(|r| r.len() >= n), "matmul: init row shorter than C's");
-    let mm = Mm {
-        m,
-        n,
-        k,
-        c_off,
-        c_rs,
-        acc,
-        a,
-        ars: am.rs as usize,
-        acs: am.cs as usize,
-        aoff: am.off,
-        b: &b.data,
-        b_off: 0,
-        b_ld: SLAB,
-        packed: true,
-        init,
-    };
-    mm.run(c);
+    Mm { packed: true, init, ..Mm::new(m, n, k, (c_off, c_rs, acc), a, am, (&b.data, 0, SLAB)) }.run(c);
 }
 
 /// A checked [`matmul`] problem (C is passed beside it, mutably).
@@ -224,7 +190,30 @@ struct Mm<'a> {
     init: Option<&'a [f32]>,
 }
 
-impl Mm<'_> {
+impl<'a> Mm<'a> {
+    /// A problem with a row-major B: C's (offset, row stride, accumulate),
+    /// A and its view, B's (slice, offset, row stride).
+    fn new(m: usize, n: usize, k: usize, c: (usize, usize, bool), a: &'a [f32], am: Mat, b: (&'a [f32], usize, usize)) -> Mm<'a> {
+        let ((c_off, c_rs, acc), (b, b_off, b_ld)) = (c, b);
+        Mm {
+            m,
+            n,
+            k,
+            c_off,
+            c_rs,
+            acc,
+            a,
+            aoff: am.off,
+            ars: am.rs as usize,
+            acs: am.cs as usize,
+            b,
+            b_off,
+            b_ld,
+            packed: false,
+            init: None,
+        }
+    }
+
     fn run(&self, c: &mut [f32]) {
         #[cfg(target_arch = "x86_64")]
         if isa() == Isa::Avx512 {
@@ -844,23 +833,7 @@ mod tests {
             }
         }
         let mut base = c0.clone();
-        let mm = Mm {
-            m,
-            n,
-            k,
-            c_off: 0,
-            c_rs: n,
-            acc: true,
-            a: &a,
-            aoff: 0,
-            ars: k,
-            acs: 1,
-            b: &b,
-            b_off: 0,
-            b_ld: n,
-            packed: false,
-            init: None,
-        };
+        let mm = Mm::new(m, n, k, (0, n, true), &a, Mat::rows(0, k), (&b, 0, n));
         mm.edge(&mut base, 0..m, 0..n);
         assert_eq!(base, all, "the scalar reference gives other bits");
     }

@@ -56,9 +56,10 @@ pub fn project(p: &LstmRef, rows: usize, x: &[f32], x_off: usize, x_ld: usize, k
 pub fn project_from(p: &LstmRef, n: usize, t: usize, x: &[f32], x_ld: usize, k: usize, extra: &[f32], g: &mut [f32]) {
     let h4 = 4 * p.h;
     for (win, e) in g[..n * t * h4].chunks_exact_mut(t * h4).zip(extra.chunks_exact(h4)) {
-        let start: Vec<f32> = p.b.iter().zip(e).map(|(b, x)| b + x).collect();
-        for row in win.chunks_exact_mut(h4) {
-            row.copy_from_slice(&start);
+        let (first, others) = win.split_at_mut(h4);
+        first.iter_mut().zip(p.b).zip(e).for_each(|((s, b), x)| *s = b + x);
+        for row in others.chunks_exact_mut(h4) {
+            row.copy_from_slice(first);
         }
     }
     matmul(n * t, h4, k, g, 0, h4, true, x, Mat::rows(0, x_ld), p.w, 0, h4);

@@ -220,7 +220,7 @@ struct Workspace {
     post_f: Vec<f32>,
     post_b: Vec<f32>,
     fused: Vec<f32>,
-    z: [Vec<f32>; 4],
+    z: Vec<Vec<f32>>,
     gh: Vec<f32>,
 }
 
@@ -317,14 +317,7 @@ impl DriverNet {
         for (k, (s, &(_, act))) in l.fusion.iter().zip(&a.fusion).enumerate() {
             let x = if k == 0 { &fused } else { &fusion_out[k - 1] };
             let mut z = vec![0f32; n * s.d_out];
-            for row in z.chunks_exact_mut(s.d_out) {
-                row.copy_from_slice(&p[s.b..s.b + s.d_out]);
-            }
-            matmul(n, s.d_out, s.d_in, &mut z, 0, s.d_out, true, x, Mat::rows(0, s.d_in), p, s.w, s.d_out);
-            match act {
-                Act::Relu => z.iter_mut().for_each(|v| *v = v.max(0.0)),
-                Act::Tanh => z.iter_mut().for_each(|v| *v = crate::kernels::tanh(*v)),
-            }
+            dense(p, s, act, n, x, &mut z);
             let mut mask = Vec::new();
             if let (Some((dr, first)), true) = (dropout, k < last) {
                 let keep = 1.0 - dr.rate;
@@ -447,26 +440,15 @@ impl DriverNet {
                 }
             }
         }
-        let mut x: &[f32] = &fused[..n * 4 * e];
         let last = l.fusion.len() - 1;
-        let mut hold: Vec<f32> = Vec::new();
+        if z.len() < l.fusion.len() {
+            z.resize_with(l.fusion.len(), Vec::new);
+        }
         for (k, (s, &(_, act))) in l.fusion.iter().zip(&a.fusion).enumerate() {
-            let zk = &mut z[k];
-            grow(zk, n * s.d_out);
-            let zk = &mut zk[..n * s.d_out];
-            for row in zk.chunks_exact_mut(s.d_out) {
-                row.copy_from_slice(&p[s.b..s.b + s.d_out]);
-            }
-            matmul(n, s.d_out, s.d_in, zk, 0, s.d_out, true, x, Mat::rows(0, s.d_in), p, s.w, s.d_out);
-            match act {
-                Act::Relu => zk.iter_mut().for_each(|v| *v = v.max(0.0)),
-                Act::Tanh => zk.iter_mut().for_each(|v| *v = crate::kernels::tanh(*v)),
-            }
-            if k < last {
-                hold.clear();
-                hold.extend_from_slice(zk);
-                x = &hold;
-            }
+            let (done, rest) = z.split_at_mut(k);
+            let x: &[f32] = if k == 0 { &fused[..n * 4 * e] } else { &done[k - 1][..n * s.d_in] };
+            grow(&mut rest[0], n * s.d_out);
+            dense(p, s, act, n, x, &mut rest[0][..n * s.d_out]);
         }
         let hd = &z[last][..n * d];
         let gh = if a.feed_hd {
@@ -637,6 +619,18 @@ impl DriverNet {
             give(g);
         }
         (sum / (n * tf).max(1) as f64, grad)
+    }
+}
+
+/// `out (n, d_out) = act(x (n, d_in) · W + b)`: one fusion layer (forward).
+fn dense(p: &[f32], s: &DenseSlot, act: Act, n: usize, x: &[f32], out: &mut [f32]) {
+    for row in out.chunks_exact_mut(s.d_out) {
+        row.copy_from_slice(&p[s.b..s.b + s.d_out]);
+    }
+    matmul(n, s.d_out, s.d_in, out, 0, s.d_out, true, x, Mat::rows(0, s.d_in), p, s.w, s.d_out);
+    match act {
+        Act::Relu => out.iter_mut().for_each(|v| *v = v.max(0.0)),
+        Act::Tanh => out.iter_mut().for_each(|v| *v = crate::kernels::tanh(*v)),
     }
 }
 
