@@ -97,10 +97,8 @@ impl Runtime {
     }
 }
 
-/// Windows per native task: small enough that a task's activations stay in
-/// the core's L2, large enough to amortise a step's GEMM. A window's result
-/// does not depend on it (nor on the thread count).
-pub const NATIVE_CHUNK: usize = 16;
+/// Windows per native task (see [`bev_nn::net::PREDICT_CHUNK`]).
+pub const NATIVE_CHUNK: usize = bev_nn::net::PREDICT_CHUNK;
 
 enum Engine {
     /// `Session::run` takes `&mut self`; batches of one model run one at a

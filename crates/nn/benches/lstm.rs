@@ -49,7 +49,18 @@ fn time(reps: usize, mut f: impl FnMut()) -> f64 {
     t[t.len() / 2]
 }
 
-/// GFLOP/s of a register-resident FMA loop on one thread.
+/// Least seconds of `reps` runs of `f`: for the peak, which noise only lowers.
+fn best(reps: usize, mut f: impl FnMut()) -> f64 {
+    (0..reps)
+        .map(|_| {
+            let s = Instant::now();
+            f();
+            s.elapsed().as_secs_f64()
+        })
+        .fold(f64::INFINITY, f64::min)
+}
+
+/// GFLOP/s of a register-resident FMA loop on one thread (best of 5).
 fn fma_peak_1() -> f64 {
     #[cfg(target_arch = "x86_64")]
     if std::is_x86_feature_detected!("avx512f") {
@@ -67,7 +78,7 @@ fn fma_peak_1() -> f64 {
         }
         let iters = 20_000_000u64;
         // SAFETY: the CPU has AVX-512F.
-        let s = time(3, || {
+        let s = best(5, || {
             std::hint::black_box(unsafe { run(iters) });
         });
         return (iters * 12 * 16 * 2) as f64 / s / 1e9;
@@ -91,7 +102,7 @@ fn fma_peak_1() -> f64 {
         }
         let iters = 20_000_000u64;
         // SAFETY: the CPU has AVX2 and FMA.
-        let s = time(3, || {
+        let s = best(5, || {
             std::hint::black_box(unsafe { run(iters) });
         });
         return (iters * 12 * 8 * 2) as f64 / s / 1e9;
@@ -151,7 +162,7 @@ fn main() {
             let reps = if batch >= 1024 { 3 } else { 5 };
             let (pp, ff) = (&past[..batch * tp * np], &fut[..batch * tf * nr]);
             let s = time(reps, || {
-                std::hint::black_box(p.install(|| net.predict(pp, ff, batch, tp, tf, 16)));
+                std::hint::black_box(p.install(|| net.predict(pp, ff, batch, tp, tf, bev_nn::net::PREDICT_CHUNK)));
             });
             let native = batch as f64 / s;
             let ort_wps = session.as_mut().map(|sess| {

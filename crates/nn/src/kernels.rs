@@ -286,11 +286,15 @@ impl<'a> Mm<'a> {
     }
 }
 
-/// The AVX-512 [`matmul`]: register tiles of up to 4 rows × 64 columns
-/// (16 accumulators), one `vfmadd` per (row, column, k) in increasing k.
+/// The AVX-512 [`matmul`]: register tiles of up to 6 rows × 64 columns
+/// (24 accumulators: per k, 4 loads of B and 6 broadcasts of A feed 24
+/// FMAs; 4 rows gave 16 FMAs for 8 loads), one `vfmadd` per (row, column,
+/// k) in increasing k.
 #[cfg(target_arch = "x86_64")]
 mod mm512 {
     use super::{Mm, SLAB};
+    /// Rows per register tile.
+    const TR: usize = 6;
     use std::arch::x86_64::*;
 
     /// One tile: rows `R`, 16·`V` columns, at `c`/`a`/`b` (already offset).
@@ -354,7 +358,7 @@ mod mm512 {
             let v = if j0 + SLAB <= mm.n { 4 } else { 1 };
             let mut i0 = 0;
             while i0 < mm.m {
-                let rows = 4.min(mm.m - i0);
+                let rows = TR.min(mm.m - i0);
                 // SAFETY: i0 + rows <= m and j0 + 16·v <= n: the tile is in the views.
                 unsafe {
                     let cc = cp.add(mm.c_off + i0 * mm.c_rs + j0);
@@ -369,6 +373,8 @@ mod mm512 {
                     macro_rules! go {
                         ($v:literal) => {
                             match rows {
+                                6 => tile::<6, $v>(k, cc, c_rs, ip, irs, aa, ars, acs, bb, b_ld),
+                                5 => tile::<5, $v>(k, cc, c_rs, ip, irs, aa, ars, acs, bb, b_ld),
                                 4 => tile::<4, $v>(k, cc, c_rs, ip, irs, aa, ars, acs, bb, b_ld),
                                 3 => tile::<3, $v>(k, cc, c_rs, ip, irs, aa, ars, acs, bb, b_ld),
                                 2 => tile::<2, $v>(k, cc, c_rs, ip, irs, aa, ars, acs, bb, b_ld),
@@ -382,7 +388,7 @@ mod mm512 {
                         go!(1)
                     }
                 }
-                i0 += 4;
+                i0 += TR;
             }
             j0 += 16 * v;
         }
@@ -394,25 +400,41 @@ mod mm512 {
 // ---------------------------------------------------------------- math --
 
 /// e^x for x in about [-87, 88]; inputs are clamped there (the callers only
-/// need the saturated ends of sigmoid and tanh to be right). Branch-free and
-/// call-free so that it vectorises: the rounding of x·log2(e) to an integer
-/// n is done by adding 1.5·2^23 (whose low mantissa bits then hold n).
+/// need the saturated ends of sigmoid and tanh to be right).
 #[inline(always)]
 fn exp(x: f32) -> f32 {
-    const MAGIC: f32 = 12_582_912.0;
     // Clamps written so that a NaN passes through (as in the vector code).
     let x = if x < -87.0 { -87.0 } else { x };
     let x = if x > 88.0 { 88.0 } else { x };
+    exp_in_range(x)
+}
+
+/// The round-to-nearest constant: adding 1.5·2^23 leaves n = round(x·log2 e)
+/// in the low mantissa bits, branch- and call-free so that it vectorises.
+const MAGIC: f32 = 12_582_912.0;
+/// ln 2 split in two (Cody–Waite): HI has few mantissa bits, so n·HI is exact.
+const LN2_HI: f32 = 0.693_359_4;
+const LN2_LO: f32 = -2.121_944_4e-4;
+/// e^r ≈ 1 + r·(C1 + C2 r + C3 r² + C4 r³ + C5 r⁴) on |r| ≤ ln2/2: a
+/// near-minimax fit of the relative error (1.5e-7 in f32, about an ulp),
+/// one FMA fewer than the degree-6 Taylor polynomial it replaces.
+const EXP_C: [f32; 5] = [0.999_999_7, 0.499_991_5, 0.166_676_36, 0.041_897_93, 0.008_290_315];
+
+/// e^x for x already in [-87, 88] (no clamp: [`tanh`] clamps tighter).
+#[inline(always)]
+fn exp_in_range(x: f32) -> f32 {
     let t = x.mul_add(std::f32::consts::LOG2_E, MAGIC);
     let n = t - MAGIC;
-    // x = n ln2 + r, |r| <= ln2/2, with ln2 split in two (Cody–Waite).
-    let r = n.mul_add(-0.693_359_4, x);
-    let r = n.mul_add(2.121_944_4e-4, r);
-    let mut q = r.mul_add(0.001_388_889, 0.008_333_334);
-    for k in [0.041_666_668, 0.166_666_67, 0.5, 1.0, 1.0] {
-        q = q.mul_add(r, k);
+    // x = n ln2 + r, |r| <= ln2/2.
+    let r = n.mul_add(-LN2_HI, x);
+    let r = n.mul_add(-LN2_LO, r);
+    let mut p = EXP_C[4];
+    for k in [3, 2, 1, 0] {
+        p = p.mul_add(r, EXP_C[k]);
     }
-    // 2^n from the integer in t's low bits, moved into the exponent field.
+    let q = r.mul_add(p, 1.0);
+    // 2^n from the integer in t's low bits, moved into the exponent field
+    // (exact, as the vector code's `scalef`).
     let pow2 = f32::from_bits((t.to_bits().wrapping_sub(MAGIC.to_bits()).wrapping_add(127)) << 23);
     q * pow2
 }
@@ -428,7 +450,7 @@ pub fn tanh(x: f32) -> f32 {
     // cancellation costs at most a few ulps of 1 (ample for 1e-5 parity).
     let x = if x < -9.0 { -9.0 } else { x };
     let x = if x > 9.0 { 9.0 } else { x };
-    1.0 - 2.0 / (exp(2.0 * x) + 1.0)
+    1.0 - 2.0 / (exp_in_range(2.0 * x) + 1.0)
 }
 
 /// `x ← sigmoid(x)` over a slice: AVX-512 when the CPU has it, with the
@@ -466,20 +488,26 @@ mod avx512 {
     #[inline]
     #[target_feature(enable = "avx512f")]
     pub fn exp16(x: __m512) -> __m512 {
-        const MAGIC: f32 = 12_582_912.0;
         let x = _mm512_max_ps(c(-87.0), x);
         let x = _mm512_min_ps(c(88.0), x);
+        exp16_in_range(x)
+    }
+
+    /// [`super::exp_in_range`], 16 lanes. 2^n by `scalef` (one instruction
+    /// for the scalar code's four integer operations and multiply).
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    fn exp16_in_range(x: __m512) -> __m512 {
+        use super::{EXP_C, LN2_HI, LN2_LO, MAGIC};
         let t = _mm512_fmadd_ps(x, c(std::f32::consts::LOG2_E), c(MAGIC));
         let n = _mm512_sub_ps(t, c(MAGIC));
-        let r = _mm512_fmadd_ps(n, c(-0.693_359_4), x);
-        let r = _mm512_fmadd_ps(n, c(2.121_944_4e-4), r);
-        let mut q = _mm512_fmadd_ps(r, c(0.001_388_889), c(0.008_333_334));
-        for k in [0.041_666_668, 0.166_666_67, 0.5, 1.0, 1.0] {
-            q = _mm512_fmadd_ps(q, r, c(k));
+        let r = _mm512_fmadd_ps(n, c(-LN2_HI), x);
+        let r = _mm512_fmadd_ps(n, c(-LN2_LO), r);
+        let mut p = c(EXP_C[4]);
+        for k in [3, 2, 1, 0] {
+            p = _mm512_fmadd_ps(p, r, c(EXP_C[k]));
         }
-        let e = _mm512_sub_epi32(_mm512_castps_si512(t), _mm512_set1_epi32(MAGIC.to_bits() as i32));
-        let pow2 = _mm512_slli_epi32::<23>(_mm512_add_epi32(e, _mm512_set1_epi32(127)));
-        _mm512_mul_ps(q, _mm512_castsi512_ps(pow2))
+        _mm512_scalef_ps(_mm512_fmadd_ps(r, p, c(1.0)), n)
     }
 
     /// 1/d: the 14-bit reciprocal estimate and one Newton step (error
@@ -503,7 +531,7 @@ mod avx512 {
     pub fn tanh16(x: __m512) -> __m512 {
         let x = _mm512_max_ps(c(-9.0), x);
         let x = _mm512_min_ps(c(9.0), x);
-        let e = exp16(_mm512_mul_ps(c(2.0), x));
+        let e = exp16_in_range(_mm512_mul_ps(c(2.0), x));
         _mm512_fnmadd_ps(c(2.0), recip16(_mm512_add_ps(e, c(1.0))), c(1.0))
     }
 

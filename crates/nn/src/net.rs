@@ -206,6 +206,13 @@ impl Dir {
 /// `lstm::forward_blocked`).
 const BLOCK: usize = 8;
 
+/// Windows per inference task on the rayon pool: small enough that a task's
+/// activations stay in the core's L2, large enough to amortise a step's
+/// GEMM, and a multiple of the GEMM's 6-row tiles (24 beat 16 and 48 by
+/// 3–5 % in `cargo bench -p bev-nn --bench lstm`). A window's result does not
+/// depend on it (nor on the thread count).
+pub const PREDICT_CHUNK: usize = 24;
+
 /// One LSTM direction's input and recurrent weights, packed (when their
 /// width allows).
 type PackedLstm = (Option<Packed>, Option<Packed>);
@@ -349,11 +356,14 @@ impl DriverNet {
     }
 
     /// Outputs (n, tf) of `n` windows, in chunks of `chunk` windows run in
-    /// parallel on the current rayon pool. A window's output depends only
-    /// on its own inputs (not on the batch or the thread count).
+    /// parallel on the current rayon pool (at most 16 when `chunk` would give
+    /// a thread fewer than four: batch 64 on 2 threads ran at 6 100 windows/s
+    /// in tasks of 24, 5 400 in tasks of 12, 8 000 in tasks of 16). A
+    /// window's output depends only on its own inputs (not on the batch or
+    /// the thread count).
     pub fn predict(&self, past: &[f32], future: &[f32], n: usize, tp: usize, tf: usize, chunk: usize) -> Vec<f32> {
         let (np, nr) = (self.arch.n_past(), self.arch.n_road);
-        let chunk = chunk.max(1);
+        let chunk = if n >= 4 * chunk * rayon::current_num_threads() { chunk } else { chunk.min(16) }.max(1);
         let packs = self.packed();
         let mut out = vec![0f32; n * tf];
         out.par_chunks_mut(chunk * tf).enumerate().for_each(|(c, o)| {
