@@ -156,6 +156,34 @@ fn parse_latlon(s: &str) -> Result<(f64, f64), String> {
     Ok(p)
 }
 
+/// On SIGINT, SIGTERM or SIGHUP: stop the Valhalla servers this process
+/// started (they ignore SIGTERM and would be left listening), then exit with
+/// 128 + the signal's number as the default action would. Files are written
+/// atomically and a run journals finished items, so a rerun completes it.
+fn stop_servers_on_signals() {
+    use signal_hook::consts::{SIGHUP, SIGINT, SIGTERM};
+    let Ok(mut signals) = signal_hook::iterator::Signals::new([SIGINT, SIGTERM, SIGHUP]) else {
+        return tracing::warn!("could not install signal handlers: an interrupted run may leave its Valhalla server running");
+    };
+    std::thread::spawn(move || {
+        if let Some(sig) = signals.forever().next() {
+            let name = match sig {
+                SIGINT => "SIGINT",
+                SIGTERM => "SIGTERM",
+                _ => "SIGHUP",
+            };
+            let n = bev_batch::valhalla::server::stop_all();
+            eprintln!("bev-batch: {name} received: stopped {n} Valhalla server(s) this process started; a rerun completes an interrupted run from its journal");
+            use std::io::Write;
+            let _ = std::io::stdout().flush();
+            // _exit, not exit: other threads are mid-work (ONNX Runtime's
+            // among them), and C++ static destructors must not run under them.
+            // SAFETY: ends the process; nothing runs after it.
+            unsafe { libc::_exit(128 + sig) };
+        }
+    });
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let level = match cli.verbose {
@@ -165,6 +193,7 @@ fn main() -> ExitCode {
         _ => tracing::Level::TRACE,
     };
     tracing_subscriber::fmt().with_max_level(level).with_writer(std::io::stderr).with_target(false).init();
+    stop_servers_on_signals();
 
     match cli.command {
         Command::Validate { file } => match load_pipeline(&file) {

@@ -90,6 +90,16 @@ stages:
     p
 }
 
+/// [`map_pipeline`] with a server the run starts itself on the test tiles.
+fn managed_pipeline(dir: &Path, energy: bool) -> PathBuf {
+    let p = map_pipeline(dir, "http://unused", energy);
+    let text = std::fs::read_to_string(&p)
+        .unwrap()
+        .replace(&format!("  url: http://unused\n  dataset: {}\n", dataset_id()), &format!("  tiles: {}\n", tiles().display()));
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
 fn run_opts(p: &Path, opts: RunOptions) -> Result<RunReport, RunError> {
     let pl = load_pipeline(p).unwrap_or_else(|e| panic!("{e}"));
     run(&pl, &opts)
@@ -496,12 +506,7 @@ fn the_valhalla_a_run_started_is_restarted_when_it_dies() {
     let shared_port = shared.rsplit(':').next().unwrap().to_string();
     for attempt in 0..3 {
         let dir = tempfile::tempdir().unwrap();
-        let p = map_pipeline(dir.path(), "http://unused", false);
-        let text = std::fs::read_to_string(&p).unwrap().replace(
-            &format!("  url: http://unused\n  dataset: {}\n", dataset_id()),
-            &format!("  tiles: {}\n", tiles().display()),
-        );
-        std::fs::write(&p, text).unwrap();
+        let p = managed_pipeline(dir.path(), false);
         let pl = load_pipeline(&p).unwrap_or_else(|e| panic!("{e}"));
         let worker = std::thread::spawn(move || run(&pl, &jobs1()).unwrap());
         // When the first route's features are cached, kill the server the
@@ -532,4 +537,109 @@ fn the_valhalla_a_run_started_is_restarted_when_it_dies() {
         return;
     }
     panic!("could not kill the server mid-run in three attempts");
+}
+
+/// Pids of live (not zombie) processes whose command line contains `pat`.
+fn live_processes(pat: &str) -> Vec<u32> {
+    let mut v = Vec::new();
+    for e in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Some(pid) = e.file_name().to_str().and_then(|s| s.parse::<u32>().ok()) else { continue };
+        let cmd = std::fs::read(e.path().join("cmdline")).unwrap_or_default();
+        let stat = std::fs::read_to_string(e.path().join("stat")).unwrap_or_default();
+        // State is the field after the parenthesised name.
+        let state = stat.rsplit(')').next().and_then(|s| s.split_whitespace().next()).unwrap_or("Z");
+        if state != "Z" && String::from_utf8_lossy(&cmd).replace('\0', " ").contains(pat) {
+            v.push(pid);
+        }
+    }
+    v
+}
+
+/// Wait until `f` is true (polling every 10 ms) or `limit` passes.
+fn wait_for(limit: Duration, mut f: impl FnMut() -> bool) -> bool {
+    let t0 = Instant::now();
+    while t0.elapsed() < limit {
+        if f() {
+            return true;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    f()
+}
+
+/// SIGINT, SIGTERM and SIGKILL to `bev-batch run` while the Valhalla server
+/// it started is up: the server is gone afterwards (the first two through
+/// the signal handler, exit 128 + n; SIGKILL through the kernel's
+/// parent-death signal), and a rerun completes the run.
+#[test]
+fn a_signalled_run_leaves_no_valhalla_server_behind() {
+    let _serial = serial();
+    for (sig, name) in [(libc::SIGINT, "SIGINT"), (libc::SIGTERM, "SIGTERM"), (libc::SIGKILL, "SIGKILL")] {
+        let mut caught = false;
+        for attempt in 0..3 {
+            let dir = tempfile::tempdir().unwrap();
+            let p = managed_pipeline(dir.path(), true);
+            let mut child = bin_run(&p).stderr(std::process::Stdio::piped()).spawn().unwrap();
+            let pat = format!("bev-batch-valhalla-{}-", child.id());
+            let mut server = Vec::new();
+            let up = wait_for(Duration::from_secs(60), || {
+                server = live_processes(&pat);
+                !server.is_empty() || child.try_wait().unwrap().is_some()
+            });
+            if !up || server.is_empty() || child.try_wait().unwrap().is_some() {
+                let _ = child.kill();
+                let _ = child.wait();
+                eprintln!("{name}, attempt {attempt}: the run ended before its server was seen; again");
+                continue;
+            }
+            // SAFETY: a plain kill(2) of our own child.
+            unsafe { libc::kill(child.id() as libc::pid_t, sig) };
+            let out = child.wait_with_output().unwrap();
+            let gone = wait_for(Duration::from_secs(10), || live_processes(&pat).is_empty());
+            assert!(gone, "{name}: valhalla_service {server:?} still running after the run ended ({:?})", out.status);
+            use std::os::unix::process::ExitStatusExt;
+            if sig == libc::SIGKILL {
+                assert_eq!(out.status.signal(), Some(libc::SIGKILL));
+            } else {
+                assert_eq!(out.status.code(), Some(128 + sig), "{name}: {:?}", out.status);
+                let err = String::from_utf8_lossy(&out.stderr);
+                assert!(err.contains(&format!("{name} received: stopped 1 Valhalla server")), "{name}: {err}");
+            }
+            assert!(!std::env::temp_dir().read_dir().unwrap().flatten().any(|e| e.file_name().to_string_lossy().starts_with(&pat)) || sig == libc::SIGKILL);
+            // The interrupted run completes on a rerun.
+            let rerun = bin_run(&p).status().unwrap();
+            assert!(rerun.success(), "{name}: rerun failed");
+            caught = true;
+            break;
+        }
+        assert!(caught, "{name}: the run never outlived its server's start in 3 attempts");
+    }
+}
+
+/// `bev-batch valhalla serve` ("Ctrl-C to stop"): SIGINT, SIGTERM and
+/// SIGKILL each leave no server behind.
+#[test]
+fn valhalla_serve_stops_its_server_on_signals() {
+    let _serial = serial();
+    for (sig, name) in [(libc::SIGINT, "SIGINT"), (libc::SIGTERM, "SIGTERM"), (libc::SIGKILL, "SIGKILL")] {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_bev-batch"))
+            .args(["valhalla", "serve"])
+            .arg(tiles())
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        let mut line = String::new();
+        std::io::BufRead::read_line(&mut std::io::BufReader::new(child.stdout.take().unwrap()), &mut line).unwrap();
+        assert!(line.contains("Ctrl-C to stop"), "{line}");
+        let pat = format!("bev-batch-valhalla-{}-", child.id());
+        assert_eq!(live_processes(&pat).len(), 1, "{name}: {line}");
+        // SAFETY: a plain kill(2) of our own child.
+        unsafe { libc::kill(child.id() as libc::pid_t, sig) };
+        let status = child.wait().unwrap();
+        assert!(wait_for(Duration::from_secs(10), || live_processes(&pat).is_empty()), "{name}: server left running ({status:?})");
+        if sig != libc::SIGKILL {
+            assert_eq!(status.code(), Some(128 + sig), "{name}");
+        }
+    }
 }
