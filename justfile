@@ -78,3 +78,7 @@ report DIR:
 # Check a pipeline file.
 validate FILE:
     {{bin}} validate {{FILE}}
+
+# deploy/slurm/ on a throwaway one-node Slurm here (root; installs slurm-wlm, munge), vs a single run.
+slurm-test: build
+    BEV_BATCH={{bin}} PYTHON={{python}} bash scripts/slurm_test.sh
