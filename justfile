@@ -41,6 +41,7 @@ test: setup build tiles
     cargo test --workspace --no-fail-fast
     {{python}} tests/python/check_outputs.py {{bin}}
     {{python}} tests/python/check_visuals.py {{bin}}
+    {{python}} tests/python/check_dem.py {{bin}}
 
 # Benchmarks: throughput and ratios, printed (release builds).
 bench: setup tiles

@@ -12,8 +12,10 @@ log() { printf 'setup: %s\n' "$*" >&2; }
 
 # Python tools used by the tests to read our outputs back (polars, DuckDB).
 # onnx + numpy build the ONNX model fixtures (scripts/make_models.py);
-# rerun-sdk reads our .rrd back, pillow decodes figures and screenshots.
-PY_PKGS=(polars==1.44.2 duckdb==1.5.6 onnx==1.23.2 numpy==2.3.5 rerun-sdk==0.36.3 pillow==11.3.0)
+# rerun-sdk reads our .rrd back, pillow decodes figures and screenshots;
+# rasterio (GDAL inside the wheel) converts GeoTIFF DEMs to .hgt tiles
+# (scripts/geotiff_to_hgt.py).
+PY_PKGS=(polars==1.44.2 duckdb==1.5.6 onnx==1.23.2 numpy==2.3.5 rerun-sdk==0.36.3 pillow==11.3.0 rasterio==1.4.4)
 stamp="$VENV/.bev-batch-$(printf '%s ' "${PY_PKGS[@]}" | sha256sum | cut -c1-12)"
 if [ ! -f "$stamp" ]; then
   log "python venv at $VENV (${PY_PKGS[*]})"

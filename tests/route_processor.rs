@@ -36,6 +36,12 @@ fn tiles() -> PathBuf {
 
 /// A pipeline in `dir` over the given GeoJSON files (copied in) with only the features stage.
 fn features_pipeline(dir: &Path, routes: &[(&str, &str)], extra_stages: &str) -> PathBuf {
+    features_pipeline_on(dir, &tiles(), "", routes, extra_stages)
+}
+
+/// [`features_pipeline`] on the tiles in `tiles`, with `features_params`
+/// (e.g. `, elevation: flat`) on the features stage.
+fn features_pipeline_on(dir: &Path, tiles: &Path, features_params: &str, routes: &[(&str, &str)], extra_stages: &str) -> PathBuf {
     for (name, text) in routes {
         std::fs::write(dir.join(format!("{name}.geojson")), text).unwrap();
     }
@@ -52,10 +58,10 @@ valhalla:
 cache: cache
 output: {{dir: out}}
 stages:
-  - {{id: features, type: features}}
+  - {{id: features, type: features{features_params}}}
 {extra_stages}
 "#,
-        tiles().display()
+        tiles.display()
     );
     std::fs::write(dir.join("p.yaml"), yaml).unwrap();
     dir.join("p.yaml")
@@ -250,4 +256,53 @@ stages:
     let s = r.rows[0].summary.as_ref().unwrap();
     assert!((s.distance_km - km).abs() < 0.1, "{} vs {km}", s.distance_km);
     assert!(s.wh_per_km.unwrap() > 80.0 && s.wh_per_km.unwrap() < 400.0);
+}
+
+/// A map built without a DEM (the common first try with one's own region):
+/// the default fails each route saying how to add a DEM; `elevation: flat`
+/// runs with grade 0, flagged in the grid, the manifest and the report, and
+/// every other column equal to the same route's on the DEM dataset.
+#[test]
+fn without_a_dem_routes_fail_with_how_to_add_one_or_run_flat_when_asked() {
+    let nodem = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("helsinki-tiles-nodem");
+    let pbf = bev_batch::valhalla::tools_home().join("osm/Helsinki.osm.pbf");
+    build::build_tiles(&pbf, None, &nodem).expect("valhalla_build_tiles");
+    let hilly = [("hilly", route_text("hilly_synthetic"))];
+    let routes: Vec<(&str, &str)> = hilly.iter().map(|(n, t)| (*n, t.as_str())).collect();
+
+    let d = tempfile::tempdir().unwrap();
+    let p = features_pipeline_on(d.path(), &nodem, "", &routes, "");
+    let r = run_in(&p, false);
+    assert_eq!(r.items_failed, 1);
+    let err = r.rows[0].error.clone().unwrap_or_default();
+    for want in ["no elevation for any of the route's", "--dem DIR", "elevation: flat"] {
+        assert!(err.contains(want), "{want:?} not in: {err}");
+    }
+
+    let f = tempfile::tempdir().unwrap();
+    let p = features_pipeline_on(f.path(), &nodem, ", elevation: flat", &routes, "");
+    assert_eq!(run_in(&p, false).items_failed, 0);
+    let flat = grid_of(&f.path().join("cache"));
+    assert!(bools(&flat, "elevation_flat").iter().all(|b| *b));
+    for c in ["elevation_m", "elevation_raw_m", "grade", "grade_raw"] {
+        assert!(f64s(&flat, c).iter().all(|x| *x == 0.0), "{c}");
+    }
+    let m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(f.path().join("out/manifest.json")).unwrap()).unwrap();
+    assert_eq!(m["elevation"], "flat");
+    bev_batch::output::fleet_report::write(&f.path().join("out")).unwrap();
+    let report = std::fs::read_to_string(f.path().join("out/report.md")).unwrap();
+    assert!(report.contains("FLAT: no DEM, grade 0 everywhere"), "{report}");
+
+    let g = tempfile::tempdir().unwrap();
+    let p = features_pipeline(g.path(), &routes, "");
+    assert_eq!(run_in(&p, false).items_failed, 0);
+    let dem = grid_of(&g.path().join("cache"));
+    assert_eq!(flat.height(), dem.height());
+    let elevation = ["elevation_m", "elevation_raw_m", "grade", "grade_raw", "elevation_flat"];
+    for c in dem.get_column_names() {
+        if !elevation.contains(&c.as_str()) {
+            assert!(flat.column(c).unwrap().equals_missing(dem.column(c).unwrap()), "column {c} differs between the flat and the DEM grid");
+        }
+    }
+    assert!(f64s(&dem, "grade").iter().any(|x| x.abs() > 0.01));
 }

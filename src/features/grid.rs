@@ -70,6 +70,8 @@ pub struct Grid {
     pub elevation_m: Vec<f64>,
     pub grade_raw: Vec<f64>,
     pub grade: Vec<f64>,
+    /// No elevation data: elevations and grades are 0 (`elevation: flat`).
+    pub elevation_flat: Vec<bool>,
 }
 
 /// Decode and check the trace response: edges contiguous, indices in range,
@@ -198,7 +200,7 @@ pub fn build(
     t: &TraceResponse,
     m: &Matched,
     signs: &[EdgeSigns],
-    heights: &[Option<f64>],
+    heights: Option<&[Option<f64>]>,
     p: &GridParams,
 ) -> Result<Grid, String> {
     if signs.len() != t.edges.len() {
@@ -275,16 +277,34 @@ pub fn build(
     }
     g.start_stop = (0..n).map(|i| g.traffic_signal[i] || g.stop_sign[i] || g.yield_sign[i]).collect();
 
-    // Elevation and grade.
+    // Elevation and grade: none in flat mode (a level road everywhere).
+    let Some(heights) = heights else {
+        g.elevation_raw_m = vec![0.0; n];
+        g.elevation_m = vec![0.0; n];
+        g.grade = vec![0.0; n];
+        g.grade_raw = vec![0.0; n];
+        g.elevation_flat = vec![true; n];
+        return Ok(g);
+    };
+    g.elevation_flat = vec![false; n];
     let stride = p.height_stride_m.max(1);
     let want = height_points(m, stride).len();
     if heights.len() != want {
         return Err(format!("{} heights for {want} points", heights.len()));
     }
     let missing = heights.iter().filter(|h| h.is_none_or(|x| !x.is_finite())).count();
+    if missing == want {
+        return Err(format!(
+            "/height has no elevation for any of the route's {want} points: the map dataset has no DEM here (built without \
+             `--dem`, or its tiles do not cover the route). Rebuild with `bev-batch valhalla build --pbf … --dem DIR` \
+             (SRTM or Copernicus 1° `.hgt` tiles, see the README's \"Elevation\"), or set `elevation: flat` on the \
+             features stage to run with grade 0"
+        ));
+    }
     if missing > 0 {
         return Err(format!(
-            "/height has no elevation for {missing} of {want} points (is the DEM configured and covering the route?)"
+            "/height has no elevation for {missing} of {want} points: the DEM does not cover the whole route (add the \
+             missing 1° `.hgt` tiles and rebuild, or set `elevation: flat` on the features stage)"
         ));
     }
     let hs: Vec<f64> = heights.iter().map(|h| h.unwrap_or(0.0)).collect();
@@ -326,7 +346,7 @@ mod tests {
         let n = rows(&m);
         let signs = vec![EdgeSigns::default(); 3];
         let heights = vec![Some(10.0); height_points(&m, 5).len()];
-        let g = build(&t, &m, &signs, &heights, &GridParams::default()).unwrap();
+        let g = build(&t, &m, &signs, Some(&heights), &GridParams::default()).unwrap();
         assert!(n >= 199);
         assert_eq!(g.speed_limit_kph[50], 30.0);
         assert_eq!(g.speed_limit_kph[150], 50.0, "the edge after the zero-length one applies");

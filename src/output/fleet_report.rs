@@ -169,6 +169,11 @@ fn model(dir: &Path) -> Result<Model, OutputError> {
         ("wall time".into(), format!("{:.1} s on {} workers", m.get("wall_s").and_then(|v| v.as_f64()).unwrap_or(f64::NAN), get("jobs"))),
         ("Valhalla requests".into(), get("valhalla_requests")),
     ];
+    match m.get("elevation").and_then(|v| v.as_str()) {
+        Some("flat") => facts.push(("elevation".into(), "FLAT: no DEM, grade 0 everywhere (the grade's share of the energy is missing)".into())),
+        Some(e) => facts.push(("elevation".into(), e.to_string())),
+        None => {}
+    }
     if let Some(inf) = m.get("inference").filter(|v| !v.is_null()) {
         facts.push(("driver inference".into(), format!("{} windows in {} calls", inf["windows"], inf["calls"])));
     }

@@ -28,6 +28,9 @@ pub struct Manifest {
     pub valhalla_requests: u64,
     /// Restarts of the Valhalla server this run started, after it died.
     pub valhalla_restarts: u32,
+    /// Where the features' elevations came from: `dem`, or `flat` (no DEM:
+    /// grade 0 everywhere); absent without a features stage.
+    pub elevation: Option<&'static str>,
     pub inputs: Vec<InputHash>,
     pub vehicles: Vec<VehicleEntry>,
     pub drivers: Vec<DriverEntry>,

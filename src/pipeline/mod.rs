@@ -102,6 +102,12 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
         (None, None) => p.output.dir.clone(),
     };
     let items = work_items(p, &opts.only).map_err(RunError::Plan)?;
+    if plan::features_params(p).is_some_and(|f| f.elevation == crate::stages::features::Elevation::Flat) {
+        tracing::warn!(
+            "elevation: flat — no DEM, every route is level (grade 0): the grade's share of the energy is missing; \
+             build the map with `bev-batch valhalla build --dem DIR` for real grades"
+        );
+    }
     let items = match opts.shard {
         Some((i, n)) => plan::shard(items, i, n),
         None => items,
@@ -283,6 +289,10 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
         items_reused,
         valhalla_requests,
         valhalla_restarts,
+        elevation: plan::features_params(p).map(|f| match f.elevation {
+            crate::stages::features::Elevation::Dem => "dem",
+            crate::stages::features::Elevation::Flat => "flat",
+        }),
         inputs,
         vehicles: p
             .vehicles

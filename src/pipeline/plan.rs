@@ -124,7 +124,7 @@ pub fn describe(p: &Pipeline, only: &[String]) -> Result<String, String> {
     Ok(s)
 }
 
-fn features_params(p: &Pipeline) -> Option<&crate::stages::features::FeatureParams> {
+pub(crate) fn features_params(p: &Pipeline) -> Option<&crate::stages::features::FeatureParams> {
     p.stages.iter().find_map(|s| match &s.config {
         crate::stages::StageConfig::Features(f) => Some(f),
         _ => None,

@@ -7,7 +7,7 @@
 //!
 //! Requests: `/trace_attributes` (one), `/locate` (verbose, one point per
 //! matched edge, in batches of 20), `/height` (a point every
-//! `height_stride_m`, in batches). The result is cached by content; a hit
+//! `height_stride_m`, in batches; none with `elevation: flat`). The result is cached by content; a hit
 //! sends no request.
 
 use polars::prelude::*;
@@ -46,6 +46,20 @@ impl ShapeMatch {
     }
 }
 
+/// Where elevations come from.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Elevation {
+    /// Valhalla's `/height` on the dataset's DEM; a route without elevation
+    /// data fails, saying how to add a DEM.
+    #[default]
+    Dem,
+    /// No DEM: every metre at elevation 0, grade 0, `elevation_flat` true
+    /// (for a region without a DEM yet; the grade's share of the energy is
+    /// missing, and the run says so in its log, manifest and report).
+    Flat,
+}
+
 #[derive(Clone, Debug, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct FeatureParams {
@@ -55,6 +69,8 @@ pub struct FeatureParams {
     pub height_stride_m: usize,
     #[serde(default = "d_window")]
     pub grade_window_m: usize,
+    #[serde(default)]
+    pub elevation: Elevation,
 }
 
 fn d_match() -> ShapeMatch {
@@ -93,6 +109,7 @@ pub const GRID_COLUMNS: &[(&str, DType, &str)] = &[
     ("edge_index", DType::I64, "-"),
     ("way_id", DType::I64, "-"),
     ("start_stop", DType::Bool, "-"),
+    ("elevation_flat", DType::Bool, "-"),
 ];
 
 impl FeatureParams {
@@ -122,7 +139,8 @@ impl FeatureParams {
 
     /// The parameters that change the result, for the cache key.
     pub fn key_params(&self) -> String {
-        format!("{}|{}|{}", self.shape_match.as_str(), self.height_stride_m, self.grade_window_m)
+        let flat = if self.elevation == Elevation::Flat { "|flat" } else { "" };
+        format!("{}|{}|{}{flat}", self.shape_match.as_str(), self.height_stride_m, self.grade_window_m)
     }
 }
 
@@ -231,8 +249,11 @@ fn fetch(
     if unmatched > 0 {
         tracing::debug!("{unmatched} of {} edges had no matching /locate edge (no sign data for them)", signs.len());
     }
-    let heights = client.height(&grid::height_points(&m, p.height_stride_m.max(1))).map_err(v)?;
-    grid::build(&trace, &m, &signs, &heights, &p.grid_params()).map_err(|e| invalid(format!("building the feature grid: {e}")))
+    let heights = match p.elevation {
+        Elevation::Dem => Some(client.height(&grid::height_points(&m, p.height_stride_m.max(1))).map_err(v)?),
+        Elevation::Flat => None,
+    };
+    grid::build(&trace, &m, &signs, heights.as_deref(), &p.grid_params()).map_err(|e| invalid(format!("building the feature grid: {e}")))
 }
 
 fn to_frame(g: Grid) -> PolarsResult<DataFrame> {
@@ -264,6 +285,7 @@ fn to_frame(g: Grid) -> PolarsResult<DataFrame> {
             Column::new("edge_index".into(), g.edge_index),
             Column::new("way_id".into(), g.way_id),
             Column::new("start_stop".into(), g.start_stop),
+            Column::new("elevation_flat".into(), g.elevation_flat),
         ],
     )
 }

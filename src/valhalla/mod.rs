@@ -27,6 +27,8 @@ pub enum ValhallaError {
     Io { what: String, source: std::io::Error },
     #[error("valhalla_build_tiles failed ({status}); last output:\n{log}")]
     BuildFailed { status: String, log: String },
+    #[error("DEM {path}: {message}")]
+    BadDem { path: PathBuf, message: String },
     #[error("Valhalla server did not become ready within {secs} s on {url}; its log:\n{log}")]
     NotReady { url: String, secs: u64, log: String },
     #[error("Valhalla {endpoint}: HTTP {status}, error {code}: {message}")]
