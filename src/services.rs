@@ -93,7 +93,7 @@ impl ValhallaService {
                         dir.display()
                     ));
                 }
-                let srv = ManagedServer::start(&dir.join("tiles"), dem.as_deref(), self.spec.server_threads)
+                let srv = ManagedServer::start_with(&dir.join("tiles"), dem.as_deref(), self.spec.server_threads, self.spec.max_trace_points)
                     .map_err(|e| e.to_string())?;
                 let c = Client::new(&srv.url, self.spec.client.clone()).map_err(|e| e.to_string())?;
                 Ok((Arc::new(c), Some(srv)))

@@ -42,6 +42,19 @@ fn features_pipeline(dir: &Path, routes: &[(&str, &str)], extra_stages: &str) ->
 /// [`features_pipeline`] on the tiles in `tiles`, with `features_params`
 /// (e.g. `, elevation: flat`) on the features stage.
 fn features_pipeline_on(dir: &Path, tiles: &Path, features_params: &str, routes: &[(&str, &str)], extra_stages: &str) -> PathBuf {
+    features_pipeline_with(dir, tiles, "", features_params, routes, extra_stages)
+}
+
+/// [`features_pipeline_on`] with `valhalla_extra` (YAML lines) in the
+/// `valhalla:` section.
+fn features_pipeline_with(
+    dir: &Path,
+    tiles: &Path,
+    valhalla_extra: &str,
+    features_params: &str,
+    routes: &[(&str, &str)],
+    extra_stages: &str,
+) -> PathBuf {
     for (name, text) in routes {
         std::fs::write(dir.join(format!("{name}.geojson")), text).unwrap();
     }
@@ -55,6 +68,7 @@ valhalla:
   tiles: {}
   timeout_s: 20
   retries: 1
+{valhalla_extra}
 cache: cache
 output: {{dir: out}}
 stages:
@@ -305,4 +319,76 @@ fn without_a_dem_routes_fail_with_how_to_add_one_or_run_flat_when_asked() {
         }
     }
     assert!(f64s(&dem, "grade").iter().any(|x| x.abs() > 0.01));
+}
+
+/// A GeoJSON LineString of (lat, lon) points.
+fn linestring(pts: &[(f64, f64)]) -> String {
+    let coords: Vec<String> = pts.iter().map(|(la, lo)| format!("[{lo:.7},{la:.7}]")).collect();
+    format!(r#"{{"type":"Feature","properties":{{}},"geometry":{{"type":"LineString","coordinates":[{}]}}}}"#, coords.join(","))
+}
+
+/// A trace longer than one request allows (Valhalla's 16 000 points): laps
+/// of a loop through central Helsinki logged every 0.5 m (a 10 Hz log at
+/// 5 m/s), 40 000 points. Matched in chunks and joined, it gives the grid of
+/// the unsplit match (a server that accepts 50 000 points) on every column,
+/// and on its first 16 000 points the grid of those points matched alone.
+#[test]
+fn a_40_000_point_trace_is_matched_in_chunks_without_a_seam() {
+    use bev_batch::valhalla::api::LatLon;
+    let srv = bev_batch::valhalla::ManagedServer::start(&tiles().join("tiles"), None, 2).unwrap();
+    let c = bev_batch::valhalla::Client::new(&srv.url, Default::default()).unwrap();
+    // A 3.5 km loop without U-turns (Valhalla's edge walk of a U-turn in the
+    // middle of an edge lists the edge twice, which no grid accepts).
+    let stops = [LatLon { lat: 60.1655, lon: 24.944 }, LatLon { lat: 60.170445, lon: 24.945272 }, LatLon { lat: 60.169027, lon: 24.939574 }];
+    let mut lap = vec![(stops[0].lat, stops[0].lon)];
+    for k in 0..3 {
+        lap.extend(c.route(stops[k], stops[(k + 1) % 3]).unwrap().into_iter().skip(1));
+    }
+    let mut trace = Vec::new();
+    while trace.len() < 40_000 {
+        for w in lap.windows(2) {
+            let n = (haversine_m(w[0], w[1]) / 0.5).ceil().max(1.0) as usize;
+            trace.extend((0..n).map(|i| {
+                let f = i as f64 / n as f64;
+                (w[0].0 + f * (w[1].0 - w[0].0), w[0].1 + f * (w[1].1 - w[0].1))
+            }));
+        }
+    }
+    trace.truncate(40_000);
+    drop(srv);
+
+    let grid = |name: &str, pts: &[(f64, f64)], valhalla_extra: &str| {
+        let d = tempfile::tempdir().unwrap();
+        let text = linestring(pts);
+        let p = features_pipeline_with(d.path(), &tiles(), valhalla_extra, "", &[(name, &text)], "");
+        let r = run_in(&p, false);
+        assert_eq!(r.items_failed, 0, "{name}: {:?}", r.rows[0].error);
+        let m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(d.path().join("out/manifest.json")).unwrap()).unwrap();
+        (grid_of(&d.path().join("cache")), m["valhalla_requests"].as_u64().unwrap())
+    };
+    let (split, split_requests) = grid("split", &trace, "");
+    let (whole, whole_requests) = grid("whole", &trace, "  max_trace_points: 50000");
+    let (first, _) = grid("first", &trace[..16_000], "");
+    // The split run's server refuses more than 16 000 points per request, so
+    // it could only have matched in chunks; and it asked more.
+    assert!(split_requests > whole_requests, "{split_requests} vs {whole_requests} requests");
+    assert!(split.height() > 19_000, "{} m", split.height());
+    let same = |x: &DataFrame, y: &DataFrame, rows: usize, what: &str| {
+        for name in x.get_column_names() {
+            let (a, b) = (x.column(name).unwrap().head(Some(rows)), y.column(name).unwrap().head(Some(rows)));
+            match a.dtype() {
+                DataType::Float64 => {
+                    let (a, b) = (a.f64().unwrap(), b.f64().unwrap());
+                    let worst = a.into_no_null_iter().zip(b.into_no_null_iter()).map(|(p, q)| (p - q).abs()).fold(0.0, f64::max);
+                    assert!(worst <= 1e-6, "{what}: column {name} differs by up to {worst}");
+                }
+                _ => assert!(a.equals_missing(&b), "{what}: column {name} differs"),
+            }
+        }
+    };
+    assert_eq!(split.height(), whole.height());
+    same(&split, &whole, split.height(), "split vs unsplit");
+    // The first 16 000 points alone end mid-trace: compare up to 300 m before
+    // their end (the elevation smoothing and the last, partial edge differ there).
+    same(&split, &first, first.height() - 300, "split vs its first 16 000 points alone");
 }

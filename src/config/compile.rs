@@ -39,6 +39,9 @@ pub struct ValhallaSpec {
     pub dataset: String,
     pub client: crate::valhalla::ClientOptions,
     pub server_threads: usize,
+    /// Points per `/trace_attributes` request (the server's
+    /// `service_limits.trace.max_shape`); longer traces are matched in chunks.
+    pub max_trace_points: usize,
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -131,6 +134,11 @@ struct RawValhalla {
     concurrency: usize,
     #[serde(default = "d_threads")]
     server_threads: usize,
+    #[serde(default = "d_trace_points")]
+    max_trace_points: usize,
+}
+fn d_trace_points() -> usize {
+    crate::stages::features::MAX_TRACE_POINTS
 }
 fn d_timeout() -> f64 {
     30.0
@@ -427,6 +435,9 @@ fn compile_valhalla(cx: &mut Ctx<'_>) -> Option<ValhallaSpec> {
     if !(1..=64).contains(&raw.server_threads) {
         cx.err(&at.key("server_threads"), format!("expected 1 to 64 server threads, found {}", raw.server_threads));
     }
+    if !(100..=1_000_000).contains(&raw.max_trace_points) {
+        cx.err(&at.key("max_trace_points"), format!("expected 100 to 1000000 points per request, found {}", raw.max_trace_points));
+    }
     if raw.retries > 10 {
         cx.err(&at.key("retries"), format!("expected at most 10 retries, found {}", raw.retries));
     }
@@ -476,7 +487,7 @@ fn compile_valhalla(cx: &mut Ctx<'_>) -> Option<ValhallaSpec> {
             return None;
         }
     };
-    Some(ValhallaSpec { target, dataset, client, server_threads: raw.server_threads.max(1) })
+    Some(ValhallaSpec { target, dataset, client, server_threads: raw.server_threads.max(1), max_trace_points: raw.max_trace_points })
 }
 
 /// The `type:` of an entry, or an error naming the valid types.

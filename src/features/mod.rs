@@ -5,3 +5,4 @@ pub mod cache;
 pub mod geometry;
 pub mod grade;
 pub mod grid;
+pub mod stitch;

@@ -22,7 +22,10 @@ use crate::sources::ROUTE_FRAME;
 
 pub const GRID: &str = "grid";
 
-/// `service_limits.trace.max_shape` of the shipped Valhalla config.
+/// `service_limits.trace.max_shape` of the shipped Valhalla config: points
+/// per `/trace_attributes` request unless `valhalla.max_trace_points` says
+/// otherwise; a longer route is matched in overlapping chunks
+/// ([`crate::features::stitch`]).
 pub const MAX_TRACE_POINTS: usize = 16_000;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize)]
@@ -149,12 +152,6 @@ pub fn check_route(pts: &[(f64, f64)]) -> Result<(), String> {
     if pts.len() < 2 {
         return Err(format!("a route needs at least 2 points, found {}", pts.len()));
     }
-    if pts.len() > MAX_TRACE_POINTS {
-        return Err(format!(
-            "{} points: Valhalla map-matches at most {MAX_TRACE_POINTS} per request (service_limits.trace.max_shape); split the route",
-            pts.len()
-        ));
-    }
     for (i, p) in pts.iter().enumerate() {
         check_point(*p).map_err(|m| format!("point {i}: {m}"))?;
     }
@@ -221,19 +218,7 @@ fn fetch(
         (StageError::Invalid(e.to_string()), transport)
     };
     let invalid = |m: String| (StageError::Invalid(m), false);
-    let trace = client.trace_attributes(pts, p.shape_match.as_str()).map_err(|e| {
-        // Valhalla's words for "nothing of this map is near these points".
-        if matches!(&e, ValhallaError::Api { code: 171 | 442 | 443 | 444, .. }) {
-            invalid(format!(
-                "{e} (is the route inside the map data, dataset {}? GeoJSON positions are [lon, lat]; the first point read is lat {:.6}, lon {:.6})",
-                svc.dataset(),
-                pts[0].0,
-                pts[0].1
-            ))
-        } else {
-            v(e)
-        }
-    })?;
+    let trace = match_trace(p, svc, client, pts)?;
     let m = grid::matched(&trace).map_err(|e| invalid(format!("Valhalla trace_attributes: inconsistent response: {e}")))?;
     let mids = grid::edge_midpoints(&trace, &m);
     let headings = grid::edge_headings(&trace, &m);
@@ -254,6 +239,47 @@ fn fetch(
         Elevation::Flat => None,
     };
     grid::build(&trace, &m, &signs, heights.as_deref(), &p.grid_params()).map_err(|e| invalid(format!("building the feature grid: {e}")))
+}
+
+/// The trace's match: one `/trace_attributes` request, or for a trace longer
+/// than `valhalla.max_trace_points` one per overlapping chunk, joined.
+fn match_trace(
+    p: &FeatureParams,
+    svc: &crate::services::ValhallaService,
+    client: &crate::valhalla::Client,
+    pts: &[(f64, f64)],
+) -> Result<crate::valhalla::api::TraceResponse, (StageError, bool)> {
+    use crate::features::stitch;
+    use crate::valhalla::ValhallaError;
+    let invalid = |m: String| (StageError::Invalid(m), false);
+    let one = |pts: &[(f64, f64)]| {
+        client.trace_attributes(pts, p.shape_match.as_str()).map_err(|e| {
+            // Valhalla's words for "nothing of this map is near these points".
+            if matches!(&e, ValhallaError::Api { code: 171 | 442 | 443 | 444, .. }) {
+                invalid(format!(
+                    "{e} (is the route inside the map data, dataset {}? GeoJSON positions are [lon, lat]; the first point read is lat {:.6}, lon {:.6})",
+                    svc.dataset(),
+                    pts[0].0,
+                    pts[0].1
+                ))
+            } else {
+                let transport = matches!(e, ValhallaError::Transport { .. });
+                (StageError::Invalid(e.to_string()), transport)
+            }
+        })
+    };
+    let chunks = stitch::chunks(pts, svc.spec.max_trace_points);
+    let mut joined = one(&pts[chunks[0].points.clone()])?;
+    for (k, c) in chunks.iter().enumerate().skip(1) {
+        let next = one(&pts[c.points.clone()])?;
+        joined = stitch::join(&joined, &next, c.overlap_m).map_err(|e| {
+            invalid(format!("joining the matches of points {}–{} and {}–{}: {e}", chunks[k - 1].points.start, chunks[k - 1].points.end - 1, c.points.start, c.points.end - 1))
+        })?;
+    }
+    if chunks.len() > 1 {
+        tracing::debug!("{} points matched in {} chunks", pts.len(), chunks.len());
+    }
+    Ok(joined)
 }
 
 fn to_frame(g: Grid) -> PolarsResult<DataFrame> {

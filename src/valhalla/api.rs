@@ -55,6 +55,9 @@ pub struct TraceEdge {
     pub target_percent_along: Option<f64>,
     #[serde(default)]
     pub way_id: Option<u64>,
+    /// Valhalla's graph edge id (joins the matches of a long trace's chunks).
+    #[serde(default)]
+    pub id: Option<u64>,
     #[serde(default)]
     pub end_node: Option<EndNode>,
 }
@@ -89,6 +92,7 @@ pub const TRACE_ATTRIBUTES: &[&str] = &[
     "edge.begin_shape_index",
     "edge.end_shape_index",
     "edge.way_id",
+    "edge.id",
     "node.traffic_signal",
     "node.type",
     "node.intersecting_edge.begin_heading",

@@ -33,6 +33,7 @@ const TEMPLATE: &str = include_str!("config_template.json");
 /// Valhalla's JSON config for a tile dir, an optional DEM dir and a listen address.
 pub fn config(tile_dir: &Path, elevation: Option<&Path>, listen: &str, ipc_prefix: &str) -> Value {
     let mut c: Value = serde_json::from_str(TEMPLATE).expect("template is valid JSON");
+    c["service_limits"]["trace"]["max_shape"] = Value::from(crate::stages::features::MAX_TRACE_POINTS);
     c["mjolnir"]["tile_dir"] = Value::String(tile_dir.display().to_string());
     match elevation {
         Some(e) => c["additional_data"]["elevation"] = Value::String(e.display().to_string()),
@@ -144,12 +145,19 @@ pub struct ManagedServer {
 impl ManagedServer {
     /// Start `valhalla_service` on the tiles in `tile_dir` and wait until `/status` answers.
     pub fn start(tile_dir: &Path, elevation: Option<&Path>, threads: usize) -> Result<ManagedServer, ValhallaError> {
+        Self::start_with(tile_dir, elevation, threads, crate::stages::features::MAX_TRACE_POINTS)
+    }
+
+    /// [`ManagedServer::start`] accepting `max_trace_points` points per
+    /// `/trace_attributes` request (`service_limits.trace.max_shape`).
+    pub fn start_with(tile_dir: &Path, elevation: Option<&Path>, threads: usize, max_trace_points: usize) -> Result<ManagedServer, ValhallaError> {
         let bin = binary("valhalla_service")?;
         let port = free_port()?;
         let work = std::env::temp_dir().join(format!("bev-batch-valhalla-{}-{port}", std::process::id()));
         std::fs::create_dir_all(&work).map_err(|source| ValhallaError::Io { what: work.display().to_string(), source })?;
         let cfg_path = work.join("valhalla.json");
-        let cfg = config(tile_dir, elevation, &format!("tcp://127.0.0.1:{port}"), &work.join("ipc").display().to_string());
+        let mut cfg = config(tile_dir, elevation, &format!("tcp://127.0.0.1:{port}"), &work.join("ipc").display().to_string());
+        cfg["service_limits"]["trace"]["max_shape"] = Value::from(max_trace_points);
         std::fs::write(&cfg_path, serde_json::to_vec_pretty(&cfg).unwrap_or_default())
             .map_err(|source| ValhallaError::Io { what: cfg_path.display().to_string(), source })?;
         let log_path = work.join("service.log");
