@@ -23,14 +23,19 @@ setup:
 build:
     cargo build --bins
 
-# Local Valhalla tiles for Helsinki with the SYNTHETIC hill terrain (idempotent).
+# Local Valhalla tiles (idempotent): Helsinki on the SYNTHETIC hill terrain; Kotka (E18) without a DEM.
 tiles: setup build
     {{bin}} valhalla terrain --out data/valhalla/dem-synthetic
     {{bin}} valhalla build --pbf "$BEV_BATCH_HOME/osm/Helsinki.osm.pbf" --dem data/valhalla/dem-synthetic --out data/valhalla/helsinki
+    {{bin}} valhalla build --pbf "$BEV_BATCH_HOME/osm/Kotka.osm.pbf" --out data/valhalla/kotka
 
 # Set up, build and run the demo pipeline (urban vs hilly vs fastest road).
 demo: setup build tiles
     {{bin}} run pipelines/urban_vs_hilly.yaml
+
+# The freeway scenario: E18 motorway vs arterial vs residential in Kotka (flat elevation).
+freeway: setup build tiles
+    {{bin}} run pipelines/freeway_suburban.yaml
 
 # The EPA drive cycles on three BEVs.
 epa: build

@@ -191,3 +191,31 @@ fn the_kubernetes_jobs_run_shards_and_merge_them() {
     ok(&o);
     same_aggregates(&t.path().join("single"), &out.join("merged"));
 }
+
+/// The second built-in region (Kotka on the E18, no DEM): its pipeline runs
+/// every item, flat and flagged, and the PID profile orders the roads as
+/// physics does (motorway above arterial above residential, per vehicle).
+#[test]
+fn the_freeway_pipeline_runs_on_the_second_region_flat_and_flagged() {
+    let t = tempfile::tempdir().unwrap();
+    let out = t.path().join("freeway");
+    let o = bev(&["run", "--quiet", "--fresh", root().join("pipelines/freeway_suburban.yaml").to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    ok(&o);
+    let df = read_parquet(&out.join("aggregates.parquet")).unwrap();
+    let col = |c: &str| -> Vec<String> { df.column(c).unwrap().str().unwrap().iter().map(|s| s.unwrap_or_default().to_string()).collect() };
+    let (route, vehicle, profile, status) = (col("route_id"), col("vehicle_id"), col("profile"), col("status"));
+    let whkm: Vec<f64> = df.column("wh_per_km").unwrap().f64().unwrap().into_no_null_iter().collect();
+    assert_eq!(df.height(), 36, "3 routes × 2 drivers × 3 vehicles × 2 profiles");
+    assert!(status.iter().all(|s| s == "ok"), "{status:?}");
+    for v in ["leaf", "bolt", "model3"] {
+        let pid = |r: &str| (0..df.height()).find(|&i| route[i] == r && vehicle[i] == v && profile[i] == "pid").map(|i| whkm[i]).unwrap();
+        let (m, a, r) = (pid("e18_round_trip"), pid("arterial_357_170"), pid("residential_otsonkatu"));
+        assert!(m > a && a > r, "{v}: motorway {m:.1}, arterial {a:.1}, residential {r:.1} Wh/km");
+    }
+    let grade: Vec<f64> = df.column("grade_wh").unwrap().f64().unwrap().into_no_null_iter().collect();
+    assert!(grade.iter().all(|g| *g == 0.0), "flat: no grade energy");
+    let m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(m["elevation"], "flat");
+    assert!(std::fs::read_to_string(out.join("report.md")).unwrap().contains("FLAT: no DEM"));
+    assert!(out.join("figures/e18_round_trip+calm+leaf.png").is_file());
+}
