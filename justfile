@@ -56,6 +56,7 @@ bench: setup tiles
     cargo bench --bench driver
     cargo bench --bench kernels
     cargo bench --bench fleet
+    cargo bench --bench memory
 
 # Fuzz the parsers, each target SECONDS (needs nightly and cargo-fuzz).
 fuzz SECONDS="600":

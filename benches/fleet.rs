@@ -13,8 +13,10 @@
 //! The first run routes and map-matches the 5000 trips through the local
 //! Valhalla (`just tiles`) into data/cache/fleet; later runs read the cache.
 
+#[path = "support/rss.rs"]
+mod rss;
+
 use std::path::{Path, PathBuf};
-use std::process::Command;
 use std::time::Instant;
 
 fn root() -> PathBuf {
@@ -52,26 +54,10 @@ struct Run {
 }
 
 fn run(p: &Path, out: &Path, jobs: usize) -> Run {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_bev-batch"))
-        .args(["run", "--quiet", "--fresh", "--no-report", "--jobs", &jobs.to_string()])
-        .arg(p)
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
-    let t0 = Instant::now();
-    let mut status = 0;
-    // SAFETY: plain wait4 on our own child; rusage is written by the kernel.
-    let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
-    let pid = child.id() as libc::pid_t;
-    let r = unsafe { libc::wait4(pid, &mut status, 0, &mut ru) };
-    assert_eq!(r, pid, "wait4");
-    let wall_s = t0.elapsed().as_secs_f64();
-    let _ = child.try_wait();
-    let code = libc::WEXITSTATUS(status);
+    let (code, wall_s, max_rss_mb) = rss::measure(&["run", "--quiet", "--fresh", "--no-report", "--jobs", &jobs.to_string(), p.to_str().unwrap()]);
     assert!(code == 0 || code == 3, "bev-batch run {} exited with {code}", p.display());
     let manifest = serde_json::from_str(&std::fs::read_to_string(out.join("manifest.json")).unwrap()).unwrap();
-    Run { wall_s, max_rss_mb: ru.ru_maxrss as f64 / 1024.0, manifest, out: out.to_path_buf() }
+    Run { wall_s, max_rss_mb, manifest, out: out.to_path_buf() }
 }
 
 /// Route-km of the routes that ran (one PID row per route).

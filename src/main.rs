@@ -261,9 +261,13 @@ fn main() -> ExitCode {
                 ExitCode::from(EXIT_INVALID)
             }
         },
-        Command::Merge { dirs, out } => match bev_batch::output::merge::merge(&dirs, &out) {
+        Command::Merge { dirs, out } => match bev_batch::output::merge::merge(&dirs, &out, TABLE_MAX_ROUTES) {
             Ok(r) => {
-                print!("{}", report::wh_per_km_table(&r.rows));
+                if r.rows.is_empty() {
+                    println!("(more than {TABLE_MAX_ROUTES} routes: see aggregates.parquet and report.html)");
+                } else {
+                    print!("{}", report::wh_per_km_table(&r.rows));
+                }
                 println!(
                     "{} shards, {} items ({} failed), {} files → {}",
                     r.shards,

@@ -17,7 +17,7 @@ use std::path::Path;
 
 use polars::prelude::*;
 
-use super::{read_parquet, write_atomic, OutputError};
+use super::{write_atomic, OutputError};
 
 /// Long lists stop here (the page stays readable for a fleet run; every row
 /// is in aggregates.parquet).
@@ -82,39 +82,80 @@ fn median(v: &mut [f64]) -> f64 {
     }
 }
 
-/// Summary of one group of ok rows.
+/// Values kept per group: every value up to this many, then an every-k-th
+/// sample (k doubling), so a group of a million items costs what one of
+/// 20 000 does. Medians of larger groups are the sample's, and say so.
+const SAMPLE: usize = 20_000;
+/// Points drawn in a strip chart (an every-k-th subset of the sample).
+const STRIP_POINTS: usize = 400;
+
+/// Summary of one group of ok rows, accumulated row by row.
+#[derive(Default)]
 struct Stats {
     items: usize,
     km: f64,
-    mean: f64,
+    sum: f64,
+    n: usize,
     min: f64,
-    median: f64,
     max: f64,
-    soc_mean: f64,
+    soc_sum: f64,
+    soc_n: usize,
     soc_min: f64,
+    /// Every `stride`-th Wh/km value, in arrival order.
     values: Vec<f64>,
+    stride: usize,
 }
 
-fn stats(rows: &[&Row]) -> Option<Stats> {
-    let mut values: Vec<f64> = rows.iter().filter_map(|r| r.wh_per_km).collect();
-    if values.is_empty() {
-        return None;
+impl Stats {
+    fn new() -> Stats {
+        Stats { min: f64::INFINITY, max: f64::NEG_INFINITY, soc_min: f64::INFINITY, stride: 1, ..Default::default() }
     }
-    let socs: Vec<f64> = rows.iter().filter_map(|r| r.soc_end).collect();
-    let mut sorted = values.clone();
-    let n = values.len() as f64;
-    let st = Stats {
-        items: rows.len(),
-        km: rows.iter().filter_map(|r| r.distance_km).sum(),
-        mean: values.iter().sum::<f64>() / n,
-        min: values.iter().copied().fold(f64::INFINITY, f64::min),
-        median: median(&mut sorted),
-        max: values.iter().copied().fold(f64::NEG_INFINITY, f64::max),
-        soc_mean: socs.iter().sum::<f64>() / socs.len().max(1) as f64,
-        soc_min: socs.iter().copied().fold(f64::INFINITY, f64::min),
-        values: std::mem::take(&mut values),
-    };
-    Some(st)
+
+    fn add(&mut self, r: &Row) {
+        self.items += 1;
+        self.km += r.distance_km.unwrap_or(0.0);
+        if let Some(x) = r.wh_per_km {
+            if self.n.is_multiple_of(self.stride) {
+                self.values.push(x);
+                if self.values.len() >= 2 * SAMPLE {
+                    // Keep every other one: the sample stays every k-th.
+                    self.values = self.values.iter().step_by(2).copied().collect();
+                    self.stride *= 2;
+                }
+            }
+            self.n += 1;
+            self.sum += x;
+            self.min = self.min.min(x);
+            self.max = self.max.max(x);
+        }
+        if let Some(soc) = r.soc_end {
+            self.soc_sum += soc;
+            self.soc_n += 1;
+            self.soc_min = self.soc_min.min(soc);
+        }
+    }
+
+    fn mean(&self) -> f64 {
+        self.sum / self.n.max(1) as f64
+    }
+
+    fn soc_mean(&self) -> f64 {
+        self.soc_sum / self.soc_n.max(1) as f64
+    }
+
+    /// The median (of the sample when the group is larger than it).
+    fn median(&self) -> f64 {
+        median(&mut self.values.clone())
+    }
+
+    fn sampled(&self) -> bool {
+        self.stride > 1
+    }
+
+    fn strip(&self) -> Vec<f64> {
+        let k = self.values.len().div_ceil(STRIP_POINTS).max(1);
+        self.values.iter().step_by(k).copied().collect()
+    }
 }
 
 /// A strip chart of values on a shared axis, as inline SVG.
@@ -129,33 +170,32 @@ fn strip_svg(values: &[f64], lo: f64, hi: f64) -> String {
     s
 }
 
-/// Group ok rows by a key, in first-seen order.
-fn group<'a>(rows: &'a [Row], key: impl Fn(&Row) -> String) -> Vec<(String, Vec<&'a Row>)> {
-    let mut out: Vec<(String, Vec<&Row>)> = Vec::new();
-    for r in rows.iter().filter(|r| r.error.is_none()) {
-        let k = key(r);
-        match out.iter_mut().find(|(g, _)| *g == k) {
-            Some((_, v)) => v.push(r),
-            None => out.push((k, vec![r])),
-        }
-    }
-    out
-}
-
-/// What the report is made of, computed once for both formats.
+/// What the report is made of, computed once for both formats, from
+/// `aggregates.parquet` read in batches: sums and bounded samples per group,
+/// the first [`MAX_LISTED`] routes, failed rows and rows, so the report of a
+/// run of a million items fits in the memory of one of a thousand.
 struct Model {
     title: String,
     facts: Vec<(String, String)>,
     by: Vec<(&'static str, Vec<(String, Stats)>)>,
-    /// vehicle → (route → (driver/profile → Wh/km)), with the column order.
+    /// vehicle → (route → (driver/profile → Wh/km)), with the column order;
+    /// the first [`MAX_LISTED`] routes.
     routes: Vec<(String, Vec<String>, BTreeMap<String, BTreeMap<String, f64>>)>,
+    routes_total: usize,
+    /// The first [`MAX_LISTED`] failed rows, and how many there are.
+    failed: Vec<Row>,
+    failed_total: usize,
+    /// The first [`MAX_LISTED`] rows, and how many there are.
     rows: Vec<Row>,
+    rows_total: usize,
 }
 
+/// Rows read per batch.
+const BATCH: usize = 8_192;
+
 fn model(dir: &Path) -> Result<Model, OutputError> {
-    let df = read_parquet(&dir.join("aggregates.parquet"))?;
-    let bad = |source: PolarsError| OutputError::Polars { path: dir.join("aggregates.parquet"), source };
-    let rows = rows(&df).map_err(bad)?;
+    let path = dir.join("aggregates.parquet");
+    let bad = |source: PolarsError| OutputError::Polars { path: path.clone(), source };
     let mpath = dir.join("manifest.json");
     let m: serde_json::Value = std::fs::read_to_string(&mpath)
         .ok()
@@ -177,31 +217,73 @@ fn model(dir: &Path) -> Result<Model, OutputError> {
     if let Some(inf) = m.get("inference").filter(|v| !v.is_null()) {
         facts.push(("driver inference".into(), format!("{} windows in {} calls", inf["windows"], inf["calls"])));
     }
-    let by = vec![
-        ("driver", group(&rows, |r| format!("{} / {}", r.driver, r.profile))),
-        ("vehicle", group(&rows, |r| format!("{} / {}", r.vehicle, r.profile))),
-    ]
-    .into_iter()
-    .map(|(what, g)| (what, g.into_iter().filter_map(|(k, rs)| stats(&rs).map(|s| (k, s))).collect()))
-    .collect();
-    let mut routes: Vec<(String, Vec<String>, BTreeMap<String, BTreeMap<String, f64>>)> = Vec::new();
-    for r in rows.iter().filter(|r| r.error.is_none()) {
-        let Some(x) = r.wh_per_km else { continue };
+    let mut model = Model { title, facts, by: Vec::new(), routes: Vec::new(), routes_total: 0, failed: Vec::new(), failed_total: 0, rows: Vec::new(), rows_total: 0 };
+    let mut by_driver: Vec<(String, Stats)> = Vec::new();
+    let mut by_vehicle: Vec<(String, Stats)> = Vec::new();
+    let mut last_route: Option<String> = None;
+    let total = super::parquet_rows(&path)?;
+    let mut off = 0;
+    while off < total.max(1) {
+        let df = super::read_parquet_slice(&path, off, BATCH)?;
+        off += BATCH;
+        for r in rows(&df).map_err(bad)? {
+            model.add(r, &mut by_driver, &mut by_vehicle, &mut last_route);
+        }
+        if total == 0 {
+            break;
+        }
+    }
+    model.by = vec![("driver", by_driver), ("vehicle", by_vehicle)];
+    model.by.iter_mut().for_each(|(_, g)| g.retain(|(_, st)| st.n > 0));
+    Ok(model)
+}
+
+impl Model {
+    fn add(&mut self, r: Row, by_driver: &mut Vec<(String, Stats)>, by_vehicle: &mut Vec<(String, Stats)>, last_route: &mut Option<String>) {
+        // Rows come in plan order, a route's rows together.
+        if last_route.as_deref() != Some(r.route.as_str()) {
+            self.routes_total += 1;
+            *last_route = Some(r.route.clone());
+        }
+        self.rows_total += 1;
+        if self.rows.len() < MAX_LISTED {
+            self.rows.push(r.clone());
+        }
+        if r.error.is_some() {
+            self.failed_total += 1;
+            if self.failed.len() < MAX_LISTED {
+                self.failed.push(r);
+            }
+            return;
+        }
+        for (groups, key) in [(&mut *by_driver, format!("{} / {}", r.driver, r.profile)), (&mut *by_vehicle, format!("{} / {}", r.vehicle, r.profile))] {
+            match groups.iter_mut().find(|(g, _)| *g == key) {
+                Some((_, st)) => st.add(&r),
+                None => {
+                    let mut st = Stats::new();
+                    st.add(&r);
+                    groups.push((key, st));
+                }
+            }
+        }
+        let Some(x) = r.wh_per_km else { return };
+        if self.routes_total > MAX_LISTED {
+            return;
+        }
         let col = format!("{} / {}", r.driver, r.profile);
-        let i = match routes.iter().position(|(v, _, _)| *v == r.vehicle) {
+        let i = match self.routes.iter().position(|(v, _, _)| *v == r.vehicle) {
             Some(i) => i,
             None => {
-                routes.push((r.vehicle.clone(), Vec::new(), BTreeMap::new()));
-                routes.len() - 1
+                self.routes.push((r.vehicle.clone(), Vec::new(), BTreeMap::new()));
+                self.routes.len() - 1
             }
         };
-        let (_, cols, table) = &mut routes[i];
+        let (_, cols, table) = &mut self.routes[i];
         if !cols.contains(&col) {
             cols.push(col.clone());
         }
-        table.entry(r.route.clone()).or_default().insert(col, x);
+        table.entry(r.route).or_default().insert(col, x);
     }
-    Ok(Model { title, facts, by, routes, rows })
 }
 
 const CSS: &str = "body{font-family:sans-serif;margin:24px;color:#222;max-width:1300px}\
@@ -209,6 +291,9 @@ table{border-collapse:collapse;margin:8px 0 24px}td,th{border:1px solid #ddd;pad
 th{background:#f3f3f3}td.l,th.l{text-align:left}.bad{color:#b00}.bar{display:inline-block;height:9px;background:#ff7f0e;margin-left:6px}\
 .gallery{display:flex;flex-wrap:wrap;gap:12px}.gallery figure{margin:0;width:290px}.gallery img{width:290px;border:1px solid #ddd}\
 figcaption{font-size:12px}h1{font-size:22px}h2{font-size:18px;margin-top:28px}";
+
+/// Under a table with a group larger than [`SAMPLE`].
+const SAMPLED_NOTE: &str = "Medians of groups of more than 20 000 items are those of an every-k-th sample of 20 000–40 000 of them; means, minima and maxima are over all.";
 
 /// The note under a list cut at [`MAX_LISTED`].
 fn more(n: usize, what: &str) -> String {
@@ -232,15 +317,19 @@ fn html(m: &Model, dir: &Path) -> String {
     s.push_str("</table>");
     for (what, groups) in &m.by {
         let (lo, hi) = groups.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), (_, st)| (a.min(st.min), b.max(st.max)));
+        let sampled = groups.iter().any(|(_, st)| st.sampled());
         let _ = write!(s, "<h2>Per {what} and profile</h2><table><tr><th class=\"l\">{what} / profile</th><th>items</th><th>km</th><th>Wh/km mean</th><th>min</th><th>median</th><th>max</th><th class=\"l\">distribution ({lo:.0}–{hi:.0} Wh/km)</th><th>SOC at arrival mean</th><th>min</th></tr>");
         for (k, st) in groups {
             let _ = write!(
                 s,
                 "<tr><td class=\"l\">{}</td><td>{}</td><td>{:.1}</td><td>{:.1}</td><td>{:.1}</td><td>{:.1}</td><td>{:.1}</td><td class=\"l\">{}</td><td>{:.1} %</td><td>{:.1} %</td></tr>",
-                esc(k), st.items, st.km, st.mean, st.min, st.median, st.max, strip_svg(&st.values, lo, hi), 100.0 * st.soc_mean, 100.0 * st.soc_min
+                esc(k), st.items, st.km, st.mean(), st.min, st.median(), st.max, strip_svg(&st.strip(), lo, hi), 100.0 * st.soc_mean(), 100.0 * st.soc_min
             );
         }
         s.push_str("</table>");
+        if sampled {
+            let _ = write!(s, "<p>{SAMPLED_NOTE}</p>");
+        }
     }
     s.push_str("<h2>Routes compared (Wh/km)</h2>");
     for (vehicle, cols, table) in &m.routes {
@@ -263,15 +352,16 @@ fn html(m: &Model, dir: &Path) -> String {
             s.push_str("</tr>");
         }
         s.push_str("</table>");
-        s.push_str(&more(table.len(), "routes"));
     }
-    let failed: Vec<&Row> = m.rows.iter().filter(|r| r.error.is_some()).collect();
+    s.push_str(&more(m.routes_total, "routes"));
+    let failed = &m.failed;
     if !failed.is_empty() {
         s.push_str("<h2>Failed items</h2><table><tr><th class=\"l\">route</th><th class=\"l\">driver</th><th class=\"l\">vehicle</th><th class=\"l\">error</th></tr>");
         for r in failed.iter().take(MAX_LISTED) {
             let _ = write!(s, "<tr><td class=\"l\">{}</td><td class=\"l\">{}</td><td class=\"l\">{}</td><td class=\"l bad\">{}</td></tr>", esc(&r.route), esc(&r.driver), esc(&r.vehicle), esc(r.error.as_deref().unwrap_or("")));
         }
         s.push_str("</table>");
+        s.push_str(&more(m.failed_total, "failed rows"));
     }
     s.push_str("<h2>All items</h2><table><tr><th class=\"l\">route</th><th class=\"l\">driver</th><th class=\"l\">vehicle</th><th class=\"l\">profile</th><th>km</th><th>duration (s)</th><th>energy (Wh)</th><th>Wh/km</th><th>SOC at arrival</th><th class=\"l\">files</th></tr>");
     for r in m.rows.iter().take(MAX_LISTED) {
@@ -287,7 +377,7 @@ fn html(m: &Model, dir: &Path) -> String {
             esc(&r.route), esc(&r.driver), esc(&r.vehicle), esc(&r.profile), f(r.distance_km, 1.0), f(r.duration_s, 1.0), f(r.energy_wh, 1.0), f(r.wh_per_km, 1.0), f(r.soc_end, 100.0), links.join(" · "));
     }
     s.push_str("</table>");
-    s.push_str(&more(m.rows.len(), "rows"));
+    s.push_str(&more(m.rows_total, "rows"));
     let mut seen = Vec::new();
     s.push_str("<h2>Figures</h2><div class=\"gallery\">");
     for r in &m.rows {
@@ -310,7 +400,10 @@ fn markdown(m: &Model, dir: &Path) -> String {
     for (what, groups) in &m.by {
         let _ = write!(s, "\n## Per {what} and profile\n\n| {what} / profile | items | km | Wh/km mean | min | median | max | SOC at arrival mean | min |\n|---|---|---|---|---|---|---|---|---|\n");
         for (k, st) in groups {
-            let _ = writeln!(s, "| {k} | {} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} % | {:.1} % |", st.items, st.km, st.mean, st.min, st.median, st.max, 100.0 * st.soc_mean, 100.0 * st.soc_min);
+            let _ = writeln!(s, "| {k} | {} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} % | {:.1} % |", st.items, st.km, st.mean(), st.min, st.median(), st.max, 100.0 * st.soc_mean(), 100.0 * st.soc_min);
+        }
+        if groups.iter().any(|(_, st)| st.sampled()) {
+            let _ = writeln!(s, "\n{SAMPLED_NOTE}");
         }
     }
     s.push_str("\n## Routes compared (Wh/km)\n");
@@ -321,7 +414,10 @@ fn markdown(m: &Model, dir: &Path) -> String {
             let _ = writeln!(s, "| {route} | {} |", cells.join(" | "));
         }
     }
-    let failed: Vec<&Row> = m.rows.iter().filter(|r| r.error.is_some()).collect();
+    if m.routes_total > MAX_LISTED {
+        let _ = writeln!(s, "\nFirst {MAX_LISTED} of {} routes; all of them are in `aggregates.parquet`.", m.routes_total);
+    }
+    let failed = &m.failed;
     if !failed.is_empty() {
         s.push_str("\n## Failed items\n\n| route | driver | vehicle | error |\n|---|---|---|---|\n");
         for r in failed.iter().take(MAX_LISTED) {
@@ -333,8 +429,8 @@ fn markdown(m: &Model, dir: &Path) -> String {
     for r in m.rows.iter().take(MAX_LISTED) {
         let _ = writeln!(s, "| {} | {} | {} | {} | {} | {} | {} | {} | {} % |", r.route, r.driver, r.vehicle, r.profile, f(r.distance_km, 1.0), f(r.duration_s, 1.0), f(r.energy_wh, 1.0), f(r.wh_per_km, 1.0), f(r.soc_end, 100.0));
     }
-    if m.rows.len() > MAX_LISTED {
-        let _ = writeln!(s, "\nFirst {MAX_LISTED} of {} rows; all of them are in `aggregates.parquet`.", m.rows.len());
+    if m.rows_total > MAX_LISTED {
+        let _ = writeln!(s, "\nFirst {MAX_LISTED} of {} rows; all of them are in `aggregates.parquet`.", m.rows_total);
     }
     s.push_str("\n## Figures\n\n");
     let mut seen = Vec::new();

@@ -14,12 +14,16 @@ use std::path::{Path, PathBuf};
 
 use serde_json::{json, Value};
 
+use polars::prelude::*;
+
 use super::aggregates::{self, AggregateRow};
-use super::{read_parquet, write_atomic, write_parquet, OutputError};
-use crate::pipeline::journal::Journal;
+use super::{write_atomic, OutputError};
+use crate::pipeline::journal::{self, Journal};
 
 #[derive(Debug)]
 pub struct MergeReport {
+    /// The merged rows in plan order, if there are at most `keep_routes`
+    /// routes (else empty: a fleet's rows stay on disk).
     pub rows: Vec<AggregateRow>,
     pub shards: usize,
     pub items_total: u64,
@@ -101,16 +105,74 @@ fn fmt(v: Option<&Value>) -> String {
     v.map(|v| v.to_string()).unwrap_or_else(|| "(none)".into())
 }
 
-/// Rows grouped by route, in order.
-fn route_groups(rows: Vec<AggregateRow>) -> Vec<Vec<AggregateRow>> {
-    let mut groups: Vec<Vec<AggregateRow>> = Vec::new();
-    for r in rows {
-        match groups.last_mut() {
-            Some(g) if g[0].route_id == r.route_id => g.push(r),
-            _ => groups.push(vec![r]),
-        }
+/// A shard's `aggregates.parquet` read in batches, a route (its rows are
+/// contiguous, in plan order) at a time: a merge holds one batch per shard,
+/// not the shards' rows.
+struct Routes {
+    path: PathBuf,
+    total: usize,
+    off: usize,
+    buf: Option<DataFrame>,
+    pos: usize,
+}
+
+/// Rows read per batch.
+const BATCH: usize = 8192;
+
+impl Routes {
+    fn open(path: PathBuf) -> Result<Routes, OutputError> {
+        let total = super::parquet_rows(&path)?;
+        Ok(Routes { path, total, off: 0, buf: None, pos: 0 })
     }
-    groups
+
+    /// Rows left at `pos`, reading the next batch when this one is used up.
+    fn fill(&mut self) -> Result<bool, OutputError> {
+        if self.buf.as_ref().is_some_and(|b| self.pos < b.height()) {
+            return Ok(true);
+        }
+        if self.off >= self.total {
+            return Ok(false);
+        }
+        let df = super::read_parquet_slice(&self.path, self.off, BATCH)?;
+        self.off += df.height().max(1);
+        self.pos = 0;
+        let more = df.height() > 0;
+        self.buf = Some(df);
+        Ok(more)
+    }
+
+    /// The next route's rows, `None` after the last.
+    fn next_route(&mut self) -> Result<Option<DataFrame>, OutputError> {
+        let path = self.path.clone();
+        let polars = move |source| OutputError::Polars { path: path.clone(), source };
+        let mut out: Option<DataFrame> = None;
+        let mut id: Option<String> = None;
+        while self.fill()? {
+            let Some(buf) = self.buf.as_ref() else { break };
+            let ids = buf.column("route_id").and_then(|c| c.str().cloned()).map_err(polars.clone())?;
+            let here = ids.get(self.pos).unwrap_or("").to_string();
+            if id.get_or_insert_with(|| here.clone()) != &here {
+                break;
+            }
+            let mut end = self.pos;
+            while end < buf.height() && ids.get(end) == Some(here.as_str()) {
+                end += 1;
+            }
+            let piece = buf.slice(self.pos as i64, end - self.pos);
+            self.pos = end;
+            out = Some(match out {
+                None => piece,
+                Some(mut o) => {
+                    o.vstack_mut(&piece).map_err(polars.clone())?;
+                    o
+                }
+            });
+            if end < buf.height() {
+                break;
+            }
+        }
+        Ok(out)
+    }
 }
 
 /// Hard link (same file system), else copy; atomically either way.
@@ -126,7 +188,7 @@ fn place(src: &Path, dst: &Path) -> Result<(), OutputError> {
     })
 }
 
-pub fn merge(dirs: &[PathBuf], out: &Path) -> Result<MergeReport, String> {
+pub fn merge(dirs: &[PathBuf], out: &Path, keep_routes: usize) -> Result<MergeReport, String> {
     if dirs.is_empty() {
         return Err("no shard directories given".into());
     }
@@ -141,23 +203,46 @@ pub fn merge(dirs: &[PathBuf], out: &Path) -> Result<MergeReport, String> {
     std::fs::create_dir_all(out).map_err(|err| format!("{}: {err}", out.display()))?;
     let _lock = crate::pipeline::lock(out).map_err(|err| err.to_string())?;
 
-    // Aggregates in plan order: route j of shard i is route i + j·N.
+    // Aggregates in plan order: route j of shard i is route i + j·N, read
+    // and written a batch at a time.
     let n = shards.len();
-    let mut groups: Vec<Vec<Vec<AggregateRow>>> = Vec::with_capacity(n);
-    for s in &shards {
-        let df = read_parquet(&s.dir.join("aggregates.parquet")).map_err(e)?;
-        let rows = aggregates::from_frame(&df).map_err(|m| format!("{}: {m}", s.dir.join("aggregates.parquet").display()))?;
-        groups.push(route_groups(rows));
-    }
-    let total_routes: usize = groups.iter().map(Vec::len).sum();
+    let mut cursors = shards.iter().map(|s| Routes::open(s.dir.join("aggregates.parquet"))).collect::<Result<Vec<_>, _>>().map_err(e)?;
     let mut rows = Vec::new();
-    for pos in 0..total_routes {
-        let (i, j) = (pos % n, pos / n);
-        let have = groups[i].len();
-        let g = groups[i].get_mut(j).ok_or_else(|| {
-            format!("shard {i}/{n} has {have} routes where the plan puts route {pos} in it; were the shards run with the same inputs?")
-        })?;
-        rows.append(g);
+    let mut recorded = Vec::new();
+    let mut routes = 0usize;
+    let record = shards.iter().any(|s| s.dir.join(super::recording::FILE).is_file());
+    let empty = aggregates::to_frame(&[]).map_err(|err| err.to_string())?;
+    let mut plan_error: Option<String> = None;
+    journal::write_batches(&out.join("aggregates.parquet"), &empty, |write| {
+        loop {
+            let (i, j) = (routes % n, routes / n);
+            let Some(g) = cursors[i].next_route()? else {
+                // The plan ends here: every other shard must have ended too.
+                for (k, c) in cursors.iter_mut().enumerate() {
+                    if c.next_route()?.is_some() {
+                        plan_error = Some(format!(
+                            "shard {i}/{n} has {j} routes where the plan puts route {} in it, but shard {k}/{n} has more; were the shards run with the same inputs?",
+                            routes
+                        ));
+                    }
+                }
+                return Ok(());
+            };
+            if routes < keep_routes {
+                rows.extend(aggregates::from_frame(&g).map_err(|m| OutputError::Io { path: out.join("aggregates.parquet"), source: std::io::Error::other(m) })?);
+            } else {
+                rows.clear();
+            }
+            if record {
+                super::recording::items_of(&g, &mut recorded).map_err(|m| OutputError::Io { path: out.join(super::recording::FILE), source: std::io::Error::other(m) })?;
+            }
+            write(&g)?;
+            routes += 1;
+        }
+    })
+    .map_err(e)?;
+    if let Some(err) = plan_error {
+        return Err(err);
     }
 
     // Per-item and per-route files; a name in two shards is an error.
@@ -181,8 +266,6 @@ pub fn merge(dirs: &[PathBuf], out: &Path) -> Result<MergeReport, String> {
             }
         }
     }
-    let mut df = aggregates::to_frame(&rows).map_err(|err| err.to_string())?;
-    write_parquet(&out.join("aggregates.parquet"), &mut df).map_err(e)?;
     // The shards' journal parts, put side by side and compacted into one, so
     // a rerun into the merged directory reuses every item.
     let journal = Journal::new(out);
@@ -197,13 +280,11 @@ pub fn merge(dirs: &[PathBuf], out: &Path) -> Result<MergeReport, String> {
             place(&part, &jdir.join(format!("shard{}-{name}", s.index))).map_err(e)?;
         }
     }
-    journal.compact_batches(&[], None, &[]).map_err(e)?;
+    journal.compact_batches(&[], None, &|_, _, _| false).map_err(e)?;
 
     let name = shards[0].manifest.get("pipeline").and_then(Value::as_str).unwrap_or("merged").to_string();
-    if shards.iter().any(|s| s.dir.join(super::recording::FILE).is_file()) {
-        let mut items = Vec::new();
-        super::recording::items_of(&df, &mut items)?;
-        super::recording::Recording::write_from_dir(out, &name, &items)?;
+    if record {
+        super::recording::Recording::write_from_dir(out, &name, &recorded)?;
     }
     let manifest = merged_manifest(&shards);
     let text = serde_json::to_string_pretty(&manifest).unwrap_or_default();

@@ -63,6 +63,19 @@ pub fn write_parquet(path: &Path, df: &mut DataFrame) -> Result<(), OutputError>
 }
 
 /// Read a Parquet file written by [`write_parquet`].
+/// Rows `offset .. offset + len` of a Parquet file (fewer at its end): for
+/// reading a large table in batches.
+pub fn read_parquet_slice(path: &Path, offset: usize, len: usize) -> Result<DataFrame, OutputError> {
+    let f = File::open(path).map_err(io(path))?;
+    ParquetReader::new(f).with_slice(Some((offset, len))).finish().map_err(|source| OutputError::Polars { path: path.to_path_buf(), source })
+}
+
+/// Rows of a Parquet file, from its metadata.
+pub fn parquet_rows(path: &Path) -> Result<usize, OutputError> {
+    let f = File::open(path).map_err(io(path))?;
+    ParquetReader::new(f).num_rows().map_err(|source| OutputError::Polars { path: path.to_path_buf(), source })
+}
+
 pub fn read_parquet(path: &Path) -> Result<DataFrame, OutputError> {
     let f = File::open(path).map_err(io(path))?;
     ParquetReader::new(f).finish().map_err(|source| OutputError::Polars { path: path.to_path_buf(), source })

@@ -123,12 +123,25 @@ impl Journal {
         v
     }
 
+    /// Every item key in the parts (one column read per part): which plan
+    /// items a resumed run must look up.
+    pub fn keys(&self) -> std::collections::HashSet<String> {
+        let mut out = std::collections::HashSet::new();
+        for part in self.parts() {
+            let Ok(f) = std::fs::File::open(&part) else { continue };
+            let Ok(df) = ParquetReader::new(f).with_columns(Some(vec!["item_key".into()])).finish() else { continue };
+            let Ok(k) = df.column("item_key").and_then(|c| c.str().cloned()) else { continue };
+            out.extend(k.iter().flatten().map(str::to_string));
+        }
+        out
+    }
+
     /// The rows of the journaled items
     /// whose key is in `index` (key → plan position) and whose files all
     /// exist, with a `plan_index` column; and the set of those keys. Parts
     /// are read one at a time and rows stay columnar, so a long run resumed
     /// does not hold its earlier results as structs.
-    pub fn load_frame(&self, index: &HashMap<&str, u32>) -> (Option<DataFrame>, std::collections::HashSet<String>) {
+    pub fn load_frame(&self, index: &HashMap<String, u32>) -> (Option<DataFrame>, std::collections::HashSet<String>) {
         let mut taken: HashMap<String, usize> = HashMap::new();
         let mut files_ok: HashMap<String, bool> = HashMap::new();
         let mut frames: Vec<DataFrame> = Vec::new();
@@ -174,11 +187,12 @@ impl Journal {
 
     /// Replace every part by one, in batches: this
     /// run's finished rows (from its spills and the reused rows), then the
-    /// entries of items outside this run from the old parts, one part at a
-    /// time. Then the old parts and the spills are removed.
-    pub fn compact_batches(&self, spills: &[Spill], reused: Option<&DataFrame>, this_run: &[String]) -> Result<(), OutputError> {
+    /// entries of items outside this run's plan from the old parts, one part
+    /// at a time (`in_plan(route, driver, vehicle)`: the item is this run's,
+    /// so an old entry of it is superseded). Then the old parts and the
+    /// spills are removed.
+    pub fn compact_batches(&self, spills: &[Spill], reused: Option<&DataFrame>, in_plan: &dyn Fn(&str, &str, &str) -> bool) -> Result<(), OutputError> {
         let old = self.parts();
-        let keys: std::collections::HashSet<&str> = this_run.iter().map(String::as_str).collect();
         let empty = with_keys_all(aggregates::to_frame(&[]).map_err(|source| OutputError::Polars { path: self.dir.clone(), source })?, Vec::new(), Vec::new())?;
         let new = self.dir.join(format!("run-{:020}-{}.parquet", now_ns(), std::process::id()));
         write_batches(&new, &empty, |write| {
@@ -189,8 +203,10 @@ impl Journal {
             })?;
             for part in &old {
                 let Ok(df) = output::read_parquet(part) else { continue };
-                let Ok(k) = df.column("item_key").and_then(|c| c.str().cloned()) else { continue };
-                let mask: BooleanChunked = k.iter().map(|v| Some(v.is_some_and(|v| !keys.contains(v)))).collect();
+                let ids = ["route_id", "driver_id", "vehicle_id"].map(|c| df.column(c).and_then(|c| c.str().cloned()));
+                let [Ok(r), Ok(d), Ok(v)] = ids else { continue };
+                let mask: BooleanChunked =
+                    r.iter().zip(d.iter()).zip(v.iter()).map(|((r, d), v)| Some(!in_plan(r.unwrap_or(""), d.unwrap_or(""), v.unwrap_or("")))).collect();
                 if let Ok(keep) = df.filter(&mask) {
                     if keep.height() > 0 && keep.schema() == empty.schema() {
                         write(&keep)?;

@@ -101,17 +101,13 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
         (None, Some((i, n))) => p.output.dir.join(format!("shard-{i}-of-{n}")),
         (None, None) => p.output.dir.clone(),
     };
-    let items = work_items(p, &opts.only).map_err(RunError::Plan)?;
+    let plan = plan::Plan::new(p, &opts.only, opts.shard).map_err(RunError::Plan)?;
     if plan::features_params(p).is_some_and(|f| f.elevation == crate::stages::features::Elevation::Flat) {
         tracing::warn!(
             "elevation: flat — no DEM, every route is level (grade 0): the grade's share of the energy is missing; \
              build the map with `bev-batch valhalla build --dem DIR` for real grades"
         );
     }
-    let items = match opts.shard {
-        Some((i, n)) => plan::shard(items, i, n),
-        None => items,
-    };
     let jobs = opts.jobs.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)).max(1);
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(jobs)
@@ -122,23 +118,29 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
     journal::remove_stale_temps(&out_dir);
     // Items an earlier run into this directory finished (same inputs, same
     // configuration, files all present) are reused, not recomputed.
+    // Keys are computed per item when needed, never held for the whole plan:
+    // on a resume, only those of journaled items (key → plan index).
     let keys = journal::ItemKeys::new(p)?;
-    let item_keys: Vec<String> = items.iter().map(|it| keys.key(it)).collect();
     let jr = journal::Journal::new(&out_dir);
     let (reused_rows, done) = if opts.fresh || opts.refresh {
         (None, HashSet::new())
     } else {
-        let index: HashMap<&str, u32> = item_keys.iter().enumerate().map(|(i, k)| (k.as_str(), i as u32)).collect();
+        let journaled = jr.keys();
+        let index: HashMap<String, u32> = if journaled.is_empty() {
+            HashMap::new()
+        } else {
+            (0..plan.len()).filter_map(|ix| Some(keys.key(&plan.item(ix))).filter(|k| journaled.contains(k)).map(|k| (k, ix as u32))).collect()
+        };
         jr.load_frame(&index)
     };
-    let items_reused = item_keys.iter().filter(|k| done.contains(*k)).count();
+    let items_reused = done.len();
 
     let services = Services::new(p.valhalla.as_ref(), p.cache_dir.clone(), opts.refresh);
     // Tables shared by all items are built here, outside the worker pool: a
     // worker waiting on a lazily-initialised table could otherwise steal an
     // item that waits on the same initialisation (a rayon/OnceLock deadlock).
     // (Skipped when every item is reused: nothing will ask for them.)
-    let to_compute = items.len() - items_reused;
+    let to_compute = plan.len() - items_reused;
     for s in p.stages.iter().filter(|_| to_compute > 0) {
         if let crate::stages::StageConfig::Pid(pp) = &s.config {
             crate::stages::pid::lut_stored(&pp.pid, Some(&p.cache_dir));
@@ -148,26 +150,12 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
         output::figures::register_font().map_err(RunError::Plan)?;
     }
     let busy: Vec<AtomicU64> = p.stages.iter().map(|_| AtomicU64::new(0)).collect();
-    let bar = if opts.progress { ProgressBar::new((items.len() - items_reused) as u64) } else { ProgressBar::hidden() };
+    let bar = if opts.progress { ProgressBar::new((plan.len() - items_reused) as u64) } else { ProgressBar::hidden() };
     bar.set_style(
         ProgressStyle::with_template("{bar:40} {pos}/{len} items  {elapsed_precise} (eta {eta})")
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
-    tracing::info!(items = items.len(), reused = items_reused, jobs, out = %out_dir.display(), "run {}", p.name);
-
-    // Items still to compute, grouped by route (routes in plan order): each
-    // worker takes a route, computes its route-phase stages once, then runs
-    // its drivers × vehicles. Entries are (index into `items`, item).
-    let mut groups: Vec<(usize, Vec<(usize, WorkItem)>)> = Vec::new();
-    for (k, it) in items.iter().enumerate() {
-        if done.contains(&item_keys[k]) {
-            continue;
-        }
-        match groups.last_mut() {
-            Some((r, v)) if *r == it.route => v.push((k, *it)),
-            _ => groups.push((it.route, vec![(k, *it)])),
-        }
-    }
+    tracing::info!(items = plan.len(), reused = items_reused, jobs, out = %out_dir.display(), "run {}", p.name);
     let phase = route_phase(p);
     // Driver models: one ONNX Runtime session per driver, loaded (and checked)
     // before any route runs. Its calls run while the rayon workers wait, so
@@ -191,7 +179,28 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
     // the final tables are assembled from the spills in batches at the end.
     let mut spills: Vec<journal::Spill> = Vec::new();
     let mut failed_items = 0usize;
-    for part in groups.chunks(chunk) {
+    // Items still to compute, grouped by route (routes in plan order), made
+    // chunk by chunk: each worker takes a route, computes its route-phase
+    // stages once, then runs its drivers × vehicles. Entries are (plan
+    // index, item, key).
+    let mut next_route = 0;
+    loop {
+        let mut part: Vec<(usize, Vec<(usize, WorkItem, String)>)> = Vec::new();
+        while part.len() < chunk && next_route < plan.routes() {
+            let its: Vec<(usize, WorkItem, String)> = plan
+                .route_items(next_route)
+                .map(|ix| (ix, plan.item(ix), keys.key(&plan.item(ix))))
+                .filter(|(_, _, k)| !done.contains(k))
+                .collect();
+            if !its.is_empty() {
+                part.push((its[0].1.route, its));
+            }
+            next_route += 1;
+        }
+        if part.is_empty() {
+            break;
+        }
+        let part = &part[..];
         let bases: Vec<Result<crate::frames::ItemData, String>> =
             pool.install(|| part.par_iter().map(|(ri, _)| rc.route_base(*ri)).collect());
         // [driver][route of the chunk]: the route data with the driver's prediction.
@@ -211,7 +220,7 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
                 .enumerate()
                 .map(|(k, (_, its))| {
                     let mut rows = Vec::new();
-                    for (ix, it) in its {
+                    for (ix, it, _) in its {
                         let data = if by_driver.is_empty() { &bases[k] } else { &by_driver[it.driver][k] };
                         rows.push((*ix, rc.item(it, data)));
                         bar.inc(1);
@@ -223,12 +232,14 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
         // The chunk's finished items go to the journal as one part, after
         // their files: a run killed from here on keeps them.
         let (mut chunk_rows, mut keys, mut arts, mut plan) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        let key_of: HashMap<usize, (&WorkItem, &String)> = part.iter().flat_map(|(_, its)| its.iter().map(|(ix, it, k)| (*ix, (it, k)))).collect();
         for (ix, r) in rows.into_iter().flatten() {
             let ok = r.iter().all(|x| x.error.is_none());
             failed_items += usize::from(!ok);
-            let a = if ok { rc.artifacts(&items[ix], driver_stage.is_some()).join("\n") } else { String::new() };
+            let (it, key) = key_of[&ix];
+            let a = if ok { rc.artifacts(it, driver_stage.is_some()).join("\n") } else { String::new() };
             for _ in &r {
-                keys.push(ok.then(|| item_keys[ix].clone()));
+                keys.push(ok.then(|| key.clone()));
                 arts.push(a.clone());
                 plan.push(ix as u32);
             }
@@ -265,7 +276,11 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
     if p.output.recording {
         output::recording::Recording::write_from_dir(&out_dir, &p.name, &ok_items).map_err(RunError::Plan)?;
     }
-    jr.compact_batches(&spills, reused_rows.as_ref(), &item_keys)?;
+    let plan_routes: HashSet<&str> = plan.route_indices().iter().map(|&r| p.routes[r].id.as_str()).collect();
+    let in_plan = |r: &str, d: &str, v: &str| {
+        plan_routes.contains(r) && p.drivers.iter().any(|x| x.id == d) && p.vehicles.iter().any(|x| x.id == v)
+    };
+    jr.compact_batches(&spills, reused_rows.as_ref(), &in_plan)?;
     drop(reused_rows);
 
     let mut inputs = Vec::new();
@@ -283,8 +298,8 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
         jobs,
         only: opts.only.clone(),
         shard: opts.shard.map(|(index, count)| manifest::ShardEntry { index, count }),
-        items_total: items.len(),
-        items_ok: items.len() - failed_items,
+        items_total: plan.len(),
+        items_ok: plan.len() - failed_items,
         items_failed: failed_items,
         items_reused,
         valhalla_requests,
@@ -344,7 +359,7 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
     if p.output.report && opts.report {
         output::fleet_report::write(&out_dir)?;
     }
-    Ok(RunReport { out_dir, rows, items_total: items.len(), items_failed: failed_items, items_reused, wall_s, valhalla_requests, valhalla_restarts })
+    Ok(RunReport { out_dir, rows, items_total: plan.len(), items_failed: failed_items, items_reused, wall_s, valhalla_requests, valhalla_restarts })
 }
 
 /// `routes/<route>.parquet`: the route's 1 m grid with every column the

@@ -15,24 +15,69 @@ pub struct WorkItem {
 /// All items in a fixed order (route, then driver, then vehicle), restricted
 /// to the route ids in `only` when it is not empty.
 pub fn work_items(p: &Pipeline, only: &[String]) -> Result<Vec<WorkItem>, String> {
-    for id in only {
-        if !p.routes.iter().any(|r| &r.id == id) {
-            let known: Vec<&str> = p.routes.iter().map(|r| r.id.as_str()).collect();
-            return Err(format!("--only: unknown route id `{id}`; route ids are: {}", known.join(", ")));
-        }
-    }
-    let mut items = Vec::new();
-    for (ri, r) in p.routes.iter().enumerate() {
-        if !only.is_empty() && !only.contains(&r.id) {
-            continue;
-        }
-        for d in 0..p.drivers.len() {
-            for v in 0..p.vehicles.len() {
-                items.push(WorkItem { route: ri, driver: d, vehicle: v });
+    let plan = Plan::new(p, only, None)?;
+    Ok((0..plan.len()).map(|ix| plan.item(ix)).collect())
+}
+
+/// The plan without a list of its items: the pipeline's routes in plan
+/// order (restricted by `--only` and the shard), each with every driver ×
+/// vehicle. An item is found from its plan index by arithmetic, so a run of a
+/// million items holds 8 bytes per route, not a record per item.
+pub struct Plan {
+    routes: Vec<usize>,
+    drivers: usize,
+    vehicles: usize,
+}
+
+impl Plan {
+    pub fn new(p: &Pipeline, only: &[String], shard: Option<(usize, usize)>) -> Result<Plan, String> {
+        for id in only {
+            if !p.routes.iter().any(|r| &r.id == id) {
+                let known: Vec<&str> = p.routes.iter().map(|r| r.id.as_str()).collect();
+                return Err(format!("--only: unknown route id `{id}`; route ids are: {}", known.join(", ")));
             }
         }
+        let selected = (0..p.routes.len()).filter(|&ri| only.is_empty() || only.contains(&p.routes[ri].id));
+        // Shard I of N: every N-th route from the I-th (as [`shard`]).
+        let routes = match shard {
+            Some((i, n)) => selected.enumerate().filter(|(pos, _)| pos % n.max(1) == i).map(|(_, r)| r).collect(),
+            None => selected.collect(),
+        };
+        Ok(Plan { routes, drivers: p.drivers.len(), vehicles: p.vehicles.len() })
     }
-    Ok(items)
+
+    /// Items per route (drivers × vehicles).
+    pub fn per_route(&self) -> usize {
+        self.drivers * self.vehicles
+    }
+
+    pub fn len(&self) -> usize {
+        self.routes.len() * self.per_route()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    pub fn routes(&self) -> usize {
+        self.routes.len()
+    }
+
+    /// The plan's routes (indices into the pipeline's), in plan order.
+    pub fn route_indices(&self) -> &[usize] {
+        &self.routes
+    }
+
+    /// The item at plan index `ix` (route, then driver, then vehicle).
+    pub fn item(&self, ix: usize) -> WorkItem {
+        let k = ix % self.per_route().max(1);
+        WorkItem { route: self.routes[ix / self.per_route().max(1)], driver: k / self.vehicles.max(1), vehicle: k % self.vehicles.max(1) }
+    }
+
+    /// The plan indices of the items of the `pos`-th route of the plan.
+    pub fn route_items(&self, pos: usize) -> std::ops::Range<usize> {
+        pos * self.per_route()..(pos + 1) * self.per_route()
+    }
 }
 
 /// Shard `index` of `count`: the items of every `count`-th route (by
@@ -178,6 +223,24 @@ mod tests {
         assert_eq!(seen, items);
         assert_eq!(shard(items.clone(), 0, 1), items);
         assert_eq!(parse_shard("2/4"), Ok((2, 4)));
+        // The plan a run uses (no item list) is the same, shard by shard.
+        let t = tempfile::tempdir().unwrap();
+        let cycles = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("data/cycles");
+        for (i, name) in ["udds", "hwfet", "us06", "a", "b"].iter().enumerate() {
+            std::fs::copy(cycles.join(["udds.csv", "hwfet.csv", "us06.csv"][i % 3]), t.path().join(format!("{name}.csv"))).unwrap();
+        }
+        let yaml = "sources:\n  - {id: c, type: drive_cycle, path: \"*.csv\"}\ndrivers:\n  - {id: x}\n  - {id: y}\nvehicles:\n  - {id: leaf, preset: nissan_leaf_2016}\n  - {id: bolt, preset: chevrolet_bolt_2017}\n  - {id: m3, preset: tesla_model3_sr_2019}\nstages:\n  - {id: k, type: kinematics, profile: cycle}\n";
+        std::fs::write(t.path().join("p.yaml"), yaml).unwrap();
+        let p = crate::config::load_pipeline(&t.path().join("p.yaml")).unwrap();
+        let all = work_items(&p, &[]).unwrap();
+        assert_eq!(all.len(), 5 * 2 * 3);
+        for (i, n) in [(0, 1), (0, 2), (1, 2), (2, 3)] {
+            let plan = Plan::new(&p, &[], Some((i, n))).unwrap();
+            let items: Vec<WorkItem> = (0..plan.len()).map(|ix| plan.item(ix)).collect();
+            assert_eq!(items, shard(all.clone(), i, n), "shard {i}/{n}");
+        }
+        let only = Plan::new(&p, &["us06".to_string()], None).unwrap();
+        assert_eq!((only.len(), only.routes()), (6, 1));
         for bad in ["4/4", "1", "a/2", "0/0", "-1/3"] {
             assert!(parse_shard(bad).is_err(), "{bad}");
         }
