@@ -54,11 +54,14 @@ pub fn write_atomic(path: &Path, write: impl FnOnce(&mut File) -> Result<(), Out
 /// Write a DataFrame as Parquet (zstd) atomically.
 pub fn write_parquet(path: &Path, df: &mut DataFrame) -> Result<(), OutputError> {
     write_atomic(path, |f| {
-        ParquetWriter::new(f)
+        // Buffered: the Parquet writer issues thousands of small writes.
+        let mut w = std::io::BufWriter::with_capacity(1 << 20, f);
+        ParquetWriter::new(&mut w)
             .with_compression(ParquetCompression::Zstd(None))
             .finish(df)
             .map(|_| ())
-            .map_err(|source| OutputError::Polars { path: path.to_path_buf(), source })
+            .map_err(|source| OutputError::Polars { path: path.to_path_buf(), source })?;
+        w.flush().map_err(io(path))
     })
 }
 

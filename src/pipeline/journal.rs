@@ -361,7 +361,8 @@ pub fn write_batches(
 ) -> Result<(), OutputError> {
     let polars = |source| OutputError::Polars { path: path.to_path_buf(), source };
     output::write_atomic(path, |f| {
-        let mut w = ParquetWriter::new(&mut *f)
+        let mut buf = std::io::BufWriter::with_capacity(1 << 20, &mut *f);
+        let mut w = ParquetWriter::new(&mut buf)
             .with_compression(ParquetCompression::Zstd(None))
             .batched(&empty.schema())
             .map_err(polars)?;
@@ -392,6 +393,7 @@ pub fn write_batches(
         } else if rows == 0 {
             w.write_batch(empty).map_err(polars)?;
         }
-        w.finish().map(|_| ()).map_err(polars)
+        w.finish().map(|_| ()).map_err(polars)?;
+        std::io::Write::flush(&mut buf).map_err(|source| OutputError::Io { path: path.to_path_buf(), source })
     })
 }
