@@ -201,15 +201,20 @@ impl Journal {
                 let batch = batch.drop("plan_index").map_err(polars)?;
                 write(&finished_only(&batch)?)
             })?;
+            // Old parts a slice at a time: a compacted part holds a whole
+            // earlier run (or a shard, in a merge).
             for part in &old {
-                let Ok(df) = output::read_parquet(part) else { continue };
-                let ids = ["route_id", "driver_id", "vehicle_id"].map(|c| df.column(c).and_then(|c| c.str().cloned()));
-                let [Ok(r), Ok(d), Ok(v)] = ids else { continue };
-                let mask: BooleanChunked =
-                    r.iter().zip(d.iter()).zip(v.iter()).map(|((r, d), v)| Some(!in_plan(r.unwrap_or(""), d.unwrap_or(""), v.unwrap_or("")))).collect();
-                if let Ok(keep) = df.filter(&mask) {
-                    if keep.height() > 0 && keep.schema() == empty.schema() {
-                        write(&keep)?;
+                let Ok(rows) = output::parquet_rows(part) else { continue };
+                for off in (0..rows).step_by(COMPACT_BATCH) {
+                    let Ok(df) = output::read_parquet_slice(part, off, COMPACT_BATCH) else { break };
+                    let ids = ["route_id", "driver_id", "vehicle_id"].map(|c| df.column(c).and_then(|c| c.str().cloned()));
+                    let [Ok(r), Ok(d), Ok(v)] = ids else { break };
+                    let mask: BooleanChunked =
+                        r.iter().zip(d.iter()).zip(v.iter()).map(|((r, d), v)| Some(!in_plan(r.unwrap_or(""), d.unwrap_or(""), v.unwrap_or("")))).collect();
+                    if let Ok(keep) = df.filter(&mask) {
+                        if keep.height() > 0 && keep.schema() == empty.schema() {
+                            write(&keep)?;
+                        }
                     }
                 }
             }
@@ -348,6 +353,9 @@ pub fn for_each_batch(
     }
     Ok(())
 }
+
+/// Rows read at a time from an old journal part when compacting.
+const COMPACT_BATCH: usize = 65_536;
 
 /// Rows per row group of the tables written in batches.
 const ROW_GROUP: usize = 8192;
