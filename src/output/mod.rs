@@ -53,11 +53,23 @@ pub fn write_atomic(path: &Path, write: impl FnOnce(&mut File) -> Result<(), Out
 
 /// Write a DataFrame as Parquet (zstd) atomically.
 pub fn write_parquet(path: &Path, df: &mut DataFrame) -> Result<(), OutputError> {
+    write_parquet_as(path, df, ParquetCompression::Zstd(None))
+}
+
+/// [`write_parquet`] uncompressed: for a run's short-lived files (spills,
+/// journal parts until the end-of-run compaction), where a zstd context per
+/// column chunk cost more than the writing (~40 % of a run of one-item
+/// routes, chunk after chunk).
+pub fn write_parquet_scratch(path: &Path, df: &mut DataFrame) -> Result<(), OutputError> {
+    write_parquet_as(path, df, ParquetCompression::Uncompressed)
+}
+
+fn write_parquet_as(path: &Path, df: &mut DataFrame, compression: ParquetCompression) -> Result<(), OutputError> {
     write_atomic(path, |f| {
         // Buffered: the Parquet writer issues thousands of small writes.
         let mut w = std::io::BufWriter::with_capacity(1 << 20, f);
         ParquetWriter::new(&mut w)
-            .with_compression(ParquetCompression::Zstd(None))
+            .with_compression(compression)
             .finish(df)
             .map(|_| ())
             .map_err(|source| OutputError::Polars { path: path.to_path_buf(), source })?;

@@ -237,7 +237,7 @@ impl Journal {
             return Ok(());
         }
         let name = format!("part-{:020}-{}.parquet", now_ns(), std::process::id());
-        output::write_parquet(&self.dir.join(name), &mut part)
+        output::write_parquet_scratch(&self.dir.join(name), &mut part)
     }
 }
 
@@ -314,7 +314,7 @@ impl Journal {
         let hi = df.column("plan_index").map_err(polars)?.u32().map_err(polars)?.max();
         let Some(hi) = hi else { return Ok(None) };
         let path = self.spill_dir().join(format!("chunk-{n:08}.parquet"));
-        output::write_parquet(&path, df)?;
+        output::write_parquet_scratch(&path, df)?;
         Ok(Some(Spill { path, hi }))
     }
 }
