@@ -221,16 +221,11 @@ fn model(dir: &Path) -> Result<Model, OutputError> {
     let mut by_driver: Vec<(String, Stats)> = Vec::new();
     let mut by_vehicle: Vec<(String, Stats)> = Vec::new();
     let mut last_route: Option<String> = None;
-    let total = super::parquet_rows(&path)?;
-    let mut off = 0;
-    while off < total.max(1) {
+    // At least one read, so that a damaged empty file is still an error.
+    for off in (0..super::parquet_rows(&path)?.max(1)).step_by(BATCH) {
         let df = super::read_parquet_slice(&path, off, BATCH)?;
-        off += BATCH;
         for r in rows(&df).map_err(bad)? {
             model.add(r, &mut by_driver, &mut by_vehicle, &mut last_route);
-        }
-        if total == 0 {
-            break;
         }
     }
     model.by = vec![("driver", by_driver), ("vehicle", by_vehicle)];

@@ -189,7 +189,10 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
         while part.len() < chunk && next_route < plan.routes() {
             let its: Vec<(usize, WorkItem, String)> = plan
                 .route_items(next_route)
-                .map(|ix| (ix, plan.item(ix), keys.key(&plan.item(ix))))
+                .map(|ix| {
+                    let it = plan.item(ix);
+                    (ix, it, keys.key(&it))
+                })
                 .filter(|(_, _, k)| !done.contains(k))
                 .collect();
             if !its.is_empty() {
@@ -231,24 +234,23 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
         });
         // The chunk's finished items go to the journal as one part, after
         // their files: a run killed from here on keeps them.
-        let (mut chunk_rows, mut keys, mut arts, mut plan) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-        let key_of: HashMap<usize, (&WorkItem, &String)> = part.iter().flat_map(|(_, its)| its.iter().map(|(ix, it, k)| (*ix, (it, k)))).collect();
-        for (ix, r) in rows.into_iter().flatten() {
+        // `rows` come in the order of `part`'s items (per route, in order).
+        let (mut chunk_rows, mut row_keys, mut arts, mut row_plan) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        for ((ix, r), (_, it, key)) in rows.into_iter().flatten().zip(part.iter().flat_map(|(_, its)| its)) {
             let ok = r.iter().all(|x| x.error.is_none());
             failed_items += usize::from(!ok);
-            let (it, key) = key_of[&ix];
             let a = if ok { rc.artifacts(it, driver_stage.is_some()).join("\n") } else { String::new() };
             for _ in &r {
-                keys.push(ok.then(|| key.clone()));
+                row_keys.push(ok.then(|| key.clone()));
                 arts.push(a.clone());
-                plan.push(ix as u32);
+                row_plan.push(ix as u32);
             }
             chunk_rows.extend(r);
         }
-        let mut frame = journal::with_keys_all(aggregates::to_frame(&chunk_rows)?, keys, arts)?;
+        let mut frame = journal::with_keys_all(aggregates::to_frame(&chunk_rows)?, row_keys, arts)?;
         drop(chunk_rows);
         jr.append_frame(&frame)?;
-        frame.with_column(Column::new("plan_index".into(), plan))?;
+        frame.with_column(Column::new("plan_index".into(), row_plan))?;
         spills.extend(jr.spill(spills.len(), &mut frame)?);
     }
     bar.finish_and_clear();

@@ -212,11 +212,7 @@ fn fetch(
     client: &crate::valhalla::Client,
     pts: &[(f64, f64)],
 ) -> Result<Grid, (StageError, bool)> {
-    use crate::valhalla::ValhallaError;
-    let v = |e: ValhallaError| {
-        let transport = matches!(e, ValhallaError::Transport { .. });
-        (StageError::Invalid(e.to_string()), transport)
-    };
+    let v = valhalla_error;
     let invalid = |m: String| (StageError::Invalid(m), false);
     let trace = match_trace(p, svc, client, pts)?;
     let m = grid::matched(&trace).map_err(|e| invalid(format!("Valhalla trace_attributes: inconsistent response: {e}")))?;
@@ -241,6 +237,13 @@ fn fetch(
     grid::build(&trace, &m, &signs, heights.as_deref(), &p.grid_params()).map_err(|e| invalid(format!("building the feature grid: {e}")))
 }
 
+/// A Valhalla failure as the stage's error, and whether it was a transport
+/// failure (worth a retry on a restarted server).
+fn valhalla_error(e: crate::valhalla::ValhallaError) -> (StageError, bool) {
+    let transport = matches!(e, crate::valhalla::ValhallaError::Transport { .. });
+    (StageError::Invalid(e.to_string()), transport)
+}
+
 /// The trace's match: one `/trace_attributes` request, or for a trace longer
 /// than `valhalla.max_trace_points` one per overlapping chunk, joined.
 fn match_trace(
@@ -263,8 +266,7 @@ fn match_trace(
                     pts[0].1
                 ))
             } else {
-                let transport = matches!(e, ValhallaError::Transport { .. });
-                (StageError::Invalid(e.to_string()), transport)
+                valhalla_error(e)
             }
         })
     };

@@ -33,7 +33,6 @@ const TEMPLATE: &str = include_str!("config_template.json");
 /// Valhalla's JSON config for a tile dir, an optional DEM dir and a listen address.
 pub fn config(tile_dir: &Path, elevation: Option<&Path>, listen: &str, ipc_prefix: &str) -> Value {
     let mut c: Value = serde_json::from_str(TEMPLATE).expect("template is valid JSON");
-    c["service_limits"]["trace"]["max_shape"] = Value::from(crate::stages::features::MAX_TRACE_POINTS);
     c["mjolnir"]["tile_dir"] = Value::String(tile_dir.display().to_string());
     match elevation {
         Some(e) => c["additional_data"]["elevation"] = Value::String(e.display().to_string()),
