@@ -72,7 +72,7 @@ fn main() {
         let p = plan(t.path(), routes, 10, 10);
         row(routes, 100, t.path(), &p, true);
     }
-    println!("\none item per route (what grows is per route: its spec, key material and input hash):\n");
+    println!("\none item per route (what grows is per route: its compiled spec and 32 bytes of key material):\n");
     println!("| items | routes | run peak RSS MB | run wall s | items/s |");
     println!("|---|---|---|---|---|");
     for routes in [10_000, 100_000] {

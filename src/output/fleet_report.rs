@@ -197,10 +197,9 @@ fn model(dir: &Path) -> Result<Model, OutputError> {
     let path = dir.join("aggregates.parquet");
     let bad = |source: PolarsError| OutputError::Polars { path: path.clone(), source };
     let mpath = dir.join("manifest.json");
-    let m: serde_json::Value = std::fs::read_to_string(&mpath)
-        .ok()
-        .and_then(|t| serde_json::from_str(&t).ok())
-        .unwrap_or(serde_json::Value::Null);
+    // Without its inputs list (one entry per route file), which the report
+    // does not show.
+    let m = super::manifest::read(&mpath, &mut |_| {}).map(serde_json::Value::Object).unwrap_or(serde_json::Value::Null);
     let get = |k: &str| m.get(k).map(|v| v.to_string().trim_matches('"').to_string()).unwrap_or_else(|| "?".into());
     let title = format!("bev-batch fleet report — {}", get("pipeline"));
     let mut facts = vec![

@@ -36,28 +36,31 @@ const FILE_DIRS: &[&str] = &["routes", "trajectories", "predictions", "figures"]
 
 struct Shard {
     dir: PathBuf,
+    /// The manifest without its `inputs`.
     manifest: Value,
+    pipeline_sha: Option<String>,
     index: usize,
     count: usize,
 }
 
 fn read_shard(dir: &Path) -> Result<Shard, String> {
     let mpath = dir.join("manifest.json");
-    let text = std::fs::read_to_string(&mpath)
-        .map_err(|e| format!("{}: {e} (not a finished run: the manifest is written last)", mpath.display()))?;
-    let manifest: Value = serde_json::from_str(&text).map_err(|e| format!("{}: not a bev-batch manifest: {e}", mpath.display()))?;
+    // The inputs list (a hash per route file) is not held: only the
+    // pipeline file's hash is kept, to check the shards belong together.
+    let mut pipeline_sha = None;
+    let manifest = Value::Object(super::manifest::read(&mpath, &mut |h| {
+        if h.role == "pipeline" && pipeline_sha.is_none() {
+            pipeline_sha = Some(h.sha256);
+        }
+    })?);
     let sh = manifest.get("shard").filter(|v| !v.is_null()).ok_or_else(|| {
         format!("{}: this run was not a shard (run with --shard I/N to make shards to merge)", dir.display())
     })?;
     let num = |k: &str| sh.get(k).and_then(Value::as_u64).map(|n| n as usize);
     match (num("index"), num("count")) {
-        (Some(index), Some(count)) => Ok(Shard { dir: dir.to_path_buf(), manifest, index, count }),
+        (Some(index), Some(count)) => Ok(Shard { dir: dir.to_path_buf(), manifest, pipeline_sha, index, count }),
         _ => Err(format!("{}: `shard` must have `index` and `count`", mpath.display())),
     }
-}
-
-fn pipeline_sha(m: &Value) -> Option<&str> {
-    m.get("inputs")?.as_array()?.iter().find(|i| i["role"] == "pipeline")?.get("sha256")?.as_str()
 }
 
 /// Check that the shards belong together; every problem at once.
@@ -73,7 +76,7 @@ fn check(shards: &[Shard]) -> Result<(), String> {
                 errs.push(format!("{}: {what} {} differs from {}'s {}", s.dir.display(), fmt(b), first.dir.display(), fmt(a)));
             }
         }
-        if pipeline_sha(&s.manifest) != pipeline_sha(&first.manifest) {
+        if s.pipeline_sha != first.pipeline_sha {
             errs.push(format!("{}: made from a different pipeline file than {} (SHA-256 differs)", s.dir.display(), first.dir.display()));
         }
         if s.count != first.count {
@@ -286,14 +289,11 @@ pub fn merge(dirs: &[PathBuf], out: &Path, keep_routes: usize) -> Result<MergeRe
     if record {
         super::recording::Recording::write_from_dir(out, &name, &recorded)?;
     }
+    // Shard 0's inputs are copied entry by entry while the manifest is written.
     let manifest = merged_manifest(&shards);
-    let text = serde_json::to_string_pretty(&manifest).unwrap_or_default();
-    let mpath = out.join("manifest.json");
-    write_atomic(&mpath, |f| {
-        use std::io::Write;
-        f.write_all(text.as_bytes()).map_err(|source| OutputError::Io { path: mpath.clone(), source })
-    })
-    .map_err(e)?;
+    let head = manifest.as_object().cloned().unwrap_or_default();
+    let from = shards[0].dir.join("manifest.json");
+    super::manifest::write(&out.join("manifest.json"), &super::manifest::WithInputsOf { head: &head, from: &from }).map_err(e)?;
     if shards.iter().any(|s| s.dir.join("report.html").is_file()) {
         super::fleet_report::write(out).map_err(e)?;
     }

@@ -35,26 +35,30 @@ pub const DIR: &str = "journal";
 /// and the item's route (spec and source file bytes), driver (spec and model
 /// bytes) and vehicle (resolved parameters). Change any of them and the
 /// item is computed again; change nothing and it is reused.
-pub struct ItemKeys {
+///
+/// Per route it holds only the 32-byte digest of the route's file; the key
+/// text is made when a key is asked for, so a plan of 10⁵ routes does not
+/// hold 10⁵ route descriptions twice.
+pub struct ItemKeys<'p> {
+    p: &'p Pipeline,
     common: String,
-    routes: Vec<String>,
+    route_files: Vec<Option<[u8; 32]>>,
     drivers: Vec<String>,
     vehicles: Vec<String>,
 }
 
-fn file_sha(path: &Path, memo: &mut HashMap<PathBuf, String>) -> Result<String, OutputError> {
-    if let Some(s) = memo.get(path) {
-        return Ok(s.clone());
-    }
+fn file_digest(path: &Path) -> Result<[u8; 32], OutputError> {
+    use sha2::Digest;
     let bytes = std::fs::read(path).map_err(|source| OutputError::Io { path: path.to_path_buf(), source })?;
-    let s = sha256_hex(&bytes);
-    memo.insert(path.to_path_buf(), s.clone());
-    Ok(s)
+    Ok(sha2::Sha256::digest(&bytes).into())
 }
 
-impl ItemKeys {
-    pub fn new(p: &Pipeline) -> Result<ItemKeys, OutputError> {
-        let mut memo = HashMap::new();
+fn hex(d: &[u8]) -> String {
+    d.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+impl<'p> ItemKeys<'p> {
+    pub fn new(p: &'p Pipeline) -> Result<ItemKeys<'p>, OutputError> {
         let common = sha256_hex(
             format!(
                 "{}|{:?}|{:?}|{}{}",
@@ -66,31 +70,38 @@ impl ItemKeys {
             )
             .as_bytes(),
         );
-        let mut routes = Vec::with_capacity(p.routes.len());
+        // Several routes can be features of one GeoJSON file: hash it once.
+        let mut last: Option<(&Path, [u8; 32])> = None;
+        let mut route_files = Vec::with_capacity(p.routes.len());
         for r in &p.routes {
-            let file = match &r.kind {
+            route_files.push(match &r.kind {
                 crate::config::RouteKind::DriveCycle { path } | crate::config::RouteKind::GeoJson { path, .. } => {
-                    file_sha(path, &mut memo)?
+                    let d = match last {
+                        Some((lp, d)) if lp == path.as_path() => d,
+                        _ => file_digest(path)?,
+                    };
+                    last = Some((path.as_path(), d));
+                    Some(d)
                 }
-                crate::config::RouteKind::Od { .. } => String::new(),
-            };
-            routes.push(format!("{r:?}|{file}"));
+                crate::config::RouteKind::Od { .. } => None,
+            });
         }
         let mut drivers = Vec::with_capacity(p.drivers.len());
         for d in &p.drivers {
             let model = match &d.model {
-                Some(m) => file_sha(m, &mut memo)?,
+                Some(m) => hex(&file_digest(m)?),
                 None => String::new(),
             };
             drivers.push(format!("{d:?}|{model}"));
         }
         let vehicles = p.vehicles.iter().map(|v| format!("{v:?}")).collect();
-        Ok(ItemKeys { common, routes, drivers, vehicles })
+        Ok(ItemKeys { p, common, route_files, drivers, vehicles })
     }
 
     pub fn key(&self, it: &WorkItem) -> String {
+        let file = self.route_files[it.route].map(|d| hex(&d)).unwrap_or_default();
         sha256_hex(
-            format!("{}|{}|{}|{}", self.common, self.routes[it.route], self.drivers[it.driver], self.vehicles[it.vehicle])
+            format!("{}|{:?}|{file}|{}|{}", self.common, self.p.routes[it.route], self.drivers[it.driver], self.vehicles[it.vehicle])
                 .as_bytes(),
         )
     }

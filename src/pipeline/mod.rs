@@ -285,10 +285,6 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
     jr.compact_batches(&spills, reused_rows.as_ref(), &in_plan)?;
     drop(reused_rows);
 
-    let mut inputs = Vec::new();
-    for f in &p.inputs {
-        inputs.push(manifest::hash_file(&f.role, &f.path)?);
-    }
     let wall_s = started.elapsed().as_secs_f64();
     let m = manifest::Manifest {
         tool: "bev-batch",
@@ -310,7 +306,7 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
             crate::stages::features::Elevation::Dem => "dem",
             crate::stages::features::Elevation::Flat => "flat",
         }),
-        inputs,
+        inputs: manifest::Inputs(p.inputs.iter().map(|f| (f.role.as_str(), f.path.as_path()))),
         vehicles: p
             .vehicles
             .iter()
