@@ -179,7 +179,15 @@ pub fn ingest_cmd(a: IngestArgs) -> ExitCode {
             for d in drivers {
                 let acc = by.get(&(d.clone(), "accepted")).copied().unwrap_or(0);
                 let rej = by.get(&(d.clone(), "rejected")).copied().unwrap_or(0);
-                println!("{d}: {acc} trips accepted, {rej} rejected → {}", a.out.join(format!("{d}.parquet")).display());
+                let mine = || outcomes.iter().filter(|o| &o.driver == d);
+                let (rec, kept): (f64, f64) = (mine().map(|o| o.recorded_m).sum(), mine().map(|o| o.kept_m).sum());
+                let split = mine().filter(|o| o.rejected.is_none() && !o.dropped.is_empty()).count();
+                println!(
+                    "{d}: {acc} trips accepted ({split} of them in pieces), {rej} rejected; {:.1} % of {:.1} km recorded kept → {}",
+                    100.0 * kept / rec.max(1e-9),
+                    rec / 1000.0,
+                    a.out.join(format!("{d}.parquet")).display()
+                );
             }
             for (r, n) in reasons {
                 println!("  rejected {n}×: {r}…");

@@ -92,7 +92,6 @@ fn ingest_accepts_sumo_trips_and_rejects_broken_ones_with_reasons() {
     let line = |trip: &str| report.lines().find(|l| l.contains(&format!("\"{trip}\""))).unwrap_or_else(|| panic!("{trip} not in\n{report}")).to_string();
     for (trip, why) in [
         ("nan_speed", "speed must be finite"),
-        ("gap", "without a sample"),
         ("too_short", "12 m driven; a trip needs at least 200 m"),
         ("speed_scaled", "the match does not follow the trace"),
         ("off_map", "stage `features`"),
@@ -101,6 +100,10 @@ fn ingest_accepts_sumo_trips_and_rejects_broken_ones_with_reasons() {
         assert!(l.contains("rejected") && l.contains(why), "{trip}: expected rejection `{why}`:\n{l}");
     }
     assert!(line("good").contains("accepted"), "{}", line("good"));
+    // A minute without a sample after 30 s: the trip is split there, the
+    // 12 m before it left out, the rest kept as a piece of its own.
+    let gap = line("gap");
+    assert!(gap.contains(",accepted,") && gap.contains("a piece needs at least 200 m"), "{gap}");
     let accepted = report.lines().filter(|l| l.contains(",accepted,")).count();
     assert!(accepted >= 15, "at least 15 of the 17 good trips should match:\n{report}");
     // Splits are by route: a trip id has one split for every driver.
@@ -114,10 +117,16 @@ fn ingest_accepts_sumo_trips_and_rejects_broken_ones_with_reasons() {
         // The recorded speed sits on the grid: same length, stops at the start and end.
         assert_eq!(t.v_true_mps.len(), t.item.f64s("grid", "distance_m").unwrap().len());
         // (The matched route may begin a few metres after the parked car.)
-        assert!(t.v_true_mps[0] < 3.0, "{}: starts from standstill: {:?}", t.trip, &t.v_true_mps[..5]);
+        // Pieces of a split trip start wherever the split was.
+        assert!(t.trip.contains('#') || t.v_true_mps[0] < 3.0, "{}: starts from standstill: {:?}", t.trip, &t.v_true_mps[..5]);
         let vmax = t.v_true_mps.iter().cloned().fold(0.0, f64::max);
         assert!(vmax > 5.0 && vmax < 20.0, "{}: top speed {vmax}", t.trip);
     }
+    let alice = dataset::load(&[out.join("alice.parquet")]).unwrap();
+    assert!(alice.iter().all(|t| t.trip != "gap"), "the gap trip is not kept whole");
+    let gap = alice.iter().find(|t| t.trip == "gap#1").expect("the piece after the gap is kept");
+    let t0 = gap.item.f64s("grid", "time_true_s").unwrap()[0];
+    assert!(t0 >= 90.0, "the piece starts after the gap (t = 29–90 s): {t0}");
     let splits: std::collections::BTreeSet<_> = trips.iter().map(|t| format!("{:?}", t.split)).collect();
     assert_eq!(splits.len(), 3, "train, validation and test: {splits:?}");
     // The aggressive persona drives faster than the calm one on the same routes.
@@ -312,4 +321,123 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
     let df = bev_batch::output::read_parquet(&table).unwrap();
     let whk = df.column("wh_per_km").unwrap().f64().unwrap().into_no_null_iter().collect::<Vec<_>>();
     assert!(whk.iter().all(|w| w.is_finite() && *w > 50.0 && *w < 400.0), "{whk:?}");
+}
+
+/// A trip that leaves the road for a while (a parking lot, a private road:
+/// positions the car costing cannot follow) keeps its matched pieces on
+/// either side; the stretch off the road is left out, and no piece holds
+/// any of it. Two forms: positions that jump 120 m away and back (breaks in
+/// the log) and positions that drift 80 m away over 60 m and back (no
+/// break: the match itself shows where the trace leaves it).
+#[test]
+fn ingest_keeps_the_matched_pieces_around_a_stretch_off_the_road() {
+    let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("training-off-road");
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let p = pipeline(&dir, "");
+    let fx = std::fs::read_to_string(root().join("tests/fixtures/trips/recorded.csv")).unwrap();
+    let good: Vec<Vec<f64>> = fx
+        .lines()
+        .filter(|l| l.starts_with("alice,good,"))
+        .map(|l| l.split(',').skip(2).map(|x| x.parse().unwrap()).collect())
+        .collect();
+    // Recorded distance of each sample (trapezoidal, as ingest counts it).
+    let mut odo = vec![0.0];
+    for w in good.windows(2) {
+        odo.push(odo.last().unwrap() + 0.5 * (w[0][3] + w[1][3]) * (w[1][0] - w[0][0]));
+    }
+    let ramp = |x: f64, a: f64, b: f64| ((x - a) / (b - a)).clamp(0.0, 1.0);
+    let shifts: [(&str, Box<dyn Fn(f64) -> f64>); 2] = [
+        (
+            "jump",
+            Box::new(|s| {
+                if (300.0..=400.0).contains(&s) {
+                    120.0
+                } else {
+                    0.0
+                }
+            }),
+        ),
+        (
+            "drift",
+            Box::new(move |s| 80.0 * (ramp(s, 260.0, 320.0) - ramp(s, 400.0, 460.0))),
+        ),
+    ];
+    let mut csv = String::from("driver_id,trip_id,time_s,lat,lon,speed_mps\n");
+    let mut off_times: Vec<(&str, Vec<f64>)> = Vec::new();
+    for (name, shift) in &shifts {
+        let mut off = Vec::new();
+        for (r, s) in good.iter().zip(&odo) {
+            let m = shift(*s);
+            // Clearly off the road: the whole jump, the middle of the drift.
+            if m > 40.0 {
+                off.push(r[0]);
+            }
+            csv.push_str(&format!(
+                "bob,{name},{},{:.7},{:.7},{}\n",
+                r[0],
+                r[1] + m / 111_000.0,
+                r[2],
+                r[3]
+            ));
+        }
+        off_times.push((name, off));
+    }
+    std::fs::write(dir.join("off.csv"), csv).unwrap();
+    let out = dir.join("data");
+    let (ok, so, se) = run(&[
+        "ingest",
+        p.to_str().unwrap(),
+        "--trips",
+        dir.join("off.csv").to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(ok, "ingest failed:\n{so}\n{se}");
+    assert!(
+        so.contains("% of 1.4 km recorded kept"),
+        "the kept share is reported:\n{so}"
+    );
+    let report = std::fs::read_to_string(out.join("trips.csv")).unwrap();
+    let header: Vec<&str> = report.lines().next().unwrap().split(',').collect();
+    let col = |l: &str, c: &str| -> String {
+        let i = header.iter().position(|h| *h == c).unwrap();
+        l.split(',').nth(i).unwrap().to_string()
+    };
+    let trips = dataset::load(&[out.join("bob.parquet")]).unwrap();
+    for (name, off) in &off_times {
+        let l = report
+            .lines()
+            .find(|l| l.contains(&format!("\"{name}\"")))
+            .unwrap();
+        assert_eq!(col(l, "status"), "accepted", "{l}");
+        let kept: f64 = col(l, "kept_m").parse().unwrap();
+        assert!(
+            kept > 480.0,
+            "{name}: {kept} m of 722 m kept (the stretch off the road is ~100–200 m):\n{l}"
+        );
+        assert!(
+            col(l, "pieces").parse::<usize>().unwrap() >= 2,
+            "{name}: a piece on each side:\n{l}"
+        );
+        let (lo, hi) = (off[0], off[off.len() - 1]);
+        let pieces: Vec<&dataset::Trip> = trips
+            .iter()
+            .filter(|t| t.trip.starts_with(&format!("{name}#")))
+            .collect();
+        assert!(
+            pieces.len() >= 2,
+            "{name}: pieces in the dataset: {:?}",
+            trips.iter().map(|t| &t.trip).collect::<Vec<_>>()
+        );
+        for t in pieces {
+            let times = t.item.f64s("grid", "time_true_s").unwrap();
+            assert!(
+                times.iter().all(|x| *x < lo || *x > hi),
+                "{}: holds samples off the road ({lo}–{hi} s)",
+                t.trip
+            );
+            assert_eq!(t.v_true_mps.len(), times.len());
+        }
+    }
 }

@@ -114,6 +114,15 @@ pub fn matched(t: &TraceResponse) -> Result<Matched, String> {
     Ok(Matched { pts, cum })
 }
 
+/// Where the matched path of `t` breaks off: the last point of the edge
+/// before the first gap between consecutive edges and the first point of
+/// the edge after it (lat, lon), if the shape decodes and there is a gap.
+pub fn first_gap(t: &TraceResponse) -> Option<((f64, f64), (f64, f64))> {
+    let pts = polyline::decode(&t.shape).ok()?;
+    let i = (1..t.edges.len()).find(|&i| t.edges[i].begin_shape_index != t.edges[i - 1].end_shape_index)?;
+    Some((*pts.get(t.edges[i - 1].end_shape_index)?, *pts.get(t.edges[i].begin_shape_index)?))
+}
+
 /// The point half way along each edge, where `/locate` is asked about it.
 pub fn edge_midpoints(t: &TraceResponse, m: &Matched) -> Vec<(f64, f64)> {
     t.edges

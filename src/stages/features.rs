@@ -215,7 +215,13 @@ fn fetch(
     let v = valhalla_error;
     let invalid = |m: String| (StageError::Invalid(m), false);
     let trace = match_trace(p, svc, client, pts)?;
-    let m = grid::matched(&trace).map_err(|e| invalid(format!("Valhalla trace_attributes: inconsistent response: {e}")))?;
+    let m = grid::matched(&trace).map_err(|e| {
+        let message = format!("Valhalla trace_attributes: inconsistent response: {e}");
+        match grid::first_gap(&trace) {
+            Some((before, after)) => (StageError::Discontinuous { message, before, after }, false),
+            None => invalid(message),
+        }
+    })?;
     let mids = grid::edge_midpoints(&trace, &m);
     let headings = grid::edge_headings(&trace, &m);
     let located = client.locate(&mids).map_err(v)?;

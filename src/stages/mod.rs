@@ -97,6 +97,11 @@ pub enum StageError {
     Frame(#[from] FrameError),
     #[error("{0}")]
     Invalid(String),
+    /// The map match broke off between two points of the matched path (part
+    /// of the trace could not be matched). Where, so that `ingest` can split
+    /// a recorded trip there and keep both sides.
+    #[error("{message}")]
+    Discontinuous { message: String, before: (f64, f64), after: (f64, f64) },
 }
 
 impl StageConfig {

@@ -21,20 +21,21 @@
 //! matched length, and its course against the projections.
 
 use std::collections::BTreeMap;
+use std::ops::Range;
 use std::path::{Path, PathBuf};
 
 use polars::prelude::*;
 use rayon::prelude::*;
 use sha2::{Digest, Sha256};
 
-use super::recorded::RecordedTrip;
+use super::recorded::{RecordedTrip, MAX_GAP_S};
 use crate::config::Pipeline;
 use crate::driver::batch::accel_and_time;
 use crate::features::geometry::haversine_m;
 use crate::frames::ItemData;
 use crate::services::Services;
 use crate::stages::features::GRID;
-use crate::stages::StageContext;
+use crate::stages::{StageContext, StageError};
 
 /// Acceptance thresholds of a match.
 #[derive(Clone, Debug)]
@@ -45,6 +46,12 @@ pub struct MatchLimits {
     pub max_offset_m: f64,
     /// Largest relative difference of recorded and matched length.
     pub length_tolerance: f64,
+    /// … plus this much, m: the match starts and ends a few metres from the
+    /// first and last sample, which weighs on short pieces.
+    pub length_slack_m: f64,
+    /// A piece that fails a check is cut where its samples lie farther than
+    /// this from its matched route, m (then each side is matched again).
+    pub off_route_m: f64,
     /// Largest disagreement of projected and integrated distance, m.
     pub max_slip_m: f64,
     /// Shortest usable trip, m (a window needs past + future metres).
@@ -55,7 +62,7 @@ pub struct MatchLimits {
 
 impl Default for MatchLimits {
     fn default() -> Self {
-        MatchLimits { median_offset_m: 8.0, max_offset_m: 50.0, length_tolerance: 0.08, max_slip_m: 100.0, min_length_m: 200.0, point_spacing_m: 5.0 }
+        MatchLimits { median_offset_m: 8.0, max_offset_m: 50.0, length_tolerance: 0.08, length_slack_m: 30.0, off_route_m: 25.0, max_slip_m: 100.0, min_length_m: 200.0, point_spacing_m: 5.0 }
     }
 }
 
@@ -72,7 +79,15 @@ pub struct TripOutcome {
     pub matched_m: f64,
     pub median_offset_m: f64,
     pub max_offset_m: f64,
-    /// `None` when accepted.
+    /// Breaks in the log (gaps of more than `MAX_GAP_S`, position jumps).
+    pub breaks: usize,
+    /// Pieces kept (1 for a trip kept whole).
+    pub pieces: usize,
+    /// Recorded distance of the kept pieces, m.
+    pub kept_m: f64,
+    /// What was left out and why (`;`-separated, with each part's times).
+    pub dropped: String,
+    /// `None` when some of the trip is kept.
     pub rejected: Option<String>,
 }
 
@@ -165,75 +180,151 @@ fn refine(lat: &[f64], lon: &[f64], k: usize, p: (f64, f64)) -> f64 {
     }
 }
 
-/// Run the pipeline's route-phase stages on one trip and align its speed.
-fn one_trip(p: &Pipeline, services: &Services, lim: &MatchLimits, trip: &RecordedTrip, split: &str) -> (TripOutcome, Option<DataFrame>) {
-    let mut o = TripOutcome {
-        driver: trip.driver.clone(),
-        trip: trip.trip.clone(),
-        file: trip.file.clone(),
-        split: split.to_string(),
-        samples: trip.time_s.len(),
-        duration_s: trip.time_s.last().copied().unwrap_or(0.0) - trip.time_s.first().copied().unwrap_or(0.0),
-        ..Default::default()
-    };
-    let reject = |mut o: TripOutcome, why: String| {
-        o.rejected = Some(why);
-        (o, None)
-    };
-    if let Some(pr) = &trip.problem {
-        return reject(o, pr.clone());
+/// Why one piece of a trip could not be used, and what is tried next.
+enum Failure {
+    /// Unusable as it is, and no split would help (off the map, …).
+    Drop(String),
+    /// The match broke off between these two points: split the piece there.
+    Gap(String, (f64, f64), (f64, f64)),
+    /// These samples of the piece lie off the matched route (a parking lot,
+    /// a private road, a road the car costing does not take): split around them.
+    OffRoute(String, Vec<bool>),
+    /// The match as a whole disagrees with the trace (its length, the
+    /// integrated speed): halve the piece and try each half.
+    Disagrees(String),
+}
+
+/// A matched piece: its grid with the recorded speed on it.
+struct Matched {
+    df: DataFrame,
+    recorded_m: f64,
+    matched_m: f64,
+    median_offset_m: f64,
+    max_offset_m: f64,
+}
+
+/// Samples `r` of `t` as a trip of their own.
+fn slice(t: &RecordedTrip, r: &Range<usize>) -> RecordedTrip {
+    RecordedTrip {
+        driver: t.driver.clone(),
+        trip: t.trip.clone(),
+        file: t.file.clone(),
+        time_s: t.time_s[r.clone()].to_vec(),
+        lat: t.lat[r.clone()].to_vec(),
+        lon: t.lon[r.clone()].to_vec(),
+        speed_mps: t.speed_mps[r.clone()].to_vec(),
+        problem: None,
     }
+}
+
+/// Where the log breaks: sample indices that start a new piece, after more
+/// than [`MAX_GAP_S`] without a sample or a jump of position no recorded
+/// speed explains (2 × the faster of the two speeds × the time, + 50 m).
+fn breaks(t: &RecordedTrip) -> Vec<usize> {
+    (1..t.time_s.len())
+        .filter(|&i| {
+            let dt = t.time_s[i] - t.time_s[i - 1];
+            let jump = haversine_m((t.lat[i - 1], t.lon[i - 1]), (t.lat[i], t.lon[i]));
+            dt > MAX_GAP_S || jump > 2.0 * t.speed_mps[i].max(t.speed_mps[i - 1]) * dt + 50.0
+        })
+        .collect()
+}
+
+/// Run the pipeline's route-phase stages on one piece of a trip and align
+/// its speed; or say why it cannot be used as it is.
+fn match_piece(
+    p: &Pipeline,
+    services: &Services,
+    lim: &MatchLimits,
+    trip: &RecordedTrip,
+) -> Result<Matched, Failure> {
     let odo = odometer(trip);
-    o.recorded_m = *odo.last().unwrap_or(&0.0);
-    if o.recorded_m < lim.min_length_m {
-        let why = format!("{:.0} m driven; a trip needs at least {:.0} m", o.recorded_m, lim.min_length_m);
-        return reject(o, why);
-    }
+    let recorded_m = *odo.last().unwrap_or(&0.0);
     let pts = match_points(trip, lim.point_spacing_m);
     let mut item = ItemData::default();
     match crate::sources::route_frame(&pts) {
         Ok(df) => item.frames.insert(crate::sources::ROUTE_FRAME.into(), df),
-        Err(e) => return reject(o, e.to_string()),
+        Err(e) => return Err(Failure::Drop(e.to_string())),
     };
-    let ctx = StageContext { vehicle: None, services };
+    let ctx = StageContext {
+        vehicle: None,
+        services,
+    };
     for (s, on) in p.stages.iter().zip(crate::pipeline::route_phase(p)) {
         if on {
-            if let Err(e) = s.config.run(&ctx, &mut item) {
-                return reject(o, format!("stage `{}`: {e}", s.id));
+            match s.config.run(&ctx, &mut item) {
+                Ok(()) => {}
+                Err(StageError::Discontinuous {
+                    message,
+                    before,
+                    after,
+                }) => {
+                    return Err(Failure::Gap(
+                        format!("stage `{}`: {message}", s.id),
+                        before,
+                        after,
+                    ))
+                }
+                Err(e) => return Err(Failure::Drop(format!("stage `{}`: {e}", s.id))),
             }
         }
     }
     let grid = |c: &str| item.f64s(GRID, c);
     let (Ok(d), Ok(glat), Ok(glon)) = (grid("distance_m"), grid("lat"), grid("lon")) else {
-        return reject(o, "the route phase wrote no grid with distance_m, lat, lon".into());
-    };
-    o.matched_m = *d.last().unwrap_or(&0.0);
-    if (o.recorded_m - o.matched_m).abs() > lim.length_tolerance * o.matched_m.max(1.0) {
-        return reject(o.clone(), format!(
-            "recorded {:.0} m, matched route {:.0} m (more than {:.0} % apart): the match does not follow the trace",
-            o.recorded_m, o.matched_m, lim.length_tolerance * 100.0
+        return Err(Failure::Drop(
+            "the route phase wrote no grid with distance_m, lat, lon".into(),
         ));
-    }
-    let all: Vec<(f64, f64)> = trip.lat.iter().zip(&trip.lon).map(|(a, b)| (*a, *b)).collect();
+    };
+    let matched_m = *d.last().unwrap_or(&0.0);
+    let all: Vec<(f64, f64)> = trip
+        .lat
+        .iter()
+        .zip(&trip.lon)
+        .map(|(a, b)| (*a, *b))
+        .collect();
     let proj = project(&glat, &glon, &all, 100);
+    // Where the trace leaves the matched route: what a failed piece is cut at.
+    let off_route: Vec<bool> = proj.iter().map(|x| x.1 > lim.off_route_m).collect();
+    let cut_or = |why: String| {
+        if off_route.iter().any(|&o| o) && !off_route.iter().all(|&o| o) {
+            Failure::OffRoute(why, off_route.clone())
+        } else {
+            Failure::Disagrees(why)
+        }
+    };
+    if (recorded_m - matched_m).abs()
+        > lim.length_tolerance * matched_m.max(1.0) + lim.length_slack_m
+    {
+        return Err(cut_or(format!(
+                "recorded {recorded_m:.0} m, matched route {matched_m:.0} m (more than {:.0} % + {:.0} m apart): the match does not follow the trace",
+                lim.length_tolerance * 100.0,
+                lim.length_slack_m
+        )));
+    }
     let mut off: Vec<f64> = proj.iter().map(|x| x.1).collect();
     off.sort_by(f64::total_cmp);
-    o.median_offset_m = off[off.len() / 2];
-    o.max_offset_m = *off.last().unwrap();
-    if o.median_offset_m > lim.median_offset_m || o.max_offset_m > lim.max_offset_m {
-        return reject(o.clone(), format!(
-            "points lie {:.1} m (median) and up to {:.1} m from the matched route (limits {} / {} m)",
-            o.median_offset_m, o.max_offset_m, lim.median_offset_m, lim.max_offset_m
-        ));
+    let (median_offset_m, max_offset_m) = (off[off.len() / 2], *off.last().unwrap());
+    if median_offset_m > lim.median_offset_m || max_offset_m > lim.max_offset_m {
+        let why = format!(
+            "points lie {median_offset_m:.1} m (median) and up to {max_offset_m:.1} m from the matched route (limits {} / {} m)",
+            lim.median_offset_m, lim.max_offset_m
+        );
+        return Err(cut_or(why));
     }
-    let scale = o.matched_m / o.recorded_m;
+    let scale = matched_m / recorded_m;
     let odo_s: Vec<f64> = odo.iter().map(|x| x * scale).collect();
-    if let Some((k, slip)) = proj.iter().zip(&odo_s).map(|(p, s)| (p.0 - s).abs()).enumerate().max_by(|a, b| a.1.total_cmp(&b.1)) {
+    if let Some((k, slip)) = proj
+        .iter()
+        .zip(&odo_s)
+        .map(|(p, s)| (p.0 - s).abs())
+        .enumerate()
+        .max_by(|a, b| a.1.total_cmp(&b.1))
+    {
         if slip > lim.max_slip_m {
-            return reject(o.clone(), format!(
+            return Err(cut_or(format!(
                 "at t = {:.1} s the trace is {slip:.0} m from where its integrated speed puts it on the matched route (limit {} m)",
                 trip.time_s[k], lim.max_slip_m
-            ));
+            )));
         }
     }
     let mut s: Vec<f64> = Vec::with_capacity(proj.len());
@@ -242,22 +333,224 @@ fn one_trip(p: &Pipeline, services: &Services, lim: &MatchLimits, trip: &Recorde
     }
     let (v, t) = on_grid(&d, &s, &trip.speed_mps, &trip.time_s);
     let (a, _) = accel_and_time(&d, &v, 0.1);
-    let n = d.len();
     let mut df = item.frames.shift_remove(GRID).unwrap();
-    let extra = [
-        Column::new("trip_id".into(), vec![trip.trip.clone(); n]),
-        Column::new("driver_id".into(), vec![trip.driver.clone(); n]),
-        Column::new("split".into(), vec![split.to_string(); n]),
+    for c in [
         Column::new("v_true_mps".into(), v),
         Column::new("a_true_mps2".into(), a),
         Column::new("time_true_s".into(), t),
-    ];
-    for c in extra {
-        if let Err(e) = df.with_column(c) {
-            return reject(o, e.to_string());
-        }
+    ] {
+        df.with_column(c)
+            .map_err(|e| Failure::Drop(e.to_string()))?;
     }
-    (o, Some(df))
+    Ok(Matched {
+        df,
+        recorded_m,
+        matched_m,
+        median_offset_m,
+        max_offset_m,
+    })
+}
+
+/// Deepest halving of a piece whose match disagrees with it as a whole.
+const MAX_HALVINGS: usize = 4;
+/// Most matches tried for one trip (its pieces and their parts).
+const MAX_ATTEMPTS: usize = 48;
+/// Travel left out on each side of a break in the matched path, m.
+const GAP_MARGIN_M: f64 = 15.0;
+
+/// The usable pieces of the sample ranges `todo` of `trip`: each matched as
+/// a whole if it can be, else split where the match says it failed (a
+/// break in the matched path, a stretch off the route) or halved, and each
+/// part tried again. Parts shorter than `lim.min_length_m` are dropped;
+/// every part left out adds a reason to `dropped`. Kept pieces come back in
+/// trip order.
+fn pieces(
+    p: &Pipeline,
+    services: &Services,
+    lim: &MatchLimits,
+    trip: &RecordedTrip,
+    odometer: &[f64],
+    todo: Vec<Range<usize>>,
+    dropped: &mut Vec<String>,
+) -> Vec<Matched> {
+    let span = |r: &Range<usize>| {
+        format!(
+            "t = {:.0}–{:.0} s",
+            trip.time_s[r.start],
+            trip.time_s[r.end - 1]
+        )
+    };
+    let mut kept: Vec<(usize, Matched)> = Vec::new();
+    // A stack, earliest part on top: (samples, halvings so far).
+    let mut work: Vec<(Range<usize>, usize)> = todo.into_iter().rev().map(|r| (r, 0)).collect();
+    let mut attempts = 0;
+    while let Some((r, halvings)) = work.pop() {
+        if r.len() < 2 {
+            continue;
+        }
+        let len = odometer[r.end - 1] - odometer[r.start];
+        if len < lim.min_length_m {
+            dropped.push(format!(
+                "{}: {len:.0} m driven; a piece needs at least {:.0} m",
+                span(&r),
+                lim.min_length_m
+            ));
+            continue;
+        }
+        if attempts == MAX_ATTEMPTS {
+            dropped.push(format!(
+                "{}: not tried (more than {MAX_ATTEMPTS} matches for one trip)",
+                span(&r)
+            ));
+            continue;
+        }
+        attempts += 1;
+        // Sub-ranges to try next, in trip order.
+        let mut next: Vec<(Range<usize>, usize)> = Vec::new();
+        match match_piece(p, services, lim, &slice(trip, &r)) {
+            Ok(m) => kept.push((r.start, m)),
+            Err(Failure::Drop(why)) => dropped.push(format!("{}: {why}", span(&r))),
+            Err(Failure::Gap(why, before, after)) => {
+                // The samples nearest the two ends of the break, and
+                // GAP_MARGIN_M of travel either side, are left out.
+                let near = |q: (f64, f64)| {
+                    r.clone().min_by(|&i, &j| {
+                        haversine_m(q, (trip.lat[i], trip.lon[i]))
+                            .total_cmp(&haversine_m(q, (trip.lat[j], trip.lon[j])))
+                    })
+                };
+                let (Some(kb), Some(ka)) = (near(before), near(after)) else {
+                    continue;
+                };
+                let (mut lo, mut hi) = (kb.min(ka), kb.max(ka));
+                while lo > r.start && odometer[kb.min(ka)] - odometer[lo] < GAP_MARGIN_M {
+                    lo -= 1;
+                }
+                while hi + 1 < r.end && odometer[hi] - odometer[kb.max(ka)] < GAP_MARGIN_M {
+                    hi += 1;
+                }
+                dropped.push(format!("{}: left out where {why}", span(&(lo..hi + 1))));
+                next.push((r.start..lo, halvings));
+                next.push((hi + 1..r.end, halvings));
+            }
+            Err(Failure::OffRoute(why, off)) => {
+                dropped.push(format!(
+                    "{}: {why}; the samples off the route are left out",
+                    span(&r)
+                ));
+                let mut k = 0;
+                while k < off.len() {
+                    let end = (k..off.len()).find(|&j| off[j]).unwrap_or(off.len());
+                    next.push((r.start + k..r.start + end, halvings));
+                    k = (end..off.len()).find(|&j| !off[j]).unwrap_or(off.len());
+                }
+            }
+            Err(Failure::Disagrees(why)) => {
+                if halvings >= MAX_HALVINGS || len < 2.0 * lim.min_length_m {
+                    dropped.push(format!("{}: {why}", span(&r)));
+                    continue;
+                }
+                let half = odometer[r.start] + 0.5 * len;
+                let mid = (r.start + 1..r.end - 1)
+                    .find(|&i| odometer[i] >= half)
+                    .unwrap_or(r.start + r.len() / 2);
+                next.push((r.start..mid, halvings + 1));
+                next.push((mid..r.end, halvings + 1));
+            }
+        }
+        work.extend(next.into_iter().rev());
+    }
+    kept.sort_by_key(|(start, _)| *start);
+    kept.into_iter().map(|(_, m)| m).collect()
+}
+
+/// One trip: split at its breaks, each part matched (or split further), the
+/// kept pieces tagged with their trip id (`<trip>` when the trip is kept
+/// whole, `<trip>#1`, `<trip>#2`, … for its pieces), driver and split.
+fn one_trip(
+    p: &Pipeline,
+    services: &Services,
+    lim: &MatchLimits,
+    trip: &RecordedTrip,
+    split: &str,
+) -> (TripOutcome, Option<DataFrame>) {
+    let mut o = TripOutcome {
+        driver: trip.driver.clone(),
+        trip: trip.trip.clone(),
+        file: trip.file.clone(),
+        split: split.to_string(),
+        samples: trip.time_s.len(),
+        duration_s: trip.time_s.last().copied().unwrap_or(0.0)
+            - trip.time_s.first().copied().unwrap_or(0.0),
+        ..Default::default()
+    };
+    if let Some(pr) = &trip.problem {
+        o.rejected = Some(pr.clone());
+        return (o, None);
+    }
+    let odo = odometer(trip);
+    o.recorded_m = *odo.last().unwrap_or(&0.0);
+    if o.recorded_m < lim.min_length_m {
+        o.rejected = Some(format!(
+            "{:.0} m driven; a trip needs at least {:.0} m",
+            o.recorded_m, lim.min_length_m
+        ));
+        return (o, None);
+    }
+    let mut dropped = Vec::new();
+    let cuts: Vec<usize> = std::iter::once(0)
+        .chain(breaks(trip))
+        .chain(std::iter::once(trip.time_s.len()))
+        .collect();
+    o.breaks = cuts.len() - 2;
+    let kept = pieces(
+        p,
+        services,
+        lim,
+        trip,
+        &odo,
+        cuts.windows(2).map(|w| w[0]..w[1]).collect(),
+        &mut dropped,
+    );
+    o.pieces = kept.len();
+    o.kept_m = kept.iter().map(|m| m.recorded_m).sum();
+    o.matched_m = kept.iter().map(|m| m.matched_m).sum();
+    o.median_offset_m = kept.iter().map(|m| m.median_offset_m).fold(0.0, f64::max);
+    o.max_offset_m = kept.iter().map(|m| m.max_offset_m).fold(0.0, f64::max);
+    o.dropped = dropped.join("; ");
+    if kept.is_empty() {
+        // The first reason is the whole trip's (or its first part's).
+        o.rejected = Some(
+            dropped
+                .first()
+                .map(|d| d.split_once(": ").map_or(d.as_str(), |x| x.1).to_string())
+                .unwrap_or_else(|| "no usable piece".into()),
+        );
+        return (o, None);
+    }
+    let whole = kept.len() == 1 && o.breaks == 0 && dropped.is_empty();
+    let mut frames = Vec::with_capacity(kept.len());
+    for (k, m) in kept.into_iter().enumerate() {
+        let id = if whole {
+            trip.trip.clone()
+        } else {
+            format!("{}#{}", trip.trip, k + 1)
+        };
+        let mut df = m.df;
+        let n = df.height();
+        for c in [
+            Column::new("trip_id".into(), vec![id; n]),
+            Column::new("driver_id".into(), vec![trip.driver.clone(); n]),
+            Column::new("split".into(), vec![split.to_string(); n]),
+        ] {
+            if let Err(e) = df.with_column(c) {
+                o.rejected = Some(e.to_string());
+                return (o, None);
+            }
+        }
+        frames.push(df);
+    }
+    (o, crate::pipeline::journal::concat(frames))
 }
 
 /// Speed and time at each grid metre, linear in distance between samples.
@@ -301,14 +594,19 @@ pub fn ingest(
     }
     let split = splits(trips, seed);
     let bar = crate::report::progress_bar(trips.len() as u64, progress, "trips");
-    let results: Vec<(TripOutcome, Option<DataFrame>)> = trips
-        .par_iter()
-        .map(|t| {
+    // In chunks, as `run` does: a worker waiting on polars' own pool (a
+    // cache read) takes other trips of ours meanwhile, each of which can wait
+    // the same way; over every trip at once that nests until the stack runs
+    // out. A chunk bounds the nesting.
+    let chunk = 8 * rayon::current_num_threads().max(1);
+    let mut results: Vec<(TripOutcome, Option<DataFrame>)> = Vec::with_capacity(trips.len());
+    for part in trips.chunks(chunk) {
+        results.par_extend(part.par_iter().map(|t| {
             let r = one_trip(p, &services, lim, t, split.get(&t.trip).copied().unwrap_or("train"));
             bar.inc(1);
             r
-        })
-        .collect();
+        }));
+    }
     bar.finish_and_clear();
     services.shutdown();
     let mut by_driver: BTreeMap<String, Vec<DataFrame>> = BTreeMap::new();
@@ -329,23 +627,31 @@ pub fn ingest(
 }
 
 fn write_report(path: &Path, outcomes: &[TripOutcome]) -> Result<(), IngestError> {
-    let mut s = String::from("driver_id,trip_id,split,status,samples,duration_s,recorded_m,matched_m,median_offset_m,max_offset_m,file,reason\n");
+    let mut s = String::from("driver_id,trip_id,split,status,samples,duration_s,recorded_m,kept_m,pieces,breaks,matched_m,median_offset_m,max_offset_m,file,reason,dropped\n");
     for o in outcomes {
         let q = |x: &str| format!("\"{}\"", x.replace('"', "\"\""));
         s.push_str(&format!(
-            "{},{},{},{},{},{:.1},{:.1},{:.1},{:.2},{:.2},{},{}\n",
+            "{},{},{},{},{},{:.1},{:.1},{:.1},{},{},{:.1},{:.2},{:.2},{},{},{}\n",
             q(&o.driver),
             q(&o.trip),
             o.split,
-            if o.rejected.is_some() { "rejected" } else { "accepted" },
+            if o.rejected.is_some() {
+                "rejected"
+            } else {
+                "accepted"
+            },
             o.samples,
             o.duration_s,
             o.recorded_m,
+            o.kept_m,
+            o.pieces,
+            o.breaks,
             o.matched_m,
             o.median_offset_m,
             o.max_offset_m,
             q(&o.file),
-            q(o.rejected.as_deref().unwrap_or(""))
+            q(o.rejected.as_deref().unwrap_or("")),
+            q(&o.dropped)
         ));
     }
     crate::output::write_atomic(path, |f| {
@@ -370,6 +676,36 @@ mod tests {
         let count = |w: &str| s.values().filter(|v| **v == w).count();
         assert_eq!((count("train"), count("validation"), count("test")), (70, 15, 15));
         assert_ne!(splits(&trips, 8), s, "the seed changes the split");
+    }
+
+    #[test]
+    fn a_log_breaks_at_gaps_and_at_jumps_no_speed_explains() {
+        // 1 Hz along a meridian at 10 m/s (~9e-5° a second); a 12 s gap
+        // after sample 4, a 300 m jump at sample 8, a stop at 10–11.
+        let mut t = RecordedTrip::default();
+        let mut lat = 60.0;
+        for i in 0..14 {
+            let dt = if i == 5 { 12.0 } else { 1.0 };
+            let time = t.time_s.last().map_or(0.0, |x| x + dt);
+            lat += if i == 8 {
+                300.0 / 111_000.0
+            } else if i == 0 || i == 11 {
+                0.0
+            } else {
+                10.0 / 111_000.0
+            };
+            t.time_s.push(time);
+            t.lat.push(lat);
+            t.lon.push(25.0);
+            t.speed_mps.push(if i == 11 { 0.0 } else { 10.0 });
+        }
+        // The 12 s gap (even with the right distance for it) and the jump.
+        assert_eq!(breaks(&t), vec![5, 8]);
+        let piece = slice(&t, &(5..8));
+        assert_eq!(
+            (piece.time_s.len(), piece.time_s[0], piece.lat[0]),
+            (3, t.time_s[5], t.lat[5])
+        );
     }
 
     #[test]

@@ -27,7 +27,9 @@ pub struct RecordedTrip {
     pub problem: Option<String>,
 }
 
-/// Largest accepted gap between two samples of one trip, s.
+/// Longest time between two samples of one piece of a trip, s: `ingest`
+/// splits a trip where the log has a longer gap (a GPS dropout, the logger
+/// off), so no piece straddles one.
 pub const MAX_GAP_S: f64 = 10.0;
 /// Fewest samples / shortest duration of a usable trip.
 pub const MIN_SAMPLES: usize = 10;
@@ -146,9 +148,6 @@ fn check(tb: &Table, idx: &[usize]) -> Option<String> {
             let dt = tb.t[i] - tb.t[idx[k - 1]];
             if dt <= 0.0 {
                 return Some(format!("{at}: time {} repeats an earlier sample of the trip", tb.t[i]));
-            }
-            if dt > MAX_GAP_S {
-                return Some(format!("{at}: {dt:.1} s without a sample (at most {MAX_GAP_S} s)"));
             }
         }
     }
