@@ -13,7 +13,7 @@
 use std::path::Path;
 use std::time::Instant;
 
-use bev_batch::driver::batch::predict_routes;
+use bev_batch::driver::batch::{predict_routes, Rollout, Seams};
 use bev_batch::driver::model::environment;
 use bev_batch::driver::windows::RouteInputs;
 use bev_batch::driver::{DriverModel, Runtime};
@@ -92,7 +92,7 @@ fn main() {
         .collect();
     let km: f64 = routes.iter().map(|r| r.as_ref().unwrap().len() as f64 / 1000.0).sum();
     let t = Instant::now();
-    let (_, s) = predict_routes(&m, &routes, 1024, 0.1, 15);
+    let (_, s) = predict_routes(&m, &routes, 1024, 0.1, 15, Rollout::Pid, Seams::First);
     let wall = t.elapsed().as_secs_f64();
     println!(
         "\ndriver stage, {km:.0} route-km, {} windows in {} calls, 2 threads: {wall:.2} s = {:.0} route-km/s; \

@@ -5,7 +5,7 @@
 
 use std::path::{Path, PathBuf};
 
-use bev_batch::driver::batch::{predict_routes, STANDSTILL_MPS};
+use bev_batch::driver::batch::{predict_routes, Rollout, Seams, STANDSTILL_MPS};
 use bev_batch::driver::windows::RouteInputs;
 use bev_batch::driver::{DriverError, DriverModel, Runtime};
 
@@ -69,7 +69,7 @@ fn hold_last_reproduces_a_constant_profile_exactly() {
     let m = load("hold_last.onnx");
     let v0 = 13.25; // exact in f32
     let inputs = vec![Ok(route(&m, |_| v0, 777))];
-    let (out, stats) = predict_routes(&m, &inputs, 64, 0.1, 15);
+    let (out, stats) = predict_routes(&m, &inputs, 64, 0.1, 15, Rollout::Pid, Seams::First);
     let p = out.into_iter().next().unwrap().unwrap();
     assert!(p.v_stitched_mps.iter().all(|&v| v == v0), "stitched not constant");
     assert!(p.v_pred_mps.iter().all(|&v| (v - v0).abs() < 1e-12), "filtered not constant");
@@ -84,7 +84,7 @@ fn windows_keep_their_first_stride_predictions() {
     let m = load("hold_last.onnx");
     let v = |i: usize| (i as f64 * 0.25).floor();
     let inputs = vec![Ok(route(&m, v, 305))];
-    let (out, _) = predict_routes(&m, &inputs, 8, 0.1, 0);
+    let (out, _) = predict_routes(&m, &inputs, 8, 0.1, 0, Rollout::Pid, Seams::First);
     let p = out.into_iter().next().unwrap().unwrap();
     for j in 0..305 {
         let want = if j <= 50 { v(j) } else { v(50 + (j - 51) / 10 * 10) };
@@ -101,8 +101,8 @@ fn batching_across_routes_does_not_change_predictions_and_bad_routes_stay_alone(
         Ok(route(&m, |i| (i as f64 / 10.0).min(14.0), 1234)),
         Ok(route(&m, |_| 5.0, 40)), // shorter than the past window: PID only
     ];
-    let (one_call, s1) = predict_routes(&m, &inputs, 4096, 0.1, 15);
-    let (small, s2) = predict_routes(&m, &inputs, 7, 0.1, 15);
+    let (one_call, s1) = predict_routes(&m, &inputs, 4096, 0.1, 15, Rollout::Pid, Seams::First);
+    let (small, s2) = predict_routes(&m, &inputs, 7, 0.1, 15, Rollout::Pid, Seams::First);
     assert_eq!(s1.calls, 1);
     assert_eq!(s1.windows, s2.windows);
     assert!(s2.calls > 20);
@@ -119,6 +119,50 @@ fn batching_across_routes_does_not_change_predictions_and_bad_routes_stay_alone(
     assert!(short.v_pred_mps.iter().all(|&v| (v - 5.0).abs() < 1e-12));
 }
 
+/// `seams: crossfade` joins windows without the jump at each seam, and
+/// `rollout: autoregressive` feeds each window the model's own earlier
+/// prediction; both keep predictions independent of how routes are batched.
+#[test]
+fn crossfaded_seams_do_not_jump_and_the_autoregressive_rollout_feeds_back_its_prediction() {
+    let m = DriverModel::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("models/sumo_calm.onnx"), 1).unwrap();
+    let c = m.contract.clone();
+    let n = 900;
+    let inputs = vec![
+        Ok(route(&m, |i| 9.0 + 3.0 * (i as f64 / 60.0).sin(), n)),
+        Ok(route(&m, |i| (i as f64 / 12.0).min(13.0), 640)),
+    ];
+    let run = |batch, rollout, seams| predict_routes(&m, &inputs, batch, 0.1, 15, rollout, seams).0;
+    let first = run(512, Rollout::Pid, Seams::First);
+    let fade = run(512, Rollout::Pid, Seams::Crossfade);
+    // The largest step from one metre to the next: at the seams for `first`.
+    let steps = |v: &[f64], seam: bool| -> f64 {
+        (c.past_m + 2..v.len() - 1)
+            .filter(|&m| ((m - 1 - c.past_m) % c.stride_m == 0) == seam)
+            .map(|m| (v[m] - v[m - 1]).abs())
+            .fold(0.0, f64::max)
+    };
+    for (a, b) in first.iter().zip(&fade) {
+        let (a, b) = (&a.as_ref().unwrap().v_stitched_mps, &b.as_ref().unwrap().v_stitched_mps);
+        let (seam_a, inner_a, seam_b) = (steps(a, true), steps(a, false), steps(b, true));
+        assert!(seam_a > 2.0 * inner_a, "the paper's stitching jumps at its seams: {seam_a} vs {inner_a} inside");
+        assert!(seam_b < 0.5 * seam_a, "crossfaded seams: {seam_b} against {seam_a}");
+        // Before the first window and inside the first stride, both agree.
+        assert!(a[..=c.past_m + c.stride_m].iter().zip(&b[..]).all(|(x, y)| (x - y).abs() < 1e-9));
+    }
+    let ar = run(512, Rollout::Autoregressive, Seams::First);
+    let ar_small = run(3, Rollout::Autoregressive, Seams::First);
+    for ((a, b), f) in ar.iter().zip(&ar_small).zip(&first) {
+        let (a, b, f) = (a.as_ref().unwrap(), b.as_ref().unwrap(), f.as_ref().unwrap());
+        assert_eq!(a.v_pred_mps, b.v_pred_mps, "batch size changed an autoregressive prediction");
+        // The first window sees the PID past either way; later ones see the
+        // model's own speeds, so the profiles part.
+        let w = c.past_m + c.stride_m;
+        assert_eq!(&a.v_stitched_mps[..=w], &f.v_stitched_mps[..=w]);
+        let moved = a.v_stitched_mps[w + 1..].iter().zip(&f.v_stitched_mps[w + 1..]).filter(|(x, y)| (*x - *y).abs() > 1e-3).count();
+        assert!(moved > 100, "the rolled-out past changed only {moved} metres");
+    }
+}
+
 #[test]
 fn the_papers_architecture_runs_end_to_end() {
     let m = load("paper_arch.onnx");
@@ -127,7 +171,7 @@ fn the_papers_architecture_runs_end_to_end() {
     assert!(c.n_road() >= 10, "{:?}", c.road_features);
     assert!(c.flops_per_window.unwrap() > 1e7);
     let inputs = vec![Ok(route(&m, |i| 10.0 + (i as f64 / 30.0).cos(), 600))];
-    let (out, stats) = predict_routes(&m, &inputs, 256, 0.1, 15);
+    let (out, stats) = predict_routes(&m, &inputs, 256, 0.1, 15, Rollout::Pid, Seams::First);
     let p = out.into_iter().next().unwrap().unwrap();
     assert_eq!(stats.windows, 55);
     assert!(p.v_pred_mps.iter().all(|v| v.is_finite() && *v >= 0.0));
@@ -146,7 +190,7 @@ fn persona_models_stop_at_stop_points() {
     let d_prev: Vec<f64> = (0..n).map(|i| if i >= 300 { (i - 300) as f64 } else { i as f64 }).collect();
     let pid: Vec<f64> = (0..n).map(|i| (2.0 * 1.5 * (i as f64 - 300.0).abs()).sqrt().min(12.0)).collect();
     let inp = RouteInputs { v_mps: pid, a_mps2: vec![0.0; n], road: vec![vec![12.0; n], d_next, d_prev] };
-    let (out, _) = predict_routes(&calm, &[Ok(inp)], 512, 0.1, 15);
+    let (out, _) = predict_routes(&calm, &[Ok(inp)], 512, 0.1, 15, Rollout::Pid, Seams::First);
     let p = out.into_iter().next().unwrap().unwrap();
     assert!(p.v_pred_mps[300] < STANDSTILL_MPS, "no standstill at the stop: {}", p.v_pred_mps[300]);
     // Each window starts from the PID speed (12 m/s here) and relaxes towards
@@ -249,8 +293,8 @@ fn predictions_do_not_depend_on_the_intra_op_thread_count() {
     let m1 = DriverModel::load(&fixture("paper_arch.onnx"), 1).unwrap();
     let m2 = DriverModel::load(&fixture("paper_arch.onnx"), 2).unwrap();
     let inputs = vec![Ok(route(&m1, |i| 9.0 + 2.0 * (i as f64 / 25.0).sin(), 900))];
-    let (a, _) = predict_routes(&m1, &inputs, 256, 0.1, 15);
-    let (b, _) = predict_routes(&m2, &inputs, 256, 0.1, 15);
+    let (a, _) = predict_routes(&m1, &inputs, 256, 0.1, 15, Rollout::Pid, Seams::First);
+    let (b, _) = predict_routes(&m2, &inputs, 256, 0.1, 15, Rollout::Pid, Seams::First);
     let (a, b) = (a[0].as_ref().unwrap(), b[0].as_ref().unwrap());
     let worst = a.v_pred_mps.iter().zip(&b.v_pred_mps).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
     assert!(worst == 0.0, "1 vs 2 intra-op threads differ by {worst} m/s");
@@ -267,12 +311,12 @@ fn a_model_failing_on_one_route_fails_that_route_alone() {
         road: vec![vec![10.0; n], (0..n).map(|i| if bad_from.is_some_and(|b| i >= b) { -0.01 } else { 0.01 }).collect()],
     };
     let inputs = vec![Ok(mk(700, None)), Ok(mk(2500, Some(300))), Ok(mk(900, None))];
-    let (out, stats) = predict_routes(&m, &inputs, 64, 0.1, 15);
+    let (out, stats) = predict_routes(&m, &inputs, 64, 0.1, 15, Rollout::Pid, Seams::First);
     let err = out[1].as_ref().unwrap_err();
     assert!(err.contains("non-finite") && err.contains("window at metre 200"), "{err}");
     // The others equal a run without the bad route.
     let clean = vec![inputs[0].clone(), inputs[2].clone()];
-    let (ref_out, _) = predict_routes(&m, &clean, 64, 0.1, 15);
+    let (ref_out, _) = predict_routes(&m, &clean, 64, 0.1, 15, Rollout::Pid, Seams::First);
     assert_eq!(out[0].as_ref().unwrap(), ref_out[0].as_ref().unwrap());
     assert_eq!(out[2].as_ref().unwrap(), ref_out[1].as_ref().unwrap());
     // Route 1's 245 windows after the failing batch are not sent again.
@@ -373,8 +417,8 @@ fn native_and_ort_give_the_same_route_profile() {
     let native = DriverModel::load_with(&f, 1, Runtime::Native).unwrap();
     let ort = DriverModel::load_with(&f, 1, Runtime::Ort).unwrap();
     let inputs = vec![Ok(route(&native, |i| 9.0 + 2.0 * (i as f64 / 25.0).sin(), 1500)), Ok(route(&native, |_| 12.0, 333))];
-    let (a, sa) = predict_routes(&native, &inputs, 100, 0.1, 15);
-    let (b, _) = predict_routes(&ort, &inputs, 100, 0.1, 15);
+    let (a, sa) = predict_routes(&native, &inputs, 100, 0.1, 15, Rollout::Pid, Seams::First);
+    let (b, _) = predict_routes(&ort, &inputs, 100, 0.1, 15, Rollout::Pid, Seams::First);
     for (x, y) in a.iter().zip(&b) {
         let (x, y) = (x.as_ref().unwrap(), y.as_ref().unwrap());
         let worst = x.v_pred_mps.iter().zip(&y.v_pred_mps).map(|(p, q)| (p - q).abs()).fold(0.0, f64::max);

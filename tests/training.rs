@@ -313,14 +313,19 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
     assert!(ok, "evaluate failed:\n{so}\n{se}");
     let text = std::fs::read_to_string(&md).unwrap();
     for d in ["calm", "aggressive"] {
-        for prof in ["true", "personalized", "generic", "pid"] {
+        for prof in ["true", "personalized", "autoregressive", "crossfade", "generic", "pid"] {
             assert!(text.contains(&format!("| {d} | {prof} |")), "{d}/{prof} missing:\n{text}");
         }
     }
-    assert!(text.contains("Drivers by true Wh/km"), "{text}");
+    assert!(text.contains("Drivers by true Wh/km") && text.contains("p95 \\|jerk\\| m/s³"), "{text}");
     let df = bev_batch::output::read_parquet(&table).unwrap();
     let whk = df.column("wh_per_km").unwrap().f64().unwrap().into_no_null_iter().collect::<Vec<_>>();
     assert!(whk.iter().all(|w| w.is_finite() && *w > 50.0 && *w < 400.0), "{whk:?}");
+    // Smoothness per trip and profile.
+    for c in ["abs_accel_p95_mps2", "abs_jerk_p95_mps3"] {
+        let x = df.column(c).unwrap().f64().unwrap().into_no_null_iter().collect::<Vec<_>>();
+        assert!(x.len() == whk.len() && x.iter().all(|v| v.is_finite() && *v >= 0.0), "{c}: {x:?}");
+    }
 }
 
 /// A trip that leaves the road for a while (a parking lot, a private road:

@@ -114,6 +114,132 @@ fn call(
     out
 }
 
+/// Where a window's past vehicle states (speed, acceleration) come from.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Rollout {
+    /// The PID profile's, as in training (the paper's inference): every
+    /// window starts again from the PID's states, so consecutive windows
+    /// need not join (the 10 m sawtooth before the filter).
+    #[default]
+    Pid,
+    /// The model's own prediction for the metres it has already predicted
+    /// (the paper's "sequences generated autoregressively"): windows run in
+    /// waves, the k-th window of every route in one call, each seeing what
+    /// the previous windows predicted. The first s_P metres stay the PID's.
+    Autoregressive,
+}
+
+/// How consecutive windows' predictions are joined.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Seams {
+    /// Each window's first `stride` predictions, as the paper does: where
+    /// one window ends and the next begins the speed can jump.
+    #[default]
+    First,
+    /// Each window's first 2 × `stride` predictions, weighted by a triangle
+    /// (rising over the first `stride` metres, falling over the second) and
+    /// normalised: every seam becomes a linear crossfade of two windows
+    /// over `stride` metres, so the speed no longer jumps there.
+    Crossfade,
+}
+
+/// One route's stitched profile, and for [`Seams::Crossfade`] the weighted
+/// sums it is the ratio of.
+struct Stitched {
+    v: Vec<f64>,
+    sum: Vec<f64>,
+    weight: Vec<f64>,
+}
+
+impl Stitched {
+    fn new(v_pid: &[f64], seams: Seams) -> Stitched {
+        let n = if seams == Seams::Crossfade { v_pid.len() } else { 0 };
+        Stitched { v: v_pid.to_vec(), sum: vec![0.0; n], weight: vec![0.0; n] }
+    }
+
+    /// Put window `i`'s standardized predictions in.
+    fn put(&mut self, c: &super::contract::Contract, i: usize, pred: &[f32], seams: Seams) {
+        match seams {
+            Seams::First => stitch(&mut self.v, c, i, pred),
+            Seams::Crossfade => {
+                let s = c.stride_m.max(1);
+                let keep = (2 * s).min(pred.len()).min(self.v.len() - 1 - i);
+                let sc = c.speed_scale;
+                for k in 0..keep {
+                    let w = (k + 1).min(2 * s - k) as f64 / s as f64;
+                    let m = i + 1 + k;
+                    self.sum[m] += w * (pred[k] as f64 * sc.std + sc.mean).max(0.0);
+                    self.weight[m] += w;
+                    self.v[m] = self.sum[m] / self.weight[m];
+                }
+            }
+        }
+    }
+}
+
+/// Run `batch` as one call and stitch its predictions into `stitched`; a
+/// failed call is rerun route by route, so one bad route fails alone.
+fn run_batch(
+    model: &DriverModel,
+    inputs: &[Result<RouteInputs, String>],
+    batch: &[(usize, usize)],
+    stats: &mut BatchStats,
+    stitched: &mut [Result<Stitched, String>],
+    seams: Seams,
+) {
+    let c = &model.contract;
+    let sf = c.future_m;
+    match call(model, inputs, batch, stats) {
+        Ok(out) => {
+            let t = Instant::now();
+            for (k, &(r, i)) in batch.iter().enumerate() {
+                if let Ok(st) = &mut stitched[r] {
+                    st.put(c, i, &out[k * sf..(k + 1) * sf], seams);
+                }
+            }
+            stats.prep_s += t.elapsed().as_secs_f64();
+        }
+        Err(_) => {
+            // Isolate: rerun each route of the batch on its own.
+            let mut rs: Vec<usize> = batch.iter().map(|w| w.0).collect();
+            rs.dedup();
+            for r in rs {
+                let own: Vec<(usize, usize)> = batch.iter().copied().filter(|w| w.0 == r).collect();
+                match call(model, inputs, &own, stats) {
+                    Ok(out) => {
+                        if let Ok(st) = &mut stitched[r] {
+                            for (k, &(_, i)) in own.iter().enumerate() {
+                                st.put(c, i, &out[k * sf..(k + 1) * sf], seams);
+                            }
+                        }
+                    }
+                    Err(CallError { message, window: Some((k, step)) }) => {
+                        let metre = own[k].1 + 1 + step;
+                        stitched[r] = Err(format!("{message} (window at metre {}, predicting metre {metre})", own[k].1))
+                    }
+                    Err(CallError { message, window: None }) => stitched[r] = Err(message),
+                }
+            }
+        }
+    }
+}
+
+/// The past states of metres `lo..=hi` of a rolled-out route from its
+/// stitched speed: v as predicted, a = v·dv/ds (central differences, one-sided
+/// at `hi`, the newest metre, whose successor is not predicted yet).
+fn roll(inp: &mut RouteInputs, v: &[f64], lo: usize, hi: usize) {
+    for m in lo..=hi {
+        inp.v_mps[m] = v[m];
+    }
+    for m in lo.max(1)..=hi {
+        let up = if m < hi { m + 1 } else { m };
+        let ds = (up - (m - 1)) as f64;
+        inp.a_mps2[m] = v[m] * (v[up] - v[m - 1]) / ds;
+    }
+}
+
 /// Predict every route's speed; routes whose inputs are `Err` stay `Err`.
 pub fn predict_routes(
     model: &DriverModel,
@@ -121,56 +247,44 @@ pub fn predict_routes(
     batch_size: usize,
     cutoff_per_m: f64,
     standstill_radius_m: usize,
+    rollout: Rollout,
+    seams: Seams,
 ) -> (Vec<Result<Prediction, String>>, BatchStats) {
     let c = &model.contract;
     let mut stats = BatchStats::default();
-    let mut stitched: Vec<Result<Vec<f64>, String>> =
-        routes.iter().map(|r| r.as_ref().map(|r| r.v_mps.clone()).map_err(|e| e.clone())).collect();
-    let windows: Vec<(usize, usize)> = routes
-        .iter()
-        .enumerate()
-        .filter_map(|(ri, r)| r.as_ref().ok().map(|r| (ri, r.len())))
-        .flat_map(|(ri, n)| window_starts(n, c).map(move |i| (ri, i)))
-        .collect();
-    stats.windows = windows.len() as u64;
-    let sf = c.future_m;
-    for batch in windows.chunks(batch_size.max(1)) {
-        // Windows of a route that already failed are not sent again.
-        let batch: Vec<(usize, usize)> = batch.iter().copied().filter(|w| stitched[w.0].is_ok()).collect();
-        if batch.is_empty() {
-            continue;
-        }
-        let batch = &batch[..];
-        match call(model, routes, batch, &mut stats) {
-            Ok(out) => {
-                let t = Instant::now();
-                for (k, &(r, i)) in batch.iter().enumerate() {
-                    if let Ok(v) = &mut stitched[r] {
-                        stitch(v, c, i, &out[k * sf..(k + 1) * sf]);
-                    }
+    let mut stitched: Vec<Result<Stitched, String>> =
+        routes.iter().map(|r| r.as_ref().map(|r| Stitched::new(&r.v_mps, seams)).map_err(|e| e.clone())).collect();
+    let starts: Vec<Vec<usize>> =
+        routes.iter().map(|r| r.as_ref().map(|r| window_starts(r.len(), c).collect()).unwrap_or_default()).collect();
+    stats.windows = starts.iter().map(|s| s.len() as u64).sum();
+    match rollout {
+        Rollout::Pid => {
+            let windows: Vec<(usize, usize)> =
+                starts.iter().enumerate().flat_map(|(ri, s)| s.iter().map(move |&i| (ri, i))).collect();
+            for batch in windows.chunks(batch_size.max(1)) {
+                // Windows of a route that already failed are not sent again.
+                let batch: Vec<(usize, usize)> = batch.iter().copied().filter(|w| stitched[w.0].is_ok()).collect();
+                if !batch.is_empty() {
+                    run_batch(model, routes, &batch, &mut stats, &mut stitched, seams);
                 }
-                stats.prep_s += t.elapsed().as_secs_f64();
             }
-            Err(_) => {
-                // Isolate: rerun each route of the batch on its own.
-                let mut rs: Vec<usize> = batch.iter().map(|w| w.0).collect();
-                rs.dedup();
-                for r in rs {
-                    let own: Vec<(usize, usize)> = batch.iter().copied().filter(|w| w.0 == r).collect();
-                    match call(model, routes, &own, &mut stats) {
-                        Ok(out) => {
-                            if let Ok(v) = &mut stitched[r] {
-                                for (k, &(_, i)) in own.iter().enumerate() {
-                                    stitch(v, c, i, &out[k * sf..(k + 1) * sf]);
-                                }
-                            }
+        }
+        Rollout::Autoregressive => {
+            let mut rolled: Vec<Result<RouteInputs, String>> = routes.to_vec();
+            let waves = starts.iter().map(Vec::len).max().unwrap_or(0);
+            for k in 0..waves {
+                let wave: Vec<(usize, usize)> =
+                    (0..routes.len()).filter(|&r| k < starts[r].len() && stitched[r].is_ok()).map(|r| (r, starts[r][k])).collect();
+                for batch in wave.chunks(batch_size.max(1)) {
+                    run_batch(model, &rolled, batch, &mut stats, &mut stitched, seams);
+                    let t = Instant::now();
+                    for &(r, i) in batch {
+                        if let (Ok(inp), Ok(st)) = (&mut rolled[r], &stitched[r]) {
+                            let hi = (i + c.stride_m).min(st.v.len() - 1);
+                            roll(inp, &st.v, i, hi);
                         }
-                        Err(CallError { message, window: Some((k, step)) }) => {
-                            let metre = own[k].1 + 1 + step;
-                            stitched[r] = Err(format!("{message} (window at metre {}, predicting metre {metre})", own[k].1))
-                        }
-                        Err(CallError { message, window: None }) => stitched[r] = Err(message),
                     }
+                    stats.prep_s += t.elapsed().as_secs_f64();
                 }
             }
         }
@@ -179,7 +293,7 @@ pub fn predict_routes(
     let preds = stitched
         .into_par_iter()
         .map(|s| {
-            s.map(|v| {
+            s.map(|Stitched { v, .. }| {
                 let mut v_pred_mps: Vec<f64> = filtfilt(&v, cutoff_per_m).into_iter().map(|x| x.max(0.0)).collect();
                 keep_standstills(&v, &mut v_pred_mps, standstill_radius_m);
                 Prediction { v_stitched_mps: v, v_pred_mps }

@@ -20,7 +20,7 @@ use serde::Deserialize;
 use super::features::GRID;
 use super::{ColumnSpec, DType, StageError};
 use crate::config::yaml::NodePath;
-use crate::driver::batch::{accel_and_time, predict_routes, BatchStats, Prediction};
+use crate::driver::batch::{accel_and_time, predict_routes, BatchStats, Prediction, Rollout, Seams};
 use crate::driver::contract::{Contract, Source, DIST_NEXT_STOP_CAP_M, ROAD_FEATURES};
 use crate::driver::windows::{dist_next_stop, dist_prev_stop, RouteInputs};
 use crate::driver::{DriverModel, Runtime};
@@ -50,6 +50,15 @@ pub struct DriverParams {
     /// `driver::batch::keep_standstills`.
     #[serde(default = "d_standstill")]
     pub standstill_radius_m: usize,
+    /// Past vehicle states of each window: `pid` (the PID profile's, as in
+    /// training) or `autoregressive` (the model's own prediction).
+    #[serde(default)]
+    pub rollout: Rollout,
+    /// How consecutive windows join: `first` (each window's first `stride`
+    /// predictions, the paper's) or `crossfade` (a linear crossfade of two
+    /// windows over each seam).
+    #[serde(default)]
+    pub seams: Seams,
 }
 
 fn d_cutoff() -> f64 {
@@ -73,6 +82,8 @@ impl Default for DriverParams {
             runtime: Runtime::Auto,
             v_floor_mps: d_floor(),
             standstill_radius_m: d_standstill(),
+            rollout: Rollout::Pid,
+            seams: Seams::First,
         }
     }
 }
@@ -194,7 +205,7 @@ pub fn run_batched(
 ) -> (Vec<Result<ItemData, String>>, BatchStats) {
     let c = &model.contract;
     let inputs: Vec<Result<RouteInputs, String>> = routes.iter().map(|r| route_inputs(r, c).map_err(|e| e.to_string())).collect();
-    let (preds, stats) = predict_routes(model, &inputs, p.batch_size, p.cutoff_per_m, p.standstill_radius_m);
+    let (preds, stats) = predict_routes(model, &inputs, p.batch_size, p.cutoff_per_m, p.standstill_radius_m, p.rollout, p.seams);
     let out = routes
         .iter()
         .zip(preds)

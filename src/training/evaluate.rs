@@ -5,8 +5,11 @@
 //! model, the PID profile; the true trace as reference): speed MAE and RMSE
 //! in km/h over the metres a model predicts (from metre s_P on), Wh/km of the
 //! profile through the *same* kinematics and VT-CPEM stages and vehicle, the
-//! minimum speed within 20 m of each traffic signal, and whether the drivers'
-//! predicted Wh/km rank as their true Wh/km do.
+//! minimum speed within 20 m of each traffic signal, the 95th percentiles of
+//! |a| and |jerk| (how smooth the profile is: the window sawtooth shows
+//! there), and whether the drivers' predicted Wh/km rank as their true Wh/km
+//! do. The personalized model runs twice: with the PID's past states (as in
+//! training) and rolled out on its own prediction (`autoregressive`).
 //!
 //! Every profile, the true one included, gets its time base from its speed
 //! on the grid (Δs / v̄ with the driver stage's floor), so Wh/km differences
@@ -42,6 +45,10 @@ pub struct ProfileMetrics {
     /// Minimum speed near each signal, km/h.
     pub signal_min_kph: Vec<f64>,
     pub metres: usize,
+    /// |a| (m/s²) and |jerk| (m/s³) of every evaluated metre, in time
+    /// (a = v·dv/ds, jerk = v·da/ds): what the 95th percentiles are taken of.
+    pub abs_a: Vec<f64>,
+    pub abs_jerk: Vec<f64>,
 }
 
 /// One row of the per-trip table.
@@ -49,7 +56,7 @@ pub struct ProfileMetrics {
 pub struct TripEval {
     pub driver: String,
     pub trip: String,
-    /// "true", "personalized", "generic", "pid".
+    /// One of [`PROFILES`].
     pub profiles: BTreeMap<&'static str, ProfileMetrics>,
 }
 
@@ -59,7 +66,11 @@ pub enum EvalError {
     Invalid(String),
 }
 
-pub const PROFILES: [&str; 4] = ["true", "personalized", "generic", "pid"];
+/// The profiles compared: the recorded trace; the driver's model with the
+/// pipeline's driver-stage settings, then with `rollout: autoregressive`
+/// (past states from its own prediction) and with `seams: crossfade`
+/// (windows crossfaded at their seams); the generic model; the PID profile.
+pub const PROFILES: [&str; 6] = ["true", "personalized", "autoregressive", "crossfade", "generic", "pid"];
 
 /// Energy of a speed profile on a trip's grid, through the pipeline's
 /// `kinematics` and `energy` stages with `profile: predicted`.
@@ -109,7 +120,20 @@ fn metrics(v: &[f64], truth: &[f64], from: usize, signals: &[usize]) -> ProfileM
         let (lo, hi) = (i.saturating_sub(SIGNAL_RADIUS_M), (i + SIGNAL_RADIUS_M).min(v.len() - 1));
         v[lo..=hi].iter().cloned().fold(f64::INFINITY, f64::min) * 3.6
     };
+    let a: Vec<f64> = (0..v.len())
+        .map(|i| {
+            let (lo, hi) = (i.saturating_sub(1), (i + 1).min(v.len() - 1));
+            if hi > lo { v[i] * (v[hi] - v[lo]) / (hi - lo) as f64 } else { 0.0 }
+        })
+        .collect();
+    let jerk = |i: usize| {
+        let (lo, hi) = (i.saturating_sub(1), (i + 1).min(v.len() - 1));
+        if hi > lo { v[i] * (a[hi] - a[lo]) / (hi - lo) as f64 } else { 0.0 }
+    };
+    let range = from.min(v.len())..v.len().min(truth.len());
     ProfileMetrics {
+        abs_a: range.clone().map(|i| a[i].abs()).collect(),
+        abs_jerk: range.map(|i| jerk(i).abs()).collect(),
         mae_kph: ae / n.max(1) as f64,
         rmse_kph: (se / n.max(1) as f64).sqrt(),
         wh_per_km: f64::NAN,
@@ -145,6 +169,10 @@ pub fn evaluate(
         }
         let items: Vec<&ItemData> = test.iter().map(|t| &t.item).collect();
         let (own, _) = run_batched(params, model, &items);
+        let ar = DriverParams { rollout: crate::driver::batch::Rollout::Autoregressive, ..params.clone() };
+        let (own_ar, _) = run_batched(&ar, model, &items);
+        let xf = DriverParams { seams: crate::driver::batch::Seams::Crossfade, ..params.clone() };
+        let (own_xf, _) = run_batched(&xf, model, &items);
         let (gen, _) = run_batched(params, generic, &items);
         let from = model.contract.past_m;
         for (k, t) in test.iter().enumerate() {
@@ -155,9 +183,11 @@ pub fn evaluate(
                 let it = r.as_ref().map_err(|e| EvalError::Invalid(format!("trip {}: {e}", t.trip)))?;
                 it.f64s(PREDICTED, "speed_mps").map_err(|e| EvalError::Invalid(e.to_string()))
             };
-            let series: [(&'static str, Vec<f64>, Option<Vec<f64>>); 4] = [
+            let series: [(&'static str, Vec<f64>, Option<Vec<f64>>); 6] = [
                 ("true", t.v_true_mps.clone(), None),
                 ("personalized", pred(&own[k])?, None),
+                ("autoregressive", pred(&own_ar[k])?, None),
+                ("crossfade", pred(&own_xf[k])?, None),
                 ("generic", pred(&gen[k])?, None),
                 ("pid", pid, None),
             ];
@@ -193,9 +223,19 @@ fn mean(xs: impl Iterator<Item = f64>) -> f64 {
     }
 }
 
-/// Per driver and profile: (MAE, RMSE, Wh/km, Wh/km error %, mean signal min, share of signals stopped at).
-pub fn summarize(rows: &[TripEval]) -> BTreeMap<String, BTreeMap<&'static str, [f64; 6]>> {
-    let mut out: BTreeMap<String, BTreeMap<&'static str, [f64; 6]>> = BTreeMap::new();
+/// The `q` quantile (0–1) of `xs` (nearest rank); NaN when empty.
+fn quantile(mut xs: Vec<f64>, q: f64) -> f64 {
+    if xs.is_empty() {
+        return f64::NAN;
+    }
+    xs.sort_by(f64::total_cmp);
+    xs[((q * xs.len() as f64).ceil() as usize).clamp(1, xs.len()) - 1]
+}
+
+/// Per driver and profile: (MAE, RMSE, Wh/km, Wh/km error %, mean signal
+/// min, share of signals stopped at, p95 |a|, p95 |jerk| over all metres).
+pub fn summarize(rows: &[TripEval]) -> BTreeMap<String, BTreeMap<&'static str, [f64; 8]>> {
+    let mut out: BTreeMap<String, BTreeMap<&'static str, [f64; 8]>> = BTreeMap::new();
     let drivers: Vec<String> = rows.iter().map(|r| r.driver.clone()).collect::<std::collections::BTreeSet<_>>().into_iter().collect();
     for d in drivers {
         let rs: Vec<&TripEval> = rows.iter().filter(|r| r.driver == d).collect();
@@ -213,6 +253,8 @@ pub fn summarize(rows: &[TripEval]) -> BTreeMap<String, BTreeMap<&'static str, [
                     mean(rs.iter().map(|r| (r.profiles[name].wh_per_km - r.profiles["true"].wh_per_km) / r.profiles["true"].wh_per_km * 100.0)),
                     mean(sig.iter().cloned()),
                     if sig.is_empty() { f64::NAN } else { sig.iter().filter(|&&x| x < STOPPED_KPH).count() as f64 / sig.len() as f64 },
+                    quantile(ms.iter().flat_map(|m| m.abs_a.iter().copied()).collect(), 0.95),
+                    quantile(ms.iter().flat_map(|m| m.abs_jerk.iter().copied()).collect(), 0.95),
                 ],
             );
         }
@@ -221,7 +263,7 @@ pub fn summarize(rows: &[TripEval]) -> BTreeMap<String, BTreeMap<&'static str, [
 }
 
 /// Order of drivers by a profile's mean Wh/km (lowest first).
-pub fn ranking(s: &BTreeMap<String, BTreeMap<&'static str, [f64; 6]>>, profile: &str) -> Vec<String> {
+pub fn ranking(s: &BTreeMap<String, BTreeMap<&'static str, [f64; 8]>>, profile: &str) -> Vec<String> {
     let mut v: Vec<(String, f64)> = s.iter().map(|(d, m)| (d.clone(), m[profile][2])).collect();
     v.sort_by(|a, b| a.1.total_cmp(&b.1));
     v.into_iter().map(|x| x.0).collect()
@@ -232,8 +274,8 @@ pub fn report(rows: &[TripEval], header: &str) -> String {
     let s = summarize(rows);
     let mut md = String::new();
     let _ = writeln!(md, "{header}");
-    let _ = writeln!(md, "| driver | profile | test trips | speed MAE km/h | speed RMSE km/h | Wh/km | Wh/km vs true | min speed near signals km/h | signals passed below 5 km/h |");
-    let _ = writeln!(md, "|---|---|---|---|---|---|---|---|---|");
+    let _ = writeln!(md, "| driver | profile | test trips | speed MAE km/h | speed RMSE km/h | Wh/km | Wh/km vs true | min speed near signals km/h | signals passed below 5 km/h | p95 \\|a\\| m/s² | p95 \\|jerk\\| m/s³ |");
+    let _ = writeln!(md, "|---|---|---|---|---|---|---|---|---|---|---|");
     for (d, m) in &s {
         let n = rows.iter().filter(|r| &r.driver == d).count();
         for name in PROFILES {
@@ -243,13 +285,29 @@ pub fn report(rows: &[TripEval], header: &str) -> String {
             } else {
                 (format!("{:.2}", x[0]), format!("{:.2}", x[1]), format!("{:+.1} %", x[3]))
             };
-            let _ = writeln!(md, "| {d} | {name} | {n} | {mae} | {rmse} | {:.1} | {err} | {:.1} | {:.0} % |", x[2], x[4], x[5] * 100.0);
+            let vs = |k: usize| if name == "true" { String::new() } else { format!(" ({:+.0} %)", (x[k] / m["true"][k] - 1.0) * 100.0) };
+            let _ = writeln!(
+                md,
+                "| {d} | {name} | {n} | {mae} | {rmse} | {:.1} | {err} | {:.1} | {:.0} % | {:.2}{} | {:.2}{} |",
+                x[2],
+                x[4],
+                x[5] * 100.0,
+                x[6],
+                vs(6),
+                x[7],
+                vs(7)
+            );
         }
     }
     let _ = writeln!(md);
+    let _ = writeln!(
+        md,
+        "`autoregressive`: the personalized model with `rollout: autoregressive` (past states from its own prediction); \
+         `crossfade`: with `seams: crossfade` (windows crossfaded at their seams). p95 |a| and |jerk| in time, against the true trace's in brackets.\n"
+    );
     let truth = ranking(&s, "true");
     let _ = writeln!(md, "Drivers by true Wh/km (lowest first): {}.", truth.join(" < "));
-    for name in ["personalized", "generic", "pid"] {
+    for name in ["personalized", "autoregressive", "crossfade", "generic", "pid"] {
         let r = ranking(&s, name);
         let _ = writeln!(
             md,
@@ -264,6 +322,7 @@ pub fn report(rows: &[TripEval], header: &str) -> String {
 /// The per-trip table (one row per trip and profile).
 pub fn table(rows: &[TripEval]) -> PolarsResult<DataFrame> {
     let (mut d, mut t, mut p, mut mae, mut rmse, mut whk, mut sig) = (vec![], vec![], vec![], vec![], vec![], vec![], vec![]);
+    let (mut a95, mut j95) = (vec![], vec![]);
     for r in rows {
         for name in PROFILES {
             let m = &r.profiles[name];
@@ -274,6 +333,8 @@ pub fn table(rows: &[TripEval]) -> PolarsResult<DataFrame> {
             rmse.push(m.rmse_kph);
             whk.push(m.wh_per_km);
             sig.push(mean(m.signal_min_kph.iter().cloned()));
+            a95.push(quantile(m.abs_a.clone(), 0.95));
+            j95.push(quantile(m.abs_jerk.clone(), 0.95));
         }
     }
     let n = d.len();
@@ -287,6 +348,8 @@ pub fn table(rows: &[TripEval]) -> PolarsResult<DataFrame> {
             Column::new("speed_rmse_kph".into(), rmse),
             Column::new("wh_per_km".into(), whk),
             Column::new("signal_min_speed_kph".into(), sig),
+            Column::new("abs_accel_p95_mps2".into(), a95),
+            Column::new("abs_jerk_p95_mps3".into(), j95),
         ],
     )
 }
