@@ -318,6 +318,8 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
         }
     }
     assert!(text.contains("Drivers by true Wh/km") && text.contains("p95 \\|jerk\\| m/s³"), "{text}");
+    // Ranking by paired differences with intervals.
+    assert!(text.contains("| aggressive − calm |") && text.contains("- pid: ranks "), "{text}");
     let df = bev_batch::output::read_parquet(&table).unwrap();
     let whk = df.column("wh_per_km").unwrap().f64().unwrap().into_no_null_iter().collect::<Vec<_>>();
     assert!(whk.iter().all(|w| w.is_finite() && *w > 50.0 && *w < 400.0), "{whk:?}");

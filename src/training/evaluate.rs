@@ -316,6 +316,108 @@ pub fn report(rows: &[TripEval], header: &str) -> String {
             if r == truth { "same order as the true traces" } else { "**differs** from the true order" }
         );
     }
+    md.push_str(&paired_report(rows));
+    md
+}
+
+/// Two-sided 95 % quantile of Student's t with `df` degrees of freedom.
+fn t95(df: usize) -> f64 {
+    const T: [f64; 30] = [
+        12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145, 2.131, 2.120, 2.110,
+        2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042,
+    ];
+    match df {
+        0 => f64::INFINITY,
+        1..=30 => T[df - 1],
+        _ => 1.96 + 2.4 / df as f64,
+    }
+}
+
+/// A paired difference of Wh/km: mean over the trips both drivers drove, and
+/// the half-width of its 95 % interval (Student's t over the per-trip
+/// differences).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Paired {
+    pub mean: f64,
+    pub half_width: f64,
+    pub trips: usize,
+}
+
+impl Paired {
+    /// −1 / +1 when the interval excludes 0, else 0 (no difference beyond
+    /// the trip-to-trip noise).
+    pub fn sign(&self) -> i32 {
+        if self.trips < 2 || self.mean.abs() <= self.half_width {
+            0
+        } else if self.mean > 0.0 {
+            1
+        } else {
+            -1
+        }
+    }
+}
+
+/// Wh/km of driver `a` minus driver `b` under `profile`, paired over the
+/// trips (routes) both drove; `None` without a common trip.
+pub fn paired(rows: &[TripEval], a: &str, b: &str, profile: &str) -> Option<Paired> {
+    let of = |d: &str| -> BTreeMap<&str, f64> {
+        rows.iter().filter(|r| r.driver == d).filter_map(|r| Some((r.trip.as_str(), r.profiles.get(profile)?.wh_per_km))).collect()
+    };
+    let (ma, mb) = (of(a), of(b));
+    let diffs: Vec<f64> = ma.iter().filter_map(|(t, x)| mb.get(t).map(|y| x - y)).filter(|d| d.is_finite()).collect();
+    let n = diffs.len();
+    if n == 0 {
+        return None;
+    }
+    let mean = diffs.iter().sum::<f64>() / n as f64;
+    let var = if n > 1 { diffs.iter().map(|d| (d - mean).powi(2)).sum::<f64>() / (n - 1) as f64 } else { f64::INFINITY };
+    Some(Paired { mean, half_width: t95(n - 1) * (var / n as f64).sqrt(), trips: n })
+}
+
+/// Every pair of drivers: the true paired difference and each profile's,
+/// with intervals, and whether the profile ranks the pair right. A pair
+/// counts only when the true difference is beyond the noise; a profile ranks
+/// it right when its own interval excludes 0 on the same side. A profile
+/// that does not depend on the driver (the PID's) has no difference, so it
+/// never ranks a pair right.
+fn paired_report(rows: &[TripEval]) -> String {
+    let drivers: Vec<&str> = rows.iter().map(|r| r.driver.as_str()).collect::<std::collections::BTreeSet<_>>().into_iter().collect();
+    let profiles = ["personalized", "autoregressive", "crossfade", "generic", "pid"];
+    let mut md = String::from("\nPaired over the test trips both drivers drove: Wh/km of the first minus the second, mean and 95 % interval (Student's t over the per-trip differences). ");
+    md.push_str("A pair counts when the true interval excludes 0; a profile ranks it right when its interval excludes 0 on the same side.\n\n");
+    let _ = writeln!(md, "| pair | trips | true | {} |", profiles.join(" | "));
+    let _ = writeln!(md, "|---|---|---|{}", "---|".repeat(profiles.len()));
+    let mut right = vec![0usize; profiles.len()];
+    let mut decisive = 0usize;
+    for (i, a) in drivers.iter().enumerate() {
+        for b in &drivers[i + 1..] {
+            let Some(t) = paired(rows, a, b, "true") else { continue };
+            let fmt = |p: &Paired| format!("{:+.1} ± {:.1}", p.mean, p.half_width);
+            let mut line = format!("| {a} − {b} | {} | {}{} |", t.trips, fmt(&t), if t.sign() == 0 { " (no difference)" } else { "" });
+            decisive += usize::from(t.sign() != 0);
+            for (k, prof) in profiles.iter().enumerate() {
+                let Some(q) = paired(rows, a, b, prof) else {
+                    line.push_str(" – |");
+                    continue;
+                };
+                let verdict = match (t.sign(), q.sign()) {
+                    (0, _) => "",
+                    (x, y) if x == y => {
+                        right[k] += 1;
+                        " right"
+                    }
+                    (_, 0) => " no difference",
+                    _ => " **wrong**",
+                };
+                let _ = write!(line, " {}{verdict} |", fmt(&q));
+            }
+            let _ = writeln!(md, "{line}");
+        }
+    }
+    let _ = writeln!(md);
+    for (k, prof) in profiles.iter().enumerate() {
+        let _ = writeln!(md, "- {prof}: ranks {} of {decisive} pairs right", right[k]);
+    }
     md
 }
 
@@ -357,4 +459,54 @@ pub fn table(rows: &[TripEval]) -> PolarsResult<DataFrame> {
 /// Re-exported for the CLI: load datasets.
 pub fn load(paths: &[std::path::PathBuf]) -> Result<Vec<Trip>, dataset::DataError> {
     dataset::load(paths)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(driver: &str, trip: &str, true_whk: f64, flat_whk: f64) -> TripEval {
+        let m = |w: f64| ProfileMetrics { wh_per_km: w, ..Default::default() };
+        let mut profiles = BTreeMap::new();
+        profiles.insert("true", m(true_whk));
+        profiles.insert("pid", m(flat_whk));
+        TripEval { driver: driver.into(), trip: trip.into(), profiles }
+    }
+
+    #[test]
+    fn differences_are_paired_over_common_trips_and_must_clear_the_noise() {
+        // Driver a uses 5 Wh/km more than b on each of 12 common routes,
+        // with ±1 of trip-to-trip wobble; routes vary by ±40 between them.
+        let mut rows = Vec::new();
+        for t in 0..12 {
+            let base = 150.0 + 40.0 * ((t * 7 % 5) as f64 - 2.0);
+            let wobble = if t % 2 == 0 { 1.0 } else { -1.0 };
+            rows.push(row("a", &format!("t{t}"), base + 5.0 + wobble, base));
+            rows.push(row("b", &format!("t{t}"), base, base));
+        }
+        // A trip only a drove does not count.
+        rows.push(row("a", "solo", 900.0, 900.0));
+        let d = paired(&rows, "a", "b", "true").unwrap();
+        assert_eq!(d.trips, 12);
+        assert!((d.mean - 5.0).abs() < 1e-9, "{d:?}");
+        assert!(d.half_width > 0.3 && d.half_width < 1.0, "{d:?}");
+        assert_eq!(d.sign(), 1);
+        assert_eq!(paired(&rows, "b", "a", "true").unwrap().sign(), -1);
+        // The same profile for both drivers: no difference, so it cannot rank.
+        let flat = paired(&rows, "a", "b", "pid").unwrap();
+        assert_eq!((flat.mean, flat.sign()), (0.0, 0));
+        // Unpaired, the route-to-route spread (±40) would swamp the 5.
+        assert!(paired(&rows, "a", "nobody", "true").is_none());
+        let md = paired_report(&rows);
+        assert!(md.contains("| a − b | 12 | +5.0 ±"), "{md}");
+        assert!(md.contains("- pid: ranks 0 of 1 pairs right"), "{md}");
+        // Noise larger than the difference: no decisive pair.
+        let noisy: Vec<TripEval> = (0..6)
+            .flat_map(|t| {
+                let w = if t % 2 == 0 { 30.0 } else { -28.0 };
+                [row("a", &format!("t{t}"), 150.0 + w, 0.0), row("b", &format!("t{t}"), 150.0, 0.0)]
+            })
+            .collect();
+        assert_eq!(paired(&noisy, "a", "b", "true").unwrap().sign(), 0);
+    }
 }
