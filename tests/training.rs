@@ -313,7 +313,7 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
     assert!(ok, "evaluate failed:\n{so}\n{se}");
     let text = std::fs::read_to_string(&md).unwrap();
     for d in ["calm", "aggressive"] {
-        for prof in ["true", "personalized", "autoregressive", "crossfade", "generic", "pid"] {
+        for prof in ["true", "recorded_time", "personalized", "autoregressive", "crossfade", "generic", "pid"] {
             assert!(text.contains(&format!("| {d} | {prof} |")), "{d}/{prof} missing:\n{text}");
         }
     }
@@ -323,6 +323,14 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
     let df = bev_batch::output::read_parquet(&table).unwrap();
     let whk = df.column("wh_per_km").unwrap().f64().unwrap().into_no_null_iter().collect::<Vec<_>>();
     assert!(whk.iter().all(|w| w.is_finite() && *w > 50.0 && *w < 400.0), "{whk:?}");
+    // In its recorded time the true trace also waits at red lights: the
+    // auxiliaries run meanwhile, so its Wh/km is higher than on the floored base.
+    let prof: Vec<String> = df.column("profile").unwrap().str().unwrap().iter().map(|s| s.unwrap_or("").to_string()).collect();
+    let mean_of = |name: &str| {
+        let v: Vec<f64> = prof.iter().zip(&whk).filter(|(p, _)| p.as_str() == name).map(|(_, w)| *w).collect();
+        v.iter().sum::<f64>() / v.len() as f64
+    };
+    assert!(mean_of("recorded_time") > mean_of("true"), "recorded {} vs floored {}", mean_of("recorded_time"), mean_of("true"));
     // Smoothness per trip and profile.
     for c in ["abs_accel_p95_mps2", "abs_jerk_p95_mps3"] {
         let x = df.column(c).unwrap().f64().unwrap().into_no_null_iter().collect::<Vec<_>>();

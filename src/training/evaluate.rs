@@ -14,7 +14,10 @@
 //! Every profile, the true one included, gets its time base from its speed
 //! on the grid (Δs / v̄ with the driver stage's floor), so Wh/km differences
 //! come from the speed profiles alone, not from how long a car stood at a
-//! red light (which no speed-over-distance model predicts).
+//! red light (which no speed-over-distance model predicts). The true trace
+//! is also evaluated in its own recorded time (`recorded_time`): the
+//! difference is the auxiliaries' energy while standing, which the floored
+//! base leaves out.
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -66,11 +69,13 @@ pub enum EvalError {
     Invalid(String),
 }
 
-/// The profiles compared: the recorded trace; the driver's model with the
+/// The profiles compared: the recorded trace (on the floored time base like
+/// every other profile, and in its own recorded time, standing at red
+/// lights included: `recorded_time`); the driver's model with the
 /// pipeline's driver-stage settings, then with `rollout: autoregressive`
 /// (past states from its own prediction) and with `seams: crossfade`
 /// (windows crossfaded at their seams); the generic model; the PID profile.
-pub const PROFILES: [&str; 6] = ["true", "personalized", "autoregressive", "crossfade", "generic", "pid"];
+pub const PROFILES: [&str; 7] = ["true", "recorded_time", "personalized", "autoregressive", "crossfade", "generic", "pid"];
 
 /// Energy of a speed profile on a trip's grid, through the pipeline's
 /// `kinematics` and `energy` stages with `profile: predicted`.
@@ -183,8 +188,21 @@ pub fn evaluate(
                 let it = r.as_ref().map_err(|e| EvalError::Invalid(format!("trip {}: {e}", t.trip)))?;
                 it.f64s(PREDICTED, "speed_mps").map_err(|e| EvalError::Invalid(e.to_string()))
             };
-            let series: [(&'static str, Vec<f64>, Option<Vec<f64>>); 6] = [
+            let recorded = t.item.f64s(GRID, "time_true_s").map_err(|e| EvalError::Invalid(format!("trip {}: {e}", t.trip)))?;
+            // Recorded time from the trip's start; where the interpolation gives
+            // two metres the same time (before the first sample's projection),
+            // the metre is crossed at its floored-base pace instead.
+            let d = t.item.f64s(GRID, "distance_m").map_err(|e| EvalError::Invalid(e.to_string()))?;
+            let (_, floored) = accel_and_time(&d, &t.v_true_mps, params.v_floor_mps);
+            let mut recorded_t = vec![0.0; recorded.len()];
+            for m in 1..recorded.len() {
+                let dt = recorded[m] - recorded[m - 1];
+                recorded_t[m] = recorded_t[m - 1] + if dt > 1e-6 { dt } else { floored[m] - floored[m - 1] };
+            }
+            let recorded = recorded_t;
+            let series: [(&'static str, Vec<f64>, Option<Vec<f64>>); 7] = [
                 ("true", t.v_true_mps.clone(), None),
+                ("recorded_time", t.v_true_mps.clone(), Some(recorded)),
                 ("personalized", pred(&own[k])?, None),
                 ("autoregressive", pred(&own_ar[k])?, None),
                 ("crossfade", pred(&own_xf[k])?, None),
@@ -282,10 +300,12 @@ pub fn report(rows: &[TripEval], header: &str) -> String {
             let x = m[name];
             let (mae, rmse, err) = if name == "true" {
                 ("–".into(), "–".into(), "–".into())
+            } else if name == "recorded_time" {
+                ("–".into(), "–".into(), format!("{:+.1} %", x[3]))
             } else {
                 (format!("{:.2}", x[0]), format!("{:.2}", x[1]), format!("{:+.1} %", x[3]))
             };
-            let vs = |k: usize| if name == "true" { String::new() } else { format!(" ({:+.0} %)", (x[k] / m["true"][k] - 1.0) * 100.0) };
+            let vs = |k: usize| if name == "true" || name == "recorded_time" { String::new() } else { format!(" ({:+.0} %)", (x[k] / m["true"][k] - 1.0) * 100.0) };
             let _ = writeln!(
                 md,
                 "| {d} | {name} | {n} | {mae} | {rmse} | {:.1} | {err} | {:.1} | {:.0} % | {:.2}{} | {:.2}{} |",
@@ -302,7 +322,8 @@ pub fn report(rows: &[TripEval], header: &str) -> String {
     let _ = writeln!(md);
     let _ = writeln!(
         md,
-        "`autoregressive`: the personalized model with `rollout: autoregressive` (past states from its own prediction); \
+        "`recorded_time`: the true trace in its own recorded time (standing at red lights included; `Wh/km vs true`: what the floored time base leaves out). \
+         `autoregressive`: the personalized model with `rollout: autoregressive` (past states from its own prediction); \
          `crossfade`: with `seams: crossfade` (windows crossfaded at their seams). p95 |a| and |jerk| in time, against the true trace's in brackets.\n"
     );
     let truth = ranking(&s, "true");
