@@ -7,11 +7,13 @@
 //! - [`windows`]: stride-s windows on the 1 m grid and stitching.
 //! - [`batch`]: windows of many routes gathered into batched calls.
 //! - [`filter`]: first-order Butterworth, zero-phase forward–backward.
+//! - [`stops`]: a driver's stop/pass behaviour at signals, learned and drawn.
 
 pub mod batch;
 pub mod contract;
 pub mod filter;
 pub mod model;
+pub mod stops;
 pub mod windows;
 
 use std::path::PathBuf;

@@ -27,7 +27,7 @@ use polars::prelude::*;
 use super::dataset::{self, Split, Trip};
 use crate::config::Pipeline;
 use crate::driver::batch::accel_and_time;
-use crate::driver::DriverModel;
+use crate::driver::{stops, DriverModel};
 use crate::frames::ItemData;
 use crate::stages::driver::{run_batched, DriverParams, PREDICTED};
 use crate::stages::features::GRID;
@@ -61,6 +61,9 @@ pub struct TripEval {
     pub trip: String,
     /// One of [`PROFILES`].
     pub profiles: BTreeMap<&'static str, ProfileMetrics>,
+    /// The driver's stop behaviour, learned from their training trips (the
+    /// same for each of their rows; `None`: no signal in them).
+    pub stops: Option<stops::StopBehaviour>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -75,7 +78,7 @@ pub enum EvalError {
 /// pipeline's driver-stage settings, then with `rollout: autoregressive`
 /// (past states from its own prediction) and with `seams: crossfade`
 /// (windows crossfaded at their seams); the generic model; the PID profile.
-pub const PROFILES: [&str; 7] = ["true", "recorded_time", "personalized", "autoregressive", "crossfade", "generic", "pid"];
+pub const PROFILES: [&str; 8] = ["true", "recorded_time", "personalized", "autoregressive", "crossfade", "stops", "generic", "pid"];
 
 /// Energy of a speed profile on a trip's grid, through the pipeline's
 /// `kinematics` and `energy` stages with `profile: predicted`.
@@ -149,8 +152,23 @@ fn metrics(v: &[f64], truth: &[f64], from: usize, signals: &[usize]) -> ProfileM
 
 /// Signal positions: the first metre of each run of `traffic_signal`.
 fn signals(item: &ItemData) -> Vec<usize> {
-    let s = item.bools(GRID, "traffic_signal").unwrap_or_default();
-    (0..s.len()).filter(|&i| s[i] && (i == 0 || !s[i - 1])).collect()
+    stops::signal_metres(&item.bools(GRID, "traffic_signal").unwrap_or_default())
+}
+
+/// A trip's recorded time at each metre, from its start. Where the
+/// interpolation gives two metres the same time (before the first sample's
+/// projection) the metre is crossed at its floored-base pace instead.
+fn recorded_time(t: &Trip, v_floor_mps: f64) -> Result<Vec<f64>, EvalError> {
+    let bad = |e: crate::frames::FrameError| EvalError::Invalid(format!("trip {}: {e}", t.trip));
+    let recorded = t.item.f64s(GRID, "time_true_s").map_err(bad)?;
+    let d = t.item.f64s(GRID, "distance_m").map_err(bad)?;
+    let (_, floored) = accel_and_time(&d, &t.v_true_mps, v_floor_mps);
+    let mut out = vec![0.0; recorded.len()];
+    for m in 1..recorded.len() {
+        let dt = recorded[m] - recorded[m - 1];
+        out[m] = out[m - 1] + if dt > 1e-6 { dt } else { floored[m] - floored[m - 1] };
+    }
+    Ok(out)
 }
 
 /// Evaluate every test trip of the drivers the pipeline names. `models`
@@ -172,6 +190,12 @@ pub fn evaluate(
             tracing::warn!("no test trips of driver `{driver}` in the data; not evaluated");
             continue;
         }
+        // The driver's stop behaviour, from their training trips only.
+        let mut learned = Vec::new();
+        for t in trips.iter().filter(|t| &t.driver == driver && t.split == Split::Train) {
+            learned.push((t.v_true_mps.clone(), t.item.bools(GRID, "traffic_signal").unwrap_or_default(), recorded_time(t, params.v_floor_mps)?));
+        }
+        let behaviour = stops::learn(&learned.iter().map(|(v, s, t)| stops::Recorded { v_mps: v, traffic_signal: s, time_s: t }).collect::<Vec<_>>());
         let items: Vec<&ItemData> = test.iter().map(|t| &t.item).collect();
         let (own, _) = run_batched(params, model, &items);
         let ar = DriverParams { rollout: crate::driver::batch::Rollout::Autoregressive, ..params.clone() };
@@ -188,24 +212,30 @@ pub fn evaluate(
                 let it = r.as_ref().map_err(|e| EvalError::Invalid(format!("trip {}: {e}", t.trip)))?;
                 it.f64s(PREDICTED, "speed_mps").map_err(|e| EvalError::Invalid(e.to_string()))
             };
-            let recorded = t.item.f64s(GRID, "time_true_s").map_err(|e| EvalError::Invalid(format!("trip {}: {e}", t.trip)))?;
-            // Recorded time from the trip's start; where the interpolation gives
-            // two metres the same time (before the first sample's projection),
-            // the metre is crossed at its floored-base pace instead.
+            let recorded = recorded_time(t, params.v_floor_mps)?;
+            // The crossfaded profile with the driver's stops drawn per signal
+            // and their standing time in its time base.
+            let mut with_stops = pred(&own_xf[k])?;
             let d = t.item.f64s(GRID, "distance_m").map_err(|e| EvalError::Invalid(e.to_string()))?;
-            let (_, floored) = accel_and_time(&d, &t.v_true_mps, params.v_floor_mps);
-            let mut recorded_t = vec![0.0; recorded.len()];
-            for m in 1..recorded.len() {
-                let dt = recorded[m] - recorded[m - 1];
-                recorded_t[m] = recorded_t[m - 1] + if dt > 1e-6 { dt } else { floored[m] - floored[m - 1] };
-            }
-            let recorded = recorded_t;
-            let series: [(&'static str, Vec<f64>, Option<Vec<f64>>); 7] = [
+            let stops_time = behaviour.as_ref().map(|b| {
+                let first = (t.item.f64s(GRID, "lat").unwrap_or_default(), t.item.f64s(GRID, "lon").unwrap_or_default());
+                let at = (first.0.first().copied().unwrap_or(0.0), first.1.first().copied().unwrap_or(0.0));
+                let (standing, _) = stops::apply(&mut with_stops, &sig, b, stops::seed(driver, d.len(), at));
+                let (_, mut time) = accel_and_time(&d, &with_stops, params.v_floor_mps);
+                let mut waited = 0.0;
+                for (t, w) in time.iter_mut().zip(&standing) {
+                    waited += w;
+                    *t += waited;
+                }
+                time
+            });
+            let series: [(&'static str, Vec<f64>, Option<Vec<f64>>); 8] = [
                 ("true", t.v_true_mps.clone(), None),
                 ("recorded_time", t.v_true_mps.clone(), Some(recorded)),
                 ("personalized", pred(&own[k])?, None),
                 ("autoregressive", pred(&own_ar[k])?, None),
                 ("crossfade", pred(&own_xf[k])?, None),
+                ("stops", with_stops, stops_time),
                 ("generic", pred(&gen[k])?, None),
                 ("pid", pid, None),
             ];
@@ -214,7 +244,7 @@ pub fn evaluate(
                 m.wh_per_km = energy_of(p, &t.item, &v, time, &ctx).map_err(|e| EvalError::Invalid(format!("trip {}: {e}", t.trip)))?;
                 profiles.insert(name, m);
             }
-            out.push(TripEval { driver: driver.clone(), trip: t.trip.clone(), profiles });
+            out.push(TripEval { driver: driver.clone(), trip: t.trip.clone(), profiles, stops: behaviour.clone() });
         }
     }
     if out.is_empty() {
@@ -238,6 +268,17 @@ fn mean(xs: impl Iterator<Item = f64>) -> f64 {
         f64::NAN
     } else {
         s / n as f64
+    }
+}
+
+/// What a profile's Wh/km is compared with: the true trace on the same time
+/// base — its recorded time for `stops`, whose time base has the driver's
+/// standing time in it, the floored base for the others.
+pub fn reference_of(profile: &str) -> &'static str {
+    if profile == "stops" {
+        "recorded_time"
+    } else {
+        "true"
     }
 }
 
@@ -268,7 +309,10 @@ pub fn summarize(rows: &[TripEval]) -> BTreeMap<String, BTreeMap<&'static str, [
                     // RMSE over all metres of all trips.
                     (ms.iter().map(|m| m.rmse_kph.powi(2) * m.metres as f64).sum::<f64>() / ms.iter().map(|m| m.metres as f64).sum::<f64>().max(1.0)).sqrt(),
                     whk,
-                    mean(rs.iter().map(|r| (r.profiles[name].wh_per_km - r.profiles["true"].wh_per_km) / r.profiles["true"].wh_per_km * 100.0)),
+                    mean(rs.iter().map(|r| {
+                        let reference = r.profiles[reference_of(name)].wh_per_km;
+                        (r.profiles[name].wh_per_km - reference) / reference * 100.0
+                    })),
                     mean(sig.iter().cloned()),
                     if sig.is_empty() { f64::NAN } else { sig.iter().filter(|&&x| x < STOPPED_KPH).count() as f64 / sig.len() as f64 },
                     quantile(ms.iter().flat_map(|m| m.abs_a.iter().copied()).collect(), 0.95),
@@ -324,11 +368,33 @@ pub fn report(rows: &[TripEval], header: &str) -> String {
         md,
         "`recorded_time`: the true trace in its own recorded time (standing at red lights included; `Wh/km vs true`: what the floored time base leaves out). \
          `autoregressive`: the personalized model with `rollout: autoregressive` (past states from its own prediction); \
-         `crossfade`: with `seams: crossfade` (windows crossfaded at their seams). p95 |a| and |jerk| in time, against the true trace's in brackets.\n"
+         `crossfade`: with `seams: crossfade` (windows crossfaded at their seams). \
+         `stops`: the crossfaded profile with the driver's stops drawn at each signal (seeded; the stop share, braking, pulling away and standing time \
+         learned from their training trips) and their standing time in its time base; its `Wh/km vs true` is against `recorded_time`. \
+         p95 |a| and |jerk| in time, against the true trace's in brackets.\n"
     );
+    for (d, b) in rows.iter().map(|r| (&r.driver, &r.stops)).collect::<BTreeMap<_, _>>() {
+        match b {
+            Some(b) => {
+                let _ = writeln!(
+                    md,
+                    "- {d}, learned from the training trips: stops at {:.0} % of {} signals, brakes into a stop at {:.2} m/s², pulls away at {:.2} m/s², stands {:.1} s per stop.",
+                    b.stop_share * 100.0,
+                    b.signals,
+                    b.decel_mps2,
+                    b.accel_mps2,
+                    b.dwell_s
+                );
+            }
+            None => {
+                let _ = writeln!(md, "- {d}: no signal in the training trips; `stops` is the crossfaded profile as it is.");
+            }
+        }
+    }
+    let _ = writeln!(md);
     let truth = ranking(&s, "true");
     let _ = writeln!(md, "Drivers by true Wh/km (lowest first): {}.", truth.join(" < "));
-    for name in ["personalized", "autoregressive", "crossfade", "generic", "pid"] {
+    for name in ["personalized", "autoregressive", "crossfade", "stops", "generic", "pid"] {
         let r = ranking(&s, name);
         let _ = writeln!(
             md,
@@ -403,7 +469,7 @@ pub fn paired(rows: &[TripEval], a: &str, b: &str, profile: &str) -> Option<Pair
 /// never ranks a pair right.
 fn paired_report(rows: &[TripEval]) -> String {
     let drivers: Vec<&str> = rows.iter().map(|r| r.driver.as_str()).collect::<std::collections::BTreeSet<_>>().into_iter().collect();
-    let profiles = ["personalized", "autoregressive", "crossfade", "generic", "pid"];
+    let profiles = ["personalized", "autoregressive", "crossfade", "stops", "generic", "pid"];
     let mut md = String::from("\nPaired over the test trips both drivers drove: Wh/km of the first minus the second, mean and 95 % interval (Student's t over the per-trip differences). ");
     md.push_str("A pair counts when the true interval excludes 0; a profile ranks it right when its interval excludes 0 on the same side.\n\n");
     let _ = writeln!(md, "| pair | trips | true | {} |", profiles.join(" | "));
@@ -491,7 +557,7 @@ mod tests {
         let mut profiles = BTreeMap::new();
         profiles.insert("true", m(true_whk));
         profiles.insert("pid", m(flat_whk));
-        TripEval { driver: driver.into(), trip: trip.into(), profiles }
+        TripEval { driver: driver.into(), trip: trip.into(), profiles, stops: None }
     }
 
     #[test]

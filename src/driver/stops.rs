@@ -1,0 +1,239 @@
+//! Stops at traffic signals as what they are: a stop or a pass.
+//!
+//! A signal's phase is in no model input, so a least-squares driver model
+//! predicts the mean of "stop" and "go" there — a rolling slowdown no
+//! driver does, and the energy of neither. Instead each driver's stop
+//! behaviour is learned from their recorded trips ([`learn`]): the share of
+//! signals they stop at, how hard they brake into and pull away from a stop,
+//! and how long they stand. A profile then gets, per signal, a seeded draw
+//! (stop with that share, [`apply`]): at a stop the speed follows the
+//! driver's braking and pulling-away envelopes down to 0 and back to the
+//! model's profile, and the driver's mean standing time goes into the time
+//! base (the auxiliaries run while the car waits).
+//!
+//! Pure functions of per-metre columns on the 1 m grid (`v` in m/s).
+
+use serde::{Deserialize, Serialize};
+
+/// A signal counts as stopped at when the speed within this many metres of
+/// it drops below [`STOPPED_MPS`].
+pub const STOP_RADIUS_M: usize = 15;
+/// Below this a recorded car is standing, m/s.
+pub const STOPPED_MPS: f64 = 1.0;
+/// Distances from the stop metre over which braking and pulling away are
+/// measured (v² = 2·a·d), m.
+const ENVELOPE_M: std::ops::RangeInclusive<usize> = 5..=30;
+
+/// One driver's behaviour at traffic signals, learned from their trips.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StopBehaviour {
+    /// Signals seen in the trips it was learned from.
+    pub signals: usize,
+    /// Share of them the driver stopped at.
+    pub stop_share: f64,
+    /// Braking into a stop, m/s² (median of v²/2d over 5–30 m before it).
+    pub decel_mps2: f64,
+    /// Pulling away from it, m/s² (the same over 5–30 m after it).
+    pub accel_mps2: f64,
+    /// Mean standing time per stop, s (recorded time beyond what crossing
+    /// the metres around the stop at 0.5 m/s would take).
+    pub dwell_s: f64,
+}
+
+/// The first metre of each run of `traffic_signal`.
+pub fn signal_metres(signal: &[bool]) -> Vec<usize> {
+    (0..signal.len()).filter(|&i| signal[i] && (i == 0 || !signal[i - 1])).collect()
+}
+
+/// The metre of least speed within [`STOP_RADIUS_M`] of `at`, if the speed
+/// there is below [`STOPPED_MPS`].
+fn stop_near(v: &[f64], at: usize) -> Option<usize> {
+    let (lo, hi) = (at.saturating_sub(STOP_RADIUS_M), (at + STOP_RADIUS_M).min(v.len().saturating_sub(1)));
+    let m = (lo..=hi).min_by(|&a, &b| v[a].total_cmp(&v[b]))?;
+    (v[m] < STOPPED_MPS).then_some(m)
+}
+
+fn median(mut x: Vec<f64>) -> Option<f64> {
+    x.retain(|v| v.is_finite());
+    if x.is_empty() {
+        return None;
+    }
+    x.sort_by(f64::total_cmp);
+    Some(x[x.len() / 2])
+}
+
+/// One recorded trip on the grid: speed (m/s), signal flags, recorded time (s).
+pub struct Recorded<'a> {
+    pub v_mps: &'a [f64],
+    pub traffic_signal: &'a [bool],
+    pub time_s: &'a [f64],
+}
+
+/// Learn a driver's stop behaviour from their trips; `None` when they passed
+/// no signal. A signal within [`STOP_RADIUS_M`] of a trip's start or end is
+/// left out (the car starts or ends its trip there, whatever the light).
+pub fn learn(trips: &[Recorded<'_>]) -> Option<StopBehaviour> {
+    let (mut signals, mut stops) = (0usize, 0usize);
+    let (mut dec, mut acc, mut dwell) = (Vec::new(), Vec::new(), Vec::new());
+    for t in trips {
+        let n = t.v_mps.len();
+        for at in signal_metres(t.traffic_signal) {
+            if at < STOP_RADIUS_M || at + STOP_RADIUS_M >= n {
+                continue;
+            }
+            signals += 1;
+            let Some(m) = stop_near(t.v_mps, at) else { continue };
+            stops += 1;
+            for d in ENVELOPE_M {
+                if m >= d {
+                    dec.push(t.v_mps[m - d].powi(2) / (2.0 * d as f64));
+                }
+                if m + d < n {
+                    acc.push(t.v_mps[m + d].powi(2) / (2.0 * d as f64));
+                }
+            }
+            let (lo, hi) = (m.saturating_sub(STOP_RADIUS_M), (m + STOP_RADIUS_M).min(n - 1));
+            let pace: f64 = (lo + 1..=hi).map(|k| 1.0 / (0.5 * (t.v_mps[k] + t.v_mps[k - 1])).max(0.5)).sum();
+            dwell.push((t.time_s[hi] - t.time_s[lo] - pace).max(0.0));
+        }
+    }
+    if signals == 0 {
+        return None;
+    }
+    Some(StopBehaviour {
+        signals,
+        stop_share: stops as f64 / signals as f64,
+        decel_mps2: median(dec).unwrap_or(1.5),
+        accel_mps2: median(acc).unwrap_or(1.5),
+        dwell_s: if dwell.is_empty() { 0.0 } else { dwell.iter().sum::<f64>() / dwell.len() as f64 },
+    })
+}
+
+/// A uniform number in [0, 1) from `seed` and `k` (SplitMix64): the same
+/// draw for the same route, driver and signal, whatever the batch or thread.
+pub fn draw(seed: u64, k: u64) -> f64 {
+    let mut z = seed.wrapping_add(k.wrapping_add(1).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^= z >> 31;
+    (z >> 11) as f64 / (1u64 << 53) as f64
+}
+
+/// Stop at each signal of `signals` whose draw falls below the driver's
+/// share: the speed is capped by √(2·decel·d) before the signal and
+/// √(2·accel·d) after it (0 at the signal), and the driver's dwell is added
+/// as standing time at that metre. Returns the standing time per metre (s)
+/// and how many signals were stopped at. Signals within the first or last
+/// few metres are left as they are.
+pub fn apply(v: &mut [f64], signals: &[usize], b: &StopBehaviour, seed: u64) -> (Vec<f64>, usize) {
+    let n = v.len();
+    let mut standing = vec![0.0; n];
+    let mut stopped = 0;
+    for (k, &at) in signals.iter().enumerate() {
+        if at == 0 || at + 1 >= n || draw(seed, k as u64) >= b.stop_share {
+            continue;
+        }
+        stopped += 1;
+        v[at] = 0.0;
+        for m in (0..at).rev() {
+            let cap = (2.0 * b.decel_mps2 * (at - m) as f64).sqrt();
+            if v[m] <= cap {
+                break;
+            }
+            v[m] = cap;
+        }
+        for m in at + 1..n {
+            let cap = (2.0 * b.accel_mps2 * (m - at) as f64).sqrt();
+            if v[m] <= cap {
+                break;
+            }
+            v[m] = cap;
+        }
+        standing[at] += b.dwell_s;
+    }
+    (standing, stopped)
+}
+
+/// A seed for one route and driver: from the driver id and the route's
+/// grid (its length and first point), so it does not depend on plan order.
+pub fn seed(driver: &str, n: usize, first: (f64, f64)) -> u64 {
+    use sha2::Digest;
+    let h = sha2::Sha256::digest(format!("{driver}|{n}|{:.7}|{:.7}", first.0, first.1).as_bytes());
+    u64::from_le_bytes(h[..8].try_into().unwrap_or([0; 8]))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// 300 m at 12 m/s with a signal at metre 150; `stop`: the car brakes at
+    /// 2 m/s² into it, waits 30 s and pulls away at 1 m/s².
+    fn trip(stop: bool) -> (Vec<f64>, Vec<bool>, Vec<f64>) {
+        let n = 300;
+        let v: Vec<f64> = (0..n)
+            .map(|m| {
+                if !stop {
+                    12.0
+                } else if m <= 150 {
+                    (2.0 * 2.0 * (150 - m) as f64).sqrt().min(12.0)
+                } else {
+                    (2.0 * 1.0 * (m - 150) as f64).sqrt().min(12.0)
+                }
+            })
+            .collect();
+        let sig: Vec<bool> = (0..n).map(|m| (150..153).contains(&m)).collect();
+        let mut t = vec![0.0; n];
+        for m in 1..n {
+            t[m] = t[m - 1] + 1.0 / (0.5 * (v[m] + v[m - 1])).max(0.5) + if m == 151 { 30.0 } else { 0.0 };
+        }
+        (v, sig, t)
+    }
+
+    #[test]
+    fn behaviour_is_learned_from_stops_and_passes() {
+        let trips: Vec<_> = [true, false, false, true, false].iter().map(|&s| trip(s)).collect();
+        let rec: Vec<Recorded> = trips.iter().map(|(v, s, t)| Recorded { v_mps: v, traffic_signal: s, time_s: t }).collect();
+        let b = learn(&rec).unwrap();
+        assert_eq!(b.signals, 5);
+        assert!((b.stop_share - 0.4).abs() < 1e-12);
+        assert!((b.decel_mps2 - 2.0).abs() < 0.05, "{b:?}");
+        assert!((b.accel_mps2 - 1.0).abs() < 0.05, "{b:?}");
+        assert!((b.dwell_s - 30.0).abs() < 0.5, "{b:?}");
+        assert!(learn(&[]).is_none());
+    }
+
+    #[test]
+    fn a_drawn_stop_brakes_to_zero_waits_and_pulls_away() {
+        let b = StopBehaviour { signals: 10, stop_share: 1.0, decel_mps2: 2.0, accel_mps2: 1.0, dwell_s: 25.0 };
+        let mut v = vec![12.0; 300];
+        let (standing, n) = apply(&mut v, &[150], &b, 7);
+        assert_eq!(n, 1);
+        assert_eq!(v[150], 0.0);
+        assert!((v[142] - (2.0f64 * 2.0 * 8.0).sqrt()).abs() < 1e-12);
+        assert!((v[158] - (2.0f64 * 1.0 * 8.0).sqrt()).abs() < 1e-12);
+        assert_eq!((v[100], v[250]), (12.0, 12.0), "beyond the envelopes the profile is kept");
+        assert_eq!(standing[150], 25.0);
+        assert_eq!(standing.iter().sum::<f64>(), 25.0);
+        // Never: the profile is untouched.
+        let never = StopBehaviour { stop_share: 0.0, ..b.clone() };
+        let mut w = vec![12.0; 300];
+        assert_eq!(apply(&mut w, &[150], &never, 7).1, 0);
+        assert!(w.iter().all(|&x| x == 12.0));
+    }
+
+    #[test]
+    fn draws_are_seeded_and_stop_at_the_share() {
+        let b = StopBehaviour { signals: 10, stop_share: 0.38, decel_mps2: 2.0, accel_mps2: 1.0, dwell_s: 0.0 };
+        let signals: Vec<usize> = (1..2000).map(|k| k * 50).collect();
+        let mut v = vec![10.0; 100_001];
+        let (_, n) = apply(&mut v, &signals, &b, 42);
+        let share = n as f64 / signals.len() as f64;
+        assert!((share - 0.38).abs() < 0.03, "{share}");
+        let mut w = vec![10.0; 100_001];
+        assert_eq!(apply(&mut w, &signals, &b, 42).1, n, "same seed, same stops");
+        assert_eq!(v, w);
+        assert_ne!(apply(&mut vec![10.0; 100_001], &signals, &b, 43).1, 0);
+        assert!((0..1000).all(|k| (0.0..1.0).contains(&draw(9, k))));
+    }
+}
