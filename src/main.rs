@@ -115,6 +115,8 @@ enum Command {
     Train(train_cmd::TrainArgs),
     /// Evaluate driver models on their drivers' held-out test trips.
     Evaluate(train_cmd::EvaluateArgs),
+    /// Learn drivers' stop behaviour at signals from their training trips into a model.
+    Stops(train_cmd::StopsArgs),
     /// Build and serve local Valhalla tiles.
     Valhalla {
         #[command(subcommand)]
@@ -250,6 +252,7 @@ fn main() -> ExitCode {
         Command::Ingest(a) => train_cmd::ingest_cmd(a),
         Command::Train(a) => train_cmd::train_cmd(a),
         Command::Evaluate(a) => train_cmd::evaluate_cmd(a),
+        Command::Stops(a) => train_cmd::stops_cmd(a),
         Command::Report { dir } => match bev_batch::output::fleet_report::write(&dir) {
             Ok(()) => {
                 println!("{}", dir.join("report.html").display());
@@ -424,6 +427,17 @@ fn model_cmd(files: &[PathBuf]) -> ExitCode {
                 }
                 if let Some(fl) = c.flops_per_window {
                     println!("  {:.1} MFLOP per window", fl / 1e6);
+                }
+                match &c.stops {
+                    Some(b) => println!(
+                        "  stops: at {:.0} % of {} signals, braking {:.2} m/s², pulling away {:.2} m/s², standing {:.1} s (`stops: drawn`)",
+                        b.stop_share * 100.0,
+                        b.signals,
+                        b.decel_mps2,
+                        b.accel_mps2,
+                        b.dwell_s
+                    ),
+                    None => println!("  stops: none learned (`stops: drawn` refuses it; `bev-batch stops` learns them)"),
                 }
                 if !c.training.is_empty() {
                     println!("  training: {}", c.training);

@@ -7,7 +7,7 @@ use std::process::ExitCode;
 use clap::Args;
 
 use bev_batch::config::load_pipeline;
-use bev_batch::training::{evaluate, ingest, recorded, train};
+use bev_batch::training::{dataset, evaluate, ingest, recorded, train};
 
 #[derive(Args)]
 pub struct IngestArgs {
@@ -103,6 +103,56 @@ pub struct EvaluateArgs {
     /// Evaluate these `DRIVER=MODEL` pairs instead of the pipeline's drivers.
     #[arg(long = "model", num_args = 1..)]
     models: Vec<String>,
+}
+
+#[derive(Args)]
+pub struct StopsArgs {
+    /// A model written by `bev-batch train`; its `bev_batch.stops` is set.
+    model: PathBuf,
+    /// Datasets written by `bev-batch ingest` (files, or directories of them).
+    #[arg(long, required = true, num_args = 1..)]
+    data: Vec<PathBuf>,
+    /// The drivers whose training trips it is learned from (default: all).
+    #[arg(long, num_args = 1..)]
+    drivers: Vec<String>,
+}
+
+/// Learn the drivers' behaviour at signals from their training trips and
+/// store it in the model (what `train` does for the models it writes).
+pub fn stops_cmd(a: StopsArgs) -> ExitCode {
+    let files = match data_files(&a.data) {
+        Ok(f) => f,
+        Err(e) => return fail(e),
+    };
+    let trips = match dataset::load(&files) {
+        Ok(t) => t,
+        Err(e) => return fail(e),
+    };
+    let train: Vec<&dataset::Trip> =
+        trips.iter().filter(|t| t.split == dataset::Split::Train && (a.drivers.is_empty() || a.drivers.contains(&t.driver))).collect();
+    if train.is_empty() {
+        return fail(format!("no training trips{} in the data", if a.drivers.is_empty() { String::new() } else { format!(" of {}", a.drivers.join(", ")) }));
+    }
+    let b = match dataset::learn_stops(&train, bev_batch::stages::driver::DriverParams::default().v_floor_mps) {
+        Ok(Some(b)) => b,
+        Ok(None) => return fail(format!("the {} training trips pass no traffic signal", train.len())),
+        Err(e) => return fail(e),
+    };
+    let json = serde_json::to_string(&b).unwrap_or_default();
+    if let Err(e) = bev_batch::training::export::set_metadata(&a.model, "bev_batch.stops", &json) {
+        return fail(e);
+    }
+    println!(
+        "{}: stops at {:.0} % of {} signals, brakes {:.2} m/s², pulls away {:.2} m/s², stands {:.1} s (from {} training trips)",
+        a.model.display(),
+        b.stop_share * 100.0,
+        b.signals,
+        b.decel_mps2,
+        b.accel_mps2,
+        b.dwell_s,
+        train.len()
+    );
+    ExitCode::SUCCESS
 }
 
 fn fail(msg: impl std::fmt::Display) -> ExitCode {

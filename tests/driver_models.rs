@@ -206,8 +206,15 @@ fn pipeline(dir: &Path) -> PathBuf {
 
 /// The same with driver `paper`'s model at `model` (relative to the repository).
 fn pipeline_with(dir: &Path, model: &str) -> PathBuf {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let r = root.display();
+    let r = Path::new(env!("CARGO_MANIFEST_DIR")).display().to_string();
+    let drivers = format!("  - {{id: paper, model: {r}/{model}}}\n  - {{id: hold, model: {r}/tests/fixtures/models/hold_last.onnx}}");
+    pipeline_yaml(dir, &drivers, "batch_size: 100")
+}
+
+/// The demo's stages on its urban route with `drivers` (YAML list lines)
+/// and `driver` (the driver stage's settings).
+fn pipeline_yaml(dir: &Path, drivers: &str, driver: &str) -> PathBuf {
+    let r = Path::new(env!("CARGO_MANIFEST_DIR")).display();
     let text = format!(
         r#"name: drivers_e2e
 output: {{dir: {out}}}
@@ -216,8 +223,7 @@ cache: {r}/data/cache
 sources:
   - {{id: demo, type: geojson, path: "{r}/data/routes/urban_helsinki.geojson"}}
 drivers:
-  - {{id: paper, model: {r}/{model}}}
-  - {{id: hold, model: {r}/tests/fixtures/models/hold_last.onnx}}
+{drivers}
 vehicles:
   - {{id: leaf, preset: nissan_leaf_2016}}
 stages:
@@ -226,7 +232,7 @@ stages:
   - {{id: pid, type: pid, after: [reference]}}
   - {{id: k_pid, type: kinematics, after: [pid], profile: pid}}
   - {{id: e_pid, type: energy, after: [k_pid], profile: pid}}
-  - {{id: driver, type: driver, after: [pid], batch_size: 100}}
+  - {{id: driver, type: driver, after: [pid], {driver}}}
   - {{id: k_pred, type: kinematics, after: [driver], profile: predicted}}
   - {{id: e_pred, type: energy, after: [k_pred], profile: predicted}}
 "#,
@@ -235,6 +241,55 @@ stages:
     let path = dir.join("p.yaml");
     std::fs::write(&path, text).unwrap();
     path
+}
+
+#[test]
+fn drawn_stops_stop_at_signals_stand_there_and_are_refused_without_a_learned_behaviour() {
+    use polars::prelude::*;
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).display().to_string();
+    let write = |dir: &Path, model: &str, stops: &str| -> PathBuf {
+        pipeline_yaml(dir, &format!("  - {{id: calm, model: {root}/{model}}}"), &format!("seams: crossfade, stops: {stops}"))
+    };
+    let run = |model: &str, stops: &str, jobs: usize| {
+        let dir = tempfile::tempdir().unwrap();
+        let p = bev_batch::config::load_pipeline(&write(dir.path(), model, stops)).unwrap();
+        let opts = bev_batch::pipeline::RunOptions { jobs: Some(jobs), ..Default::default() };
+        let rep = bev_batch::pipeline::run(&p, &opts);
+        let pred = rep.as_ref().ok().map(|_| {
+            let f = std::fs::File::open(dir.path().join("out/predictions/urban_helsinki+calm.parquet")).unwrap();
+            ParquetReader::new(f).finish().unwrap()
+        });
+        (rep, pred, dir)
+    };
+    let col = |df: &DataFrame, c: &str| df.column(c).unwrap().f64().unwrap().into_no_null_iter().collect::<Vec<f64>>();
+    let (plain, plain_pred, _d1) = run("models/sumo_calm.onnx", "model", 2);
+    let (drawn, drawn_pred, _d2) = run("models/sumo_calm.onnx", "drawn", 2);
+    let (again, again_pred, _d3) = run("models/sumo_calm.onnx", "drawn", 1);
+    let (plain, drawn, again) = (plain.unwrap(), drawn.unwrap(), again.unwrap());
+    let (plain_pred, drawn_pred, again_pred) = (plain_pred.unwrap(), drawn_pred.unwrap(), again_pred.unwrap());
+    assert_eq!(col(&drawn_pred, "v_pred_mps"), col(&again_pred, "v_pred_mps"), "seeded: the same stops whatever the workers");
+    let standing = col(&drawn_pred, "standing_s");
+    let stops = standing.iter().filter(|&&w| w > 0.0).count();
+    assert!(stops >= 1, "the calm driver stops at some of the demo route's signals");
+    assert!(col(&plain_pred, "standing_s").iter().all(|&w| w == 0.0));
+    let v = col(&drawn_pred, "v_pred_mps");
+    for (m, w) in standing.iter().enumerate() {
+        if *w > 0.0 {
+            assert_eq!(v[m], 0.0, "a drawn stop is a standstill at metre {m}");
+            assert!((w - 24.3).abs() < 0.1, "the calm driver's learned standing time: {w}");
+        }
+    }
+    let (t_plain, t_drawn) = (col(&plain_pred, "time_s"), col(&drawn_pred, "time_s"));
+    assert!(t_drawn.last().unwrap() - t_plain.last().unwrap() > standing.iter().sum::<f64>(), "standing time is in the time base");
+    let whkm = |r: &bev_batch::pipeline::RunReport| {
+        r.rows.iter().filter(|x| x.profile.as_deref() == Some("predicted")).find_map(|x| x.summary.as_ref()?.wh_per_km).unwrap()
+    };
+    assert!(whkm(&drawn) > whkm(&plain), "stopping and waiting cost energy: {} vs {}", whkm(&drawn), whkm(&plain));
+    assert_eq!(whkm(&drawn), whkm(&again));
+    // The analytic persona has learned no stops: refused, naming the file.
+    let (refused, _, _d4) = run("models/calm.onnx", "drawn", 1);
+    let e = format!("{:?}", refused.err().expect("refused"));
+    assert!(e.contains("calm.onnx") && e.contains("bev_batch.stops") && e.contains("bev-batch stops"), "{e}");
 }
 
 #[test]

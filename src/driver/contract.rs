@@ -88,6 +88,9 @@ pub struct Contract {
     pub training: String,
     /// Informational: multiply-adds × 2 per window, when the builder declared it.
     pub flops_per_window: Option<f64>,
+    /// `bev_batch.stops`: the driver's behaviour at signals, learned from
+    /// their trips (what the driver stage's `stops: drawn` draws from).
+    pub stops: Option<crate::driver::stops::StopBehaviour>,
 }
 
 impl Contract {
@@ -200,6 +203,19 @@ impl Contract {
         }
         let speed_scale = past_scales[0].unwrap_or(Scale { mean: 0.0, std: 1.0 });
         let flops_per_window = meta.get("bev_batch.flops_per_window").and_then(|s| s.parse().ok());
+        let stops = match meta.get("bev_batch.stops").map(|s| serde_json::from_str::<crate::driver::stops::StopBehaviour>(s)) {
+            None => None,
+            Some(Ok(b)) => {
+                errs.extend(b.check().into_iter().map(|e| format!("`bev_batch.stops`: {e}")));
+                Some(b)
+            }
+            Some(Err(e)) => {
+                errs.push(format!(
+                    "`bev_batch.stops`: expected JSON {{\"signals\", \"stop_share\", \"decel_mps2\", \"accel_mps2\", \"dwell_s\"}}: {e}"
+                ));
+                None
+            }
+        };
         if !errs.is_empty() {
             return Err(errs);
         }
@@ -214,6 +230,7 @@ impl Contract {
             kind: meta.get("bev_batch.kind").cloned().unwrap_or_else(|| "learned".into()),
             training: meta.get("bev_batch.training").cloned().unwrap_or_default(),
             flops_per_window,
+            stops,
         })
     }
 }
@@ -245,6 +262,21 @@ mod tests {
         assert_eq!((c.past_m, c.future_m, c.stride_m, c.n_past()), (50, 100, 10, 4));
         assert_eq!(c.past_scales[3], None, "traffic_signal is categorical");
         assert_eq!(c.speed_scale, Scale { mean: 8.0, std: 4.0 });
+    }
+
+    #[test]
+    fn reads_the_stop_behaviour_and_refuses_a_bad_one() {
+        let mut m = meta();
+        assert_eq!(Contract::from_metadata(&m).unwrap().stops, None);
+        m.insert("bev_batch.stops".into(), r#"{"signals":40,"stop_share":0.35,"decel_mps2":1.6,"accel_mps2":1.3,"dwell_s":24.0}"#.into());
+        let b = Contract::from_metadata(&m).unwrap().stops.unwrap();
+        assert_eq!((b.signals, b.stop_share, b.dwell_s), (40, 0.35, 24.0));
+        m.insert("bev_batch.stops".into(), r#"{"signals":40,"stop_share":1.35,"decel_mps2":0,"accel_mps2":1.3,"dwell_s":24.0}"#.into());
+        let e = Contract::from_metadata(&m).unwrap_err().join("\n");
+        assert!(e.contains("`bev_batch.stops`: stop_share") && e.contains("decel_mps2"), "{e}");
+        m.insert("bev_batch.stops".into(), "{\"share\": 1}".into());
+        let e = Contract::from_metadata(&m).unwrap_err().join("\n");
+        assert!(e.contains("`bev_batch.stops`: expected JSON"), "{e}");
     }
 
     #[test]

@@ -41,20 +41,25 @@ pub fn load_models(
     p: &crate::config::Pipeline,
     intra_threads: usize,
 ) -> Result<Vec<Option<std::sync::Arc<DriverModel>>>, Vec<DriverError>> {
-    let runtime = p
-        .stages
-        .iter()
-        .find_map(|s| match &s.config {
-            crate::stages::StageConfig::Driver(dp) => Some(dp.runtime),
-            _ => None,
-        })
-        .unwrap_or_default();
+    let params = p.stages.iter().find_map(|s| match &s.config {
+        crate::stages::StageConfig::Driver(dp) => Some(dp.clone()),
+        _ => None,
+    });
+    let runtime = params.as_ref().map(|dp| dp.runtime).unwrap_or_default();
+    let drawn = params.is_some_and(|dp| dp.stops == crate::stages::driver::StopsMode::Drawn);
     let mut out = Vec::new();
     let mut errs = Vec::new();
     for d in &p.drivers {
         match &d.model {
             None => out.push(None),
             Some(path) => match DriverModel::load_with(path, intra_threads, runtime) {
+                Ok(m) if drawn && m.contract.stops.is_none() => {
+                    out.push(None);
+                    errs.push(DriverError::Contract {
+                        path: path.clone(),
+                        problems: vec!["the driver stage has `stops: drawn`, but the model has no `bev_batch.stops` (learn it from the driver's trips with `bev-batch stops MODEL --data DIR`)".into()],
+                    });
+                }
                 Ok(m) => out.push(Some(std::sync::Arc::new(m))),
                 Err(e) => {
                     out.push(None);

@@ -41,6 +41,25 @@ pub struct StopBehaviour {
     pub dwell_s: f64,
 }
 
+impl StopBehaviour {
+    /// What is out of range, each as a sentence.
+    pub fn check(&self) -> Vec<String> {
+        let mut e = Vec::new();
+        if !(0.0..=1.0).contains(&self.stop_share) {
+            e.push(format!("stop_share {} is not a share (0–1)", self.stop_share));
+        }
+        for (name, x) in [("decel_mps2", self.decel_mps2), ("accel_mps2", self.accel_mps2)] {
+            if !(x > 0.0 && x <= 10.0) {
+                e.push(format!("{name} {x}: expected 0 < a ≤ 10 m/s²"));
+            }
+        }
+        if !(0.0..=3600.0).contains(&self.dwell_s) {
+            e.push(format!("dwell_s {}: expected 0–3600 s", self.dwell_s));
+        }
+        e
+    }
+}
+
 /// The first metre of each run of `traffic_signal`.
 pub fn signal_metres(signal: &[bool]) -> Vec<usize> {
     (0..signal.len()).filter(|&i| signal[i] && (i == 0 || !signal[i - 1])).collect()

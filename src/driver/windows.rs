@@ -122,6 +122,7 @@ mod tests {
             kind: String::new(),
             training: String::new(),
             flops_per_window: None,
+            stops: None,
         }
     }
 

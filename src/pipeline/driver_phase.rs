@@ -26,7 +26,7 @@ pub fn predictions_path(out_dir: &Path, route: &str, driver: &str) -> PathBuf {
 }
 
 /// Columns: `route_id, driver_id, distance_m, v_pid_mps, a_pid_mps2,
-/// v_stitched_mps, v_pred_mps, a_pred_mps2, time_s, grade`.
+/// v_stitched_mps, v_pred_mps, a_pred_mps2, time_s, standing_s, grade`.
 fn predictions_frame(item: &ItemData, route: &str, driver: &str) -> PolarsResult<DataFrame> {
     let g = &item.frames[GRID];
     let p = &item.frames[PREDICTED];
@@ -43,6 +43,7 @@ fn predictions_frame(item: &ItemData, route: &str, driver: &str) -> PolarsResult
             p.column("v_pred_mps")?.clone(),
             p.column("a_pred_mps2")?.clone(),
             p.column("time_s")?.clone(),
+            p.column("standing_s")?.clone(),
             p.column("grade")?.clone(),
         ],
     )

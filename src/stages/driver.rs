@@ -7,8 +7,11 @@
 //! Writes frame `predicted`, one row per metre: `predicted.v_stitched_mps`
 //!        (window predictions before filtering), `predicted.v_pred_mps` and
 //!        `predicted.speed_mps` (filtered, m/s), `predicted.a_pred_mps2`
-//!        (v·dv/ds, m/s²), `predicted.time_s` (s, from Δs/v̄),
-//!        `predicted.grade` (rise/run), `predicted.distance_grid_m` (m).
+//!        (v·dv/ds, m/s²), `predicted.time_s` (s, from Δs/v̄ plus the
+//!        standing time), `predicted.standing_s` (s standing at each metre:
+//!        0 unless `stops: drawn`), `predicted.grade` (rise/run),
+//!        `predicted.distance_grid_m` (m). With `stops: drawn` it also reads
+//!        `grid.lat`, `grid.lon` (deg), which seed the draws.
 //!
 //! Unlike the other stages it runs on many routes at once (the engine calls
 //! [`run_batched`] between the route stages and the per-vehicle stages), so
@@ -59,6 +62,22 @@ pub struct DriverParams {
     /// windows over each seam).
     #[serde(default)]
     pub seams: Seams,
+    /// At traffic signals: `model` (what the model predicts: it passes
+    /// nearly all) or `drawn` (stop or pass per signal, drawn with the
+    /// driver's stop share from the model's `bev_batch.stops`, braking and
+    /// pulling away as the driver does, the driver's standing time in the
+    /// time base).
+    #[serde(default)]
+    pub stops: StopsMode,
+}
+
+/// What the driver stage does at traffic signals (see [`DriverParams::stops`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StopsMode {
+    #[default]
+    Model,
+    Drawn,
 }
 
 fn d_cutoff() -> f64 {
@@ -84,6 +103,7 @@ impl Default for DriverParams {
             standstill_radius_m: d_standstill(),
             rollout: Rollout::Pid,
             seams: Seams::First,
+            stops: StopsMode::Model,
         }
     }
 }
@@ -123,6 +143,11 @@ impl DriverParams {
             }
         }
         r.push(ColumnSpec::f64(GRID, "grade", "rise/run"));
+        if self.stops == StopsMode::Drawn {
+            // The route's first point seeds the draws.
+            r.push(ColumnSpec::f64(GRID, "lat", "deg"));
+            r.push(ColumnSpec::f64(GRID, "lon", "deg"));
+        }
         r
     }
 
@@ -134,6 +159,7 @@ impl DriverParams {
             ColumnSpec::f64(p, "v_pred_mps", "m/s"),
             ColumnSpec::f64(p, "a_pred_mps2", "m/s²"),
             ColumnSpec::f64(p, "time_s", "s"),
+            ColumnSpec::f64(p, "standing_s", "s"),
             ColumnSpec::f64(p, "speed_mps", "m/s"),
             ColumnSpec::f64(p, "grade", "rise/run"),
         ]
@@ -173,11 +199,29 @@ pub fn route_inputs(item: &ItemData, c: &Contract) -> Result<RouteInputs, StageE
     Ok(RouteInputs { v_mps, a_mps2, road })
 }
 
-/// The `predicted` frame of one route and driver.
-pub fn apply(p: &DriverParams, item: &mut ItemData, pred: Prediction) -> Result<(), StageError> {
+/// The `predicted` frame of one route and driver. With `stops: drawn`, the
+/// driver's stops are drawn at the route's signals first (seeded by the
+/// driver and the route, so the same route and driver always stop at the
+/// same signals), and the standing time goes into `time_s`.
+pub fn apply(p: &DriverParams, item: &mut ItemData, mut pred: Prediction, model: &DriverModel) -> Result<(), StageError> {
     let d = item.f64s(GRID, "distance_m")?;
     let grade = item.f64s(GRID, "grade")?;
-    let (a, t) = accel_and_time(&d, &pred.v_pred_mps, p.v_floor_mps);
+    let mut standing = vec![0.0; d.len()];
+    if p.stops == StopsMode::Drawn {
+        let b = model.contract.stops.as_ref().ok_or_else(|| {
+            StageError::Invalid(format!("driver model `{}` has no `bev_batch.stops` (learn it with `bev-batch stops`)", model.contract.driver_id))
+        })?;
+        let signals = crate::driver::stops::signal_metres(&item.bools(GRID, "traffic_signal")?);
+        let first = (item.f64s(GRID, "lat")?.first().copied().unwrap_or(0.0), item.f64s(GRID, "lon")?.first().copied().unwrap_or(0.0));
+        let seed = crate::driver::stops::seed(&model.contract.driver_id, d.len(), first);
+        standing = crate::driver::stops::apply(&mut pred.v_pred_mps, &signals, b, seed).0;
+    }
+    let (a, mut t) = accel_and_time(&d, &pred.v_pred_mps, p.v_floor_mps);
+    let mut waited = 0.0;
+    for (t, w) in t.iter_mut().zip(&standing) {
+        waited += w;
+        *t += waited;
+    }
     let n = d.len();
     let df = DataFrame::new(
         n,
@@ -187,6 +231,7 @@ pub fn apply(p: &DriverParams, item: &mut ItemData, pred: Prediction) -> Result<
             Column::new("v_pred_mps".into(), pred.v_pred_mps.clone()),
             Column::new("a_pred_mps2".into(), a),
             Column::new("time_s".into(), t),
+            Column::new("standing_s".into(), standing),
             Column::new("speed_mps".into(), pred.v_pred_mps),
             Column::new("grade".into(), grade),
         ],
@@ -212,7 +257,7 @@ pub fn run_batched(
         .map(|(r, pred)| {
             let pred = pred?;
             let mut item = (*r).clone();
-            apply(p, &mut item, pred).map_err(|e| e.to_string())?;
+            apply(p, &mut item, pred, model).map_err(|e| e.to_string())?;
             Ok(item)
         })
         .collect();

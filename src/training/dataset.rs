@@ -170,6 +170,7 @@ pub fn fit_contract(driver_id: &str, road: &[String], train: &[Prepared]) -> Con
         kind: "learned".into(),
         training: String::new(),
         flops_per_window: None,
+        stops: None,
     }
 }
 
@@ -196,8 +197,37 @@ pub fn contract_metadata(c: &Contract) -> std::collections::BTreeMap<String, Str
         ("training", c.training.clone()),
     ]
     .into_iter()
+    .chain(c.stops.as_ref().map(|b| ("stops", serde_json::to_string(b).unwrap_or_default())))
     .map(|(k, v)| (format!("bev_batch.{k}"), v))
     .collect()
+}
+
+/// A trip's recorded time at each metre, from its start. Where the
+/// interpolation gives two metres the same time (before the first sample's
+/// projection) the metre is crossed at its floored-base pace instead.
+pub fn recorded_time(t: &Trip, v_floor_mps: f64) -> Result<Vec<f64>, DataError> {
+    let bad = |e: crate::frames::FrameError| DataError::File { file: format!("trip {}", t.trip), message: e.to_string() };
+    let recorded = t.item.f64s(GRID, "time_true_s").map_err(bad)?;
+    let d = t.item.f64s(GRID, "distance_m").map_err(bad)?;
+    let (_, floored) = crate::driver::batch::accel_and_time(&d, &t.v_true_mps, v_floor_mps);
+    let mut out = vec![0.0; recorded.len()];
+    for m in 1..recorded.len() {
+        let dt = recorded[m] - recorded[m - 1];
+        out[m] = out[m - 1] + if dt > 1e-6 { dt } else { floored[m] - floored[m - 1] };
+    }
+    Ok(out)
+}
+
+/// The stop behaviour of the drivers of `trips` at signals, learned from
+/// those trips (`None` when they pass no signal).
+pub fn learn_stops(trips: &[&Trip], v_floor_mps: f64) -> Result<Option<crate::driver::stops::StopBehaviour>, DataError> {
+    let mut learned = Vec::new();
+    for t in trips {
+        learned.push((t.v_true_mps.clone(), t.item.bools(GRID, "traffic_signal").unwrap_or_default(), recorded_time(t, v_floor_mps)?));
+    }
+    let rec: Vec<crate::driver::stops::Recorded> =
+        learned.iter().map(|(v, s, t)| crate::driver::stops::Recorded { v_mps: v, traffic_signal: s, time_s: t }).collect();
+    Ok(crate::driver::stops::learn(&rec))
 }
 
 /// A window: trip index and start metre.

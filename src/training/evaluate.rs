@@ -155,20 +155,8 @@ fn signals(item: &ItemData) -> Vec<usize> {
     stops::signal_metres(&item.bools(GRID, "traffic_signal").unwrap_or_default())
 }
 
-/// A trip's recorded time at each metre, from its start. Where the
-/// interpolation gives two metres the same time (before the first sample's
-/// projection) the metre is crossed at its floored-base pace instead.
 fn recorded_time(t: &Trip, v_floor_mps: f64) -> Result<Vec<f64>, EvalError> {
-    let bad = |e: crate::frames::FrameError| EvalError::Invalid(format!("trip {}: {e}", t.trip));
-    let recorded = t.item.f64s(GRID, "time_true_s").map_err(bad)?;
-    let d = t.item.f64s(GRID, "distance_m").map_err(bad)?;
-    let (_, floored) = accel_and_time(&d, &t.v_true_mps, v_floor_mps);
-    let mut out = vec![0.0; recorded.len()];
-    for m in 1..recorded.len() {
-        let dt = recorded[m] - recorded[m - 1];
-        out[m] = out[m - 1] + if dt > 1e-6 { dt } else { floored[m] - floored[m - 1] };
-    }
-    Ok(out)
+    dataset::recorded_time(t, v_floor_mps).map_err(|e| EvalError::Invalid(e.to_string()))
 }
 
 /// Evaluate every test trip of the drivers the pipeline names. `models`
@@ -191,11 +179,8 @@ pub fn evaluate(
             continue;
         }
         // The driver's stop behaviour, from their training trips only.
-        let mut learned = Vec::new();
-        for t in trips.iter().filter(|t| &t.driver == driver && t.split == Split::Train) {
-            learned.push((t.v_true_mps.clone(), t.item.bools(GRID, "traffic_signal").unwrap_or_default(), recorded_time(t, params.v_floor_mps)?));
-        }
-        let behaviour = stops::learn(&learned.iter().map(|(v, s, t)| stops::Recorded { v_mps: v, traffic_signal: s, time_s: t }).collect::<Vec<_>>());
+        let train: Vec<&Trip> = trips.iter().filter(|t| &t.driver == driver && t.split == Split::Train).collect();
+        let behaviour = dataset::learn_stops(&train, params.v_floor_mps).map_err(|e| EvalError::Invalid(e.to_string()))?;
         let items: Vec<&ItemData> = test.iter().map(|t| &t.item).collect();
         let (own, _) = run_batched(params, model, &items);
         let ar = DriverParams { rollout: crate::driver::batch::Rollout::Autoregressive, ..params.clone() };

@@ -35,6 +35,22 @@ pub fn write(path: &Path, m: &bev_nn::proto::ModelProto) -> Result<(), ExportErr
     .map_err(|e| ExportError::Io { path: path.display().to_string(), message: e.to_string() })
 }
 
+/// Set `key` to `value` in the metadata of a model written by `bev-batch
+/// train` (its graph is rewritten as it was read; a model of another origin
+/// is refused, since only the parts of ONNX the trainer writes are kept).
+pub fn set_metadata(path: &Path, key: &str, value: &str) -> Result<(), ExportError> {
+    let mut m = read_model(path)?;
+    bev_nn::onnx::import(&m).map_err(|message| ExportError::Format {
+        path: path.display().to_string(),
+        message: format!("{message}: only a model written by `bev-batch train` can be annotated"),
+    })?;
+    match m.metadata_props.iter_mut().find(|e| e.key == key) {
+        Some(e) => e.value = value.to_string(),
+        None => m.metadata_props.push(bev_nn::proto::StringStringEntryProto { key: key.to_string(), value: value.to_string() }),
+    }
+    write(path, &m)
+}
+
 /// The metadata of an ONNX file.
 pub fn metadata(path: &Path) -> Result<BTreeMap<String, String>, ExportError> {
     let m = read_model(path)?;

@@ -248,6 +248,9 @@ pub fn train(o: &TrainOptions) -> Result<TrainSummary, TrainError> {
     };
     contract.driver_id = o.driver_id.clone();
     contract.stride_m = dataset::STRIDE_M;
+    // The drivers' behaviour at signals, from the same training trips (what
+    // the driver stage's `stops: drawn` draws from).
+    contract.stops = dataset::learn_stops(&train_trips, crate::stages::driver::DriverParams::default().v_floor_mps)?;
     let train_w = dataset::windows(&train_p, &contract);
     let mut val_w = dataset::windows(&val_p, &contract);
     let mut rng = SplitMix64::new(o.seed ^ 0x5EED);
