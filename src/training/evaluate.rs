@@ -178,9 +178,16 @@ pub fn evaluate(
             tracing::warn!("no test trips of driver `{driver}` in the data; not evaluated");
             continue;
         }
-        // The driver's stop behaviour, from their training trips only.
-        let train: Vec<&Trip> = trips.iter().filter(|t| &t.driver == driver && t.split == Split::Train).collect();
-        let behaviour = dataset::learn_stops(&train, params.v_floor_mps).map_err(|e| EvalError::Invalid(e.to_string()))?;
+        // The driver's stop behaviour: the model's own (`bev_batch.stops`, as
+        // the driver stage's `stops: drawn` uses it), else learned from the
+        // driver's training trips in the data. Never from the test trips.
+        let behaviour = match &model.contract.stops {
+            Some(b) => Some(b.clone()),
+            None => {
+                let train: Vec<&Trip> = trips.iter().filter(|t| &t.driver == driver && t.split == Split::Train).collect();
+                dataset::learn_stops(&train, params.v_floor_mps).map_err(|e| EvalError::Invalid(e.to_string()))?
+            }
+        };
         let items: Vec<&ItemData> = test.iter().map(|t| &t.item).collect();
         let (own, _) = run_batched(params, model, &items);
         let ar = DriverParams { rollout: crate::driver::batch::Rollout::Autoregressive, ..params.clone() };
@@ -337,10 +344,11 @@ pub fn report(rows: &[TripEval], header: &str) -> String {
             let vs = |k: usize| if name == "true" || name == "recorded_time" { String::new() } else { format!(" ({:+.0} %)", (x[k] / m["true"][k] - 1.0) * 100.0) };
             let _ = writeln!(
                 md,
-                "| {d} | {name} | {n} | {mae} | {rmse} | {:.1} | {err} | {:.1} | {:.0} % | {:.2}{} | {:.2}{} |",
+                "| {d} | {name} | {n} | {mae} | {rmse} | {:.1} | {err} | {} | {} | {:.2}{} | {:.2}{} |",
                 x[2],
-                x[4],
-                x[5] * 100.0,
+                // No signal on the trips: nothing to show.
+                if x[4].is_finite() { format!("{:.1}", x[4]) } else { "no signals".into() },
+                if x[5].is_finite() { format!("{:.0} %", x[5] * 100.0) } else { "–".into() },
                 x[6],
                 vs(6),
                 x[7],
@@ -355,7 +363,7 @@ pub fn report(rows: &[TripEval], header: &str) -> String {
          `autoregressive`: the personalized model with `rollout: autoregressive` (past states from its own prediction); \
          `crossfade`: with `seams: crossfade` (windows crossfaded at their seams). \
          `stops`: the crossfaded profile with the driver's stops drawn at each signal (seeded; the stop share, braking, pulling away and standing time \
-         learned from their training trips) and their standing time in its time base; its `Wh/km vs true` is against `recorded_time`. \
+         from the model's `bev_batch.stops`, else learned from the driver's training trips in the data) and their standing time in its time base; its `Wh/km vs true` is against `recorded_time`. \
          p95 |a| and |jerk| in time, against the true trace's in brackets.\n"
     );
     for (d, b) in rows.iter().map(|r| (&r.driver, &r.stops)).collect::<BTreeMap<_, _>>() {
@@ -363,7 +371,7 @@ pub fn report(rows: &[TripEval], header: &str) -> String {
             Some(b) => {
                 let _ = writeln!(
                     md,
-                    "- {d}, learned from the training trips: stops at {:.0} % of {} signals, brakes into a stop at {:.2} m/s², pulls away at {:.2} m/s², stands {:.1} s per stop.",
+                    "- {d} (the model's `bev_batch.stops`, or learned from the data's training trips): stops at {:.0} % of {} signals, brakes into a stop at {:.2} m/s², pulls away at {:.2} m/s², stands {:.1} s per stop.",
                     b.stop_share * 100.0,
                     b.signals,
                     b.decel_mps2,
@@ -413,13 +421,22 @@ pub struct Paired {
     pub mean: f64,
     pub half_width: f64,
     pub trips: usize,
+    /// The two drivers' mean Wh/km over those trips.
+    pub level: f64,
 }
 
+/// Smallest difference that counts, as a share of the pair's Wh/km: below
+/// it two drivers use the same energy for any purpose (a profile that does
+/// not depend on the driver differs by less, from how each driver's trips
+/// were map-matched).
+pub const MIN_DIFFERENCE: f64 = 0.01;
+
 impl Paired {
-    /// −1 / +1 when the interval excludes 0, else 0 (no difference beyond
-    /// the trip-to-trip noise).
+    /// −1 / +1 when the interval excludes 0 and the difference is at least
+    /// [`MIN_DIFFERENCE`] of the level, else 0 (no difference beyond the
+    /// trip-to-trip noise).
     pub fn sign(&self) -> i32 {
-        if self.trips < 2 || self.mean.abs() <= self.half_width {
+        if self.trips < 2 || self.mean.abs() <= self.half_width || self.mean.abs() < MIN_DIFFERENCE * self.level {
             0
         } else if self.mean > 0.0 {
             1
@@ -436,14 +453,16 @@ pub fn paired(rows: &[TripEval], a: &str, b: &str, profile: &str) -> Option<Pair
         rows.iter().filter(|r| r.driver == d).filter_map(|r| Some((r.trip.as_str(), r.profiles.get(profile)?.wh_per_km))).collect()
     };
     let (ma, mb) = (of(a), of(b));
-    let diffs: Vec<f64> = ma.iter().filter_map(|(t, x)| mb.get(t).map(|y| x - y)).filter(|d| d.is_finite()).collect();
+    let pairs: Vec<(f64, f64)> = ma.iter().filter_map(|(t, x)| mb.get(t).map(|y| (*x, *y))).filter(|(x, y)| (x - y).is_finite()).collect();
+    let diffs: Vec<f64> = pairs.iter().map(|(x, y)| x - y).collect();
     let n = diffs.len();
     if n == 0 {
         return None;
     }
     let mean = diffs.iter().sum::<f64>() / n as f64;
     let var = if n > 1 { diffs.iter().map(|d| (d - mean).powi(2)).sum::<f64>() / (n - 1) as f64 } else { f64::INFINITY };
-    Some(Paired { mean, half_width: t95(n - 1) * (var / n as f64).sqrt(), trips: n })
+    let level = pairs.iter().map(|(x, y)| 0.5 * (x + y)).sum::<f64>() / n as f64;
+    Some(Paired { mean, half_width: t95(n - 1) * (var / n as f64).sqrt(), trips: n, level })
 }
 
 /// Every pair of drivers: the true paired difference and each profile's,
@@ -456,7 +475,8 @@ fn paired_report(rows: &[TripEval]) -> String {
     let drivers: Vec<&str> = rows.iter().map(|r| r.driver.as_str()).collect::<std::collections::BTreeSet<_>>().into_iter().collect();
     let profiles = ["personalized", "autoregressive", "crossfade", "stops", "generic", "pid"];
     let mut md = String::from("\nPaired over the test trips both drivers drove: Wh/km of the first minus the second, mean and 95 % interval (Student's t over the per-trip differences). ");
-    md.push_str("A pair counts when the true interval excludes 0; a profile ranks it right when its interval excludes 0 on the same side.\n\n");
+    md.push_str("A difference counts when its interval excludes 0 and it is at least 1 % of the pair's Wh/km. ");
+    md.push_str("A pair counts when the true difference does; a profile ranks it right when its own does, on the same side.\n\n");
     let _ = writeln!(md, "| pair | trips | true | {} |", profiles.join(" | "));
     let _ = writeln!(md, "|---|---|---|{}", "---|".repeat(profiles.len()));
     let mut right = vec![0usize; profiles.len()];
@@ -580,5 +600,12 @@ mod tests {
             })
             .collect();
         assert_eq!(paired(&noisy, "a", "b", "true").unwrap().sign(), 0);
+        // A steady difference below 1 % of the level does not count either.
+        let tiny: Vec<TripEval> = (0..8)
+            .flat_map(|t| [row("a", &format!("t{t}"), 150.9 + 0.01 * t as f64, 0.0), row("b", &format!("t{t}"), 150.0, 0.0)])
+            .collect();
+        let d = paired(&tiny, "a", "b", "true").unwrap();
+        assert!(d.half_width < 0.1 && d.mean > 0.9, "{d:?}");
+        assert_eq!(d.sign(), 0);
     }
 }
