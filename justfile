@@ -5,7 +5,7 @@ export BEV_BATCH_HOME := env_var_or_default("BEV_BATCH_HOME", home_directory() /
 export CARGO_TARGET_DIR := env_var_or_default("CARGO_TARGET_DIR", justfile_directory() / "target")
 bin := CARGO_TARGET_DIR / "debug/bev-batch"
 python := BEV_BATCH_HOME / "venv/bin/python"
-# How the shipped models are trained (README, "Driver training"): full epochs
+# How the shipped models are trained (docs/driver-training.md): full epochs
 # until early stopping (the epoch cap is a safety net, not a budget), the
 # generic model as the best of 2 restarts.
 train_budget := "--epochs 60 --patience 3 --batch 64 --restarts 2"

@@ -1,5 +1,5 @@
-# How `bev-batch ingest` turns recorded trips into training data (README,
-# "Driver training"): the Valhalla, the cache and the route-phase stages
+# How `bev-batch ingest` turns recorded trips into training data (docs/driver-training.md):
+# the Valhalla, the cache and the route-phase stages
 # (features → reference → PID) that every ingested trip goes through, the
 # same settings as pipelines/drivers_helsinki.yaml, whose drivers are then
 # trained on the result. Run on its own, it computes the PID profile of

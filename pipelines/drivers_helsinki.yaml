@@ -1,5 +1,5 @@
-# Trained driver models (SUMO personas on the Helsinki network, README
-# "Driver training") on the demo's urban route. `bev-batch ingest` and
+# Trained driver models (SUMO personas on the Helsinki network, docs/driver-training.md)
+# on the demo's urban route. `bev-batch ingest` and
 # `bev-batch evaluate` also read this file: its Valhalla, cache and
 # route-phase stages process recorded trips, its drivers name the
 # personalized model of each driver id, its first vehicle is the one the

@@ -14,7 +14,7 @@
 #
 # Per-item files are off (7200 trajectories and figures would be GBs);
 # aggregates.parquet, the journal and the report are written. The drivers
-# are ANALYTIC persona models (see README, "Driver models").
+# are ANALYTIC persona models (see docs/driver-models.md).
 name: fleet_helsinki
 description: 1200 generated central-Helsinki trips × 3 drivers × 2 BEVs
 output:

@@ -33,7 +33,7 @@ sources:
         from: [60.5290, 26.9610]     # Kuhantie
         to: [60.5210, 26.9660]       # Otsonkatu
 # The demo's two drivers: trained by `bev-batch train` on SUMO persona traces
-# (README, "Driver training") of Helsinki streets at ≤ 50 km/h. Above that
+# (docs/driver-training.md) of Helsinki streets at ≤ 50 km/h. Above that
 # they do not follow the road: on the E18 and the 80 km/h arterial the calm
 # model holds ≈37 km/h and the aggressive one ≈46 km/h, oscillating by
 # ±2–3 m/s², so the freeway comparison is the `pid` profile's; the predicted

@@ -16,8 +16,8 @@ sources:
     type: geojson
     path: ../data/routes/*.geojson   # urban_helsinki, hilly_synthetic, fastest_road
 # Two drivers: models trained by `bev-batch train` on SUMO persona traces
-# (EIDM calm and aggressive, fine-tuned from the generic model; README,
-# "Driver training"). The analytic personas of earlier versions are still
+# (EIDM calm and aggressive, fine-tuned from the generic model; docs/driver-training.md).
+# The analytic personas of earlier versions are still
 # shipped (models/calm.onnx, brisk.onnx) and used by fleet_helsinki.yaml.
 drivers:
   - id: calm

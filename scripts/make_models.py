@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Build the ONNX driver models that bev-batch ships and tests with.
 
-Every model follows the driver-model contract (README, "Driver models"):
+Every model follows the driver-model contract (docs/driver-models.md):
 inputs `past` (N, 51, 2 + n_r) and `future` (N, 100, n_r), output `speed`
 (N, 100, 1) in the standardized units of the `v_mps` scaler, and the
 `bev_batch.*` metadata keys that make one file a complete driver model.

@@ -206,7 +206,7 @@ fn golden_wh_per_km_for_the_epa_cycles() {
     // Golden values: the hand computation above, recorded once and checked
     // against a third implementation in Python (Leaf, VT-CPEM,
     // 700 W auxiliaries; FASTSim's 30 kWh Leaf without our aux load gives
-    // 99.6 / 127.2 / 175.0 Wh/km, see the README).
+    // 99.6 / 127.2 / 175.0 Wh/km, see docs/energy.md).
     let golden = [("udds", 147.395, 11.99), ("hwfet", 162.334, 16.507), ("us06", 228.411, 12.888)];
     for (name, gold, km) in golden {
         let (t, v) = cycle(name);

@@ -1,5 +1,5 @@
 //! The driver-model contract: what an ONNX file must declare to be a complete
-//! driver model (README, "Driver models").
+//! driver model (docs/driver-models.md).
 //!
 //! Inputs `past` (N, s_P + 1, 2 + n_r) — vehicle states `v_mps, a_mps2` then
 //! the road features, metres i − s_P … i — and `future` (N, s_F, n_r), the

@@ -1,7 +1,7 @@
 //! Valhalla responses → one row per metre of the matched route.
 //!
 //! Pure computation: the I/O lives in the `features` stage. Columns and how
-//! each is derived are documented in the README ("Route features").
+//! each is derived are documented in docs/route-features.md.
 
 use crate::valhalla::api::{LocateResult, SpeedLimit, TraceEdge, TraceResponse};
 use crate::valhalla::polyline;
@@ -306,7 +306,7 @@ pub fn build(
         return Err(format!(
             "/height has no elevation for any of the route's {want} points: the map dataset has no DEM here (built without \
              `--dem`, or its tiles do not cover the route). Rebuild with `bev-batch valhalla build --pbf … --dem DIR` \
-             (SRTM or Copernicus 1° `.hgt` tiles, see the README's \"Elevation\"), or set `elevation: flat` on the \
+             (SRTM or Copernicus 1° `.hgt` tiles, see docs/route-features.md, \"Elevation\"), or set `elevation: flat` on the \
              features stage to run with grade 0"
         ));
     }

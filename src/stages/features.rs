@@ -3,7 +3,7 @@
 //!
 //! Reads  `route.lat, route.lon` (deg).
 //! Writes frame `grid`, one row per metre of the matched path (see
-//! [`GRID_COLUMNS`] and the README for each column's source and unit).
+//! [`GRID_COLUMNS`] and docs/route-features.md for each column's source and unit).
 //!
 //! Requests: `/trace_attributes` (one), `/locate` (verbose, one point per
 //! matched edge, in batches of 20), `/height` (a point every

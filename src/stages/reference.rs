@@ -33,7 +33,7 @@ pub struct ReferenceParams {
     #[serde(default = "d_turn")]
     pub turn_angle_deg: f64,
     /// Valhalla curvature score (0–15) above which the edge speed applies.
-    /// Calibrated on the Helsinki network (README, "Curvature threshold").
+    /// Calibrated on the Helsinki network (docs/reference-and-pid.md, "Curvature threshold").
     #[serde(default = "d_curv")]
     pub curvature_threshold: f64,
 }

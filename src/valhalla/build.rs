@@ -103,7 +103,7 @@ pub fn prepare_dem(dir: &Path, out: &Path) -> Result<PathBuf, ValhallaError> {
         tiles.push((p, band.to_string(), name, in_layout));
     }
     if tiles.is_empty() {
-        return Err(bad(dir, "no `.hgt` tiles in it (SRTM or Copernicus 1° tiles named like N60E024.hgt; see the README's \"Elevation\" for converting a GeoTIFF)".into()));
+        return Err(bad(dir, "no `.hgt` tiles in it (SRTM or Copernicus 1° tiles named like N60E024.hgt; see docs/route-features.md, \"Elevation\", for converting a GeoTIFF)".into()));
     }
     if tiles.iter().all(|t| t.3) {
         return Ok(dir.to_path_buf());
