@@ -8,7 +8,6 @@
 use indexmap::IndexMap;
 use polars::prelude::*;
 
-use crate::stages::energy::EnergySummary;
 
 /// Errors reading or extending a frame.
 #[derive(Debug, thiserror::Error)]
@@ -93,4 +92,27 @@ impl ItemData {
         }
         Ok(())
     }
+}
+
+/// Per-profile totals that become one row of `aggregates.parquet`.
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
+pub struct EnergySummary {
+    pub distance_km: f64,
+    pub duration_s: f64,
+    pub energy_wh: f64,
+    /// `None` for a zero-distance profile.
+    pub wh_per_km: Option<f64>,
+    pub aero_wh: f64,
+    pub rolling_wh: f64,
+    pub grade_wh: f64,
+    pub inertia_wh: f64,
+    pub aux_wh: f64,
+    pub regen_wh: f64,
+    pub soc_start: f64,
+    pub soc_end: f64,
+    pub soc_min: f64,
+    /// SOC reached the lower bound somewhere.
+    pub soc_hit_min: bool,
+    /// SOC reached the upper bound somewhere.
+    pub soc_hit_max: bool,
 }

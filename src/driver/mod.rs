@@ -57,7 +57,7 @@ pub fn load_models(
                     out.push(None);
                     errs.push(DriverError::Contract {
                         path: path.clone(),
-                        problems: vec!["the driver stage has `stops: drawn`, but the model has no `bev_batch.stops` (learn it from the driver's trips with `bev-batch stops MODEL --data DIR`)".into()],
+                        problems: vec!["the driver stage has `stops: drawn`, but the model has no `bev_batch.stops` (for a model `bev-batch train` wrote, learn it from the driver's trips with `bev-batch stops MODEL --data DIR`)".into()],
                     });
                 }
                 Ok(m) => out.push(Some(std::sync::Arc::new(m))),

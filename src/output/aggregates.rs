@@ -8,7 +8,7 @@
 
 use polars::prelude::*;
 
-use crate::stages::energy::EnergySummary;
+use crate::frames::EnergySummary;
 
 /// One row of the aggregates table.
 #[derive(Clone, Debug, PartialEq)]

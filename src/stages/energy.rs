@@ -35,7 +35,7 @@
 //! `energy_wh = aero + rolling + grade + inertia + aux − regen`.
 
 use polars::prelude::*;
-use serde::{Deserialize, Serialize};
+use serde::Deserialize;
 
 use super::kinematics::default_profile;
 use super::{ColumnSpec, DType, StageContext, StageError};
@@ -133,28 +133,8 @@ impl EnergyParams {
     }
 }
 
-/// Per-profile totals that become one row of `aggregates.parquet`.
-#[derive(Clone, Debug, Default, PartialEq, Serialize)]
-pub struct EnergySummary {
-    pub distance_km: f64,
-    pub duration_s: f64,
-    pub energy_wh: f64,
-    /// `None` for a zero-distance profile.
-    pub wh_per_km: Option<f64>,
-    pub aero_wh: f64,
-    pub rolling_wh: f64,
-    pub grade_wh: f64,
-    pub inertia_wh: f64,
-    pub aux_wh: f64,
-    pub regen_wh: f64,
-    pub soc_start: f64,
-    pub soc_end: f64,
-    pub soc_min: f64,
-    /// SOC reached the lower bound somewhere.
-    pub soc_hit_min: bool,
-    /// SOC reached the upper bound somewhere.
-    pub soc_hit_max: bool,
-}
+/// Per-profile totals (defined with the item's frames, which hold them).
+pub use crate::frames::EnergySummary;
 
 /// Input slices of one profile, one value per row.
 pub struct EnergyInput<'a> {
