@@ -2,7 +2,7 @@
 //! each item's columns flowing through the stages in DAG order.
 
 pub mod dag;
-mod driver_phase;
+pub mod driver_phase;
 pub mod journal;
 pub mod plan;
 
@@ -165,7 +165,7 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
         _ => None,
     });
     let models = match driver_stage {
-        Some(_) => crate::driver::load_models(p, jobs).map_err(RunError::Models)?,
+        Some(_) => driver_phase::load_models(p, jobs).map_err(RunError::Models)?,
         None => Vec::new(),
     };
     let rc = RunCtx { p, out_dir: &out_dir, busy: &busy, services: &services, phase: &phase };
