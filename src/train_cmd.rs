@@ -120,11 +120,7 @@ pub struct StopsArgs {
 /// Learn the drivers' behaviour at signals from their training trips and
 /// store it in the model (what `train` does for the models it writes).
 pub fn stops_cmd(a: StopsArgs) -> ExitCode {
-    let files = match data_files(&a.data) {
-        Ok(f) => f,
-        Err(e) => return fail(e),
-    };
-    let trips = match dataset::load(&files) {
+    let (_, trips) = match load_trips(&a.data) {
         Ok(t) => t,
         Err(e) => return fail(e),
     };
@@ -158,6 +154,13 @@ pub fn stops_cmd(a: StopsArgs) -> ExitCode {
 fn fail(msg: impl std::fmt::Display) -> ExitCode {
     eprintln!("error: {msg}");
     ExitCode::from(1)
+}
+
+/// The dataset files given (files, or directories of them) and their trips.
+fn load_trips(paths: &[PathBuf]) -> Result<(Vec<PathBuf>, Vec<dataset::Trip>), String> {
+    let files = data_files(paths)?;
+    let trips = dataset::load(&files).map_err(|e| e.to_string())?;
+    Ok((files, trips))
 }
 
 /// Dataset files: the given files, and the `.parquet` files of given dirs.
@@ -306,11 +309,7 @@ pub fn evaluate_cmd(a: EvaluateArgs) -> ExitCode {
         Ok(p) => p,
         Err(e) => return fail(e),
     };
-    let data = match data_files(&a.data) {
-        Ok(d) => d,
-        Err(e) => return fail(e),
-    };
-    let trips = match evaluate::load(&data) {
+    let (data, trips) = match load_trips(&a.data) {
         Ok(t) => t,
         Err(e) => return fail(e),
     };

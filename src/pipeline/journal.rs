@@ -25,7 +25,7 @@ use polars::prelude::*;
 use super::WorkItem;
 use crate::config::Pipeline;
 use crate::output::aggregates;
-use crate::output::manifest::sha256_hex;
+use crate::output::manifest::{hex, sha256_hex};
 use crate::output::{self, OutputError};
 
 pub const DIR: &str = "journal";
@@ -51,10 +51,6 @@ fn file_digest(path: &Path) -> Result<[u8; 32], OutputError> {
     use sha2::Digest;
     let bytes = std::fs::read(path).map_err(|source| OutputError::Io { path: path.to_path_buf(), source })?;
     Ok(sha2::Sha256::digest(&bytes).into())
-}
-
-fn hex(d: &[u8]) -> String {
-    d.iter().map(|b| format!("{b:02x}")).collect()
 }
 
 impl<'p> ItemKeys<'p> {
@@ -99,11 +95,19 @@ impl<'p> ItemKeys<'p> {
     }
 
     pub fn key(&self, it: &WorkItem) -> String {
-        let file = self.route_files[it.route].map(|d| hex(&d)).unwrap_or_default();
-        sha256_hex(
-            format!("{}|{:?}|{file}|{}|{}", self.common, self.p.routes[it.route], self.drivers[it.driver], self.vehicles[it.vehicle])
-                .as_bytes(),
-        )
+        self.key_with(&self.route_part(it.route), it)
+    }
+
+    /// The key text shared by a route's items: made once per route when its
+    /// items' keys are made together ([`ItemKeys::key_with`]).
+    pub fn route_part(&self, route: usize) -> String {
+        let file = self.route_files[route].map(|d| hex(&d)).unwrap_or_default();
+        format!("{}|{:?}|{file}", self.common, self.p.routes[route])
+    }
+
+    /// The key of `it`, whose route's [`ItemKeys::route_part`] is `route_part`.
+    pub fn key_with(&self, route_part: &str, it: &WorkItem) -> String {
+        sha256_hex(format!("{route_part}|{}|{}", self.drivers[it.driver], self.vehicles[it.vehicle]).as_bytes())
     }
 }
 

@@ -187,11 +187,12 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
     loop {
         let mut part: Vec<(usize, Vec<(usize, WorkItem, String)>)> = Vec::new();
         while part.len() < chunk && next_route < plan.routes() {
+            let route_part = keys.route_part(plan.route_indices()[next_route]);
             let its: Vec<(usize, WorkItem, String)> = plan
                 .route_items(next_route)
                 .map(|ix| {
                     let it = plan.item(ix);
-                    (ix, it, keys.key(&it))
+                    (ix, it, keys.key_with(&route_part, &it))
                 })
                 .filter(|(_, _, k)| !done.contains(k))
                 .collect();

@@ -26,6 +26,7 @@ use crate::config::yaml::NodePath;
 use crate::driver::batch::{accel_and_time, predict_routes, BatchStats, Prediction, Rollout, Seams};
 use crate::driver::contract::{Contract, Source, DIST_NEXT_STOP_CAP_M, ROAD_FEATURES};
 use crate::driver::windows::{dist_next_stop, dist_prev_stop, RouteInputs};
+use crate::driver::stops::StopBehaviour;
 use crate::driver::{DriverModel, Runtime};
 use crate::frames::ItemData;
 
@@ -211,17 +212,9 @@ pub fn apply(p: &DriverParams, item: &mut ItemData, mut pred: Prediction, model:
         let b = model.contract.stops.as_ref().ok_or_else(|| {
             StageError::Invalid(format!("driver model `{}` has no `bev_batch.stops` (learn it with `bev-batch stops`)", model.contract.driver_id))
         })?;
-        let signals = crate::driver::stops::signal_metres(&item.bools(GRID, "traffic_signal")?);
-        let first = (item.f64s(GRID, "lat")?.first().copied().unwrap_or(0.0), item.f64s(GRID, "lon")?.first().copied().unwrap_or(0.0));
-        let seed = crate::driver::stops::seed(&model.contract.driver_id, d.len(), first);
-        standing = crate::driver::stops::apply(&mut pred.v_pred_mps, &signals, b, seed).0;
+        standing = draw_stops(item, &mut pred.v_pred_mps, b, &model.contract.driver_id)?;
     }
-    let (a, mut t) = accel_and_time(&d, &pred.v_pred_mps, p.v_floor_mps);
-    let mut waited = 0.0;
-    for (t, w) in t.iter_mut().zip(&standing) {
-        waited += w;
-        *t += waited;
-    }
+    let (a, t) = time_with_standing(&d, &pred.v_pred_mps, &standing, p.v_floor_mps);
     let n = d.len();
     let df = DataFrame::new(
         n,
@@ -239,6 +232,28 @@ pub fn apply(p: &DriverParams, item: &mut ItemData, mut pred: Prediction, model:
     .map_err(|e| StageError::Invalid(format!("building `{PREDICTED}`: {e}")))?;
     item.frames.insert(PREDICTED.to_string(), df);
     Ok(())
+}
+
+/// Draw `b`'s stops at the route's traffic signals on its profile `v` (the
+/// draws seeded by `driver` and the route's grid); returns the standing time
+/// per metre, s.
+pub fn draw_stops(item: &ItemData, v: &mut [f64], b: &StopBehaviour, driver: &str) -> Result<Vec<f64>, StageError> {
+    let signals = crate::driver::stops::signal_metres(&item.bools(GRID, "traffic_signal")?);
+    let first = (item.f64s(GRID, "lat")?.first().copied().unwrap_or(0.0), item.f64s(GRID, "lon")?.first().copied().unwrap_or(0.0));
+    let seed = crate::driver::stops::seed(driver, v.len(), first);
+    Ok(crate::driver::stops::apply(v, &signals, b, seed).0)
+}
+
+/// Acceleration and time base of a per-metre profile (as [`accel_and_time`])
+/// with `standing` seconds added at each metre.
+pub fn time_with_standing(distance_m: &[f64], v: &[f64], standing: &[f64], v_floor_mps: f64) -> (Vec<f64>, Vec<f64>) {
+    let (a, mut t) = accel_and_time(distance_m, v, v_floor_mps);
+    let mut waited = 0.0;
+    for (t, w) in t.iter_mut().zip(standing) {
+        waited += w;
+        *t += waited;
+    }
+    (a, t)
 }
 
 /// Run one driver's model on a set of routes' route-stage data: returns, per

@@ -29,7 +29,7 @@ use crate::config::Pipeline;
 use crate::driver::batch::accel_and_time;
 use crate::driver::{stops, DriverModel};
 use crate::frames::ItemData;
-use crate::stages::driver::{run_batched, DriverParams, PREDICTED};
+use crate::stages::driver::{draw_stops, run_batched, time_with_standing, DriverParams, PREDICTED};
 use crate::stages::features::GRID;
 use crate::stages::{StageConfig, StageContext};
 
@@ -209,18 +209,13 @@ pub fn evaluate(
             // and their standing time in its time base.
             let mut with_stops = pred(&own_xf[k])?;
             let d = t.item.f64s(GRID, "distance_m").map_err(|e| EvalError::Invalid(e.to_string()))?;
-            let stops_time = behaviour.as_ref().map(|b| {
-                let first = (t.item.f64s(GRID, "lat").unwrap_or_default(), t.item.f64s(GRID, "lon").unwrap_or_default());
-                let at = (first.0.first().copied().unwrap_or(0.0), first.1.first().copied().unwrap_or(0.0));
-                let (standing, _) = stops::apply(&mut with_stops, &sig, b, stops::seed(driver, d.len(), at));
-                let (_, mut time) = accel_and_time(&d, &with_stops, params.v_floor_mps);
-                let mut waited = 0.0;
-                for (t, w) in time.iter_mut().zip(&standing) {
-                    waited += w;
-                    *t += waited;
+            let stops_time = match &behaviour {
+                Some(b) => {
+                    let standing = draw_stops(&t.item, &mut with_stops, b, driver).map_err(|e| EvalError::Invalid(format!("trip {}: {e}", t.trip)))?;
+                    Some(time_with_standing(&d, &with_stops, &standing, params.v_floor_mps).1)
                 }
-                time
-            });
+                None => None,
+            };
             let series: [(&'static str, Vec<f64>, Option<Vec<f64>>); 8] = [
                 ("true", t.v_true_mps.clone(), None),
                 ("recorded_time", t.v_true_mps.clone(), Some(recorded)),
@@ -546,11 +541,6 @@ pub fn table(rows: &[TripEval]) -> PolarsResult<DataFrame> {
             Column::new("abs_jerk_p95_mps3".into(), j95),
         ],
     )
-}
-
-/// Re-exported for the CLI: load datasets.
-pub fn load(paths: &[std::path::PathBuf]) -> Result<Vec<Trip>, dataset::DataError> {
-    dataset::load(paths)
 }
 
 #[cfg(test)]
