@@ -36,7 +36,15 @@ fn ort_library() -> PathBuf {
 }
 
 /// Median seconds of `reps` runs of `f` (after one warm-up).
-fn time(reps: usize, mut f: impl FnMut()) -> f64 {
+fn time(reps: usize, f: impl FnMut()) -> f64 {
+    times(reps, f).0
+}
+
+/// (median, least) seconds of `reps` runs of `f` (after one warm-up). The
+/// least is what the share of the peak uses: the peak is a best of 5 too,
+/// and on a shared machine noise only ever slows a run down, so best against
+/// best compares like with like; the median is printed beside it.
+fn times(reps: usize, mut f: impl FnMut()) -> (f64, f64) {
     f();
     let mut t: Vec<f64> = (0..reps)
         .map(|_| {
@@ -46,7 +54,7 @@ fn time(reps: usize, mut f: impl FnMut()) -> f64 {
         })
         .collect();
     t.sort_by(f64::total_cmp);
-    t[t.len() / 2]
+    (t[t.len() / 2], t[0])
 }
 
 /// Least seconds of `reps` runs of `f`: for the peak, which noise only lowers.
@@ -126,6 +134,9 @@ fn inputs(n: usize, tp: usize, np: usize, tf: usize, nr: usize) -> (Vec<f32>, Ve
     (past, fut, tgt)
 }
 
+/// Timed runs per configuration and engine.
+const REPS: usize = 7;
+
 fn main() {
     let model = root().join("models/generic.onnx");
     let bytes = std::fs::read(&model).expect("models/generic.onnx");
@@ -144,7 +155,8 @@ fn main() {
     if ort_env.is_none() {
         println!("ONNX Runtime not found at {} (run `just setup`): native figures only", ort_library().display());
     }
-    println!("\n| threads | batch | native windows/s | ONNX Runtime windows/s | native / ORT | native GFLOP/s | % of FMA peak |");
+    println!("\n(best of {REPS} runs each; the median in brackets)\n");
+    println!("| threads | batch | native windows/s | ONNX Runtime windows/s | native / ORT | native GFLOP/s | % of FMA peak |");
     println!("|---|---|---|---|---|---|---|");
     let nmax = 4096;
     let (past, fut, tgt) = inputs(nmax, tp, np, tf, nr);
@@ -159,28 +171,33 @@ fn main() {
                 .ok()
         });
         for batch in [64usize, 256, 1024, 4096] {
-            let reps = if batch >= 1024 { 3 } else { 5 };
             let (pp, ff) = (&past[..batch * tp * np], &fut[..batch * tf * nr]);
-            let s = time(reps, || {
+            let (nm, nb) = times(REPS, || {
                 std::hint::black_box(p.install(|| net.predict(pp, ff, batch, tp, tf, bev_nn::net::PREDICT_CHUNK)));
             });
-            let native = batch as f64 / s;
-            let ort_wps = session.as_mut().map(|sess| {
-                let s = time(reps, || {
+            let ort_s = session.as_mut().map(|sess| {
+                times(REPS, || {
                     let a = ort::value::TensorRef::from_array_view(([batch, tp, np], pp)).expect("past");
                     let b = ort::value::TensorRef::from_array_view(([batch, tf, nr], ff)).expect("future");
                     let out = sess.run(ort::inputs!["past" => a, "future" => b]).expect("ORT run");
                     std::hint::black_box(out);
-                });
-                batch as f64 / s
+                })
             });
-            let gf = native * flops / 1e9;
-            match ort_wps {
-                Some(o) => {
-                    println!("| {threads} | {batch} | {native:.0} | {o:.0} | {:.2}× | {gf:.0} | {:.0} % |", native / o, 100.0 * gf / peak)
-                }
-                None => println!("| {threads} | {batch} | {native:.0} | – | – | {gf:.0} | {:.0} % |", 100.0 * gf / peak),
-            }
+            let w = |s: f64| batch as f64 / s;
+            let gf = |s: f64| w(s) * flops / 1e9;
+            let share = |s: f64| 100.0 * gf(s) / peak;
+            let native = format!("{:.0} ({:.0})", w(nb), w(nm));
+            let (ort_col, ratio) = match ort_s {
+                Some((om, ob)) => (format!("{:.0} ({:.0})", w(ob), w(om)), format!("{:.2}× ({:.2}×)", ob / nb, om / nm)),
+                None => ("–".into(), "–".into()),
+            };
+            println!(
+                "| {threads} | {batch} | {native} | {ort_col} | {ratio} | {:.0} ({:.0}) | {:.0} % ({:.0} %) |",
+                gf(nb),
+                gf(nm),
+                share(nb),
+                share(nm)
+            );
         }
     }
 

@@ -203,8 +203,10 @@ impl Dir {
 }
 
 /// Steps whose gates are projected at once at inference (see
-/// `lstm::forward_blocked`).
-const BLOCK: usize = 8;
+/// `lstm::forward_blocked`): one full 6-row register tile per window (8
+/// left a 2-row tile per block; 12 and 24 were no faster in `cargo bench -p
+/// bev-nn --bench lstm`). The bits do not depend on it.
+const BLOCK: usize = 6;
 
 /// Windows per inference task on the rayon pool: small enough that a task's
 /// activations stay in the core's L2, large enough to amortise a step's
