@@ -82,6 +82,10 @@ few-trips DRIVER="aggressive": build
 imports:
     python3 scripts/import_graph.py
 
+# `just test` builds no dependency a second time after `just demo` (exit 1 naming the crates whose features differ).
+build-graph:
+    scripts/check_build_graph.sh
+
 # Remake report.html / report.md of a run directory.
 report DIR:
     {{bin}} report {{DIR}}

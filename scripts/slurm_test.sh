@@ -106,7 +106,7 @@ for _ in $(seq 60); do [ "$(sinfo -h -n "$host" -o %t 2>/dev/null)" = idle ] && 
   die "node not idle: $(sinfo -N 2>&1); see $T/slurmctld.log, $T/slurmd.log"
 log "cluster up: $(sinfo -h -N -o '%N %t %c CPUs %m MB') ($(($(date +%s) - start)) s)"
 
-# The pipeline of tests/fleet.rs (epa_pipeline): epa_cycles.yaml with its
+# The pipeline of tests/it/fleet.rs (epa_pipeline): epa_cycles.yaml with its
 # ../data/ paths made absolute, so it runs from any directory.
 export PIPELINE=$T/epa.yaml OUT=$T/shared BEV_BATCH BEV_BATCH_HOME
 sed "s#\.\./data/#$ROOT/data/#g" pipelines/epa_cycles.yaml >"$PIPELINE"
@@ -139,7 +139,7 @@ if [ -n "$bad" ] || [ "$(scontrol -o show job "$jid" | wc -l)" -ne "$SHARDS" ]; 
   die "a job did not complete: ${bad:-wrong number of array tasks}"
 fi
 
-# Same check as tests/fleet.rs same_aggregates: the frames are equal, nulls included.
+# Same check as tests/it/fleet.rs same_aggregates: the frames are equal, nulls included.
 "$PYTHON" - "$T/single/aggregates.parquet" "$OUT/merged/aggregates.parquet" <<'PY' || die "merged aggregates differ from the single run"
 import sys, polars as pl
 a, b = (pl.read_parquet(p) for p in sys.argv[1:])

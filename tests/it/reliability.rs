@@ -5,9 +5,6 @@
 //! two runs on one directory, and the servers we start listening on
 //! 127.0.0.1 only.
 
-#[path = "support/fault_proxy.rs"]
-mod fault_proxy;
-
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::OnceLock;
@@ -17,7 +14,7 @@ use bev_batch::config::load_pipeline;
 use bev_batch::output::read_parquet;
 use bev_batch::pipeline::{run, RunError, RunOptions, RunReport};
 use bev_batch::valhalla::{build, ManagedServer};
-use fault_proxy::{Fault, Proxy};
+use crate::fault_proxy::{Fault, Proxy};
 use polars::prelude::*;
 
 fn root() -> PathBuf {
