@@ -78,7 +78,7 @@ train RESUME="": drivers
 few-trips DRIVER="aggressive": build
     scripts/few_trips.sh {{bin}} {{DRIVER}} "5 10 20 40" {{tune_budget}}
 
-# The crate's import graph: cycles and upward imports (exit 1 while there is a cycle).
+# The crate's import graph: cycles and upward imports (exit 1 on either; CI runs it).
 imports:
     python3 scripts/import_graph.py
 

@@ -2,7 +2,7 @@
 """The crate's module import graph: cycles (strongly connected components of
 more than one file) and, given a layer order, imports that run upwards.
 
-    python3 scripts/import_graph.py            # report; exit 1 if there is a cycle
+    python3 scripts/import_graph.py            # report; exit 1 on a cycle or an upward import
     python3 scripts/import_graph.py --dot      # the graph in Graphviz dot
 
 A file imports a module when it names `crate::a::b…` (in a `use` or a path);
@@ -17,7 +17,7 @@ ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "src")
 
 # Lowest first: a module may import from its own layer or below.
 LAYERS = [
-    ["frames", "vehicle", "valhalla"],
+    ["yaml", "digest", "frames", "vehicle", "valhalla"],
     ["features", "dynamics", "driver", "output"],
     ["stages", "sources", "services"],
     ["config", "pipeline", "training"],
@@ -149,8 +149,12 @@ def main():
     up = [(a, b) for a in g for b in g[a] if layer(a) is not None and layer(b) is not None and layer(b) > layer(a)]
     for a, b in sorted(up):
         print(f"upward: {a} -> {b}")
+    # A new top-level module must be given a layer, or its imports go unchecked.
+    unplaced = sorted({m.split("::")[0] for m in g if layer(m) is None})
+    for m in unplaced:
+        print(f"no layer: {m} (add it to LAYERS in {os.path.basename(__file__)})")
     print(f"{len(cycles)} cycle(s), {len(up)} upward import(s)")
-    return 1 if cycles else 0
+    return 1 if cycles or up or unplaced else 0
 
 
 if __name__ == "__main__":

@@ -5,8 +5,62 @@
 //! column by column. Energy results per speed profile are kept beside the
 //! frames as summaries for the aggregates table.
 
+use std::fmt;
+
 use indexmap::IndexMap;
 use polars::prelude::*;
+
+/// The frame the route processor writes: one row per metre of the matched
+/// path (its columns: `features::GRID_COLUMNS`).
+pub const GRID: &str = "grid";
+
+/// Column data types the engine checks.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DType {
+    F64,
+    Bool,
+    I64,
+    Str,
+}
+
+impl fmt::Display for DType {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            DType::F64 => "f64",
+            DType::Bool => "bool",
+            DType::I64 => "i64",
+            DType::Str => "str",
+        })
+    }
+}
+
+/// A declared column: `frame.name` of a type and unit.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct ColumnSpec {
+    pub frame: String,
+    pub name: &'static str,
+    pub dtype: DType,
+    pub unit: &'static str,
+}
+
+impl ColumnSpec {
+    pub fn new(frame: &str, name: &'static str, dtype: DType, unit: &'static str) -> Self {
+        ColumnSpec { frame: frame.to_string(), name, dtype, unit }
+    }
+    pub fn f64(frame: &str, name: &'static str, unit: &'static str) -> Self {
+        Self::new(frame, name, DType::F64, unit)
+    }
+    /// `frame.name`
+    pub fn key(&self) -> String {
+        format!("{}.{}", self.frame, self.name)
+    }
+}
+
+impl fmt::Display for ColumnSpec {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "`{}` ({}, {})", self.key(), self.dtype, self.unit)
+    }
+}
 
 
 /// Errors reading or extending a frame.

@@ -8,6 +8,8 @@
 //! (ONNX driver models: contract, sessions, windows, filtering).
 
 pub mod config;
+pub mod digest;
+pub mod yaml;
 pub mod driver;
 pub mod dynamics;
 pub mod features;

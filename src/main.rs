@@ -264,7 +264,7 @@ fn main() -> ExitCode {
                 ExitCode::from(EXIT_INVALID)
             }
         },
-        Command::Merge { dirs, out } => match bev_batch::output::merge::merge(&dirs, &out, TABLE_MAX_ROUTES) {
+        Command::Merge { dirs, out } => match bev_batch::pipeline::merge::merge(&dirs, &out, TABLE_MAX_ROUTES) {
             Ok(r) => {
                 if r.rows.is_empty() {
                     println!("(more than {TABLE_MAX_ROUTES} routes: see aggregates.parquet and report.html)");

@@ -81,10 +81,3 @@ fn truncate(s: &str, n: usize) -> String {
     }
 }
 
-/// A progress bar on stderr (hidden when `show` is false), `what` naming the units.
-pub fn progress_bar(len: u64, show: bool, what: &str) -> indicatif::ProgressBar {
-    let bar = if show { indicatif::ProgressBar::new(len) } else { indicatif::ProgressBar::hidden() };
-    let tpl = format!("{{bar:40}} {{pos}}/{{len}} {what}  {{elapsed_precise}} (eta {{eta}}) {{msg}}");
-    bar.set_style(indicatif::ProgressStyle::with_template(&tpl).unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
-    bar
-}

@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use std::sync::atomic::{AtomicU32, Ordering};
 use std::sync::{Arc, Mutex};
 
-use crate::config::{ValhallaSpec, ValhallaTarget};
+use crate::valhalla::{ValhallaSpec, ValhallaTarget};
 use crate::features::cache::FeatureCache;
 use crate::valhalla::{Client, ManagedServer};
 

@@ -7,7 +7,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::yaml::NodePath;
+use crate::yaml::NodePath;
 
 /// Unit of the speed in the `c1` term of `Cr/1000 · (c1·v + c2)`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]

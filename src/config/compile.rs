@@ -6,12 +6,14 @@ use std::path::{Path, PathBuf};
 use serde::Deserialize;
 use serde_norway::{Mapping, Value};
 
-use super::yaml::{NodePath, YamlDoc};
-use super::{ConfigError, ConfigErrors};
-use crate::pipeline::dag;
+use crate::yaml::{NodePath, YamlDoc};
+use crate::yaml::{ConfigError, ConfigErrors};
+use super::dag;
 use crate::sources::SOURCE_TYPES;
 use crate::stages::StageConfig;
 use crate::vehicle::{self, Vehicle};
+use crate::sources::{RouteKind, RouteSpec};
+use crate::valhalla::{ValhallaSpec, ValhallaTarget};
 
 /// A validated pipeline, ready to plan and run.
 #[derive(Clone, Debug)]
@@ -33,25 +35,6 @@ pub struct Pipeline {
 }
 
 #[derive(Clone, Debug)]
-pub struct ValhallaSpec {
-    pub target: ValhallaTarget,
-    /// Identity of the map data; part of every cache key.
-    pub dataset: String,
-    pub client: crate::valhalla::ClientOptions,
-    pub server_threads: usize,
-    /// Points per `/trace_attributes` request (the server's
-    /// `service_limits.trace.max_shape`); longer traces are matched in chunks.
-    pub max_trace_points: usize,
-}
-
-#[derive(Clone, Debug, PartialEq)]
-pub enum ValhallaTarget {
-    Url(String),
-    /// A dir made by `bev-batch valhalla build` (tiles/ + dataset.json).
-    Tiles { dir: PathBuf, dem: Option<PathBuf> },
-}
-
-#[derive(Clone, Debug)]
 pub struct OutputSpec {
     pub dir: PathBuf,
     pub trajectories: bool,
@@ -61,29 +44,6 @@ pub struct OutputSpec {
     pub report: bool,
     /// `recording.rrd` (Rerun).
     pub recording: bool,
-}
-
-#[derive(Clone, Debug)]
-pub struct RouteSpec {
-    pub id: String,
-    pub source_id: String,
-    pub kind: RouteKind,
-}
-
-#[derive(Clone, Debug, PartialEq)]
-pub enum RouteKind {
-    DriveCycle { path: PathBuf },
-    /// Feature `index` of a GeoJSON file (the only one when `None`).
-    GeoJson { path: PathBuf, index: Option<usize> },
-    /// An O-D pair routed by Valhalla.
-    Od { from: (f64, f64), to: (f64, f64) },
-}
-
-impl RouteKind {
-    /// Routes of this kind are map routes (need Valhalla features), not drive cycles.
-    pub fn is_map_route(&self) -> bool {
-        !matches!(self, RouteKind::DriveCycle { .. })
-    }
 }
 
 #[derive(Clone, Debug)]
@@ -138,7 +98,7 @@ struct RawValhalla {
     max_trace_points: usize,
 }
 fn d_trace_points() -> usize {
-    crate::stages::features::MAX_TRACE_POINTS
+    crate::valhalla::spec::MAX_TRACE_POINTS
 }
 fn d_timeout() -> f64 {
     30.0
@@ -770,14 +730,14 @@ fn compile_vehicles(cx: &mut Ctx<'_>, inputs: &mut Vec<InputFile>) -> Vec<Vehicl
             }
         }
         let relocate = |cx: &mut Ctx<'_>, path: &NodePath, msg: String, vdoc: &YamlDoc| match path.0.first() {
-            Some(super::yaml::Seg::Key(k)) if overridden.contains(k) => {
+            Some(crate::yaml::Seg::Key(k)) if overridden.contains(k) => {
                 let mut p = at.key("set");
                 p.0.extend(path.0.iter().cloned());
                 cx.err(&p, msg);
             }
             _ => cx.errors.push(vdoc.error(path, msg)),
         };
-        let veh: Vehicle = match super::yaml::deserialize_with_path(&vdoc, vdoc.value.clone(), &NodePath::root()) {
+        let veh: Vehicle = match crate::yaml::deserialize_with_path(&vdoc, vdoc.value.clone(), &NodePath::root()) {
             Ok(v) => v,
             Err((p, msg)) => {
                 relocate(cx, &p, msg, &vdoc);

@@ -172,7 +172,7 @@ impl DriverModel {
         if bytes.is_empty() {
             return Err(load("the file is empty (0 bytes); expected an ONNX model".into()));
         }
-        let sha256 = crate::output::manifest::sha256_hex(&bytes);
+        let sha256 = crate::digest::sha256_hex(&bytes);
         let model = match runtime {
             Runtime::Ort => DriverModel::load_ort(path, &bytes, sha256, intra_threads)?,
             Runtime::Native | Runtime::Auto => match DriverModel::load_native(path, &bytes, &sha256) {

@@ -161,7 +161,7 @@ impl RequiredDistance {
     pub fn key(p: &PidParams) -> String {
         let params = serde_json::to_string(p).unwrap_or_default();
         let text = format!("{TABLE_VERSION}|{V_STEP}|{VT_STEP}|{V_MAX}|{AIM_MARGIN_MPS}|{params}");
-        crate::output::manifest::sha256_hex(text.as_bytes())
+        crate::digest::sha256_hex(text.as_bytes())
     }
 
     /// `MAGIC, key (64 hex), nv, nt (u64 LE), a_levels, table (f64 LE), SHA-256 of all before`.

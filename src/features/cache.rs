@@ -16,7 +16,7 @@ use std::path::{Path, PathBuf};
 use polars::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::output::manifest::sha256_hex;
+use crate::digest::sha256_hex;
 use crate::output::{write_atomic, OutputError};
 
 /// Bump when the feature columns or their derivation change.

@@ -20,7 +20,7 @@ use plotters::prelude::*;
 
 use super::{write_atomic, OutputError};
 use crate::frames::ItemData;
-use crate::stages::features::GRID;
+use crate::frames::GRID;
 
 pub const MAX_POINTS: usize = 1500;
 const SIZE: (u32, u32) = (1200, 1500);

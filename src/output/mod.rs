@@ -7,7 +7,6 @@ pub mod aggregates;
 pub mod figures;
 pub mod fleet_report;
 pub mod manifest;
-pub mod merge;
 pub mod recording;
 pub mod trajectories;
 
@@ -94,4 +93,18 @@ pub fn parquet_rows(path: &Path) -> Result<usize, OutputError> {
 pub fn read_parquet(path: &Path) -> Result<DataFrame, OutputError> {
     let f = File::open(path).map_err(io(path))?;
     ParquetReader::new(f).finish().map_err(|source| OutputError::Polars { path: path.to_path_buf(), source })
+}
+
+/// `routes/<route>.parquet`: the route's 1 m grid with every column the
+/// route-phase stages wrote.
+pub fn route_grid_path(out_dir: &std::path::Path, route: &str) -> std::path::PathBuf {
+    out_dir.join("routes").join(format!("{route}.parquet"))
+}
+
+/// A progress bar on stderr (hidden when `show` is false), `what` naming the units.
+pub fn progress_bar(len: u64, show: bool, what: &str) -> indicatif::ProgressBar {
+    let bar = if show { indicatif::ProgressBar::new(len) } else { indicatif::ProgressBar::hidden() };
+    let tpl = format!("{{bar:40}} {{pos}}/{{len}} {what}  {{elapsed_precise}} (eta {{eta}}) {{msg}}");
+    bar.set_style(indicatif::ProgressStyle::with_template(&tpl).unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
+    bar
 }

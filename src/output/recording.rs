@@ -23,7 +23,7 @@ use rerun::log::{Chunk, LogMsg};
 use rerun::{GeoPoints, RecordingStream, Scalars, TextLog, TimeColumn};
 
 use crate::frames::ItemData;
-use crate::stages::features::GRID;
+use crate::frames::GRID;
 
 pub const FILE: &str = "recording.rrd";
 
@@ -155,7 +155,7 @@ impl Recording {
     pub fn write_from_dir(out_dir: &Path, pipeline: &str, routes: &[(String, Vec<(String, String)>)]) -> Result<PathBuf, String> {
         let rec = Recording::create(out_dir, pipeline)?;
         for (route, items) in routes {
-            let grid = crate::pipeline::route_grid_path(out_dir, route);
+            let grid = crate::output::route_grid_path(out_dir, route);
             if grid.is_file() {
                 let df = super::read_parquet(&grid).map_err(err)?;
                 let mut data = ItemData::default();

@@ -15,7 +15,7 @@ use crate::driver::{DriverError, DriverModel};
 use crate::frames::ItemData;
 use crate::output;
 use crate::stages::driver::{DriverParams, PREDICTED};
-use crate::stages::features::GRID;
+use crate::features::GRID;
 
 type Data = Result<ItemData, String>;
 

@@ -71,7 +71,7 @@ impl<'p> ItemKeys<'p> {
         let mut route_files = Vec::with_capacity(p.routes.len());
         for r in &p.routes {
             route_files.push(match &r.kind {
-                crate::config::RouteKind::DriveCycle { path } | crate::config::RouteKind::GeoJson { path, .. } => {
+                crate::sources::RouteKind::DriveCycle { path } | crate::sources::RouteKind::GeoJson { path, .. } => {
                     let d = match last {
                         Some((lp, d)) if lp == path.as_path() => d,
                         _ => file_digest(path)?,
@@ -79,7 +79,7 @@ impl<'p> ItemKeys<'p> {
                     last = Some((path.as_path(), d));
                     Some(d)
                 }
-                crate::config::RouteKind::Od { .. } => None,
+                crate::sources::RouteKind::Od { .. } => None,
             });
         }
         let mut drivers = Vec::with_capacity(p.drivers.len());

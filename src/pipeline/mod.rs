@@ -1,9 +1,9 @@
 //! The engine: work items (routes × drivers × vehicles) mapped over rayon,
 //! each item's columns flowing through the stages in DAG order.
 
-pub mod dag;
 pub mod driver_phase;
 pub mod journal;
+pub mod merge;
 pub mod plan;
 
 use std::collections::{HashMap, HashSet};
@@ -361,12 +361,6 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
     Ok(RunReport { out_dir, rows, items_total: plan.len(), items_failed: failed_items, items_reused, wall_s, valhalla_requests, valhalla_restarts })
 }
 
-/// `routes/<route>.parquet`: the route's 1 m grid with every column the
-/// route-phase stages wrote.
-pub fn route_grid_path(out_dir: &std::path::Path, route: &str) -> PathBuf {
-    out_dir.join("routes").join(format!("{route}.parquet"))
-}
-
 /// Which stages run once per route (before the per-item stages): those that
 /// depend only on the route, with only such stages upstream.
 pub fn route_phase(p: &Pipeline) -> Vec<bool> {
@@ -447,10 +441,10 @@ impl RunCtx<'_> {
     fn route_base(&self, ri: usize) -> Result<crate::frames::ItemData, String> {
         let base = self.route_data(ri)?;
         if self.p.output.trajectories {
-            if let Some(grid) = base.frames.get(crate::stages::features::GRID) {
+            if let Some(grid) = base.frames.get(crate::features::GRID) {
                 let route = &self.p.routes[ri];
                 let mut df = grid.clone();
-                output::write_parquet(&route_grid_path(self.out_dir, &route.id), &mut df)
+                output::write_parquet(&output::route_grid_path(self.out_dir, &route.id), &mut df)
                     .map_err(|e| format!("writing the route grid: {e}"))?;
             }
         }
@@ -462,7 +456,7 @@ impl RunCtx<'_> {
     /// figures that exist.
     fn artifacts(&self, it: &WorkItem, driver_stage: bool) -> Vec<String> {
         let (r, d, v) = (&self.p.routes[it.route].id, &self.p.drivers[it.driver].id, &self.p.vehicles[it.vehicle].id);
-        let mut c = vec![route_grid_path(self.out_dir, r), trajectories::path(self.out_dir, r, d, v)];
+        let mut c = vec![output::route_grid_path(self.out_dir, r), trajectories::path(self.out_dir, r, d, v)];
         if driver_stage {
             c.push(driver_phase::predictions_path(self.out_dir, r, d));
         }

@@ -2,7 +2,8 @@
 
 use std::fmt::Write;
 
-use crate::config::{Pipeline, RouteKind};
+use crate::config::Pipeline;
+use crate::sources::RouteKind;
 
 /// One route × driver × vehicle, by index into the pipeline's lists.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -152,7 +153,7 @@ pub fn describe(p: &Pipeline, only: &[String]) -> Result<String, String> {
     let vehicles: Vec<String> = p.vehicles.iter().map(|v| format!("{} ({})", v.id, v.origin)).collect();
     let _ = writeln!(s, "drivers:  {}", drivers.join(", "));
     let _ = writeln!(s, "vehicles: {}", vehicles.join(", "));
-    let map_routes: Vec<&crate::config::RouteSpec> = p.routes.iter().filter(|r| r.kind.is_map_route() && (only.is_empty() || only.contains(&r.id))).collect();
+    let map_routes: Vec<&crate::sources::RouteSpec> = p.routes.iter().filter(|r| r.kind.is_map_route() && (only.is_empty() || only.contains(&r.id))).collect();
     if map_routes.is_empty() || features_params(p).is_none() {
         let _ = writeln!(s, "\ncache: no cached stages in this pipeline");
     } else {
@@ -178,7 +179,7 @@ pub(crate) fn features_params(p: &Pipeline) -> Option<&crate::stages::features::
 
 /// Whether a map route's features (or at least its routed geometry) are cached,
 /// found without sending any request.
-fn cache_state(p: &Pipeline, r: &crate::config::RouteSpec) -> Option<&'static str> {
+fn cache_state(p: &Pipeline, r: &crate::sources::RouteSpec) -> Option<&'static str> {
     let v = p.valhalla.as_ref()?;
     let fp = features_params(p)?;
     let cache = crate::features::cache::FeatureCache::new(&p.cache_dir);

@@ -12,7 +12,7 @@ use std::path::Path;
 use polars::prelude::*;
 
 use super::SourceError;
-use crate::stages::ColumnSpec;
+use crate::frames::ColumnSpec;
 
 pub const FRAME: &str = "cycle";
 const REQUIRED: [&str; 2] = ["time_s", "speed_mps"];

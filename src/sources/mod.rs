@@ -7,14 +7,15 @@
 pub mod drive_cycle;
 pub mod geojson;
 pub mod od;
+pub mod spec;
 
 use polars::prelude::*;
 
-use crate::config::{RouteKind, RouteSpec};
+pub use spec::{RouteKind, RouteSpec};
 use crate::features::cache;
 use crate::frames::ItemData;
 use crate::services::Services;
-use crate::stages::ColumnSpec;
+use crate::frames::ColumnSpec;
 
 /// Valid values of a source's `type:`.
 pub const SOURCE_TYPES: &[&str] = &["drive_cycle", "geojson", "od_pairs", "od_generate"];

@@ -22,7 +22,7 @@ use serde::Deserialize;
 
 use super::features::GRID;
 use super::{ColumnSpec, DType, StageError};
-use crate::config::yaml::NodePath;
+use crate::yaml::NodePath;
 use crate::driver::batch::{accel_and_time, predict_routes, BatchStats, Prediction, Rollout, Seams};
 use crate::driver::contract::{Contract, Source, DIST_NEXT_STOP_CAP_M, ROAD_FEATURES};
 use crate::driver::windows::{dist_next_stop, dist_prev_stop, RouteInputs};

@@ -39,7 +39,7 @@ use serde::Deserialize;
 
 use super::kinematics::default_profile;
 use super::{ColumnSpec, DType, StageContext, StageError};
-use crate::config::yaml::NodePath;
+use crate::yaml::NodePath;
 use crate::frames::ItemData;
 use crate::vehicle::Vehicle;
 

@@ -13,20 +13,14 @@
 use polars::prelude::*;
 use serde::Deserialize;
 
-use super::{ColumnSpec, DType, StageContext, StageError};
+use super::{ColumnSpec, StageContext, StageError};
 use crate::features::cache;
 use crate::features::geometry::{check_point, haversine_m};
 use crate::features::grid::{self, Grid, GridParams};
+pub use crate::features::{GRID, GRID_COLUMNS};
 use crate::frames::ItemData;
+pub use crate::valhalla::spec::MAX_TRACE_POINTS;
 use crate::sources::ROUTE_FRAME;
-
-pub const GRID: &str = "grid";
-
-/// `service_limits.trace.max_shape` of the shipped Valhalla config: points
-/// per `/trace_attributes` request unless `valhalla.max_trace_points` says
-/// otherwise; a longer route is matched in overlapping chunks
-/// ([`crate::features::stitch`]).
-pub const MAX_TRACE_POINTS: usize = 16_000;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -86,38 +80,9 @@ fn d_window() -> usize {
     GridParams::default().grade_window_m
 }
 
-/// (name, type, unit) of every grid column.
-pub const GRID_COLUMNS: &[(&str, DType, &str)] = &[
-    ("distance_m", DType::F64, "m"),
-    ("lat", DType::F64, "deg"),
-    ("lon", DType::F64, "deg"),
-    ("elevation_m", DType::F64, "m"),
-    ("elevation_raw_m", DType::F64, "m"),
-    ("grade", DType::F64, "rise/run"),
-    ("grade_raw", DType::F64, "rise/run"),
-    ("heading_deg", DType::F64, "deg"),
-    ("speed_limit_kph", DType::F64, "km/h"),
-    ("speed_limit_inferred", DType::Bool, "-"),
-    ("edge_speed_kph", DType::F64, "km/h"),
-    ("curvature", DType::F64, "0-15"),
-    ("traffic_signal", DType::Bool, "-"),
-    ("stop_sign", DType::Bool, "-"),
-    ("yield_sign", DType::Bool, "-"),
-    ("roundabout", DType::Bool, "-"),
-    ("road_class", DType::Str, "-"),
-    ("link", DType::Bool, "-"),
-    ("intersection", DType::Bool, "-"),
-    ("heading_change_deg", DType::F64, "deg"),
-    ("edge_position", DType::F64, "0-1"),
-    ("edge_index", DType::I64, "-"),
-    ("way_id", DType::I64, "-"),
-    ("start_stop", DType::Bool, "-"),
-    ("elevation_flat", DType::Bool, "-"),
-];
-
 impl FeatureParams {
-    pub fn check(&self) -> Vec<(crate::config::yaml::NodePath, String)> {
-        let r = crate::config::yaml::NodePath::root();
+    pub fn check(&self) -> Vec<(crate::yaml::NodePath, String)> {
+        let r = crate::yaml::NodePath::root();
         let mut e = Vec::new();
         if !(1..=100).contains(&self.height_stride_m) {
             e.push((r.key("height_stride_m"), format!("expected 1–100 m, found {}", self.height_stride_m)));

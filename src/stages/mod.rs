@@ -12,62 +12,14 @@ pub mod kinematics;
 pub mod pid;
 pub mod reference;
 
-use std::fmt;
-
 use serde_norway::Value;
 
-use crate::config::yaml::{NodePath, YamlDoc};
-use crate::config::ConfigError;
+use crate::yaml::{NodePath, YamlDoc};
+use crate::yaml::ConfigError;
+/// The column vocabulary is the bottom layer's ([`crate::frames`]); stages declare with it.
+pub use crate::frames::{ColumnSpec, DType};
 use crate::frames::{FrameError, ItemData};
 use crate::vehicle::Vehicle;
-
-/// Column data types the engine checks.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum DType {
-    F64,
-    Bool,
-    I64,
-    Str,
-}
-
-impl fmt::Display for DType {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(match self {
-            DType::F64 => "f64",
-            DType::Bool => "bool",
-            DType::I64 => "i64",
-            DType::Str => "str",
-        })
-    }
-}
-
-/// A declared column: `frame.name` of a type and unit.
-#[derive(Clone, Debug, PartialEq, Eq)]
-pub struct ColumnSpec {
-    pub frame: String,
-    pub name: &'static str,
-    pub dtype: DType,
-    pub unit: &'static str,
-}
-
-impl ColumnSpec {
-    pub fn new(frame: &str, name: &'static str, dtype: DType, unit: &'static str) -> Self {
-        ColumnSpec { frame: frame.to_string(), name, dtype, unit }
-    }
-    pub fn f64(frame: &str, name: &'static str, unit: &'static str) -> Self {
-        Self::new(frame, name, DType::F64, unit)
-    }
-    /// `frame.name`
-    pub fn key(&self) -> String {
-        format!("{}.{}", self.frame, self.name)
-    }
-}
-
-impl fmt::Display for ColumnSpec {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(f, "`{}` ({}, {})", self.key(), self.dtype, self.unit)
-    }
-}
 
 /// The valid values of a stage's `type:`.
 pub const STAGE_TYPES: &[&str] = &["features", "reference", "pid", "driver", "kinematics", "energy"];

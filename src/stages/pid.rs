@@ -14,12 +14,12 @@ use std::collections::HashMap;
 use std::sync::{Arc, Mutex, OnceLock};
 
 use polars::prelude::*;
-use crate::config::yaml::YamlDoc;
-use crate::config::ConfigError;
+use crate::yaml::YamlDoc;
+use crate::yaml::ConfigError;
 
 use super::features::GRID;
 use super::{ColumnSpec, DType, StageError};
-use crate::config::yaml::NodePath;
+use crate::yaml::NodePath;
 use crate::dynamics::command::{simulate, RouteInput};
 use crate::dynamics::lut::RequiredDistance;
 use crate::dynamics::PidParams;

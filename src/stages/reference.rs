@@ -21,7 +21,7 @@ use serde::Deserialize;
 
 use super::features::GRID;
 use super::{ColumnSpec, DType, StageError};
-use crate::config::yaml::NodePath;
+use crate::yaml::NodePath;
 use crate::frames::ItemData;
 
 pub const KPH: f64 = 1.0 / 3.6;

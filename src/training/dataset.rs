@@ -13,7 +13,7 @@ use crate::driver::contract::{road_feature, Contract, Scale, CONTRACT, VEHICLE_F
 use crate::driver::windows::{fill_window, window_starts, RouteInputs};
 use crate::frames::ItemData;
 use crate::stages::driver::route_inputs;
-use crate::stages::features::GRID;
+use crate::features::GRID;
 
 /// The road features of the models `bev-batch train` makes: the paper's
 /// (limits, curvature, grade, heading change, distances to stops, the sign

@@ -30,7 +30,7 @@ use crate::driver::batch::accel_and_time;
 use crate::driver::{stops, DriverModel};
 use crate::frames::ItemData;
 use crate::stages::driver::{draw_stops, run_batched, time_with_standing, DriverParams, PREDICTED};
-use crate::stages::features::GRID;
+use crate::features::GRID;
 use crate::stages::{StageConfig, StageContext};
 
 /// Radius around a signal in which the minimum speed is taken, m.

@@ -34,7 +34,7 @@ use crate::driver::batch::accel_and_time;
 use crate::features::geometry::haversine_m;
 use crate::frames::ItemData;
 use crate::services::Services;
-use crate::stages::features::GRID;
+use crate::features::GRID;
 use crate::stages::{StageContext, StageError};
 
 /// Acceptance thresholds of a match.
@@ -593,7 +593,7 @@ pub fn ingest(
         v.client().map_err(IngestError::Input)?;
     }
     let split = splits(trips, seed);
-    let bar = crate::report::progress_bar(trips.len() as u64, progress, "trips");
+    let bar = crate::output::progress_bar(trips.len() as u64, progress, "trips");
     // In chunks, as `run` does: a worker waiting on polars' own pool (a
     // cache read) takes other trips of ours meanwhile, each of which can wait
     // the same way; over every trip at once that nests until the stack runs

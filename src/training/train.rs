@@ -399,7 +399,7 @@ fn fit(o: &TrainOptions, d: &Data, restart: usize, template: &TrainSummary, best
             None => &train_w,
         };
         let steps = ws.len().div_ceil(o.batch.max(1));
-        let bar = crate::report::progress_bar(steps as u64, o.progress, &format!("steps, epoch {epoch}/{}", o.epochs));
+        let bar = crate::output::progress_bar(steps as u64, o.progress, &format!("steps, epoch {epoch}/{}", o.epochs));
         let (mut sum, mut n) = (0.0, 0usize);
         for (step, chunk) in ws.chunks(o.batch.max(1)).enumerate() {
             let b = dataset::batch(&d.train_p, c, chunk);

@@ -10,7 +10,7 @@ use std::process::Command;
 use serde::{Deserialize, Serialize};
 
 use super::{binary, server, ValhallaError, VERSION};
-use crate::output::manifest::sha256_hex;
+use crate::digest::sha256_hex;
 
 /// What a tile dir was built from.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

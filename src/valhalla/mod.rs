@@ -9,12 +9,14 @@ pub mod build;
 pub mod client;
 pub mod polyline;
 pub mod server;
+pub mod spec;
 pub mod terrain;
 
 use std::path::PathBuf;
 
 pub use client::{Client, ClientOptions};
 pub use server::ManagedServer;
+pub use spec::{ValhallaSpec, ValhallaTarget};
 
 /// The Valhalla release the project is tested against.
 pub const VERSION: &str = "3.9.1";

@@ -144,7 +144,7 @@ pub struct ManagedServer {
 impl ManagedServer {
     /// Start `valhalla_service` on the tiles in `tile_dir` and wait until `/status` answers.
     pub fn start(tile_dir: &Path, elevation: Option<&Path>, threads: usize) -> Result<ManagedServer, ValhallaError> {
-        Self::start_with(tile_dir, elevation, threads, crate::stages::features::MAX_TRACE_POINTS)
+        Self::start_with(tile_dir, elevation, threads, crate::valhalla::spec::MAX_TRACE_POINTS)
     }
 
     /// [`ManagedServer::start`] accepting `max_trace_points` points per

@@ -1,4 +1,5 @@
-//! YAML documents with source positions.
+//! YAML documents with source positions, and the configuration errors that
+//! point into them (file, line, column).
 //!
 //! serde gives us typed structs but no positions, and it stops at the first
 //! error. We want *every* error of a pipeline file at once, each with
@@ -16,7 +17,6 @@ use serde_norway::Value;
 use yaml_rust2::parser::{Event, MarkedEventReceiver, Parser};
 use yaml_rust2::scanner::Marker;
 
-use super::{ConfigError, Location};
 
 /// One segment of a path into a YAML document.
 #[derive(Clone, Debug, PartialEq, Eq, Hash)]
@@ -327,5 +327,76 @@ mod tests {
     fn syntax_error_has_position() {
         let err = YamlDoc::parse(Path::new("t.yaml"), "a: [1, 2\nb: 3\n").err().unwrap();
         assert!(err.location.line.is_some(), "{err}");
+    }
+}
+
+/// Where in which file a problem is.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Location {
+    pub file: PathBuf,
+    pub line: Option<usize>,
+    pub column: Option<usize>,
+}
+
+impl Location {
+    pub fn file(file: &Path) -> Self {
+        Location { file: file.to_path_buf(), line: None, column: None }
+    }
+    pub fn at(file: &Path, line: usize, column: usize) -> Self {
+        Location { file: file.to_path_buf(), line: Some(line), column: Some(column) }
+    }
+}
+
+impl fmt::Display for Location {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{}", self.file.display())?;
+        if let Some(l) = self.line {
+            write!(f, ":{l}")?;
+            if let Some(c) = self.column {
+                write!(f, ":{c}")?;
+            }
+        }
+        Ok(())
+    }
+}
+
+/// One configuration problem.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct ConfigError {
+    pub location: Location,
+    pub message: String,
+}
+
+impl ConfigError {
+    pub fn new(location: Location, message: impl Into<String>) -> Self {
+        ConfigError { location, message: message.into() }
+    }
+}
+
+impl fmt::Display for ConfigError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{}: {}", self.location, self.message)
+    }
+}
+
+/// Every problem found in a pipeline, in file order.
+#[derive(Clone, Debug, thiserror::Error)]
+pub struct ConfigErrors(pub Vec<ConfigError>);
+
+impl fmt::Display for ConfigErrors {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        for (i, e) in self.0.iter().enumerate() {
+            if i > 0 {
+                writeln!(f)?;
+            }
+            write!(f, "error: {e}")?;
+        }
+        Ok(())
+    }
+}
+
+impl From<ConfigError> for ConfigErrors {
+    fn from(e: ConfigError) -> Self {
+        ConfigErrors(vec![e])
     }
 }

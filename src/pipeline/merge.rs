@@ -16,9 +16,9 @@ use serde_json::{json, Value};
 
 use polars::prelude::*;
 
-use super::aggregates::{self, AggregateRow};
-use super::{write_atomic, OutputError};
-use crate::pipeline::journal::{self, Journal};
+use super::journal::{self, Journal};
+use crate::output::aggregates::{self, AggregateRow};
+use crate::output::{write_atomic, OutputError};
 
 #[derive(Debug)]
 pub struct MergeReport {
@@ -48,7 +48,7 @@ fn read_shard(dir: &Path) -> Result<Shard, String> {
     // The inputs list (a hash per route file) is not held: only the
     // pipeline file's hash is kept, to check the shards belong together.
     let mut pipeline_sha = None;
-    let manifest = Value::Object(super::manifest::read(&mpath, &mut |h| {
+    let manifest = Value::Object(crate::output::manifest::read(&mpath, &mut |h| {
         if h.role == "pipeline" && pipeline_sha.is_none() {
             pipeline_sha = Some(h.sha256);
         }
@@ -124,7 +124,7 @@ const BATCH: usize = 8192;
 
 impl Routes {
     fn open(path: PathBuf) -> Result<Routes, OutputError> {
-        let total = super::parquet_rows(&path)?;
+        let total = crate::output::parquet_rows(&path)?;
         Ok(Routes { path, total, off: 0, buf: None, pos: 0 })
     }
 
@@ -136,7 +136,7 @@ impl Routes {
         if self.off >= self.total {
             return Ok(false);
         }
-        let df = super::read_parquet_slice(&self.path, self.off, BATCH)?;
+        let df = crate::output::read_parquet_slice(&self.path, self.off, BATCH)?;
         self.off += df.height().max(1);
         self.pos = 0;
         let more = df.height() > 0;
@@ -204,7 +204,7 @@ pub fn merge(dirs: &[PathBuf], out: &Path, keep_routes: usize) -> Result<MergeRe
     }
     let e = |e: OutputError| e.to_string();
     std::fs::create_dir_all(out).map_err(|err| format!("{}: {err}", out.display()))?;
-    let _lock = crate::pipeline::lock(out).map_err(|err| err.to_string())?;
+    let _lock = super::lock(out).map_err(|err| err.to_string())?;
 
     // Aggregates in plan order: route j of shard i is route i + j·N, read
     // and written a batch at a time.
@@ -213,7 +213,7 @@ pub fn merge(dirs: &[PathBuf], out: &Path, keep_routes: usize) -> Result<MergeRe
     let mut rows = Vec::new();
     let mut recorded = Vec::new();
     let mut routes = 0usize;
-    let record = shards.iter().any(|s| s.dir.join(super::recording::FILE).is_file());
+    let record = shards.iter().any(|s| s.dir.join(crate::output::recording::FILE).is_file());
     let empty = aggregates::to_frame(&[]).map_err(|err| err.to_string())?;
     let mut plan_error: Option<String> = None;
     journal::write_batches(&out.join("aggregates.parquet"), &empty, |write| {
@@ -237,7 +237,7 @@ pub fn merge(dirs: &[PathBuf], out: &Path, keep_routes: usize) -> Result<MergeRe
                 rows.clear();
             }
             if record {
-                super::recording::items_of(&g, &mut recorded).map_err(|m| OutputError::Io { path: out.join(super::recording::FILE), source: std::io::Error::other(m) })?;
+                crate::output::recording::items_of(&g, &mut recorded).map_err(|m| OutputError::Io { path: out.join(crate::output::recording::FILE), source: std::io::Error::other(m) })?;
             }
             write(&g)?;
             routes += 1;
@@ -275,7 +275,7 @@ pub fn merge(dirs: &[PathBuf], out: &Path, keep_routes: usize) -> Result<MergeRe
     for old in journal.parts() {
         let _ = std::fs::remove_file(old);
     }
-    let jdir = out.join(crate::pipeline::journal::DIR);
+    let jdir = out.join(journal::DIR);
     std::fs::create_dir_all(&jdir).map_err(|err| format!("{}: {err}", jdir.display()))?;
     for s in &shards {
         for part in Journal::new(&s.dir).parts() {
@@ -287,15 +287,15 @@ pub fn merge(dirs: &[PathBuf], out: &Path, keep_routes: usize) -> Result<MergeRe
 
     let name = shards[0].manifest.get("pipeline").and_then(Value::as_str).unwrap_or("merged").to_string();
     if record {
-        super::recording::Recording::write_from_dir(out, &name, &recorded)?;
+        crate::output::recording::Recording::write_from_dir(out, &name, &recorded)?;
     }
     // Shard 0's inputs are copied entry by entry while the manifest is written.
     let manifest = merged_manifest(&shards);
     let head = manifest.as_object().cloned().unwrap_or_default();
     let from = shards[0].dir.join("manifest.json");
-    super::manifest::write(&out.join("manifest.json"), &super::manifest::WithInputsOf { head: &head, from: &from }).map_err(e)?;
+    crate::output::manifest::write(&out.join("manifest.json"), &crate::output::manifest::WithInputsOf { head: &head, from: &from }).map_err(e)?;
     if shards.iter().any(|s| s.dir.join("report.html").is_file()) {
-        super::fleet_report::write(out).map_err(e)?;
+        crate::output::fleet_report::write(out).map_err(e)?;
     }
     let u = |k: &str| manifest.get(k).and_then(Value::as_u64).unwrap_or(0);
     Ok(MergeReport { rows, shards: n, items_total: u("items_total"), items_failed: u("items_failed"), files })

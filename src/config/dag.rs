@@ -3,10 +3,12 @@
 
 use std::collections::{HashMap, HashSet};
 
-use crate::config::yaml::{NodePath, YamlDoc};
-use crate::config::{ConfigError, RouteKind, RouteSpec, StageSpec};
+use crate::yaml::{NodePath, YamlDoc};
+use super::StageSpec;
+use crate::sources::{RouteKind, RouteSpec};
+use crate::yaml::ConfigError;
 use crate::sources;
-use crate::stages::ColumnSpec;
+use crate::frames::ColumnSpec;
 
 /// Check the DAG and columns; push every problem to `errors`. Returns the
 /// stages in execution order (declaration order among independent stages).

@@ -1,0 +1,27 @@
+//! A validated route: its id, the source it came from and what it is
+//! (parsed and checked in `config`).
+
+use std::path::PathBuf;
+
+#[derive(Clone, Debug)]
+pub struct RouteSpec {
+    pub id: String,
+    pub source_id: String,
+    pub kind: RouteKind,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub enum RouteKind {
+    DriveCycle { path: PathBuf },
+    /// Feature `index` of a GeoJSON file (the only one when `None`).
+    GeoJson { path: PathBuf, index: Option<usize> },
+    /// An O-D pair routed by Valhalla.
+    Od { from: (f64, f64), to: (f64, f64) },
+}
+
+impl RouteKind {
+    /// Routes of this kind are map routes (need Valhalla features), not drive cycles.
+    pub fn is_map_route(&self) -> bool {
+        !matches!(self, RouteKind::DriveCycle { .. })
+    }
+}
