@@ -20,7 +20,7 @@ LAYERS = [
     ["yaml", "digest", "frames", "vehicle", "valhalla"],
     ["features", "dynamics", "driver", "output"],
     ["stages", "sources", "services"],
-    ["config", "pipeline", "training"],
+    ["config", "resources", "pipeline", "training"],
     ["report", "lib", "main", "train_cmd"],
 ]
 

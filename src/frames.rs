@@ -15,7 +15,7 @@ use polars::prelude::*;
 pub const GRID: &str = "grid";
 
 /// Column data types the engine checks.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
 pub enum DType {
     F64,
     Bool,

@@ -18,6 +18,7 @@ pub mod frames;
 pub mod output;
 pub mod pipeline;
 pub mod report;
+pub mod resources;
 pub mod services;
 pub mod sources;
 pub mod stages;

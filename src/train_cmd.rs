@@ -337,14 +337,7 @@ pub fn evaluate_cmd(a: EvaluateArgs) -> ExitCode {
         Ok(g) => g,
         Err(e) => return fail(e),
     };
-    let params = p
-        .stages
-        .iter()
-        .find_map(|s| match &s.config {
-            bev_batch::stages::StageConfig::Driver(d) => Some(d.clone()),
-            _ => None,
-        })
-        .unwrap_or_default();
+    let params = p.driver_stage().map(|(_, d)| d.clone()).unwrap_or_default();
     let rows = match evaluate::evaluate(&p, &trips, &models, &generic, &params) {
         Ok(r) => r,
         Err(e) => return fail(e),

@@ -74,6 +74,29 @@ pub struct InputFile {
     pub path: PathBuf,
 }
 
+impl Pipeline {
+    /// The phase of each stage, in execution order (see [`super::dag::phases`]).
+    pub fn phases(&self) -> Vec<crate::stages::Scope> {
+        super::dag::phases(&self.stages)
+    }
+
+    /// The `driver` stage (its index and parameters), if there is one.
+    pub fn driver_stage(&self) -> Option<(usize, &crate::stages::driver::DriverParams)> {
+        self.stages.iter().enumerate().find_map(|(i, s)| match &s.config {
+            StageConfig::Driver(dp) => Some((i, dp)),
+            _ => None,
+        })
+    }
+
+    /// The `features` stage's parameters, if there is one.
+    pub fn features_stage(&self) -> Option<&crate::stages::features::FeatureParams> {
+        self.stages.iter().find_map(|s| match &s.config {
+            StageConfig::Features(f) => Some(f),
+            _ => None,
+        })
+    }
+}
+
 /// The driver id of items when the pipeline names no drivers.
 pub const NO_DRIVER: &str = "none";
 
@@ -355,7 +378,7 @@ fn compile_doc(file: &Path, doc: YamlDoc) -> Result<Pipeline, ConfigErrors> {
         }
     };
     let needs_valhalla = routes.iter().find(|r| matches!(r.kind, RouteKind::Od { .. })).map(|r| format!("O-D source `{}`", r.source_id))
-        .or_else(|| stages.iter().find(|s| s.config.type_name() == "features").map(|s| format!("stage `{}`", s.id)));
+        .or_else(|| stages.iter().find(|s| matches!(s.config, StageConfig::Features(_))).map(|s| format!("stage `{}`", s.id)));
     if let (None, None, Some(who)) = (&valhalla, doc.get(&root.key("valhalla")), needs_valhalla) {
         cx.err(&root, format!("{who} needs a `valhalla:` section (tiles: DIR or url: URL)"));
     }
@@ -651,7 +674,7 @@ fn compile_drivers(cx: &mut Ctx<'_>, inputs: &mut Vec<InputFile>) -> Vec<(NodePa
 /// A `driver` stage needs a model for every driver; a model needs a `driver`
 /// stage (not said when a stage failed to parse: it may be that one).
 fn check_driver_models(cx: &mut Ctx<'_>, drivers: &[(NodePath, DriverSpec)], stages: &[StageSpec], some_unparsed: bool) {
-    let stage = stages.iter().find(|s| s.config.type_name() == "driver");
+    let stage = stages.iter().find(|s| matches!(s.config, StageConfig::Driver(_)));
     match stage {
         Some(st) if drivers.is_empty() => cx.err(
             &NodePath::root(),

@@ -9,6 +9,7 @@ use crate::sources::{RouteKind, RouteSpec};
 use crate::yaml::ConfigError;
 use crate::sources;
 use crate::frames::ColumnSpec;
+use crate::stages::Scope;
 
 /// Check the DAG and columns; push every problem to `errors`. Returns the
 /// stages in execution order (declaration order among independent stages).
@@ -60,16 +61,35 @@ pub fn check(
     order.into_iter().filter_map(|i| stages[i].take().map(|(_, s)| s)).collect()
 }
 
-/// The driver stage runs batched between the per-route stages and the
-/// per-vehicle stages, so everything upstream of it must be per-route.
+/// The phase each stage runs in (stages in execution order): the finest of
+/// its own [`Scope`] and its upstream stages' phases, where downstream of the
+/// batched phase means per item (that phase runs the driver models only).
+/// This is the one place that decides it; the runner and `ingest` schedule
+/// by it.
+pub fn phases(stages: &[StageSpec]) -> Vec<Scope> {
+    let mut out: Vec<Scope> = Vec::with_capacity(stages.len());
+    for s in stages {
+        let upstream = s.after.iter().filter_map(|a| stages.iter().position(|x| &x.id == a)).filter(|&i| i < out.len()).map(|i| out[i]);
+        let phase = match s.config.scope() {
+            // Everything upstream of it is of scope `Route` (checked below).
+            Scope::RouteDriverBatch => Scope::RouteDriverBatch,
+            own => upstream.map(|u| if u == Scope::RouteDriverBatch { Scope::Item } else { u }).fold(own, Scope::max),
+        };
+        out.push(phase);
+    }
+    out
+}
+
+/// The driver stage runs batched between the route stages and the item
+/// stages, so everything upstream of it must be of scope `Route`.
 fn check_driver_placement(errors: &mut Vec<ConfigError>, doc: &YamlDoc, stages: &[(NodePath, StageSpec)], ancestors: &[HashSet<usize>]) {
     for (i, (at, s)) in stages.iter().enumerate() {
-        if s.config.type_name() != "driver" {
+        if s.config.scope() != Scope::RouteDriverBatch {
             continue;
         }
         let mut anc: Vec<usize> = ancestors[i].iter().copied().collect();
         anc.sort();
-        if let Some(&k) = anc.iter().find(|&&k| !stages[k].1.config.per_route()) {
+        if let Some(&k) = anc.iter().find(|&&k| stages[k].1.config.scope() != Scope::Route) {
             errors.push(doc.error(
                 &at.key("after"),
                 format!(
@@ -263,5 +283,20 @@ mod tests {
     fn topo_respects_dependencies_and_declaration_order() {
         let deps = vec![vec![1], vec![], vec![]];
         assert_eq!(topo_order(&deps), vec![1, 0, 2]);
+    }
+
+    #[test]
+    fn a_route_stage_after_the_driver_runs_per_item() {
+        use crate::stages::StageConfig;
+        let spec = |id: &str, after: &[&str], config: StageConfig| StageSpec { id: id.into(), after: after.iter().map(|a| a.to_string()).collect(), config };
+        let kin = |profile: &str| StageConfig::Kinematics(serde_json::from_value(serde_json::json!({ "profile": profile })).unwrap());
+        let stages = vec![
+            spec("pid", &[], StageConfig::Pid(Default::default())),
+            spec("kin_pid", &["pid"], kin("pid")),
+            spec("driver", &["pid"], StageConfig::Driver(Default::default())),
+            spec("kin_pred", &["driver"], kin("predicted")),
+            spec("energy", &["kin_pid"], StageConfig::Energy(serde_json::from_value(serde_json::json!({})).unwrap())),
+        ];
+        assert_eq!(phases(&stages), vec![Scope::Route, Scope::Route, Scope::RouteDriverBatch, Scope::Item, Scope::Item]);
     }
 }

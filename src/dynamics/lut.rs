@@ -13,6 +13,10 @@
 //! of the paper (initial acceleration 2 m/s²) and give the look-ahead horizon.
 //! Built once per parameter set and shared by all workers.
 
+use std::collections::HashMap;
+use std::path::Path;
+use std::sync::Arc;
+
 use rayon::prelude::*;
 use sha2::Digest;
 
@@ -115,7 +119,37 @@ fn solve(p: &PidParams, v0: f64, a0: f64, v_t: f64) -> f64 {
     hi
 }
 
+/// The tables of a run, by [`RequiredDistance::key`]: built once before
+/// any route runs (`resources::Resources`) and only read by the PID stage.
+pub type Tables = HashMap<String, Arc<RequiredDistance>>;
+
 impl RequiredDistance {
+    /// The table for `p`, read from `<dir>/lut/<key>.bin` when one is stored
+    /// there intact, else built and stored. Building takes seconds
+    /// (bisection over simulations of the controller); a fleet of short runs
+    /// or shards should not pay it each time. A table that cannot be stored
+    /// is still returned (with a warning).
+    pub fn stored(p: &PidParams, dir: &Path) -> RequiredDistance {
+        let key = Self::key(p);
+        let path = dir.join("lut").join(format!("{key}.bin"));
+        if let Ok(bytes) = std::fs::read(&path) {
+            match Self::from_bytes(&bytes, &key) {
+                Ok(t) => return t,
+                Err(e) => tracing::warn!("stored table {} rejected ({e}); rebuilding it", path.display()),
+            }
+        }
+        let t = Self::build(p);
+        let bytes = t.to_bytes(&key);
+        let written = crate::output::write_atomic(&path, |f| {
+            use std::io::Write;
+            f.write_all(&bytes).map_err(|source| crate::output::OutputError::Io { path: path.clone(), source })
+        });
+        if let Err(e) = written {
+            tracing::warn!("could not store the required-distance table: {e}");
+        }
+        t
+    }
+
     pub fn build(p: &PidParams) -> RequiredDistance {
         let nv = (V_MAX / V_STEP) as usize + 1;
         let nt = (V_MAX / VT_STEP) as usize + 1;

@@ -11,7 +11,7 @@ use rayon::prelude::*;
 
 use super::RunCtx;
 use crate::driver::batch::BatchStats;
-use crate::driver::{DriverError, DriverModel};
+use crate::driver::DriverModel;
 use crate::frames::ItemData;
 use crate::output;
 use crate::stages::driver::{DriverParams, PREDICTED};
@@ -47,51 +47,6 @@ fn predictions_frame(item: &ItemData, route: &str, driver: &str) -> PolarsResult
             p.column("grade")?.clone(),
         ],
     )
-}
-
-/// Load every driver's model (`None` for drivers without one), each once,
-/// on the runtime the `driver` stage names (and refused when it draws stops
-/// the model has not learned). All problems are reported
-/// together, before any route runs.
-pub fn load_models(
-    p: &crate::config::Pipeline,
-    intra_threads: usize,
-) -> Result<Vec<Option<Arc<DriverModel>>>, Vec<DriverError>> {
-    let params = p.stages.iter().find_map(|s| match &s.config {
-        crate::stages::StageConfig::Driver(dp) => Some(dp.clone()),
-        _ => None,
-    });
-    let runtime = params.as_ref().map(|dp| dp.runtime).unwrap_or_default();
-    let drawn = params.is_some_and(|dp| dp.stops == crate::stages::driver::StopsMode::Drawn);
-    let mut out = Vec::new();
-    let mut errs = Vec::new();
-    for d in &p.drivers {
-        match &d.model {
-            None => out.push(None),
-            Some(path) => match DriverModel::load_with(path, intra_threads, runtime) {
-                Ok(m) if drawn && m.contract.stops.is_none() => {
-                    out.push(None);
-                    errs.push(DriverError::Contract {
-                        path: path.clone(),
-                        problems: vec!["the driver stage has `stops: drawn`, but the model has no `bev_batch.stops` (for a model `bev-batch train` wrote, learn it from the driver's trips with `bev-batch stops MODEL --data DIR`)".into()],
-                    });
-                }
-                Ok(m) => out.push(Some(Arc::new(m))),
-                Err(e) => {
-                    out.push(None);
-                    errs.push(e);
-                }
-            },
-        }
-        if matches!(errs.last(), Some(DriverError::Runtime(_))) {
-            break; // no library: every model would say the same
-        }
-    }
-    if errs.is_empty() {
-        Ok(out)
-    } else {
-        Err(errs)
-    }
 }
 
 /// `[driver][k]`: route `routes[k]`'s data with driver's `predicted` frame.

@@ -19,9 +19,9 @@ use rayon::prelude::*;
 use crate::config::Pipeline;
 use crate::output::aggregates::{self, AggregateRow};
 use crate::output::{self, manifest, trajectories, OutputError};
-use crate::services::Services;
+use crate::resources::{Needs, Resources};
 use crate::sources;
-use crate::stages::StageContext;
+use crate::stages::{Scope, StageContext};
 
 pub use plan::{work_items, WorkItem};
 
@@ -102,7 +102,7 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
         (None, None) => p.output.dir.clone(),
     };
     let plan = plan::Plan::new(p, &opts.only, opts.shard).map_err(RunError::Plan)?;
-    if plan::features_params(p).is_some_and(|f| f.elevation == crate::stages::features::Elevation::Flat) {
+    if p.features_stage().is_some_and(|f| f.elevation == crate::stages::features::Elevation::Flat) {
         tracing::warn!(
             "elevation: flat — no DEM, every route is level (grade 0): the grade's share of the energy is missing; \
              build the map with `bev-batch valhalla build --dem DIR` for real grades"
@@ -135,17 +135,12 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
     };
     let items_reused = done.len();
 
-    let services = Services::new(p.valhalla.as_ref(), p.cache_dir.clone(), opts.refresh);
-    // Tables shared by all items are built here, outside the worker pool: a
-    // worker waiting on a lazily-initialised table could otherwise steal an
-    // item that waits on the same initialisation (a rayon/OnceLock deadlock).
-    // (Skipped when every item is reused: nothing will ask for them.)
-    let to_compute = plan.len() - items_reused;
-    for s in p.stages.iter().filter(|_| to_compute > 0) {
-        if let crate::stages::StageConfig::Pid(pp) = &s.config {
-            crate::stages::pid::lut_stored(&pp.pid, Some(&p.cache_dir));
-        }
-    }
+    // What the stages need, built once before any route: the PID tables
+    // (not when every item is reused: nothing will ask for them) and the
+    // driver models, each loaded and checked first. A model call runs while
+    // the rayon workers wait, so its sessions get every core.
+    let needs = Needs { pid_tables: plan.len() > items_reused, models: Some(jobs), refresh: opts.refresh };
+    let res = Resources::build(p, needs).map_err(RunError::Models)?;
     if p.output.figures {
         output::figures::register_font().map_err(RunError::Plan)?;
     }
@@ -156,19 +151,10 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
     tracing::info!(items = plan.len(), reused = items_reused, jobs, out = %out_dir.display(), "run {}", p.name);
-    let phase = route_phase(p);
-    // Driver models: one ONNX Runtime session per driver, loaded (and checked)
-    // before any route runs. Its calls run while the rayon workers wait, so
-    // it gets every core as intra-op threads.
-    let driver_stage = p.stages.iter().enumerate().find_map(|(i, s)| match &s.config {
-        crate::stages::StageConfig::Driver(dp) => Some((i, dp)),
-        _ => None,
-    });
-    let models = match driver_stage {
-        Some(_) => driver_phase::load_models(p, jobs).map_err(RunError::Models)?,
-        None => Vec::new(),
-    };
-    let rc = RunCtx { p, out_dir: &out_dir, busy: &busy, services: &services, phase: &phase };
+    let phase = p.phases();
+    let driver_stage = p.driver_stage();
+    let models = &res.models;
+    let rc = RunCtx { p, out_dir: &out_dir, busy: &busy, res: &res, phase: &phase };
     let mut inference = crate::driver::batch::BatchStats::default();
     // Routes go through in chunks: the route stages of a chunk in parallel,
     // then the chunk's windows in batched model calls, then its items in
@@ -212,7 +198,7 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
             Some((si, dp)) => {
                 let t0 = Instant::now();
                 let routes: Vec<usize> = part.iter().map(|(ri, _)| *ri).collect();
-                let (by_driver, stats) = pool.install(|| driver_phase::run(&rc, si, dp, &models, &routes, &bases));
+                let (by_driver, stats) = pool.install(|| driver_phase::run(&rc, si, dp, models, &routes, &bases));
                 inference.add(&stats);
                 busy[si].fetch_add(t0.elapsed().as_nanos() as u64, Ordering::Relaxed);
                 by_driver
@@ -255,9 +241,9 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
         spills.extend(jr.spill(spills.len(), &mut frame)?);
     }
     bar.finish_and_clear();
-    services.shutdown();
-    let valhalla_requests = services.valhalla_requests();
-    let valhalla_restarts = services.valhalla_restarts();
+    res.services.shutdown();
+    let valhalla_requests = res.services.valhalla_requests();
+    let valhalla_restarts = res.services.valhalla_restarts();
 
     // Every item in plan order, computed now or reused, batch by batch.
     let reused_rows = reused_rows.map(|df| df.sort(["plan_index"], SortMultipleOptions::default().with_maintain_order(true))).transpose()?;
@@ -303,7 +289,7 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
         items_reused,
         valhalla_requests,
         valhalla_restarts,
-        elevation: plan::features_params(p).map(|f| match f.elevation {
+        elevation: p.features_stage().map(|f| match f.elevation {
             crate::stages::features::Elevation::Dem => "dem",
             crate::stages::features::Elevation::Flat => "flat",
         }),
@@ -361,17 +347,27 @@ pub fn run(p: &Pipeline, opts: &RunOptions) -> Result<RunReport, RunError> {
     Ok(RunReport { out_dir, rows, items_total: plan.len(), items_failed: failed_items, items_reused, wall_s, valhalla_requests, valhalla_restarts })
 }
 
-/// Which stages run once per route (before the per-item stages): those that
-/// depend only on the route, with only such stages upstream.
-pub fn route_phase(p: &Pipeline) -> Vec<bool> {
-    let mut phase: Vec<bool> = Vec::with_capacity(p.stages.len());
-    for s in &p.stages {
-        let deps_ok = s.after.iter().all(|a| {
-            p.stages.iter().position(|x| &x.id == a).is_some_and(|i| i < phase.len() && phase[i])
-        });
-        phase.push(s.config.per_route() && deps_ok);
+/// Run the stages of one phase (`phases`: [`Pipeline::phases`]) on an item,
+/// in execution order, adding each stage's time to `busy` when given. The
+/// one stage runner: the run's phases, `ingest` (the route phase on a
+/// recorded trip) and `evaluate` use it. An error names the stage by index.
+pub fn run_phase(
+    p: &Pipeline,
+    phases: &[Scope],
+    scope: Scope,
+    ctx: &StageContext<'_>,
+    item: &mut crate::frames::ItemData,
+    busy: Option<&[AtomicU64]>,
+) -> Result<(), (usize, crate::stages::StageError)> {
+    for (i, stage) in p.stages.iter().enumerate().filter(|(i, _)| phases[*i] == scope) {
+        let t0 = Instant::now();
+        let r = stage.config.run(ctx, item);
+        if let Some(b) = busy {
+            b[i].fetch_add(t0.elapsed().as_nanos() as u64, Ordering::Relaxed);
+        }
+        r.map_err(|e| (i, e))?;
     }
-    phase
+    Ok(())
 }
 
 fn panic_message(panic: Box<dyn std::any::Any + Send>) -> String {
@@ -387,8 +383,8 @@ struct RunCtx<'a> {
     p: &'a Pipeline,
     out_dir: &'a std::path::Path,
     busy: &'a [AtomicU64],
-    services: &'a Services,
-    phase: &'a [bool],
+    res: &'a Resources,
+    phase: &'a [Scope],
 }
 
 /// Hold `<out>/.lock` for the run: two runs writing one directory would
@@ -410,17 +406,8 @@ pub fn lock(out_dir: &std::path::Path) -> Result<std::fs::File, RunError> {
 }
 
 impl RunCtx<'_> {
-    fn stages(&self, route_phase: bool, ctx: &StageContext<'_>, item: &mut crate::frames::ItemData) -> Result<(), String> {
-        for (i, stage) in self.p.stages.iter().enumerate() {
-            if self.phase[i] != route_phase {
-                continue;
-            }
-            let t0 = Instant::now();
-            let r = stage.config.run(ctx, item);
-            self.busy[i].fetch_add(t0.elapsed().as_nanos() as u64, Ordering::Relaxed);
-            r.map_err(|e| format!("stage `{}`: {e}", stage.id))?;
-        }
-        Ok(())
+    fn stages(&self, scope: Scope, ctx: &StageContext<'_>, item: &mut crate::frames::ItemData) -> Result<(), String> {
+        run_phase(self.p, self.phase, scope, ctx, item, Some(self.busy)).map_err(|(i, e)| format!("stage `{}`: {e}", self.p.stages[i].id))
     }
 
     /// The route's data through the route-phase stages, computed once for all
@@ -428,9 +415,8 @@ impl RunCtx<'_> {
     fn route_data(&self, ri: usize) -> Result<crate::frames::ItemData, String> {
         let route = &self.p.routes[ri];
         catch_unwind(AssertUnwindSafe(|| {
-            let mut item = sources::load_route(route, self.services).map_err(|e| e.to_string())?;
-            let ctx = StageContext { vehicle: None, services: self.services };
-            self.stages(true, &ctx, &mut item)?;
+            let mut item = sources::load_route(route, &self.res.services).map_err(|e| e.to_string())?;
+            self.stages(Scope::Route, &self.res.context(None), &mut item)?;
             Ok(item)
         }))
         .unwrap_or_else(|panic| Err(panic_message(panic)))
@@ -484,8 +470,7 @@ impl RunCtx<'_> {
             Err(e) => Err(e.clone()),
             Ok(data) => catch_unwind(AssertUnwindSafe(|| {
                 let mut item = data.clone();
-                let ctx = StageContext { vehicle: Some(&vehicle.vehicle), services: self.services };
-                self.stages(false, &ctx, &mut item)?;
+                self.stages(Scope::Item, &self.res.context(Some(&vehicle.vehicle)), &mut item)?;
                 if p.output.trajectories {
                     if let Some(mut df) = trajectories::to_frame(&item, &route.id, &driver.id, &vehicle.id)
                         .map_err(|e| format!("building trajectory: {e}"))?

@@ -154,7 +154,7 @@ pub fn describe(p: &Pipeline, only: &[String]) -> Result<String, String> {
     let _ = writeln!(s, "drivers:  {}", drivers.join(", "));
     let _ = writeln!(s, "vehicles: {}", vehicles.join(", "));
     let map_routes: Vec<&crate::sources::RouteSpec> = p.routes.iter().filter(|r| r.kind.is_map_route() && (only.is_empty() || only.contains(&r.id))).collect();
-    if map_routes.is_empty() || features_params(p).is_none() {
+    if map_routes.is_empty() || p.features_stage().is_none() {
         let _ = writeln!(s, "\ncache: no cached stages in this pipeline");
     } else {
         let hits = map_routes.iter().filter(|r| cache_state(p, r) == Some("features cached")).count();
@@ -170,18 +170,11 @@ pub fn describe(p: &Pipeline, only: &[String]) -> Result<String, String> {
     Ok(s)
 }
 
-pub(crate) fn features_params(p: &Pipeline) -> Option<&crate::stages::features::FeatureParams> {
-    p.stages.iter().find_map(|s| match &s.config {
-        crate::stages::StageConfig::Features(f) => Some(f),
-        _ => None,
-    })
-}
-
 /// Whether a map route's features (or at least its routed geometry) are cached,
 /// found without sending any request.
 fn cache_state(p: &Pipeline, r: &crate::sources::RouteSpec) -> Option<&'static str> {
     let v = p.valhalla.as_ref()?;
-    let fp = features_params(p)?;
+    let fp = p.features_stage()?;
     let cache = crate::features::cache::FeatureCache::new(&p.cache_dir);
     let pts = match &r.kind {
         RouteKind::DriveCycle { .. } => return None,

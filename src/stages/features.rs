@@ -16,7 +16,7 @@ use serde::Deserialize;
 use super::{ColumnSpec, StageContext, StageError};
 use crate::features::cache;
 use crate::features::geometry::{check_point, haversine_m};
-use crate::features::grid::{self, Grid, GridParams};
+use crate::features::grid::{Grid, GridParams};
 pub use crate::features::{GRID, GRID_COLUMNS};
 use crate::frames::ItemData;
 pub use crate::valhalla::spec::MAX_TRACE_POINTS;
@@ -101,7 +101,7 @@ impl FeatureParams {
         GRID_COLUMNS.iter().map(|&(n, t, u)| ColumnSpec::new(GRID, n, t, u)).collect()
     }
 
-    fn grid_params(&self) -> GridParams {
+    pub fn grid_params(&self) -> GridParams {
         GridParams { height_stride_m: self.height_stride_m, grade_window_m: self.grade_window_m }
     }
 
@@ -132,130 +132,31 @@ pub fn cache_key(p: &FeatureParams, dataset: &str, pts: &[(f64, f64)]) -> String
     cache::key("features", dataset, &p.key_params(), pts)
 }
 
+/// Where the route processor's answers come from. In a run: Valhalla and
+/// the content-keyed feature cache (`resources`, which does the requests,
+/// retries and cache writes); in unit tests, a fixture.
+pub trait FeatureProvider: Sync {
+    /// The 1 m grid (every [`GRID_COLUMNS`] column) of the route through
+    /// `pts` (lat, lon), already checked by [`check_route`].
+    fn grid(&self, p: &FeatureParams, pts: &[(f64, f64)]) -> Result<DataFrame, StageError>;
+}
+
 pub fn run(p: &FeatureParams, ctx: &StageContext<'_>, item: &mut ItemData) -> Result<(), StageError> {
     let lat = item.f64s(ROUTE_FRAME, "lat")?;
     let lon = item.f64s(ROUTE_FRAME, "lon")?;
     let pts: Vec<(f64, f64)> = lat.into_iter().zip(lon).collect();
     check_route(&pts).map_err(StageError::Invalid)?;
-    let svc = ctx.services.valhalla.as_ref().ok_or_else(|| StageError::Invalid("no `valhalla:` section".into()))?;
-    let key = cache_key(p, svc.dataset(), &pts);
-    if !ctx.services.refresh {
-        if let Some(df) = ctx.services.cache.get(&key) {
-            if df.height() > 0 && GRID_COLUMNS.iter().all(|(n, _, _)| df.column(n).is_ok()) {
-                item.frames.insert(GRID.into(), df);
-                return Ok(());
-            }
-            tracing::warn!("cache entry {key} lacks grid columns; recomputing");
-        }
+    let provider = ctx.features.ok_or_else(|| StageError::Invalid("no `valhalla:` section".into()))?;
+    let df = provider.grid(p, &pts)?;
+    if let Some((name, _, _)) = GRID_COLUMNS.iter().find(|(n, _, _)| df.column(n).is_err()) {
+        return Err(StageError::Invalid(format!("internal error (please report): the feature grid lacks column `{name}`")));
     }
-    // A transport failure may be the server this run started dying; then it
-    // is restarted (a bounded number of times) and the route fetched again.
-    let mut client = svc.client().map_err(StageError::Invalid)?;
-    let g = loop {
-        match fetch(p, svc, &client, &pts) {
-            Ok(g) => break g,
-            Err((e, true)) if svc.recover(&client) => {
-                tracing::warn!("refetching a route after the Valhalla failure: {e}");
-                client = svc.client().map_err(StageError::Invalid)?;
-            }
-            Err((e, _)) => return Err(e),
-        }
-    };
-    let mut df = to_frame(g).map_err(|e| StageError::Invalid(e.to_string()))?;
-    let k = cache::EntryKey::new("features", svc.dataset(), &p.key_params(), &pts);
-    let hint = format!("{} points from ({:.6}, {:.6})", pts.len(), pts[0].0, pts[0].1);
-    ctx.services.cache.put(&k, &hint, &mut df).map_err(|e| StageError::Invalid(e.to_string()))?;
     item.frames.insert(GRID.into(), df);
     Ok(())
 }
 
-/// The route's grid from Valhalla; an error says whether it was a transport
-/// failure (worth a retry on a restarted server).
-fn fetch(
-    p: &FeatureParams,
-    svc: &crate::services::ValhallaService,
-    client: &crate::valhalla::Client,
-    pts: &[(f64, f64)],
-) -> Result<Grid, (StageError, bool)> {
-    let v = valhalla_error;
-    let invalid = |m: String| (StageError::Invalid(m), false);
-    let trace = match_trace(p, svc, client, pts)?;
-    let m = grid::matched(&trace).map_err(|e| {
-        let message = format!("Valhalla trace_attributes: inconsistent response: {e}");
-        match grid::first_gap(&trace) {
-            Some((before, after)) => (StageError::Discontinuous { message, before, after }, false),
-            None => invalid(message),
-        }
-    })?;
-    let mids = grid::edge_midpoints(&trace, &m);
-    let headings = grid::edge_headings(&trace, &m);
-    let located = client.locate(&mids).map_err(v)?;
-    let signs: Vec<grid::EdgeSigns> = trace
-        .edges
-        .iter()
-        .zip(&headings)
-        .zip(&located)
-        .map(|((e, h), l)| grid::signs_for(e, *h, l))
-        .collect();
-    let unmatched = signs.iter().filter(|s| s.unmatched).count();
-    if unmatched > 0 {
-        tracing::debug!("{unmatched} of {} edges had no matching /locate edge (no sign data for them)", signs.len());
-    }
-    let heights = match p.elevation {
-        Elevation::Dem => Some(client.height(&grid::height_points(&m, p.height_stride_m.max(1))).map_err(v)?),
-        Elevation::Flat => None,
-    };
-    grid::build(&trace, &m, &signs, heights.as_deref(), &p.grid_params()).map_err(|e| invalid(format!("building the feature grid: {e}")))
-}
-
-/// A Valhalla failure as the stage's error, and whether it was a transport
-/// failure (worth a retry on a restarted server).
-fn valhalla_error(e: crate::valhalla::ValhallaError) -> (StageError, bool) {
-    let transport = matches!(e, crate::valhalla::ValhallaError::Transport { .. });
-    (StageError::Invalid(e.to_string()), transport)
-}
-
-/// The trace's match: one `/trace_attributes` request, or for a trace longer
-/// than `valhalla.max_trace_points` one per overlapping chunk, joined.
-fn match_trace(
-    p: &FeatureParams,
-    svc: &crate::services::ValhallaService,
-    client: &crate::valhalla::Client,
-    pts: &[(f64, f64)],
-) -> Result<crate::valhalla::api::TraceResponse, (StageError, bool)> {
-    use crate::features::stitch;
-    use crate::valhalla::ValhallaError;
-    let invalid = |m: String| (StageError::Invalid(m), false);
-    let one = |pts: &[(f64, f64)]| {
-        client.trace_attributes(pts, p.shape_match.as_str()).map_err(|e| {
-            // Valhalla's words for "nothing of this map is near these points".
-            if matches!(&e, ValhallaError::Api { code: 171 | 442 | 443 | 444, .. }) {
-                invalid(format!(
-                    "{e} (is the route inside the map data, dataset {}? GeoJSON positions are [lon, lat]; the first point read is lat {:.6}, lon {:.6})",
-                    svc.dataset(),
-                    pts[0].0,
-                    pts[0].1
-                ))
-            } else {
-                valhalla_error(e)
-            }
-        })
-    };
-    let chunks = stitch::chunks(pts, svc.spec.max_trace_points);
-    let mut joined = one(&pts[chunks[0].points.clone()])?;
-    for (k, c) in chunks.iter().enumerate().skip(1) {
-        let next = one(&pts[c.points.clone()])?;
-        joined = stitch::join(&joined, &next, c.overlap_m).map_err(|e| {
-            invalid(format!("joining the matches of points {}–{} and {}–{}: {e}", chunks[k - 1].points.start, chunks[k - 1].points.end - 1, c.points.start, c.points.end - 1))
-        })?;
-    }
-    if chunks.len() > 1 {
-        tracing::debug!("{} points matched in {} chunks", pts.len(), chunks.len());
-    }
-    Ok(joined)
-}
-
-fn to_frame(g: Grid) -> PolarsResult<DataFrame> {
+/// The grid's columns as the frame [`GRID`].
+pub fn to_frame(g: Grid) -> PolarsResult<DataFrame> {
     let n = g.distance_m.len();
     DataFrame::new(
         n,

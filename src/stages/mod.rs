@@ -3,7 +3,11 @@
 //! The engine knows stages only through the closed [`StageConfig`] enum: each
 //! variant declares the columns it reads and writes (frame, name, type, unit)
 //! so the pipeline compiler can check that every read has a producer before
-//! anything runs. Stages never call the engine and do no I/O.
+//! anything runs, and its [`Scope`], which the runner schedules by. Stages
+//! never call the engine and do no I/O: what they need beyond the item's
+//! columns comes read-only through the [`StageContext`] (built once per run by
+//! `resources::Resources`). A test below checks the stage files for I/O, and
+//! `conformance` runs each stage on a fixture against its declarations.
 
 pub mod driver;
 pub mod energy;
@@ -11,6 +15,9 @@ pub mod features;
 pub mod kinematics;
 pub mod pid;
 pub mod reference;
+
+#[cfg(test)]
+mod conformance;
 
 use serde_norway::Value;
 
@@ -35,11 +42,31 @@ pub enum StageConfig {
     Driver(driver::DriverParams),
 }
 
-/// What a stage may look at besides the item's columns.
+/// What a stage's output is shared by, finest last: the runner runs a
+/// pipeline's stages in three phases, `Route` stages once per route (for all
+/// its drivers and vehicles), `RouteDriverBatch` stages once per route and
+/// driver with many routes in one batch (the driver models), `Item` stages
+/// once per route × driver × vehicle. A stage runs in the finest phase of
+/// its own scope and its upstream stages' (`config::dag::phases`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum Scope {
+    Route,
+    RouteDriverBatch,
+    Item,
+}
+
+/// What a stage may look at besides the item's columns: read-only resources
+/// built once per run.
+#[derive(Clone, Copy)]
 pub struct StageContext<'a> {
-    /// `None` while the route-phase stages run (once per route, for all vehicles).
+    /// `None` in the route phase (once per route, for all vehicles).
     pub vehicle: Option<&'a Vehicle>,
-    pub services: &'a crate::services::Services,
+    /// Where the route processor's grid comes from (Valhalla and the feature
+    /// cache in a run, a fixture in unit tests); `None` without `valhalla:`.
+    pub features: Option<&'a dyn features::FeatureProvider>,
+    /// The PID's required-distance tables, one per parameter set of the
+    /// pipeline's `pid` stages.
+    pub pid_tables: &'a crate::dynamics::lut::Tables,
 }
 
 /// A stage failed on one item.
@@ -82,10 +109,13 @@ impl StageConfig {
         }
     }
 
-    /// Does the stage depend only on the route (not on the driver or vehicle)?
-    /// Such stages run once per route and their columns are shared.
-    pub fn per_route(&self) -> bool {
-        !matches!(self, StageConfig::Energy(_) | StageConfig::Driver(_))
+    /// What the stage's output depends on (see [`Scope`]).
+    pub fn scope(&self) -> Scope {
+        match self {
+            StageConfig::Features(_) | StageConfig::Reference(_) | StageConfig::Pid(_) | StageConfig::Kinematics(_) => Scope::Route,
+            StageConfig::Driver(_) => Scope::RouteDriverBatch,
+            StageConfig::Energy(_) => Scope::Item,
+        }
     }
 
     pub fn type_name(&self) -> &'static str {
@@ -137,12 +167,47 @@ impl StageConfig {
         match self {
             StageConfig::Features(p) => features::run(p, ctx, item),
             StageConfig::Reference(p) => reference::run(p, item),
-            StageConfig::Pid(p) => pid::run(p, item),
+            StageConfig::Pid(p) => pid::run(p, ctx, item),
             StageConfig::Kinematics(p) => kinematics::run(p, item),
             StageConfig::Energy(p) => energy::run(p, ctx, item),
-            // Runs batched across routes in the engine (`driver::run_batched`);
-            // here only its output is checked for.
+            // Scope `RouteDriverBatch`: the runner calls it batched across
+            // routes (`driver::run_batched`); here only its output is checked for.
             StageConfig::Driver(_) => item.frame(driver::PREDICTED).map(|_| ()).map_err(StageError::from),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    /// What a stage file must not contain: file, network and process I/O,
+    /// model sessions, the engine's writers, the resources' builders.
+    const IO: &[&str] = &[
+        "std::fs", "fs::", "File::", "OpenOptions", "std::io::Write", "std::net", "TcpStream", "reqwest", "Command::new",
+        "std::env", "Session::builder", "commit_from", "write_atomic", "write_parquet", "read_parquet", "crate::output",
+        "crate::services", "crate::resources", "crate::valhalla::Client", "println!", "eprintln!", "static ",
+    ];
+
+    /// The stages are pure: every `src/stages/*.rs` file, its unit tests
+    /// aside, names none of [`IO`] (this is the check docs/architecture.md
+    /// refers to). `conformance.rs` is a test module as a whole.
+    #[test]
+    fn stage_modules_do_no_io() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("src/stages");
+        let mut files: Vec<_> = std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().path()).collect();
+        files.sort();
+        let mut found = Vec::new();
+        for f in files.iter().filter(|f| f.file_name().is_some_and(|n| n != "conformance.rs")) {
+            let text = std::fs::read_to_string(f).unwrap();
+            let code = text.split("#[cfg(test)]\nmod tests").next().unwrap_or("");
+            for (n, line) in code.lines().enumerate() {
+                // (`'static` is a lifetime, not a static.)
+                let line = line.split("//").next().unwrap_or("").replace("'static", "");
+                for t in IO.iter().filter(|t| line.contains(**t)) {
+                    found.push(format!("{}:{}: `{t}`", f.display(), n + 1));
+                }
+            }
+        }
+        assert!(files.len() >= 7, "the stage files were not found in {}", dir.display());
+        assert!(found.is_empty(), "I/O in a stage module:\n{}", found.join("\n"));
     }
 }

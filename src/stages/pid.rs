@@ -1,24 +1,24 @@
 //! PID vehicle dynamics (paper module 4) on the reference velocity.
 //!
-//! Reads  `grid.distance_m` (m), `grid.v_track_mps` (m/s), `grid.limit_type`
-//!        (type 3 = stop), `grid.grade` (rise/run).
+//! Reads  `grid.v_track_mps` (m/s), `grid.limit_type` (type 3 = stop),
+//!        `grid.grade` (rise/run), all on the 1 m grid.
 //! Writes on the 1 m grid `grid.time_s` (s), `grid.v_pid_mps` (m/s),
 //!        `grid.a_pid_mps2` (m/s²), `grid.jerk_pid_mps3` (m/s³); and the
 //!        time-series view as frame `pid`, sampled every `sample_dt_s`:
 //!        `pid.time_s, pid.speed_mps, pid.accel_sim_mps2, pid.distance_sim_m,
 //!        pid.grade` — the speed profile the energy stage evaluates.
 //!
-//! The required-distance table is built once per parameter set and shared.
+//! The required-distance table of the stage's parameters comes from the
+//! context (built once per run, before any route).
 
-use std::collections::HashMap;
-use std::sync::{Arc, Mutex, OnceLock};
+use std::sync::Arc;
 
 use polars::prelude::*;
 use crate::yaml::YamlDoc;
 use crate::yaml::ConfigError;
 
 use super::features::GRID;
-use super::{ColumnSpec, DType, StageError};
+use super::{ColumnSpec, DType, StageContext, StageError};
 use crate::yaml::NodePath;
 use crate::dynamics::command::{simulate, RouteInput};
 use crate::dynamics::lut::RequiredDistance;
@@ -58,43 +58,10 @@ impl Default for PidStageParams {
     }
 }
 
-/// One table per parameter set, for the whole process.
+/// A table for `p`, built now (seconds): for tests and benchmarks. A run
+/// builds its tables once, before any route (`resources::Resources`).
 pub fn lut_for(p: &PidParams) -> Arc<RequiredDistance> {
-    lut_stored(p, None)
-}
-
-/// [`lut_for`], read from `<dir>/lut/<key>.bin` when a table for these
-/// parameters is stored there intact, else built and stored. Building takes
-/// seconds (bisection over simulations of the controller); a fleet of short
-/// runs or shards should not pay it each time.
-pub fn lut_stored(p: &PidParams, dir: Option<&std::path::Path>) -> Arc<RequiredDistance> {
-    static TABLES: OnceLock<Mutex<HashMap<String, Arc<OnceLock<Arc<RequiredDistance>>>>>> = OnceLock::new();
-    let key = RequiredDistance::key(p);
-    let cell = {
-        let mut m = TABLES.get_or_init(Default::default).lock().unwrap_or_else(|e| e.into_inner());
-        m.entry(key.clone()).or_default().clone()
-    };
-    cell.get_or_init(|| {
-        let Some(dir) = dir else { return Arc::new(RequiredDistance::build(p)) };
-        let path = dir.join("lut").join(format!("{key}.bin"));
-        if let Ok(bytes) = std::fs::read(&path) {
-            match RequiredDistance::from_bytes(&bytes, &key) {
-                Ok(t) => return Arc::new(t),
-                Err(e) => tracing::warn!("stored table {} rejected ({e}); rebuilding it", path.display()),
-            }
-        }
-        let t = RequiredDistance::build(p);
-        let bytes = t.to_bytes(&key);
-        let written = crate::output::write_atomic(&path, |f| {
-            use std::io::Write;
-            f.write_all(&bytes).map_err(|source| crate::output::OutputError::Io { path: path.clone(), source })
-        });
-        if let Err(e) = written {
-            tracing::warn!("could not store the required-distance table: {e}");
-        }
-        Arc::new(t)
-    })
-    .clone()
+    Arc::new(RequiredDistance::build(p))
 }
 
 impl PidStageParams {
@@ -109,7 +76,6 @@ impl PidStageParams {
 
     pub fn reads(&self) -> Vec<ColumnSpec> {
         vec![
-            ColumnSpec::f64(GRID, "distance_m", "m"),
             ColumnSpec::f64(GRID, "v_track_mps", "m/s"),
             ColumnSpec::new(GRID, "limit_type", DType::I64, "1-3"),
             ColumnSpec::f64(GRID, "grade", "rise/run"),
@@ -131,13 +97,15 @@ impl PidStageParams {
     }
 }
 
-pub fn run(p: &PidStageParams, item: &mut ItemData) -> Result<(), StageError> {
+pub fn run(p: &PidStageParams, ctx: &StageContext<'_>, item: &mut ItemData) -> Result<(), StageError> {
     let track = item.f64s(GRID, "v_track_mps")?;
     let ty = item.i64s(GRID, "limit_type")?;
     let grade = item.f64s(GRID, "grade")?;
     let stop: Vec<bool> = ty.iter().map(|&t| t == 3).collect();
-    let lut = lut_for(&p.pid);
-    let r = simulate(&p.pid, &lut, &RouteInput { v_track_mps: &track, stop: &stop }, p.sample_dt_s)
+    let lut = ctx.pid_tables.get(&RequiredDistance::key(&p.pid)).ok_or_else(|| {
+        StageError::Invalid("internal error (please report): no required-distance table was built for this stage's parameters".into())
+    })?;
+    let r = simulate(&p.pid, lut, &RouteInput { v_track_mps: &track, stop: &stop }, p.sample_dt_s)
         .map_err(|m| StageError::Invalid(format!("PID: {m}")))?;
     item.set_columns(
         GRID,

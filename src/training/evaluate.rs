@@ -169,8 +169,10 @@ pub fn evaluate(
     params: &DriverParams,
 ) -> Result<Vec<TripEval>, EvalError> {
     let vehicle = &p.vehicles.first().ok_or_else(|| EvalError::Invalid("the pipeline names no vehicle".into()))?.vehicle;
-    let services = crate::services::Services::new(None, p.cache_dir.clone(), false);
-    let ctx = StageContext { vehicle: Some(vehicle), services: &services };
+    // Only the kinematics and energy stages run here, on recorded and
+    // predicted profiles: no features, no PID.
+    let no_tables = crate::dynamics::lut::Tables::new();
+    let ctx = StageContext { vehicle: Some(vehicle), features: None, pid_tables: &no_tables };
     let mut out = Vec::new();
     for (driver, model) in models {
         let test: Vec<&Trip> = trips.iter().filter(|t| &t.driver == driver && t.split == Split::Test).collect();

@@ -33,9 +33,9 @@ use crate::config::Pipeline;
 use crate::driver::batch::accel_and_time;
 use crate::features::geometry::haversine_m;
 use crate::frames::ItemData;
-use crate::services::Services;
+use crate::resources::{Needs, Resources};
 use crate::features::GRID;
-use crate::stages::{StageContext, StageError};
+use crate::stages::{Scope, StageError};
 
 /// Acceptance thresholds of a match.
 #[derive(Clone, Debug)]
@@ -234,7 +234,7 @@ fn breaks(t: &RecordedTrip) -> Vec<usize> {
 /// its speed; or say why it cannot be used as it is.
 fn match_piece(
     p: &Pipeline,
-    services: &Services,
+    res: &Resources,
     lim: &MatchLimits,
     trip: &RecordedTrip,
 ) -> Result<Matched, Failure> {
@@ -246,28 +246,12 @@ fn match_piece(
         Ok(df) => item.frames.insert(crate::sources::ROUTE_FRAME.into(), df),
         Err(e) => return Err(Failure::Drop(e.to_string())),
     };
-    let ctx = StageContext {
-        vehicle: None,
-        services,
-    };
-    for (s, on) in p.stages.iter().zip(crate::pipeline::route_phase(p)) {
-        if on {
-            match s.config.run(&ctx, &mut item) {
-                Ok(()) => {}
-                Err(StageError::Discontinuous {
-                    message,
-                    before,
-                    after,
-                }) => {
-                    return Err(Failure::Gap(
-                        format!("stage `{}`: {message}", s.id),
-                        before,
-                        after,
-                    ))
-                }
-                Err(e) => return Err(Failure::Drop(format!("stage `{}`: {e}", s.id))),
-            }
+    match crate::pipeline::run_phase(p, &p.phases(), Scope::Route, &res.context(None), &mut item, None) {
+        Ok(()) => {}
+        Err((i, StageError::Discontinuous { message, before, after })) => {
+            return Err(Failure::Gap(format!("stage `{}`: {message}", p.stages[i].id), before, after))
         }
+        Err((i, e)) => return Err(Failure::Drop(format!("stage `{}`: {e}", p.stages[i].id))),
     }
     let grid = |c: &str| item.f64s(GRID, c);
     let (Ok(d), Ok(glat), Ok(glon)) = (grid("distance_m"), grid("lat"), grid("lon")) else {
@@ -366,7 +350,7 @@ const GAP_MARGIN_M: f64 = 15.0;
 /// trip order.
 fn pieces(
     p: &Pipeline,
-    services: &Services,
+    res: &Resources,
     lim: &MatchLimits,
     trip: &RecordedTrip,
     odometer: &[f64],
@@ -407,7 +391,7 @@ fn pieces(
         attempts += 1;
         // Sub-ranges to try next, in trip order.
         let mut next: Vec<(Range<usize>, usize)> = Vec::new();
-        match match_piece(p, services, lim, &slice(trip, &r)) {
+        match match_piece(p, res, lim, &slice(trip, &r)) {
             Ok(m) => kept.push((r.start, m)),
             Err(Failure::Drop(why)) => dropped.push(format!("{}: {why}", span(&r))),
             Err(Failure::Gap(why, before, after)) => {
@@ -469,7 +453,7 @@ fn pieces(
 /// whole, `<trip>#1`, `<trip>#2`, … for its pieces), driver and split.
 fn one_trip(
     p: &Pipeline,
-    services: &Services,
+    res: &Resources,
     lim: &MatchLimits,
     trip: &RecordedTrip,
     split: &str,
@@ -505,7 +489,7 @@ fn one_trip(
     o.breaks = cuts.len() - 2;
     let kept = pieces(
         p,
-        services,
+        res,
         lim,
         trip,
         &odo,
@@ -587,9 +571,11 @@ pub fn ingest(
     progress: bool,
 ) -> Result<Vec<TripOutcome>, IngestError> {
     std::fs::create_dir_all(out).map_err(|e| IngestError::Write { path: out.into(), message: e.to_string() })?;
-    let services = Services::new(p.valhalla.as_ref(), p.cache_dir.clone(), false);
+    // The route phase's resources (the PID tables when the pipeline's route
+    // phase has a `pid` stage; no driver models: the route phase runs alone).
+    let res = Resources::build(p, Needs { pid_tables: true, models: None, refresh: false }).map_err(|e| IngestError::Input(e.iter().map(|e| e.to_string()).collect::<Vec<_>>().join("; ")))?;
     // Start (or reach) the server before the workers need it.
-    if let Some(v) = &services.valhalla {
+    if let Some(v) = &res.services.valhalla {
         v.client().map_err(IngestError::Input)?;
     }
     let split = splits(trips, seed);
@@ -602,13 +588,13 @@ pub fn ingest(
     let mut results: Vec<(TripOutcome, Option<DataFrame>)> = Vec::with_capacity(trips.len());
     for part in trips.chunks(chunk) {
         results.par_extend(part.par_iter().map(|t| {
-            let r = one_trip(p, &services, lim, t, split.get(&t.trip).copied().unwrap_or("train"));
+            let r = one_trip(p, &res, lim, t, split.get(&t.trip).copied().unwrap_or("train"));
             bar.inc(1);
             r
         }));
     }
     bar.finish_and_clear();
-    services.shutdown();
+    res.services.shutdown();
     let mut by_driver: BTreeMap<String, Vec<DataFrame>> = BTreeMap::new();
     let mut outcomes = Vec::with_capacity(results.len());
     for (o, df) in results {
