@@ -53,10 +53,7 @@ impl Resources {
         let mut pid_tables = Tables::new();
         for s in p.stages.iter().filter(|_| needs.pid_tables) {
             if let StageConfig::Pid(pp) = &s.config {
-                let key = RequiredDistance::key(&pp.pid);
-                if !pid_tables.contains_key(&key) {
-                    pid_tables.insert(key, Arc::new(RequiredDistance::stored(&pp.pid, &p.cache_dir)));
-                }
+                pid_tables.entry(RequiredDistance::key(&pp.pid)).or_insert_with(|| Arc::new(RequiredDistance::stored(&pp.pid, &p.cache_dir)));
             }
         }
         let models = match needs.models {

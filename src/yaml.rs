@@ -274,11 +274,8 @@ impl MarkedEventReceiver for SpanRecorder {
                     self.finish_value();
                 }
             },
-            Event::Alias(_) => {
-                if self.node_path().is_some() {
-                    self.finish_value();
-                }
-            }
+            Event::Alias(_) if self.node_path().is_some() => self.finish_value(),
+            Event::Alias(_) => {}
             Event::MappingStart(..) | Event::SequenceStart(..) => {
                 let p = self.node_path().unwrap_or_default();
                 let is_map = matches!(ev, Event::MappingStart(..));

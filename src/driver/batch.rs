@@ -230,9 +230,7 @@ fn run_batch(
 /// stitched speed: v as predicted, a = v·dv/ds (central differences, one-sided
 /// at `hi`, the newest metre, whose successor is not predicted yet).
 fn roll(inp: &mut RouteInputs, v: &[f64], lo: usize, hi: usize) {
-    for m in lo..=hi {
-        inp.v_mps[m] = v[m];
-    }
+    inp.v_mps[lo..=hi].copy_from_slice(&v[lo..=hi]);
     for m in lo.max(1)..=hi {
         let up = if m < hi { m + 1 } else { m };
         let ds = (up - (m - 1)) as f64;

@@ -387,7 +387,7 @@ pub fn write_batches(
         let mut buf = std::io::BufWriter::with_capacity(1 << 20, &mut *f);
         let mut w = ParquetWriter::new(&mut buf)
             .with_compression(ParquetCompression::Zstd(None))
-            .batched(&empty.schema())
+            .batched(empty.schema())
             .map_err(polars)?;
         // Batches are gathered into row groups of about ROW_GROUP rows: the
         // writer keeps metadata per row group, so one per spill would make

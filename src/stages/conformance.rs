@@ -40,8 +40,8 @@ impl FeatureProvider for Fixture {
                 "heading_deg" => if i < 600 { 0.0 } else { 90.0 },
                 "speed_limit_kph" => 40.0,
                 "edge_speed_kph" => 32.0,
-                "curvature" => if (590..610).contains(&i) { 12.0 } else { 0.0 },
-                "heading_change_deg" => if i == 600 { 90.0 } else { 0.0 },
+                "curvature" if (590..610).contains(&i) => 12.0,
+                "heading_change_deg" if i == 600 => 90.0,
                 "edge_position" => (s % 100.0) / 100.0,
                 _ => 0.0,
             }

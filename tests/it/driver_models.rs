@@ -137,7 +137,7 @@ fn crossfaded_seams_do_not_jump_and_the_autoregressive_rollout_feeds_back_its_pr
     // The largest step from one metre to the next: at the seams for `first`.
     let steps = |v: &[f64], seam: bool| -> f64 {
         (c.past_m + 2..v.len() - 1)
-            .filter(|&m| ((m - 1 - c.past_m) % c.stride_m == 0) == seam)
+            .filter(|&m| (m - 1 - c.past_m).is_multiple_of(c.stride_m) == seam)
             .map(|m| (v[m] - v[m - 1]).abs())
             .fold(0.0, f64::max)
     };
@@ -288,7 +288,7 @@ fn drawn_stops_stop_at_signals_stand_there_and_are_refused_without_a_learned_beh
     assert_eq!(whkm(&drawn), whkm(&again));
     // The analytic persona has learned no stops: refused, naming the file.
     let (refused, _, _d4) = run("models/calm.onnx", "drawn", 1);
-    let e = format!("{:?}", refused.err().expect("refused"));
+    let e = format!("{:?}", refused.expect_err("refused"));
     assert!(e.contains("calm.onnx") && e.contains("bev_batch.stops") && e.contains("bev-batch stops"), "{e}");
 }
 

@@ -157,9 +157,9 @@ fn attribution_sums_to_battery_energy() {
 fn c1_speed_unit_is_honoured() {
     let mut v = leaf();
     let t: Vec<f64> = (0..10).map(|i| i as f64).collect();
-    let a = run(&v, &EnergyParams::default(), &t, &vec![10.0; 10], &vec![0.0; 10]);
+    let a = run(&v, &EnergyParams::default(), &t, &[10.0; 10], &[0.0; 10]);
     v.rolling.c1_speed_unit = bev_batch::vehicle::SpeedUnit::Mps;
-    let b = run(&v, &EnergyParams::default(), &t, &vec![10.0; 10], &vec![0.0; 10]);
+    let b = run(&v, &EnergyParams::default(), &t, &[10.0; 10], &[0.0; 10]);
     let fa = 1521.0 * 9.8066 * (4.575 + 0.0328 * 36.0) * 1.75 / 1000.0;
     let fb = 1521.0 * 9.8066 * (4.575 + 0.0328 * 10.0) * 1.75 / 1000.0;
     assert!((a.tr.f_rolling_n[3] - fa).abs() < 1e-9 && (b.tr.f_rolling_n[3] - fb).abs() < 1e-9);

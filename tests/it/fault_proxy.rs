@@ -141,7 +141,7 @@ fn handle(conn: TcpStream, st: &State) -> std::io::Result<()> {
         Some(sub) => String::from_utf8_lossy(&body).contains(sub.as_str()),
     };
     let fault = if applies { st.fault.lock().unwrap().clone() } else { Fault::Pass };
-    if applies && !matches!(fault, Fault::Pass) || applies && st.hook.lock().unwrap().is_some() {
+    if applies && (!matches!(fault, Fault::Pass) || st.hook.lock().unwrap().is_some()) {
         st.faulted.fetch_add(1, Ordering::SeqCst);
     }
     if applies {

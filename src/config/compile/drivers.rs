@@ -1,0 +1,56 @@
+//! The `drivers:` section, and the check that a `driver` stage and the drivers' models go together.
+
+use super::*;
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawDriver {
+    id: String,
+    /// ONNX driver model (the driver-model contract); run by a `driver` stage.
+    model: Option<PathBuf>,
+}
+
+pub(super) fn compile_drivers(cx: &mut Ctx<'_>, inputs: &mut Vec<InputFile>) -> Vec<(NodePath, DriverSpec)> {
+    let mut seen = HashSet::new();
+    let mut out = Vec::new();
+    for (at, v) in cx.seq("drivers", false) {
+        let Some(d) = cx.ok(cx.doc.deserialize::<RawDriver>(&v, &at)) else { continue };
+        cx.check_id(&at.key("id"), &d.id, &mut seen, "driver");
+        let model = d.model.as_ref().map(|m| cx.resolve(m));
+        if let (Some(raw), Some(m)) = (&d.model, &model) {
+            if m.is_file() {
+                inputs.push(InputFile { role: format!("driver_model:{}", d.id), path: m.clone() });
+            } else {
+                cx.err(&at.key("model"), format!("driver model file `{}` not found (at {})", raw.display(), m.display()));
+            }
+        }
+        out.push((at, DriverSpec { id: d.id, model }));
+    }
+    out
+}
+
+/// A `driver` stage needs a model for every driver; a model needs a `driver`
+/// stage (not said when a stage failed to parse: it may be that one).
+pub(super) fn check_driver_models(cx: &mut Ctx<'_>, drivers: &[(NodePath, DriverSpec)], stages: &[StageSpec], some_unparsed: bool) {
+    let stage = stages.iter().find(|s| matches!(s.config, StageConfig::Driver(_)));
+    match stage {
+        Some(st) if drivers.is_empty() => cx.err(
+            &NodePath::root(),
+            format!("stage `{}` (type driver) needs `drivers:`, each with a `model:`", st.id),
+        ),
+        Some(st) => {
+            for (at, d) in drivers.iter().filter(|(_, d)| d.model.is_none()) {
+                cx.err(at, format!("driver `{}` has no `model:`; stage `{}` (type driver) needs one per driver", d.id, st.id));
+            }
+        }
+        None if some_unparsed => {}
+        None => {
+            for (at, d) in drivers.iter().filter(|(_, d)| d.model.is_some()) {
+                cx.err(
+                    &at.key("model"),
+                    format!("driver `{}` has a model but no stage of type `driver` runs it (add one after `pid`)", d.id),
+                );
+            }
+        }
+    }
+}
