@@ -54,7 +54,8 @@ struct Run {
 }
 
 fn run(p: &Path, out: &Path, jobs: usize) -> Run {
-    let (code, wall_s, max_rss_mb) = rss::measure(&["run", "--quiet", "--fresh", "--no-report", "--jobs", &jobs.to_string(), p.to_str().unwrap()]);
+    let (code, wall_s, max_rss_mb) =
+        rss::measure(&["run", "--quiet", "--fresh", "--no-report", "--jobs", &jobs.to_string(), p.to_str().unwrap()]);
     assert!(code == 0 || code == 3, "bev-batch run {} exited with {code}", p.display());
     let manifest = serde_json::from_str(&std::fs::read_to_string(out.join("manifest.json")).unwrap()).unwrap();
     Run { wall_s, max_rss_mb, manifest, out: out.to_path_buf() }
@@ -102,13 +103,23 @@ fn main() {
     let (p1000, r2) = r1000.unwrap();
     let r1 = run(&p1000, &out("n1000"), 1);
     let (_, km) = route_km(&r2);
-    println!("\n1000 routes, {km:.1} route-km: 1 worker {:.2} s, 2 workers {:.2} s: speed-up {:.2}×", r1.wall_s, r2.wall_s, r1.wall_s / r2.wall_s);
+    println!(
+        "\n1000 routes, {km:.1} route-km: 1 worker {:.2} s, 2 workers {:.2} s: speed-up {:.2}×",
+        r1.wall_s,
+        r2.wall_s,
+        r1.wall_s / r2.wall_s
+    );
 
     println!("\nroute-km per second per core (1000 routes, features cached, 2 workers):");
     let stages = r2.manifest["stages"].as_array().unwrap();
     for st in stages {
         let busy = st["busy_s"].as_f64().unwrap_or(0.0);
-        println!("  {:<22} {:>10.0}   ({:.2} CPU-s)", format!("{} [{}]", st["id"].as_str().unwrap(), st["type"].as_str().unwrap()), km / busy.max(1e-9), busy);
+        println!(
+            "  {:<22} {:>10.0}   ({:.2} CPU-s)",
+            format!("{} [{}]", st["id"].as_str().unwrap(), st["type"].as_str().unwrap()),
+            km / busy.max(1e-9),
+            busy
+        );
     }
     println!("  {:<22} {:>10.1}   (wall {:.2} s × 2 workers)", "end to end", km / (r2.wall_s * 2.0), r2.wall_s);
 
@@ -126,7 +137,12 @@ fn main() {
         println!("\nwith the paper's BiLSTM for all 3 drivers on runtime `{runtime}` ({n} routes, {km:.1} route-km, 2 workers, {} windows in {} calls):", inf["windows"], inf["calls"]);
         println!("  process wall           {:>7.2} s", r.wall_s);
         println!("  engine wall (manifest) {:>7.2} s", wall);
-        println!("  a model call running   {:>7.2} s  {:>5.1} % of the engine wall ({:.2} s summed over drivers)", model_s, 100.0 * model_s / wall, inf["model_s"].as_f64().unwrap_or(0.0));
+        println!(
+            "  a model call running   {:>7.2} s  {:>5.1} % of the engine wall ({:.2} s summed over drivers)",
+            model_s,
+            100.0 * model_s / wall,
+            inf["model_s"].as_f64().unwrap_or(0.0)
+        );
         println!("  everything else        {:>7.2} s  {:>5.1} %", wall - model_s, 100.0 * (wall - model_s) / wall);
         println!("    of which: window inputs + stitching {:.2} s", prep_s);
         for st in r.manifest["stages"].as_array().unwrap() {

@@ -56,7 +56,14 @@ fn kernels(c: &mut Criterion) {
     let sp: Vec<bool> = (0..n).map(|i| sig[i] || st[i] || y[i]).collect();
     let (lim, es, cu, hc, inter) =
         (f(&g, "speed_limit_kph"), f(&g, "edge_speed_kph"), f(&g, "curvature"), f(&g, "heading_change_deg"), b(&g, "intersection"));
-    let x = RefInput { speed_limit_kph: &lim, edge_speed_kph: &es, curvature: &cu, stop_point: &sp, intersection: &inter, heading_change_deg: &hc };
+    let x = RefInput {
+        speed_limit_kph: &lim,
+        edge_speed_kph: &es,
+        curvature: &cu,
+        stop_point: &sp,
+        intersection: &inter,
+        heading_change_deg: &hc,
+    };
     let (_, ty, tr) = reference(&ReferenceParams::default(), &x);
     let stop: Vec<bool> = ty.iter().map(|&t| t == 3).collect();
     let p = PidParams::default();
@@ -74,13 +81,44 @@ fn kernels(c: &mut Criterion) {
     let gr: Vec<f64> = r.series.iter().map(|s| grade[(s[1] as usize).min(n - 1)]).collect();
     let k = intervals(&t, &v).unwrap();
     let veh: Vehicle = serde_norway::from_str(preset_text("nissan_leaf_2016").unwrap()).unwrap();
-    let input = EnergyInput { time_s: &t, dt_s: &k.dt_s, speed_mean_mps: &k.speed_mean_mps, accel_mps2: &k.accel_mps2, distance_m: &k.distance_m, grade: &gr };
+    let input = EnergyInput {
+        time_s: &t,
+        dt_s: &k.dt_s,
+        speed_mean_mps: &k.speed_mean_mps,
+        accel_mps2: &k.accel_mps2,
+        distance_m: &k.distance_m,
+        grade: &gr,
+    };
     grp.bench_function("energy_vtcpem_urban_route", |bch| bch.iter(|| energy(&veh, &EnergyParams::default(), black_box(&input)).unwrap()));
 
     // The paper's road features, identity scalers: the cost is the copying.
-    let road = ["speed_limit_kph", "edge_speed_kph", "curvature", "grade", "heading_change_deg", "dist_next_stop_m", "dist_prev_stop_m", "traffic_signal", "stop_sign", "yield_sign", "intersection", "roundabout", "limit_type"];
+    let road = [
+        "speed_limit_kph",
+        "edge_speed_kph",
+        "curvature",
+        "grade",
+        "heading_change_deg",
+        "dist_next_stop_m",
+        "dist_prev_stop_m",
+        "traffic_signal",
+        "stop_sign",
+        "yield_sign",
+        "intersection",
+        "roundabout",
+        "limit_type",
+    ];
     let mut scaler: HashMap<String, [f64; 2]> = HashMap::new();
-    for s in ["v_mps", "a_mps2", "speed_limit_kph", "edge_speed_kph", "curvature", "grade", "heading_change_deg", "dist_next_stop_m", "dist_prev_stop_m"] {
+    for s in [
+        "v_mps",
+        "a_mps2",
+        "speed_limit_kph",
+        "edge_speed_kph",
+        "curvature",
+        "grade",
+        "heading_change_deg",
+        "dist_next_stop_m",
+        "dist_prev_stop_m",
+    ] {
         scaler.insert(s.into(), [0.0, 1.0]);
     }
     let meta: HashMap<String, String> = [

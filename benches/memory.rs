@@ -52,7 +52,18 @@ fn row(routes: usize, per_route: usize, dir: &Path, p: &Path, shards: bool) {
     if shards {
         let mut shard_rss: f64 = 0.0;
         for i in 0..2 {
-            let (code, _, r) = rss::measure(&["run", "--quiet", "--fresh", "--jobs", "2", "--shard", &format!("{i}/2"), &s(p), "--out", &s(&dir.join(format!("s{i}")))]);
+            let (code, _, r) = rss::measure(&[
+                "run",
+                "--quiet",
+                "--fresh",
+                "--jobs",
+                "2",
+                "--shard",
+                &format!("{i}/2"),
+                &s(p),
+                "--out",
+                &s(&dir.join(format!("s{i}"))),
+            ]);
             assert!(code == 0, "shard {i} exited {code}");
             shard_rss = shard_rss.max(r);
         }

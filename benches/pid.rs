@@ -21,7 +21,10 @@ fn grids() -> Vec<(String, polars::prelude::DataFrame)> {
         if p.extension().is_some_and(|x| x == "json") {
             let m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
             if m["kind"] == "features" {
-                out.push((m["route_hint"].as_str().unwrap_or("").to_string(), bev_batch::output::read_parquet(&p.with_extension("parquet")).unwrap()));
+                out.push((
+                    m["route_hint"].as_str().unwrap_or("").to_string(),
+                    bev_batch::output::read_parquet(&p.with_extension("parquet")).unwrap(),
+                ));
             }
         }
     }
@@ -40,8 +43,16 @@ fn main() {
         let b = |c: &str| -> Vec<bool> { g.column(c).unwrap().bool().unwrap().iter().map(|x| x.unwrap()).collect() };
         let (sig, st, y) = (b("traffic_signal"), b("stop_sign"), b("yield_sign"));
         let sp: Vec<bool> = (0..sig.len()).map(|i| sig[i] || st[i] || y[i]).collect();
-        let (lim, es, cu, hc, inter) = (f("speed_limit_kph"), f("edge_speed_kph"), f("curvature"), f("heading_change_deg"), b("intersection"));
-        let x = RefInput { speed_limit_kph: &lim, edge_speed_kph: &es, curvature: &cu, stop_point: &sp, intersection: &inter, heading_change_deg: &hc };
+        let (lim, es, cu, hc, inter) =
+            (f("speed_limit_kph"), f("edge_speed_kph"), f("curvature"), f("heading_change_deg"), b("intersection"));
+        let x = RefInput {
+            speed_limit_kph: &lim,
+            edge_speed_kph: &es,
+            curvature: &cu,
+            stop_point: &sp,
+            intersection: &inter,
+            heading_change_deg: &hc,
+        };
         let (_, ty, tr) = reference(&ReferenceParams::default(), &x);
         let stop: Vec<bool> = ty.iter().map(|&t| t == 3).collect();
         let grade = f("grade");
@@ -60,10 +71,28 @@ fn main() {
             let v: Vec<f64> = r.series.iter().map(|s| s[2]).collect();
             let gr: Vec<f64> = r.series.iter().map(|s| grade[(s[1] as usize).min(grade.len() - 1)]).collect();
             let k = intervals(&t, &v).unwrap();
-            let input = EnergyInput { time_s: &t, dt_s: &k.dt_s, speed_mean_mps: &k.speed_mean_mps, accel_mps2: &k.accel_mps2, distance_m: &k.distance_m, grade: &gr };
+            let input = EnergyInput {
+                time_s: &t,
+                dt_s: &k.dt_s,
+                speed_mean_mps: &k.speed_mean_mps,
+                accel_mps2: &k.accel_mps2,
+                distance_m: &k.distance_m,
+                grade: &gr,
+            };
             wh.push(energy(&veh, &EnergyParams::default(), &input).unwrap().1.wh_per_km.unwrap());
         }
-        println!("{name:>40}: {:.0} m, Wh/km at h {:.1}, at h/10 {:.1} ({:+.2} %)", tr.len(), wh[0], wh[1], 100.0 * (wh[1] - wh[0]) / wh[0]);
+        println!(
+            "{name:>40}: {:.0} m, Wh/km at h {:.1}, at h/10 {:.1} ({:+.2} %)",
+            tr.len(),
+            wh[0],
+            wh[1],
+            100.0 * (wh[1] - wh[0]) / wh[0]
+        );
     }
-    println!("PID: {:.1} M Euler steps/s on one core; {:.1} ms per route-km (h = {} s)", steps as f64 / secs / 1e6, 1e3 * secs / km, base.h_s);
+    println!(
+        "PID: {:.1} M Euler steps/s on one core; {:.1} ms per route-km (h = {} s)",
+        steps as f64 / secs / 1e6,
+        1e3 * secs / km,
+        base.h_s
+    );
 }

@@ -62,7 +62,6 @@ impl fmt::Display for ColumnSpec {
     }
 }
 
-
 /// Errors reading or extending a frame.
 #[derive(Debug, thiserror::Error)]
 pub enum FrameError {
@@ -98,10 +97,7 @@ impl ItemData {
         cast: impl FnOnce(&Column) -> Result<(usize, Vec<T>), String>,
     ) -> Result<Vec<T>, FrameError> {
         let df = self.frame(frame)?;
-        let col = df.column(column).map_err(|_| FrameError::MissingColumn {
-            frame: frame.to_string(),
-            column: column.to_string(),
-        })?;
+        let col = df.column(column).map_err(|_| FrameError::MissingColumn { frame: frame.to_string(), column: column.to_string() })?;
         let bad = |message: String| FrameError::BadColumn { frame: frame.to_string(), column: column.to_string(), message };
         match cast(col) {
             Err(m) => Err(bad(m)),
@@ -136,13 +132,9 @@ impl ItemData {
 
     /// Add (or replace) columns of a frame; all must have the frame's height.
     pub fn set_columns(&mut self, frame: &str, columns: Vec<Column>) -> Result<(), FrameError> {
-        let df = self
-            .frames
-            .get_mut(frame)
-            .ok_or_else(|| FrameError::MissingFrame(frame.to_string()))?;
+        let df = self.frames.get_mut(frame).ok_or_else(|| FrameError::MissingFrame(frame.to_string()))?;
         for c in columns {
-            df.with_column(c)
-                .map_err(|source| FrameError::Polars { frame: frame.to_string(), source })?;
+            df.with_column(c).map_err(|source| FrameError::Polars { frame: frame.to_string(), source })?;
         }
         Ok(())
     }

@@ -9,11 +9,9 @@
 
 pub mod config;
 pub mod digest;
-pub mod yaml;
 pub mod driver;
 pub mod dynamics;
 pub mod features;
-pub mod valhalla;
 pub mod frames;
 pub mod output;
 pub mod pipeline;
@@ -23,4 +21,6 @@ pub mod services;
 pub mod sources;
 pub mod stages;
 pub mod training;
+pub mod valhalla;
 pub mod vehicle;
+pub mod yaml;

@@ -271,14 +271,7 @@ fn main() -> ExitCode {
                 } else {
                     print!("{}", report::wh_per_km_table(&r.rows));
                 }
-                println!(
-                    "{} shards, {} items ({} failed), {} files → {}",
-                    r.shards,
-                    r.items_total,
-                    r.items_failed,
-                    r.files,
-                    out.display()
-                );
+                println!("{} shards, {} items ({} failed), {} files → {}", r.shards, r.items_total, r.items_failed, r.files, out.display());
                 items_exit(r.items_failed as usize)
             }
             Err(e) => fail(e),
@@ -290,7 +283,13 @@ fn main() -> ExitCode {
                 let mut text = format!("{}: {} entities, {rows} rows\n", file.display(), entities.len());
                 for (path, e) in &entities {
                     let kind = if e.is_static { "static" } else { "temporal" };
-                    let _ = writeln!(text, "  {path:<60} {:>7} rows  {kind:<8}  {}  [{}]", e.rows, e.components.join(", "), e.timelines.join(", "));
+                    let _ = writeln!(
+                        text,
+                        "  {path:<60} {:>7} rows  {kind:<8}  {}  [{}]",
+                        e.rows,
+                        e.components.join(", "),
+                        e.timelines.join(", ")
+                    );
                 }
                 // A closed pipe (`| head`) is not an error worth a panic.
                 let _ = std::io::Write::write_all(&mut std::io::stdout(), text.as_bytes());
@@ -418,7 +417,8 @@ fn model_cmd(files: &[PathBuf]) -> ExitCode {
                         _ => "ONNX Runtime (not the paper's architecture family)",
                     }
                 );
-                let names = bev_batch::driver::contract::VEHICLE_FEATURES.iter().map(|s| s.to_string()).chain(c.road_features.iter().cloned());
+                let names =
+                    bev_batch::driver::contract::VEHICLE_FEATURES.iter().map(|s| s.to_string()).chain(c.road_features.iter().cloned());
                 for (name, sc) in names.zip(&c.past_scales) {
                     match sc {
                         Some(s) => println!("  {name:<20} standardized (mean {}, std {})", s.mean, s.std),

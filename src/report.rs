@@ -33,8 +33,7 @@ pub fn wh_per_km_table(rows: &[AggregateRow]) -> String {
         let profile = r.profile.clone().unwrap_or_else(|| "-".into());
         let keys: Vec<(String, String)> = if r.error.is_some() {
             // A failed item has no profile; show it in every table of its driver.
-            let mut k: Vec<(String, String)> =
-                groups.keys().filter(|(d, _)| *d == r.driver_id).cloned().collect();
+            let mut k: Vec<(String, String)> = groups.keys().filter(|(d, _)| *d == r.driver_id).cloned().collect();
             if k.is_empty() {
                 k.push((r.driver_id.clone(), profile));
             }
@@ -80,4 +79,3 @@ fn truncate(s: &str, n: usize) -> String {
         s.chars().take(n - 1).chain(std::iter::once('…')).collect()
     }
 }
-

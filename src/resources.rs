@@ -16,8 +16,8 @@ use polars::prelude::DataFrame;
 use crate::config::Pipeline;
 use crate::driver::{DriverError, DriverModel};
 use crate::dynamics::lut::{RequiredDistance, Tables};
-use crate::features::grid::{self, Grid};
 use crate::features::cache;
+use crate::features::grid::{self, Grid};
 use crate::services::{Services, ValhallaService};
 use crate::stages::driver::StopsMode;
 use crate::stages::features::{cache_key, to_frame, Elevation, FeatureParams, FeatureProvider, GRID_COLUMNS};
@@ -53,7 +53,9 @@ impl Resources {
         let mut pid_tables = Tables::new();
         for s in p.stages.iter().filter(|_| needs.pid_tables) {
             if let StageConfig::Pid(pp) = &s.config {
-                pid_tables.entry(RequiredDistance::key(&pp.pid)).or_insert_with(|| Arc::new(RequiredDistance::stored(&pp.pid, &p.cache_dir)));
+                pid_tables
+                    .entry(RequiredDistance::key(&pp.pid))
+                    .or_insert_with(|| Arc::new(RequiredDistance::stored(&pp.pid, &p.cache_dir)));
             }
         }
         let models = match needs.models {
@@ -74,10 +76,7 @@ impl Resources {
 /// on the runtime the `driver` stage names (and refused when it draws stops
 /// the model has not learned). All problems are reported
 /// together, before any route runs.
-pub fn load_models(
-    p: &Pipeline,
-    intra_threads: usize,
-) -> Result<Vec<Option<Arc<DriverModel>>>, Vec<DriverError>> {
+pub fn load_models(p: &Pipeline, intra_threads: usize) -> Result<Vec<Option<Arc<DriverModel>>>, Vec<DriverError>> {
     let params = p.driver_stage().map(|(_, dp)| dp);
     let runtime = params.as_ref().map(|dp| dp.runtime).unwrap_or_default();
     let drawn = params.is_some_and(|dp| dp.stops == StopsMode::Drawn);
@@ -149,12 +148,7 @@ impl FeatureProvider for Services {
 
 /// The route's grid from Valhalla; an error says whether it was a transport
 /// failure (worth a retry on a restarted server).
-fn fetch(
-    p: &FeatureParams,
-    svc: &ValhallaService,
-    client: &Client,
-    pts: &[(f64, f64)],
-) -> Result<Grid, (StageError, bool)> {
+fn fetch(p: &FeatureParams, svc: &ValhallaService, client: &Client, pts: &[(f64, f64)]) -> Result<Grid, (StageError, bool)> {
     let v = valhalla_error;
     let invalid = |m: String| (StageError::Invalid(m), false);
     let trace = match_trace(p, svc, client, pts)?;
@@ -168,13 +162,8 @@ fn fetch(
     let mids = grid::edge_midpoints(&trace, &m);
     let headings = grid::edge_headings(&trace, &m);
     let located = client.locate(&mids).map_err(v)?;
-    let signs: Vec<grid::EdgeSigns> = trace
-        .edges
-        .iter()
-        .zip(&headings)
-        .zip(&located)
-        .map(|((e, h), l)| grid::signs_for(e, *h, l))
-        .collect();
+    let signs: Vec<grid::EdgeSigns> =
+        trace.edges.iter().zip(&headings).zip(&located).map(|((e, h), l)| grid::signs_for(e, *h, l)).collect();
     let unmatched = signs.iter().filter(|s| s.unmatched).count();
     if unmatched > 0 {
         tracing::debug!("{unmatched} of {} edges had no matching /locate edge (no sign data for them)", signs.len());
@@ -224,7 +213,13 @@ fn match_trace(
     for (k, c) in chunks.iter().enumerate().skip(1) {
         let next = one(&pts[c.points.clone()])?;
         joined = stitch::join(&joined, &next, c.overlap_m).map_err(|e| {
-            invalid(format!("joining the matches of points {}–{} and {}–{}: {e}", chunks[k - 1].points.start, chunks[k - 1].points.end - 1, c.points.start, c.points.end - 1))
+            invalid(format!(
+                "joining the matches of points {}–{} and {}–{}: {e}",
+                chunks[k - 1].points.start,
+                chunks[k - 1].points.end - 1,
+                c.points.start,
+                c.points.end - 1
+            ))
         })?;
     }
     if chunks.len() > 1 {

@@ -6,9 +6,9 @@ use std::path::PathBuf;
 use std::sync::atomic::{AtomicU32, Ordering};
 use std::sync::{Arc, Mutex};
 
-use crate::valhalla::{ValhallaSpec, ValhallaTarget};
 use crate::features::cache::FeatureCache;
 use crate::valhalla::{Client, ManagedServer};
+use crate::valhalla::{ValhallaSpec, ValhallaTarget};
 
 pub struct Services {
     pub valhalla: Option<ValhallaService>,
@@ -88,13 +88,11 @@ impl ValhallaService {
             }
             ValhallaTarget::Tiles { dir, dem } => {
                 if !dir.join("tiles").is_dir() {
-                    return Err(format!(
-                        "no tiles in {} (build them with `bev-batch valhalla build` or `just tiles`)",
-                        dir.display()
-                    ));
+                    return Err(format!("no tiles in {} (build them with `bev-batch valhalla build` or `just tiles`)", dir.display()));
                 }
-                let srv = ManagedServer::start_with(&dir.join("tiles"), dem.as_deref(), self.spec.server_threads, self.spec.max_trace_points)
-                    .map_err(|e| e.to_string())?;
+                let srv =
+                    ManagedServer::start_with(&dir.join("tiles"), dem.as_deref(), self.spec.server_threads, self.spec.max_trace_points)
+                        .map_err(|e| e.to_string())?;
                 let c = Client::new(&srv.url, self.spec.client.clone()).map_err(|e| e.to_string())?;
                 Ok((Arc::new(c), Some(srv)))
             }

@@ -127,7 +127,10 @@ pub fn stops_cmd(a: StopsArgs) -> ExitCode {
     let train: Vec<&dataset::Trip> =
         trips.iter().filter(|t| t.split == dataset::Split::Train && (a.drivers.is_empty() || a.drivers.contains(&t.driver))).collect();
     if train.is_empty() {
-        return fail(format!("no training trips{} in the data", if a.drivers.is_empty() { String::new() } else { format!(" of {}", a.drivers.join(", ")) }));
+        return fail(format!(
+            "no training trips{} in the data",
+            if a.drivers.is_empty() { String::new() } else { format!(" of {}", a.drivers.join(", ")) }
+        ));
     }
     let b = match dataset::learn_stops(&train, bev_batch::stages::driver::DriverParams::default().v_floor_mps) {
         Ok(Some(b)) => b,
@@ -211,7 +214,16 @@ pub fn ingest_cmd(a: IngestArgs) -> ExitCode {
         return fail("no trips read");
     }
     let pool = rayon::ThreadPoolBuilder::new().num_threads(a.jobs.unwrap_or(0)).build();
-    let run = || ingest::ingest(&p, &trips, &ingest::MatchLimits::default(), a.seed, &a.out, !a.quiet && std::io::IsTerminal::is_terminal(&std::io::stderr()));
+    let run = || {
+        ingest::ingest(
+            &p,
+            &trips,
+            &ingest::MatchLimits::default(),
+            a.seed,
+            &a.out,
+            !a.quiet && std::io::IsTerminal::is_terminal(&std::io::stderr()),
+        )
+    };
     let res = match pool {
         Ok(pool) => pool.install(run),
         Err(e) => return fail(e),

@@ -119,20 +119,13 @@ impl Vehicle {
         nonneg(r.key("rolling").key("cr"), self.rolling.cr, &mut errs);
         nonneg(r.key("rolling").key("c1"), self.rolling.c1, &mut errs);
         nonneg(r.key("rolling").key("c2"), self.rolling.c2, &mut errs);
-        for (key, v) in [
-            ("eta_driveline", self.eta_driveline),
-            ("eta_motor", self.eta_motor),
-            ("eta_battery", self.eta_battery),
-        ] {
+        for (key, v) in [("eta_driveline", self.eta_driveline), ("eta_motor", self.eta_motor), ("eta_battery", self.eta_battery)] {
             if !(v.is_finite() && v > 0.0 && v <= 1.0) {
                 errs.push((r.key(key), format!("an efficiency must be in (0, 1], found {v}")));
             }
         }
         if !(self.regen_eta_max.is_finite() && (0.0..=1.0).contains(&self.regen_eta_max)) {
-            errs.push((
-                r.key("regen_eta_max"),
-                format!("must be in [0, 1], found {}", self.regen_eta_max),
-            ));
+            errs.push((r.key("regen_eta_max"), format!("must be in [0, 1], found {}", self.regen_eta_max)));
         }
         errs
     }

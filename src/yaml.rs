@@ -17,7 +17,6 @@ use serde_norway::Value;
 use yaml_rust2::parser::{Event, MarkedEventReceiver, Parser};
 use yaml_rust2::scanner::Marker;
 
-
 /// One segment of a path into a YAML document.
 #[derive(Clone, Debug, PartialEq, Eq, Hash)]
 pub enum Seg {
@@ -95,19 +94,14 @@ impl YamlDoc {
         let mut parser = Parser::new_from_str(text);
         if let Err(e) = parser.load(&mut recv, false) {
             let m = e.marker();
-            return Err(ConfigError::new(
-                Location::at(file, m.line(), m.col() + 1),
-                format!("YAML syntax error: {}", e.info()),
-            ));
+            return Err(ConfigError::new(Location::at(file, m.line(), m.col() + 1), format!("YAML syntax error: {}", e.info())));
         }
         Ok(YamlDoc { file: file.to_path_buf(), value, spans: recv.spans, key_spans: recv.key_spans })
     }
 
     /// Read and parse a file.
     pub fn load(file: &Path) -> Result<YamlDoc, ConfigError> {
-        let text = std::fs::read_to_string(file).map_err(|e| {
-            ConfigError::new(Location::file(file), format!("cannot read file: {e}"))
-        })?;
+        let text = std::fs::read_to_string(file).map_err(|e| ConfigError::new(Location::file(file), format!("cannot read file: {e}")))?;
         Self::parse(file, &text)
     }
 
@@ -154,21 +148,13 @@ impl YamlDoc {
     }
 
     /// Deserialize `value` (found at `base`) into `T`, locating any error.
-    pub fn deserialize<T: DeserializeOwned>(
-        &self,
-        value: &Value,
-        base: &NodePath,
-    ) -> Result<T, ConfigError> {
+    pub fn deserialize<T: DeserializeOwned>(&self, value: &Value, base: &NodePath) -> Result<T, ConfigError> {
         deserialize_at(self, value.clone(), base)
     }
 }
 
 /// Deserialize with path tracking and map the failing path to a position.
-pub fn deserialize_at<T: DeserializeOwned>(
-    doc: &YamlDoc,
-    value: Value,
-    base: &NodePath,
-) -> Result<T, ConfigError> {
+pub fn deserialize_at<T: DeserializeOwned>(doc: &YamlDoc, value: Value, base: &NodePath) -> Result<T, ConfigError> {
     deserialize_with_path(doc, value, base).map_err(|(path, msg)| {
         if msg.starts_with("unknown field") {
             doc.key_error(&path, msg)
@@ -180,11 +166,7 @@ pub fn deserialize_at<T: DeserializeOwned>(
 
 /// Deserialize with path tracking; an error comes back with the path of the
 /// offending node (refined to the unknown key when serde names one).
-pub fn deserialize_with_path<T: DeserializeOwned>(
-    doc: &YamlDoc,
-    value: Value,
-    base: &NodePath,
-) -> Result<T, (NodePath, String)> {
+pub fn deserialize_with_path<T: DeserializeOwned>(doc: &YamlDoc, value: Value, base: &NodePath) -> Result<T, (NodePath, String)> {
     serde_path_to_error::deserialize(value).map_err(|err| {
         let mut path = base.clone();
         for seg in err.path().iter() {
@@ -285,11 +267,7 @@ impl MarkedEventReceiver for SpanRecorder {
                         self.provisional.insert(p.clone());
                     }
                 }
-                self.stack.push(if is_map {
-                    Frame::Map { path: p, key: None, first: true }
-                } else {
-                    Frame::Seq { path: p, next: 0 }
-                });
+                self.stack.push(if is_map { Frame::Map { path: p, key: None, first: true } } else { Frame::Seq { path: p, next: 0 } });
             }
             Event::MappingEnd | Event::SequenceEnd => {
                 self.stack.pop();

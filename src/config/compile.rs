@@ -14,19 +14,19 @@ use std::path::{Path, PathBuf};
 use serde::Deserialize;
 use serde_norway::{Mapping, Value};
 
-use crate::yaml::{NodePath, YamlDoc};
-use crate::yaml::{ConfigError, ConfigErrors};
 use super::dag;
+use crate::sources::SOURCE_TYPES;
+use crate::sources::{RouteKind, RouteSpec};
+use crate::stages::StageConfig;
+use crate::valhalla::{ValhallaSpec, ValhallaTarget};
+use crate::vehicle::{self, Vehicle};
+use crate::yaml::{ConfigError, ConfigErrors};
+use crate::yaml::{NodePath, YamlDoc};
 use drivers::{check_driver_models, compile_drivers};
 use sources::compile_sources;
 use stages::compile_stages;
 use valhalla::compile_valhalla;
 use vehicles::compile_vehicles;
-use crate::sources::SOURCE_TYPES;
-use crate::stages::StageConfig;
-use crate::vehicle::{self, Vehicle};
-use crate::sources::{RouteKind, RouteSpec};
-use crate::valhalla::{ValhallaSpec, ValhallaTarget};
 
 /// A validated pipeline, ready to plan and run.
 #[derive(Clone, Debug)]
@@ -113,8 +113,7 @@ impl Pipeline {
 /// The driver id of items when the pipeline names no drivers.
 pub const NO_DRIVER: &str = "none";
 
-const TOP_KEYS: &[&str] =
-    &["name", "description", "output", "sources", "drivers", "vehicles", "stages", "valhalla", "cache"];
+const TOP_KEYS: &[&str] = &["name", "description", "output", "sources", "drivers", "vehicles", "stages", "valhalla", "cache"];
 
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -241,7 +240,9 @@ fn compile_doc(file: &Path, doc: YamlDoc) -> Result<Pipeline, ConfigErrors> {
     }
 
     let output = match doc.get(&root.key("output")) {
-        None => OutputSpec { dir: cx.resolve(&Path::new("out").join(&name)), trajectories: true, figures: true, report: true, recording: true },
+        None => {
+            OutputSpec { dir: cx.resolve(&Path::new("out").join(&name)), trajectories: true, figures: true, report: true, recording: true }
+        }
         Some(v) => match doc.deserialize::<RawOutput>(v, &root.key("output")) {
             Ok(o) => {
                 if o.recording == Some(true) && !o.trajectories {
@@ -285,7 +286,10 @@ fn compile_doc(file: &Path, doc: YamlDoc) -> Result<Pipeline, ConfigErrors> {
             PathBuf::new()
         }
     };
-    let needs_valhalla = routes.iter().find(|r| matches!(r.kind, RouteKind::Od { .. })).map(|r| format!("O-D source `{}`", r.source_id))
+    let needs_valhalla = routes
+        .iter()
+        .find(|r| matches!(r.kind, RouteKind::Od { .. }))
+        .map(|r| format!("O-D source `{}`", r.source_id))
         .or_else(|| stages.iter().find(|s| matches!(s.config, StageConfig::Features(_))).map(|s| format!("stage `{}`", s.id)));
     if let (None, None, Some(who)) = (&valhalla, doc.get(&root.key("valhalla")), needs_valhalla) {
         cx.err(&root, format!("{who} needs a `valhalla:` section (tiles: DIR or url: URL)"));

@@ -3,13 +3,13 @@
 
 use std::collections::{HashMap, HashSet};
 
-use crate::yaml::{NodePath, YamlDoc};
 use super::StageSpec;
-use crate::sources::{RouteKind, RouteSpec};
-use crate::yaml::ConfigError;
-use crate::sources;
 use crate::frames::ColumnSpec;
+use crate::sources;
+use crate::sources::{RouteKind, RouteSpec};
 use crate::stages::Scope;
+use crate::yaml::ConfigError;
+use crate::yaml::{NodePath, YamlDoc};
 
 /// Check the DAG and columns; push every problem to `errors`. Returns the
 /// stages in execution order (declaration order among independent stages).
@@ -30,20 +30,19 @@ pub fn check(
                 None if broken.contains(a.as_str()) => {} // its own error is reported
                 None => {
                     let known: Vec<&str> = stages.iter().map(|(_, s)| s.id.as_str()).collect();
-                    errors.push(doc.error(
-                        &at.key("after").index(j),
-                        format!("`after` names unknown stage `{a}`; stages are: {}", known.join(", ")),
-                    ))
+                    errors.push(
+                        doc.error(
+                            &at.key("after").index(j),
+                            format!("`after` names unknown stage `{a}`; stages are: {}", known.join(", ")),
+                        ),
+                    )
                 }
             }
         }
     }
     if let Some(cycle) = find_cycle(&deps) {
         let names: Vec<&str> = cycle.iter().map(|&i| stages[i].1.id.as_str()).collect();
-        errors.push(doc.error(
-            &stages[cycle[0]].0.key("after"),
-            format!("cyclic dependency in the chain [ {} ]", names.join(" -> ")),
-        ));
+        errors.push(doc.error(&stages[cycle[0]].0.key("after"), format!("cyclic dependency in the chain [ {} ]", names.join(" -> "))));
         return stages.into_iter().map(|(_, s)| s).collect();
     }
     let order = topo_order(&deps);
@@ -218,14 +217,15 @@ fn check_columns(
             let mut missing: Vec<ColumnSpec> = Vec::new();
             let mut hint: Vec<&str> = Vec::new();
             for r in s.config.reads() {
-                let produced = source_cols.iter().find(|c| c.key() == r.key()).cloned().or_else(|| {
-                    ancestors[i].iter().flat_map(|&a| stages[a].1.config.writes()).find(|c| c.key() == r.key())
-                });
+                let produced = source_cols
+                    .iter()
+                    .find(|c| c.key() == r.key())
+                    .cloned()
+                    .or_else(|| ancestors[i].iter().flat_map(|&a| stages[a].1.config.writes()).find(|c| c.key() == r.key()));
                 match produced {
-                    Some(p) if p.dtype != r.dtype || p.unit != r.unit => errors.push(doc.error(
-                        &at.key("id"),
-                        format!("stage `{}` reads {} but its producer gives {}", s.id, r, p),
-                    )),
+                    Some(p) if p.dtype != r.dtype || p.unit != r.unit => {
+                        errors.push(doc.error(&at.key("id"), format!("stage `{}` reads {} but its producer gives {}", s.id, r, p)))
+                    }
                     Some(_) => {}
                     None => {
                         if let Some(&w) = writer.get(&r.key()) {
@@ -288,7 +288,11 @@ mod tests {
     #[test]
     fn a_route_stage_after_the_driver_runs_per_item() {
         use crate::stages::StageConfig;
-        let spec = |id: &str, after: &[&str], config: StageConfig| StageSpec { id: id.into(), after: after.iter().map(|a| a.to_string()).collect(), config };
+        let spec = |id: &str, after: &[&str], config: StageConfig| StageSpec {
+            id: id.into(),
+            after: after.iter().map(|a| a.to_string()).collect(),
+            config,
+        };
         let kin = |profile: &str| StageConfig::Kinematics(serde_json::from_value(serde_json::json!({ "profile": profile })).unwrap());
         let stages = vec![
             spec("pid", &[], StageConfig::Pid(Default::default())),

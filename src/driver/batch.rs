@@ -257,8 +257,7 @@ pub fn predict_routes(
     stats.windows = starts.iter().map(|s| s.len() as u64).sum();
     match rollout {
         Rollout::Pid => {
-            let windows: Vec<(usize, usize)> =
-                starts.iter().enumerate().flat_map(|(ri, s)| s.iter().map(move |&i| (ri, i))).collect();
+            let windows: Vec<(usize, usize)> = starts.iter().enumerate().flat_map(|(ri, s)| s.iter().map(move |&i| (ri, i))).collect();
             for batch in windows.chunks(batch_size.max(1)) {
                 // Windows of a route that already failed are not sent again.
                 let batch: Vec<(usize, usize)> = batch.iter().copied().filter(|w| stitched[w.0].is_ok()).collect();

@@ -286,7 +286,13 @@ mod tests {
         m.insert("bev_batch.road_features".into(), "grade,warp,traffic_signal".into());
         m.insert("bev_batch.scaler".into(), r#"{"v_mps":[8,0],"a_mps2":[0,1],"traffic_signal":[0,1]}"#.into());
         let e = Contract::from_metadata(&m).unwrap_err().join("\n");
-        for want in ["`bev_batch.stride_m` is missing", "unknown road feature `warp`", "v_mps", "no entry for continuous feature `grade`", "categorical feature"] {
+        for want in [
+            "`bev_batch.stride_m` is missing",
+            "unknown road feature `warp`",
+            "v_mps",
+            "no entry for continuous feature `grade`",
+            "categorical feature",
+        ] {
             assert!(e.contains(want), "{want} not in:\n{e}");
         }
     }

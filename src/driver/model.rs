@@ -36,9 +36,9 @@ pub fn library_path() -> PathBuf {
     if let Some(p) = std::env::var_os("ORT_DYLIB_PATH") {
         return PathBuf::from(p);
     }
-    let home = std::env::var_os("BEV_BATCH_HOME").map(PathBuf::from).unwrap_or_else(|| {
-        PathBuf::from(std::env::var_os("HOME").unwrap_or_default()).join(".cache").join("bev-batch")
-    });
+    let home = std::env::var_os("BEV_BATCH_HOME")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(std::env::var_os("HOME").unwrap_or_default()).join(".cache").join("bev-batch"));
     home.join(format!("onnxruntime-{ORT_VERSION}")).join(format!("libonnxruntime.so.{ORT_VERSION}"))
 }
 
@@ -49,10 +49,7 @@ pub fn environment() -> Result<&'static Environment, DriverError> {
     ENV.get_or_init(|| {
         let lib = library_path();
         if !lib.is_file() {
-            return Err(format!(
-                "ONNX Runtime library not found at {} (run `just setup`, or set ORT_DYLIB_PATH)",
-                lib.display()
-            ));
+            return Err(format!("ONNX Runtime library not found at {} (run `just setup`, or set ORT_DYLIB_PATH)", lib.display()));
         }
         let builder = ort::init_from(&lib).map_err(|e| format!("loading ONNX Runtime from {}: {e}", lib.display()))?;
         // ONNX Runtime's own log goes to `tracing` (RUST_LOG=debug shows
@@ -64,11 +61,7 @@ pub fn environment() -> Result<&'static Environment, DriverError> {
                     tracing::debug!(target: "onnxruntime", "{level:?} at {at}: {message}");
                 }
             });
-        builder
-            .with_name("bev-batch")
-            .with_logger(logger)
-            .build()
-            .map_err(|e| format!("starting ONNX Runtime: {e}"))
+        builder.with_name("bev-batch").with_logger(logger).build().map_err(|e| format!("starting ONNX Runtime: {e}"))
     })
     .as_ref()
     .map_err(|e| DriverError::Runtime(e.clone()))
@@ -150,11 +143,7 @@ fn check_shape(what: &str, vt: &ValueType, want: &[Option<i64>], errs: &mut Vec<
             Some(v) => d < 0 || d == *v,
         });
     if !ok {
-        errs.push(format!(
-            "{what}: expected shape {} (N = a dynamic batch dimension), found {:?} (-1 = dynamic)",
-            shape_text(want),
-            shape
-        ));
+        errs.push(format!("{what}: expected shape {} (N = a dynamic batch dimension), found {:?} (-1 = dynamic)", shape_text(want), shape));
     }
 }
 
@@ -254,8 +243,7 @@ impl DriverModel {
             let keys = m.custom_keys().map_err(|e| load(format!("reading metadata: {e}")))?;
             keys.into_iter().filter_map(|k| m.custom(&k).map(|v| (k, v))).collect()
         };
-        let contract = Contract::from_metadata(&meta)
-            .map_err(|problems| DriverError::Contract { path: path.to_path_buf(), problems })?;
+        let contract = Contract::from_metadata(&meta).map_err(|problems| DriverError::Contract { path: path.to_path_buf(), problems })?;
         let mut errs = Vec::new();
         let names: Vec<&str> = session.inputs().iter().map(|i| i.name()).collect();
         if names.len() != 2 || !names.contains(&"past") || !names.contains(&"future") {

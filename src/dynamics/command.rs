@@ -189,10 +189,7 @@ pub fn simulate(p: &PidParams, lut: &RequiredDistance, r: &RouteInput<'_>, sampl
             next_sample += sample_dt_s;
         }
         if x.t > t_max {
-            return Err(format!(
-                "the vehicle did not reach the end of the route (at {:.1} of {end} m after {:.0} s)",
-                x.s, x.t
-            ));
+            return Err(format!("the vehicle did not reach the end of the route (at {:.1} of {end} m after {:.0} s)", x.s, x.t));
         }
     }
     // Halted at the destination within the tolerance: the last metres are at rest.

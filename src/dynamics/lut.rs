@@ -154,13 +154,10 @@ impl RequiredDistance {
         let nv = (V_MAX / V_STEP) as usize + 1;
         let nt = (V_MAX / VT_STEP) as usize + 1;
         let a_levels = [0.0, 0.5 * p.a_max_mps2, p.a_max_mps2];
-        let cells: Vec<(usize, usize, usize)> = (0..3)
-            .flat_map(|ai| (0..nv).flat_map(move |vi| (0..nt).map(move |ti| (ai, vi, ti))))
-            .collect();
-        let table: Vec<f64> = cells
-            .par_iter()
-            .map(|&(ai, vi, ti)| solve(p, vi as f64 * V_STEP, a_levels[ai], ti as f64 * VT_STEP))
-            .collect();
+        let cells: Vec<(usize, usize, usize)> =
+            (0..3).flat_map(|ai| (0..nv).flat_map(move |vi| (0..nt).map(move |ti| (ai, vi, ti)))).collect();
+        let table: Vec<f64> =
+            cells.par_iter().map(|&(ai, vi, ti)| solve(p, vi as f64 * V_STEP, a_levels[ai], ti as f64 * VT_STEP)).collect();
         RequiredDistance { nv, nt, table, a_levels }
     }
 

@@ -142,9 +142,7 @@ impl FeatureCache {
                 m.data_sha256.get(..12).unwrap_or(&m.data_sha256)
             )));
         }
-        ParquetReader::new(Cursor::new(bytes))
-            .finish()
-            .map_err(|e| Miss::Invalid(format!("{}: unreadable Parquet: {e}", data.display())))
+        ParquetReader::new(Cursor::new(bytes)).finish().map_err(|e| Miss::Invalid(format!("{}: unreadable Parquet: {e}", data.display())))
     }
 
     /// Store `df` under `k` (data first, then the sidecar that vouches for it).

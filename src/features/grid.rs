@@ -153,16 +153,11 @@ pub fn signs_for(edge: &TraceEdge, travel_heading: f64, r: &LocateResult) -> Edg
         .edges
         .iter()
         .filter(|l| same_way(l.edge_info.way_id) && heading_diff(l.heading, travel_heading).abs() < 60.0)
-        .min_by(|a, b| {
-            heading_diff(a.heading, travel_heading).abs().total_cmp(&heading_diff(b.heading, travel_heading).abs())
-        });
+        .min_by(|a, b| heading_diff(a.heading, travel_heading).abs().total_cmp(&heading_diff(b.heading, travel_heading).abs()));
     match best {
-        Some(l) => EdgeSigns {
-            stop_sign: l.edge.stop_sign,
-            yield_sign: l.edge.yield_sign,
-            link: l.edge.classification.link,
-            unmatched: false,
-        },
+        Some(l) => {
+            EdgeSigns { stop_sign: l.edge.stop_sign, yield_sign: l.edge.yield_sign, link: l.edge.classification.link, unmatched: false }
+        }
         None => EdgeSigns { unmatched: true, ..Default::default() },
     }
 }
@@ -205,13 +200,7 @@ pub fn height_points(m: &Matched, stride: usize) -> Vec<(f64, f64)> {
 }
 
 /// Build the grid. `signs[i]` belongs to `t.edges[i]`; `heights` to `height_points`.
-pub fn build(
-    t: &TraceResponse,
-    m: &Matched,
-    signs: &[EdgeSigns],
-    heights: Option<&[Option<f64>]>,
-    p: &GridParams,
-) -> Result<Grid, String> {
+pub fn build(t: &TraceResponse, m: &Matched, signs: &[EdgeSigns], heights: Option<&[Option<f64>]>, p: &GridParams) -> Result<Grid, String> {
     if signs.len() != t.edges.len() {
         return Err(format!("{} locate results for {} edges", signs.len(), t.edges.len()));
     }
@@ -368,7 +357,8 @@ mod tests {
     fn inconsistent_responses_are_errors() {
         let pts = [(60.0, 24.0), (60.001, 24.0)];
         let mut bad: TraceResponse = serde_json::from_value(serde_json::json!({
-            "shape": polyline::encode(&pts), "edges": [edge(30, 0, 1, 0.5)]})).unwrap();
+            "shape": polyline::encode(&pts), "edges": [edge(30, 0, 1, 0.5)]}))
+        .unwrap();
         assert!(matched(&bad).unwrap_err().contains("edge lengths add up to 500 m"));
         bad.edges[0].end_shape_index = 5;
         assert!(matched(&bad).unwrap_err().contains("outside the matched shape"));

@@ -24,12 +24,8 @@ pub struct AggregateRow {
 /// Build the table; rows keep the order given (the plan's item order).
 pub fn to_frame(rows: &[AggregateRow]) -> PolarsResult<DataFrame> {
     let s = |f: fn(&AggregateRow) -> Option<String>| -> Vec<Option<String>> { rows.iter().map(f).collect() };
-    let num = |f: fn(&EnergySummary) -> f64| -> Vec<Option<f64>> {
-        rows.iter().map(|r| r.summary.as_ref().map(f)).collect()
-    };
-    let flag = |f: fn(&EnergySummary) -> bool| -> Vec<Option<bool>> {
-        rows.iter().map(|r| r.summary.as_ref().map(f)).collect()
-    };
+    let num = |f: fn(&EnergySummary) -> f64| -> Vec<Option<f64>> { rows.iter().map(|r| r.summary.as_ref().map(f)).collect() };
+    let flag = |f: fn(&EnergySummary) -> bool| -> Vec<Option<bool>> { rows.iter().map(|r| r.summary.as_ref().map(f)).collect() };
     let columns = vec![
         Column::new("route_id".into(), s(|r| Some(r.route_id.clone()))),
         Column::new("driver_id".into(), s(|r| Some(r.driver_id.clone()))),
@@ -38,10 +34,7 @@ pub fn to_frame(rows: &[AggregateRow]) -> PolarsResult<DataFrame> {
         Column::new("distance_km".into(), num(|x| x.distance_km)),
         Column::new("duration_s".into(), num(|x| x.duration_s)),
         Column::new("energy_wh".into(), num(|x| x.energy_wh)),
-        Column::new(
-            "wh_per_km".into(),
-            rows.iter().map(|r| r.summary.as_ref().and_then(|x| x.wh_per_km)).collect::<Vec<_>>(),
-        ),
+        Column::new("wh_per_km".into(), rows.iter().map(|r| r.summary.as_ref().and_then(|x| x.wh_per_km)).collect::<Vec<_>>()),
         Column::new("regen_wh".into(), num(|x| x.regen_wh)),
         Column::new("aero_wh".into(), num(|x| x.aero_wh)),
         Column::new("rolling_wh".into(), num(|x| x.rolling_wh)),
@@ -53,10 +46,7 @@ pub fn to_frame(rows: &[AggregateRow]) -> PolarsResult<DataFrame> {
         Column::new("soc_min".into(), num(|x| x.soc_min)),
         Column::new("soc_hit_min".into(), flag(|x| x.soc_hit_min)),
         Column::new("soc_hit_max".into(), flag(|x| x.soc_hit_max)),
-        Column::new(
-            "status".into(),
-            s(|r| Some(if r.error.is_some() { "failed" } else { "ok" }.to_string())),
-        ),
+        Column::new("status".into(), s(|r| Some(if r.error.is_some() { "failed" } else { "ok" }.to_string()))),
         Column::new("error".into(), s(|r| r.error.clone())),
     ];
     DataFrame::new(rows.len(), columns)
@@ -82,8 +72,19 @@ pub fn from_frame(df: &DataFrame) -> Result<Vec<AggregateRow>, String> {
     let (route, driver, vehicle, profile, error) =
         (strs("route_id")?, strs("driver_id")?, strs("vehicle_id")?, strs("profile")?, strs("error")?);
     let f: Vec<Vec<Option<f64>>> = [
-        "distance_km", "duration_s", "energy_wh", "wh_per_km", "regen_wh", "aero_wh", "rolling_wh", "grade_wh",
-        "inertia_wh", "aux_wh", "soc_start", "soc_end", "soc_min",
+        "distance_km",
+        "duration_s",
+        "energy_wh",
+        "wh_per_km",
+        "regen_wh",
+        "aero_wh",
+        "rolling_wh",
+        "grade_wh",
+        "inertia_wh",
+        "aux_wh",
+        "soc_start",
+        "soc_end",
+        "soc_min",
     ]
     .iter()
     .map(|n| nums(n))

@@ -35,16 +35,14 @@ pub fn font_candidates() -> Vec<PathBuf> {
     if let Some(p) = std::env::var_os("BEV_BATCH_FONT") {
         v.push(PathBuf::from(p));
     }
-    for p in [
-        "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
-        "/usr/share/fonts/dejavu/DejaVuSans.ttf",
-        "/usr/share/fonts/TTF/DejaVuSans.ttf",
-    ] {
+    for p in
+        ["/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf", "/usr/share/fonts/dejavu/DejaVuSans.ttf", "/usr/share/fonts/TTF/DejaVuSans.ttf"]
+    {
         v.push(PathBuf::from(p));
     }
-    let home = std::env::var_os("BEV_BATCH_HOME").map(PathBuf::from).unwrap_or_else(|| {
-        PathBuf::from(std::env::var_os("HOME").unwrap_or_default()).join(".cache").join("bev-batch")
-    });
+    let home = std::env::var_os("BEV_BATCH_HOME")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(std::env::var_os("HOME").unwrap_or_default()).join(".cache").join("bev-batch"));
     v.push(home.join("fonts").join("DejaVuSans.ttf"));
     v
 }
@@ -57,7 +55,10 @@ pub fn register_font() -> Result<(), String> {
         let cands = font_candidates();
         let Some(p) = cands.iter().find(|p| p.is_file()) else {
             let list: Vec<String> = cands.iter().map(|p| p.display().to_string()).collect();
-            return Err(format!("figures need a TrueType font; none of {} exists (run `just setup`, set BEV_BATCH_FONT, or set `output.figures: false`)", list.join(", ")));
+            return Err(format!(
+                "figures need a TrueType font; none of {} exists (run `just setup`, set BEV_BATCH_FONT, or set `output.figures: false`)",
+                list.join(", ")
+            ));
         };
         let bytes = std::fs::read(p).map_err(|e| format!("{}: {e}", p.display()))?;
         let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());

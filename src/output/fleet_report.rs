@@ -49,7 +49,8 @@ fn f64s(df: &DataFrame, c: &str) -> PolarsResult<Vec<Option<f64>>> {
 }
 
 fn rows(df: &DataFrame) -> PolarsResult<Vec<Row>> {
-    let (r, d, v, p, e) = (strs(df, "route_id")?, strs(df, "driver_id")?, strs(df, "vehicle_id")?, strs(df, "profile")?, strs(df, "error")?);
+    let (r, d, v, p, e) =
+        (strs(df, "route_id")?, strs(df, "driver_id")?, strs(df, "vehicle_id")?, strs(df, "profile")?, strs(df, "error")?);
     let (km, wh, soc) = (f64s(df, "distance_km")?, f64s(df, "wh_per_km")?, f64s(df, "soc_end")?);
     let (dur, en) = (f64s(df, "duration_s")?, f64s(df, "energy_wh")?);
     Ok((0..df.height())
@@ -162,7 +163,10 @@ impl Stats {
 fn strip_svg(values: &[f64], lo: f64, hi: f64) -> String {
     let (w, h) = (220.0, 18.0);
     let x = |v: f64| 4.0 + (w - 8.0) * if hi > lo { (v - lo) / (hi - lo) } else { 0.5 };
-    let mut s = format!(r##"<svg class="strip" width="{w}" height="{h}" viewBox="0 0 {w} {h}"><line x1="4" y1="9" x2="{}" y2="9" stroke="#ccc"/>"##, w - 4.0);
+    let mut s = format!(
+        r##"<svg class="strip" width="{w}" height="{h}" viewBox="0 0 {w} {h}"><line x1="4" y1="9" x2="{}" y2="9" stroke="#ccc"/>"##,
+        w - 4.0
+    );
     for &v in values {
         let _ = write!(s, r##"<circle cx="{:.1}" cy="9" r="3" fill="#1f77b4" fill-opacity="0.6"/>"##, x(v));
     }
@@ -209,14 +213,26 @@ fn model(dir: &Path) -> Result<Model, OutputError> {
         ("Valhalla requests".into(), get("valhalla_requests")),
     ];
     match m.get("elevation").and_then(|v| v.as_str()) {
-        Some("flat") => facts.push(("elevation".into(), "FLAT: no DEM, grade 0 everywhere (the grade's share of the energy is missing)".into())),
+        Some("flat") => {
+            facts.push(("elevation".into(), "FLAT: no DEM, grade 0 everywhere (the grade's share of the energy is missing)".into()))
+        }
         Some(e) => facts.push(("elevation".into(), e.to_string())),
         None => {}
     }
     if let Some(inf) = m.get("inference").filter(|v| !v.is_null()) {
         facts.push(("driver inference".into(), format!("{} windows in {} calls", inf["windows"], inf["calls"])));
     }
-    let mut model = Model { title, facts, by: Vec::new(), routes: Vec::new(), routes_total: 0, failed: Vec::new(), failed_total: 0, rows: Vec::new(), rows_total: 0 };
+    let mut model = Model {
+        title,
+        facts,
+        by: Vec::new(),
+        routes: Vec::new(),
+        routes_total: 0,
+        failed: Vec::new(),
+        failed_total: 0,
+        rows: Vec::new(),
+        rows_total: 0,
+    };
     let mut by_driver: Vec<(String, Stats)> = Vec::new();
     let mut by_vehicle: Vec<(String, Stats)> = Vec::new();
     let mut last_route: Option<String> = None;
@@ -233,7 +249,13 @@ fn model(dir: &Path) -> Result<Model, OutputError> {
 }
 
 impl Model {
-    fn add(&mut self, r: Row, by_driver: &mut Vec<(String, Stats)>, by_vehicle: &mut Vec<(String, Stats)>, last_route: &mut Option<String>) {
+    fn add(
+        &mut self,
+        r: Row,
+        by_driver: &mut Vec<(String, Stats)>,
+        by_vehicle: &mut Vec<(String, Stats)>,
+        last_route: &mut Option<String>,
+    ) {
         // Rows come in plan order, a route's rows together.
         if last_route.as_deref() != Some(r.route.as_str()) {
             self.routes_total += 1;
@@ -250,7 +272,9 @@ impl Model {
             }
             return;
         }
-        for (groups, key) in [(&mut *by_driver, format!("{} / {}", r.driver, r.profile)), (&mut *by_vehicle, format!("{} / {}", r.vehicle, r.profile))] {
+        for (groups, key) in
+            [(&mut *by_driver, format!("{} / {}", r.driver, r.profile)), (&mut *by_vehicle, format!("{} / {}", r.vehicle, r.profile))]
+        {
             match groups.iter_mut().find(|(g, _)| *g == key) {
                 Some((_, st)) => st.add(&r),
                 None => {
@@ -304,7 +328,12 @@ fn figure_name(r: &Row) -> String {
 
 fn html(m: &Model, dir: &Path) -> String {
     let mut s = String::new();
-    let _ = write!(s, "<!DOCTYPE html><html><head><meta charset=\"utf-8\"><title>{}</title><style>{CSS}</style></head><body><h1>{}</h1><table>", esc(&m.title), esc(&m.title));
+    let _ = write!(
+        s,
+        "<!DOCTYPE html><html><head><meta charset=\"utf-8\"><title>{}</title><style>{CSS}</style></head><body><h1>{}</h1><table>",
+        esc(&m.title),
+        esc(&m.title)
+    );
     for (k, v) in &m.facts {
         let _ = write!(s, "<tr><th class=\"l\">{}</th><td class=\"l\">{}</td></tr>", esc(k), esc(v));
     }
@@ -352,7 +381,14 @@ fn html(m: &Model, dir: &Path) -> String {
     if !failed.is_empty() {
         s.push_str("<h2>Failed items</h2><table><tr><th class=\"l\">route</th><th class=\"l\">driver</th><th class=\"l\">vehicle</th><th class=\"l\">error</th></tr>");
         for r in failed.iter().take(MAX_LISTED) {
-            let _ = write!(s, "<tr><td class=\"l\">{}</td><td class=\"l\">{}</td><td class=\"l\">{}</td><td class=\"l bad\">{}</td></tr>", esc(&r.route), esc(&r.driver), esc(&r.vehicle), esc(r.error.as_deref().unwrap_or("")));
+            let _ = write!(
+                s,
+                "<tr><td class=\"l\">{}</td><td class=\"l\">{}</td><td class=\"l\">{}</td><td class=\"l bad\">{}</td></tr>",
+                esc(&r.route),
+                esc(&r.driver),
+                esc(&r.vehicle),
+                esc(r.error.as_deref().unwrap_or(""))
+            );
         }
         s.push_str("</table>");
         s.push_str(&more(m.failed_total, "failed rows"));
@@ -379,7 +415,11 @@ fn html(m: &Model, dir: &Path) -> String {
         if seen.len() >= MAX_LISTED || seen.contains(&name) || !dir.join(format!("figures/{name}.png")).is_file() {
             continue;
         }
-        let _ = write!(s, "<figure><a href=\"figures/{0}.svg\"><img src=\"figures/{0}.png\" alt=\"{0}\"></a><figcaption>{0}</figcaption></figure>", esc(&name));
+        let _ = write!(
+            s,
+            "<figure><a href=\"figures/{0}.svg\"><img src=\"figures/{0}.png\" alt=\"{0}\"></a><figcaption>{0}</figcaption></figure>",
+            esc(&name)
+        );
         seen.push(name);
     }
     s.push_str("</div></body></html>\n");
@@ -394,7 +434,18 @@ fn markdown(m: &Model, dir: &Path) -> String {
     for (what, groups) in &m.by {
         let _ = write!(s, "\n## Per {what} and profile\n\n| {what} / profile | items | km | Wh/km mean | min | median | max | SOC at arrival mean | min |\n|---|---|---|---|---|---|---|---|---|\n");
         for (k, st) in groups {
-            let _ = writeln!(s, "| {k} | {} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} % | {:.1} % |", st.items, st.km, st.mean(), st.min, st.median(), st.max, 100.0 * st.soc_mean(), 100.0 * st.soc_min);
+            let _ = writeln!(
+                s,
+                "| {k} | {} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} % | {:.1} % |",
+                st.items,
+                st.km,
+                st.mean(),
+                st.min,
+                st.median(),
+                st.max,
+                100.0 * st.soc_mean(),
+                100.0 * st.soc_min
+            );
         }
         if groups.iter().any(|(_, st)| st.sampled()) {
             let _ = writeln!(s, "\n{SAMPLED_NOTE}");
@@ -415,13 +466,26 @@ fn markdown(m: &Model, dir: &Path) -> String {
     if !failed.is_empty() {
         s.push_str("\n## Failed items\n\n| route | driver | vehicle | error |\n|---|---|---|---|\n");
         for r in failed.iter().take(MAX_LISTED) {
-            let _ = writeln!(s, "| {} | {} | {} | {} |", r.route, r.driver, r.vehicle, r.error.as_deref().unwrap_or("").replace('|', "\\|"));
+            let _ =
+                writeln!(s, "| {} | {} | {} | {} |", r.route, r.driver, r.vehicle, r.error.as_deref().unwrap_or("").replace('|', "\\|"));
         }
     }
     s.push_str("\n## All items\n\n| route | driver | vehicle | profile | km | duration (s) | energy (Wh) | Wh/km | SOC at arrival |\n|---|---|---|---|---|---|---|---|---|\n");
     let f = |x: Option<f64>, k: f64| x.map_or("–".to_string(), |v| format!("{:.1}", v * k));
     for r in m.rows.iter().take(MAX_LISTED) {
-        let _ = writeln!(s, "| {} | {} | {} | {} | {} | {} | {} | {} | {} % |", r.route, r.driver, r.vehicle, r.profile, f(r.distance_km, 1.0), f(r.duration_s, 1.0), f(r.energy_wh, 1.0), f(r.wh_per_km, 1.0), f(r.soc_end, 100.0));
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} % |",
+            r.route,
+            r.driver,
+            r.vehicle,
+            r.profile,
+            f(r.distance_km, 1.0),
+            f(r.duration_s, 1.0),
+            f(r.energy_wh, 1.0),
+            f(r.wh_per_km, 1.0),
+            f(r.soc_end, 100.0)
+        );
     }
     if m.rows_total > MAX_LISTED {
         let _ = writeln!(s, "\nFirst {MAX_LISTED} of {} rows; all of them are in `aggregates.parquet`.", m.rows_total);
@@ -443,7 +507,9 @@ pub fn write(dir: &Path) -> Result<(), OutputError> {
     let m = model(dir)?;
     for (name, text) in [("report.html", html(&m, dir)), ("report.md", markdown(&m, dir))] {
         let path = dir.join(name);
-        write_atomic(&path, |f| std::io::Write::write_all(f, text.as_bytes()).map_err(|source| OutputError::Io { path: path.clone(), source }))?;
+        write_atomic(&path, |f| {
+            std::io::Write::write_all(f, text.as_bytes()).map_err(|source| OutputError::Io { path: path.clone(), source })
+        })?;
     }
     Ok(())
 }

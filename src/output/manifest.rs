@@ -104,12 +104,7 @@ pub use crate::digest::{hex, sha256_hex};
 
 pub fn hash_file(role: &str, path: &Path) -> Result<InputHash, OutputError> {
     let bytes = std::fs::read(path).map_err(|source| OutputError::Io { path: path.to_path_buf(), source })?;
-    Ok(InputHash {
-        role: role.to_string(),
-        path: path.display().to_string(),
-        sha256: sha256_hex(&bytes),
-        bytes: bytes.len() as u64,
-    })
+    Ok(InputHash { role: role.to_string(), path: path.display().to_string(), sha256: sha256_hex(&bytes), bytes: bytes.len() as u64 })
 }
 
 /// The manifest's `inputs`: each file (role, path) hashed when it is
@@ -131,8 +126,7 @@ impl<'a, I: Iterator<Item = (&'a str, &'a Path)> + Clone> Serialize for Inputs<I
 /// each entry of `inputs` handed to `on_input` as it is parsed, so reading
 /// the manifest of a plan of 10⁵ routes holds none of them.
 pub fn read(path: &Path, on_input: &mut dyn FnMut(InputHash)) -> Result<Map<String, Value>, String> {
-    let f = std::fs::File::open(path)
-        .map_err(|e| format!("{}: {e} (not a finished run: the manifest is written last)", path.display()))?;
+    let f = std::fs::File::open(path).map_err(|e| format!("{}: {e} (not a finished run: the manifest is written last)", path.display()))?;
     let mut de = serde_json::Deserializer::from_reader(std::io::BufReader::new(f));
     ManifestSeed(on_input).deserialize(&mut de).map_err(|e| format!("{}: not a bev-batch manifest: {e}", path.display()))
 }

@@ -81,7 +81,10 @@ fn write_parquet_as(path: &Path, df: &mut DataFrame, compression: ParquetCompres
 /// reading a large table in batches.
 pub fn read_parquet_slice(path: &Path, offset: usize, len: usize) -> Result<DataFrame, OutputError> {
     let f = File::open(path).map_err(io(path))?;
-    ParquetReader::new(f).with_slice(Some((offset, len))).finish().map_err(|source| OutputError::Polars { path: path.to_path_buf(), source })
+    ParquetReader::new(f)
+        .with_slice(Some((offset, len)))
+        .finish()
+        .map_err(|source| OutputError::Polars { path: path.to_path_buf(), source })
 }
 
 /// Rows of a Parquet file, from its metadata.

@@ -86,11 +86,20 @@ impl Recording {
         let base = format!("routes/{route}");
         let every: Vec<[f64; 2]> = lat.iter().zip(&lon).step_by(10).map(|(&a, &b)| [a, b]).collect();
         self.rec
-            .log_static(format!("{base}/path"), &GeoPoints::from_lat_lon(every).with_radii([rerun::components::Radius::new_ui_points(2.0)]).with_colors([rerun::Color::from_rgb(31, 119, 180)]))
+            .log_static(
+                format!("{base}/path"),
+                &GeoPoints::from_lat_lon(every)
+                    .with_radii([rerun::components::Radius::new_ui_points(2.0)])
+                    .with_colors([rerun::Color::from_rgb(31, 119, 180)]),
+            )
             .map_err(err)?;
         let seq: Vec<i64> = d.iter().map(|x| x.round() as i64).collect();
         let mut events: Vec<(i64, String)> = Vec::new();
-        for (c, name, rgb) in [("traffic_signal", "signals", (220, 30, 30)), ("stop_sign", "stop_signs", (140, 0, 0)), ("yield_sign", "yield_signs", (230, 140, 0))] {
+        for (c, name, rgb) in [
+            ("traffic_signal", "signals", (220, 30, 30)),
+            ("stop_sign", "stop_signs", (140, 0, 0)),
+            ("yield_sign", "yield_signs", (230, 140, 0)),
+        ] {
             let flags = item.bools(GRID, c).map_err(err)?;
             let at: Vec<usize> = (0..flags.len()).filter(|&i| flags[i]).collect();
             if at.is_empty() {
@@ -98,7 +107,12 @@ impl Recording {
             }
             let pts: Vec<[f64; 2]> = at.iter().map(|&i| [lat[i], lon[i]]).collect();
             self.rec
-                .log_static(format!("{base}/{name}"), &GeoPoints::from_lat_lon(pts).with_radii([rerun::components::Radius::new_ui_points(6.0)]).with_colors([rerun::Color::from_rgb(rgb.0, rgb.1, rgb.2)]))
+                .log_static(
+                    format!("{base}/{name}"),
+                    &GeoPoints::from_lat_lon(pts)
+                        .with_radii([rerun::components::Radius::new_ui_points(6.0)])
+                        .with_colors([rerun::Color::from_rgb(rgb.0, rgb.1, rgb.2)]),
+                )
                 .map_err(err)?;
             events.extend(at.iter().map(|&i| (seq[i], format!("{} at {:.0} m", c.replace('_', " "), d[i]))));
         }
@@ -111,7 +125,11 @@ impl Recording {
         for c in ["v_ref_mps", "grade"] {
             if let Ok(v) = item.f64s(GRID, c) {
                 self.rec
-                    .send_columns(format!("{base}/{c}"), [TimeColumn::new_sequence("distance_m", seq.clone())], Scalars::new(v).columns_of_unit_batches().map_err(err)?)
+                    .send_columns(
+                        format!("{base}/{c}"),
+                        [TimeColumn::new_sequence("distance_m", seq.clone())],
+                        Scalars::new(v).columns_of_unit_batches().map_err(err)?,
+                    )
                     .map_err(err)?;
             }
         }
@@ -121,13 +139,8 @@ impl Recording {
     /// Every profile of one item's trajectory table (profiles stacked, as
     /// `trajectories/` writes them).
     pub fn log_trajectory(&self, traj: &polars::prelude::DataFrame, route: &str, driver: &str, vehicle: &str) -> Result<(), String> {
-        let profiles: Vec<String> = traj
-            .column("profile")
-            .and_then(|c| c.str().cloned())
-            .map_err(err)?
-            .iter()
-            .map(|v| v.unwrap_or_default().to_string())
-            .collect();
+        let profiles: Vec<String> =
+            traj.column("profile").and_then(|c| c.str().cloned()).map_err(err)?.iter().map(|v| v.unwrap_or_default().to_string()).collect();
         let mut start = 0;
         while start < profiles.len() {
             let profile = &profiles[start];
@@ -140,7 +153,11 @@ impl Recording {
             for s in SERIES {
                 let idx = [TimeColumn::new_sequence("distance_m", seq.clone()), TimeColumn::new_duration_secs("time", t.clone())];
                 self.rec
-                    .send_columns(format!("items/{route}/{driver}/{vehicle}/{profile}/{s}"), idx, Scalars::new(col(s)?).columns_of_unit_batches().map_err(err)?)
+                    .send_columns(
+                        format!("items/{route}/{driver}/{vehicle}/{profile}/{s}"),
+                        idx,
+                        Scalars::new(col(s)?).columns_of_unit_batches().map_err(err)?,
+                    )
                     .map_err(err)?;
             }
             start += len;

@@ -40,8 +40,8 @@ pub(super) fn run(
             };
             let ok: Vec<&ItemData> = bases.iter().filter_map(|b| b.as_ref().ok()).collect();
             // A panic here (a bug) fails this driver's routes of the chunk, not the run.
-            let (preds, s) = catch_unwind(AssertUnwindSafe(|| crate::stages::driver::run_batched(params, model, &ok)))
-                .unwrap_or_else(|panic| {
+            let (preds, s) =
+                catch_unwind(AssertUnwindSafe(|| crate::stages::driver::run_batched(params, model, &ok))).unwrap_or_else(|panic| {
                     let msg = super::panic_message(panic);
                     (ok.iter().map(|_| Err(msg.clone())).collect(), BatchStats::default())
                 });
@@ -56,11 +56,8 @@ pub(super) fn run(
                         .map_err(|e| format!("stage `{stage_id}`: {e}")),
                 })
                 .collect();
-            let data: Vec<Data> = data
-                .into_par_iter()
-                .zip(routes.par_iter())
-                .map(|(item, &ri)| sink.predictions(&p.routes[ri].id, driver, item))
-                .collect();
+            let data: Vec<Data> =
+                data.into_par_iter().zip(routes.par_iter()).map(|(item, &ri)| sink.predictions(&p.routes[ri].id, driver, item)).collect();
             (data, s)
         })
         .collect();

@@ -130,8 +130,7 @@ impl Journal {
             .flatten()
             .map(|e| e.path())
             .filter(|p| {
-                p.extension().is_some_and(|e| e == "parquet")
-                    && !p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with('.'))
+                p.extension().is_some_and(|e| e == "parquet") && !p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with('.'))
             })
             .collect();
         v.sort();
@@ -168,7 +167,9 @@ impl Journal {
                     continue;
                 }
             };
-            let (Ok(keys), Ok(arts)) = (df.column("item_key").and_then(|c| c.str().cloned()), df.column("artifacts").and_then(|c| c.str().cloned())) else {
+            let (Ok(keys), Ok(arts)) =
+                (df.column("item_key").and_then(|c| c.str().cloned()), df.column("artifacts").and_then(|c| c.str().cloned()))
+            else {
                 tracing::warn!("ignoring journal part {}: no item_key/artifacts", part.display());
                 continue;
             };
@@ -206,9 +207,18 @@ impl Journal {
     /// at a time (`in_plan(route, driver, vehicle)`: the item is this run's,
     /// so an old entry of it is superseded). Then the old parts and the
     /// spills are removed.
-    pub fn compact_batches(&self, spills: &[Spill], reused: Option<&DataFrame>, in_plan: &dyn Fn(&str, &str, &str) -> bool) -> Result<(), OutputError> {
+    pub fn compact_batches(
+        &self,
+        spills: &[Spill],
+        reused: Option<&DataFrame>,
+        in_plan: &dyn Fn(&str, &str, &str) -> bool,
+    ) -> Result<(), OutputError> {
         let old = self.parts();
-        let empty = with_keys_all(aggregates::to_frame(&[]).map_err(|source| OutputError::Polars { path: self.dir.clone(), source })?, Vec::new(), Vec::new())?;
+        let empty = with_keys_all(
+            aggregates::to_frame(&[]).map_err(|source| OutputError::Polars { path: self.dir.clone(), source })?,
+            Vec::new(),
+            Vec::new(),
+        )?;
         let new = self.dir.join(format!("run-{:020}-{}.parquet", now_ns(), std::process::id()));
         write_batches(&new, &empty, |write| {
             for_each_batch(spills, reused, |batch| {
@@ -224,8 +234,12 @@ impl Journal {
                     let Ok(df) = output::read_parquet_slice(part, off, COMPACT_BATCH) else { break };
                     let ids = ["route_id", "driver_id", "vehicle_id"].map(|c| df.column(c).and_then(|c| c.str().cloned()));
                     let [Ok(r), Ok(d), Ok(v)] = ids else { break };
-                    let mask: BooleanChunked =
-                        r.iter().zip(d.iter()).zip(v.iter()).map(|((r, d), v)| Some(!in_plan(r.unwrap_or(""), d.unwrap_or(""), v.unwrap_or("")))).collect();
+                    let mask: BooleanChunked = r
+                        .iter()
+                        .zip(d.iter())
+                        .zip(v.iter())
+                        .map(|((r, d), v)| Some(!in_plan(r.unwrap_or(""), d.unwrap_or(""), v.unwrap_or(""))))
+                        .collect();
                     if let Ok(keep) = df.filter(&mask) {
                         if keep.height() > 0 && keep.schema() == empty.schema() {
                             write(&keep)?;
@@ -350,7 +364,8 @@ pub fn for_each_batch(
         let Some(r) = reused else { return Ok(None) };
         let polars = |source| OutputError::Polars { path: PathBuf::from(DIR), source };
         let ix = r.column("plan_index").map_err(polars)?.u32().map_err(polars)?.clone();
-        let mask: BooleanChunked = ix.iter().map(|v| Some(v.is_some_and(|v| lo.is_none_or(|lo| v > lo) && hi.is_none_or(|hi| v <= hi)))).collect();
+        let mask: BooleanChunked =
+            ix.iter().map(|v| Some(v.is_some_and(|v| lo.is_none_or(|lo| v > lo) && hi.is_none_or(|hi| v <= hi)))).collect();
         let part = r.filter(&mask).map_err(polars)?;
         Ok((part.height() > 0).then_some(part))
     };
@@ -385,10 +400,8 @@ pub fn write_batches(
     let polars = |source| OutputError::Polars { path: path.to_path_buf(), source };
     output::write_atomic(path, |f| {
         let mut buf = std::io::BufWriter::with_capacity(1 << 20, &mut *f);
-        let mut w = ParquetWriter::new(&mut buf)
-            .with_compression(ParquetCompression::Zstd(None))
-            .batched(empty.schema())
-            .map_err(polars)?;
+        let mut w =
+            ParquetWriter::new(&mut buf).with_compression(ParquetCompression::Zstd(None)).batched(empty.schema()).map_err(polars)?;
         // Batches are gathered into row groups of about ROW_GROUP rows: the
         // writer keeps metadata per row group, so one per spill would make
         // its memory grow with the run.

@@ -53,9 +53,10 @@ fn read_shard(dir: &Path) -> Result<Shard, String> {
             pipeline_sha = Some(h.sha256);
         }
     })?);
-    let sh = manifest.get("shard").filter(|v| !v.is_null()).ok_or_else(|| {
-        format!("{}: this run was not a shard (run with --shard I/N to make shards to merge)", dir.display())
-    })?;
+    let sh = manifest
+        .get("shard")
+        .filter(|v| !v.is_null())
+        .ok_or_else(|| format!("{}: this run was not a shard (run with --shard I/N to make shards to merge)", dir.display()))?;
     let num = |k: &str| sh.get(k).and_then(Value::as_u64).map(|n| n as usize);
     match (num("index"), num("count")) {
         (Some(index), Some(count)) => Ok(Shard { dir: dir.to_path_buf(), manifest, pipeline_sha, index, count }),
@@ -293,7 +294,8 @@ pub fn merge(dirs: &[PathBuf], out: &Path, keep_routes: usize) -> Result<MergeRe
     let manifest = merged_manifest(&shards);
     let head = manifest.as_object().cloned().unwrap_or_default();
     let from = shards[0].dir.join("manifest.json");
-    crate::output::manifest::write(&out.join("manifest.json"), &crate::output::manifest::WithInputsOf { head: &head, from: &from }).map_err(e)?;
+    crate::output::manifest::write(&out.join("manifest.json"), &crate::output::manifest::WithInputsOf { head: &head, from: &from })
+        .map_err(e)?;
     if shards.iter().any(|s| s.dir.join("report.html").is_file()) {
         crate::output::fleet_report::write(out).map_err(e)?;
     }

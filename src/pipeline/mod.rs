@@ -72,7 +72,18 @@ pub struct RunOptions {
 
 impl Default for RunOptions {
     fn default() -> Self {
-        RunOptions { out: None, jobs: None, only: Vec::new(), progress: false, refresh: false, report: true, fresh: false, chunk_routes: None, shard: None, keep_rows: true }
+        RunOptions {
+            out: None,
+            jobs: None,
+            only: Vec::new(),
+            progress: false,
+            refresh: false,
+            report: true,
+            fresh: false,
+            chunk_routes: None,
+            shard: None,
+            keep_rows: true,
+        }
     }
 }
 
@@ -181,7 +192,9 @@ impl<'p> Run<'p> {
             let index: HashMap<String, u32> = if journaled.is_empty() {
                 HashMap::new()
             } else {
-                (0..plan.len()).filter_map(|ix| Some(keys.key(&plan.item(ix))).filter(|k| journaled.contains(k)).map(|k| (k, ix as u32))).collect()
+                (0..plan.len())
+                    .filter_map(|ix| Some(keys.key(&plan.item(ix))).filter(|k| journaled.contains(k)).map(|k| (k, ix as u32)))
+                    .collect()
             };
             sink.journal().load_frame(&index)
         };
@@ -196,7 +209,8 @@ impl<'p> Run<'p> {
         }
         let bar = if opts.progress { ProgressBar::new((plan.len() - done.len()) as u64) } else { ProgressBar::hidden() };
         bar.set_style(
-            ProgressStyle::with_template("{bar:40} {pos}/{len} items  {elapsed_precise} (eta {eta})").unwrap_or_else(|_| ProgressStyle::default_bar()),
+            ProgressStyle::with_template("{bar:40} {pos}/{len} items  {elapsed_precise} (eta {eta})")
+                .unwrap_or_else(|_| ProgressStyle::default_bar()),
         );
         tracing::info!(items = plan.len(), reused = done.len(), jobs, out = %sink.dir().display(), "run {}", p.name);
         // Routes go through in chunks: memory is bounded by the chunk, not by
@@ -284,7 +298,12 @@ impl<'p> Run<'p> {
 
     /// The chunk's finished items to the journal (see [`sink::RunSink::commit`]).
     fn commit(&self, part: &Part, rows: Vec<Vec<(usize, Vec<AggregateRow>)>>, state: &mut Progress) -> Result<(), RunError> {
-        let items = rows.into_iter().flatten().zip(part.iter().flat_map(|(_, its)| its)).map(|((ix, r), (_, it, key))| (ix, it, key.as_str(), r)).collect();
+        let items = rows
+            .into_iter()
+            .flatten()
+            .zip(part.iter().flat_map(|(_, its)| its))
+            .map(|((ix, r), (_, it, key))| (ix, it, key.as_str(), r))
+            .collect();
         state.failed_items += self.sink.commit(items, &mut state.spills)?;
         Ok(())
     }
@@ -299,7 +318,8 @@ impl<'p> Run<'p> {
         let valhalla_requests = res.services.valhalla_requests();
         let valhalla_restarts = res.services.valhalla_restarts();
         let items_reused = done.len();
-        let reused_rows = reused_rows.map(|df| df.sort(["plan_index"], SortMultipleOptions::default().with_maintain_order(true))).transpose()?;
+        let reused_rows =
+            reused_rows.map(|df| df.sort(["plan_index"], SortMultipleOptions::default().with_maintain_order(true))).transpose()?;
         let rows = sink.tables(&spills, reused_rows.as_ref(), opts.keep_rows)?;
         let plan_routes: HashSet<&str> = plan.route_indices().iter().map(|&r| p.routes[r].id.as_str()).collect();
         let in_plan = |r: &str, d: &str, v: &str| {
@@ -310,76 +330,83 @@ impl<'p> Run<'p> {
 
         let wall_s = started.elapsed().as_secs_f64();
         let (models, driver_stage) = (&res.models, p.driver_stage());
-    let m = manifest::Manifest {
-        tool: "bev-batch",
-        version: env!("CARGO_PKG_VERSION"),
-        pipeline: p.name.clone(),
-        pipeline_file: p.file.display().to_string(),
-        started_unix_s: started_unix,
-        wall_s,
-        jobs,
-        only: opts.only.clone(),
-        shard: opts.shard.map(|(index, count)| manifest::ShardEntry { index, count }),
-        items_total: plan.len(),
-        items_ok: plan.len() - failed_items,
-        items_failed: failed_items,
-        items_reused,
-        valhalla_requests,
-        valhalla_restarts,
-        elevation: p.features_stage().map(|f| match f.elevation {
-            crate::stages::features::Elevation::Dem => "dem",
-            crate::stages::features::Elevation::Flat => "flat",
-        }),
-        inputs: manifest::Inputs(p.inputs.iter().map(|f| (f.role.as_str(), f.path.as_path()))),
-        vehicles: p
-            .vehicles
-            .iter()
-            .map(|v| manifest::VehicleEntry {
-                id: v.id.clone(),
-                origin: v.origin.clone(),
-                params_sha256: manifest::sha256_hex(
-                    serde_json::to_string(&v.vehicle).unwrap_or_default().as_bytes(),
-                ),
-            })
-            .collect(),
-        drivers: p
-            .drivers
-            .iter()
-            .enumerate()
-            .map(|(d, spec)| {
-                let m = models.get(d).and_then(|m| m.as_ref());
-                manifest::DriverEntry {
-                    id: spec.id.clone(),
-                    model: spec.model.as_ref().map(|m| m.display().to_string()),
-                    model_sha256: m.map(|m| m.sha256.clone()),
-                    kind: m.map(|m| m.contract.kind.clone()),
-                    runtime: m.map(|m| m.runtime().name().to_string()),
-                    training: m.map(|m| m.contract.training.clone()).filter(|t| !t.is_empty()),
-                }
-            })
-            .collect(),
-        inference: driver_stage.map(|_| manifest::InferenceEntry {
-            windows: inference.windows,
-            calls: inference.calls,
-            intra_op_threads: jobs,
-            model_s: inference.model_s,
-            model_wall_s: inference.model_wall_s(),
-            prep_s: inference.prep_s,
-        }),
-        stages: p
-            .stages
-            .iter()
-            .zip(&busy)
-            .map(|(s, b)| manifest::StageTiming {
-                id: s.id.clone(),
-                type_name: s.config.type_name().to_string(),
-                busy_s: b.load(Ordering::Relaxed) as f64 / 1e9,
-            })
-            .collect(),
-    };
+        let m = manifest::Manifest {
+            tool: "bev-batch",
+            version: env!("CARGO_PKG_VERSION"),
+            pipeline: p.name.clone(),
+            pipeline_file: p.file.display().to_string(),
+            started_unix_s: started_unix,
+            wall_s,
+            jobs,
+            only: opts.only.clone(),
+            shard: opts.shard.map(|(index, count)| manifest::ShardEntry { index, count }),
+            items_total: plan.len(),
+            items_ok: plan.len() - failed_items,
+            items_failed: failed_items,
+            items_reused,
+            valhalla_requests,
+            valhalla_restarts,
+            elevation: p.features_stage().map(|f| match f.elevation {
+                crate::stages::features::Elevation::Dem => "dem",
+                crate::stages::features::Elevation::Flat => "flat",
+            }),
+            inputs: manifest::Inputs(p.inputs.iter().map(|f| (f.role.as_str(), f.path.as_path()))),
+            vehicles: p
+                .vehicles
+                .iter()
+                .map(|v| manifest::VehicleEntry {
+                    id: v.id.clone(),
+                    origin: v.origin.clone(),
+                    params_sha256: manifest::sha256_hex(serde_json::to_string(&v.vehicle).unwrap_or_default().as_bytes()),
+                })
+                .collect(),
+            drivers: p
+                .drivers
+                .iter()
+                .enumerate()
+                .map(|(d, spec)| {
+                    let m = models.get(d).and_then(|m| m.as_ref());
+                    manifest::DriverEntry {
+                        id: spec.id.clone(),
+                        model: spec.model.as_ref().map(|m| m.display().to_string()),
+                        model_sha256: m.map(|m| m.sha256.clone()),
+                        kind: m.map(|m| m.contract.kind.clone()),
+                        runtime: m.map(|m| m.runtime().name().to_string()),
+                        training: m.map(|m| m.contract.training.clone()).filter(|t| !t.is_empty()),
+                    }
+                })
+                .collect(),
+            inference: driver_stage.map(|_| manifest::InferenceEntry {
+                windows: inference.windows,
+                calls: inference.calls,
+                intra_op_threads: jobs,
+                model_s: inference.model_s,
+                model_wall_s: inference.model_wall_s(),
+                prep_s: inference.prep_s,
+            }),
+            stages: p
+                .stages
+                .iter()
+                .zip(&busy)
+                .map(|(s, b)| manifest::StageTiming {
+                    id: s.id.clone(),
+                    type_name: s.config.type_name().to_string(),
+                    busy_s: b.load(Ordering::Relaxed) as f64 / 1e9,
+                })
+                .collect(),
+        };
         sink.finish(&m, opts.report)?;
         let out_dir = sink.dir().to_path_buf();
-        Ok(RunReport { out_dir, rows, items_total: plan.len(), items_failed: failed_items, items_reused, wall_s, valhalla_requests, valhalla_restarts })
+        Ok(RunReport {
+            out_dir,
+            rows,
+            items_total: plan.len(),
+            items_failed: failed_items,
+            items_reused,
+            wall_s,
+            valhalla_requests,
+            valhalla_restarts,
+        })
     }
 }
 

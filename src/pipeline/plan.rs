@@ -127,14 +127,7 @@ pub fn describe(p: &Pipeline, only: &[String]) -> Result<String, String> {
         let _ = writeln!(s, "      writes: {}", writes.join(", "));
     }
     let routes = items.iter().map(|i| i.route).collect::<std::collections::BTreeSet<_>>().len();
-    let _ = writeln!(
-        s,
-        "\nwork items: {} = {} routes × {} drivers × {} vehicles",
-        items.len(),
-        routes,
-        p.drivers.len(),
-        p.vehicles.len()
-    );
+    let _ = writeln!(s, "\nwork items: {} = {} routes × {} drivers × {} vehicles", items.len(), routes, p.drivers.len(), p.vehicles.len());
     let _ = writeln!(s, "routes:");
     for r in &p.routes {
         if !only.is_empty() && !only.contains(&r.id) {
@@ -153,7 +146,8 @@ pub fn describe(p: &Pipeline, only: &[String]) -> Result<String, String> {
     let vehicles: Vec<String> = p.vehicles.iter().map(|v| format!("{} ({})", v.id, v.origin)).collect();
     let _ = writeln!(s, "drivers:  {}", drivers.join(", "));
     let _ = writeln!(s, "vehicles: {}", vehicles.join(", "));
-    let map_routes: Vec<&crate::sources::RouteSpec> = p.routes.iter().filter(|r| r.kind.is_map_route() && (only.is_empty() || only.contains(&r.id))).collect();
+    let map_routes: Vec<&crate::sources::RouteSpec> =
+        p.routes.iter().filter(|r| r.kind.is_map_route() && (only.is_empty() || only.contains(&r.id))).collect();
     if map_routes.is_empty() || p.features_stage().is_none() {
         let _ = writeln!(s, "\ncache: no cached stages in this pipeline");
     } else {
@@ -203,9 +197,8 @@ mod tests {
 
     #[test]
     fn shards_are_disjoint_cover_the_plan_and_keep_routes_whole() {
-        let items: Vec<WorkItem> = (0..7)
-            .flat_map(|r| (0..2).flat_map(move |d| (0..3).map(move |v| WorkItem { route: r * 2, driver: d, vehicle: v })))
-            .collect();
+        let items: Vec<WorkItem> =
+            (0..7).flat_map(|r| (0..2).flat_map(move |d| (0..3).map(move |v| WorkItem { route: r * 2, driver: d, vehicle: v }))).collect();
         let mut seen = Vec::new();
         for i in 0..3 {
             let s = shard(items.clone(), i, 3);

@@ -79,7 +79,8 @@ impl<'p> RunSink<'p> {
     pub fn route_grid(&self, route: &str, data: &ItemData) -> Result<(), String> {
         if let (true, Some(grid)) = (self.output().trajectories, data.frames.get(GRID)) {
             let mut df = grid.clone();
-            output::write_parquet(&output::route_grid_path(&self.dir, route), &mut df).map_err(|e| format!("writing the route grid: {e}"))?;
+            output::write_parquet(&output::route_grid_path(&self.dir, route), &mut df)
+                .map_err(|e| format!("writing the route grid: {e}"))?;
         }
         Ok(())
     }
@@ -180,10 +181,14 @@ impl<'p> RunSink<'p> {
             journal::for_each_batch(spills, reused, |batch| {
                 let agg = batch.drop_many(["plan_index", "item_key", "artifacts"]);
                 if keep_rows {
-                    rows.extend(aggregates::from_frame(&agg).map_err(|m| OutputError::Io { path: dir.join("aggregates.parquet"), source: std::io::Error::other(m) })?);
+                    rows.extend(
+                        aggregates::from_frame(&agg)
+                            .map_err(|m| OutputError::Io { path: dir.join("aggregates.parquet"), source: std::io::Error::other(m) })?,
+                    );
                 }
                 if record {
-                    output::recording::items_of(&agg, &mut ok_items).map_err(|m| OutputError::Io { path: dir.join("recording.rrd"), source: std::io::Error::other(m) })?;
+                    output::recording::items_of(&agg, &mut ok_items)
+                        .map_err(|m| OutputError::Io { path: dir.join("recording.rrd"), source: std::io::Error::other(m) })?;
                 }
                 write(&agg)
             })

@@ -19,11 +19,7 @@ const REQUIRED: [&str; 2] = ["time_s", "speed_mps"];
 const OPTIONAL: [&str; 1] = ["grade"];
 
 pub fn produces() -> Vec<ColumnSpec> {
-    vec![
-        ColumnSpec::f64(FRAME, "time_s", "s"),
-        ColumnSpec::f64(FRAME, "speed_mps", "m/s"),
-        ColumnSpec::f64(FRAME, "grade", "rise/run"),
-    ]
+    vec![ColumnSpec::f64(FRAME, "time_s", "s"), ColumnSpec::f64(FRAME, "speed_mps", "m/s"), ColumnSpec::f64(FRAME, "grade", "rise/run")]
 }
 
 /// Read a cycle file (by extension: `.csv` or `.parquet`).
@@ -34,23 +30,13 @@ pub fn read(path: &Path) -> Result<DataFrame, SourceError> {
         "csv" => read_csv(path)?,
         "parquet" => read_parquet(path)?,
         _ => {
-            return Err(SourceError::File {
-                file,
-                message: format!("unsupported drive-cycle format `.{ext}`; expected .csv or .parquet"),
-            })
+            return Err(SourceError::File { file, message: format!("unsupported drive-cycle format `.{ext}`; expected .csv or .parquet") })
         }
     };
     check(&file, &t, &v, &g, &where_)?;
     let n = t.len();
-    DataFrame::new(
-        n,
-        vec![
-            Column::new("time_s".into(), t),
-            Column::new("speed_mps".into(), v),
-            Column::new("grade".into(), g),
-        ],
-    )
-    .map_err(|e| SourceError::File { file, message: e.to_string() })
+    DataFrame::new(n, vec![Column::new("time_s".into(), t), Column::new("speed_mps".into(), v), Column::new("grade".into(), g)])
+        .map_err(|e| SourceError::File { file, message: e.to_string() })
 }
 
 /// How to name row `i` in an error: its CSV line, or its Parquet row.
@@ -99,7 +85,11 @@ fn check(file: &str, t: &[f64], v: &[f64], g: &[f64], w: &Where) -> Result<(), S
                 file,
                 w,
                 i,
-                format!("time_s jumps by {:e} s after {} (at most {MAX_STEP_S} s between samples); is the unit ms?", t[i] - t[i - 1], t[i - 1]),
+                format!(
+                    "time_s jumps by {:e} s after {} (at most {MAX_STEP_S} s between samples); is the unit ms?",
+                    t[i] - t[i - 1],
+                    t[i - 1]
+                ),
             ));
         }
     }
@@ -110,8 +100,7 @@ type Columns = (Vec<f64>, Vec<f64>, Vec<f64>, Where);
 
 fn read_csv(path: &Path) -> Result<Columns, SourceError> {
     let file = path.display().to_string();
-    let text = std::fs::read_to_string(path)
-        .map_err(|e| SourceError::File { file: file.clone(), message: format!("cannot read: {e}") })?;
+    let text = std::fs::read_to_string(path).map_err(|e| SourceError::File { file: file.clone(), message: format!("cannot read: {e}") })?;
     let mut lines = text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty() && !l.starts_with('#'));
     let (hline, header) = lines.next().ok_or_else(|| SourceError::File {
         file: file.clone(),

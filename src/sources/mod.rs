@@ -11,11 +11,11 @@ pub mod spec;
 
 use polars::prelude::*;
 
-pub use spec::{RouteKind, RouteSpec};
 use crate::features::cache;
+use crate::frames::ColumnSpec;
 use crate::frames::ItemData;
 use crate::services::Services;
-use crate::frames::ColumnSpec;
+pub use spec::{RouteKind, RouteSpec};
 
 /// Valid values of a source's `type:`.
 pub const SOURCE_TYPES: &[&str] = &["drive_cycle", "geojson", "od_pairs", "od_generate"];

@@ -12,11 +12,19 @@ pub struct RouteSpec {
 
 #[derive(Clone, Debug, PartialEq)]
 pub enum RouteKind {
-    DriveCycle { path: PathBuf },
+    DriveCycle {
+        path: PathBuf,
+    },
     /// Feature `index` of a GeoJSON file (the only one when `None`).
-    GeoJson { path: PathBuf, index: Option<usize> },
+    GeoJson {
+        path: PathBuf,
+        index: Option<usize>,
+    },
     /// An O-D pair routed by Valhalla.
-    Od { from: (f64, f64), to: (f64, f64) },
+    Od {
+        from: (f64, f64),
+        to: (f64, f64),
+    },
 }
 
 impl RouteKind {

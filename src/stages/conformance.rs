@@ -37,7 +37,13 @@ impl FeatureProvider for Fixture {
                 "lon" => lon0,
                 "elevation_m" | "elevation_raw_m" => 10.0 + 5.0 * (s / 150.0).sin(),
                 "grade" | "grade_raw" => 5.0 / 150.0 * (s / 150.0).cos(),
-                "heading_deg" => if i < 600 { 0.0 } else { 90.0 },
+                "heading_deg" => {
+                    if i < 600 {
+                        0.0
+                    } else {
+                        90.0
+                    }
+                }
                 "speed_limit_kph" => 40.0,
                 "edge_speed_kph" => 32.0,
                 "curvature" if (590..610).contains(&i) => 12.0,
@@ -84,10 +90,7 @@ fn dtype_of(d: &DataType) -> Option<DType> {
 
 /// `(frame.name, type)` of every column of the item.
 fn columns(item: &ItemData) -> BTreeSet<(String, Option<DType>)> {
-    item.frames
-        .iter()
-        .flat_map(|(f, df)| df.columns().iter().map(move |c| (format!("{f}.{}", c.name()), dtype_of(c.dtype()))))
-        .collect()
+    item.frames.iter().flat_map(|(f, df)| df.columns().iter().map(move |c| (format!("{f}.{}", c.name()), dtype_of(c.dtype())))).collect()
 }
 
 /// Only the declared columns of `item` (frames without a declared column dropped).
@@ -161,7 +164,9 @@ fn conforms(s: &StageConfig, env: &Env, model: &DriverModel, input: &ItemData) -
     let used: Vec<&ColumnSpec> = match s {
         StageConfig::Driver(_) => reads
             .iter()
-            .filter(|c| ["distance_m", "v_pid_mps", "a_pid_mps2"].contains(&c.name) || model.contract.road_features.iter().any(|f| f == c.name))
+            .filter(|c| {
+                ["distance_m", "v_pid_mps", "a_pid_mps2"].contains(&c.name) || model.contract.road_features.iter().any(|f| f == c.name)
+            })
             .collect(),
         _ => reads.iter().collect(),
     };

@@ -22,13 +22,13 @@ use serde::Deserialize;
 
 use super::features::GRID;
 use super::{ColumnSpec, DType, StageError};
-use crate::yaml::NodePath;
 use crate::driver::batch::{accel_and_time, predict_routes, BatchStats, Prediction, Rollout, Seams};
 use crate::driver::contract::{Contract, Source, DIST_NEXT_STOP_CAP_M, ROAD_FEATURES};
-use crate::driver::windows::{dist_next_stop, dist_prev_stop, RouteInputs};
 use crate::driver::stops::StopBehaviour;
+use crate::driver::windows::{dist_next_stop, dist_prev_stop, RouteInputs};
 use crate::driver::{DriverModel, Runtime};
 use crate::frames::ItemData;
+use crate::yaml::NodePath;
 
 pub const PREDICTED: &str = "predicted";
 
@@ -179,15 +179,16 @@ pub fn route_inputs(item: &ItemData, c: &Contract) -> Result<RouteInputs, StageE
     let v_mps = finite("v_pid_mps", item.f64s(GRID, "v_pid_mps")?)?;
     let a_mps2 = finite("a_pid_mps2", item.f64s(GRID, "a_pid_mps2")?)?;
     // Distances and limit types, read once, when a stop-distance feature needs them.
-    let needs_stops = c.road_features.iter().any(|f| {
-        matches!(crate::driver::contract::road_feature(f), Some((Source::DistNextStop | Source::DistPrevStop, _)))
-    });
+    let needs_stops = c
+        .road_features
+        .iter()
+        .any(|f| matches!(crate::driver::contract::road_feature(f), Some((Source::DistNextStop | Source::DistPrevStop, _))));
     let (dist, limit) =
         if needs_stops { (item.f64s(GRID, "distance_m")?, item.i64s(GRID, "limit_type")?) } else { (Vec::new(), Vec::new()) };
     let mut road = Vec::with_capacity(c.n_road());
     for f in &c.road_features {
-        let (src, _) = crate::driver::contract::road_feature(f)
-            .ok_or_else(|| StageError::Invalid(format!("unknown road feature `{f}`")))?;
+        let (src, _) =
+            crate::driver::contract::road_feature(f).ok_or_else(|| StageError::Invalid(format!("unknown road feature `{f}`")))?;
         let col = match src {
             Source::F64 => finite(f, item.f64s(GRID, f)?)?,
             Source::Bool => item.bools(GRID, f)?.into_iter().map(|b| b as u8 as f64).collect(),
@@ -210,7 +211,10 @@ pub fn apply(p: &DriverParams, item: &mut ItemData, mut pred: Prediction, model:
     let mut standing = vec![0.0; d.len()];
     if p.stops == StopsMode::Drawn {
         let b = model.contract.stops.as_ref().ok_or_else(|| {
-            StageError::Invalid(format!("driver model `{}` has no `bev_batch.stops` (learn it with `bev-batch stops`)", model.contract.driver_id))
+            StageError::Invalid(format!(
+                "driver model `{}` has no `bev_batch.stops` (learn it with `bev-batch stops`)",
+                model.contract.driver_id
+            ))
         })?;
         standing = draw_stops(item, &mut pred.v_pred_mps, b, &model.contract.driver_id)?;
     }
@@ -258,11 +262,7 @@ pub fn time_with_standing(distance_m: &[f64], v: &[f64], standing: &[f64], v_flo
 
 /// Run one driver's model on a set of routes' route-stage data: returns, per
 /// route, that data with the `predicted` frame added (or the route's error).
-pub fn run_batched(
-    p: &DriverParams,
-    model: &DriverModel,
-    routes: &[&ItemData],
-) -> (Vec<Result<ItemData, String>>, BatchStats) {
+pub fn run_batched(p: &DriverParams, model: &DriverModel, routes: &[&ItemData]) -> (Vec<Result<ItemData, String>>, BatchStats) {
     let c = &model.contract;
     let inputs: Vec<Result<RouteInputs, String>> = routes.iter().map(|r| route_inputs(r, c).map_err(|e| e.to_string())).collect();
     let (preds, stats) = predict_routes(model, &inputs, p.batch_size, p.cutoff_per_m, p.standstill_radius_m, p.rollout, p.seams);

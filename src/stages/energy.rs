@@ -39,9 +39,9 @@ use serde::Deserialize;
 
 use super::kinematics::default_profile;
 use super::{ColumnSpec, DType, StageContext, StageError};
-use crate::yaml::NodePath;
 use crate::frames::ItemData;
 use crate::vehicle::Vehicle;
+use crate::yaml::NodePath;
 
 #[derive(Clone, Debug, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -72,12 +72,7 @@ fn default_soc_max() -> f64 {
 
 impl Default for EnergyParams {
     fn default() -> Self {
-        EnergyParams {
-            profile: default_profile(),
-            soc_start: default_soc_start(),
-            soc_min: default_soc_min(),
-            soc_max: default_soc_max(),
-        }
+        EnergyParams { profile: default_profile(), soc_start: default_soc_start(), soc_min: default_soc_min(), soc_max: default_soc_max() }
     }
 }
 
@@ -204,8 +199,7 @@ pub fn simulate(veh: &Vehicle, p: &EnergyParams, x: &EnergyInput<'_>) -> Result<
         soc_clamped: Vec::with_capacity(n),
     };
     let mut s = EnergySummary { soc_start: p.soc_start, soc_min: p.soc_start, ..Default::default() };
-    let (mut e_j, mut aero_j, mut roll_j, mut grade_j, mut inert_j, mut aux_j, mut regen_j) =
-        (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+    let (mut e_j, mut aero_j, mut roll_j, mut grade_j, mut inert_j, mut aux_j, mut regen_j) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
     let mut soc = p.soc_start;
     for i in 0..n {
         let (dt, v, a) = (x.dt_s[i], x.speed_mean_mps[i], x.accel_mps2[i]);
@@ -280,14 +274,7 @@ pub fn run(p: &EnergyParams, ctx: &StageContext<'_>, item: &mut ItemData) -> Res
     let accel = item.f64s(f, "accel_mps2")?;
     let dist = item.f64s(f, "distance_m")?;
     let grade = item.f64s(f, "grade")?;
-    let input = EnergyInput {
-        time_s: &time_s,
-        dt_s: &dt_s,
-        speed_mean_mps: &speed,
-        accel_mps2: &accel,
-        distance_m: &dist,
-        grade: &grade,
-    };
+    let input = EnergyInput { time_s: &time_s, dt_s: &dt_s, speed_mean_mps: &speed, accel_mps2: &accel, distance_m: &dist, grade: &grade };
     let vehicle = ctx.vehicle.ok_or_else(|| StageError::Invalid("the energy stage needs a vehicle".into()))?;
     let (tr, summary) = simulate(vehicle, p, &input).map_err(|m| StageError::Invalid(format!("{f}: {m}")))?;
     item.set_columns(

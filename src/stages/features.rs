@@ -19,8 +19,8 @@ use crate::features::geometry::{check_point, haversine_m};
 use crate::features::grid::{Grid, GridParams};
 pub use crate::features::{GRID, GRID_COLUMNS};
 use crate::frames::ItemData;
-pub use crate::valhalla::spec::MAX_TRACE_POINTS;
 use crate::sources::ROUTE_FRAME;
+pub use crate::valhalla::spec::MAX_TRACE_POINTS;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize)]
 #[serde(rename_all = "snake_case")]

@@ -81,11 +81,7 @@ pub fn intervals(time_s: &[f64], speed_mps: &[f64]) -> Result<Intervals, String>
         }
         let dt = time_s[i] - time_s[i - 1];
         if !(dt.is_finite() && dt > 0.0) {
-            return Err(format!(
-                "sample {i}: time must strictly increase, found {} after {}",
-                time_s[i],
-                time_s[i - 1]
-            ));
+            return Err(format!("sample {i}: time must strictly increase, found {} after {}", time_s[i], time_s[i - 1]));
         }
         let vm = 0.5 * (speed_mps[i - 1] + v);
         dist += vm * dt;

@@ -21,12 +21,12 @@ mod conformance;
 
 use serde_norway::Value;
 
-use crate::yaml::{NodePath, YamlDoc};
-use crate::yaml::ConfigError;
 /// The column vocabulary is the bottom layer's ([`crate::frames`]); stages declare with it.
 pub use crate::frames::{ColumnSpec, DType};
 use crate::frames::{FrameError, ItemData};
 use crate::vehicle::Vehicle;
+use crate::yaml::ConfigError;
+use crate::yaml::{NodePath, YamlDoc};
 
 /// The valid values of a stage's `type:`.
 pub const STAGE_TYPES: &[&str] = &["features", "reference", "pid", "driver", "kinematics", "energy"];
@@ -86,12 +86,7 @@ pub enum StageError {
 impl StageConfig {
     /// Parse the parameters of a stage of type `type_name` (the keys of the
     /// stage mapping other than `id`, `type` and `after`).
-    pub fn parse(
-        type_name: &str,
-        doc: &YamlDoc,
-        params: Value,
-        at: &NodePath,
-    ) -> Result<StageConfig, ConfigError> {
+    pub fn parse(type_name: &str, doc: &YamlDoc, params: Value, at: &NodePath) -> Result<StageConfig, ConfigError> {
         match type_name {
             "features" => Ok(StageConfig::Features(doc.deserialize(&params, at)?)),
             "reference" => Ok(StageConfig::Reference(doc.deserialize(&params, at)?)),
@@ -99,13 +94,7 @@ impl StageConfig {
             "kinematics" => Ok(StageConfig::Kinematics(doc.deserialize(&params, at)?)),
             "energy" => Ok(StageConfig::Energy(doc.deserialize(&params, at)?)),
             "driver" => Ok(StageConfig::Driver(doc.deserialize(&params, at)?)),
-            other => Err(doc.error(
-                &at.key("type"),
-                format!(
-                    "unknown stage type `{other}`; valid types are: {}",
-                    STAGE_TYPES.join(", ")
-                ),
-            )),
+            other => Err(doc.error(&at.key("type"), format!("unknown stage type `{other}`; valid types are: {}", STAGE_TYPES.join(", ")))),
         }
     }
 
@@ -182,9 +171,28 @@ mod tests {
     /// What a stage file must not contain: file, network and process I/O,
     /// model sessions, the engine's writers, the resources' builders.
     const IO: &[&str] = &[
-        "std::fs", "fs::", "File::", "OpenOptions", "std::io::Write", "std::net", "TcpStream", "reqwest", "Command::new",
-        "std::env", "Session::builder", "commit_from", "write_atomic", "write_parquet", "read_parquet", "crate::output",
-        "crate::services", "crate::resources", "crate::valhalla::Client", "println!", "eprintln!", "static ",
+        "std::fs",
+        "fs::",
+        "File::",
+        "OpenOptions",
+        "std::io::Write",
+        "std::net",
+        "TcpStream",
+        "reqwest",
+        "Command::new",
+        "std::env",
+        "Session::builder",
+        "commit_from",
+        "write_atomic",
+        "write_parquet",
+        "read_parquet",
+        "crate::output",
+        "crate::services",
+        "crate::resources",
+        "crate::valhalla::Client",
+        "println!",
+        "eprintln!",
+        "static ",
     ];
 
     /// The stages are pure: every `src/stages/*.rs` file, its unit tests

@@ -13,17 +13,17 @@
 
 use std::sync::Arc;
 
-use polars::prelude::*;
-use crate::yaml::YamlDoc;
 use crate::yaml::ConfigError;
+use crate::yaml::YamlDoc;
+use polars::prelude::*;
 
 use super::features::GRID;
 use super::{ColumnSpec, DType, StageContext, StageError};
-use crate::yaml::NodePath;
 use crate::dynamics::command::{simulate, RouteInput};
 use crate::dynamics::lut::RequiredDistance;
 use crate::dynamics::PidParams;
 use crate::frames::ItemData;
+use crate::yaml::NodePath;
 
 pub const PID_FRAME: &str = "pid";
 
@@ -66,8 +66,7 @@ pub fn lut_for(p: &PidParams) -> Arc<RequiredDistance> {
 
 impl PidStageParams {
     pub fn check(&self) -> Vec<(NodePath, String)> {
-        let mut e: Vec<(NodePath, String)> =
-            self.pid.check().into_iter().map(|(k, m)| (NodePath::root().key(k), m)).collect();
+        let mut e: Vec<(NodePath, String)> = self.pid.check().into_iter().map(|(k, m)| (NodePath::root().key(k), m)).collect();
         if !(self.sample_dt_s.is_finite() && self.sample_dt_s >= self.pid.h_s && self.sample_dt_s <= 10.0) {
             e.push((NodePath::root().key("sample_dt_s"), format!("expected h_s ≤ sample_dt_s ≤ 10 s, found {}", self.sample_dt_s)));
         }

@@ -21,8 +21,8 @@ use serde::Deserialize;
 
 use super::features::GRID;
 use super::{ColumnSpec, DType, StageError};
-use crate::yaml::NodePath;
 use crate::frames::ItemData;
+use crate::yaml::NodePath;
 
 pub const KPH: f64 = 1.0 / 3.6;
 
@@ -67,11 +67,7 @@ pub fn reference(p: &ReferenceParams, x: &RefInput<'_>) -> (Vec<f64>, Vec<i64>, 
     let (mut v_ref, mut ty, mut track) = (Vec::with_capacity(n), Vec::with_capacity(n), Vec::with_capacity(n));
     for i in 0..n {
         let limit = x.speed_limit_kph[i].max(0.0) * KPH;
-        let (v12, t12) = if x.curvature[i] > p.curvature_threshold {
-            (x.edge_speed_kph[i].max(0.0) * KPH, 2)
-        } else {
-            (limit, 1)
-        };
+        let (v12, t12) = if x.curvature[i] > p.curvature_threshold { (x.edge_speed_kph[i].max(0.0) * KPH, 2) } else { (limit, 1) };
         let v12 = if limit > 0.0 { v12.min(limit) } else { v12 };
         let stop = x.stop_point[i] || (x.intersection[i] && x.heading_change_deg[i].abs() > p.turn_angle_deg);
         track.push(v12);

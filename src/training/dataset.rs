@@ -11,18 +11,29 @@ use std::path::{Path, PathBuf};
 
 use crate::driver::contract::{road_feature, Contract, Scale, CONTRACT, VEHICLE_FEATURES};
 use crate::driver::windows::{fill_window, window_starts, RouteInputs};
+use crate::features::GRID;
 use crate::frames::ItemData;
 use crate::stages::driver::route_inputs;
-use crate::features::GRID;
 
 /// The road features of the models `bev-batch train` makes: the paper's
 /// (limits, curvature, grade, heading change, distances to stops, the sign
 /// and junction flags, the limit type) and the reference speed the PID
 /// tracks (`v_track_mps`), which carries the stop points' braking curves.
 pub const TRAIN_ROAD: &[&str] = &[
-    "speed_limit_kph", "edge_speed_kph", "curvature", "grade", "heading_change_deg", "v_track_mps",
-    "dist_next_stop_m", "dist_prev_stop_m", "traffic_signal", "stop_sign", "yield_sign", "intersection",
-    "roundabout", "limit_type",
+    "speed_limit_kph",
+    "edge_speed_kph",
+    "curvature",
+    "grade",
+    "heading_change_deg",
+    "v_track_mps",
+    "dist_next_stop_m",
+    "dist_prev_stop_m",
+    "traffic_signal",
+    "stop_sign",
+    "yield_sign",
+    "intersection",
+    "roundabout",
+    "limit_type",
 ];
 pub const PAST_M: usize = 50;
 pub const FUTURE_M: usize = 100;
@@ -118,10 +129,8 @@ pub fn prepare(trips: &[&Trip], contract: &Contract) -> Result<Vec<Prepared>, Da
     trips
         .iter()
         .map(|t| {
-            let inputs = route_inputs(&t.item, contract).map_err(|e| DataError::File {
-                file: format!("trip {} of {}", t.trip, t.driver),
-                message: e.to_string(),
-            })?;
+            let inputs = route_inputs(&t.item, contract)
+                .map_err(|e| DataError::File { file: format!("trip {} of {}", t.trip, t.driver), message: e.to_string() })?;
             Ok(Prepared { inputs, target: t.v_true_mps.clone() })
         })
         .collect()
@@ -252,7 +261,12 @@ pub struct Batch {
 
 pub fn batch(trips: &[Prepared], c: &Contract, ws: &[Window]) -> Batch {
     let (pp, fp) = ((c.past_m + 1) * c.n_past(), c.future_m * c.n_road());
-    let mut b = Batch { n: ws.len(), past: vec![0.0; ws.len() * pp], future: vec![0.0; ws.len() * fp], target: Vec::with_capacity(ws.len() * c.future_m) };
+    let mut b = Batch {
+        n: ws.len(),
+        past: vec![0.0; ws.len() * pp],
+        future: vec![0.0; ws.len() * fp],
+        target: Vec::with_capacity(ws.len() * c.future_m),
+    };
     let s = c.speed_scale;
     for (j, &(k, i)) in ws.iter().enumerate() {
         let t = &trips[k];

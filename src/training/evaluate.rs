@@ -28,9 +28,9 @@ use super::dataset::{self, Split, Trip};
 use crate::config::Pipeline;
 use crate::driver::batch::accel_and_time;
 use crate::driver::{stops, DriverModel};
+use crate::features::GRID;
 use crate::frames::ItemData;
 use crate::stages::driver::{draw_stops, run_batched, time_with_standing, DriverParams, PREDICTED};
-use crate::features::GRID;
 use crate::stages::{StageConfig, StageContext};
 
 /// Radius around a signal in which the minimum speed is taken, m.
@@ -131,12 +131,20 @@ fn metrics(v: &[f64], truth: &[f64], from: usize, signals: &[usize]) -> ProfileM
     let a: Vec<f64> = (0..v.len())
         .map(|i| {
             let (lo, hi) = (i.saturating_sub(1), (i + 1).min(v.len() - 1));
-            if hi > lo { v[i] * (v[hi] - v[lo]) / (hi - lo) as f64 } else { 0.0 }
+            if hi > lo {
+                v[i] * (v[hi] - v[lo]) / (hi - lo) as f64
+            } else {
+                0.0
+            }
         })
         .collect();
     let jerk = |i: usize| {
         let (lo, hi) = (i.saturating_sub(1), (i + 1).min(v.len() - 1));
-        if hi > lo { v[i] * (a[hi] - a[lo]) / (hi - lo) as f64 } else { 0.0 }
+        if hi > lo {
+            v[i] * (a[hi] - a[lo]) / (hi - lo) as f64
+        } else {
+            0.0
+        }
     };
     let range = from.min(v.len())..v.len().min(truth.len());
     ProfileMetrics {
@@ -213,7 +221,8 @@ pub fn evaluate(
             let d = t.item.f64s(GRID, "distance_m").map_err(|e| EvalError::Invalid(e.to_string()))?;
             let stops_time = match &behaviour {
                 Some(b) => {
-                    let standing = draw_stops(&t.item, &mut with_stops, b, driver).map_err(|e| EvalError::Invalid(format!("trip {}: {e}", t.trip)))?;
+                    let standing =
+                        draw_stops(&t.item, &mut with_stops, b, driver).map_err(|e| EvalError::Invalid(format!("trip {}: {e}", t.trip)))?;
                     Some(time_with_standing(&d, &with_stops, &standing, params.v_floor_mps).1)
                 }
                 None => None,
@@ -296,7 +305,9 @@ pub fn summarize(rows: &[TripEval]) -> BTreeMap<String, BTreeMap<&'static str, [
                 [
                     mean(ms.iter().map(|m| m.mae_kph)),
                     // RMSE over all metres of all trips.
-                    (ms.iter().map(|m| m.rmse_kph.powi(2) * m.metres as f64).sum::<f64>() / ms.iter().map(|m| m.metres as f64).sum::<f64>().max(1.0)).sqrt(),
+                    (ms.iter().map(|m| m.rmse_kph.powi(2) * m.metres as f64).sum::<f64>()
+                        / ms.iter().map(|m| m.metres as f64).sum::<f64>().max(1.0))
+                    .sqrt(),
                     whk,
                     mean(rs.iter().map(|r| {
                         let reference = r.profiles[reference_of(name)].wh_per_km;
@@ -338,7 +349,13 @@ pub fn report(rows: &[TripEval], header: &str) -> String {
             } else {
                 (format!("{:.2}", x[0]), format!("{:.2}", x[1]), format!("{:+.1} %", x[3]))
             };
-            let vs = |k: usize| if name == "true" || name == "recorded_time" { String::new() } else { format!(" ({:+.0} %)", (x[k] / m["true"][k] - 1.0) * 100.0) };
+            let vs = |k: usize| {
+                if name == "true" || name == "recorded_time" {
+                    String::new()
+                } else {
+                    format!(" ({:+.0} %)", (x[k] / m["true"][k] - 1.0) * 100.0)
+                }
+            };
             let _ = writeln!(
                 md,
                 "| {d} | {name} | {n} | {mae} | {rmse} | {:.1} | {err} | {} | {} | {:.2}{} | {:.2}{} |",
@@ -400,8 +417,8 @@ pub fn report(rows: &[TripEval], header: &str) -> String {
 /// Two-sided 95 % quantile of Student's t with `df` degrees of freedom.
 fn t95(df: usize) -> f64 {
     const T: [f64; 30] = [
-        12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145, 2.131, 2.120, 2.110,
-        2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042,
+        12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145, 2.131, 2.120, 2.110, 2.101,
+        2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042,
     ];
     match df {
         0 => f64::INFINITY,

@@ -68,7 +68,8 @@ fn read_model(path: &Path) -> Result<bev_nn::proto::ModelProto, ExportError> {
 /// analytic persona, say — is refused with what differs.
 pub fn from_onnx(path: &Path) -> Result<DriverNet, ExportError> {
     let m = read_model(path)?;
-    bev_nn::onnx::import(&m)
-        .map(|i| i.net)
-        .map_err(|message| ExportError::Format { path: path.display().to_string(), message: format!("{message}: not a model written by `bev-batch train`") })
+    bev_nn::onnx::import(&m).map(|i| i.net).map_err(|message| ExportError::Format {
+        path: path.display().to_string(),
+        message: format!("{message}: not a model written by `bev-batch train`"),
+    })
 }

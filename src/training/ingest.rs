@@ -32,9 +32,9 @@ use super::recorded::{RecordedTrip, MAX_GAP_S};
 use crate::config::Pipeline;
 use crate::driver::batch::accel_and_time;
 use crate::features::geometry::haversine_m;
+use crate::features::GRID;
 use crate::frames::ItemData;
 use crate::resources::{Needs, Resources};
-use crate::features::GRID;
 use crate::stages::{Scope, StageError};
 
 /// Acceptance thresholds of a match.
@@ -62,7 +62,16 @@ pub struct MatchLimits {
 
 impl Default for MatchLimits {
     fn default() -> Self {
-        MatchLimits { median_offset_m: 8.0, max_offset_m: 50.0, length_tolerance: 0.08, length_slack_m: 30.0, off_route_m: 25.0, max_slip_m: 100.0, min_length_m: 200.0, point_spacing_m: 5.0 }
+        MatchLimits {
+            median_offset_m: 8.0,
+            max_offset_m: 50.0,
+            length_tolerance: 0.08,
+            length_slack_m: 30.0,
+            off_route_m: 25.0,
+            max_slip_m: 100.0,
+            min_length_m: 200.0,
+            point_spacing_m: 5.0,
+        }
     }
 }
 
@@ -113,7 +122,18 @@ pub fn splits(trips: &[RecordedTrip], seed: u64) -> BTreeMap<String, &'static st
     let n_val = (n as f64 * 0.15).round() as usize;
     ids.iter()
         .enumerate()
-        .map(|(k, id)| (id.to_string(), if k < n_train { "train" } else if k < n_train + n_val { "validation" } else { "test" }))
+        .map(|(k, id)| {
+            (
+                id.to_string(),
+                if k < n_train {
+                    "train"
+                } else if k < n_train + n_val {
+                    "validation"
+                } else {
+                    "test"
+                },
+            )
+        })
         .collect()
 }
 
@@ -169,7 +189,11 @@ fn refine(lat: &[f64], lon: &[f64], k: usize, p: (f64, f64)) -> f64 {
         let ((ax, ay), (bx, by)) = (xy(a), xy(b));
         let (dx, dy) = (bx - ax, by - ay);
         let l2 = dx * dx + dy * dy;
-        if l2 > 0.0 { (-(ax * dx + ay * dy) / l2).clamp(0.0, 1.0) } else { 0.0 }
+        if l2 > 0.0 {
+            (-(ax * dx + ay * dy) / l2).clamp(0.0, 1.0)
+        } else {
+            0.0
+        }
     };
     if k + 1 < lat.len() && along(k, k + 1) > 0.0 {
         along(k, k + 1)
@@ -232,12 +256,7 @@ fn breaks(t: &RecordedTrip) -> Vec<usize> {
 
 /// Run the pipeline's route-phase stages on one piece of a trip and align
 /// its speed; or say why it cannot be used as it is.
-fn match_piece(
-    p: &Pipeline,
-    res: &Resources,
-    lim: &MatchLimits,
-    trip: &RecordedTrip,
-) -> Result<Matched, Failure> {
+fn match_piece(p: &Pipeline, res: &Resources, lim: &MatchLimits, trip: &RecordedTrip) -> Result<Matched, Failure> {
     let odo = odometer(trip);
     let recorded_m = *odo.last().unwrap_or(&0.0);
     let pts = match_points(trip, lim.point_spacing_m);
@@ -255,17 +274,10 @@ fn match_piece(
     }
     let grid = |c: &str| item.f64s(GRID, c);
     let (Ok(d), Ok(glat), Ok(glon)) = (grid("distance_m"), grid("lat"), grid("lon")) else {
-        return Err(Failure::Drop(
-            "the route phase wrote no grid with distance_m, lat, lon".into(),
-        ));
+        return Err(Failure::Drop("the route phase wrote no grid with distance_m, lat, lon".into()));
     };
     let matched_m = *d.last().unwrap_or(&0.0);
-    let all: Vec<(f64, f64)> = trip
-        .lat
-        .iter()
-        .zip(&trip.lon)
-        .map(|(a, b)| (*a, *b))
-        .collect();
+    let all: Vec<(f64, f64)> = trip.lat.iter().zip(&trip.lon).map(|(a, b)| (*a, *b)).collect();
     let proj = project(&glat, &glon, &all, 100);
     // Where the trace leaves the matched route: what a failed piece is cut at.
     let off_route: Vec<bool> = proj.iter().map(|x| x.1 > lim.off_route_m).collect();
@@ -276,9 +288,7 @@ fn match_piece(
             Failure::Disagrees(why)
         }
     };
-    if (recorded_m - matched_m).abs()
-        > lim.length_tolerance * matched_m.max(1.0) + lim.length_slack_m
-    {
+    if (recorded_m - matched_m).abs() > lim.length_tolerance * matched_m.max(1.0) + lim.length_slack_m {
         return Err(cut_or(format!(
                 "recorded {recorded_m:.0} m, matched route {matched_m:.0} m (more than {:.0} % + {:.0} m apart): the match does not follow the trace",
                 lim.length_tolerance * 100.0,
@@ -297,13 +307,7 @@ fn match_piece(
     }
     let scale = matched_m / recorded_m;
     let odo_s: Vec<f64> = odo.iter().map(|x| x * scale).collect();
-    if let Some((k, slip)) = proj
-        .iter()
-        .zip(&odo_s)
-        .map(|(p, s)| (p.0 - s).abs())
-        .enumerate()
-        .max_by(|a, b| a.1.total_cmp(&b.1))
-    {
+    if let Some((k, slip)) = proj.iter().zip(&odo_s).map(|(p, s)| (p.0 - s).abs()).enumerate().max_by(|a, b| a.1.total_cmp(&b.1)) {
         if slip > lim.max_slip_m {
             return Err(cut_or(format!(
                 "at t = {:.1} s the trace is {slip:.0} m from where its integrated speed puts it on the matched route (limit {} m)",
@@ -318,21 +322,10 @@ fn match_piece(
     let (v, t) = on_grid(&d, &s, &trip.speed_mps, &trip.time_s);
     let (a, _) = accel_and_time(&d, &v, 0.1);
     let mut df = item.frames.shift_remove(GRID).unwrap();
-    for c in [
-        Column::new("v_true_mps".into(), v),
-        Column::new("a_true_mps2".into(), a),
-        Column::new("time_true_s".into(), t),
-    ] {
-        df.with_column(c)
-            .map_err(|e| Failure::Drop(e.to_string()))?;
+    for c in [Column::new("v_true_mps".into(), v), Column::new("a_true_mps2".into(), a), Column::new("time_true_s".into(), t)] {
+        df.with_column(c).map_err(|e| Failure::Drop(e.to_string()))?;
     }
-    Ok(Matched {
-        df,
-        recorded_m,
-        matched_m,
-        median_offset_m,
-        max_offset_m,
-    })
+    Ok(Matched { df, recorded_m, matched_m, median_offset_m, max_offset_m })
 }
 
 /// Deepest halving of a piece whose match disagrees with it as a whole.
@@ -357,13 +350,7 @@ fn pieces(
     todo: Vec<Range<usize>>,
     dropped: &mut Vec<String>,
 ) -> Vec<Matched> {
-    let span = |r: &Range<usize>| {
-        format!(
-            "t = {:.0}–{:.0} s",
-            trip.time_s[r.start],
-            trip.time_s[r.end - 1]
-        )
-    };
+    let span = |r: &Range<usize>| format!("t = {:.0}–{:.0} s", trip.time_s[r.start], trip.time_s[r.end - 1]);
     let mut kept: Vec<(usize, Matched)> = Vec::new();
     // A stack, earliest part on top: (samples, halvings so far).
     let mut work: Vec<(Range<usize>, usize)> = todo.into_iter().rev().map(|r| (r, 0)).collect();
@@ -374,18 +361,11 @@ fn pieces(
         }
         let len = odometer[r.end - 1] - odometer[r.start];
         if len < lim.min_length_m {
-            dropped.push(format!(
-                "{}: {len:.0} m driven; a piece needs at least {:.0} m",
-                span(&r),
-                lim.min_length_m
-            ));
+            dropped.push(format!("{}: {len:.0} m driven; a piece needs at least {:.0} m", span(&r), lim.min_length_m));
             continue;
         }
         if attempts == MAX_ATTEMPTS {
-            dropped.push(format!(
-                "{}: not tried (more than {MAX_ATTEMPTS} matches for one trip)",
-                span(&r)
-            ));
+            dropped.push(format!("{}: not tried (more than {MAX_ATTEMPTS} matches for one trip)", span(&r)));
             continue;
         }
         attempts += 1;
@@ -398,10 +378,8 @@ fn pieces(
                 // The samples nearest the two ends of the break, and
                 // GAP_MARGIN_M of travel either side, are left out.
                 let near = |q: (f64, f64)| {
-                    r.clone().min_by(|&i, &j| {
-                        haversine_m(q, (trip.lat[i], trip.lon[i]))
-                            .total_cmp(&haversine_m(q, (trip.lat[j], trip.lon[j])))
-                    })
+                    r.clone()
+                        .min_by(|&i, &j| haversine_m(q, (trip.lat[i], trip.lon[i])).total_cmp(&haversine_m(q, (trip.lat[j], trip.lon[j]))))
                 };
                 let (Some(kb), Some(ka)) = (near(before), near(after)) else {
                     continue;
@@ -418,10 +396,7 @@ fn pieces(
                 next.push((hi + 1..r.end, halvings));
             }
             Err(Failure::OffRoute(why, off)) => {
-                dropped.push(format!(
-                    "{}: {why}; the samples off the route are left out",
-                    span(&r)
-                ));
+                dropped.push(format!("{}: {why}; the samples off the route are left out", span(&r)));
                 let mut k = 0;
                 while k < off.len() {
                     let end = (k..off.len()).find(|&j| off[j]).unwrap_or(off.len());
@@ -435,9 +410,7 @@ fn pieces(
                     continue;
                 }
                 let half = odometer[r.start] + 0.5 * len;
-                let mid = (r.start + 1..r.end - 1)
-                    .find(|&i| odometer[i] >= half)
-                    .unwrap_or(r.start + r.len() / 2);
+                let mid = (r.start + 1..r.end - 1).find(|&i| odometer[i] >= half).unwrap_or(r.start + r.len() / 2);
                 next.push((r.start..mid, halvings + 1));
                 next.push((mid..r.end, halvings + 1));
             }
@@ -451,21 +424,14 @@ fn pieces(
 /// One trip: split at its breaks, each part matched (or split further), the
 /// kept pieces tagged with their trip id (`<trip>` when the trip is kept
 /// whole, `<trip>#1`, `<trip>#2`, … for its pieces), driver and split.
-fn one_trip(
-    p: &Pipeline,
-    res: &Resources,
-    lim: &MatchLimits,
-    trip: &RecordedTrip,
-    split: &str,
-) -> (TripOutcome, Option<DataFrame>) {
+fn one_trip(p: &Pipeline, res: &Resources, lim: &MatchLimits, trip: &RecordedTrip, split: &str) -> (TripOutcome, Option<DataFrame>) {
     let mut o = TripOutcome {
         driver: trip.driver.clone(),
         trip: trip.trip.clone(),
         file: trip.file.clone(),
         split: split.to_string(),
         samples: trip.time_s.len(),
-        duration_s: trip.time_s.last().copied().unwrap_or(0.0)
-            - trip.time_s.first().copied().unwrap_or(0.0),
+        duration_s: trip.time_s.last().copied().unwrap_or(0.0) - trip.time_s.first().copied().unwrap_or(0.0),
         ..Default::default()
     };
     if let Some(pr) = &trip.problem {
@@ -475,27 +441,13 @@ fn one_trip(
     let odo = odometer(trip);
     o.recorded_m = *odo.last().unwrap_or(&0.0);
     if o.recorded_m < lim.min_length_m {
-        o.rejected = Some(format!(
-            "{:.0} m driven; a trip needs at least {:.0} m",
-            o.recorded_m, lim.min_length_m
-        ));
+        o.rejected = Some(format!("{:.0} m driven; a trip needs at least {:.0} m", o.recorded_m, lim.min_length_m));
         return (o, None);
     }
     let mut dropped = Vec::new();
-    let cuts: Vec<usize> = std::iter::once(0)
-        .chain(breaks(trip))
-        .chain(std::iter::once(trip.time_s.len()))
-        .collect();
+    let cuts: Vec<usize> = std::iter::once(0).chain(breaks(trip)).chain(std::iter::once(trip.time_s.len())).collect();
     o.breaks = cuts.len() - 2;
-    let kept = pieces(
-        p,
-        res,
-        lim,
-        trip,
-        &odo,
-        cuts.windows(2).map(|w| w[0]..w[1]).collect(),
-        &mut dropped,
-    );
+    let kept = pieces(p, res, lim, trip, &odo, cuts.windows(2).map(|w| w[0]..w[1]).collect(), &mut dropped);
     o.pieces = kept.len();
     o.kept_m = kept.iter().map(|m| m.recorded_m).sum();
     o.matched_m = kept.iter().map(|m| m.matched_m).sum();
@@ -505,21 +457,14 @@ fn one_trip(
     if kept.is_empty() {
         // The first reason is the whole trip's (or its first part's).
         o.rejected = Some(
-            dropped
-                .first()
-                .map(|d| d.split_once(": ").map_or(d.as_str(), |x| x.1).to_string())
-                .unwrap_or_else(|| "no usable piece".into()),
+            dropped.first().map(|d| d.split_once(": ").map_or(d.as_str(), |x| x.1).to_string()).unwrap_or_else(|| "no usable piece".into()),
         );
         return (o, None);
     }
     let whole = kept.len() == 1 && o.breaks == 0 && dropped.is_empty();
     let mut frames = Vec::with_capacity(kept.len());
     for (k, m) in kept.into_iter().enumerate() {
-        let id = if whole {
-            trip.trip.clone()
-        } else {
-            format!("{}#{}", trip.trip, k + 1)
-        };
+        let id = if whole { trip.trip.clone() } else { format!("{}#{}", trip.trip, k + 1) };
         let mut df = m.df;
         let n = df.height();
         for c in [
@@ -573,7 +518,8 @@ pub fn ingest(
     std::fs::create_dir_all(out).map_err(|e| IngestError::Write { path: out.into(), message: e.to_string() })?;
     // The route phase's resources (the PID tables when the pipeline's route
     // phase has a `pid` stage; no driver models: the route phase runs alone).
-    let res = Resources::build(p, Needs { pid_tables: true, models: None, refresh: false }).map_err(|e| IngestError::Input(e.iter().map(|e| e.to_string()).collect::<Vec<_>>().join("; ")))?;
+    let res = Resources::build(p, Needs { pid_tables: true, models: None, refresh: false })
+        .map_err(|e| IngestError::Input(e.iter().map(|e| e.to_string()).collect::<Vec<_>>().join("; ")))?;
     // Start (or reach) the server before the workers need it.
     if let Some(v) = &res.services.valhalla {
         v.client().map_err(IngestError::Input)?;
@@ -621,11 +567,7 @@ fn write_report(path: &Path, outcomes: &[TripOutcome]) -> Result<(), IngestError
             q(&o.driver),
             q(&o.trip),
             o.split,
-            if o.rejected.is_some() {
-                "rejected"
-            } else {
-                "accepted"
-            },
+            if o.rejected.is_some() { "rejected" } else { "accepted" },
             o.samples,
             o.duration_s,
             o.recorded_m,
@@ -688,10 +630,7 @@ mod tests {
         // The 12 s gap (even with the right distance for it) and the jump.
         assert_eq!(breaks(&t), vec![5, 8]);
         let piece = slice(&t, &(5..8));
-        assert_eq!(
-            (piece.time_s.len(), piece.time_s[0], piece.lat[0]),
-            (3, t.time_s[5], t.lat[5])
-        );
+        assert_eq!((piece.time_s.len(), piece.time_s[0], piece.lat[0]), (3, t.time_s[5], t.lat[5]));
     }
 
     #[test]

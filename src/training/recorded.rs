@@ -52,14 +52,8 @@ struct Names {
     driver: &'static str,
 }
 const OURS: Names = Names { time: "time_s", lat: "lat", lon: "lon", speed: "speed_mps", trip: "trip_id", driver: "driver_id" };
-const FCD: Names = Names {
-    time: "timestep_time",
-    lat: "vehicle_y",
-    lon: "vehicle_x",
-    speed: "vehicle_speed",
-    trip: "vehicle_id",
-    driver: "vehicle_type",
-};
+const FCD: Names =
+    Names { time: "timestep_time", lat: "vehicle_y", lon: "vehicle_x", speed: "vehicle_speed", trip: "vehicle_id", driver: "vehicle_type" };
 
 /// Columns read from a file, with a label per row for messages.
 struct Table {
@@ -172,7 +166,11 @@ fn read_csv(path: &Path) -> Result<Table, String> {
             format!(
                 "line {}: missing column `{c}`; expected {} (found `{header}`)",
                 hline + 1,
-                if fcd { "SUMO FCD with --fcd-output.geo: timestep_time, vehicle_id, vehicle_x, vehicle_y, vehicle_speed" } else { "time_s, lat, lon, speed_mps (optional driver_id, trip_id)" }
+                if fcd {
+                    "SUMO FCD with --fcd-output.geo: timestep_time, vehicle_id, vehicle_x, vehicle_y, vehicle_speed"
+                } else {
+                    "time_s, lat, lon, speed_mps (optional driver_id, trip_id)"
+                }
             )
         })
     };
@@ -206,7 +204,11 @@ fn read_parquet(path: &Path) -> Result<Table, String> {
         let col = df.column(c).map_err(|_| {
             format!(
                 "missing column `{c}`; expected {}",
-                if fcd { "SUMO FCD with --fcd-output.geo: timestep_time, vehicle_id, vehicle_x, vehicle_y, vehicle_speed" } else { "time_s, lat, lon, speed_mps (optional driver_id, trip_id)" }
+                if fcd {
+                    "SUMO FCD with --fcd-output.geo: timestep_time, vehicle_id, vehicle_x, vehicle_y, vehicle_speed"
+                } else {
+                    "time_s, lat, lon, speed_mps (optional driver_id, trip_id)"
+                }
             )
         })?;
         if !col.dtype().is_primitive_numeric() {

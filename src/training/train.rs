@@ -239,7 +239,10 @@ pub fn train(o: &TrainOptions) -> Result<TrainSummary, TrainError> {
             if c.road_features != road || (c.past_m, c.future_m) != (dataset::PAST_M, dataset::FUTURE_M) {
                 return Err(TrainError::Invalid(format!(
                     "{}: its features or window ({} m / {} m, {}) differ from the trainer's; cannot fine-tune from it",
-                    base.display(), c.past_m, c.future_m, c.road_features.join(",")
+                    base.display(),
+                    c.past_m,
+                    c.future_m,
+                    c.road_features.join(",")
                 )));
             }
             (c, Some(export::from_onnx(base)?))

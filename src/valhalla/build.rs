@@ -96,10 +96,15 @@ pub fn prepare_dem(dir: &Path, out: &Path) -> Result<PathBuf, ValhallaError> {
         if !HGT_SIZES.iter().any(|(n, _)| *n == len) {
             return Err(bad(
                 &p,
-                format!("{len} bytes: expected an SRTM or Copernicus tile of big-endian int16, {} ({} bytes) or {} ({} bytes)", HGT_SIZES[0].1, HGT_SIZES[0].0, HGT_SIZES[1].1, HGT_SIZES[1].0),
+                format!(
+                    "{len} bytes: expected an SRTM or Copernicus tile of big-endian int16, {} ({} bytes) or {} ({} bytes)",
+                    HGT_SIZES[0].1, HGT_SIZES[0].0, HGT_SIZES[1].1, HGT_SIZES[1].0
+                ),
             ));
         }
-        let in_layout = found == name && p.parent().and_then(|d| d.file_name()).is_some_and(|d| d == band) && p.parent().and_then(Path::parent) == Some(dir);
+        let in_layout = found == name
+            && p.parent().and_then(|d| d.file_name()).is_some_and(|d| d == band)
+            && p.parent().and_then(Path::parent) == Some(dir);
         tiles.push((p, band.to_string(), name, in_layout));
     }
     if tiles.is_empty() {

@@ -196,8 +196,7 @@ impl Client {
 pub fn route_points(r: &RouteResponse) -> Result<Vec<(f64, f64)>, ValhallaError> {
     let mut pts = Vec::new();
     for leg in &r.trip.legs {
-        let mut p = polyline::decode(&leg.shape)
-            .map_err(|m| ValhallaError::BadResponse { endpoint: "route".into(), message: m })?;
+        let mut p = polyline::decode(&leg.shape).map_err(|m| ValhallaError::BadResponse { endpoint: "route".into(), message: m })?;
         if !pts.is_empty() && !p.is_empty() {
             p.remove(0);
         }

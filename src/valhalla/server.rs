@@ -51,8 +51,7 @@ pub fn config(tile_dir: &Path, elevation: Option<&Path>, listen: &str, ipc_prefi
 
 /// A free TCP port on 127.0.0.1 (bound then released).
 pub fn free_port() -> Result<u16, ValhallaError> {
-    let l = TcpListener::bind("127.0.0.1:0")
-        .map_err(|source| ValhallaError::Io { what: "binding 127.0.0.1:0".into(), source })?;
+    let l = TcpListener::bind("127.0.0.1:0").map_err(|source| ValhallaError::Io { what: "binding 127.0.0.1:0".into(), source })?;
     l.local_addr().map(|a| a.port()).map_err(|source| ValhallaError::Io { what: "local_addr".into(), source })
 }
 
@@ -149,7 +148,12 @@ impl ManagedServer {
 
     /// [`ManagedServer::start`] accepting `max_trace_points` points per
     /// `/trace_attributes` request (`service_limits.trace.max_shape`).
-    pub fn start_with(tile_dir: &Path, elevation: Option<&Path>, threads: usize, max_trace_points: usize) -> Result<ManagedServer, ValhallaError> {
+    pub fn start_with(
+        tile_dir: &Path,
+        elevation: Option<&Path>,
+        threads: usize,
+        max_trace_points: usize,
+    ) -> Result<ManagedServer, ValhallaError> {
         let bin = binary("valhalla_service")?;
         let port = free_port()?;
         let work = std::env::temp_dir().join(format!("bev-batch-valhalla-{}-{port}", std::process::id()));
@@ -160,8 +164,7 @@ impl ManagedServer {
         std::fs::write(&cfg_path, serde_json::to_vec_pretty(&cfg).unwrap_or_default())
             .map_err(|source| ValhallaError::Io { what: cfg_path.display().to_string(), source })?;
         let log_path = work.join("service.log");
-        let log = std::fs::File::create(&log_path)
-            .map_err(|source| ValhallaError::Io { what: log_path.display().to_string(), source })?;
+        let log = std::fs::File::create(&log_path).map_err(|source| ValhallaError::Io { what: log_path.display().to_string(), source })?;
         let log2 = log.try_clone().map_err(|source| ValhallaError::Io { what: "log".into(), source })?;
         let mut cmd = Command::new(&bin);
         cmd.arg(&cfg_path).arg(threads.max(1).to_string()).stdin(Stdio::null()).stdout(log).stderr(log2);

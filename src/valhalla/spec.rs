@@ -19,7 +19,10 @@ pub struct ValhallaSpec {
 pub enum ValhallaTarget {
     Url(String),
     /// A dir made by `bev-batch valhalla build` (tiles/ + dataset.json).
-    Tiles { dir: PathBuf, dem: Option<PathBuf> },
+    Tiles {
+        dir: PathBuf,
+        dem: Option<PathBuf>,
+    },
 }
 
 /// `service_limits.trace.max_shape` of the shipped Valhalla config: points

@@ -204,7 +204,15 @@ fn check_routes(kind: &str, rows: &BTreeMap<String, Option<String>>, good: &str)
             Expect::Fragments(f) => vec![(stem, Some(f.clone()))],
             Expect::Routes(m) => m
                 .iter()
-                .map(|(r, x)| (r.clone(), match x { RouteExpect::Fragments(f) => Some(f.clone()), RouteExpect::Ok(_) => None }))
+                .map(|(r, x)| {
+                    (
+                        r.clone(),
+                        match x {
+                            RouteExpect::Fragments(f) => Some(f.clone()),
+                            RouteExpect::Ok(_) => None,
+                        },
+                    )
+                })
                 .collect(),
         };
         for (route, frags) in per_route {

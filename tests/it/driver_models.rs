@@ -127,10 +127,7 @@ fn crossfaded_seams_do_not_jump_and_the_autoregressive_rollout_feeds_back_its_pr
     let m = DriverModel::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("models/sumo_calm.onnx"), 1).unwrap();
     let c = m.contract.clone();
     let n = 900;
-    let inputs = vec![
-        Ok(route(&m, |i| 9.0 + 3.0 * (i as f64 / 60.0).sin(), n)),
-        Ok(route(&m, |i| (i as f64 / 12.0).min(13.0), 640)),
-    ];
+    let inputs = vec![Ok(route(&m, |i| 9.0 + 3.0 * (i as f64 / 60.0).sin(), n)), Ok(route(&m, |i| (i as f64 / 12.0).min(13.0), 640))];
     let run = |batch, rollout, seams| predict_routes(&m, &inputs, batch, 0.1, 15, rollout, seams).0;
     let first = run(512, Rollout::Pid, Seams::First);
     let fade = run(512, Rollout::Pid, Seams::Crossfade);
@@ -302,9 +299,7 @@ fn the_engine_runs_both_profiles_for_each_driver_and_writes_predictions() {
     assert_eq!(rep.valhalla_requests, 0);
     assert_eq!(rep.rows.len(), 4, "2 drivers × (pid, predicted)");
     let out = dir.path().join("out");
-    let read = |f: &str| {
-        ParquetReader::new(std::fs::File::open(out.join(f)).unwrap()).finish().unwrap()
-    };
+    let read = |f: &str| ParquetReader::new(std::fs::File::open(out.join(f)).unwrap()).finish().unwrap();
     let col = |df: &DataFrame, c: &str| df.column(c).unwrap().f64().unwrap().into_no_null_iter().collect::<Vec<f64>>();
     let hold = read("predictions/urban_helsinki+hold.parquet");
     let (v_pid, v_st) = (col(&hold, "v_pid_mps"), col(&hold, "v_stitched_mps"));
@@ -324,7 +319,15 @@ fn the_engine_runs_both_profiles_for_each_driver_and_writes_predictions() {
     let n_pred = (0..prof.len()).filter(|&i| prof.get(i) == Some("predicted")).count();
     assert_eq!(n_pred, paper.height());
     let whkm = |d: &str, prof: &str| {
-        rep.rows.iter().find(|r| r.driver_id == d && r.profile.as_deref() == Some(prof)).unwrap().summary.as_ref().unwrap().wh_per_km.unwrap()
+        rep.rows
+            .iter()
+            .find(|r| r.driver_id == d && r.profile.as_deref() == Some(prof))
+            .unwrap()
+            .summary
+            .as_ref()
+            .unwrap()
+            .wh_per_km
+            .unwrap()
     };
     assert_eq!(whkm("paper", "pid"), whkm("hold", "pid"));
     assert_ne!(whkm("paper", "predicted"), whkm("hold", "predicted"));
@@ -459,7 +462,10 @@ fn runtime_choice_auto_native_ort() {
     let calm = root.join("models/calm.onnx");
     assert_eq!(DriverModel::load(&calm, 1).unwrap().runtime(), Runtime::Ort);
     let err = DriverModel::load_with(&calm, 1, Runtime::Native).unwrap_err().to_string();
-    assert!(err.contains("calm.onnx") && err.contains("runtime `native` cannot run it") && err.contains("not the paper's architecture family"), "{err}");
+    assert!(
+        err.contains("calm.onnx") && err.contains("runtime `native` cannot run it") && err.contains("not the paper's architecture family"),
+        "{err}"
+    );
     assert_eq!(DriverModel::load_with(&fixture("paper_arch.onnx"), 1, Runtime::Ort).unwrap().runtime(), Runtime::Ort);
     // A contract violation in a model of the family is still a contract error.
     assert_eq!(load("hold_last.onnx").runtime(), Runtime::Ort);

@@ -55,8 +55,7 @@ fn flat_cruise_gives_constant_power() {
     let t: Vec<f64> = (0..200).map(|i| i as f64).collect();
     let speed = vec![20.0; 200];
     let r = run(&v, &EnergyParams::default(), &t, &speed, &vec![0.0; 200]);
-    let expect_wheel = 0.5 * 1.2256 * 2.3316 * 0.28 * 400.0 * 20.0
-        + 1521.0 * 9.8066 * (4.575 + 0.0328 * 72.0) * 1.75 / 1000.0 * 20.0;
+    let expect_wheel = 0.5 * 1.2256 * 2.3316 * 0.28 * 400.0 * 20.0 + 1521.0 * 9.8066 * (4.575 + 0.0328 * 72.0) * 1.75 / 1000.0 * 20.0;
     let expect_batt = (expect_wheel / (0.92 * 0.91) + 700.0) / 0.90;
     for i in 1..200 {
         assert!((r.tr.p_wheel_w[i] - expect_wheel).abs() < 1e-9, "row {i}: {}", r.tr.p_wheel_w[i]);
@@ -211,9 +210,7 @@ fn golden_wh_per_km_for_the_epa_cycles() {
     for (name, gold, km) in golden {
         let (t, v) = cycle(name);
         let by_hand = wh_per_km_by_hand(&t, &v);
-        let i = (0..df.height())
-            .find(|&i| routes.get(i) == Some(name) && vehicles.get(i) == Some("leaf"))
-            .unwrap();
+        let i = (0..df.height()).find(|&i| routes.get(i) == Some(name) && vehicles.get(i) == Some("leaf")).unwrap();
         let engine = whkm.get(i).unwrap();
         assert!((engine - by_hand).abs() < 1e-9 * by_hand, "{name}: engine {engine} vs hand {by_hand}");
         assert!((by_hand - gold).abs() < 0.001, "{name}: {by_hand} drifted from the golden {gold}");

@@ -22,9 +22,27 @@ fn run_epa(out: &Path, jobs: usize) -> bev_batch::pipeline::RunReport {
 }
 
 const AGG_COLUMNS: &[&str] = &[
-    "route_id", "driver_id", "vehicle_id", "profile", "distance_km", "duration_s", "energy_wh", "wh_per_km",
-    "regen_wh", "aero_wh", "rolling_wh", "grade_wh", "inertia_wh", "aux_wh", "soc_start", "soc_end", "soc_min",
-    "soc_hit_min", "soc_hit_max", "status", "error",
+    "route_id",
+    "driver_id",
+    "vehicle_id",
+    "profile",
+    "distance_km",
+    "duration_s",
+    "energy_wh",
+    "wh_per_km",
+    "regen_wh",
+    "aero_wh",
+    "rolling_wh",
+    "grade_wh",
+    "inertia_wh",
+    "aux_wh",
+    "soc_start",
+    "soc_end",
+    "soc_min",
+    "soc_hit_min",
+    "soc_hit_max",
+    "status",
+    "error",
 ];
 
 #[test]
@@ -189,7 +207,11 @@ fn cli_validate_names_the_line_and_plan_shows_the_dag() {
     let out = bin().arg("validate").arg(&bad).output().unwrap();
     assert_eq!(out.status.code(), Some(1));
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("02_unknown_stage_type.yaml:8:11:") && err.contains("valid types are: features, reference, pid, driver, kinematics, energy"), "{err}");
+    assert!(
+        err.contains("02_unknown_stage_type.yaml:8:11:")
+            && err.contains("valid types are: features, reference, pid, driver, kinematics, energy"),
+        "{err}"
+    );
 
     let good = root().join("pipelines/epa_cycles.yaml");
     let out = bin().arg("validate").arg(&good).output().unwrap();

@@ -57,7 +57,8 @@ fn shards_merged_equal_a_single_run() {
         args.extend(["--out", merged.to_str().unwrap()]);
         let text = ok(&bev(&args));
         assert!(text.contains(&format!("{n} shards, 12 items (0 failed)")), "{text}");
-        let (a, b) = (read_parquet(&d("single").join("aggregates.parquet")).unwrap(), read_parquet(&merged.join("aggregates.parquet")).unwrap());
+        let (a, b) =
+            (read_parquet(&d("single").join("aggregates.parquet")).unwrap(), read_parquet(&merged.join("aggregates.parquet")).unwrap());
         assert!(a.equals_missing(&b), "aggregates differ:\n{a}\n{b}");
         assert!(files(&d("single")) == files(&merged), "per-item files differ");
         let m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(merged.join("manifest.json")).unwrap()).unwrap();
@@ -163,11 +164,13 @@ fn the_kubernetes_jobs_run_shards_and_merge_them() {
     let bin_dir = Path::new(env!("CARGO_BIN_EXE_bev-batch")).parent().unwrap().to_path_buf();
     let path = format!("{}:{}", bin_dir.display(), std::env::var("PATH").unwrap_or_default());
     let job = |file: &str| -> (serde_norway::Value, String, u64) {
-        let v: serde_norway::Value = serde_norway::from_str(&std::fs::read_to_string(root().join("deploy/k8s").join(file)).unwrap()).unwrap();
+        let v: serde_norway::Value =
+            serde_norway::from_str(&std::fs::read_to_string(root().join("deploy/k8s").join(file)).unwrap()).unwrap();
         assert_eq!(v["kind"].as_str(), Some("Job"), "{file}");
         let c = &v["spec"]["template"]["spec"]["containers"][0];
         let script = c["args"][0].as_str().unwrap().to_string();
-        let shards = c["env"].as_sequence().unwrap().iter().find(|e| e["name"] == "SHARDS").unwrap()["value"].as_str().unwrap().parse().unwrap();
+        let shards =
+            c["env"].as_sequence().unwrap().iter().find(|e| e["name"] == "SHARDS").unwrap()["value"].as_str().unwrap().parse().unwrap();
         (v, script, shards)
     };
     let (shard_job, script, shards) = job("fleet-job.yaml");
@@ -187,7 +190,8 @@ fn the_kubernetes_jobs_run_shards_and_merge_them() {
     }
     let (_, merge, merge_shards) = job("merge-job.yaml");
     assert_eq!(merge_shards, shards);
-    let o = Command::new("bash").args(["-c", &merge]).env("PATH", &path).env("SHARDS", shards.to_string()).env("OUT", &out).output().unwrap();
+    let o =
+        Command::new("bash").args(["-c", &merge]).env("PATH", &path).env("SHARDS", shards.to_string()).env("OUT", &out).output().unwrap();
     ok(&o);
     same_aggregates(&t.path().join("single"), &out.join("merged"));
 }
@@ -199,7 +203,14 @@ fn the_kubernetes_jobs_run_shards_and_merge_them() {
 fn the_freeway_pipeline_runs_on_the_second_region_flat_and_flagged() {
     let t = tempfile::tempdir().unwrap();
     let out = t.path().join("freeway");
-    let o = bev(&["run", "--quiet", "--fresh", root().join("pipelines/freeway_suburban.yaml").to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    let o = bev(&[
+        "run",
+        "--quiet",
+        "--fresh",
+        root().join("pipelines/freeway_suburban.yaml").to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
     ok(&o);
     let df = read_parquet(&out.join("aggregates.parquet")).unwrap();
     let col = |c: &str| -> Vec<String> { df.column(c).unwrap().str().unwrap().iter().map(|s| s.unwrap_or_default().to_string()).collect() };

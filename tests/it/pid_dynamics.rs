@@ -131,7 +131,9 @@ fn a_smaller_euler_step_changes_little() {
 #[test]
 fn a_stop_right_after_a_speed_drop_is_not_run_through() {
     let p = PidParams::default();
-    for (from, to, drop_at, stop_at) in [(80.0, 50.0, 300, 302), (80.0, 50.0, 300, 300), (50.0, 30.0, 300, 300), (50.0, 40.0, 300, 301), (50.0, 30.0, 300, 290)] {
+    for (from, to, drop_at, stop_at) in
+        [(80.0, 50.0, 300, 302), (80.0, 50.0, 300, 300), (50.0, 30.0, 300, 300), (50.0, 40.0, 300, 301), (50.0, 30.0, 300, 290)]
+    {
         let n = 600;
         let track: Vec<f64> = (0..n).map(|i| kph(if i < drop_at { from } else { to })).collect();
         let mut stop = vec![false; n];

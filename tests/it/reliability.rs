@@ -10,11 +10,11 @@ use std::process::Command;
 use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
+use crate::fault_proxy::{Fault, Proxy};
 use bev_batch::config::load_pipeline;
 use bev_batch::output::read_parquet;
 use bev_batch::pipeline::{run, RunError, RunOptions, RunReport};
 use bev_batch::valhalla::{build, ManagedServer};
-use crate::fault_proxy::{Fault, Proxy};
 use polars::prelude::*;
 
 fn root() -> PathBuf {
@@ -239,8 +239,7 @@ fn corrupted_cache_entry_is_detected_and_refetched() {
     let p = map_pipeline(dir.path(), &url, false);
     let first = run_opts(&p, jobs1()).unwrap();
     assert_eq!(first.items_failed, 0);
-    let grids: Vec<DataFrame> =
-        ROUTES.iter().map(|r| read_parquet(&dir.path().join(format!("out/routes/{r}.parquet"))).unwrap()).collect();
+    let grids: Vec<DataFrame> = ROUTES.iter().map(|r| read_parquet(&dir.path().join(format!("out/routes/{r}.parquet"))).unwrap()).collect();
     // Flip one byte in the middle of every features entry.
     let cache = dir.path().join("cache");
     let mut flipped = 0;
@@ -345,7 +344,12 @@ fn bin_run(p: &Path) -> Command {
 
 fn files(dir: &Path) -> Vec<(String, Vec<u8>)> {
     let mut v: Vec<(String, Vec<u8>)> = std::fs::read_dir(dir)
-        .map(|rd| rd.flatten().filter(|e| e.path().is_file()).map(|e| (e.file_name().to_string_lossy().into_owned(), std::fs::read(e.path()).unwrap())).collect())
+        .map(|rd| {
+            rd.flatten()
+                .filter(|e| e.path().is_file())
+                .map(|e| (e.file_name().to_string_lossy().into_owned(), std::fs::read(e.path()).unwrap()))
+                .collect()
+        })
         .unwrap_or_default();
     v.sort();
     v
@@ -409,11 +413,7 @@ fn sigkill_at_random_points_then_rerun_equals_an_uninterrupted_run() {
         }
     }
     assert_eq!(std::fs::read_dir(dir.path().join("out/journal")).unwrap().count(), 1);
-    let inspect = Command::new(env!("CARGO_BIN_EXE_bev-batch"))
-        .arg("inspect")
-        .arg(dir.path().join("out/recording.rrd"))
-        .output()
-        .unwrap();
+    let inspect = Command::new(env!("CARGO_BIN_EXE_bev-batch")).arg("inspect").arg(dir.path().join("out/recording.rrd")).output().unwrap();
     assert!(inspect.status.success(), "{}", String::from_utf8_lossy(&inspect.stderr));
     let listing = String::from_utf8_lossy(&inspect.stdout);
     assert_eq!(listing.matches("/soc").count(), 36, "{listing}");
@@ -602,7 +602,10 @@ fn a_signalled_run_leaves_no_valhalla_server_behind() {
                 let err = String::from_utf8_lossy(&out.stderr);
                 assert!(err.contains(&format!("{name} received: stopped 1 Valhalla server")), "{name}: {err}");
             }
-            assert!(!std::env::temp_dir().read_dir().unwrap().flatten().any(|e| e.file_name().to_string_lossy().starts_with(&pat)) || sig == libc::SIGKILL);
+            assert!(
+                !std::env::temp_dir().read_dir().unwrap().flatten().any(|e| e.file_name().to_string_lossy().starts_with(&pat))
+                    || sig == libc::SIGKILL
+            );
             // The interrupted run completes on a rerun.
             let rerun = bin_run(&p).status().unwrap();
             assert!(rerun.success(), "{name}: rerun failed");

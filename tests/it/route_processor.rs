@@ -153,7 +153,8 @@ fn urban_route_has_signals_and_limits_where_osm_has_them() {
     // for the opposite carriageway may go unflagged: require 75 %.
     let (mut on_path, mut missed) = (0, Vec::new());
     for &o in &osm {
-        let (k, dist) = (0..g.height()).map(|i| (i, haversine_m(o, (lat[i], lon[i])))).fold((0, f64::MAX), |a, b| if b.1 < a.1 { b } else { a });
+        let (k, dist) =
+            (0..g.height()).map(|i| (i, haversine_m(o, (lat[i], lon[i])))).fold((0, f64::MAX), |a, b| if b.1 < a.1 { b } else { a });
         if dist < 3.0 {
             on_path += 1;
             if !flagged.iter().any(|&f| (f as i64 - k as i64).abs() <= 30) {
@@ -339,7 +340,8 @@ fn a_40_000_point_trace_is_matched_in_chunks_without_a_seam() {
     let c = bev_batch::valhalla::Client::new(&srv.url, Default::default()).unwrap();
     // A 3.5 km loop without U-turns (Valhalla's edge walk of a U-turn in the
     // middle of an edge lists the edge twice, which no grid accepts).
-    let stops = [LatLon { lat: 60.1655, lon: 24.944 }, LatLon { lat: 60.170445, lon: 24.945272 }, LatLon { lat: 60.169027, lon: 24.939574 }];
+    let stops =
+        [LatLon { lat: 60.1655, lon: 24.944 }, LatLon { lat: 60.170445, lon: 24.945272 }, LatLon { lat: 60.169027, lon: 24.939574 }];
     let mut lap = vec![(stops[0].lat, stops[0].lon)];
     for k in 0..3 {
         lap.extend(c.route(stops[k], stops[(k + 1) % 3]).unwrap().into_iter().skip(1));

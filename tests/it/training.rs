@@ -89,7 +89,9 @@ fn ingested() -> PathBuf {
 fn ingest_accepts_sumo_trips_and_rejects_broken_ones_with_reasons() {
     let out = ingested();
     let report = std::fs::read_to_string(out.join("trips.csv")).unwrap();
-    let line = |trip: &str| report.lines().find(|l| l.contains(&format!("\"{trip}\""))).unwrap_or_else(|| panic!("{trip} not in\n{report}")).to_string();
+    let line = |trip: &str| {
+        report.lines().find(|l| l.contains(&format!("\"{trip}\""))).unwrap_or_else(|| panic!("{trip} not in\n{report}")).to_string()
+    };
     for (trip, why) in [
         ("nan_speed", "speed must be finite"),
         ("too_short", "12 m driven; a trip needs at least 200 m"),
@@ -276,8 +278,26 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
     let tuned = dir.join("calm_tuned.onnx");
     let ck2 = dir.join("ck2");
     let (ok, so, se) = run(&[
-        "train", "--data", d, "--drivers", "calm", "--init", out.to_str().unwrap(), "--out", tuned.to_str().unwrap(), "--epochs", "1",
-        "--batch", "8", "--windows-per-epoch", "16", "--val-windows", "16", "--quiet", "--checkpoint-dir", ck2.to_str().unwrap(),
+        "train",
+        "--data",
+        d,
+        "--drivers",
+        "calm",
+        "--init",
+        out.to_str().unwrap(),
+        "--out",
+        tuned.to_str().unwrap(),
+        "--epochs",
+        "1",
+        "--batch",
+        "8",
+        "--windows-per-epoch",
+        "16",
+        "--val-windows",
+        "16",
+        "--quiet",
+        "--checkpoint-dir",
+        ck2.to_str().unwrap(),
     ]);
     assert!(ok, "fine-tuning failed:\n{so}\n{se}");
     let tuned_meta = export::metadata(&tuned).unwrap();
@@ -295,21 +315,39 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
     let r0 = ts["restart_val_loss"][0].as_f64().unwrap();
     assert!(r0 > 0.0 && r0 == ts["best_val_loss"].as_f64().unwrap(), "{ts}");
     // Refusing to fine-tune from a model of another architecture.
-    let (ok, _, se) = run(&["train", "--data", d, "--init", root().join("models/calm.onnx").to_str().unwrap(), "--out", dir.join("x.onnx").to_str().unwrap(), "--epochs", "1", "--quiet"]);
+    let (ok, _, se) = run(&[
+        "train",
+        "--data",
+        d,
+        "--init",
+        root().join("models/calm.onnx").to_str().unwrap(),
+        "--out",
+        dir.join("x.onnx").to_str().unwrap(),
+        "--epochs",
+        "1",
+        "--quiet",
+    ]);
     assert!(!ok && se.contains("models/calm.onnx"), "{se}");
 
     // Evaluation on the test split: every driver × profile in the report.
     let edir = dir.join("eval");
     std::fs::create_dir_all(&edir).unwrap();
-    let drivers = format!(
-        "drivers:\n  - {{id: calm, model: {}}}\n  - {{id: aggressive, model: {}}}",
-        tuned.display(),
-        out.display()
-    );
+    let drivers = format!("drivers:\n  - {{id: calm, model: {}}}\n  - {{id: aggressive, model: {}}}", tuned.display(), out.display());
     let p = pipeline(&edir, &drivers);
     let md = edir.join("eval.md");
     let table = edir.join("eval.parquet");
-    let (ok, so, se) = run(&["evaluate", p.to_str().unwrap(), "--data", d, "--generic", out.to_str().unwrap(), "--out", md.to_str().unwrap(), "--table", table.to_str().unwrap()]);
+    let (ok, so, se) = run(&[
+        "evaluate",
+        p.to_str().unwrap(),
+        "--data",
+        d,
+        "--generic",
+        out.to_str().unwrap(),
+        "--out",
+        md.to_str().unwrap(),
+        "--table",
+        table.to_str().unwrap(),
+    ]);
     assert!(ok, "evaluate failed:\n{so}\n{se}");
     let text = std::fs::read_to_string(&md).unwrap();
     for d in ["calm", "aggressive"] {
@@ -351,11 +389,8 @@ fn ingest_keeps_the_matched_pieces_around_a_stretch_off_the_road() {
     std::fs::create_dir_all(&dir).unwrap();
     let p = pipeline(&dir, "");
     let fx = std::fs::read_to_string(root().join("tests/fixtures/trips/recorded.csv")).unwrap();
-    let good: Vec<Vec<f64>> = fx
-        .lines()
-        .filter(|l| l.starts_with("alice,good,"))
-        .map(|l| l.split(',').skip(2).map(|x| x.parse().unwrap()).collect())
-        .collect();
+    let good: Vec<Vec<f64>> =
+        fx.lines().filter(|l| l.starts_with("alice,good,")).map(|l| l.split(',').skip(2).map(|x| x.parse().unwrap()).collect()).collect();
     // Recorded distance of each sample (trapezoidal, as ingest counts it).
     let mut odo = vec![0.0];
     for w in good.windows(2) {
@@ -363,20 +398,8 @@ fn ingest_keeps_the_matched_pieces_around_a_stretch_off_the_road() {
     }
     let ramp = |x: f64, a: f64, b: f64| ((x - a) / (b - a)).clamp(0.0, 1.0);
     let shifts: [(&str, Box<dyn Fn(f64) -> f64>); 2] = [
-        (
-            "jump",
-            Box::new(|s| {
-                if (300.0..=400.0).contains(&s) {
-                    120.0
-                } else {
-                    0.0
-                }
-            }),
-        ),
-        (
-            "drift",
-            Box::new(move |s| 80.0 * (ramp(s, 260.0, 320.0) - ramp(s, 400.0, 460.0))),
-        ),
+        ("jump", Box::new(|s| if (300.0..=400.0).contains(&s) { 120.0 } else { 0.0 })),
+        ("drift", Box::new(move |s| 80.0 * (ramp(s, 260.0, 320.0) - ramp(s, 400.0, 460.0)))),
     ];
     let mut csv = String::from("driver_id,trip_id,time_s,lat,lon,speed_mps\n");
     let mut off_times: Vec<(&str, Vec<f64>)> = Vec::new();
@@ -388,31 +411,16 @@ fn ingest_keeps_the_matched_pieces_around_a_stretch_off_the_road() {
             if m > 40.0 {
                 off.push(r[0]);
             }
-            csv.push_str(&format!(
-                "bob,{name},{},{:.7},{:.7},{}\n",
-                r[0],
-                r[1] + m / 111_000.0,
-                r[2],
-                r[3]
-            ));
+            csv.push_str(&format!("bob,{name},{},{:.7},{:.7},{}\n", r[0], r[1] + m / 111_000.0, r[2], r[3]));
         }
         off_times.push((name, off));
     }
     std::fs::write(dir.join("off.csv"), csv).unwrap();
     let out = dir.join("data");
-    let (ok, so, se) = run(&[
-        "ingest",
-        p.to_str().unwrap(),
-        "--trips",
-        dir.join("off.csv").to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+    let (ok, so, se) =
+        run(&["ingest", p.to_str().unwrap(), "--trips", dir.join("off.csv").to_str().unwrap(), "--out", out.to_str().unwrap()]);
     assert!(ok, "ingest failed:\n{so}\n{se}");
-    assert!(
-        so.contains("% of 1.4 km recorded kept"),
-        "the kept share is reported:\n{so}"
-    );
+    assert!(so.contains("% of 1.4 km recorded kept"), "the kept share is reported:\n{so}");
     let report = std::fs::read_to_string(out.join("trips.csv")).unwrap();
     let header: Vec<&str> = report.lines().next().unwrap().split(',').collect();
     let col = |l: &str, c: &str| -> String {
@@ -421,37 +429,17 @@ fn ingest_keeps_the_matched_pieces_around_a_stretch_off_the_road() {
     };
     let trips = dataset::load(&[out.join("bob.parquet")]).unwrap();
     for (name, off) in &off_times {
-        let l = report
-            .lines()
-            .find(|l| l.contains(&format!("\"{name}\"")))
-            .unwrap();
+        let l = report.lines().find(|l| l.contains(&format!("\"{name}\""))).unwrap();
         assert_eq!(col(l, "status"), "accepted", "{l}");
         let kept: f64 = col(l, "kept_m").parse().unwrap();
-        assert!(
-            kept > 480.0,
-            "{name}: {kept} m of 722 m kept (the stretch off the road is ~100–200 m):\n{l}"
-        );
-        assert!(
-            col(l, "pieces").parse::<usize>().unwrap() >= 2,
-            "{name}: a piece on each side:\n{l}"
-        );
+        assert!(kept > 480.0, "{name}: {kept} m of 722 m kept (the stretch off the road is ~100–200 m):\n{l}");
+        assert!(col(l, "pieces").parse::<usize>().unwrap() >= 2, "{name}: a piece on each side:\n{l}");
         let (lo, hi) = (off[0], off[off.len() - 1]);
-        let pieces: Vec<&dataset::Trip> = trips
-            .iter()
-            .filter(|t| t.trip.starts_with(&format!("{name}#")))
-            .collect();
-        assert!(
-            pieces.len() >= 2,
-            "{name}: pieces in the dataset: {:?}",
-            trips.iter().map(|t| &t.trip).collect::<Vec<_>>()
-        );
+        let pieces: Vec<&dataset::Trip> = trips.iter().filter(|t| t.trip.starts_with(&format!("{name}#"))).collect();
+        assert!(pieces.len() >= 2, "{name}: pieces in the dataset: {:?}", trips.iter().map(|t| &t.trip).collect::<Vec<_>>());
         for t in pieces {
             let times = t.item.f64s("grid", "time_true_s").unwrap();
-            assert!(
-                times.iter().all(|x| *x < lo || *x > hi),
-                "{}: holds samples off the road ({lo}–{hi} s)",
-                t.trip
-            );
+            assert!(times.iter().all(|x| *x < lo || *x > hi), "{}: holds samples off the road ({lo}–{hi} s)", t.trip);
             assert_eq!(t.v_true_mps.len(), times.len());
         }
     }

@@ -43,7 +43,10 @@ fn the_recording_holds_every_item_series_and_the_map() {
     let ents = inspect(&rrd).unwrap();
     for r in &rep.rows {
         let prof = r.profile.as_deref().unwrap();
-        let traj = bev_batch::output::read_parquet(&dir.path().join(format!("trajectories/urban_helsinki+{}+{}.parquet", r.driver_id, r.vehicle_id))).unwrap();
+        let traj = bev_batch::output::read_parquet(
+            &dir.path().join(format!("trajectories/urban_helsinki+{}+{}.parquet", r.driver_id, r.vehicle_id)),
+        )
+        .unwrap();
         let pc = traj.column("profile").unwrap().str().unwrap().clone();
         let n = (0..pc.len()).filter(|&i| pc.get(i) == Some(prof)).count();
         for s in SERIES {
@@ -70,7 +73,14 @@ fn the_report_summarizes_and_links_what_the_run_wrote() {
     let dir = tempfile::tempdir().unwrap();
     demo(dir.path(), &["urban_helsinki", "hilly_synthetic"]);
     let html = std::fs::read_to_string(dir.path().join("report.html")).unwrap();
-    for s in ["Per driver and profile", "Per vehicle and profile", "Routes compared", "hilly_synthetic", "aggressive / predicted", "<svg class=\"strip\""] {
+    for s in [
+        "Per driver and profile",
+        "Per vehicle and profile",
+        "Routes compared",
+        "hilly_synthetic",
+        "aggressive / predicted",
+        "<svg class=\"strip\"",
+    ] {
         assert!(html.contains(s), "report lacks {s}");
     }
     // Every relative link and image points at a file the run wrote.

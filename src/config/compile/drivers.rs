@@ -34,10 +34,9 @@ pub(super) fn compile_drivers(cx: &mut Ctx<'_>, inputs: &mut Vec<InputFile>) -> 
 pub(super) fn check_driver_models(cx: &mut Ctx<'_>, drivers: &[(NodePath, DriverSpec)], stages: &[StageSpec], some_unparsed: bool) {
     let stage = stages.iter().find(|s| matches!(s.config, StageConfig::Driver(_)));
     match stage {
-        Some(st) if drivers.is_empty() => cx.err(
-            &NodePath::root(),
-            format!("stage `{}` (type driver) needs `drivers:`, each with a `model:`", st.id),
-        ),
+        Some(st) if drivers.is_empty() => {
+            cx.err(&NodePath::root(), format!("stage `{}` (type driver) needs `drivers:`, each with a `model:`", st.id))
+        }
         Some(st) => {
             for (at, d) in drivers.iter().filter(|(_, d)| d.model.is_none()) {
                 cx.err(at, format!("driver `{}` has no `model:`; stage `{}` (type driver) needs one per driver", d.id, st.id));

@@ -119,7 +119,13 @@ pub(super) fn compile_sources(cx: &mut Ctx<'_>, inputs: &mut Vec<InputFile>) -> 
                         }
                     }
                     if ok {
-                        add(cx, pr.id.clone(), &raw.id, RouteKind::Od { from: (pr.from[0], pr.from[1]), to: (pr.to[0], pr.to[1]) }, &pat.key("id"));
+                        add(
+                            cx,
+                            pr.id.clone(),
+                            &raw.id,
+                            RouteKind::Od { from: (pr.from[0], pr.from[1]), to: (pr.to[0], pr.to[1]) },
+                            &pat.key("id"),
+                        );
                     }
                 }
                 continue;
@@ -172,9 +178,7 @@ pub(super) fn compile_sources(cx: &mut Ctx<'_>, inputs: &mut Vec<InputFile>) -> 
             continue;
         }
         for f in files {
-            let id = raw.name.clone().unwrap_or_else(|| {
-                f.file_stem().and_then(|s| s.to_str()).unwrap_or_default().to_string()
-            });
+            let id = raw.name.clone().unwrap_or_else(|| f.file_stem().and_then(|s| s.to_str()).unwrap_or_default().to_string());
             if !valid_id(&id) {
                 cx.err(&at.key("path"), format!("route id `{id}` (from {}) must be 1–64 characters of A–Z, a–z, 0–9, `_-.`", f.display()));
                 continue;
@@ -196,17 +200,10 @@ pub(super) fn compile_sources(cx: &mut Ctx<'_>, inputs: &mut Vec<InputFile>) -> 
 fn expand(pattern: &Path) -> Result<Vec<PathBuf>, String> {
     let s = pattern.to_string_lossy();
     if !s.contains(['*', '?', '[']) {
-        return if pattern.is_file() {
-            Ok(vec![pattern.to_path_buf()])
-        } else {
-            Err(format!("file not found: {}", pattern.display()))
-        };
+        return if pattern.is_file() { Ok(vec![pattern.to_path_buf()]) } else { Err(format!("file not found: {}", pattern.display())) };
     }
-    let mut files: Vec<PathBuf> = glob::glob(&s)
-        .map_err(|e| format!("bad glob `{s}`: {e}"))?
-        .filter_map(Result::ok)
-        .filter(|p| p.is_file())
-        .collect();
+    let mut files: Vec<PathBuf> =
+        glob::glob(&s).map_err(|e| format!("bad glob `{s}`: {e}"))?.filter_map(Result::ok).filter(|p| p.is_file()).collect();
     files.sort();
     if files.is_empty() {
         return Err(format!("glob `{s}` matches no file"));

@@ -69,7 +69,11 @@ pub(super) fn compile_valhalla(cx: &mut Ctx<'_>) -> Option<ValhallaSpec> {
                         if *want != ds.dataset_id {
                             cx.err(
                                 &at.key("dataset"),
-                                format!("the tiles in {} are dataset {} but the pipeline expects {want}; rebuild them or update `dataset:`", dir.display(), ds.dataset_id),
+                                format!(
+                                    "the tiles in {} are dataset {} but the pipeline expects {want}; rebuild them or update `dataset:`",
+                                    dir.display(),
+                                    ds.dataset_id
+                                ),
                             );
                         }
                     }
@@ -81,7 +85,11 @@ pub(super) fn compile_valhalla(cx: &mut Ctx<'_>) -> Option<ValhallaSpec> {
                     None => {
                         cx.err(
                             &at.key("tiles"),
-                            format!("no {} in {}: build the tiles with `bev-batch valhalla build`, or name the dataset with `dataset:`", crate::valhalla::build::DATASET_FILE, dir.display()),
+                            format!(
+                                "no {} in {}: build the tiles with `bev-batch valhalla build`, or name the dataset with `dataset:`",
+                                crate::valhalla::build::DATASET_FILE,
+                                dir.display()
+                            ),
                         );
                         return None;
                     }

@@ -50,7 +50,10 @@ pub(super) fn compile_vehicles(cx: &mut Ctx<'_>, inputs: &mut Vec<InputFile>) ->
         };
         if !vdoc.value.is_mapping() {
             let what = if vdoc.value.is_null() { "the file is empty" } else { "this is not a mapping" };
-            let e = vdoc.error(&NodePath::root(), format!("{what}; expected vehicle parameters (name, mass_kg, drag_coefficient, …, battery_capacity_wh)"));
+            let e = vdoc.error(
+                &NodePath::root(),
+                format!("{what}; expected vehicle parameters (name, mass_kg, drag_coefficient, …, battery_capacity_wh)"),
+            );
             cx.errors.push(e);
             continue;
         }
