@@ -120,27 +120,23 @@ pub struct StopsArgs {
 /// Learn the drivers' behaviour at signals from their training trips and
 /// store it in the model (what `train` does for the models it writes).
 pub fn stops_cmd(a: StopsArgs) -> ExitCode {
-    let (_, trips) = match load_trips(&a.data) {
-        Ok(t) => t,
-        Err(e) => return fail(e),
-    };
+    exit(stops(a))
+}
+
+fn stops(a: StopsArgs) -> Result<ExitCode, Failure> {
+    let (_, trips) = load_trips(&a.data)?;
     let train: Vec<&dataset::Trip> =
         trips.iter().filter(|t| t.split == dataset::Split::Train && (a.drivers.is_empty() || a.drivers.contains(&t.driver))).collect();
     if train.is_empty() {
-        return fail(format!(
+        return Err(Failure(format!(
             "no training trips{} in the data",
             if a.drivers.is_empty() { String::new() } else { format!(" of {}", a.drivers.join(", ")) }
-        ));
+        )));
     }
-    let b = match dataset::learn_stops(&train, bev_batch::stages::driver::DriverParams::default().v_floor_mps) {
-        Ok(Some(b)) => b,
-        Ok(None) => return fail(format!("the {} training trips pass no traffic signal", train.len())),
-        Err(e) => return fail(e),
-    };
+    let b = dataset::learn_stops(&train, bev_batch::stages::driver::DriverParams::default().v_floor_mps)?
+        .ok_or_else(|| Failure(format!("the {} training trips pass no traffic signal", train.len())))?;
     let json = serde_json::to_string(&b).unwrap_or_default();
-    if let Err(e) = bev_batch::training::export::set_metadata(&a.model, "bev_batch.stops", &json) {
-        return fail(e);
-    }
+    bev_batch::training::export::set_metadata(&a.model, "bev_batch.stops", &json)?;
     println!(
         "{}: stops at {:.0} % of {} signals, brakes {:.2} m/s², pulls away {:.2} m/s², stands {:.1} s (from {} training trips)",
         a.model.display(),
@@ -151,12 +147,25 @@ pub fn stops_cmd(a: StopsArgs) -> ExitCode {
         b.dwell_s,
         train.len()
     );
-    ExitCode::SUCCESS
+    Ok(ExitCode::SUCCESS)
 }
 
-fn fail(msg: impl std::fmt::Display) -> ExitCode {
-    eprintln!("error: {msg}");
-    ExitCode::from(1)
+/// A command's error, from any error that displays (so that `?` works on
+/// every error type a command meets); printed by [`exit`].
+struct Failure(String);
+
+impl<E: std::fmt::Display> From<E> for Failure {
+    fn from(e: E) -> Failure {
+        Failure(e.to_string())
+    }
+}
+
+/// A command's exit code: its own on success, 1 after printing the error.
+fn exit(r: Result<ExitCode, Failure>) -> ExitCode {
+    r.unwrap_or_else(|Failure(msg)| {
+        eprintln!("error: {msg}");
+        ExitCode::from(1)
+    })
 }
 
 /// The dataset files given (files, or directories of them) and their trips.
@@ -191,10 +200,11 @@ fn data_files(paths: &[PathBuf]) -> Result<Vec<PathBuf>, String> {
 }
 
 pub fn ingest_cmd(a: IngestArgs) -> ExitCode {
-    let p = match load_pipeline(&a.pipeline) {
-        Ok(p) => p,
-        Err(e) => return fail(e),
-    };
+    exit(ingest_trips(a))
+}
+
+fn ingest_trips(a: IngestArgs) -> Result<ExitCode, Failure> {
+    let p = load_pipeline(&a.pipeline)?;
     let mut trips = Vec::new();
     let mut unreadable = 0;
     for spec in &a.trips {
@@ -211,7 +221,7 @@ pub fn ingest_cmd(a: IngestArgs) -> ExitCode {
         }
     }
     if trips.is_empty() {
-        return fail("no trips read");
+        return Err(Failure("no trips read".into()));
     }
     let pool = rayon::ThreadPoolBuilder::new().num_threads(a.jobs.unwrap_or(0)).build();
     let run = || {
@@ -224,55 +234,44 @@ pub fn ingest_cmd(a: IngestArgs) -> ExitCode {
             !a.quiet && std::io::IsTerminal::is_terminal(&std::io::stderr()),
         )
     };
-    let res = match pool {
-        Ok(pool) => pool.install(run),
-        Err(e) => return fail(e),
-    };
-    match res {
-        Ok(outcomes) => {
-            let mut by: BTreeMap<(String, &str), usize> = BTreeMap::new();
-            let mut reasons: BTreeMap<String, usize> = BTreeMap::new();
-            for o in &outcomes {
-                *by.entry((o.driver.clone(), if o.rejected.is_some() { "rejected" } else { "accepted" })).or_default() += 1;
-                if let Some(r) = &o.rejected {
-                    // Group reasons by their text before the first number.
-                    let key: String = r.split(|c: char| c.is_ascii_digit()).next().unwrap_or(r).trim().to_string();
-                    *reasons.entry(key).or_default() += 1;
-                }
-            }
-            let drivers: std::collections::BTreeSet<&String> = outcomes.iter().map(|o| &o.driver).collect();
-            for d in drivers {
-                let acc = by.get(&(d.clone(), "accepted")).copied().unwrap_or(0);
-                let rej = by.get(&(d.clone(), "rejected")).copied().unwrap_or(0);
-                let mine = || outcomes.iter().filter(|o| &o.driver == d);
-                let (rec, kept): (f64, f64) = (mine().map(|o| o.recorded_m).sum(), mine().map(|o| o.kept_m).sum());
-                let split = mine().filter(|o| o.rejected.is_none() && !o.dropped.is_empty()).count();
-                println!(
-                    "{d}: {acc} trips accepted ({split} of them in pieces), {rej} rejected; {:.1} % of {:.1} km recorded kept → {}",
-                    100.0 * kept / rec.max(1e-9),
-                    rec / 1000.0,
-                    a.out.join(format!("{d}.parquet")).display()
-                );
-            }
-            for (r, n) in reasons {
-                println!("  rejected {n}×: {r}…");
-            }
-            println!("per trip: {}", a.out.join("trips.csv").display());
-            if unreadable > 0 {
-                ExitCode::from(3)
-            } else {
-                ExitCode::SUCCESS
-            }
+    let outcomes = pool?.install(run)?;
+    let mut by: BTreeMap<(String, &str), usize> = BTreeMap::new();
+    let mut reasons: BTreeMap<String, usize> = BTreeMap::new();
+    for o in &outcomes {
+        *by.entry((o.driver.clone(), if o.rejected.is_some() { "rejected" } else { "accepted" })).or_default() += 1;
+        if let Some(r) = &o.rejected {
+            // Group reasons by their text before the first number.
+            let key: String = r.split(|c: char| c.is_ascii_digit()).next().unwrap_or(r).trim().to_string();
+            *reasons.entry(key).or_default() += 1;
         }
-        Err(e) => fail(e),
     }
+    let drivers: std::collections::BTreeSet<&String> = outcomes.iter().map(|o| &o.driver).collect();
+    for d in drivers {
+        let acc = by.get(&(d.clone(), "accepted")).copied().unwrap_or(0);
+        let rej = by.get(&(d.clone(), "rejected")).copied().unwrap_or(0);
+        let mine = || outcomes.iter().filter(|o| &o.driver == d);
+        let (rec, kept): (f64, f64) = (mine().map(|o| o.recorded_m).sum(), mine().map(|o| o.kept_m).sum());
+        let split = mine().filter(|o| o.rejected.is_none() && !o.dropped.is_empty()).count();
+        println!(
+            "{d}: {acc} trips accepted ({split} of them in pieces), {rej} rejected; {:.1} % of {:.1} km recorded kept → {}",
+            100.0 * kept / rec.max(1e-9),
+            rec / 1000.0,
+            a.out.join(format!("{d}.parquet")).display()
+        );
+    }
+    for (r, n) in reasons {
+        println!("  rejected {n}×: {r}…");
+    }
+    println!("per trip: {}", a.out.join("trips.csv").display());
+    Ok(if unreadable > 0 { ExitCode::from(3) } else { ExitCode::SUCCESS })
 }
 
 pub fn train_cmd(a: TrainArgs) -> ExitCode {
-    let data = match data_files(&a.data) {
-        Ok(d) => d,
-        Err(e) => return fail(e),
-    };
+    exit(train_model(a))
+}
+
+fn train_model(a: TrainArgs) -> Result<ExitCode, Failure> {
+    let data = data_files(&a.data)?;
     let mut o = train::TrainOptions::new(data, a.out.clone());
     if let Some(d) = a.driver_id {
         o.driver_id = d;
@@ -294,37 +293,31 @@ pub fn train_cmd(a: TrainArgs) -> ExitCode {
     if let Some(c) = a.checkpoint_dir {
         o.checkpoint_dir = c;
     }
-    match train::train(&o) {
-        Ok(s) => {
-            println!(
-                "{}: best epoch {} of {} (validation loss {:.4}, RMSE {:.2} km/h; {}), restart {} of {}, {} training windows, {:.0} s ({:.0} windows/s)",
-                o.out.display(),
-                s.best_epoch,
-                s.epochs_run,
-                s.best_val_loss,
-                s.best_val_rmse_kph,
-                s.stopped,
-                s.best_restart + 1,
-                s.restart_val_loss.len().max(1),
-                s.windows_train,
-                s.wall_s,
-                s.windows_per_s
-            );
-            ExitCode::SUCCESS
-        }
-        Err(e) => fail(e),
-    }
+    let s = train::train(&o)?;
+    println!(
+        "{}: best epoch {} of {} (validation loss {:.4}, RMSE {:.2} km/h; {}), restart {} of {}, {} training windows, {:.0} s ({:.0} windows/s)",
+        o.out.display(),
+        s.best_epoch,
+        s.epochs_run,
+        s.best_val_loss,
+        s.best_val_rmse_kph,
+        s.stopped,
+        s.best_restart + 1,
+        s.restart_val_loss.len().max(1),
+        s.windows_train,
+        s.wall_s,
+        s.windows_per_s
+    );
+    Ok(ExitCode::SUCCESS)
 }
 
 pub fn evaluate_cmd(a: EvaluateArgs) -> ExitCode {
-    let p = match load_pipeline(&a.pipeline) {
-        Ok(p) => p,
-        Err(e) => return fail(e),
-    };
-    let (data, trips) = match load_trips(&a.data) {
-        Ok(t) => t,
-        Err(e) => return fail(e),
-    };
+    exit(evaluate_models(a))
+}
+
+fn evaluate_models(a: EvaluateArgs) -> Result<ExitCode, Failure> {
+    let p = load_pipeline(&a.pipeline)?;
+    let (data, trips) = load_trips(&a.data)?;
     let load = |path: &Path| bev_batch::driver::DriverModel::load(path, 2);
     let mut models = BTreeMap::new();
     let mut named: Vec<(String, PathBuf)> = p.drivers.iter().filter_map(|d| d.model.clone().map(|m| (d.id.clone(), m))).collect();
@@ -333,27 +326,16 @@ pub fn evaluate_cmd(a: EvaluateArgs) -> ExitCode {
         for s in &a.models {
             match s.split_once('=') {
                 Some((d, m)) if !d.is_empty() && !m.is_empty() => named.push((d.to_string(), PathBuf::from(m))),
-                _ => return fail(format!("--model `{s}`: expected DRIVER=MODEL.onnx")),
+                _ => return Err(Failure(format!("--model `{s}`: expected DRIVER=MODEL.onnx"))),
             }
         }
     }
     for (id, m) in &named {
-        match load(m) {
-            Ok(x) => {
-                models.insert(id.clone(), x);
-            }
-            Err(e) => return fail(e),
-        }
+        models.insert(id.clone(), load(m)?);
     }
-    let generic = match load(&a.generic) {
-        Ok(g) => g,
-        Err(e) => return fail(e),
-    };
+    let generic = load(&a.generic)?;
     let params = p.driver_stage().map(|(_, d)| d.clone()).unwrap_or_default();
-    let rows = match evaluate::evaluate(&p, &trips, &models, &generic, &params) {
-        Ok(r) => r,
-        Err(e) => return fail(e),
-    };
+    let rows = evaluate::evaluate(&p, &trips, &models, &generic, &params)?;
     let vehicle = p.vehicles.first().map(|v| v.id.clone()).unwrap_or_default();
     let header = format!(
         "Test split of {} ({} trips), vehicle `{vehicle}`, models: {}; generic {}.\n",
@@ -364,18 +346,9 @@ pub fn evaluate_cmd(a: EvaluateArgs) -> ExitCode {
     );
     let md = evaluate::report(&rows, &header);
     print!("{md}");
-    if let Err(e) = std::fs::write(&a.out, &md) {
-        return fail(format!("{}: {e}", a.out.display()));
-    }
+    std::fs::write(&a.out, &md).map_err(|e| Failure(format!("{}: {e}", a.out.display())))?;
     if let Some(t) = &a.table {
-        match evaluate::table(&rows) {
-            Ok(mut df) => {
-                if let Err(e) = bev_batch::output::write_parquet(t, &mut df) {
-                    return fail(e);
-                }
-            }
-            Err(e) => return fail(e),
-        }
+        bev_batch::output::write_parquet(t, &mut evaluate::table(&rows)?)?;
     }
-    ExitCode::SUCCESS
+    Ok(ExitCode::SUCCESS)
 }
