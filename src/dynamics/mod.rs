@@ -14,87 +14,42 @@ use serde::{Deserialize, Serialize};
 
 /// Controller and simulation parameters (YAML keys of the `pid` stage).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct PidParams {
     /// Euler step, s.
-    #[serde(default = "d_h")]
     pub h_s: f64,
     /// Speed-error gain, 1/s (k1 < k2 < k3).
-    #[serde(default = "d_k1")]
     pub k1: f64,
     /// Acceleration-error gain, 1/s.
-    #[serde(default = "d_k2")]
     pub k2: f64,
     /// Jerk-error gain, 1/s.
-    #[serde(default = "d_k3")]
     pub k3: f64,
-    #[serde(default = "d_a_min")]
     pub a_min_mps2: f64,
-    #[serde(default = "d_a_max")]
     pub a_max_mps2: f64,
-    #[serde(default = "d_j_min")]
     pub j_min_mps3: f64,
-    #[serde(default = "d_j_max")]
     pub j_max_mps3: f64,
     /// Shape gain `k` of the curve law v_c = v_f − |Δv·tanh(k·s_r/(s_f − s))|.
-    #[serde(default = "d_k_curve")]
     pub k_curve: f64,
     /// A halt this close before a stop counts as stopping at it, m.
-    #[serde(default = "d_stop_tol")]
     pub stop_tolerance_m: f64,
     /// Lowest tracking speed, so a 0 km/h limit cannot stall the simulation, m/s.
-    #[serde(default = "d_v_min")]
     pub v_min_mps: f64,
-}
-
-fn d_h() -> f64 {
-    0.01
-}
-fn d_k1() -> f64 {
-    0.8
-}
-fn d_k2() -> f64 {
-    3.0
-}
-fn d_k3() -> f64 {
-    12.0
-}
-fn d_a_min() -> f64 {
-    -4.0
-}
-fn d_a_max() -> f64 {
-    2.0
-}
-fn d_j_min() -> f64 {
-    -10.0
-}
-fn d_j_max() -> f64 {
-    10.0
-}
-fn d_k_curve() -> f64 {
-    0.5
-}
-fn d_stop_tol() -> f64 {
-    3.0
-}
-fn d_v_min() -> f64 {
-    1.5
 }
 
 impl Default for PidParams {
     fn default() -> Self {
         PidParams {
-            h_s: d_h(),
-            k1: d_k1(),
-            k2: d_k2(),
-            k3: d_k3(),
-            a_min_mps2: d_a_min(),
-            a_max_mps2: d_a_max(),
-            j_min_mps3: d_j_min(),
-            j_max_mps3: d_j_max(),
-            k_curve: d_k_curve(),
-            stop_tolerance_m: d_stop_tol(),
-            v_min_mps: d_v_min(),
+            h_s: 0.01,
+            k1: 0.8,
+            k2: 3.0,
+            k3: 12.0,
+            a_min_mps2: -4.0,
+            a_max_mps2: 2.0,
+            j_min_mps3: -10.0,
+            j_max_mps3: 10.0,
+            k_curve: 0.5,
+            stop_tolerance_m: 3.0,
+            v_min_mps: 1.5,
         }
     }
 }

@@ -33,42 +33,34 @@ use crate::yaml::NodePath;
 pub const PREDICTED: &str = "predicted";
 
 #[derive(Clone, Debug, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct DriverParams {
     /// Cutoff of the first-order Butterworth low-pass, cycles per metre
     /// (Nyquist: 0.5 /m on the 1 m grid).
-    #[serde(default = "d_cutoff")]
     pub cutoff_per_m: f64,
     /// Windows per model call.
-    #[serde(default = "d_batch")]
     pub batch_size: usize,
     /// The engine: `auto` (native kernels for the paper's architecture
     /// family, ONNX Runtime otherwise), `native` or `ort`.
-    #[serde(default)]
     pub runtime: Runtime,
     /// Speed below which a metre counts as crossed at this speed in the time base, m/s.
-    #[serde(default = "d_floor")]
     pub v_floor_mps: f64,
     /// Around a predicted standstill the filtered speed is capped by the
     /// stitched one within this many metres (0: filter only); see
     /// `driver::batch::keep_standstills`.
-    #[serde(default = "d_standstill")]
     pub standstill_radius_m: usize,
     /// Past vehicle states of each window: `pid` (the PID profile's, as in
     /// training) or `autoregressive` (the model's own prediction).
-    #[serde(default)]
     pub rollout: Rollout,
     /// How consecutive windows join: `first` (each window's first `stride`
     /// predictions, the paper's) or `crossfade` (a linear crossfade of two
     /// windows over each seam).
-    #[serde(default)]
     pub seams: Seams,
     /// At traffic signals: `model` (what the model predicts: it passes
     /// nearly all) or `drawn` (stop or pass per signal, drawn with the
     /// driver's stop share from the model's `bev_batch.stops`, braking and
     /// pulling away as the driver does, the driver's standing time in the
     /// time base).
-    #[serde(default)]
     pub stops: StopsMode,
 }
 
@@ -81,27 +73,14 @@ pub enum StopsMode {
     Drawn,
 }
 
-fn d_cutoff() -> f64 {
-    0.1
-}
-fn d_batch() -> usize {
-    512
-}
-fn d_floor() -> f64 {
-    0.1
-}
-fn d_standstill() -> usize {
-    15
-}
-
 impl Default for DriverParams {
     fn default() -> Self {
         DriverParams {
-            cutoff_per_m: d_cutoff(),
-            batch_size: d_batch(),
+            cutoff_per_m: 0.1,
+            batch_size: 512,
             runtime: Runtime::Auto,
-            v_floor_mps: d_floor(),
-            standstill_radius_m: d_standstill(),
+            v_floor_mps: 0.1,
+            standstill_radius_m: 15,
             rollout: Rollout::Pid,
             seams: Seams::First,
             stops: StopsMode::Model,

@@ -44,35 +44,21 @@ use crate::vehicle::Vehicle;
 use crate::yaml::NodePath;
 
 #[derive(Clone, Debug, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct EnergyParams {
     /// The speed profile (frame) to evaluate; also the `profile` of its output rows.
-    #[serde(default = "default_profile")]
     pub profile: String,
     /// SOC at departure (0–1).
-    #[serde(default = "default_soc_start")]
     pub soc_start: f64,
     /// Lower SOC bound (0–1): SOC is kept at or above it and the hit is reported.
-    #[serde(default = "default_soc_min")]
     pub soc_min: f64,
     /// Upper SOC bound (0–1).
-    #[serde(default = "default_soc_max")]
     pub soc_max: f64,
-}
-
-fn default_soc_start() -> f64 {
-    0.95
-}
-fn default_soc_min() -> f64 {
-    0.20
-}
-fn default_soc_max() -> f64 {
-    0.95
 }
 
 impl Default for EnergyParams {
     fn default() -> Self {
-        EnergyParams { profile: default_profile(), soc_start: default_soc_start(), soc_min: default_soc_min(), soc_max: default_soc_max() }
+        EnergyParams { profile: default_profile(), soc_start: 0.95, soc_min: 0.20, soc_max: 0.95 }
     }
 }
 

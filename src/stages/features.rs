@@ -58,26 +58,24 @@ pub enum Elevation {
 }
 
 #[derive(Clone, Debug, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct FeatureParams {
-    #[serde(default = "d_match")]
     pub shape_match: ShapeMatch,
-    #[serde(default = "d_stride")]
     pub height_stride_m: usize,
-    #[serde(default = "d_window")]
     pub grade_window_m: usize,
-    #[serde(default)]
     pub elevation: Elevation,
 }
 
-fn d_match() -> ShapeMatch {
-    ShapeMatch::WalkOrSnap
-}
-fn d_stride() -> usize {
-    GridParams::default().height_stride_m
-}
-fn d_window() -> usize {
-    GridParams::default().grade_window_m
+impl Default for FeatureParams {
+    fn default() -> Self {
+        let g = GridParams::default();
+        FeatureParams {
+            shape_match: ShapeMatch::WalkOrSnap,
+            height_stride_m: g.height_stride_m,
+            grade_window_m: g.grade_window_m,
+            elevation: Elevation::Dem,
+        }
+    }
 }
 
 impl FeatureParams {

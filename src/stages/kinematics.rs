@@ -18,15 +18,22 @@ use super::{ColumnSpec, StageError};
 use crate::frames::ItemData;
 
 #[derive(Clone, Debug, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct KinematicsParams {
     /// The speed profile (frame) to differentiate.
-    #[serde(default = "default_profile")]
     pub profile: String,
 }
 
+/// The frame of a drive cycle, which the kinematics and energy stages
+/// evaluate unless told another profile.
 pub(crate) fn default_profile() -> String {
     "cycle".to_string()
+}
+
+impl Default for KinematicsParams {
+    fn default() -> Self {
+        KinematicsParams { profile: default_profile() }
+    }
 }
 
 impl KinematicsParams {

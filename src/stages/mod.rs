@@ -195,6 +195,28 @@ mod tests {
         "static ",
     ];
 
+    /// A stage written as `{}` gets its parameters' one `Default` (serde's
+    /// container default), for every stage type.
+    #[test]
+    fn omitted_parameters_are_the_defaults() {
+        use super::*;
+        let doc = crate::yaml::YamlDoc::parse(std::path::Path::new("t.yaml"), "{}").unwrap();
+        let root = crate::yaml::NodePath::root();
+        for ty in STAGE_TYPES {
+            let parsed = StageConfig::parse(ty, &doc, doc.get(&root).unwrap().clone(), &root).unwrap();
+            let default = match ty {
+                &"features" => StageConfig::Features(Default::default()),
+                &"reference" => StageConfig::Reference(Default::default()),
+                &"pid" => StageConfig::Pid(Default::default()),
+                &"driver" => StageConfig::Driver(Default::default()),
+                &"kinematics" => StageConfig::Kinematics(Default::default()),
+                &"energy" => StageConfig::Energy(Default::default()),
+                other => panic!("stage type {other} missing here"),
+            };
+            assert_eq!(parsed, default, "{ty}");
+        }
+    }
+
     /// The stages are pure: every `src/stages/*.rs` file, its unit tests
     /// aside, names none of [`IO`] (this is the check docs/architecture.md
     /// refers to). `conformance.rs` is a test module as a whole.

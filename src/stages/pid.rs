@@ -40,7 +40,7 @@ impl PidStageParams {
     pub fn parse(doc: &YamlDoc, params: serde_norway::Value, at: &NodePath) -> Result<Self, ConfigError> {
         let mut m = params.as_mapping().cloned().unwrap_or_default();
         let sample_dt_s = match m.remove("sample_dt_s") {
-            None => d_sample(),
+            None => Self::default().sample_dt_s,
             Some(v) => doc.deserialize::<f64>(&v, &at.key("sample_dt_s"))?,
         };
         let pid: PidParams = doc.deserialize(&serde_norway::Value::Mapping(m), at)?;
@@ -48,13 +48,9 @@ impl PidStageParams {
     }
 }
 
-fn d_sample() -> f64 {
-    0.1
-}
-
 impl Default for PidStageParams {
     fn default() -> Self {
-        PidStageParams { pid: PidParams::default(), sample_dt_s: d_sample() }
+        PidStageParams { pid: PidParams::default(), sample_dt_s: 0.1 }
     }
 }
 

@@ -27,27 +27,18 @@ use crate::yaml::NodePath;
 pub const KPH: f64 = 1.0 / 3.6;
 
 #[derive(Clone, Debug, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct ReferenceParams {
     /// Heading change at an intersection above which the vehicle stops, deg.
-    #[serde(default = "d_turn")]
     pub turn_angle_deg: f64,
     /// Valhalla curvature score (0–15) above which the edge speed applies.
     /// Calibrated on the Helsinki network (docs/reference-and-pid.md, "Curvature threshold").
-    #[serde(default = "d_curv")]
     pub curvature_threshold: f64,
-}
-
-fn d_turn() -> f64 {
-    60.0
-}
-fn d_curv() -> f64 {
-    11.0
 }
 
 impl Default for ReferenceParams {
     fn default() -> Self {
-        ReferenceParams { turn_angle_deg: d_turn(), curvature_threshold: d_curv() }
+        ReferenceParams { turn_angle_deg: 60.0, curvature_threshold: 11.0 }
     }
 }
 
