@@ -47,23 +47,31 @@ pub fn font_candidates() -> Vec<PathBuf> {
     v
 }
 
-static FONT: OnceLock<Result<PathBuf, String>> = OnceLock::new();
+/// No font to draw the figures' text with.
+#[derive(Clone, Debug, thiserror::Error)]
+pub enum FigureError {
+    #[error(
+        "figures need a TrueType font; none of {candidates} exists (run `just setup`, set BEV_BATCH_FONT, or set `output.figures: false`)"
+    )]
+    NoFont { candidates: String },
+    #[error("{path}: {message}")]
+    BadFont { path: PathBuf, message: String },
+}
+
+static FONT: OnceLock<Result<PathBuf, FigureError>> = OnceLock::new();
 
 /// Register the font once per process (call before the worker pool starts).
-pub fn register_font() -> Result<(), String> {
+pub fn register_font() -> Result<(), FigureError> {
     FONT.get_or_init(|| {
         let cands = font_candidates();
         let Some(p) = cands.iter().find(|p| p.is_file()) else {
             let list: Vec<String> = cands.iter().map(|p| p.display().to_string()).collect();
-            return Err(format!(
-                "figures need a TrueType font; none of {} exists (run `just setup`, set BEV_BATCH_FONT, or set `output.figures: false`)",
-                list.join(", ")
-            ));
+            return Err(FigureError::NoFont { candidates: list.join(", ") });
         };
-        let bytes = std::fs::read(p).map_err(|e| format!("{}: {e}", p.display()))?;
+        let bad = |message: String| FigureError::BadFont { path: p.clone(), message };
+        let bytes = std::fs::read(p).map_err(|e| bad(e.to_string()))?;
         let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
-        plotters::style::register_font("sans-serif", FontStyle::Normal, bytes)
-            .map_err(|_| format!("{}: not a usable TrueType font", p.display()))?;
+        plotters::style::register_font("sans-serif", FontStyle::Normal, bytes).map_err(|_| bad("not a usable TrueType font".into()))?;
         Ok(p.clone())
     })
     .as_ref()
@@ -285,7 +293,7 @@ pub fn write(item: &ItemData, out_dir: &Path, route: &str, driver: &str, vehicle
     let fail = |path: &Path, m: String| OutputError::Io { path: path.to_path_buf(), source: std::io::Error::other(m) };
     let png = path(out_dir, route, driver, vehicle, "png");
     let svg = path(out_dir, route, driver, vehicle, "svg");
-    register_font().map_err(|m| fail(&png, m))?;
+    register_font().map_err(|m| fail(&png, m.to_string()))?;
     let ps = panels(item).map_err(|m| fail(&png, m))?;
     let title = format!("{route} · driver {driver} · {vehicle}");
     let (w, h) = SIZE;

@@ -37,15 +37,26 @@ pub struct Recording {
     path: PathBuf,
 }
 
-fn err(e: impl std::fmt::Display) -> String {
-    format!("recording: {e}")
+/// A recording that cannot be written or read. Rerun, polars and the file
+/// system each have their own error types; their message is kept.
+#[derive(Debug, thiserror::Error)]
+pub enum RecordingError {
+    #[error("recording: {0}")]
+    Write(String),
+    /// Reading `path` (`bev-batch inspect`).
+    #[error("{path}: {message}")]
+    Read { path: PathBuf, message: String },
+}
+
+fn err(e: impl std::fmt::Display) -> RecordingError {
+    RecordingError::Write(e.to_string())
 }
 
 /// Append the items that succeeded in an aggregates table (in its order) to
 /// `routes` (route → its (driver, vehicle) pairs), as
 /// [`Recording::write_from_dir`] takes them.
-pub fn items_of(df: &polars::prelude::DataFrame, routes: &mut Vec<(String, Vec<(String, String)>)>) -> Result<(), String> {
-    let col = |n: &str| -> Result<Vec<Option<String>>, String> {
+pub fn items_of(df: &polars::prelude::DataFrame, routes: &mut Vec<(String, Vec<(String, String)>)>) -> Result<(), RecordingError> {
+    let col = |n: &str| -> Result<Vec<Option<String>>, RecordingError> {
         let c = df.column(n).map_err(err)?.str().map_err(err)?.clone();
         Ok(c.iter().map(|v| v.map(str::to_string)).collect())
     };
@@ -65,7 +76,7 @@ pub fn items_of(df: &polars::prelude::DataFrame, routes: &mut Vec<(String, Vec<(
 }
 
 impl Recording {
-    pub fn create(out_dir: &Path, pipeline: &str) -> Result<Recording, String> {
+    pub fn create(out_dir: &Path, pipeline: &str) -> Result<Recording, RecordingError> {
         std::fs::create_dir_all(out_dir).map_err(err)?;
         let path = out_dir.join(FILE);
         let tmp = out_dir.join(format!(".{FILE}.{}.tmp", std::process::id()));
@@ -77,7 +88,7 @@ impl Recording {
     }
 
     /// The route's map and features (once per route).
-    pub fn log_route(&self, route: &str, item: &ItemData) -> Result<(), String> {
+    pub fn log_route(&self, route: &str, item: &ItemData) -> Result<(), RecordingError> {
         if !item.frames.contains_key(GRID) {
             return Ok(());
         }
@@ -138,7 +149,13 @@ impl Recording {
 
     /// Every profile of one item's trajectory table (profiles stacked, as
     /// `trajectories/` writes them).
-    pub fn log_trajectory(&self, traj: &polars::prelude::DataFrame, route: &str, driver: &str, vehicle: &str) -> Result<(), String> {
+    pub fn log_trajectory(
+        &self,
+        traj: &polars::prelude::DataFrame,
+        route: &str,
+        driver: &str,
+        vehicle: &str,
+    ) -> Result<(), RecordingError> {
         let profiles: Vec<String> =
             traj.column("profile").and_then(|c| c.str().cloned()).map_err(err)?.iter().map(|v| v.unwrap_or_default().to_string()).collect();
         let mut start = 0;
@@ -169,7 +186,7 @@ impl Recording {
     /// route's grid (`routes/`) and each finished item's trajectory, in plan
     /// order. Built at the end of a run from files, it is the same whether
     /// the items were computed now or by an earlier, interrupted run.
-    pub fn write_from_dir(out_dir: &Path, pipeline: &str, routes: &[(String, Vec<(String, String)>)]) -> Result<PathBuf, String> {
+    pub fn write_from_dir(out_dir: &Path, pipeline: &str, routes: &[(String, Vec<(String, String)>)]) -> Result<PathBuf, RecordingError> {
         let rec = Recording::create(out_dir, pipeline)?;
         for (route, items) in routes {
             let grid = crate::output::route_grid_path(out_dir, route);
@@ -191,7 +208,7 @@ impl Recording {
     }
 
     /// Flush, write the footer and put the file in place.
-    pub fn close(self) -> Result<PathBuf, String> {
+    pub fn close(self) -> Result<PathBuf, RecordingError> {
         let Recording { rec, tmp, path } = self;
         rec.flush_blocking().map_err(err)?;
         drop(rec); // the last handle: the file sink writes its footer and joins
@@ -210,8 +227,8 @@ pub struct EntitySummary {
 }
 
 /// Read an `.rrd` and summarize it by entity path.
-pub fn inspect(path: &Path) -> Result<BTreeMap<String, EntitySummary>, String> {
-    let fail = |e: &dyn std::fmt::Display| format!("{}: {e}", path.display());
+pub fn inspect(path: &Path) -> Result<BTreeMap<String, EntitySummary>, RecordingError> {
+    let fail = |e: &dyn std::fmt::Display| RecordingError::Read { path: path.to_path_buf(), message: e.to_string() };
     let f = std::fs::File::open(path).map_err(|e| fail(&e))?;
     let len = f.metadata().map_err(|e| fail(&e))?.len();
     let mut out: BTreeMap<String, EntitySummary> = BTreeMap::new();

@@ -43,29 +43,58 @@ struct Shard {
     count: usize,
 }
 
-fn read_shard(dir: &Path) -> Result<Shard, String> {
+/// Shards that cannot be merged, or a merge that failed.
+#[derive(Debug, thiserror::Error)]
+pub enum MergeError {
+    #[error("no shard directories given")]
+    NoShards,
+    #[error("{0}: this run was not a shard (run with --shard I/N to make shards to merge)")]
+    NotAShard(PathBuf),
+    #[error("{0}: `shard` must have `index` and `count`")]
+    BadShard(PathBuf),
+    /// Every way the shards do not belong together, one per line.
+    #[error("{}", .0.join("\n"))]
+    Mismatch(Vec<String>),
+    #[error("--out {0} is one of the shards")]
+    OutIsShard(PathBuf),
+    /// The shards' routes or files do not fit one plan.
+    #[error("{0}")]
+    Plan(String),
+    #[error("{0}")]
+    Manifest(String),
+    #[error("{path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error(transparent)]
+    Output(#[from] OutputError),
+    #[error(transparent)]
+    Recording(#[from] crate::output::recording::RecordingError),
+    #[error(transparent)]
+    Run(#[from] super::RunError),
+}
+
+fn read_shard(dir: &Path) -> Result<Shard, MergeError> {
     let mpath = dir.join("manifest.json");
     // The inputs list (a hash per route file) is not held: only the
     // pipeline file's hash is kept, to check the shards belong together.
     let mut pipeline_sha = None;
-    let manifest = Value::Object(crate::output::manifest::read(&mpath, &mut |h| {
-        if h.role == "pipeline" && pipeline_sha.is_none() {
-            pipeline_sha = Some(h.sha256);
-        }
-    })?);
-    let sh = manifest
-        .get("shard")
-        .filter(|v| !v.is_null())
-        .ok_or_else(|| format!("{}: this run was not a shard (run with --shard I/N to make shards to merge)", dir.display()))?;
+    let manifest = Value::Object(
+        crate::output::manifest::read(&mpath, &mut |h| {
+            if h.role == "pipeline" && pipeline_sha.is_none() {
+                pipeline_sha = Some(h.sha256);
+            }
+        })
+        .map_err(MergeError::Manifest)?,
+    );
+    let sh = manifest.get("shard").filter(|v| !v.is_null()).ok_or_else(|| MergeError::NotAShard(dir.to_path_buf()))?;
     let num = |k: &str| sh.get(k).and_then(Value::as_u64).map(|n| n as usize);
     match (num("index"), num("count")) {
         (Some(index), Some(count)) => Ok(Shard { dir: dir.to_path_buf(), manifest, pipeline_sha, index, count }),
-        _ => Err(format!("{}: `shard` must have `index` and `count`", mpath.display())),
+        _ => Err(MergeError::BadShard(mpath)),
     }
 }
 
 /// Check that the shards belong together; every problem at once.
-fn check(shards: &[Shard]) -> Result<(), String> {
+fn check(shards: &[Shard]) -> Result<(), MergeError> {
     let mut errs = Vec::new();
     let first = &shards[0];
     for s in &shards[1..] {
@@ -101,7 +130,7 @@ fn check(shards: &[Shard]) -> Result<(), String> {
     if errs.is_empty() {
         Ok(())
     } else {
-        Err(errs.join("\n"))
+        Err(MergeError::Mismatch(errs))
     }
 }
 
@@ -192,30 +221,32 @@ fn place(src: &Path, dst: &Path) -> Result<(), OutputError> {
     })
 }
 
-pub fn merge(dirs: &[PathBuf], out: &Path, keep_routes: usize) -> Result<MergeReport, String> {
+pub fn merge(dirs: &[PathBuf], out: &Path, keep_routes: usize) -> Result<MergeReport, MergeError> {
     if dirs.is_empty() {
-        return Err("no shard directories given".into());
+        return Err(MergeError::NoShards);
     }
     let mut shards = dirs.iter().map(|d| read_shard(d)).collect::<Result<Vec<_>, _>>()?;
     check(&shards)?;
     shards.sort_by_key(|s| s.index);
     let out_abs = std::fs::canonicalize(out).ok();
     if shards.iter().any(|s| std::fs::canonicalize(&s.dir).ok() == out_abs && out_abs.is_some()) {
-        return Err(format!("--out {} is one of the shards", out.display()));
+        return Err(MergeError::OutIsShard(out.to_path_buf()));
     }
-    let e = |e: OutputError| e.to_string();
-    std::fs::create_dir_all(out).map_err(|err| format!("{}: {err}", out.display()))?;
-    let _lock = super::lock(out).map_err(|err| err.to_string())?;
+    fn io(path: &Path) -> impl FnOnce(std::io::Error) -> MergeError + '_ {
+        move |source| MergeError::Io { path: path.to_path_buf(), source }
+    }
+    std::fs::create_dir_all(out).map_err(io(out))?;
+    let _lock = super::lock(out)?;
 
     // Aggregates in plan order: route j of shard i is route i + j·N, read
     // and written a batch at a time.
     let n = shards.len();
-    let mut cursors = shards.iter().map(|s| Routes::open(s.dir.join("aggregates.parquet"))).collect::<Result<Vec<_>, _>>().map_err(e)?;
+    let mut cursors = shards.iter().map(|s| Routes::open(s.dir.join("aggregates.parquet"))).collect::<Result<Vec<_>, _>>()?;
     let mut rows = Vec::new();
     let mut recorded = Vec::new();
     let mut routes = 0usize;
     let record = shards.iter().any(|s| s.dir.join(crate::output::recording::FILE).is_file());
-    let empty = aggregates::to_frame(&[]).map_err(|err| err.to_string())?;
+    let empty = aggregates::to_frame(&[]).map_err(|source| OutputError::Polars { path: out.join("aggregates.parquet"), source })?;
     let mut plan_error: Option<String> = None;
     journal::write_batches(&out.join("aggregates.parquet"), &empty, |write| {
         loop {
@@ -233,20 +264,23 @@ pub fn merge(dirs: &[PathBuf], out: &Path, keep_routes: usize) -> Result<MergeRe
                 return Ok(());
             };
             if routes < keep_routes {
-                rows.extend(aggregates::from_frame(&g).map_err(|m| OutputError::Io { path: out.join("aggregates.parquet"), source: std::io::Error::other(m) })?);
+                rows.extend(
+                    aggregates::from_frame(&g)
+                        .map_err(|m| OutputError::Io { path: out.join("aggregates.parquet"), source: std::io::Error::other(m) })?,
+                );
             } else {
                 rows.clear();
             }
             if record {
-                crate::output::recording::items_of(&g, &mut recorded).map_err(|m| OutputError::Io { path: out.join(crate::output::recording::FILE), source: std::io::Error::other(m) })?;
+                crate::output::recording::items_of(&g, &mut recorded)
+                    .map_err(|m| OutputError::Io { path: out.join(crate::output::recording::FILE), source: std::io::Error::other(m) })?;
             }
             write(&g)?;
             routes += 1;
         }
-    })
-    .map_err(e)?;
+    })?;
     if let Some(err) = plan_error {
-        return Err(err);
+        return Err(MergeError::Plan(err));
     }
 
     // Per-item and per-route files; a name in two shards is an error.
@@ -255,7 +289,7 @@ pub fn merge(dirs: &[PathBuf], out: &Path, keep_routes: usize) -> Result<MergeRe
     for s in &shards {
         for sub in FILE_DIRS {
             let Ok(rd) = std::fs::read_dir(s.dir.join(sub)) else { continue };
-            std::fs::create_dir_all(out.join(sub)).map_err(|err| format!("{}: {err}", out.join(sub).display()))?;
+            std::fs::create_dir_all(out.join(sub)).map_err(io(&out.join(sub)))?;
             for entry in rd.flatten() {
                 let name = entry.file_name().to_string_lossy().into_owned();
                 if name.starts_with('.') || !entry.path().is_file() {
@@ -263,9 +297,9 @@ pub fn merge(dirs: &[PathBuf], out: &Path, keep_routes: usize) -> Result<MergeRe
                 }
                 let rel = format!("{sub}/{name}");
                 if let Some(prev) = seen.insert(rel.clone(), s.index) {
-                    return Err(format!("{rel} is in shard {prev} and shard {}; the shards overlap", s.index));
+                    return Err(MergeError::Plan(format!("{rel} is in shard {prev} and shard {}; the shards overlap", s.index)));
                 }
-                place(&entry.path(), &out.join(&rel)).map_err(e)?;
+                place(&entry.path(), &out.join(&rel))?;
                 files += 1;
             }
         }
@@ -277,14 +311,14 @@ pub fn merge(dirs: &[PathBuf], out: &Path, keep_routes: usize) -> Result<MergeRe
         let _ = std::fs::remove_file(old);
     }
     let jdir = out.join(journal::DIR);
-    std::fs::create_dir_all(&jdir).map_err(|err| format!("{}: {err}", jdir.display()))?;
+    std::fs::create_dir_all(&jdir).map_err(io(&jdir))?;
     for s in &shards {
         for part in Journal::new(&s.dir).parts() {
             let name = part.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-            place(&part, &jdir.join(format!("shard{}-{name}", s.index))).map_err(e)?;
+            place(&part, &jdir.join(format!("shard{}-{name}", s.index)))?;
         }
     }
-    journal.compact_batches(&[], None, &|_, _, _| false).map_err(e)?;
+    journal.compact_batches(&[], None, &|_, _, _| false)?;
 
     let name = shards[0].manifest.get("pipeline").and_then(Value::as_str).unwrap_or("merged").to_string();
     if record {
@@ -294,10 +328,9 @@ pub fn merge(dirs: &[PathBuf], out: &Path, keep_routes: usize) -> Result<MergeRe
     let manifest = merged_manifest(&shards);
     let head = manifest.as_object().cloned().unwrap_or_default();
     let from = shards[0].dir.join("manifest.json");
-    crate::output::manifest::write(&out.join("manifest.json"), &crate::output::manifest::WithInputsOf { head: &head, from: &from })
-        .map_err(e)?;
+    crate::output::manifest::write(&out.join("manifest.json"), &crate::output::manifest::WithInputsOf { head: &head, from: &from })?;
     if shards.iter().any(|s| s.dir.join("report.html").is_file()) {
-        crate::output::fleet_report::write(out).map_err(e)?;
+        crate::output::fleet_report::write(out)?;
     }
     let u = |k: &str| manifest.get(k).and_then(Value::as_u64).unwrap_or(0);
     Ok(MergeReport { rows, shards: n, items_total: u("items_total"), items_failed: u("items_failed"), files })

@@ -29,8 +29,12 @@ pub use sink::lock;
 
 #[derive(Debug, thiserror::Error)]
 pub enum RunError {
-    #[error("{0}")]
-    Plan(String),
+    #[error(transparent)]
+    Plan(#[from] plan::PlanError),
+    #[error(transparent)]
+    Figures(#[from] output::figures::FigureError),
+    #[error(transparent)]
+    Recording(#[from] output::recording::RecordingError),
     #[error("cannot start {0} worker threads: {1}")]
     Pool(usize, String),
     #[error(transparent)]
@@ -170,7 +174,7 @@ impl<'p> Run<'p> {
             (None, Some((i, n))) => p.output.dir.join(format!("shard-{i}-of-{n}")),
             (None, None) => p.output.dir.clone(),
         };
-        let plan = plan::Plan::new(p, &opts.only, opts.shard).map_err(RunError::Plan)?;
+        let plan = plan::Plan::new(p, &opts.only, opts.shard)?;
         if p.features_stage().is_some_and(|f| f.elevation == crate::stages::features::Elevation::Flat) {
             tracing::warn!(
                 "elevation: flat — no DEM, every route is level (grade 0): the grade's share of the energy is missing; \
@@ -205,7 +209,7 @@ impl<'p> Run<'p> {
         let needs = Needs { pid_tables: plan.len() > done.len(), models: Some(jobs), refresh: opts.refresh };
         let res = Resources::build(p, needs).map_err(RunError::Models)?;
         if p.output.figures {
-            output::figures::register_font().map_err(RunError::Plan)?;
+            output::figures::register_font()?;
         }
         let bar = if opts.progress { ProgressBar::new((plan.len() - done.len()) as u64) } else { ProgressBar::hidden() };
         bar.set_style(

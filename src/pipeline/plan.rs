@@ -15,7 +15,14 @@ pub struct WorkItem {
 
 /// All items in a fixed order (route, then driver, then vehicle), restricted
 /// to the route ids in `only` when it is not empty.
-pub fn work_items(p: &Pipeline, only: &[String]) -> Result<Vec<WorkItem>, String> {
+/// A plan that cannot be made from the pipeline and the command line.
+#[derive(Debug, thiserror::Error)]
+pub enum PlanError {
+    #[error("--only: unknown route id `{id}`; route ids are: {known}")]
+    UnknownRoute { id: String, known: String },
+}
+
+pub fn work_items(p: &Pipeline, only: &[String]) -> Result<Vec<WorkItem>, PlanError> {
     let plan = Plan::new(p, only, None)?;
     Ok((0..plan.len()).map(|ix| plan.item(ix)).collect())
 }
@@ -31,11 +38,11 @@ pub struct Plan {
 }
 
 impl Plan {
-    pub fn new(p: &Pipeline, only: &[String], shard: Option<(usize, usize)>) -> Result<Plan, String> {
+    pub fn new(p: &Pipeline, only: &[String], shard: Option<(usize, usize)>) -> Result<Plan, PlanError> {
         for id in only {
             if !p.routes.iter().any(|r| &r.id == id) {
                 let known: Vec<&str> = p.routes.iter().map(|r| r.id.as_str()).collect();
-                return Err(format!("--only: unknown route id `{id}`; route ids are: {}", known.join(", ")));
+                return Err(PlanError::UnknownRoute { id: id.clone(), known: known.join(", ") });
             }
         }
         let selected = (0..p.routes.len()).filter(|&ri| only.is_empty() || only.contains(&p.routes[ri].id));
@@ -112,7 +119,7 @@ pub fn parse_shard(s: &str) -> Result<(usize, usize), String> {
 }
 
 /// The DAG, the item count and the cache state, as text.
-pub fn describe(p: &Pipeline, only: &[String]) -> Result<String, String> {
+pub fn describe(p: &Pipeline, only: &[String]) -> Result<String, PlanError> {
     let items = work_items(p, only)?;
     let mut s = String::new();
     let _ = writeln!(s, "pipeline {} ({})", p.name, p.file.display());

@@ -194,7 +194,7 @@ impl<'p> RunSink<'p> {
             })
         })?;
         if record {
-            output::recording::Recording::write_from_dir(dir, &self.p.name, &ok_items).map_err(RunError::Plan)?;
+            output::recording::Recording::write_from_dir(dir, &self.p.name, &ok_items)?;
         }
         Ok(rows)
     }
