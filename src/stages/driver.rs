@@ -88,8 +88,20 @@ impl Default for DriverParams {
     }
 }
 
-impl DriverParams {
-    pub fn check(&self) -> Vec<(NodePath, String)> {
+impl super::Stage for DriverParams {
+    fn parse(
+        doc: &crate::yaml::YamlDoc,
+        params: serde_norway::Value,
+        at: &crate::yaml::NodePath,
+    ) -> Result<Self, crate::yaml::ConfigError> {
+        doc.deserialize(&params, at)
+    }
+
+    fn scope(&self) -> super::Scope {
+        super::Scope::RouteDriverBatch
+    }
+
+    fn check(&self) -> Vec<(NodePath, String)> {
         let r = NodePath::root();
         let mut e = Vec::new();
         if !(self.cutoff_per_m > 0.0 && self.cutoff_per_m < 0.5) {
@@ -107,7 +119,7 @@ impl DriverParams {
         e
     }
 
-    pub fn reads(&self) -> Vec<ColumnSpec> {
+    fn reads(&self) -> Vec<ColumnSpec> {
         let mut r = vec![
             ColumnSpec::f64(GRID, "distance_m", "m"),
             ColumnSpec::f64(GRID, "v_pid_mps", "m/s"),
@@ -131,7 +143,7 @@ impl DriverParams {
         r
     }
 
-    pub fn writes(&self) -> Vec<ColumnSpec> {
+    fn writes(&self) -> Vec<ColumnSpec> {
         let p = PREDICTED;
         vec![
             ColumnSpec::f64(p, "distance_grid_m", "m"),
@@ -143,6 +155,12 @@ impl DriverParams {
             ColumnSpec::f64(p, "speed_mps", "m/s"),
             ColumnSpec::f64(p, "grade", "rise/run"),
         ]
+    }
+
+    /// Scope `RouteDriverBatch`: the runner calls it batched across routes
+    /// ([`run_batched`]); here only its output is checked for.
+    fn run(&self, _: &super::StageContext<'_>, item: &mut ItemData) -> Result<(), StageError> {
+        item.frame(PREDICTED).map(|_| ()).map_err(StageError::from)
     }
 }
 

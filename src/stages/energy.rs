@@ -62,8 +62,20 @@ impl Default for EnergyParams {
     }
 }
 
-impl EnergyParams {
-    pub fn check(&self) -> Vec<(NodePath, String)> {
+impl super::Stage for EnergyParams {
+    fn parse(
+        doc: &crate::yaml::YamlDoc,
+        params: serde_norway::Value,
+        at: &crate::yaml::NodePath,
+    ) -> Result<Self, crate::yaml::ConfigError> {
+        doc.deserialize(&params, at)
+    }
+
+    fn scope(&self) -> super::Scope {
+        super::Scope::Item
+    }
+
+    fn check(&self) -> Vec<(NodePath, String)> {
         let mut errs = Vec::new();
         let r = NodePath::root();
         for (k, v) in [("soc_min", self.soc_min), ("soc_max", self.soc_max), ("soc_start", self.soc_start)] {
@@ -85,7 +97,7 @@ impl EnergyParams {
         errs
     }
 
-    pub fn reads(&self) -> Vec<ColumnSpec> {
+    fn reads(&self) -> Vec<ColumnSpec> {
         let p = &self.profile;
         vec![
             ColumnSpec::f64(p, "time_s", "s"),
@@ -97,7 +109,7 @@ impl EnergyParams {
         ]
     }
 
-    pub fn writes(&self) -> Vec<ColumnSpec> {
+    fn writes(&self) -> Vec<ColumnSpec> {
         let p = &self.profile;
         vec![
             ColumnSpec::f64(p, "f_inertia_n", "N"),
@@ -111,6 +123,10 @@ impl EnergyParams {
             ColumnSpec::f64(p, "soc", "1"),
             ColumnSpec::new(p, "soc_clamped", DType::Bool, "-"),
         ]
+    }
+
+    fn run(&self, ctx: &super::StageContext<'_>, item: &mut ItemData) -> Result<(), StageError> {
+        run(self, ctx, item)
     }
 }
 

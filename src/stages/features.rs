@@ -78,8 +78,20 @@ impl Default for FeatureParams {
     }
 }
 
-impl FeatureParams {
-    pub fn check(&self) -> Vec<(crate::yaml::NodePath, String)> {
+impl super::Stage for FeatureParams {
+    fn parse(
+        doc: &crate::yaml::YamlDoc,
+        params: serde_norway::Value,
+        at: &crate::yaml::NodePath,
+    ) -> Result<Self, crate::yaml::ConfigError> {
+        doc.deserialize(&params, at)
+    }
+
+    fn scope(&self) -> super::Scope {
+        super::Scope::Route
+    }
+
+    fn check(&self) -> Vec<(crate::yaml::NodePath, String)> {
         let r = crate::yaml::NodePath::root();
         let mut e = Vec::new();
         if !(1..=100).contains(&self.height_stride_m) {
@@ -91,14 +103,20 @@ impl FeatureParams {
         e
     }
 
-    pub fn reads(&self) -> Vec<ColumnSpec> {
+    fn reads(&self) -> Vec<ColumnSpec> {
         vec![ColumnSpec::f64(ROUTE_FRAME, "lat", "deg"), ColumnSpec::f64(ROUTE_FRAME, "lon", "deg")]
     }
 
-    pub fn writes(&self) -> Vec<ColumnSpec> {
+    fn writes(&self) -> Vec<ColumnSpec> {
         GRID_COLUMNS.iter().map(|&(n, t, u)| ColumnSpec::new(GRID, n, t, u)).collect()
     }
 
+    fn run(&self, ctx: &StageContext<'_>, item: &mut ItemData) -> Result<(), StageError> {
+        run(self, ctx, item)
+    }
+}
+
+impl FeatureParams {
     pub fn grid_params(&self) -> GridParams {
         GridParams { height_stride_m: self.height_stride_m, grade_window_m: self.grade_window_m }
     }

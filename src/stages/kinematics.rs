@@ -36,12 +36,24 @@ impl Default for KinematicsParams {
     }
 }
 
-impl KinematicsParams {
-    pub fn reads(&self) -> Vec<ColumnSpec> {
+impl super::Stage for KinematicsParams {
+    fn parse(
+        doc: &crate::yaml::YamlDoc,
+        params: serde_norway::Value,
+        at: &crate::yaml::NodePath,
+    ) -> Result<Self, crate::yaml::ConfigError> {
+        doc.deserialize(&params, at)
+    }
+
+    fn scope(&self) -> super::Scope {
+        super::Scope::Route
+    }
+
+    fn reads(&self) -> Vec<ColumnSpec> {
         let p = &self.profile;
         vec![ColumnSpec::f64(p, "time_s", "s"), ColumnSpec::f64(p, "speed_mps", "m/s")]
     }
-    pub fn writes(&self) -> Vec<ColumnSpec> {
+    fn writes(&self) -> Vec<ColumnSpec> {
         let p = &self.profile;
         vec![
             ColumnSpec::f64(p, "dt_s", "s"),
@@ -49,6 +61,10 @@ impl KinematicsParams {
             ColumnSpec::f64(p, "accel_mps2", "m/s²"),
             ColumnSpec::f64(p, "distance_m", "m"),
         ]
+    }
+
+    fn run(&self, _: &super::StageContext<'_>, item: &mut ItemData) -> Result<(), StageError> {
+        run(self, item)
     }
 }
 

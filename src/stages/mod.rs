@@ -28,18 +28,70 @@ use crate::vehicle::Vehicle;
 use crate::yaml::ConfigError;
 use crate::yaml::{NodePath, YamlDoc};
 
-/// The valid values of a stage's `type:`.
-pub const STAGE_TYPES: &[&str] = &["features", "reference", "pid", "driver", "kinematics", "energy"];
+/// What every stage type is: its parameters parsed from the stage's YAML
+/// mapping, its scope, their range check, the columns it reads and writes
+/// (frame, name, type, unit), and the computation. Implemented in each stage's
+/// file by its parameter type.
+pub trait Stage {
+    /// The parameters from the keys of the stage mapping other than `id`,
+    /// `type` and `after` (unknown keys refused).
+    fn parse(doc: &YamlDoc, params: Value, at: &NodePath) -> Result<Self, ConfigError>
+    where
+        Self: Sized;
+    fn scope(&self) -> Scope;
+    /// Parameter range problems, by key path relative to the stage.
+    fn check(&self) -> Vec<(NodePath, String)> {
+        Vec::new()
+    }
+    fn reads(&self) -> Vec<ColumnSpec>;
+    fn writes(&self) -> Vec<ColumnSpec>;
+    fn run(&self, ctx: &StageContext<'_>, item: &mut ItemData) -> Result<(), StageError>;
+}
 
-/// A stage's typed configuration.
-#[derive(Clone, Debug, PartialEq)]
-pub enum StageConfig {
-    Reference(reference::ReferenceParams),
-    Pid(pid::PidStageParams),
-    Features(features::FeatureParams),
-    Kinematics(kinematics::KinematicsParams),
-    Energy(energy::EnergyParams),
-    Driver(driver::DriverParams),
+/// The stage types, each named once: `Variant(parameters) = "type name"`,
+/// in the order `type:` errors list them.
+macro_rules! stage_types {
+    ($($variant:ident($params:ty) = $name:literal),* $(,)?) => {
+        /// The valid values of a stage's `type:`.
+        pub const STAGE_TYPES: &[&str] = &[$($name),*];
+
+        /// A stage's typed configuration.
+        #[derive(Clone, Debug, PartialEq)]
+        pub enum StageConfig {
+            $($variant($params)),*
+        }
+
+        impl StageConfig {
+            /// Parse the parameters of a stage of type `type_name`.
+            pub fn parse(type_name: &str, doc: &YamlDoc, params: Value, at: &NodePath) -> Result<StageConfig, ConfigError> {
+                match type_name {
+                    $($name => Ok(StageConfig::$variant(<$params as Stage>::parse(doc, params, at)?)),)*
+                    other => Err(doc.error(&at.key("type"), format!("unknown stage type `{other}`; valid types are: {}", STAGE_TYPES.join(", ")))),
+                }
+            }
+
+            pub fn type_name(&self) -> &'static str {
+                match self {
+                    $(StageConfig::$variant(_) => $name),*
+                }
+            }
+
+            fn stage(&self) -> &dyn Stage {
+                match self {
+                    $(StageConfig::$variant(p) => p),*
+                }
+            }
+        }
+    };
+}
+
+stage_types! {
+    Features(features::FeatureParams) = "features",
+    Reference(reference::ReferenceParams) = "reference",
+    Pid(pid::PidStageParams) = "pid",
+    Driver(driver::DriverParams) = "driver",
+    Kinematics(kinematics::KinematicsParams) = "kinematics",
+    Energy(energy::EnergyParams) = "energy",
 }
 
 /// What a stage's output is shared by, finest last: the runner runs a
@@ -84,85 +136,26 @@ pub enum StageError {
 }
 
 impl StageConfig {
-    /// Parse the parameters of a stage of type `type_name` (the keys of the
-    /// stage mapping other than `id`, `type` and `after`).
-    pub fn parse(type_name: &str, doc: &YamlDoc, params: Value, at: &NodePath) -> Result<StageConfig, ConfigError> {
-        match type_name {
-            "features" => Ok(StageConfig::Features(doc.deserialize(&params, at)?)),
-            "reference" => Ok(StageConfig::Reference(doc.deserialize(&params, at)?)),
-            "pid" => Ok(StageConfig::Pid(pid::PidStageParams::parse(doc, params, at)?)),
-            "kinematics" => Ok(StageConfig::Kinematics(doc.deserialize(&params, at)?)),
-            "energy" => Ok(StageConfig::Energy(doc.deserialize(&params, at)?)),
-            "driver" => Ok(StageConfig::Driver(doc.deserialize(&params, at)?)),
-            other => Err(doc.error(&at.key("type"), format!("unknown stage type `{other}`; valid types are: {}", STAGE_TYPES.join(", ")))),
-        }
-    }
-
     /// What the stage's output depends on (see [`Scope`]).
     pub fn scope(&self) -> Scope {
-        match self {
-            StageConfig::Features(_) | StageConfig::Reference(_) | StageConfig::Pid(_) | StageConfig::Kinematics(_) => Scope::Route,
-            StageConfig::Driver(_) => Scope::RouteDriverBatch,
-            StageConfig::Energy(_) => Scope::Item,
-        }
-    }
-
-    pub fn type_name(&self) -> &'static str {
-        match self {
-            StageConfig::Features(_) => "features",
-            StageConfig::Reference(_) => "reference",
-            StageConfig::Pid(_) => "pid",
-            StageConfig::Kinematics(_) => "kinematics",
-            StageConfig::Energy(_) => "energy",
-            StageConfig::Driver(_) => "driver",
-        }
+        self.stage().scope()
     }
 
     /// Parameter range problems, by key path relative to the stage.
     pub fn check(&self) -> Vec<(NodePath, String)> {
-        match self {
-            StageConfig::Features(p) => p.check(),
-            StageConfig::Reference(p) => p.check(),
-            StageConfig::Pid(p) => p.check(),
-            StageConfig::Kinematics(_) => Vec::new(),
-            StageConfig::Energy(p) => p.check(),
-            StageConfig::Driver(p) => p.check(),
-        }
+        self.stage().check()
     }
 
     pub fn reads(&self) -> Vec<ColumnSpec> {
-        match self {
-            StageConfig::Features(p) => p.reads(),
-            StageConfig::Reference(p) => p.reads(),
-            StageConfig::Pid(p) => p.reads(),
-            StageConfig::Kinematics(p) => p.reads(),
-            StageConfig::Energy(p) => p.reads(),
-            StageConfig::Driver(p) => p.reads(),
-        }
+        self.stage().reads()
     }
 
     pub fn writes(&self) -> Vec<ColumnSpec> {
-        match self {
-            StageConfig::Features(p) => p.writes(),
-            StageConfig::Reference(p) => p.writes(),
-            StageConfig::Pid(p) => p.writes(),
-            StageConfig::Kinematics(p) => p.writes(),
-            StageConfig::Energy(p) => p.writes(),
-            StageConfig::Driver(p) => p.writes(),
-        }
+        self.stage().writes()
     }
 
     pub fn run(&self, ctx: &StageContext<'_>, item: &mut ItemData) -> Result<(), StageError> {
-        match self {
-            StageConfig::Features(p) => features::run(p, ctx, item),
-            StageConfig::Reference(p) => reference::run(p, item),
-            StageConfig::Pid(p) => pid::run(p, ctx, item),
-            StageConfig::Kinematics(p) => kinematics::run(p, item),
-            StageConfig::Energy(p) => energy::run(p, ctx, item),
-            // Scope `RouteDriverBatch`: the runner calls it batched across
-            // routes (`driver::run_batched`); here only its output is checked for.
-            StageConfig::Driver(_) => item.frame(driver::PREDICTED).map(|_| ()).map_err(StageError::from),
-        }
+        self.stage().run(ctx, item)
     }
 }
 
@@ -204,15 +197,15 @@ mod tests {
         let root = crate::yaml::NodePath::root();
         for ty in STAGE_TYPES {
             let parsed = StageConfig::parse(ty, &doc, doc.get(&root).unwrap().clone(), &root).unwrap();
-            let default = match ty {
-                &"features" => StageConfig::Features(Default::default()),
-                &"reference" => StageConfig::Reference(Default::default()),
-                &"pid" => StageConfig::Pid(Default::default()),
-                &"driver" => StageConfig::Driver(Default::default()),
-                &"kinematics" => StageConfig::Kinematics(Default::default()),
-                &"energy" => StageConfig::Energy(Default::default()),
-                other => panic!("stage type {other} missing here"),
+            let default = match parsed {
+                StageConfig::Features(_) => StageConfig::Features(Default::default()),
+                StageConfig::Reference(_) => StageConfig::Reference(Default::default()),
+                StageConfig::Pid(_) => StageConfig::Pid(Default::default()),
+                StageConfig::Driver(_) => StageConfig::Driver(Default::default()),
+                StageConfig::Kinematics(_) => StageConfig::Kinematics(Default::default()),
+                StageConfig::Energy(_) => StageConfig::Energy(Default::default()),
             };
+            assert_eq!(parsed.type_name(), *ty);
             assert_eq!(parsed, default, "{ty}");
         }
     }

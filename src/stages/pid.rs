@@ -37,7 +37,8 @@ pub struct PidStageParams {
 }
 
 impl PidStageParams {
-    pub fn parse(doc: &YamlDoc, params: serde_norway::Value, at: &NodePath) -> Result<Self, ConfigError> {
+    /// Parsed in two parts (see the type).
+    fn parse_parts(doc: &YamlDoc, params: serde_norway::Value, at: &NodePath) -> Result<Self, ConfigError> {
         let mut m = params.as_mapping().cloned().unwrap_or_default();
         let sample_dt_s = match m.remove("sample_dt_s") {
             None => Self::default().sample_dt_s,
@@ -60,8 +61,16 @@ pub fn lut_for(p: &PidParams) -> Arc<RequiredDistance> {
     Arc::new(RequiredDistance::build(p))
 }
 
-impl PidStageParams {
-    pub fn check(&self) -> Vec<(NodePath, String)> {
+impl super::Stage for PidStageParams {
+    fn parse(doc: &YamlDoc, params: serde_norway::Value, at: &NodePath) -> Result<Self, ConfigError> {
+        Self::parse_parts(doc, params, at)
+    }
+
+    fn scope(&self) -> super::Scope {
+        super::Scope::Route
+    }
+
+    fn check(&self) -> Vec<(NodePath, String)> {
         let mut e: Vec<(NodePath, String)> = self.pid.check().into_iter().map(|(k, m)| (NodePath::root().key(k), m)).collect();
         if !(self.sample_dt_s.is_finite() && self.sample_dt_s >= self.pid.h_s && self.sample_dt_s <= 10.0) {
             e.push((NodePath::root().key("sample_dt_s"), format!("expected h_s ≤ sample_dt_s ≤ 10 s, found {}", self.sample_dt_s)));
@@ -69,7 +78,7 @@ impl PidStageParams {
         e
     }
 
-    pub fn reads(&self) -> Vec<ColumnSpec> {
+    fn reads(&self) -> Vec<ColumnSpec> {
         vec![
             ColumnSpec::f64(GRID, "v_track_mps", "m/s"),
             ColumnSpec::new(GRID, "limit_type", DType::I64, "1-3"),
@@ -77,7 +86,7 @@ impl PidStageParams {
         ]
     }
 
-    pub fn writes(&self) -> Vec<ColumnSpec> {
+    fn writes(&self) -> Vec<ColumnSpec> {
         vec![
             ColumnSpec::f64(GRID, "time_s", "s"),
             ColumnSpec::f64(GRID, "v_pid_mps", "m/s"),
@@ -89,6 +98,10 @@ impl PidStageParams {
             ColumnSpec::f64(PID_FRAME, "distance_sim_m", "m"),
             ColumnSpec::f64(PID_FRAME, "grade", "rise/run"),
         ]
+    }
+
+    fn run(&self, ctx: &super::StageContext<'_>, item: &mut ItemData) -> Result<(), StageError> {
+        run(self, ctx, item)
     }
 }
 

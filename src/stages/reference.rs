@@ -73,8 +73,20 @@ pub fn reference(p: &ReferenceParams, x: &RefInput<'_>) -> (Vec<f64>, Vec<i64>, 
     (v_ref, ty, track)
 }
 
-impl ReferenceParams {
-    pub fn check(&self) -> Vec<(NodePath, String)> {
+impl super::Stage for ReferenceParams {
+    fn parse(
+        doc: &crate::yaml::YamlDoc,
+        params: serde_norway::Value,
+        at: &crate::yaml::NodePath,
+    ) -> Result<Self, crate::yaml::ConfigError> {
+        doc.deserialize(&params, at)
+    }
+
+    fn scope(&self) -> super::Scope {
+        super::Scope::Route
+    }
+
+    fn check(&self) -> Vec<(NodePath, String)> {
         let r = NodePath::root();
         let mut e = Vec::new();
         if !(self.turn_angle_deg.is_finite() && (0.0..=180.0).contains(&self.turn_angle_deg)) {
@@ -86,7 +98,7 @@ impl ReferenceParams {
         e
     }
 
-    pub fn reads(&self) -> Vec<ColumnSpec> {
+    fn reads(&self) -> Vec<ColumnSpec> {
         vec![
             ColumnSpec::f64(GRID, "speed_limit_kph", "km/h"),
             ColumnSpec::f64(GRID, "edge_speed_kph", "km/h"),
@@ -99,12 +111,16 @@ impl ReferenceParams {
         ]
     }
 
-    pub fn writes(&self) -> Vec<ColumnSpec> {
+    fn writes(&self) -> Vec<ColumnSpec> {
         vec![
             ColumnSpec::f64(GRID, "v_ref_mps", "m/s"),
             ColumnSpec::new(GRID, "limit_type", DType::I64, "1-3"),
             ColumnSpec::f64(GRID, "v_track_mps", "m/s"),
         ]
+    }
+
+    fn run(&self, _: &super::StageContext<'_>, item: &mut ItemData) -> Result<(), StageError> {
+        run(self, item)
     }
 }
 
