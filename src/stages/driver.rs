@@ -89,14 +89,6 @@ impl Default for DriverParams {
 }
 
 impl super::Stage for DriverParams {
-    fn parse(
-        doc: &crate::yaml::YamlDoc,
-        params: serde_norway::Value,
-        at: &crate::yaml::NodePath,
-    ) -> Result<Self, crate::yaml::ConfigError> {
-        doc.deserialize(&params, at)
-    }
-
     fn scope(&self) -> super::Scope {
         super::Scope::RouteDriverBatch
     }

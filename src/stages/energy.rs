@@ -63,14 +63,6 @@ impl Default for EnergyParams {
 }
 
 impl super::Stage for EnergyParams {
-    fn parse(
-        doc: &crate::yaml::YamlDoc,
-        params: serde_norway::Value,
-        at: &crate::yaml::NodePath,
-    ) -> Result<Self, crate::yaml::ConfigError> {
-        doc.deserialize(&params, at)
-    }
-
     fn scope(&self) -> super::Scope {
         super::Scope::Item
     }

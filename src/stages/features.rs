@@ -79,14 +79,6 @@ impl Default for FeatureParams {
 }
 
 impl super::Stage for FeatureParams {
-    fn parse(
-        doc: &crate::yaml::YamlDoc,
-        params: serde_norway::Value,
-        at: &crate::yaml::NodePath,
-    ) -> Result<Self, crate::yaml::ConfigError> {
-        doc.deserialize(&params, at)
-    }
-
     fn scope(&self) -> super::Scope {
         super::Scope::Route
     }

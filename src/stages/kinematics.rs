@@ -37,14 +37,6 @@ impl Default for KinematicsParams {
 }
 
 impl super::Stage for KinematicsParams {
-    fn parse(
-        doc: &crate::yaml::YamlDoc,
-        params: serde_norway::Value,
-        at: &crate::yaml::NodePath,
-    ) -> Result<Self, crate::yaml::ConfigError> {
-        doc.deserialize(&params, at)
-    }
-
     fn scope(&self) -> super::Scope {
         super::Scope::Route
     }

@@ -28,16 +28,10 @@ use crate::vehicle::Vehicle;
 use crate::yaml::ConfigError;
 use crate::yaml::{NodePath, YamlDoc};
 
-/// What every stage type is: its parameters parsed from the stage's YAML
-/// mapping, its scope, their range check, the columns it reads and writes
-/// (frame, name, type, unit), and the computation. Implemented in each stage's
-/// file by its parameter type.
+/// What every stage type is: its scope, its parameters' range check, the
+/// columns it reads and writes (frame, name, type, unit), and the
+/// computation. Implemented in each stage's file by its parameter type.
 pub trait Stage {
-    /// The parameters from the keys of the stage mapping other than `id`,
-    /// `type` and `after` (unknown keys refused).
-    fn parse(doc: &YamlDoc, params: Value, at: &NodePath) -> Result<Self, ConfigError>
-    where
-        Self: Sized;
     fn scope(&self) -> Scope;
     /// Parameter range problems, by key path relative to the stage.
     fn check(&self) -> Vec<(NodePath, String)> {
@@ -49,9 +43,13 @@ pub trait Stage {
 }
 
 /// The stage types, each named once: `Variant(parameters) = "type name"`,
-/// in the order `type:` errors list them.
+/// in the order `type:` errors list them. The parameters are deserialized
+/// from the keys of the stage mapping other than `id`, `type` and `after`
+/// (unknown keys refused), or parsed by the function after `by`.
 macro_rules! stage_types {
-    ($($variant:ident($params:ty) = $name:literal),* $(,)?) => {
+    (@parse $doc:ident $params:ident $at:ident) => { $doc.deserialize(&$params, $at) };
+    (@parse $doc:ident $params:ident $at:ident $by:path) => { $by($doc, $params, $at) };
+    ($($variant:ident($params:ty) = $name:literal $(by $by:path)?),* $(,)?) => {
         /// The valid values of a stage's `type:`.
         pub const STAGE_TYPES: &[&str] = &[$($name),*];
 
@@ -65,7 +63,7 @@ macro_rules! stage_types {
             /// Parse the parameters of a stage of type `type_name`.
             pub fn parse(type_name: &str, doc: &YamlDoc, params: Value, at: &NodePath) -> Result<StageConfig, ConfigError> {
                 match type_name {
-                    $($name => Ok(StageConfig::$variant(<$params as Stage>::parse(doc, params, at)?)),)*
+                    $($name => Ok(StageConfig::$variant(stage_types!(@parse doc params at $($by)?)?)),)*
                     other => Err(doc.error(&at.key("type"), format!("unknown stage type `{other}`; valid types are: {}", STAGE_TYPES.join(", ")))),
                 }
             }
@@ -88,7 +86,7 @@ macro_rules! stage_types {
 stage_types! {
     Features(features::FeatureParams) = "features",
     Reference(reference::ReferenceParams) = "reference",
-    Pid(pid::PidStageParams) = "pid",
+    Pid(pid::PidStageParams) = "pid" by pid::PidStageParams::parse,
     Driver(driver::DriverParams) = "driver",
     Kinematics(kinematics::KinematicsParams) = "kinematics",
     Energy(energy::EnergyParams) = "energy",

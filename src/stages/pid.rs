@@ -38,7 +38,7 @@ pub struct PidStageParams {
 
 impl PidStageParams {
     /// Parsed in two parts (see the type).
-    fn parse_parts(doc: &YamlDoc, params: serde_norway::Value, at: &NodePath) -> Result<Self, ConfigError> {
+    pub fn parse(doc: &YamlDoc, params: serde_norway::Value, at: &NodePath) -> Result<Self, ConfigError> {
         let mut m = params.as_mapping().cloned().unwrap_or_default();
         let sample_dt_s = match m.remove("sample_dt_s") {
             None => Self::default().sample_dt_s,
@@ -62,10 +62,6 @@ pub fn lut_for(p: &PidParams) -> Arc<RequiredDistance> {
 }
 
 impl super::Stage for PidStageParams {
-    fn parse(doc: &YamlDoc, params: serde_norway::Value, at: &NodePath) -> Result<Self, ConfigError> {
-        Self::parse_parts(doc, params, at)
-    }
-
     fn scope(&self) -> super::Scope {
         super::Scope::Route
     }

@@ -74,14 +74,6 @@ pub fn reference(p: &ReferenceParams, x: &RefInput<'_>) -> (Vec<f64>, Vec<i64>, 
 }
 
 impl super::Stage for ReferenceParams {
-    fn parse(
-        doc: &crate::yaml::YamlDoc,
-        params: serde_norway::Value,
-        at: &crate::yaml::NodePath,
-    ) -> Result<Self, crate::yaml::ConfigError> {
-        doc.deserialize(&params, at)
-    }
-
     fn scope(&self) -> super::Scope {
         super::Scope::Route
     }
