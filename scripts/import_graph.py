@@ -17,7 +17,7 @@ ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "src")
 
 # Lowest first: a module may import from its own layer or below.
 LAYERS = [
-    ["yaml", "digest", "frames", "vehicle", "valhalla"],
+    ["yaml", "digest", "files", "frames", "vehicle", "valhalla"],
     ["features", "dynamics", "driver", "output"],
     ["stages", "sources", "services"],
     ["config", "resources", "pipeline", "training"],

@@ -12,6 +12,7 @@ pub mod digest;
 pub mod driver;
 pub mod dynamics;
 pub mod features;
+pub mod files;
 pub mod frames;
 pub mod output;
 pub mod pipeline;

@@ -140,7 +140,7 @@ impl RequiredDistance {
         }
         let t = Self::build(p);
         let bytes = t.to_bytes(&key);
-        let written = crate::output::write_atomic(&path, |f| {
+        let written = crate::files::write_atomic(&path, |f| {
             use std::io::Write;
             f.write_all(&bytes).map_err(|source| crate::output::OutputError::Io { path: path.clone(), source })
         });

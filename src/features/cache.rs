@@ -17,7 +17,8 @@ use polars::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::digest::sha256_hex;
-use crate::output::{write_atomic, OutputError};
+use crate::files::write_atomic;
+use crate::output::OutputError;
 
 /// Bump when the feature columns or their derivation change.
 pub const FEATURE_SCHEMA: &str = "features-v1";

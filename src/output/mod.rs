@@ -10,7 +10,7 @@ pub mod manifest;
 pub mod recording;
 pub mod trajectories;
 
-use std::fs::{self, File};
+use std::fs::File;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
@@ -28,26 +28,12 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> OutputError + '_ {
     move |source| OutputError::Io { path: path.to_path_buf(), source }
 }
 
-/// Write `bytes` to `path` atomically (temp file in the same dir + rename).
-pub fn write_atomic(path: &Path, write: impl FnOnce(&mut File) -> Result<(), OutputError>) -> Result<(), OutputError> {
-    let dir = path.parent().unwrap_or(Path::new("."));
-    fs::create_dir_all(dir).map_err(io(dir))?;
-    let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("out");
-    // Unique per process and call, so two workers never share a temp file.
-    static SEQ: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
-    let seq = SEQ.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-    let tmp = dir.join(format!(".{name}.{}.{seq}.tmp", std::process::id()));
-    let result = (|| {
-        let mut f = File::create(&tmp).map_err(io(&tmp))?;
-        write(&mut f)?;
-        f.flush().map_err(io(&tmp))?;
-        f.sync_all().map_err(io(&tmp))?;
-        fs::rename(&tmp, path).map_err(io(path))
-    })();
-    if result.is_err() {
-        let _ = fs::remove_file(&tmp);
+pub use crate::files::write_atomic;
+
+impl From<crate::files::FileError> for OutputError {
+    fn from(e: crate::files::FileError) -> OutputError {
+        OutputError::Io { path: e.path, source: e.source }
     }
-    result
 }
 
 /// Write a DataFrame as Parquet (zstd) atomically.
