@@ -127,13 +127,13 @@ impl FeatureProvider for Services {
                 tracing::warn!("cache entry {key} lacks grid columns; recomputing");
             }
         }
-        let mut client = svc.client().map_err(StageError::Invalid)?;
+        let mut client = svc.client().map_err(|e| StageError::Invalid(e.to_string()))?;
         let g = loop {
             match fetch(p, svc, &client, pts) {
                 Ok(g) => break g,
                 Err((e, true)) if svc.recover(&client) => {
                     tracing::warn!("refetching a route after the Valhalla failure: {e}");
-                    client = svc.client().map_err(StageError::Invalid)?;
+                    client = svc.client().map_err(|e| StageError::Invalid(e.to_string()))?;
                 }
                 Err((e, _)) => return Err(e),
             }

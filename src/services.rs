@@ -19,7 +19,7 @@ pub struct Services {
 
 pub struct ValhallaService {
     pub spec: ValhallaSpec,
-    state: Mutex<Option<Result<(Arc<Client>, Option<ManagedServer>), String>>>,
+    state: Mutex<Option<Result<(Arc<Client>, Option<ManagedServer>), ServiceError>>>,
     restarts: AtomicU32,
     /// Requests of clients replaced after a restart.
     retired_requests: std::sync::atomic::AtomicU64,
@@ -61,6 +61,20 @@ impl Services {
     }
 }
 
+/// The Valhalla this run talks to could not be reached or started (kept,
+/// and cloned to every item that asks, so it is reported without retrying).
+#[derive(Clone, Debug, thiserror::Error)]
+pub enum ServiceError {
+    #[error("no tiles in {0} (build them with `bev-batch valhalla build` or `just tiles`)")]
+    NoTiles(PathBuf),
+    /// Starting the local server failed.
+    #[error("{0}")]
+    Start(String),
+    /// The HTTP client could not be made for the URL.
+    #[error("{0}")]
+    Client(String),
+}
+
 impl ValhallaService {
     pub fn dataset(&self) -> &str {
         &self.spec.dataset
@@ -68,33 +82,26 @@ impl ValhallaService {
 
     /// The shared client; starts the local server on first use. A failed
     /// start is remembered, so every item reports it without retrying.
-    pub fn client(&self) -> Result<Arc<Client>, String> {
+    pub fn client(&self) -> Result<Arc<Client>, ServiceError> {
         let mut st = self.state.lock().unwrap_or_else(|e| e.into_inner());
-        if st.is_none() {
-            *st = Some(self.connect());
-        }
-        match st.as_ref() {
-            Some(Ok((c, _))) => Ok(c.clone()),
-            Some(Err(e)) => Err(e.clone()),
-            None => Err("unreachable".into()),
+        match st.get_or_insert_with(|| self.connect()) {
+            Ok((c, _)) => Ok(c.clone()),
+            Err(e) => Err(e.clone()),
         }
     }
 
-    fn connect(&self) -> Result<(Arc<Client>, Option<ManagedServer>), String> {
+    fn connect(&self) -> Result<(Arc<Client>, Option<ManagedServer>), ServiceError> {
+        let client = |u: &str| Client::new(u, self.spec.client.clone()).map_err(|e| ServiceError::Client(e.to_string()));
         match &self.spec.target {
-            ValhallaTarget::Url(u) => {
-                let c = Client::new(u, self.spec.client.clone()).map_err(|e| e.to_string())?;
-                Ok((Arc::new(c), None))
-            }
+            ValhallaTarget::Url(u) => Ok((Arc::new(client(u)?), None)),
             ValhallaTarget::Tiles { dir, dem } => {
                 if !dir.join("tiles").is_dir() {
-                    return Err(format!("no tiles in {} (build them with `bev-batch valhalla build` or `just tiles`)", dir.display()));
+                    return Err(ServiceError::NoTiles(dir.clone()));
                 }
                 let srv =
                     ManagedServer::start_with(&dir.join("tiles"), dem.as_deref(), self.spec.server_threads, self.spec.max_trace_points)
-                        .map_err(|e| e.to_string())?;
-                let c = Client::new(&srv.url, self.spec.client.clone()).map_err(|e| e.to_string())?;
-                Ok((Arc::new(c), Some(srv)))
+                        .map_err(|e| ServiceError::Start(e.to_string()))?;
+                Ok((Arc::new(client(&srv.url)?), Some(srv)))
             }
         }
     }

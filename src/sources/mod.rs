@@ -84,13 +84,13 @@ pub fn geometry(route: &RouteSpec, services: &Services) -> Result<Option<Vec<(f6
                 }
             }
             let (a, b) = (crate::valhalla::api::LatLon { lat: from.0, lon: from.1 }, crate::valhalla::api::LatLon { lat: to.0, lon: to.1 });
-            let mut client = v.client().map_err(SourceError::Route)?;
+            let mut client = v.client().map_err(|e| SourceError::Route(e.to_string()))?;
             let pts = loop {
                 match client.route(a, b) {
                     Ok(p) => break p,
                     // The server this run started may have died: restarted, retried.
                     Err(crate::valhalla::ValhallaError::Transport { .. }) if v.recover(&client) => {
-                        client = v.client().map_err(SourceError::Route)?;
+                        client = v.client().map_err(|e| SourceError::Route(e.to_string()))?;
                     }
                     Err(e) => return Err(SourceError::Route(format!("routing {from:?} → {to:?}: {e}"))),
                 }

@@ -522,7 +522,7 @@ pub fn ingest(
         .map_err(|e| IngestError::Input(e.iter().map(|e| e.to_string()).collect::<Vec<_>>().join("; ")))?;
     // Start (or reach) the server before the workers need it.
     if let Some(v) = &res.services.valhalla {
-        v.client().map_err(IngestError::Input)?;
+        v.client().map_err(|e| IngestError::Input(e.to_string()))?;
     }
     let split = splits(trips, seed);
     let bar = crate::output::progress_bar(trips.len() as u64, progress, "trips");
