@@ -57,6 +57,8 @@ pub fn free_port() -> Result<u16, ValhallaError> {
 
 /// Every server of this process still running: (pid, work dir).
 static LIVE: Mutex<Vec<(u32, PathBuf)>> = Mutex::new(Vec::new());
+/// Held from a server's spawn until it is in [`LIVE`] (see `start_with`).
+static STARTING: Mutex<()> = Mutex::new(());
 
 type SpawnRequest = (Command, mpsc::Sender<std::io::Result<Child>>);
 
@@ -119,6 +121,7 @@ fn tie_to_parent(_cmd: &mut Command) {}
 /// their work dirs: for a signal handler that is about to exit the process
 /// (nothing else is stopped or flushed). Returns how many were stopped.
 pub fn stop_all() -> usize {
+    let _starting = STARTING.lock().unwrap_or_else(|e| e.into_inner());
     let live = std::mem::take(&mut *LIVE.lock().unwrap_or_else(|e| e.into_inner()));
     for (pid, work) in &live {
         #[cfg(unix)]
@@ -168,8 +171,16 @@ impl ManagedServer {
         let log2 = log.try_clone().map_err(|source| ValhallaError::Io { what: "log".into(), source })?;
         let mut cmd = Command::new(&bin);
         cmd.arg(&cfg_path).arg(threads.max(1).to_string()).stdin(Stdio::null()).stdout(log).stderr(log2);
-        let child = spawn_tied(cmd).map_err(|source| ValhallaError::Io { what: format!("starting {}", bin.display()), source })?;
-        LIVE.lock().unwrap_or_else(|e| e.into_inner()).push((child.id(), work.clone()));
+        // The server is visible (its command line names `work`) from its
+        // exec on, a moment before `spawn` returns; a signal handler's
+        // `stop_all` waits for this block, so it never misses a server
+        // that is starting.
+        let child = {
+            let _starting = STARTING.lock().unwrap_or_else(|e| e.into_inner());
+            let child = spawn_tied(cmd).map_err(|source| ValhallaError::Io { what: format!("starting {}", bin.display()), source })?;
+            LIVE.lock().unwrap_or_else(|e| e.into_inner()).push((child.id(), work.clone()));
+            child
+        };
         let mut server = ManagedServer { child, url: format!("http://127.0.0.1:{port}"), port, work };
         server.wait_ready(Duration::from_secs(30))?;
         tracing::info!(url = %server.url, pid = server.child.id(), "valhalla started");
