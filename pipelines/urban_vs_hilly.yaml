@@ -62,3 +62,8 @@ stages:
     type: energy
     after: [kinematics_predicted]
     profile: predicted
+  # The driver's Wh/km against the PID profile's on the same route and
+  # vehicle, and the 100 m segment where the driver used the most extra.
+  - id: eco
+    type: eco
+    after: [energy, energy_predicted]

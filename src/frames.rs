@@ -161,4 +161,12 @@ pub struct EnergySummary {
     pub soc_hit_min: bool,
     /// SOC reached the upper bound somewhere.
     pub soc_hit_max: bool,
+    /// Set by an `eco` stage on the profile it judges: Wh/km above its
+    /// reference profile's, that as % of the reference's, and the segment
+    /// of largest excess (`stages::eco`). `None` otherwise.
+    pub eco_delta_wh_per_km: Option<f64>,
+    pub eco_delta_pct: Option<f64>,
+    pub eco_top_from_m: Option<f64>,
+    pub eco_top_to_m: Option<f64>,
+    pub eco_top_delta_wh: Option<f64>,
 }

@@ -4,6 +4,8 @@
 //! a failed item), `distance_km, duration_s, energy_wh, wh_per_km, regen_wh,
 //! aero_wh, rolling_wh, grade_wh, inertia_wh, aux_wh` (f64),
 //! `soc_start, soc_end, soc_min` (f64, 0–1), `soc_hit_min, soc_hit_max` (bool),
+//! `eco_delta_wh_per_km, eco_delta_pct, eco_top_from_m, eco_top_to_m,
+//! eco_top_delta_wh` (f64, null unless an `eco` stage judged the profile),
 //! `status` (`ok` | `failed`), `error` (str, null when ok).
 
 use polars::prelude::*;
@@ -26,6 +28,7 @@ pub fn to_frame(rows: &[AggregateRow]) -> PolarsResult<DataFrame> {
     let s = |f: fn(&AggregateRow) -> Option<String>| -> Vec<Option<String>> { rows.iter().map(f).collect() };
     let num = |f: fn(&EnergySummary) -> f64| -> Vec<Option<f64>> { rows.iter().map(|r| r.summary.as_ref().map(f)).collect() };
     let flag = |f: fn(&EnergySummary) -> bool| -> Vec<Option<bool>> { rows.iter().map(|r| r.summary.as_ref().map(f)).collect() };
+    let opt = |f: fn(&EnergySummary) -> Option<f64>| -> Vec<Option<f64>> { rows.iter().map(|r| r.summary.as_ref().and_then(f)).collect() };
     let columns = vec![
         Column::new("route_id".into(), s(|r| Some(r.route_id.clone()))),
         Column::new("driver_id".into(), s(|r| Some(r.driver_id.clone()))),
@@ -46,6 +49,11 @@ pub fn to_frame(rows: &[AggregateRow]) -> PolarsResult<DataFrame> {
         Column::new("soc_min".into(), num(|x| x.soc_min)),
         Column::new("soc_hit_min".into(), flag(|x| x.soc_hit_min)),
         Column::new("soc_hit_max".into(), flag(|x| x.soc_hit_max)),
+        Column::new("eco_delta_wh_per_km".into(), opt(|x| x.eco_delta_wh_per_km)),
+        Column::new("eco_delta_pct".into(), opt(|x| x.eco_delta_pct)),
+        Column::new("eco_top_from_m".into(), opt(|x| x.eco_top_from_m)),
+        Column::new("eco_top_to_m".into(), opt(|x| x.eco_top_to_m)),
+        Column::new("eco_top_delta_wh".into(), opt(|x| x.eco_top_delta_wh)),
         Column::new("status".into(), s(|r| Some(if r.error.is_some() { "failed" } else { "ok" }.to_string()))),
         Column::new("error".into(), s(|r| r.error.clone())),
     ];
@@ -90,6 +98,11 @@ pub fn from_frame(df: &DataFrame) -> Result<Vec<AggregateRow>, String> {
     .map(|n| nums(n))
     .collect::<Result<_, _>>()?;
     let (hit_min, hit_max) = (flags("soc_hit_min")?, flags("soc_hit_max")?);
+    // Absent in tables written before the eco columns existed: nulls.
+    let eco: Vec<Vec<Option<f64>>> = ["eco_delta_wh_per_km", "eco_delta_pct", "eco_top_from_m", "eco_top_to_m", "eco_top_delta_wh"]
+        .iter()
+        .map(|n| if df.column(n).is_ok() { nums(n) } else { Ok(vec![None; df.height()]) })
+        .collect::<Result<_, _>>()?;
     let mut rows = Vec::with_capacity(df.height());
     for i in 0..df.height() {
         let id = |v: &[Option<String>], n: &str| v[i].clone().ok_or_else(|| format!("row {i}: `{n}` is null"));
@@ -112,6 +125,11 @@ pub fn from_frame(df: &DataFrame) -> Result<Vec<AggregateRow>, String> {
                     soc_min: g(12, "soc_min")?,
                     soc_hit_min: hit_min[i].ok_or_else(|| format!("row {i}: `soc_hit_min` is null"))?,
                     soc_hit_max: hit_max[i].ok_or_else(|| format!("row {i}: `soc_hit_max` is null"))?,
+                    eco_delta_wh_per_km: eco[0][i],
+                    eco_delta_pct: eco[1][i],
+                    eco_top_from_m: eco[2][i],
+                    eco_top_to_m: eco[3][i],
+                    eco_top_delta_wh: eco[4][i],
                 })
             }
             _ => None,

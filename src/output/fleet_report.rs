@@ -36,6 +36,9 @@ struct Row {
     wh_per_km: Option<f64>,
     soc_end: Option<f64>,
     error: Option<String>,
+    /// Wh/km above the reference profile's, and as %, when an `eco` stage judged this row.
+    eco_wh_per_km: Option<f64>,
+    eco_pct: Option<f64>,
 }
 
 fn strs(df: &DataFrame, c: &str) -> PolarsResult<Vec<Option<String>>> {
@@ -53,6 +56,9 @@ fn rows(df: &DataFrame) -> PolarsResult<Vec<Row>> {
         (strs(df, "route_id")?, strs(df, "driver_id")?, strs(df, "vehicle_id")?, strs(df, "profile")?, strs(df, "error")?);
     let (km, wh, soc) = (f64s(df, "distance_km")?, f64s(df, "wh_per_km")?, f64s(df, "soc_end")?);
     let (dur, en) = (f64s(df, "duration_s")?, f64s(df, "energy_wh")?);
+    // Absent in tables written before the eco columns existed.
+    let opt = |c: &str| if df.column(c).is_ok() { f64s(df, c) } else { Ok(vec![None; df.height()]) };
+    let (eco_wpk, eco_pct) = (opt("eco_delta_wh_per_km")?, opt("eco_delta_pct")?);
     Ok((0..df.height())
         .map(|i| Row {
             route: r[i].clone().unwrap_or_default(),
@@ -65,8 +71,17 @@ fn rows(df: &DataFrame) -> PolarsResult<Vec<Row>> {
             wh_per_km: wh[i],
             soc_end: soc[i],
             error: e[i].clone(),
+            eco_wh_per_km: eco_wpk[i],
+            eco_pct: eco_pct[i],
         })
         .collect())
+}
+
+/// The eco-delta groups, most energy above the reference first.
+fn eco_ranked(m: &Model) -> Vec<(&String, &Eco)> {
+    let mut v: Vec<(&String, &Eco)> = m.eco.iter().map(|(k, e)| (k, e)).collect();
+    v.sort_by(|a, b| (b.1.pct / b.1.items.max(1) as f64).total_cmp(&(a.1.pct / a.1.items.max(1) as f64)));
+    v
 }
 
 fn esc(s: &str) -> String {
@@ -192,6 +207,18 @@ struct Model {
     /// The first [`MAX_LISTED`] rows, and how many there are.
     rows: Vec<Row>,
     rows_total: usize,
+    /// Per driver / profile judged by an `eco` stage: items, summed Wh/km
+    /// and % above the reference, and the item of largest excess.
+    eco: Vec<(String, Eco)>,
+}
+
+#[derive(Default)]
+struct Eco {
+    items: usize,
+    wh_per_km: f64,
+    pct: f64,
+    /// (%, route, vehicle) of the largest excess.
+    worst: Option<(f64, String, String)>,
 }
 
 /// Rows read per batch.
@@ -232,6 +259,7 @@ fn model(dir: &Path) -> Result<Model, OutputError> {
         failed_total: 0,
         rows: Vec::new(),
         rows_total: 0,
+        eco: Vec::new(),
     };
     let mut by_driver: Vec<(String, Stats)> = Vec::new();
     let mut by_vehicle: Vec<(String, Stats)> = Vec::new();
@@ -264,6 +292,23 @@ impl Model {
         self.rows_total += 1;
         if self.rows.len() < MAX_LISTED {
             self.rows.push(r.clone());
+        }
+        if let (Some(wpk), Some(pct)) = (r.eco_wh_per_km, r.eco_pct) {
+            let key = format!("{} / {}", r.driver, r.profile);
+            let i = match self.eco.iter().position(|(k, _)| *k == key) {
+                Some(i) => i,
+                None => {
+                    self.eco.push((key, Eco::default()));
+                    self.eco.len() - 1
+                }
+            };
+            let e = &mut self.eco[i].1;
+            e.items += 1;
+            e.wh_per_km += wpk;
+            e.pct += pct;
+            if e.worst.as_ref().is_none_or(|w| pct > w.0) {
+                e.worst = Some((pct, r.route.clone(), r.vehicle.clone()));
+            }
         }
         if r.error.is_some() {
             self.failed_total += 1;
@@ -377,6 +422,22 @@ fn html(m: &Model, dir: &Path) -> String {
         s.push_str("</table>");
     }
     s.push_str(&more(m.routes_total, "routes"));
+    if !m.eco.is_empty() {
+        s.push_str("<h2>Eco-delta (against the reference profile)</h2><table><tr><th class=\"l\">driver / profile</th><th>items</th><th>Wh/km above, mean</th><th>% above, mean</th><th class=\"l\">largest excess</th></tr>");
+        for (k, e) in eco_ranked(m) {
+            let n = e.items.max(1) as f64;
+            let worst = e.worst.as_ref().map_or(String::new(), |(p, r, v)| format!("{p:+.1} % on {} ({})", esc(r), esc(v)));
+            let _ = write!(
+                s,
+                "<tr><td class=\"l\">{}</td><td>{}</td><td>{:+.1}</td><td>{:+.1} %</td><td class=\"l\">{worst}</td></tr>",
+                esc(k),
+                e.items,
+                e.wh_per_km / n,
+                e.pct / n
+            );
+        }
+        s.push_str("</table>");
+    }
     let failed = &m.failed;
     if !failed.is_empty() {
         s.push_str("<h2>Failed items</h2><table><tr><th class=\"l\">route</th><th class=\"l\">driver</th><th class=\"l\">vehicle</th><th class=\"l\">error</th></tr>");
@@ -461,6 +522,14 @@ fn markdown(m: &Model, dir: &Path) -> String {
     }
     if m.routes_total > MAX_LISTED {
         let _ = writeln!(s, "\nFirst {MAX_LISTED} of {} routes; all of them are in `aggregates.parquet`.", m.routes_total);
+    }
+    if !m.eco.is_empty() {
+        s.push_str("\n## Eco-delta (against the reference profile)\n\n| driver / profile | items | Wh/km above, mean | % above, mean | largest excess |\n|---|---|---|---|---|\n");
+        for (k, e) in eco_ranked(m) {
+            let n = e.items.max(1) as f64;
+            let worst = e.worst.as_ref().map_or(String::new(), |(p, r, v)| format!("{p:+.1} % on {r} ({v})"));
+            let _ = writeln!(s, "| {k} | {} | {:+.1} | {:+.1} % | {worst} |", e.items, e.wh_per_km / n, e.pct / n);
+        }
     }
     let failed = &m.failed;
     if !failed.is_empty() {

@@ -93,9 +93,11 @@ fn columns(item: &ItemData) -> BTreeSet<(String, Option<DType>)> {
     item.frames.iter().flat_map(|(f, df)| df.columns().iter().map(move |c| (format!("{f}.{}", c.name()), dtype_of(c.dtype())))).collect()
 }
 
-/// Only the declared columns of `item` (frames without a declared column dropped).
+/// Only the declared columns of `item` (frames without a declared column
+/// dropped), with its summaries.
 fn only(item: &ItemData, reads: &[ColumnSpec]) -> ItemData {
-    let mut out = ItemData::default();
+    // The energy stages' summaries are rows, not columns: kept.
+    let mut out = ItemData { summaries: item.summaries.clone(), ..Default::default() };
     for (f, df) in &item.frames {
         let names: Vec<&str> = reads.iter().filter(|c| &c.frame == f).map(|c| c.name).collect();
         if !names.is_empty() {
@@ -199,6 +201,7 @@ fn every_stage_writes_what_it_declares_and_reads_only_what_it_declares() {
     let driver = stage("runtime: native", "driver");
     let kin_pred = stage("profile: predicted", "kinematics");
     let energy_pred = stage("profile: predicted", "energy");
+    let eco = stage("{}", "eco");
     let env = Env::new(&pid);
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
     let model = DriverModel::load_with(&root.join("models/generic.onnx"), 1, Runtime::Native).unwrap();
@@ -207,7 +210,7 @@ fn every_stage_writes_what_it_declares_and_reads_only_what_it_declares() {
     let pts: Vec<(f64, f64)> = (0..10).map(|i| (60.17 + i as f64 * 8e-4, 24.94)).collect();
     item.frames.insert(ROUTE_FRAME.into(), crate::sources::route_frame(&pts).unwrap());
     // Each stage's output is the next one's input, as in the demo pipeline.
-    for s in [&features, &reference, &pid, &kin_pid, &energy_pid, &driver, &kin_pred, &energy_pred] {
+    for s in [&features, &reference, &pid, &kin_pid, &energy_pid, &driver, &kin_pred, &energy_pred, &eco] {
         let out = conforms(s, &env, &model, &item);
         // Carry everything forward (the checks ran on the stripped item).
         let mut next = item.clone();
@@ -228,4 +231,5 @@ fn every_stage_writes_what_it_declares_and_reads_only_what_it_declares() {
     }
     assert!(item.frame(GRID).unwrap().height() == LEN_M + 1);
     assert!(item.summaries.contains_key("pid") && item.summaries.contains_key("predicted"));
+    assert!(item.summaries["predicted"].eco_delta_wh_per_km.is_some() && item.summaries["pid"].eco_delta_wh_per_km.is_none());
 }

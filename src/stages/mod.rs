@@ -10,6 +10,7 @@
 //! `conformance` runs each stage on a fixture against its declarations.
 
 pub mod driver;
+pub mod eco;
 pub mod energy;
 pub mod features;
 pub mod kinematics;
@@ -90,6 +91,7 @@ stage_types! {
     Driver(driver::DriverParams) = "driver",
     Kinematics(kinematics::KinematicsParams) = "kinematics",
     Energy(energy::EnergyParams) = "energy",
+    Eco(eco::EcoParams) = "eco",
 }
 
 /// What a stage's output is shared by, finest last: the runner runs a
@@ -202,6 +204,7 @@ mod tests {
                 StageConfig::Driver(_) => StageConfig::Driver(Default::default()),
                 StageConfig::Kinematics(_) => StageConfig::Kinematics(Default::default()),
                 StageConfig::Energy(_) => StageConfig::Energy(Default::default()),
+                StageConfig::Eco(_) => StageConfig::Eco(Default::default()),
             };
             assert_eq!(parsed.type_name(), *ty);
             assert_eq!(parsed, default, "{ty}");

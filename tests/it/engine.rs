@@ -41,6 +41,11 @@ const AGG_COLUMNS: &[&str] = &[
     "soc_min",
     "soc_hit_min",
     "soc_hit_max",
+    "eco_delta_wh_per_km",
+    "eco_delta_pct",
+    "eco_top_from_m",
+    "eco_top_to_m",
+    "eco_top_delta_wh",
     "status",
     "error",
 ];
@@ -209,7 +214,7 @@ fn cli_validate_names_the_line_and_plan_shows_the_dag() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
         err.contains("02_unknown_stage_type.yaml:8:11:")
-            && err.contains("valid types are: features, reference, pid, driver, kinematics, energy"),
+            && err.contains("valid types are: features, reference, pid, driver, kinematics, energy, eco"),
         "{err}"
     );
 

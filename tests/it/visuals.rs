@@ -80,6 +80,9 @@ fn the_report_summarizes_and_links_what_the_run_wrote() {
         "hilly_synthetic",
         "aggressive / predicted",
         "<svg class=\"strip\"",
+        // The demo's eco stage: each driver's predicted profile against the PID's.
+        "Eco-delta (against the reference profile)",
+        "% on ",
     ] {
         assert!(html.contains(s), "report lacks {s}");
     }
@@ -96,6 +99,7 @@ fn the_report_summarizes_and_links_what_the_run_wrote() {
     assert!(cli.status.success());
     let md = std::fs::read_to_string(dir.path().join("report.md")).unwrap();
     assert!(md.contains("| urban_helsinki |") && md.contains("## Per vehicle and profile") && md.contains("## All items"));
+    assert!(md.contains("## Eco-delta") && md.contains("| calm / predicted | 4 |"), "{md}");
     let missing = std::process::Command::new(env!("CARGO_BIN_EXE_bev-batch")).arg("report").arg(dir.path().join("nope")).output().unwrap();
     assert_eq!(missing.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&missing.stderr).contains("aggregates.parquet"));
