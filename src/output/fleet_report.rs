@@ -210,7 +210,14 @@ struct Model {
     /// Per driver / profile judged by an `eco` stage: items, summed Wh/km
     /// and % above the reference, and the item of largest excess.
     eco: Vec<(String, Eco)>,
+    /// The route being read (its eco rows so far), and the [`ECO_ROUTES`]
+    /// routes of most energy above the reference, by mean %.
+    eco_route: Option<(String, Eco)>,
+    eco_routes: Vec<(String, Eco)>,
 }
+
+/// Routes listed in the report's eco-delta ranking (a fleet has too many to list all).
+const ECO_ROUTES: usize = 20;
 
 #[derive(Default)]
 struct Eco {
@@ -219,6 +226,12 @@ struct Eco {
     pct: f64,
     /// (%, route, vehicle) of the largest excess.
     worst: Option<(f64, String, String)>,
+}
+
+impl Eco {
+    fn mean_pct(&self) -> f64 {
+        self.pct / self.items.max(1) as f64
+    }
 }
 
 /// Rows read per batch.
@@ -260,6 +273,8 @@ fn model(dir: &Path) -> Result<Model, OutputError> {
         rows: Vec::new(),
         rows_total: 0,
         eco: Vec::new(),
+        eco_route: None,
+        eco_routes: Vec::new(),
     };
     let mut by_driver: Vec<(String, Stats)> = Vec::new();
     let mut by_vehicle: Vec<(String, Stats)> = Vec::new();
@@ -271,12 +286,22 @@ fn model(dir: &Path) -> Result<Model, OutputError> {
             model.add(r, &mut by_driver, &mut by_vehicle, &mut last_route);
         }
     }
+    model.close_eco_route();
     model.by = vec![("driver", by_driver), ("vehicle", by_vehicle)];
     model.by.iter_mut().for_each(|(_, g)| g.retain(|(_, st)| st.n > 0));
     Ok(model)
 }
 
 impl Model {
+    /// The route read so far into the ranking (kept to the top [`ECO_ROUTES`]).
+    fn close_eco_route(&mut self) {
+        if let Some((route, e)) = self.eco_route.take() {
+            self.eco_routes.push((route, e));
+            self.eco_routes.sort_by(|a, b| b.1.mean_pct().total_cmp(&a.1.mean_pct()));
+            self.eco_routes.truncate(ECO_ROUTES);
+        }
+    }
+
     fn add(
         &mut self,
         r: Row,
@@ -302,12 +327,18 @@ impl Model {
                     self.eco.len() - 1
                 }
             };
-            let e = &mut self.eco[i].1;
-            e.items += 1;
-            e.wh_per_km += wpk;
-            e.pct += pct;
-            if e.worst.as_ref().is_none_or(|w| pct > w.0) {
-                e.worst = Some((pct, r.route.clone(), r.vehicle.clone()));
+            if self.eco_route.as_ref().is_none_or(|(route, _)| *route != r.route) {
+                self.close_eco_route();
+                self.eco_route = Some((r.route.clone(), Eco::default()));
+            }
+            let route = &mut self.eco_route.as_mut().expect("just set").1;
+            for e in [&mut self.eco[i].1, route] {
+                e.items += 1;
+                e.wh_per_km += wpk;
+                e.pct += pct;
+                if e.worst.as_ref().is_none_or(|w| pct > w.0) {
+                    e.worst = Some((pct, r.route.clone(), r.vehicle.clone()));
+                }
             }
         }
         if r.error.is_some() {
@@ -437,6 +468,19 @@ fn html(m: &Model, dir: &Path) -> String {
             );
         }
         s.push_str("</table>");
+        let _ = write!(s, "<h3>Routes with the most energy above the reference (first {})</h3><table><tr><th class=\"l\">route</th><th>items</th><th>Wh/km above, mean</th><th>% above, mean</th></tr>", m.eco_routes.len());
+        for (route, e) in &m.eco_routes {
+            let n = e.items.max(1) as f64;
+            let _ = write!(
+                s,
+                "<tr><td class=\"l\">{}</td><td>{}</td><td>{:+.1}</td><td>{:+.1} %</td></tr>",
+                esc(route),
+                e.items,
+                e.wh_per_km / n,
+                e.pct / n
+            );
+        }
+        s.push_str("</table>");
     }
     let failed = &m.failed;
     if !failed.is_empty() {
@@ -529,6 +573,11 @@ fn markdown(m: &Model, dir: &Path) -> String {
             let n = e.items.max(1) as f64;
             let worst = e.worst.as_ref().map_or(String::new(), |(p, r, v)| format!("{p:+.1} % on {r} ({v})"));
             let _ = writeln!(s, "| {k} | {} | {:+.1} | {:+.1} % | {worst} |", e.items, e.wh_per_km / n, e.pct / n);
+        }
+        let _ = write!(s, "\n### Routes with the most energy above the reference (first {})\n\n| route | items | Wh/km above, mean | % above, mean |\n|---|---|---|---|\n", m.eco_routes.len());
+        for (route, e) in &m.eco_routes {
+            let n = e.items.max(1) as f64;
+            let _ = writeln!(s, "| {route} | {} | {:+.1} | {:+.1} % |", e.items, e.wh_per_km / n, e.pct / n);
         }
     }
     let failed = &m.failed;
