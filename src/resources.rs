@@ -16,11 +16,10 @@ use polars::prelude::DataFrame;
 use crate::config::Pipeline;
 use crate::driver::{DriverError, DriverModel};
 use crate::dynamics::lut::{RequiredDistance, Tables};
-use crate::features::cache;
 use crate::features::grid::{self, Grid};
 use crate::services::{Services, ValhallaService};
 use crate::stages::driver::StopsMode;
-use crate::stages::features::{cache_key, to_frame, Elevation, FeatureParams, FeatureProvider, GRID_COLUMNS};
+use crate::stages::features::{cache_entry, to_frame, Elevation, FeatureParams, FeatureProvider, GRID_COLUMNS};
 use crate::stages::{StageConfig, StageContext, StageError};
 use crate::valhalla::Client;
 use crate::vehicle::Vehicle;
@@ -118,7 +117,8 @@ pub fn load_models(p: &Pipeline, intra_threads: usize) -> Result<Vec<Option<Arc<
 impl FeatureProvider for Services {
     fn grid(&self, p: &FeatureParams, pts: &[(f64, f64)]) -> Result<DataFrame, StageError> {
         let svc = self.valhalla.as_ref().ok_or_else(|| StageError::Invalid("no `valhalla:` section".into()))?;
-        let key = cache_key(p, svc.dataset(), pts);
+        let k = cache_entry(p, svc.dataset(), pts);
+        let key = k.key();
         if !self.refresh {
             if let Some(df) = self.cache.get(&key) {
                 if df.height() > 0 && GRID_COLUMNS.iter().all(|(n, _, _)| df.column(n).is_ok()) {
@@ -127,19 +127,8 @@ impl FeatureProvider for Services {
                 tracing::warn!("cache entry {key} lacks grid columns; recomputing");
             }
         }
-        let mut client = svc.client().map_err(|e| StageError::Invalid(e.to_string()))?;
-        let g = loop {
-            match fetch(p, svc, &client, pts) {
-                Ok(g) => break g,
-                Err((e, true)) if svc.recover(&client) => {
-                    tracing::warn!("refetching a route after the Valhalla failure: {e}");
-                    client = svc.client().map_err(|e| StageError::Invalid(e.to_string()))?;
-                }
-                Err((e, _)) => return Err(e),
-            }
-        };
+        let g = svc.with_client(|client| fetch(p, svc, client, pts), |e| StageError::Invalid(e.to_string()))?;
         let mut df = to_frame(g).map_err(|e| StageError::Invalid(e.to_string()))?;
-        let k = cache::EntryKey::new("features", svc.dataset(), &p.key_params(), pts);
         let hint = format!("{} points from ({:.6}, {:.6})", pts.len(), pts[0].0, pts[0].1);
         self.cache.put(&k, &hint, &mut df).map_err(|e| StageError::Invalid(e.to_string()))?;
         Ok(df)

@@ -106,6 +106,28 @@ impl ValhallaService {
         }
     }
 
+    /// `call` with the shared client; after a transport failure (`call`
+    /// says which failures are: `(error, true)`) on a server this run
+    /// started and that has died, the server is restarted ([`Self::recover`])
+    /// and `call` made again. The one retry loop of every Valhalla request.
+    pub fn with_client<T, E: std::fmt::Display>(
+        &self,
+        mut call: impl FnMut(&Client) -> Result<T, (E, bool)>,
+        service: impl Fn(ServiceError) -> E,
+    ) -> Result<T, E> {
+        let mut client = self.client().map_err(&service)?;
+        loop {
+            match call(&client) {
+                Ok(t) => return Ok(t),
+                Err((e, true)) if self.recover(&client) => {
+                    tracing::warn!("retrying after the Valhalla failure: {e}");
+                    client = self.client().map_err(&service)?;
+                }
+                Err((e, _)) => return Err(e),
+            }
+        }
+    }
+
     pub fn requests(&self) -> u64 {
         let st = self.state.lock().unwrap_or_else(|e| e.into_inner());
         let retired = self.retired_requests.load(Ordering::Relaxed);

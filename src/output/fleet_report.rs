@@ -80,7 +80,7 @@ fn rows(df: &DataFrame) -> PolarsResult<Vec<Row>> {
 /// The eco-delta groups, most energy above the reference first.
 fn eco_ranked(m: &Model) -> Vec<(&String, &Eco)> {
     let mut v: Vec<(&String, &Eco)> = m.eco.iter().map(|(k, e)| (k, e)).collect();
-    v.sort_by(|a, b| (b.1.pct / b.1.items.max(1) as f64).total_cmp(&(a.1.pct / a.1.items.max(1) as f64)));
+    v.sort_by(|a, b| b.1.mean_pct().total_cmp(&a.1.mean_pct()));
     v
 }
 

@@ -84,17 +84,16 @@ pub fn geometry(route: &RouteSpec, services: &Services) -> Result<Option<Vec<(f6
                 }
             }
             let (a, b) = (crate::valhalla::api::LatLon { lat: from.0, lon: from.1 }, crate::valhalla::api::LatLon { lat: to.0, lon: to.1 });
-            let mut client = v.client().map_err(|e| SourceError::Route(e.to_string()))?;
-            let pts = loop {
-                match client.route(a, b) {
-                    Ok(p) => break p,
-                    // The server this run started may have died: restarted, retried.
-                    Err(crate::valhalla::ValhallaError::Transport { .. }) if v.recover(&client) => {
-                        client = v.client().map_err(|e| SourceError::Route(e.to_string()))?;
-                    }
-                    Err(e) => return Err(SourceError::Route(format!("routing {from:?} → {to:?}: {e}"))),
-                }
-            };
+            // The server this run started may have died: restarted, retried.
+            let pts = v.with_client(
+                |client| {
+                    client.route(a, b).map_err(|e| {
+                        let transport = matches!(e, crate::valhalla::ValhallaError::Transport { .. });
+                        (SourceError::Route(format!("routing {from:?} → {to:?}: {e}")), transport)
+                    })
+                },
+                |e| SourceError::Route(e.to_string()),
+            )?;
             let mut df = route_frame(&pts).map_err(|e| SourceError::Route(e.to_string()))?;
             let k = cache::EntryKey::new("route", v.dataset(), "auto", &[*from, *to]);
             services.cache.put(&k, &route.id, &mut df).map_err(|e| SourceError::Route(e.to_string()))?;

@@ -113,7 +113,12 @@ pub fn run(p: &EcoParams, item: &mut ItemData) -> Result<(), StageError> {
     // integration only (a few metres in a kilometre).
     let len = len.max(len_r);
     let segs = segments(len, p.segment_m);
-    let used = |d: &[f64], e: &[f64]| -> Vec<f64> { segs.iter().map(|&(a, b)| at(d, e, b) - at(d, e, a)).collect() };
+    // The cumulative energy at each segment boundary, once; a segment's use
+    // is the difference of its two ends.
+    let used = |d: &[f64], e: &[f64]| -> Vec<f64> {
+        let ends: Vec<f64> = std::iter::once(0.0).chain(segs.iter().map(|s| s.1)).map(|x| at(d, e, x)).collect();
+        ends.windows(2).map(|w| w[1] - w[0]).collect()
+    };
     let (mine, theirs) = (used(&d, &e), used(&dr, &er));
     let delta: Vec<f64> = mine.iter().zip(&theirs).map(|(a, b)| a - b).collect();
     let top = (0..segs.len()).max_by(|&a, &b| delta[a].total_cmp(&delta[b]));

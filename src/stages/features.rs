@@ -137,7 +137,12 @@ pub fn check_route(pts: &[(f64, f64)]) -> Result<(), String> {
 
 /// Features cache key of a route geometry.
 pub fn cache_key(p: &FeatureParams, dataset: &str, pts: &[(f64, f64)]) -> String {
-    cache::key("features", dataset, &p.key_params(), pts)
+    cache_entry(p, dataset, pts).key()
+}
+
+/// The cache entry of a route geometry's features (its key and sidecar).
+pub fn cache_entry(p: &FeatureParams, dataset: &str, pts: &[(f64, f64)]) -> cache::EntryKey {
+    cache::EntryKey::new("features", dataset, &p.key_params(), pts)
 }
 
 /// Where the route processor's answers come from. In a run: Valhalla and
