@@ -5,6 +5,7 @@
 //! column by column. Energy results per speed profile are kept beside the
 //! frames as summaries for the aggregates table.
 
+use std::collections::BTreeMap;
 use std::fmt;
 
 use indexmap::IndexMap;
@@ -140,6 +141,10 @@ impl ItemData {
     }
 }
 
+/// A route's ambient conditions, one row: `temperature_c` (°C), present
+/// when the route has a temperature (a source's or the `weather:` table's).
+pub const AMBIENT: &str = "ambient";
+
 /// Per-profile totals that become one row of `aggregates.parquet`.
 #[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
 pub struct EnergySummary {
@@ -169,4 +174,55 @@ pub struct EnergySummary {
     pub eco_top_from_m: Option<f64>,
     pub eco_top_to_m: Option<f64>,
     pub eco_top_delta_wh: Option<f64>,
+    /// Results of the insight stages (climate, attribution, uncertainty),
+    /// each an aggregates column that is null where no stage set it.
+    #[serde(skip_serializing_if = "BTreeMap::is_empty")]
+    pub insights: BTreeMap<Insight, f64>,
+}
+
+macro_rules! insights {
+    ($($variant:ident = $column:literal, $unit:literal, $doc:literal;)*) => {
+        /// An optional per-profile result, one column of `aggregates.parquet`
+        /// (`docs/outputs.md` lists them with their definitions).
+        #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, serde::Serialize)]
+        pub enum Insight {
+            $(#[doc = $doc] #[serde(rename = $column)] $variant),*
+        }
+
+        impl Insight {
+            /// Every insight, in the order of their aggregates columns.
+            pub const ALL: &'static [Insight] = &[$(Insight::$variant),*];
+
+            pub fn column(self) -> &'static str {
+                match self { $(Insight::$variant => $column),* }
+            }
+
+            pub fn unit(self) -> &'static str {
+                match self { $(Insight::$variant => $unit),* }
+            }
+        }
+    };
+}
+
+insights! {
+    TemperatureC = "temperature_c", "°C", "Ambient temperature the profile was evaluated at (energy stage).";
+    HvacW = "hvac_w", "W", "Cabin heating/cooling power added to the auxiliaries at that temperature.";
+    CauseStopSignalWh = "cause_stop_signal_wh", "Wh", "Energy due to stopping at traffic signals (attribution stage).";
+    CauseStopSignWh = "cause_stop_sign_wh", "Wh", "Energy due to stopping at stop signs.";
+    CauseYieldWh = "cause_yield_wh", "Wh", "Energy due to stopping at yield signs.";
+    CauseJunctionWh = "cause_junction_wh", "Wh", "Energy due to stopping at sharp turns at junctions.";
+    CauseCurveWh = "cause_curve_wh", "Wh", "Energy due to slowing for curves.";
+    CauseSpeedingWh = "cause_speeding_wh", "Wh", "Energy due to driving above the posted limit.";
+    CauseStyleWh = "cause_style_wh", "Wh", "Energy of the driver's style against the reference (PID) driver on the same rules.";
+    CauseGradeWh = "cause_grade_wh", "Wh", "Net energy due to the route's grade.";
+    CauseAuxStandingWh = "cause_aux_standing_wh", "Wh", "Auxiliary energy while standing.";
+    CauseBaseWh = "cause_base_wh", "Wh", "What is left: cruising at the limits on a flat road with no stops.";
+    SignalsN = "signals_n", "1", "Traffic signals on the route.";
+    StopsN = "stops_n", "1", "Stops (speed below 0.5 m/s) in the profile.";
+    WhPerKmP10 = "wh_per_km_p10", "Wh/km", "10th percentile of Wh/km over the uncertainty stage's draws.";
+    WhPerKmP50 = "wh_per_km_p50", "Wh/km", "Median Wh/km over the draws.";
+    WhPerKmP90 = "wh_per_km_p90", "Wh/km", "90th percentile of Wh/km over the draws.";
+    SocEndP10 = "soc_end_p10", "1", "10th percentile of the SOC at arrival over the draws.";
+    SocEndP50 = "soc_end_p50", "1", "Median SOC at arrival over the draws.";
+    SocEndP90 = "soc_end_p90", "1", "90th percentile of the SOC at arrival over the draws.";
 }

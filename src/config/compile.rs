@@ -24,6 +24,7 @@ use crate::yaml::{ConfigError, ConfigErrors};
 use crate::yaml::{NodePath, YamlDoc};
 use drivers::{check_driver_models, compile_drivers};
 use sources::compile_sources;
+mod weather;
 use stages::compile_stages;
 use valhalla::compile_valhalla;
 use vehicles::compile_vehicles;
@@ -113,7 +114,7 @@ impl Pipeline {
 /// The driver id of items when the pipeline names no drivers.
 pub const NO_DRIVER: &str = "none";
 
-const TOP_KEYS: &[&str] = &["name", "description", "output", "sources", "drivers", "vehicles", "stages", "valhalla", "cache"];
+const TOP_KEYS: &[&str] = &["name", "description", "output", "sources", "drivers", "vehicles", "stages", "valhalla", "cache", "weather"];
 
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -267,10 +268,12 @@ fn compile_doc(file: &Path, doc: YamlDoc) -> Result<Pipeline, ConfigErrors> {
     };
 
     let mut inputs = vec![InputFile { role: "pipeline".into(), path: file.to_path_buf() }];
-    let routes = compile_sources(&mut cx, &mut inputs);
+    let mut routes = compile_sources(&mut cx, &mut inputs);
+    weather::apply_weather(&mut cx, &mut inputs, &mut routes);
     let drivers = compile_drivers(&mut cx, &mut inputs);
     let vehicles = compile_vehicles(&mut cx, &mut inputs);
-    let (stages, broken) = compile_stages(&mut cx);
+    let (mut stages, broken) = compile_stages(&mut cx);
+    stages::inherit_pid(&mut cx, &mut stages);
     let stages = dag::check(&mut cx.errors, &doc, stages, &routes, &broken);
     check_driver_models(&mut cx, &drivers, &stages, !broken.is_empty());
     let mut drivers: Vec<DriverSpec> = drivers.into_iter().map(|(_, d)| d).collect();

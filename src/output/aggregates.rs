@@ -6,11 +6,13 @@
 //! `soc_start, soc_end, soc_min` (f64, 0–1), `soc_hit_min, soc_hit_max` (bool),
 //! `eco_delta_wh_per_km, eco_delta_pct, eco_top_from_m, eco_top_to_m,
 //! eco_top_delta_wh` (f64, null unless an `eco` stage judged the profile),
-//! `status` (`ok` | `failed`), `error` (str, null when ok).
+//! `status` (`ok` | `failed`), `error` (str, null when ok), then one f64
+//! column per [`Insight`] (`temperature_c`, `cause_*_wh`, `wh_per_km_p10`, …;
+//! null unless a stage set it).
 
 use polars::prelude::*;
 
-use crate::frames::EnergySummary;
+use crate::frames::{EnergySummary, Insight};
 
 /// One row of the aggregates table.
 #[derive(Clone, Debug, PartialEq)]
@@ -29,7 +31,7 @@ pub fn to_frame(rows: &[AggregateRow]) -> PolarsResult<DataFrame> {
     let num = |f: fn(&EnergySummary) -> f64| -> Vec<Option<f64>> { rows.iter().map(|r| r.summary.as_ref().map(f)).collect() };
     let flag = |f: fn(&EnergySummary) -> bool| -> Vec<Option<bool>> { rows.iter().map(|r| r.summary.as_ref().map(f)).collect() };
     let opt = |f: fn(&EnergySummary) -> Option<f64>| -> Vec<Option<f64>> { rows.iter().map(|r| r.summary.as_ref().and_then(f)).collect() };
-    let columns = vec![
+    let mut columns = vec![
         Column::new("route_id".into(), s(|r| Some(r.route_id.clone()))),
         Column::new("driver_id".into(), s(|r| Some(r.driver_id.clone()))),
         Column::new("vehicle_id".into(), s(|r| Some(r.vehicle_id.clone()))),
@@ -57,6 +59,10 @@ pub fn to_frame(rows: &[AggregateRow]) -> PolarsResult<DataFrame> {
         Column::new("status".into(), s(|r| Some(if r.error.is_some() { "failed" } else { "ok" }.to_string()))),
         Column::new("error".into(), s(|r| r.error.clone())),
     ];
+    for &k in Insight::ALL {
+        let v: Vec<Option<f64>> = rows.iter().map(|r| r.summary.as_ref().and_then(|x| x.insights.get(&k).copied())).collect();
+        columns.push(Column::new(k.column().into(), v));
+    }
     DataFrame::new(rows.len(), columns)
 }
 
@@ -103,6 +109,11 @@ pub fn from_frame(df: &DataFrame) -> Result<Vec<AggregateRow>, String> {
         .iter()
         .map(|n| if df.column(n).is_ok() { nums(n) } else { Ok(vec![None; df.height()]) })
         .collect::<Result<_, _>>()?;
+    let insights: Vec<(Insight, Vec<Option<f64>>)> = Insight::ALL
+        .iter()
+        .filter(|k| df.column(k.column()).is_ok())
+        .map(|&k| nums(k.column()).map(|v| (k, v)))
+        .collect::<Result<_, _>>()?;
     let mut rows = Vec::with_capacity(df.height());
     for i in 0..df.height() {
         let id = |v: &[Option<String>], n: &str| v[i].clone().ok_or_else(|| format!("row {i}: `{n}` is null"));
@@ -130,6 +141,7 @@ pub fn from_frame(df: &DataFrame) -> Result<Vec<AggregateRow>, String> {
                     eco_top_from_m: eco[2][i],
                     eco_top_to_m: eco[3][i],
                     eco_top_delta_wh: eco[4][i],
+                    insights: insights.iter().filter_map(|(k, v)| v[i].map(|x| (*k, x))).collect(),
                 })
             }
             _ => None,

@@ -139,5 +139,9 @@ pub fn load_route(route: &RouteSpec, services: &Services) -> Result<ItemData, So
             item.frames.insert(ROUTE_FRAME.to_string(), df);
         }
     }
+    if let Some(t) = route.temperature_c {
+        let df = DataFrame::new(1, vec![Column::new("temperature_c".into(), vec![t])]).map_err(|e| SourceError::Route(e.to_string()))?;
+        item.frames.insert(crate::frames::AMBIENT.to_string(), df);
+    }
     Ok(item)
 }

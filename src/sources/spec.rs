@@ -8,6 +8,9 @@ pub struct RouteSpec {
     pub id: String,
     pub source_id: String,
     pub kind: RouteKind,
+    /// Ambient temperature, °C: the source's `temperature_c:` or the
+    /// pipeline's `weather:` table (`None`: the vehicle's, if any).
+    pub temperature_c: Option<f64>,
 }
 
 #[derive(Clone, Debug, PartialEq)]

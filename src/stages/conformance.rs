@@ -202,6 +202,7 @@ fn every_stage_writes_what_it_declares_and_reads_only_what_it_declares() {
     let kin_pred = stage("profile: predicted", "kinematics");
     let energy_pred = stage("profile: predicted", "energy");
     let eco = stage("{}", "eco");
+    let attribution = stage("{}", "attribution");
     let env = Env::new(&pid);
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
     let model = DriverModel::load_with(&root.join("models/generic.onnx"), 1, Runtime::Native).unwrap();
@@ -210,7 +211,7 @@ fn every_stage_writes_what_it_declares_and_reads_only_what_it_declares() {
     let pts: Vec<(f64, f64)> = (0..10).map(|i| (60.17 + i as f64 * 8e-4, 24.94)).collect();
     item.frames.insert(ROUTE_FRAME.into(), crate::sources::route_frame(&pts).unwrap());
     // Each stage's output is the next one's input, as in the demo pipeline.
-    for s in [&features, &reference, &pid, &kin_pid, &energy_pid, &driver, &kin_pred, &energy_pred, &eco] {
+    for s in [&features, &reference, &pid, &kin_pid, &energy_pid, &driver, &kin_pred, &energy_pred, &eco, &attribution] {
         let out = conforms(s, &env, &model, &item);
         // Carry everything forward (the checks ran on the stripped item).
         let mut next = item.clone();
@@ -232,4 +233,7 @@ fn every_stage_writes_what_it_declares_and_reads_only_what_it_declares() {
     assert!(item.frame(GRID).unwrap().height() == LEN_M + 1);
     assert!(item.summaries.contains_key("pid") && item.summaries.contains_key("predicted"));
     assert!(item.summaries["predicted"].eco_delta_wh_per_km.is_some() && item.summaries["pid"].eco_delta_wh_per_km.is_none());
+    let s = &item.summaries["predicted"];
+    let parts: f64 = s.insights.iter().filter(|(k, _)| k.column().starts_with("cause_")).map(|(_, v)| v).sum();
+    assert!((parts - s.energy_wh).abs() < 1e-9, "the causes add up to {parts} Wh, the profile used {} Wh", s.energy_wh);
 }

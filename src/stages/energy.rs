@@ -33,13 +33,20 @@
 //! what regeneration puts back: `regen_wh` = −Σ f_b·f_m·P_wheel·dt ≥ 0. The
 //! auxiliary load gets `f_b·P_aux·dt` in every interval. Hence exactly
 //! `energy_wh = aero + rolling + grade + inertia + aux − regen`.
+//!
+//! Climate: with an ambient temperature — the route's (frame `ambient`,
+//! optional: from a source's `temperature_c:` or the `weather:` table) or
+//! else the vehicle's `ambient_temperature_c` — the vehicle is evaluated as
+//! [`Vehicle::at_ambient`] gives it (auxiliaries plus cabin heating or
+//! cooling, air density at that temperature), and the summary records
+//! `temperature_c` and `hvac_w`.
 
 use polars::prelude::*;
 use serde::Deserialize;
 
 use super::kinematics::default_profile;
 use super::{ColumnSpec, DType, StageContext, StageError};
-use crate::frames::ItemData;
+use crate::frames::{Insight, ItemData, AMBIENT};
 use crate::vehicle::Vehicle;
 use crate::yaml::NodePath;
 
@@ -161,7 +168,21 @@ pub fn regen_efficiency(v: &Vehicle, a: f64) -> f64 {
 
 /// Run VT-CPEM over one profile.
 pub fn simulate(veh: &Vehicle, p: &EnergyParams, x: &EnergyInput<'_>) -> Result<(EnergyTrace, EnergySummary), String> {
+    simulate_with(veh, p, x, None)
+}
+
+/// [`simulate`] with the auxiliaries switched per interval: off where
+/// `aux_on` is false (the attribution's "auxiliaries while standing").
+pub fn simulate_with(
+    veh: &Vehicle,
+    p: &EnergyParams,
+    x: &EnergyInput<'_>,
+    aux_on: Option<&[bool]>,
+) -> Result<(EnergyTrace, EnergySummary), String> {
     let n = x.dt_s.len();
+    if aux_on.is_some_and(|m| m.len() != n) {
+        return Err(format!("the auxiliary mask has {} rows, dt_s has {n}", aux_on.map_or(0, <[bool]>::len)));
+    }
     for (name, len) in [
         ("time_s", x.time_s.len()),
         ("speed_mean_mps", x.speed_mean_mps.len()),
@@ -209,12 +230,13 @@ pub fn simulate(veh: &Vehicle, p: &EnergyParams, x: &EnergyInput<'_>) -> Result<
         let p_wheel = (f_i + f_g + f_a + f_r) * v;
         let f_m = if p_wheel >= 0.0 { 1.0 / eta_tr } else { regen_efficiency(veh, a) * eta_tr };
         let p_motor = p_wheel * f_m;
-        let p_net = p_motor + veh.aux_power_w;
+        let aux_w = if aux_on.is_none_or(|m| m[i]) { veh.aux_power_w } else { 0.0 };
+        let p_net = p_motor + aux_w;
         let f_b = if p_net >= 0.0 { 1.0 / eta_b } else { eta_b };
         let p_batt = p_net * f_b;
 
         e_j += p_batt * dt;
-        aux_j += f_b * veh.aux_power_w * dt;
+        aux_j += f_b * aux_w * dt;
         if p_wheel >= 0.0 {
             let k = f_b * f_m * v * dt;
             inert_j += k * f_i;
@@ -260,6 +282,14 @@ pub fn simulate(veh: &Vehicle, p: &EnergyParams, x: &EnergyInput<'_>) -> Result<
     Ok((tr, s))
 }
 
+/// The route's ambient temperature, if it has one (frame [`AMBIENT`]).
+pub fn route_temperature(item: &ItemData) -> Result<Option<f64>, StageError> {
+    if !item.frames.contains_key(AMBIENT) {
+        return Ok(None);
+    }
+    Ok(item.f64s(AMBIENT, "temperature_c")?.first().copied())
+}
+
 pub fn run(p: &EnergyParams, ctx: &StageContext<'_>, item: &mut ItemData) -> Result<(), StageError> {
     let f = &p.profile;
     let time_s = item.f64s(f, "time_s")?;
@@ -269,8 +299,13 @@ pub fn run(p: &EnergyParams, ctx: &StageContext<'_>, item: &mut ItemData) -> Res
     let dist = item.f64s(f, "distance_m")?;
     let grade = item.f64s(f, "grade")?;
     let input = EnergyInput { time_s: &time_s, dt_s: &dt_s, speed_mean_mps: &speed, accel_mps2: &accel, distance_m: &dist, grade: &grade };
-    let vehicle = ctx.vehicle.ok_or_else(|| StageError::Invalid("the energy stage needs a vehicle".into()))?;
-    let (tr, summary) = simulate(vehicle, p, &input).map_err(|m| StageError::Invalid(format!("{f}: {m}")))?;
+    let base = ctx.vehicle.ok_or_else(|| StageError::Invalid("the energy stage needs a vehicle".into()))?;
+    let vehicle = base.at_ambient(route_temperature(item)?);
+    let (tr, mut summary) = simulate(&vehicle, p, &input).map_err(|m| StageError::Invalid(format!("{f}: {m}")))?;
+    if let Some(t) = vehicle.ambient_temperature_c {
+        summary.insights.insert(Insight::TemperatureC, t);
+        summary.insights.insert(Insight::HvacW, vehicle.aux_power_w - base.aux_power_w);
+    }
     item.set_columns(
         f,
         vec![

@@ -9,6 +9,7 @@
 //! `resources::Resources`). A test below checks the stage files for I/O, and
 //! `conformance` runs each stage on a fixture against its declarations.
 
+pub mod attribution;
 pub mod driver;
 pub mod eco;
 pub mod energy;
@@ -92,6 +93,7 @@ stage_types! {
     Kinematics(kinematics::KinematicsParams) = "kinematics",
     Energy(energy::EnergyParams) = "energy",
     Eco(eco::EcoParams) = "eco",
+    Attribution(attribution::AttributionParams) = "attribution",
 }
 
 /// What a stage's output is shared by, finest last: the runner runs a
@@ -205,6 +207,7 @@ mod tests {
                 StageConfig::Kinematics(_) => StageConfig::Kinematics(Default::default()),
                 StageConfig::Energy(_) => StageConfig::Energy(Default::default()),
                 StageConfig::Eco(_) => StageConfig::Eco(Default::default()),
+                StageConfig::Attribution(_) => StageConfig::Attribution(Default::default()),
             };
             assert_eq!(parsed.type_name(), *ty);
             assert_eq!(parsed, default, "{ty}");

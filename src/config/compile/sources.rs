@@ -59,7 +59,9 @@ pub(super) fn compile_sources(cx: &mut Ctx<'_>, inputs: &mut Vec<InputFile>) -> 
     let mut routes: Vec<RouteSpec> = Vec::new();
     let mut source_ids = HashSet::new();
     let mut route_at: HashMap<String, NodePath> = HashMap::new();
-    for (at, v) in cx.seq("sources", true) {
+    let mut temperatures: Vec<(usize, Option<f64>)> = Vec::new();
+    for (at, mut v) in cx.seq("sources", true) {
+        temperatures.push((routes.len(), super::weather::take_source_temperature(cx, &at, &mut v)));
         let Some(ty) = entry_type(cx, &at, &v, SOURCE_TYPES, "source") else { continue };
         let mut add = |cx: &mut Ctx<'_>, id: String, source: &str, kind: RouteKind, path: &NodePath| {
             if let Some(prev) = route_at.get(&id) {
@@ -72,7 +74,7 @@ pub(super) fn compile_sources(cx: &mut Ctx<'_>, inputs: &mut Vec<InputFile>) -> 
                 return;
             }
             route_at.insert(id.clone(), path.clone());
-            routes.push(RouteSpec { id, source_id: source.to_string(), kind });
+            routes.push(RouteSpec { id, source_id: source.to_string(), kind, temperature_c: None });
         };
         match ty.as_str() {
             "geojson" => {
@@ -190,7 +192,14 @@ pub(super) fn compile_sources(cx: &mut Ctx<'_>, inputs: &mut Vec<InputFile>) -> 
             }
             route_at.insert(id.clone(), at.key("path"));
             inputs.push(InputFile { role: format!("source:{}", raw.id), path: f.clone() });
-            routes.push(RouteSpec { id, source_id: raw.id.clone(), kind: RouteKind::DriveCycle { path: f } });
+            routes.push(RouteSpec { id, source_id: raw.id.clone(), kind: RouteKind::DriveCycle { path: f }, temperature_c: None });
+        }
+    }
+    // Each source's temperature on the routes it gave.
+    let ends: Vec<usize> = temperatures.iter().skip(1).map(|t| t.0).chain([routes.len()]).collect();
+    for ((start, t), end) in temperatures.into_iter().zip(ends) {
+        for r in &mut routes[start..end] {
+            r.temperature_c = t;
         }
     }
     routes

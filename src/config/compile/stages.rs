@@ -71,3 +71,22 @@ fn compile_stage(cx: &mut Ctx<'_>, at: &NodePath, v: &Value, valid: &[&str], see
         Some(StageSpec { id, after, config })
     }
 }
+
+/// Stages that rerun the PID on counterfactual routes (`attribution`) run
+/// it with the pipeline's own `pid` stage's parameters, so its tables exist
+/// and its profile is the one they compare with; without a `pid` stage
+/// they are an error at their `type:`.
+pub(super) fn inherit_pid(cx: &mut Ctx<'_>, stages: &mut [(NodePath, StageSpec)]) {
+    let pid = stages.iter().find_map(|(_, s)| match &s.config {
+        StageConfig::Pid(p) => Some(p.clone()),
+        _ => None,
+    });
+    for (at, s) in stages.iter_mut() {
+        if let StageConfig::Attribution(a) = &mut s.config {
+            match &pid {
+                Some(p) => a.pid = p.clone(),
+                None => cx.err(&at.key("type"), "an `attribution` stage reruns the PID: the pipeline needs a `pid` stage"),
+            }
+        }
+    }
+}

@@ -62,7 +62,7 @@ pub(super) fn compile_vehicles(cx: &mut Ctx<'_>, inputs: &mut Vec<InputFile>) ->
         if let Some(base) = vdoc.value.as_mapping_mut() {
             for (k, val) in &raw.set {
                 let key = k.as_str().unwrap_or_default().to_string();
-                if !base.contains_key(k) && !matches!(key.as_str(), "regen_eta_max" | "sources") {
+                if !base.contains_key(k) && !matches!(key.as_str(), "regen_eta_max" | "sources" | "ambient_temperature_c" | "hvac_curve") {
                     let e = cx.doc.key_error(&at.key("set").key(&key), format!("`{key}` is not a vehicle parameter of {origin}"));
                     cx.errors.push(e);
                     continue;
