@@ -67,3 +67,23 @@ stages:
   - id: eco
     type: eco
     after: [energy, energy_predicted]
+  # What each profile's energy goes to, by cause (stops at signals, stop
+  # signs, yields and junctions; curves; speeding; style against the PID;
+  # grade; auxiliaries while standing; the base), each against a
+  # counterfactual the engine computes; the parts add up to the total.
+  - id: attribution
+    type: attribution
+    after: [energy_predicted]
+    profile: predicted
+  - id: attribution_pid
+    type: attribution
+    after: [energy]
+    profile: pid
+  # P10/P50/P90 of Wh/km and SOC at arrival over 100 seeded draws of the
+  # signals (stop with probability 0.4), standing time, auxiliary load and
+  # payload.
+  - id: uncertainty
+    type: uncertainty
+    after: [energy_predicted]
+    profile: predicted
+    draws: 100

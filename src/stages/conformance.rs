@@ -15,7 +15,7 @@ use super::features::{FeatureParams, FeatureProvider, GRID_COLUMNS};
 use super::*;
 use crate::driver::{DriverModel, Runtime};
 use crate::dynamics::lut::{RequiredDistance, Tables};
-use crate::frames::GRID;
+use crate::frames::{Insight, GRID};
 use crate::sources::ROUTE_FRAME;
 
 /// Route length of the fixture, m.
@@ -203,6 +203,7 @@ fn every_stage_writes_what_it_declares_and_reads_only_what_it_declares() {
     let energy_pred = stage("profile: predicted", "energy");
     let eco = stage("{}", "eco");
     let attribution = stage("{}", "attribution");
+    let uncertainty = stage("draws: 8", "uncertainty");
     let env = Env::new(&pid);
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
     let model = DriverModel::load_with(&root.join("models/generic.onnx"), 1, Runtime::Native).unwrap();
@@ -211,7 +212,7 @@ fn every_stage_writes_what_it_declares_and_reads_only_what_it_declares() {
     let pts: Vec<(f64, f64)> = (0..10).map(|i| (60.17 + i as f64 * 8e-4, 24.94)).collect();
     item.frames.insert(ROUTE_FRAME.into(), crate::sources::route_frame(&pts).unwrap());
     // Each stage's output is the next one's input, as in the demo pipeline.
-    for s in [&features, &reference, &pid, &kin_pid, &energy_pid, &driver, &kin_pred, &energy_pred, &eco, &attribution] {
+    for s in [&features, &reference, &pid, &kin_pid, &energy_pid, &driver, &kin_pred, &energy_pred, &eco, &attribution, &uncertainty] {
         let out = conforms(s, &env, &model, &item);
         // Carry everything forward (the checks ran on the stripped item).
         let mut next = item.clone();
@@ -236,4 +237,6 @@ fn every_stage_writes_what_it_declares_and_reads_only_what_it_declares() {
     let s = &item.summaries["predicted"];
     let parts: f64 = s.insights.iter().filter(|(k, _)| k.column().starts_with("cause_")).map(|(_, v)| v).sum();
     assert!((parts - s.energy_wh).abs() < 1e-9, "the causes add up to {parts} Wh, the profile used {} Wh", s.energy_wh);
+    let band = |k: Insight| s.insights[&k];
+    assert!(band(Insight::WhPerKmP10) <= band(Insight::WhPerKmP50) && band(Insight::WhPerKmP50) <= band(Insight::WhPerKmP90));
 }

@@ -17,6 +17,7 @@ pub mod features;
 pub mod kinematics;
 pub mod pid;
 pub mod reference;
+pub mod uncertainty;
 
 #[cfg(test)]
 mod conformance;
@@ -94,6 +95,7 @@ stage_types! {
     Energy(energy::EnergyParams) = "energy",
     Eco(eco::EcoParams) = "eco",
     Attribution(attribution::AttributionParams) = "attribution",
+    Uncertainty(uncertainty::UncertaintyParams) = "uncertainty",
 }
 
 /// What a stage's output is shared by, finest last: the runner runs a
@@ -208,6 +210,7 @@ mod tests {
                 StageConfig::Energy(_) => StageConfig::Energy(Default::default()),
                 StageConfig::Eco(_) => StageConfig::Eco(Default::default()),
                 StageConfig::Attribution(_) => StageConfig::Attribution(Default::default()),
+                StageConfig::Uncertainty(_) => StageConfig::Uncertainty(Default::default()),
             };
             assert_eq!(parsed.type_name(), *ty);
             assert_eq!(parsed, default, "{ty}");

@@ -72,7 +72,8 @@ fn compile_stage(cx: &mut Ctx<'_>, at: &NodePath, v: &Value, valid: &[&str], see
     }
 }
 
-/// Stages that rerun the PID on counterfactual routes (`attribution`) run
+/// Stages that rerun the PID on counterfactual routes (`attribution`,
+/// `uncertainty`) run
 /// it with the pipeline's own `pid` stage's parameters, so its tables exist
 /// and its profile is the one they compare with; without a `pid` stage
 /// they are an error at their `type:`.
@@ -82,11 +83,14 @@ pub(super) fn inherit_pid(cx: &mut Ctx<'_>, stages: &mut [(NodePath, StageSpec)]
         _ => None,
     });
     for (at, s) in stages.iter_mut() {
-        if let StageConfig::Attribution(a) = &mut s.config {
-            match &pid {
-                Some(p) => a.pid = p.clone(),
-                None => cx.err(&at.key("type"), "an `attribution` stage reruns the PID: the pipeline needs a `pid` stage"),
-            }
+        let (slot, ty) = match &mut s.config {
+            StageConfig::Attribution(a) => (&mut a.pid, "attribution"),
+            StageConfig::Uncertainty(u) => (&mut u.pid, "uncertainty"),
+            _ => continue,
+        };
+        match &pid {
+            Some(p) => *slot = p.clone(),
+            None => cx.err(&at.key("type"), format!("an `{ty}` stage reruns the PID: the pipeline needs a `pid` stage")),
         }
     }
 }

@@ -1,0 +1,358 @@
+//! Uncertainty bands: an interval on a profile's Wh/km and SOC at arrival
+//! from what actually varies between two drives of the same route — whether
+//! the driver stops at each traffic signal, how long they stand, the
+//! auxiliary load and the payload — instead of one number.
+//!
+//! Reads  `grid.distance_m` (m), `grid.traffic_signal` (bool), `grid.lat`,
+//!        `grid.lon` (deg, they seed the draws), `grid.grade` (rise/run),
+//!        and the judged profile: for `profile: pid` the grid's
+//!        `v_track_mps` (m/s) and `limit_type` (the PID is rerun without its
+//!        signal stops), otherwise `P.speed_mps` (m/s, per metre: the
+//!        driver stage's `predicted`) and `P.standing_s` (s, which must be
+//!        0: the draws place the stops; use the driver stage's `stops: model`).
+//! Writes frame `soc_band`, one row per `band_m` of the route: `distance_m`
+//!        (m, the end of the stretch), `soc_p10, soc_p50, soc_p90` (0–1);
+//!        and on P's summary `wh_per_km_p10/p50/p90`, `soc_end_p10/p50/p90`.
+//!
+//! Each of `draws` draws: every signal is a stop with probability
+//! `signal_stop_share` (braking at `stop_decel_mps2` into it, pulling away
+//! at `stop_accel_mps2`, standing a uniform 0–2× `dwell_s`), the auxiliary
+//! load is normal about the vehicle's with s.d. `aux_sd_w` (≥ 0), the
+//! payload uniform in 0–`payload_max_kg`. The draws are seeded by `seed`
+//! and the route's grid (length and first point) only, so the bands do not
+//! depend on `--jobs` or plan order, and every driver and vehicle on a route
+//! meets the same signals red (paired comparisons). Not drawn: the driver
+//! model's own uncertainty (an ensemble of restarts is not shipped).
+
+use polars::prelude::*;
+use serde::Deserialize;
+
+use super::attribution::Trace;
+use super::driver::time_with_standing;
+use super::energy::{route_temperature, simulate, EnergyInput, EnergyParams};
+use super::features::GRID;
+use super::kinematics::intervals;
+use super::pid::PidStageParams;
+use super::{ColumnSpec, DType, Scope, StageContext, StageError};
+use crate::driver::stops::{apply, draw, signal_metres, StopBehaviour};
+use crate::dynamics::lut::RequiredDistance;
+use crate::frames::{Insight, ItemData};
+use crate::vehicle::Vehicle;
+use crate::yaml::NodePath;
+
+pub const SOC_BAND: &str = "soc_band";
+/// Per-metre profiles cross a standing metre at this speed (the driver stage's floor), m/s.
+const V_FLOOR_MPS: f64 = 0.1;
+
+#[derive(Clone, Debug, PartialEq, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct UncertaintyParams {
+    /// `predicted` (the driver's per-metre profile) or `pid`.
+    pub profile: String,
+    pub draws: usize,
+    pub seed: u64,
+    /// Probability of stopping at a traffic signal (0–1). The recorded
+    /// SUMO drivers stop at 36–41 % of them (docs/driver-models.md).
+    pub signal_stop_share: f64,
+    pub stop_decel_mps2: f64,
+    pub stop_accel_mps2: f64,
+    /// Mean standing time per stop, s.
+    pub dwell_s: f64,
+    /// Standard deviation of the auxiliary load, W.
+    pub aux_sd_w: f64,
+    /// Payload beyond the vehicle's mass, drawn uniformly in 0–this, kg.
+    pub payload_max_kg: f64,
+    /// Length of the stretches of the SOC band, m.
+    pub band_m: f64,
+    /// The pipeline's `pid` stage (copied in by the config compiler).
+    #[serde(skip)]
+    pub pid: PidStageParams,
+}
+
+impl Default for UncertaintyParams {
+    fn default() -> Self {
+        UncertaintyParams {
+            profile: "predicted".into(),
+            draws: 100,
+            seed: 0,
+            signal_stop_share: 0.4,
+            stop_decel_mps2: 1.5,
+            stop_accel_mps2: 1.2,
+            dwell_s: 20.0,
+            aux_sd_w: 150.0,
+            payload_max_kg: 300.0,
+            band_m: 100.0,
+            pid: PidStageParams::default(),
+        }
+    }
+}
+
+impl super::Stage for UncertaintyParams {
+    fn scope(&self) -> Scope {
+        Scope::Item
+    }
+
+    fn check(&self) -> Vec<(NodePath, String)> {
+        let r = NodePath::root();
+        let mut e = Vec::new();
+        if !(2..=100_000).contains(&self.draws) {
+            e.push((r.key("draws"), format!("expected 2–100000 draws, found {}", self.draws)));
+        }
+        if !(0.0..=1.0).contains(&self.signal_stop_share) {
+            e.push((r.key("signal_stop_share"), format!("expected a share in [0, 1], found {}", self.signal_stop_share)));
+        }
+        for (k, v, lo, hi) in [
+            ("stop_decel_mps2", self.stop_decel_mps2, 0.1, 10.0),
+            ("stop_accel_mps2", self.stop_accel_mps2, 0.1, 10.0),
+            ("dwell_s", self.dwell_s, 0.0, 600.0),
+            ("aux_sd_w", self.aux_sd_w, 0.0, 10_000.0),
+            ("payload_max_kg", self.payload_max_kg, 0.0, 50_000.0),
+            ("band_m", self.band_m, 1.0, 100_000.0),
+        ] {
+            if !(v.is_finite() && (lo..=hi).contains(&v)) {
+                e.push((r.key(k), format!("expected {lo}–{hi}, found {v}")));
+            }
+        }
+        e
+    }
+
+    fn reads(&self) -> Vec<ColumnSpec> {
+        let mut r = vec![
+            ColumnSpec::f64(GRID, "distance_m", "m"),
+            ColumnSpec::new(GRID, "traffic_signal", DType::Bool, "-"),
+            ColumnSpec::f64(GRID, "lat", "deg"),
+            ColumnSpec::f64(GRID, "lon", "deg"),
+            ColumnSpec::f64(GRID, "grade", "rise/run"),
+        ];
+        if self.profile == "pid" {
+            r.push(ColumnSpec::f64(GRID, "v_track_mps", "m/s"));
+            r.push(ColumnSpec::new(GRID, "limit_type", DType::I64, "1-3"));
+        } else {
+            r.push(ColumnSpec::f64(&self.profile, "speed_mps", "m/s"));
+            r.push(ColumnSpec::f64(&self.profile, "standing_s", "s"));
+        }
+        r
+    }
+
+    fn writes(&self) -> Vec<ColumnSpec> {
+        let mut w = vec![ColumnSpec::f64(SOC_BAND, "distance_m", "m")];
+        w.extend(["soc_p10", "soc_p50", "soc_p90"].map(|n| ColumnSpec::f64(SOC_BAND, n, "1")));
+        w
+    }
+
+    fn run(&self, ctx: &StageContext<'_>, item: &mut ItemData) -> Result<(), StageError> {
+        run(self, ctx, item)
+    }
+}
+
+/// A standard normal number from two uniforms (Box–Muller).
+fn normal(u1: f64, u2: f64) -> f64 {
+    (-2.0 * (1.0 - u1).ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+}
+
+/// The `q`-quantile of sorted `v` (linear between order statistics).
+pub fn quantile(v: &[f64], q: f64) -> f64 {
+    let x = q * (v.len() - 1) as f64;
+    let (i, f) = (x.floor() as usize, x - x.floor());
+    if i + 1 < v.len() {
+        v[i] + f * (v[i + 1] - v[i])
+    } else {
+        v[v.len() - 1]
+    }
+}
+
+/// One route's inputs to the draws: the per-metre profile without signal
+/// stops, the metres of the signals, grade per metre.
+pub struct Base<'a> {
+    pub distance_m: &'a [f64],
+    pub v_mps: &'a [f64],
+    pub signals: &'a [usize],
+    pub grade: &'a [f64],
+}
+
+/// Per draw: (Wh/km, SOC at arrival, SOC at the end of each band).
+pub fn draws(p: &UncertaintyParams, veh: &Vehicle, b: &Base<'_>, seed: u64, soc_start: f64) -> Result<Vec<(f64, f64, Vec<f64>)>, String> {
+    let energy = EnergyParams { soc_start, ..EnergyParams::default() };
+    let len = b.distance_m.last().copied().unwrap_or(0.0);
+    let bands = (len / p.band_m).ceil().max(1.0) as usize;
+    let mut out = Vec::with_capacity(p.draws);
+    for k in 0..p.draws {
+        // Independent streams per draw: the signals' draws, then 4 more.
+        let s = seed ^ (k as u64).wrapping_mul(0xA24B_AED4_963E_E407);
+        let u = |j: u64| draw(s, 1_000_000 + j);
+        let stops = StopBehaviour {
+            signals: b.signals.len(),
+            stop_share: p.signal_stop_share,
+            decel_mps2: p.stop_decel_mps2,
+            accel_mps2: p.stop_accel_mps2,
+            dwell_s: p.dwell_s * 2.0 * u(0),
+        };
+        let mut v = b.v_mps.to_vec();
+        let (standing, _) = apply(&mut v, b.signals, &stops, s);
+        let (_, t) = time_with_standing(b.distance_m, &v, &standing, V_FLOOR_MPS);
+        let mut car = veh.clone();
+        car.aux_power_w = (car.aux_power_w + p.aux_sd_w * normal(u(1), u(2))).max(0.0);
+        car.mass_kg += p.payload_max_kg * u(3);
+        let tr = Trace { time_s: t, speed_mps: v, grade: b.grade.to_vec() };
+        let kin = intervals(&tr.time_s, &tr.speed_mps)?;
+        let x = EnergyInput {
+            time_s: &tr.time_s,
+            dt_s: &kin.dt_s,
+            speed_mean_mps: &kin.speed_mean_mps,
+            accel_mps2: &kin.accel_mps2,
+            distance_m: &kin.distance_m,
+            grade: &tr.grade,
+        };
+        let (trace, summary) = simulate(&car, &energy, &x)?;
+        // SOC at the end of each band, by the grid's distance (per-metre rows).
+        let soc_at: Vec<f64> = (1..=bands)
+            .map(|j| {
+                let d = (j as f64 * p.band_m).min(len);
+                let i = b.distance_m.partition_point(|&x| x < d).min(trace.soc.len() - 1);
+                trace.soc[i]
+            })
+            .collect();
+        out.push((summary.wh_per_km.unwrap_or(f64::NAN), summary.soc_end, soc_at));
+    }
+    Ok(out)
+}
+
+pub fn run(p: &UncertaintyParams, ctx: &StageContext<'_>, item: &mut ItemData) -> Result<(), StageError> {
+    let d = item.f64s(GRID, "distance_m")?;
+    let grade = item.f64s(GRID, "grade")?;
+    let signals = signal_metres(&item.bools(GRID, "traffic_signal")?);
+    let (lat, lon) = (item.f64s(GRID, "lat")?, item.f64s(GRID, "lon")?);
+    let v = if p.profile == "pid" {
+        let (track, ty) = (item.f64s(GRID, "v_track_mps")?, item.i64s(GRID, "limit_type")?);
+        let sig = item.bools(GRID, "traffic_signal")?;
+        // The PID without its signal stops: the draws put them back.
+        let stop: Vec<bool> = ty.iter().zip(&sig).map(|(&t, &s)| t == 3 && !s).collect();
+        let lut = ctx.pid_tables.get(&RequiredDistance::key(&p.pid.pid)).ok_or_else(|| {
+            StageError::Invalid("internal error (please report): no required-distance table was built for the uncertainty's PID".into())
+        })?;
+        let r = crate::dynamics::command::simulate(
+            &p.pid.pid,
+            lut,
+            &crate::dynamics::command::RouteInput { v_track_mps: &track, stop: &stop },
+            p.pid.sample_dt_s,
+        )
+        .map_err(|m| StageError::Invalid(format!("PID: {m}")))?;
+        r.v_mps
+    } else {
+        let standing = item.f64s(&p.profile, "standing_s")?;
+        if standing.iter().any(|&s| s > 0.0) {
+            return Err(StageError::Invalid(format!(
+                "profile `{}` already has stops drawn (standing_s > 0): the uncertainty stage draws them itself; give the driver stage `stops: model`",
+                p.profile
+            )));
+        }
+        item.f64s(&p.profile, "speed_mps")?
+    };
+    if v.len() != d.len() {
+        return Err(StageError::Invalid(format!(
+            "profile `{}` has {} rows, the grid {}: the uncertainty stage needs a per-metre profile (`predicted` or `pid`)",
+            p.profile,
+            v.len(),
+            d.len()
+        )));
+    }
+    let veh = ctx
+        .vehicle
+        .ok_or_else(|| StageError::Invalid("the uncertainty stage needs a vehicle".into()))?
+        .at_ambient(route_temperature(item)?);
+    let soc_start = item.summaries.get(&p.profile).map_or(EnergyParams::default().soc_start, |s| s.soc_start);
+    let seed = p.seed
+        ^ crate::driver::stops::seed("uncertainty", d.len(), (lat.first().copied().unwrap_or(0.0), lon.first().copied().unwrap_or(0.0)));
+    let base = Base { distance_m: &d, v_mps: &v, signals: &signals, grade: &grade };
+    let out = draws(p, &veh, &base, seed, soc_start).map_err(|m| StageError::Invalid(format!("uncertainty of `{}`: {m}", p.profile)))?;
+    let sorted = |mut x: Vec<f64>| {
+        x.sort_by(f64::total_cmp);
+        x
+    };
+    let wpk = sorted(out.iter().map(|o| o.0).collect());
+    let soc = sorted(out.iter().map(|o| o.1).collect());
+    let bands = out[0].2.len();
+    let len = d.last().copied().unwrap_or(0.0);
+    let mut cols: [Vec<f64>; 4] = Default::default();
+    for j in 0..bands {
+        let at = sorted(out.iter().map(|o| o.2[j]).collect());
+        cols[0].push(((j + 1) as f64 * p.band_m).min(len));
+        cols[1].push(quantile(&at, 0.1));
+        cols[2].push(quantile(&at, 0.5));
+        cols[3].push(quantile(&at, 0.9));
+    }
+    let [dist, p10, p50, p90] = cols;
+    let df = DataFrame::new(
+        bands,
+        vec![
+            Column::new("distance_m".into(), dist),
+            Column::new("soc_p10".into(), p10),
+            Column::new("soc_p50".into(), p50),
+            Column::new("soc_p90".into(), p90),
+        ],
+    )
+    .map_err(|e| StageError::Invalid(e.to_string()))?;
+    item.frames.insert(SOC_BAND.into(), df);
+    if let Some(s) = item.summaries.get_mut(&p.profile) {
+        for (k, q) in [(Insight::WhPerKmP10, 0.1), (Insight::WhPerKmP50, 0.5), (Insight::WhPerKmP90, 0.9)] {
+            s.insights.insert(k, quantile(&wpk, q));
+        }
+        for (k, q) in [(Insight::SocEndP10, 0.1), (Insight::SocEndP50, 0.5), (Insight::SocEndP90, 0.9)] {
+            s.insights.insert(k, quantile(&soc, q));
+        }
+    } else {
+        return Err(StageError::Invalid(format!(
+            "no energy summary of profile `{}`: the uncertainty stage needs an energy stage for it upstream",
+            p.profile
+        )));
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::vehicle::preset_text;
+
+    fn leaf() -> Vehicle {
+        serde_norway::from_str(preset_text("nissan_leaf_2016").unwrap()).unwrap()
+    }
+
+    /// 2 km at 13 m/s with a signal every 250 m.
+    fn run_with(p: &UncertaintyParams, seed: u64) -> Vec<(f64, f64, Vec<f64>)> {
+        let d: Vec<f64> = (0..2000).map(|i| i as f64).collect();
+        let mut v = vec![13.0; 2000];
+        v[0] = 0.0;
+        let signals: Vec<usize> = (250..1900).step_by(250).collect();
+        let grade = vec![0.0; 2000];
+        draws(p, &leaf(), &Base { distance_m: &d, v_mps: &v, signals: &signals, grade: &grade }, seed, 0.95).unwrap()
+    }
+
+    fn wpk(o: &[(f64, f64, Vec<f64>)]) -> Vec<f64> {
+        let mut w: Vec<f64> = o.iter().map(|x| x.0).collect();
+        w.sort_by(f64::total_cmp);
+        w
+    }
+
+    #[test]
+    fn the_band_is_seeded_and_widens_with_what_varies() {
+        let p = UncertaintyParams::default();
+        let a = run_with(&p, 7);
+        assert_eq!(a, run_with(&p, 7), "the same seed gives the same draws");
+        assert_ne!(wpk(&a), wpk(&run_with(&p, 8)));
+        let w = wpk(&a);
+        let (p10, p50, p90) = (quantile(&w, 0.1), quantile(&w, 0.5), quantile(&w, 0.9));
+        assert!(p10 < p50 && p50 < p90, "{p10} {p50} {p90}");
+        // Nothing varies: no band.
+        let fixed = UncertaintyParams { signal_stop_share: 0.0, aux_sd_w: 0.0, payload_max_kg: 0.0, ..p.clone() };
+        let w0 = wpk(&run_with(&fixed, 7));
+        assert!((w0[w0.len() - 1] - w0[0]).abs() < 1e-9, "{w0:?}");
+        // Always stopping costs more than never.
+        let always = UncertaintyParams { signal_stop_share: 1.0, ..fixed.clone() };
+        assert!(wpk(&run_with(&always, 7))[0] > w0[0] + 1.0);
+        // SOC bands end at the arrival SOC, below the start.
+        let o = &a[0];
+        assert_eq!(o.2.len(), 20);
+        assert!((o.2.last().unwrap() - o.1).abs() < 1e-12 && o.2[0] < 0.95 && o.1 < o.2[0], "{o:?}");
+    }
+}
