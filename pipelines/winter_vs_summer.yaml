@@ -36,8 +36,10 @@ stages:
     type: features
   - id: reference
     type: reference
+    after: [features]
   - id: pid
     type: pid
+    after: [reference]
   - id: driver
     type: driver
     after: [pid]

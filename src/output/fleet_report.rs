@@ -9,7 +9,8 @@
 //! Sections: the run; per driver and per vehicle (items, km, Wh/km mean,
 //! min, median, max with a strip chart of the distribution, SOC at arrival);
 //! routes compared (Wh/km per route for each vehicle, driver and profile —
-//! the urban vs hilly comparison); failed items; every item with its links.
+//! the urban vs hilly comparison); eco-delta; energy by cause, uncertainty
+//! and climate (`insights_report`); failed items; every item with its links.
 
 use std::collections::BTreeMap;
 use std::fmt::Write;
@@ -17,7 +18,9 @@ use std::path::Path;
 
 use polars::prelude::*;
 
+use super::insights_report::{InsightRow, Insights};
 use super::{write_atomic, OutputError};
+use crate::frames::Insight;
 
 /// Long lists stop here (the page stays readable for a fleet run; every row
 /// is in aggregates.parquet).
@@ -39,6 +42,8 @@ struct Row {
     /// Wh/km above the reference profile's, and as %, when an `eco` stage judged this row.
     eco_wh_per_km: Option<f64>,
     eco_pct: Option<f64>,
+    /// The insight columns this row has (attribution, uncertainty, climate).
+    insights: BTreeMap<Insight, f64>,
 }
 
 fn strs(df: &DataFrame, c: &str) -> PolarsResult<Vec<Option<String>>> {
@@ -59,6 +64,11 @@ fn rows(df: &DataFrame) -> PolarsResult<Vec<Row>> {
     // Absent in tables written before the eco columns existed.
     let opt = |c: &str| if df.column(c).is_ok() { f64s(df, c) } else { Ok(vec![None; df.height()]) };
     let (eco_wpk, eco_pct) = (opt("eco_delta_wh_per_km")?, opt("eco_delta_pct")?);
+    let insights: Vec<(Insight, Vec<Option<f64>>)> = Insight::ALL
+        .iter()
+        .filter(|k| df.column(k.column()).is_ok())
+        .map(|&k| f64s(df, k.column()).map(|v| (k, v)))
+        .collect::<Result<_, _>>()?;
     Ok((0..df.height())
         .map(|i| Row {
             route: r[i].clone().unwrap_or_default(),
@@ -73,6 +83,7 @@ fn rows(df: &DataFrame) -> PolarsResult<Vec<Row>> {
             error: e[i].clone(),
             eco_wh_per_km: eco_wpk[i],
             eco_pct: eco_pct[i],
+            insights: insights.iter().filter_map(|(k, v)| v[i].map(|x| (*k, x))).collect(),
         })
         .collect())
 }
@@ -214,6 +225,8 @@ struct Model {
     /// routes of most energy above the reference, by mean %.
     eco_route: Option<(String, Eco)>,
     eco_routes: Vec<(String, Eco)>,
+    /// Attribution, uncertainty and climate sections.
+    insights: Insights,
 }
 
 /// Routes listed in the report's eco-delta ranking (a fleet has too many to list all).
@@ -275,6 +288,7 @@ fn model(dir: &Path) -> Result<Model, OutputError> {
         eco: Vec::new(),
         eco_route: None,
         eco_routes: Vec::new(),
+        insights: Insights::default(),
     };
     let mut by_driver: Vec<(String, Stats)> = Vec::new();
     let mut by_vehicle: Vec<(String, Stats)> = Vec::new();
@@ -287,6 +301,7 @@ fn model(dir: &Path) -> Result<Model, OutputError> {
         }
     }
     model.close_eco_route();
+    model.insights.close_route();
     model.by = vec![("driver", by_driver), ("vehicle", by_vehicle)];
     model.by.iter_mut().for_each(|(_, g)| g.retain(|(_, st)| st.n > 0));
     Ok(model)
@@ -361,6 +376,15 @@ impl Model {
             }
         }
         let Some(x) = r.wh_per_km else { return };
+        self.insights.add(&InsightRow {
+            route: &r.route,
+            driver: &r.driver,
+            vehicle: &r.vehicle,
+            profile: &r.profile,
+            distance_km: r.distance_km.unwrap_or(0.0),
+            wh_per_km: x,
+            values: &r.insights,
+        });
         if self.routes_total > MAX_LISTED {
             return;
         }
@@ -482,6 +506,7 @@ fn html(m: &Model, dir: &Path) -> String {
         }
         s.push_str("</table>");
     }
+    s.push_str(&m.insights.html());
     let failed = &m.failed;
     if !failed.is_empty() {
         s.push_str("<h2>Failed items</h2><table><tr><th class=\"l\">route</th><th class=\"l\">driver</th><th class=\"l\">vehicle</th><th class=\"l\">error</th></tr>");
@@ -580,6 +605,7 @@ fn markdown(m: &Model, dir: &Path) -> String {
             let _ = writeln!(s, "| {route} | {} | {:+.1} | {:+.1} % |", e.items, e.wh_per_km / n, e.pct / n);
         }
     }
+    s.push_str(&m.insights.markdown());
     let failed = &m.failed;
     if !failed.is_empty() {
         s.push_str("\n## Failed items\n\n| route | driver | vehicle | error |\n|---|---|---|---|\n");

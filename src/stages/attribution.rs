@@ -11,33 +11,44 @@
 //! Writes no column: on P's summary (its aggregates row) the `cause_*_wh`
 //!        columns, `signals_n` and `stops_n` ([`Insight`]).
 //!
-//! The chain. Each step removes one cause and re-evaluates the energy with
-//! the item's vehicle (at the route's temperature, as the energy stage
-//! does); a cause's energy is the difference between the profiles before and
+//! The chain. Each step removes one cause from the profile and evaluates
+//! the energy again with the item's vehicle (at the route's temperature, as
+//! the energy stage does); a cause's energy is the difference before and
 //! after its removal, so the parts add up to P's energy exactly:
 //!
-//! | step | profile                                          | cause            |
-//! |------|--------------------------------------------------|------------------|
-//! | E0   | P                                                |                  |
-//! | E1   | P with the auxiliaries off while standing        | aux_standing = E0 − E1 |
-//! | E2   | E1's profile capped at the posted limit          | speeding = E1 − E2 |
-//! | E3   | the PID (reference driver) on the same rules     | style = E2 − E3  |
-//! | E4   | the PID without the stops at traffic signals     | stop_signal = E3 − E4 |
-//! | E5   | … nor at stop signs                              | stop_sign = E4 − E5 |
-//! | E6   | … nor at yield signs                             | yield = E5 − E6  |
-//! | E7   | … nor at sharp turns at junctions                | junction = E6 − E7 |
-//! | E8   | … at the posted limit through curves             | curve = E7 − E8  |
-//! | E9   | E8's profile on a flat road                      | grade = E8 − E9  |
-//! |      | what is left: cruising at the limits, flat       | base = E9        |
+//! | step | profile                                                | cause                  |
+//! |------|--------------------------------------------------------|------------------------|
+//! | E0   | P                                                      |                        |
+//! | E1   | P with the auxiliaries off while standing              | aux_standing = E0 − E1 |
+//! | E2   | E1's profile capped at the posted limit                | speeding = E1 − E2     |
+//! | E3   | … its slowdowns at traffic signals filled              | stop_signal = E2 − E3  |
+//! | E4   | … at stop signs                                        | stop_sign = E3 − E4    |
+//! | E5   | … at yield signs                                       | yield = E4 − E5        |
+//! | E6   | … at sharp junction turns                              | junction = E5 − E6     |
+//! | E7   | … in curves                                            | curve = E6 − E7        |
+//! | E8   | the PID at the posted limits, no stops, no curves      | style = E7 − E8        |
+//! | E9   | E8's profile on a flat road                            | grade = E8 − E9        |
+//! |      | what is left: cruising at the limits, flat             | base = E9              |
+//!
+//! *Filling a slowdown* ([`fill_dips`]): around the metre of a cause, the
+//! profile's dip — from the speed peak before it to the peak after it,
+//! within [`DIP_REACH_M`] — is raised to the lower of the two peaks and the
+//! time base rebuilt over the same distances (standing time there goes). So
+//! a stop costs what the driver actually did there: a learned driver who
+//! rolls through a green signal costs little, one who brakes to 0 and waits
+//! costs the braking loss, the pull-away and the waiting auxiliaries; a
+//! signal the profile passes at speed costs nothing. Style is what is left
+//! of the driver's dynamics against the reference driver (the PID) cruising
+//! at the limits; for the PID profile itself it is the small residue of
+//! filling against the PID rerun without stops.
 //!
 //! From E1 on, every profile runs with the auxiliaries off while standing
 //! (interval mean speed below [`STANDING_MPS`]), so that share is counted
-//! once. A part can be negative: a driver calmer than the PID has a negative
-//! style; a descent recovers energy (negative grade). The removal order is
-//! fixed (signals first), so a stop that two causes share is the first's.
-//! The PID runs are the pipeline's own `pid` stage's parameters and tables
-//! (copied in by the config compiler); the destination stop stays (it is no
-//! cause anyone can remove).
+//! once. A part can be negative: a driver smoother than the PID has a
+//! negative style; a descent recovers energy (negative grade). The removal
+//! order is fixed (signals first), so a slowdown two causes share is the
+//! first's. The reference run is the pipeline's own `pid` stage's
+//! parameters and tables (copied in by the config compiler).
 
 use serde::Deserialize;
 
@@ -54,6 +65,11 @@ use crate::vehicle::Vehicle;
 
 /// Below this interval mean speed a car is standing, m/s.
 pub const STANDING_MPS: f64 = 0.5;
+/// How far before and after a cause's metre its slowdown is looked for, m.
+pub const DIP_REACH_M: f64 = 250.0;
+/// A speed rise smaller than this inside a slowdown (the model's ripple)
+/// does not end it, m/s.
+const DIP_RIPPLE_MPS: f64 = 0.5;
 
 #[derive(Clone, Debug, PartialEq, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -127,30 +143,86 @@ pub fn energy_of(veh: &Vehicle, t: &Trace, aux_standing: bool) -> Result<f64, St
     Ok(simulate_with(veh, &EnergyParams::default(), &x, Some(&aux_on))?.1.energy_wh)
 }
 
-/// `t` with its speed capped at `limit_mps` (per metre of distance): where
-/// it is capped the car covers the same distance slower, so the time base
-/// is rebuilt from the distance each interval covers.
-pub fn capped(t: &Trace, limit_mps: &[f64]) -> Trace {
+/// `t` with new speeds `v` on the same samples: each interval covers the
+/// distance it covered before at its new mean speed, so the time base is
+/// rebuilt (an interval that stood still keeps its time).
+pub fn retimed(t: &Trace, v: Vec<f64>) -> Trace {
     let n = t.time_s.len();
-    let lim = |d: f64| limit_mps.get(d.max(0.0) as usize).or(limit_mps.last()).copied().unwrap_or(f64::INFINITY);
-    let mut out = Trace { time_s: Vec::with_capacity(n), speed_mps: Vec::with_capacity(n), grade: t.grade.clone() };
-    let mut d = 0.0;
+    let mut time_s = Vec::with_capacity(n);
     for i in 0..n {
-        let v = t.speed_mps[i].min(lim(d));
         if i == 0 {
-            out.time_s.push(t.time_s[0]);
-        } else {
-            let dt = t.time_s[i] - t.time_s[i - 1];
-            let vm = 0.5 * (t.speed_mps[i - 1] + t.speed_mps[i]);
-            let vm_c = 0.5 * (out.speed_mps[i - 1] + v);
-            // The same distance at the capped mean speed; a standing interval keeps its time.
-            let dt_c = if vm_c > 1e-9 && vm > 1e-9 { dt * vm / vm_c } else { dt };
-            d += vm * dt;
-            out.time_s.push(out.time_s[i - 1] + dt_c);
+            time_s.push(t.time_s[0]);
+            continue;
         }
-        out.speed_mps.push(v);
+        let dt = t.time_s[i] - t.time_s[i - 1];
+        let vm = 0.5 * (t.speed_mps[i - 1] + t.speed_mps[i]);
+        let vm_new = 0.5 * (v[i - 1] + v[i]);
+        let dt_new = if vm_new > 1e-9 && vm * dt > 1e-9 { vm * dt / vm_new } else { dt };
+        time_s.push(time_s[i - 1] + dt_new);
     }
-    out
+    Trace { time_s, speed_mps: v, grade: t.grade.clone() }
+}
+
+/// Distance travelled at each sample of `t`, m.
+fn odometer(t: &Trace) -> Vec<f64> {
+    let mut d = vec![0.0; t.time_s.len()];
+    for i in 1..d.len() {
+        d[i] = d[i - 1] + 0.5 * (t.speed_mps[i - 1] + t.speed_mps[i]) * (t.time_s[i] - t.time_s[i - 1]);
+    }
+    d
+}
+
+/// `t` with its speed capped at `limit_mps` (per metre of distance).
+pub fn capped(t: &Trace, limit_mps: &[f64]) -> Trace {
+    let d = odometer(t);
+    let lim = |d: f64| limit_mps.get(d.max(0.0) as usize).or(limit_mps.last()).copied().unwrap_or(f64::INFINITY);
+    let v = t.speed_mps.iter().zip(&d).map(|(&v, &d)| v.min(lim(d))).collect();
+    retimed(t, v)
+}
+
+/// `t` with the slowdown around each of `metres` filled (see the module
+/// doc): from the sample nearest the metre, outwards while the speed keeps
+/// rising (ripples below [`DIP_RIPPLE_MPS`] aside) up to [`DIP_REACH_M`],
+/// to the peak on each side; inside, the speed is raised to the lower peak.
+pub fn fill_dips(t: &Trace, metres: &[usize]) -> Trace {
+    let d = odometer(t);
+    let v = &t.speed_mps;
+    let n = v.len();
+    let mut out = v.clone();
+    for &m in metres {
+        let m = m as f64;
+        if n < 3 || m <= d[0] || m >= d[n - 1] {
+            continue;
+        }
+        let c = d.partition_point(|&x| x < m).min(n - 1);
+        // The slowest sample near the metre, then the peaks either side of it.
+        let near = |i: usize| (d[i] - m).abs() <= 30.0;
+        let lo = (0..n).filter(|&i| near(i)).min_by(|&a, &b| v[a].total_cmp(&v[b])).unwrap_or(c);
+        let peak = |step: isize| {
+            let (mut i, mut best) = (lo, lo);
+            loop {
+                let j = i as isize + step;
+                if j < 0 || j as usize >= n || (d[j as usize] - d[lo]).abs() > DIP_REACH_M {
+                    break;
+                }
+                let j = j as usize;
+                if v[j] + DIP_RIPPLE_MPS < v[best] {
+                    break;
+                }
+                if v[j] >= v[best] {
+                    best = j;
+                }
+                i = j;
+            }
+            best
+        };
+        let (a, b) = (peak(-1), peak(1));
+        let level = v[a].min(v[b]);
+        for x in &mut out[a..=b] {
+            *x = x.max(level);
+        }
+    }
+    retimed(t, out)
 }
 
 /// The PID on tracking speeds `track` with stops at `stop`, as the `pid`
@@ -206,6 +278,29 @@ fn stops_in(v: &[f64]) -> usize {
     v.windows(2).filter(|w| w[0] >= STANDING_MPS && w[1] < STANDING_MPS).count()
 }
 
+/// Metres where each run of `mask` starts.
+fn starts(mask: &[bool]) -> Vec<usize> {
+    (0..mask.len()).filter(|&i| mask[i] && (i == 0 || !mask[i - 1])).collect()
+}
+
+/// The metre of lowest tracking speed of each curve stretch (limit type 2).
+fn curve_metres(limit_type: &[i64], track: &[f64]) -> Vec<usize> {
+    let mut out = Vec::new();
+    let mut i = 0;
+    while i < limit_type.len() {
+        if limit_type[i] != 2 {
+            i += 1;
+            continue;
+        }
+        let s = i;
+        while i < limit_type.len() && limit_type[i] == 2 {
+            i += 1;
+        }
+        out.push((s..i).min_by(|&a, &b| track[a].total_cmp(&track[b])).unwrap_or(s));
+    }
+    out
+}
+
 /// The attribution of one profile: `(cause, Wh)` in the chain's order, and
 /// the total they add up to.
 pub fn attribute(
@@ -218,46 +313,34 @@ pub fn attribute(
     let e0 = energy_of(veh, judged, true)?;
     let e1 = energy_of(veh, judged, false)?;
     let limit: Vec<f64> = grid.speed_limit_kph.iter().map(|&k| k.max(0.0) * KPH).collect();
-    let e2 = energy_of(veh, &capped(judged, &limit), false)?;
+    let mut tr = capped(judged, &limit);
+    let mut e = energy_of(veh, &tr, false)?;
+    let mut parts = vec![(Insight::CauseAuxStandingWh, e0 - e1), (Insight::CauseSpeedingWh, e1 - e)];
     let causes = stop_causes(grid.limit_type, grid.signal, grid.stop_sign, grid.yield_sign);
-    let mut stop: Vec<bool> = grid.limit_type.iter().map(|&t| t == 3).collect();
-    let mut track = grid.v_track_mps.to_vec();
-    let pid_e =
-        |track: &[f64], stop: &[bool]| -> Result<f64, String> { energy_of(veh, &pid_trace(p, lut, track, stop, grid.grade)?, false) };
-    let mut e = pid_e(&track, &stop)?;
-    let mut parts = vec![(Insight::CauseAuxStandingWh, e0 - e1), (Insight::CauseSpeedingWh, e1 - e2), (Insight::CauseStyleWh, e2 - e)];
-    for (cause, mask) in [
-        (Insight::CauseStopSignalWh, &causes.signal),
-        (Insight::CauseStopSignWh, &causes.stop_sign),
-        (Insight::CauseYieldWh, &causes.yield_sign),
-        (Insight::CauseJunctionWh, &causes.junction),
+    for (cause, metres) in [
+        (Insight::CauseStopSignalWh, starts(&causes.signal)),
+        (Insight::CauseStopSignWh, starts(&causes.stop_sign)),
+        (Insight::CauseYieldWh, starts(&causes.yield_sign)),
+        (Insight::CauseJunctionWh, starts(&causes.junction)),
+        (Insight::CauseCurveWh, curve_metres(grid.limit_type, grid.v_track_mps)),
     ] {
-        if !mask.iter().any(|&m| m) {
+        if metres.is_empty() {
             parts.push((cause, 0.0));
             continue;
         }
-        for (s, &m) in stop.iter_mut().zip(mask) {
-            *s &= !m;
-        }
-        let next = pid_e(&track, &stop)?;
+        tr = fill_dips(&tr, &metres);
+        let next = energy_of(veh, &tr, false)?;
         parts.push((cause, e - next));
         e = next;
     }
-    // Curves: track the posted limit where the reference slowed for a curve.
-    if track.iter().zip(&limit).any(|(t, l)| t < l) {
-        for (t, &l) in track.iter_mut().zip(&limit) {
-            *t = t.max(l);
-        }
-        let next = pid_e(&track, &stop)?;
-        parts.push((Insight::CauseCurveWh, e - next));
-        e = next;
-    } else {
-        parts.push((Insight::CauseCurveWh, 0.0));
-    }
-    let mut flat = pid_trace(p, lut, &track, &stop, grid.grade)?;
-    flat.grade.iter_mut().for_each(|g| *g = 0.0);
-    let base = energy_of(veh, &flat, false)?;
-    parts.push((Insight::CauseGradeWh, e - base));
+    // The reference driver at the limits, with no stop but the destination.
+    let track: Vec<f64> = grid.v_track_mps.iter().zip(&limit).map(|(t, l)| t.max(*l)).collect();
+    let mut cruise = pid_trace(p, lut, &track, &vec![false; track.len()], grid.grade)?;
+    let e_ref = energy_of(veh, &cruise, false)?;
+    parts.push((Insight::CauseStyleWh, e - e_ref));
+    cruise.grade.iter_mut().for_each(|g| *g = 0.0);
+    let base = energy_of(veh, &cruise, false)?;
+    parts.push((Insight::CauseGradeWh, e_ref - base));
     parts.push((Insight::CauseBaseWh, base));
     Ok((parts, e0))
 }
@@ -368,8 +451,11 @@ mod tests {
         let (parts, total) = run_on(400, None);
         let sum: f64 = parts.iter().map(|p| p.1).sum();
         assert!((sum - total).abs() < 1e-9, "{sum} vs {total}: {parts:?}");
-        // The PID judged against itself has no style and no speeding.
-        assert!(part(&parts, Insight::CauseStyleWh).abs() < 1e-3 && part(&parts, Insight::CauseSpeedingWh).abs() < 1e-3, "{parts:?}");
+        // The PID judged against itself: no speeding, and a style that is
+        // only the residue of filling its stops against rerunning it without.
+        let stops = part(&parts, Insight::CauseStopSignalWh);
+        assert!(part(&parts, Insight::CauseSpeedingWh).abs() < 1e-3, "{parts:?}");
+        assert!(part(&parts, Insight::CauseStyleWh).abs() < 0.2 * stops, "{parts:?}");
         for k in [Insight::CauseStopSignalWh, Insight::CauseCurveWh, Insight::CauseGradeWh, Insight::CauseBaseWh] {
             assert!(part(&parts, k) > 0.0, "{k:?}: {parts:?}");
         }
@@ -393,6 +479,32 @@ mod tests {
         let (parts, total) = run_on(400, Some(judged));
         assert!(part(&parts, Insight::CauseSpeedingWh) > 0.0, "{parts:?}");
         assert!((parts.iter().map(|p| p.1).sum::<f64>() - total).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_signal_passed_at_speed_costs_nothing_and_a_stop_there_does() {
+        // 1 km at 12 m/s, with or without a stop at metre 500.
+        let trip = |stop: bool| {
+            let v: Vec<f64> = (0..=1000)
+                .map(|m| if stop { (2.0 * 1.5 * (m as f64 - 500.0).abs()).sqrt().min(12.0) } else { 12.0 })
+                .map(|x: f64| x.max(0.1))
+                .collect();
+            let d: Vec<f64> = (0..=1000).map(|m| m as f64).collect();
+            let (_, t) = crate::stages::driver::time_with_standing(&d, &v, &vec![0.0; 1001], 0.1);
+            Trace { time_s: t, speed_mps: v, grade: vec![0.0; 1001] }
+        };
+        let veh = leaf();
+        for stop in [false, true] {
+            let tr = trip(stop);
+            let filled = fill_dips(&tr, &[500]);
+            assert!(filled.speed_mps.iter().all(|&x| (x - 12.0).abs() < 1e-9), "stop {stop}: not filled to the peaks");
+            let cost = energy_of(&veh, &tr, false).unwrap() - energy_of(&veh, &filled, false).unwrap();
+            if stop {
+                assert!(cost > 5.0 && filled.time_s[1000] < tr.time_s[1000], "a stop costs {cost} Wh");
+            } else {
+                assert!(cost.abs() < 1e-9, "a pass costs {cost} Wh");
+            }
+        }
     }
 
     #[test]
