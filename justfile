@@ -41,6 +41,10 @@ freeway: setup build tiles
 epa: build
     {{bin}} run pipelines/epa_cycles.yaml
 
+# Fit the Leaf preset to its EPA dyno energy (UDDS, HWFET; US06 held out): docs/calibration.md.
+calibrate: build
+    {{bin}} calibrate data/calibration/leaf_epa.yaml --out out/calibration/leaf_calibrated.yaml
+
 # Run the whole test suite (Rust, then the Python readers of our outputs).
 test: setup build tiles
     cargo test --workspace --no-fail-fast

@@ -21,7 +21,7 @@ LAYERS = [
     ["features", "dynamics", "driver", "output"],
     ["stages", "sources", "services"],
     ["config", "resources", "pipeline", "training"],
-    ["report", "lib", "main", "train_cmd"],
+    ["report", "lib", "main", "train_cmd", "calibrate"],
 ]
 
 

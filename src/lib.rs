@@ -7,6 +7,7 @@
 //! `vehicle` (VT-CPEM parameters), `report` (terminal tables), `driver`
 //! (ONNX driver models: contract, sessions, windows, filtering).
 
+pub mod calibrate;
 pub mod config;
 pub mod digest;
 pub mod driver;

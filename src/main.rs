@@ -117,6 +117,15 @@ enum Command {
     Evaluate(train_cmd::EvaluateArgs),
     /// Learn drivers' stop behaviour at signals from their training trips into a model.
     Stops(train_cmd::StopsArgs),
+    /// Fit a vehicle's free parameters to measured energy (least squares over
+    /// the VT-CPEM stage) and write the fitted vehicle file.
+    Calibrate {
+        /// The calibration spec (docs/calibration.md).
+        spec: PathBuf,
+        /// The fitted vehicle file to write (loadable with `path:` in a pipeline).
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Build and serve local Valhalla tiles.
     Valhalla {
         #[command(subcommand)]
@@ -248,6 +257,7 @@ fn main() -> ExitCode {
         }
         Command::Route { from, to, output, tiles, url } => route_cmd(from, to, &output, tiles, url),
         Command::Valhalla { command } => valhalla_cmd(command),
+        Command::Calibrate { spec, out } => calibrate_cmd(&spec, &out),
         Command::Model { files } => model_cmd(&files),
         Command::Ingest(a) => train_cmd::ingest_cmd(a),
         Command::Train(a) => train_cmd::train_cmd(a),
@@ -396,6 +406,24 @@ fn route_cmd(from: (f64, f64), to: (f64, f64), output: &std::path::Path, tiles: 
             }
             println!("{}: {km:.3} km route written", output.display());
             ExitCode::SUCCESS
+        }
+        Err(e) => fail(e),
+    }
+}
+
+/// `bev-batch calibrate SPEC --out FILE`: the before/after table, or every problem of the spec.
+fn calibrate_cmd(spec: &std::path::Path, out: &std::path::Path) -> ExitCode {
+    use bev_batch::calibrate::{self, CalibrateError};
+    match calibrate::run(spec, out) {
+        Ok((_, c)) => {
+            print!("{}", calibrate::table(&c));
+            println!("→ {}", out.display());
+            ExitCode::SUCCESS
+        }
+        Err(CalibrateError::Spec(e)) => {
+            eprintln!("{e}");
+            eprintln!("{}: {} error(s)", spec.display(), e.0.len());
+            ExitCode::from(EXIT_INVALID)
         }
         Err(e) => fail(e),
     }

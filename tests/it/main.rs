@@ -5,6 +5,7 @@
 //! `cargo test --test it <module>::`, e.g. `cargo test --test it training::`.
 
 mod bad_inputs;
+mod calibrate;
 mod config_errors;
 mod driver_models;
 mod energy_physics;
