@@ -145,6 +145,10 @@ impl ItemData {
 /// when the route has a temperature (a source's or the `weather:` table's).
 pub const AMBIENT: &str = "ambient";
 
+/// The uncertainty stage's SOC band: one row per stretch, `distance_m` (m,
+/// its end) and `soc_p10, soc_p50, soc_p90` (0–1) over the draws.
+pub const SOC_BAND: &str = "soc_band";
+
 /// Per-profile totals that become one row of `aggregates.parquet`.
 #[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
 pub struct EnergySummary {

@@ -227,6 +227,8 @@ struct Model {
     eco_routes: Vec<(String, Eco)>,
     /// Attribution, uncertainty and climate sections.
     insights: Insights,
+    /// The driver-vs-driver figures (`figures/compare/*.png`, relative).
+    comparisons: Vec<String>,
 }
 
 /// Routes listed in the report's eco-delta ranking (a fleet has too many to list all).
@@ -289,6 +291,7 @@ fn model(dir: &Path) -> Result<Model, OutputError> {
         eco_route: None,
         eco_routes: Vec::new(),
         insights: Insights::default(),
+        comparisons: Vec::new(),
     };
     let mut by_driver: Vec<(String, Stats)> = Vec::new();
     let mut by_vehicle: Vec<(String, Stats)> = Vec::new();
@@ -507,6 +510,15 @@ fn html(m: &Model, dir: &Path) -> String {
         s.push_str("</table>");
     }
     s.push_str(&m.insights.html());
+    if !m.comparisons.is_empty() {
+        s.push_str("<h2>Drivers compared</h2><div class=\"gallery\">");
+        for png in &m.comparisons {
+            let svg = png.replace(".png", ".svg");
+            let name = png.trim_start_matches("figures/compare/").trim_end_matches(".png");
+            let _ = write!(s, "<figure style=\"width:600px\"><a href=\"{}\"><img src=\"{}\" style=\"width:600px\" alt=\"{} drivers compared\"></a><figcaption>{}</figcaption></figure>", esc(&svg), esc(png), esc(name), esc(name));
+        }
+        s.push_str("</div>");
+    }
     let failed = &m.failed;
     if !failed.is_empty() {
         s.push_str("<h2>Failed items</h2><table><tr><th class=\"l\">route</th><th class=\"l\">driver</th><th class=\"l\">vehicle</th><th class=\"l\">error</th></tr>");
@@ -606,6 +618,12 @@ fn markdown(m: &Model, dir: &Path) -> String {
         }
     }
     s.push_str(&m.insights.markdown());
+    if !m.comparisons.is_empty() {
+        s.push_str("\n## Drivers compared\n\n");
+        for png in &m.comparisons {
+            let _ = writeln!(s, "- [{png}]({png}) ([SVG]({}))", png.replace(".png", ".svg"));
+        }
+    }
     let failed = &m.failed;
     if !failed.is_empty() {
         s.push_str("\n## Failed items\n\n| route | driver | vehicle | error |\n|---|---|---|---|\n");
@@ -648,7 +666,18 @@ fn markdown(m: &Model, dir: &Path) -> String {
 
 /// Write `report.html` and `report.md` into the run directory `dir`.
 pub fn write(dir: &Path) -> Result<(), OutputError> {
-    let m = model(dir)?;
+    let mut m = model(dir)?;
+    // Without a font there are no figures to compare with, and no section.
+    m.comparisons = match super::compare::write_comparisons(dir) {
+        Ok(paths) => paths
+            .iter()
+            .filter_map(|p| p.strip_prefix(dir).ok())
+            .filter(|p| p.extension().is_some_and(|e| e == "png"))
+            .map(|p| p.display().to_string())
+            .collect(),
+        Err(super::figures::FigureError::NoFont { .. }) => Vec::new(),
+        Err(e) => return Err(e.into()),
+    };
     for (name, text) in [("report.html", html(&m, dir)), ("report.md", markdown(&m, dir))] {
         let path = dir.join(name);
         write_atomic(&path, |f| {

@@ -4,8 +4,10 @@
 //! reader (or a rerun after a crash) never sees a partial file.
 
 pub mod aggregates;
+pub mod compare;
 pub mod figures;
 pub mod fleet_report;
+pub mod insights_report;
 pub mod manifest;
 pub mod recording;
 pub mod trajectories;
@@ -22,6 +24,8 @@ pub enum OutputError {
     Io { path: PathBuf, source: std::io::Error },
     #[error("{path}: {source}")]
     Polars { path: PathBuf, source: PolarsError },
+    #[error(transparent)]
+    Figure(#[from] figures::FigureError),
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> OutputError + '_ {

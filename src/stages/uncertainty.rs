@@ -40,7 +40,7 @@ use crate::frames::{Insight, ItemData};
 use crate::vehicle::Vehicle;
 use crate::yaml::NodePath;
 
-pub const SOC_BAND: &str = "soc_band";
+pub use crate::frames::SOC_BAND;
 /// Per-metre profiles cross a standing metre at this speed (the driver stage's floor), m/s.
 const V_FLOOR_MPS: f64 = 0.1;
 

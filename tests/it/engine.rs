@@ -48,6 +48,26 @@ const AGG_COLUMNS: &[&str] = &[
     "eco_top_delta_wh",
     "status",
     "error",
+    "temperature_c",
+    "hvac_w",
+    "cause_stop_signal_wh",
+    "cause_stop_sign_wh",
+    "cause_yield_wh",
+    "cause_junction_wh",
+    "cause_curve_wh",
+    "cause_speeding_wh",
+    "cause_style_wh",
+    "cause_grade_wh",
+    "cause_aux_standing_wh",
+    "cause_base_wh",
+    "signals_n",
+    "stops_n",
+    "wh_per_km_p10",
+    "wh_per_km_p50",
+    "wh_per_km_p90",
+    "soc_end_p10",
+    "soc_end_p50",
+    "soc_end_p90",
 ];
 
 #[test]
@@ -295,4 +315,22 @@ fn the_demo_pipeline_runs_from_the_committed_cache_and_does_not_depend_on_jobs()
     }
     let s = &ra.rows.iter().find(|r| r.route_id == "hilly_synthetic").unwrap().summary.as_ref().unwrap();
     assert!(s.grade_wh.abs() < s.energy_wh && s.soc_end < s.soc_start);
+    // Every profile's energy by cause adds up to it (both profiles are
+    // attributed), and the predicted one has its uncertainty band.
+    use bev_batch::frames::Insight;
+    for r in &ra.rows {
+        let s = r.summary.as_ref().unwrap();
+        let causes: f64 = s.insights.iter().filter(|(k, _)| k.column().starts_with("cause_")).map(|(_, v)| v).sum();
+        assert!((causes - s.energy_wh).abs() < 1e-9, "{} {} {}: causes {causes} vs {}", r.route_id, r.driver_id, r.vehicle_id, s.energy_wh);
+        assert!(s.insights.get(&Insight::SignalsN).is_some_and(|&n| n >= 0.0));
+        if r.profile.as_deref() == Some("predicted") {
+            let q = |k: Insight| s.insights[&k];
+            assert!(q(Insight::WhPerKmP10) < q(Insight::WhPerKmP50) && q(Insight::WhPerKmP50) < q(Insight::WhPerKmP90), "{s:?}");
+            assert!(q(Insight::SocEndP10) <= q(Insight::SocEndP90));
+        }
+    }
+    // The urban route has signals, and the PID, which stops at each, pays for them.
+    let pid = &ra.rows.iter().find(|r| r.route_id == "urban_helsinki" && r.profile.as_deref() == Some("pid")).unwrap();
+    let pid = pid.summary.as_ref().unwrap();
+    assert!(pid.insights[&Insight::SignalsN] > 0.0 && pid.insights[&Insight::CauseStopSignalWh] > 0.0, "{pid:?}");
 }

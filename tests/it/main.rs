@@ -6,6 +6,7 @@
 
 mod bad_inputs;
 mod calibrate;
+mod climate;
 mod config_errors;
 mod driver_models;
 mod energy_physics;

@@ -23,7 +23,8 @@ fn figures_are_real_images_with_content() {
     let figs = dir.path().join("figures");
     for name in ["urban_helsinki+calm+leaf", "urban_helsinki+aggressive+model3"] {
         let img = image::open(figs.join(format!("{name}.png"))).unwrap().to_rgb8();
-        assert_eq!(img.dimensions(), (1200, 1500));
+        // The map band on top of the six panels.
+        assert_eq!(img.dimensions(), (1200, 2060));
         let px: Vec<&image::Rgb<u8>> = img.pixels().collect();
         let nonwhite = px.iter().filter(|p| p.0 != [255, 255, 255]).count() as f64 / px.len() as f64;
         let orange = px.iter().filter(|p| p.0 == [255, 127, 14]).count();
@@ -32,6 +33,24 @@ fn figures_are_real_images_with_content() {
         assert!(orange > 1000 && blue > 1000, "{name}: the predicted and PID lines are drawn ({orange}, {blue})");
         let svg = std::fs::read_to_string(figs.join(format!("{name}.svg"))).unwrap();
         assert!(svg.starts_with("<svg") && svg.contains("Speed") && svg.contains("State of charge") && svg.contains("predicted"));
+        assert!(svg.contains("SOC P10 (uncertainty draws)"), "{name}: the SOC band is drawn");
+    }
+    // The drivers compared per route and vehicle, linked from the report.
+    for v in ["leaf", "model3"] {
+        let png = figs.join(format!("compare/urban_helsinki+{v}.png"));
+        let img = image::open(&png).unwrap_or_else(|e| panic!("{}: {e}", png.display())).to_rgb8();
+        assert!(img.width() >= 800 && img.height() >= 800);
+    }
+    let html = std::fs::read_to_string(dir.path().join("report.html")).unwrap();
+    for s in [
+        "Where the energy goes, by cause",
+        "Routes: who uses more, and why",
+        "Uncertainty (P10",
+        "Drivers compared",
+        "figures/compare/urban_helsinki+leaf.png",
+        "<svg class=\"parts\"",
+    ] {
+        assert!(html.contains(s), "report.html lacks {s}");
     }
 }
 

@@ -77,14 +77,20 @@ with tempfile.TemporaryDirectory() as out:
     check("figures: one PNG and one SVG per item", len(pngs) == 8 and len(list((out / "figures").glob("*.svg"))) == 8)
     for p in pngs[:3]:
         size, colors, nonwhite = not_blank(p)
-        check(f"figure {p.name} decodes and is not blank", size == (1200, 1500) and colors > 20 and nonwhite > 0.03,
+        check(f"figure {p.name} decodes and is not blank", size == (1200, 2060) and colors > 20 and nonwhite > 0.03,
               f"{size} colors={colors} nonwhite={nonwhite:.3f}")
 
     # Report in headless Chromium.
     html = out / "report.html"
     text = html.read_text()
     check("report.html: sections present", all(s in text for s in
-          ["Per driver and profile", "Per vehicle and profile", "Routes compared", "All items", "hilly_synthetic"]))
+          ["Per driver and profile", "Per vehicle and profile", "Routes compared", "All items", "hilly_synthetic",
+           "Where the energy goes, by cause", "Routes: who uses more, and why", "Uncertainty (P10", "Drivers compared"]))
+    comps = sorted((out / "figures/compare").glob("*.png"))
+    check("comparison figures: one per route and vehicle", len(comps) == 4, str([c.name for c in comps]))
+    for c in comps[:1]:
+        size, colors, nonwhite = not_blank(c)
+        check(f"comparison {c.name} decodes and is not blank", colors > 20 and nonwhite > 0.03, f"{size} colors={colors}")
     check("report.html: nothing fetched from the network", "http://" not in text and "https://" not in text)
     check("report.md written", "## Routes compared" in (out / "report.md").read_text())
     if not shutil.which("chromium") and not pathlib.Path("/usr/bin/chromium").exists():

@@ -1,0 +1,89 @@
+//! Ambient temperature: a source's `temperature_c:`, the `weather:` table
+//! and a vehicle's `ambient_temperature_c`, through `bev-batch run`.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use bev_batch::output::read_parquet;
+use polars::prelude::*;
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// The EPA cycles on the Leaf: UDDS and HWFET from a source at 20 °C, with
+/// the weather table putting UDDS at −10 °C; a second vehicle at 30 °C.
+fn pipeline(dir: &Path, weather: &str) -> PathBuf {
+    let cycles = root().join("data/cycles");
+    std::fs::write(dir.join("weather.csv"), weather).unwrap();
+    let p = dir.join("p.yaml");
+    std::fs::write(
+        &p,
+        format!(
+            "name: climate\noutput: {{dir: out, figures: false, report: false, recording: false}}\nweather: weather.csv\n\
+             sources:\n  - {{id: a, type: drive_cycle, path: {0}/udds.csv, temperature_c: 20}}\n  - {{id: b, type: drive_cycle, path: {0}/hwfet.csv, temperature_c: 20}}\n  - {{id: c, type: drive_cycle, path: {0}/us06.csv}}\n\
+             vehicles:\n  - {{id: leaf, preset: nissan_leaf_2016}}\n  - {{id: hot, preset: nissan_leaf_2016, set: {{ambient_temperature_c: 30}}}}\n\
+             stages:\n  - {{id: k, type: kinematics}}\n  - {{id: e, type: energy, after: [k]}}\n",
+            cycles.display()
+        ),
+    )
+    .unwrap();
+    p
+}
+
+fn bin(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_bev-batch")).args(args).output().unwrap()
+}
+
+#[test]
+fn the_route_temperature_wins_and_colder_costs_more() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = pipeline(dir.path(), "route_id,temperature_c\nudds,-10\n");
+    let out = bin(&["run", "--quiet", p.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let df = read_parquet(&dir.path().join("out/aggregates.parquet")).unwrap();
+    let get = |route: &str, veh: &str, c: &str| -> Option<f64> {
+        let m = df.column("route_id").unwrap().str().unwrap().equal(route) & df.column("vehicle_id").unwrap().str().unwrap().equal(veh);
+        df.filter(&m).unwrap().column(c).unwrap().f64().unwrap().get(0)
+    };
+    // The table's −10 °C beats the source's 20 °C, for both vehicles; the
+    // source's 20 °C beats the vehicle's 30 °C; US06 has no route
+    // temperature, so the hot vehicle's applies and the plain Leaf has none.
+    assert_eq!(get("udds", "leaf", "temperature_c"), Some(-10.0));
+    assert_eq!(get("udds", "hot", "temperature_c"), Some(-10.0));
+    assert_eq!(get("hwfet", "hot", "temperature_c"), Some(20.0));
+    assert_eq!(get("us06", "hot", "temperature_c"), Some(30.0));
+    assert_eq!(get("us06", "leaf", "temperature_c"), None);
+    assert!(get("udds", "leaf", "hvac_w").unwrap() > 3000.0 && get("hwfet", "leaf", "hvac_w") == Some(0.0));
+    // Colder: more auxiliary energy and more Wh/km on the same cycle; hot: A/C.
+    let plain = bin(&[
+        "run",
+        "--quiet",
+        "--out",
+        dir.path().join("plain").to_str().unwrap(),
+        root().join("pipelines/epa_cycles.yaml").to_str().unwrap(),
+    ]);
+    assert!(plain.status.success());
+    let base = read_parquet(&dir.path().join("plain/aggregates.parquet")).unwrap();
+    let m = base.column("route_id").unwrap().str().unwrap().equal("udds") & base.column("vehicle_id").unwrap().str().unwrap().equal("leaf");
+    let udds_plain = base.filter(&m).unwrap().column("wh_per_km").unwrap().f64().unwrap().get(0).unwrap();
+    assert!(get("udds", "leaf", "wh_per_km").unwrap() > 1.3 * udds_plain);
+    assert!(get("us06", "hot", "wh_per_km").unwrap() > get("us06", "leaf", "wh_per_km").unwrap());
+    assert!(get("udds", "leaf", "aux_wh").unwrap() > get("hwfet", "leaf", "aux_wh").unwrap());
+}
+
+#[test]
+fn a_bad_weather_table_is_named_by_file_and_line() {
+    let dir = tempfile::tempdir().unwrap();
+    for (table, want) in [
+        ("route_id,temperature_c\nudds,cold\n", "weather.csv:2: temperature_c: expected a number, found `cold`"),
+        ("route_id,temperature_c\nudds,1\nnowhere,2\n", "weather.csv:3: route `nowhere` is not a route of this pipeline"),
+        ("route_id,temperature_c\nudds,1\nudds,2\n", "weather.csv:3: route `udds` is given twice"),
+        ("route,temp\n", "weather.csv:1: the header has no `route_id` column"),
+    ] {
+        let p = pipeline(dir.path(), table);
+        let out = bin(&["run", "--quiet", p.to_str().unwrap()]);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && err.contains(want) && err.contains("p.yaml"), "{table}: {err}");
+    }
+}
