@@ -37,6 +37,10 @@ demo: setup build tiles
 freeway: setup build tiles
     {{bin}} run pipelines/freeway_suburban.yaml
 
+# The demo's routes and drivers at −10, 20 and 32 °C (cabin heating and cooling).
+winter: setup build tiles
+    {{bin}} run pipelines/winter_vs_summer.yaml
+
 # The EPA drive cycles on three BEVs.
 epa: build
     {{bin}} run pipelines/epa_cycles.yaml

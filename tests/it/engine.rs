@@ -234,7 +234,7 @@ fn cli_validate_names_the_line_and_plan_shows_the_dag() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
         err.contains("02_unknown_stage_type.yaml:8:11:")
-            && err.contains("valid types are: features, reference, pid, driver, kinematics, energy, eco"),
+            && err.contains("valid types are: features, reference, pid, driver, kinematics, energy, eco, attribution, uncertainty"),
         "{err}"
     );
 

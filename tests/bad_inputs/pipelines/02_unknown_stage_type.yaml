@@ -1,4 +1,4 @@
-# expect: 8:11: stages[0].type: unknown stage type `kinematic`; valid types are: features, reference, pid, driver, kinematics, energy, eco
+# expect: 8:11: stages[0].type: unknown stage type `kinematic`; valid types are: features, reference, pid, driver, kinematics, energy, eco, attribution, uncertainty
 sources:
   - {id: c, type: drive_cycle, path: ../../../data/cycles/udds.csv}
 vehicles:
