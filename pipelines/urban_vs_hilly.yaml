@@ -11,6 +11,10 @@ valhalla:
   tiles: ../data/valhalla/helsinki
   dataset: 0154bf4c968ebf07
 cache: ../data/cache
+# Ambient temperature per route (°C): a mild day, so no cabin heating or
+# cooling; the air density is that of 20 °C. `just winter` runs these routes
+# at −10, 20 and 32 °C (docs/insights.md, "Climate").
+weather: ../data/weather/demo.csv
 sources:
   - id: demo
     type: geojson
