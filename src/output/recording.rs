@@ -11,6 +11,8 @@
 //!   `speed_mps, accel_mps2, p_wheel_w, p_motor_w, p_batt_w, energy_wh, soc`,
 //!   one row per sample, on the timelines `distance_m` (sequence, whole metres)
 //!   and `time` (duration).
+//! - `items/<route>/<driver>/<vehicle>/soc_band/{soc_p10, soc_p50, soc_p90}`
+//!   — the uncertainty stage's SOC band (`bands/`), on `distance_m`.
 //!
 //! Logged column-wise (`send_columns`), one call per series. The file is
 //! written under a temporary name and renamed when the recording is closed.
@@ -182,6 +184,24 @@ impl Recording {
         Ok(())
     }
 
+    /// An item's SOC band (P10/P50/P90 over the uncertainty draws) per stretch.
+    pub fn log_band(&self, band: &polars::prelude::DataFrame, route: &str, driver: &str, vehicle: &str) -> Result<(), RecordingError> {
+        let mut data = ItemData::default();
+        data.frames.insert("b".into(), band.clone());
+        let col = |c: &str| data.f64s("b", c).map_err(err);
+        let seq: Vec<i64> = col("distance_m")?.iter().map(|x| x.round() as i64).collect();
+        for s in ["soc_p10", "soc_p50", "soc_p90"] {
+            self.rec
+                .send_columns(
+                    format!("items/{route}/{driver}/{vehicle}/soc_band/{s}"),
+                    [TimeColumn::new_sequence("distance_m", seq.clone())],
+                    Scalars::new(col(s)?).columns_of_unit_batches().map_err(err)?,
+                )
+                .map_err(err)?;
+        }
+        Ok(())
+    }
+
     /// The run's recording, built from what the run directory holds: each
     /// route's grid (`routes/`) and each finished item's trajectory, in plan
     /// order. Built at the end of a run from files, it is the same whether
@@ -201,6 +221,10 @@ impl Recording {
                 if path.is_file() {
                     let df = super::read_parquet(&path).map_err(err)?;
                     rec.log_trajectory(&df, route, driver, vehicle)?;
+                }
+                let band = super::trajectories::band_path(out_dir, route, driver, vehicle);
+                if band.is_file() {
+                    rec.log_band(&super::read_parquet(&band).map_err(err)?, route, driver, vehicle)?;
                 }
             }
         }

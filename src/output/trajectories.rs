@@ -41,6 +41,13 @@ pub fn path(dir: &Path, route: &str, driver: &str, vehicle: &str) -> PathBuf {
     dir.join("trajectories").join(file_name(route, driver, vehicle))
 }
 
+/// `bands/<route>+<driver>+<vehicle>.parquet`: the uncertainty stage's SOC
+/// band of an item (`distance_m, soc_p10, soc_p50, soc_p90`, one row per
+/// stretch), which the recording logs beside the profiles.
+pub fn band_path(dir: &Path, route: &str, driver: &str, vehicle: &str) -> PathBuf {
+    dir.join("bands").join(file_name(route, driver, vehicle))
+}
+
 /// Stack the profiles that have energy results into one table.
 pub fn to_frame(item: &ItemData, route: &str, driver: &str, vehicle: &str) -> PolarsResult<Option<DataFrame>> {
     let mut out: Option<DataFrame> = None;

@@ -109,6 +109,10 @@ impl<'p> RunSink<'p> {
             if let Some(mut df) = trajectories::to_frame(item, route, driver, vehicle).map_err(|e| format!("building trajectory: {e}"))? {
                 output::write_parquet(&trajectories::path(&self.dir, route, driver, vehicle), &mut df).map_err(|e| e.to_string())?;
             }
+            if let Some(band) = item.frames.get(crate::frames::SOC_BAND) {
+                let mut df = band.clone();
+                output::write_parquet(&trajectories::band_path(&self.dir, route, driver, vehicle), &mut df).map_err(|e| e.to_string())?;
+            }
         }
         if self.output().figures && !item.summaries.is_empty() {
             output::figures::write(item, &self.dir, route, driver, vehicle).map_err(|e| format!("writing the figure: {e}"))?;
@@ -120,6 +124,7 @@ impl<'p> RunSink<'p> {
     /// not pass for this run's.
     pub fn remove_item_files(&self, route: &str, driver: &str, vehicle: &str) {
         let _ = std::fs::remove_file(trajectories::path(&self.dir, route, driver, vehicle));
+        let _ = std::fs::remove_file(trajectories::band_path(&self.dir, route, driver, vehicle));
         for ext in ["png", "svg"] {
             let _ = std::fs::remove_file(output::figures::path(&self.dir, route, driver, vehicle, ext));
         }
@@ -131,7 +136,11 @@ impl<'p> RunSink<'p> {
     pub fn artifacts(&self, it: &WorkItem) -> Vec<String> {
         let p = self.p;
         let (r, d, v) = (&p.routes[it.route].id, &p.drivers[it.driver].id, &p.vehicles[it.vehicle].id);
-        let mut c = vec![output::route_grid_path(&self.dir, r), trajectories::path(&self.dir, r, d, v)];
+        let mut c = vec![
+            output::route_grid_path(&self.dir, r),
+            trajectories::path(&self.dir, r, d, v),
+            trajectories::band_path(&self.dir, r, d, v),
+        ];
         if p.driver_stage().is_some() {
             c.push(predictions_path(&self.dir, r, d));
         }

@@ -74,6 +74,11 @@ fn the_recording_holds_every_item_series_and_the_map() {
             assert!(e.timelines.contains(&"distance_m".to_string()) && e.timelines.contains(&"time".to_string()));
         }
     }
+    // The uncertainty stage's SOC band, per item (one row per 100 m).
+    for r in rep.rows.iter().filter(|r| r.profile.as_deref() == Some("predicted")) {
+        let e = &ents[&format!("/items/urban_helsinki/{}/{}/soc_band/soc_p10", r.driver_id, r.vehicle_id)];
+        assert!(e.rows >= 9 && e.timelines.contains(&"distance_m".to_string()), "{e:?}");
+    }
     assert!(ents["/routes/urban_helsinki/path"].components.iter().any(|c| c.contains("GeoPoints")));
     assert!(ents["/routes/urban_helsinki/signals"].is_static);
     assert!(ents["/routes/urban_helsinki/events"].rows >= 5, "one event per signal");

@@ -65,7 +65,8 @@ with tempfile.TemporaryDirectory() as out:
           rows.get("/items/urban_helsinki/aggressive/leaf/predicted/speed_mps") == n_pred, f"{rows.get('/items/urban_helsinki/aggressive/leaf/predicted/speed_mps')} vs {n_pred}")
     check("rrd: PID SOC rows = trajectory rows", rows.get("/items/urban_helsinki/calm/model3/pid/soc") == n_pid)
     items = {p for p in rows if p.startswith("/items/")}
-    check("rrd: 2 routes x 2 drivers x 2 vehicles x 2 profiles x 7 series", len(items) == 2 * 2 * 2 * 2 * 7, str(len(items)))
+    check("rrd: 2 routes x 2 drivers x 2 vehicles x (2 profiles x 7 series + a 3-line SOC band)",
+          len(items) == 2 * 2 * 2 * (2 * 7 + 3), str(len(items)))
     grid = pl.read_parquet(out / "routes/urban_helsinki.parquet")
     check("rrd: route path as GeoPoints (every 10 m)", rows.get("/routes/urban_helsinki/path") == 1)
     check("rrd: signal annotations", rows.get("/routes/urban_helsinki/signals") == 1
