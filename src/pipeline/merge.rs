@@ -32,7 +32,7 @@ pub struct MergeReport {
 }
 
 /// Subdirectories holding per-item and per-route files.
-const FILE_DIRS: &[&str] = &["routes", "trajectories", "predictions", "figures"];
+const FILE_DIRS: &[&str] = &["routes", "trajectories", "bands", "predictions", "figures"];
 
 struct Shard {
     dir: PathBuf,

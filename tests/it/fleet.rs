@@ -23,7 +23,7 @@ fn ok(o: &std::process::Output) -> String {
 /// Files that must be identical between a single run and merged shards.
 fn files(dir: &Path) -> Vec<(String, Vec<u8>)> {
     let mut v = Vec::new();
-    for sub in ["routes", "trajectories", "predictions", "figures"] {
+    for sub in ["routes", "trajectories", "bands", "predictions", "figures"] {
         for e in std::fs::read_dir(dir.join(sub)).into_iter().flatten().flatten() {
             if e.path().is_file() {
                 v.push((format!("{sub}/{}", e.file_name().to_string_lossy()), std::fs::read(e.path()).unwrap()));
@@ -64,7 +64,8 @@ fn shards_merged_equal_a_single_run() {
         let m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(merged.join("manifest.json")).unwrap()).unwrap();
         assert_eq!((m["items_total"].as_u64(), m["merged_from"].as_array().map(Vec::len)), (Some(12), Some(n)));
         let inspect = ok(&bev(&["inspect", merged.join("recording.rrd").to_str().unwrap()]));
-        assert!(inspect.contains("185 entities"), "{inspect}");
+        // 185 series and map entities, and 3 SOC-band lines per item.
+        assert!(inspect.contains("221 entities"), "{inspect}");
         assert!(merged.join("report.html").is_file());
         // The merged directory is a finished run: a rerun into it reuses all.
         let text = ok(&bev(&["run", "--quiet", p, "--out", merged.to_str().unwrap()]));
