@@ -33,6 +33,11 @@ vehicles:
     preset: nissan_leaf_2016
   - id: model3
     preset: tesla_model3_sr_2019
+  # The Leaf fitted to its EPA dyno energy by `just calibrate`
+  # (docs/calibration.md): lower road load and auxiliaries (the dyno runs
+  # with accessories off) than the paper's Leaf above.
+  - id: leaf_epa
+    path: ../data/vehicles/nissan_leaf_2016_epa.yaml
 stages:
   - id: features
     type: features

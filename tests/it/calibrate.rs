@@ -224,3 +224,19 @@ fn bad_specs_name_the_file_line_and_key() {
         ],
     );
 }
+
+/// The calibrated Leaf the demo drives is what `just calibrate` makes today:
+/// re-fitting from the committed spec gives the committed file, byte for byte.
+#[test]
+fn the_shipped_calibrated_leaf_is_reproduced_by_its_spec() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("leaf.yaml");
+    let o = Command::new(env!("CARGO_BIN_EXE_bev-batch"))
+        .current_dir(root())
+        .args(["calibrate", "data/calibration/leaf_epa.yaml", "--out", out.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let shipped = std::fs::read_to_string(root().join("data/vehicles/nissan_leaf_2016_epa.yaml")).unwrap();
+    assert_eq!(std::fs::read_to_string(&out).unwrap(), shipped, "run `just calibrate` and commit data/vehicles/nissan_leaf_2016_epa.yaml");
+}

@@ -276,8 +276,8 @@ fn the_demo_pipeline_runs_from_the_committed_cache_and_does_not_depend_on_jobs()
     assert_same_tables(a.path(), b.path(), &["aggregates.parquet", "trajectories/hilly_synthetic+calm+leaf.parquet"]);
     let fa = read_parquet(&a.path().join("aggregates.parquet")).unwrap();
     let ta = read_parquet(&a.path().join("trajectories/hilly_synthetic+calm+leaf.parquet")).unwrap();
-    // Two drivers × two profiles per route and vehicle; trajectories carry both profiles.
-    assert_eq!(fa.height(), 3 * 2 * 2 * 2);
+    // Three routes × two drivers × three vehicles × two profiles; trajectories carry both profiles.
+    assert_eq!(fa.height(), 3 * 2 * 3 * 2);
     let pc = ta.column("profile").unwrap().str().unwrap();
     let profiles: std::collections::BTreeSet<String> = (0..pc.len()).filter_map(|i| pc.get(i).map(String::from)).collect();
     assert_eq!(profiles.into_iter().collect::<Vec<_>>(), vec!["pid", "predicted"]);

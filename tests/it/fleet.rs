@@ -56,20 +56,21 @@ fn shards_merged_equal_a_single_run() {
         args.extend(shard_dirs.iter().map(String::as_str));
         args.extend(["--out", merged.to_str().unwrap()]);
         let text = ok(&bev(&args));
-        assert!(text.contains(&format!("{n} shards, 12 items (0 failed)")), "{text}");
+        assert!(text.contains(&format!("{n} shards, 18 items (0 failed)")), "{text}");
         let (a, b) =
             (read_parquet(&d("single").join("aggregates.parquet")).unwrap(), read_parquet(&merged.join("aggregates.parquet")).unwrap());
         assert!(a.equals_missing(&b), "aggregates differ:\n{a}\n{b}");
         assert!(files(&d("single")) == files(&merged), "per-item files differ");
         let m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(merged.join("manifest.json")).unwrap()).unwrap();
-        assert_eq!((m["items_total"].as_u64(), m["merged_from"].as_array().map(Vec::len)), (Some(12), Some(n)));
+        assert_eq!((m["items_total"].as_u64(), m["merged_from"].as_array().map(Vec::len)), (Some(18), Some(n)));
         let inspect = ok(&bev(&["inspect", merged.join("recording.rrd").to_str().unwrap()]));
-        // 185 series and map entities, and 3 SOC-band lines per item.
-        assert!(inspect.contains("221 entities"), "{inspect}");
+        // 17 route entities (paths, map features, reference speed, grade) and
+        // per item 2 profiles × 7 series and 3 SOC-band lines: 17 + 18 × 17.
+        assert!(inspect.contains("323 entities"), "{inspect}");
         assert!(merged.join("report.html").is_file());
         // The merged directory is a finished run: a rerun into it reuses all.
         let text = ok(&bev(&["run", "--quiet", p, "--out", merged.to_str().unwrap()]));
-        assert!(text.contains("12 reused from an earlier run"), "{text}");
+        assert!(text.contains("18 reused from an earlier run"), "{text}");
     }
     // Refusals: a missing shard, a shard twice, a directory that is not a shard.
     let s0 = d("s0of2");

@@ -425,22 +425,22 @@ fn demo_rerun_reuses_finished_items_and_recomputes_those_whose_files_are_gone() 
     let p = load_pipeline(&root().join("pipelines/urban_vs_hilly.yaml")).unwrap();
     let opts = RunOptions { out: Some(dir.path().to_path_buf()), report: false, ..Default::default() };
     let first = run(&p, &opts).unwrap();
-    assert_eq!((first.items_total, first.items_failed, first.items_reused), (12, 0, 0));
+    assert_eq!((first.items_total, first.items_failed, first.items_reused), (18, 0, 0));
     let agg = || read_parquet(&dir.path().join("aggregates.parquet")).unwrap();
     let a1 = agg();
     let second = run(&p, &opts).unwrap();
-    assert_eq!((second.items_failed, second.items_reused), (0, 12));
+    assert_eq!((second.items_failed, second.items_reused), (0, 18));
     assert_same(&agg(), &a1, "aggregates of a rerun with nothing to do");
-    // One driver's prediction on one route is gone: its two items (two
+    // One driver's prediction on one route is gone: its three items (three
     // vehicles) are computed again, nothing else.
     std::fs::remove_file(dir.path().join("predictions/hilly_synthetic+aggressive.parquet")).unwrap();
     // A figure of another item is gone: that item alone.
     std::fs::remove_file(dir.path().join("figures/urban_helsinki+calm+leaf.svg")).unwrap();
     let third = run(&p, &opts).unwrap();
-    assert_eq!((third.items_failed, third.items_reused), (0, 9));
+    assert_eq!((third.items_failed, third.items_reused), (0, 14));
     assert!(dir.path().join("predictions/hilly_synthetic+aggressive.parquet").is_file());
     assert!(dir.path().join("figures/urban_helsinki+calm+leaf.svg").is_file());
-    assert_same(&agg(), &a1, "aggregates after recomputing three items");
+    assert_same(&agg(), &a1, "aggregates after recomputing four items");
     // --fresh computes everything again, to the same result.
     let fresh = run(&p, &RunOptions { fresh: true, ..opts.clone() }).unwrap();
     assert_eq!(fresh.items_reused, 0);
@@ -449,7 +449,7 @@ fn demo_rerun_reuses_finished_items_and_recomputes_those_whose_files_are_gone() 
     let mut q = p.clone();
     q.vehicles[1].vehicle.mass_kg += 100.0;
     let changed = run(&q, &opts).unwrap();
-    assert_eq!(changed.items_reused, 6, "only the leaf's items are still valid");
+    assert_eq!(changed.items_reused, 12, "only the two Leafs' items are still valid");
 }
 
 /// Every file of a run directory that must not depend on scheduling: all
@@ -457,7 +457,7 @@ fn demo_rerun_reuses_finished_items_and_recomputes_those_whose_files_are_gone() 
 /// each recording with a fresh id; its contents are compared via `inspect`).
 fn deterministic_files(dir: &Path) -> Vec<(String, Vec<u8>)> {
     let mut v = Vec::new();
-    for sub in ["", "routes", "trajectories", "predictions", "figures"] {
+    for sub in ["", "routes", "trajectories", "bands", "predictions", "figures", "figures/compare"] {
         for (name, bytes) in files(&dir.join(sub)) {
             let skip = ["manifest.json", "report.html", "report.md", "recording.rrd", ".lock"].contains(&name.as_str());
             if !skip && !dir.join(sub).join(&name).is_dir() {

@@ -123,9 +123,9 @@ fn the_report_summarizes_and_links_what_the_run_wrote() {
     assert!(cli.status.success());
     let md = std::fs::read_to_string(dir.path().join("report.md")).unwrap();
     assert!(md.contains("| urban_helsinki |") && md.contains("## Per vehicle and profile") && md.contains("## All items"));
-    assert!(md.contains("## Eco-delta") && md.contains("| calm / predicted | 4 |"), "{md}");
+    assert!(md.contains("## Eco-delta") && md.contains("| calm / predicted | 6 |"), "{md}");
     // Both routes ranked, each with its 2 drivers × 2 vehicles.
-    assert!(md.contains("### Routes with the most energy above the reference (first 2)") && md.contains("| urban_helsinki | 4 |"), "{md}");
+    assert!(md.contains("### Routes with the most energy above the reference (first 2)") && md.contains("| urban_helsinki | 6 |"), "{md}");
     let missing = std::process::Command::new(env!("CARGO_BIN_EXE_bev-batch")).arg("report").arg(dir.path().join("nope")).output().unwrap();
     assert_eq!(missing.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&missing.stderr).contains("aggregates.parquet"));

@@ -65,8 +65,8 @@ with tempfile.TemporaryDirectory() as out:
           rows.get("/items/urban_helsinki/aggressive/leaf/predicted/speed_mps") == n_pred, f"{rows.get('/items/urban_helsinki/aggressive/leaf/predicted/speed_mps')} vs {n_pred}")
     check("rrd: PID SOC rows = trajectory rows", rows.get("/items/urban_helsinki/calm/model3/pid/soc") == n_pid)
     items = {p for p in rows if p.startswith("/items/")}
-    check("rrd: 2 routes x 2 drivers x 2 vehicles x (2 profiles x 7 series + a 3-line SOC band)",
-          len(items) == 2 * 2 * 2 * (2 * 7 + 3), str(len(items)))
+    check("rrd: 2 routes x 2 drivers x 3 vehicles x (2 profiles x 7 series + a 3-line SOC band)",
+          len(items) == 2 * 2 * 3 * (2 * 7 + 3), str(len(items)))
     grid = pl.read_parquet(out / "routes/urban_helsinki.parquet")
     check("rrd: route path as GeoPoints (every 10 m)", rows.get("/routes/urban_helsinki/path") == 1)
     check("rrd: signal annotations", rows.get("/routes/urban_helsinki/signals") == 1
@@ -75,7 +75,7 @@ with tempfile.TemporaryDirectory() as out:
 
     # Figures: decode, right size, not blank.
     pngs = sorted((out / "figures").glob("*.png"))
-    check("figures: one PNG and one SVG per item", len(pngs) == 8 and len(list((out / "figures").glob("*.svg"))) == 8)
+    check("figures: one PNG and one SVG per item", len(pngs) == 12 and len(list((out / "figures").glob("*.svg"))) == 12)
     for p in pngs[:3]:
         size, colors, nonwhite = not_blank(p)
         check(f"figure {p.name} decodes and is not blank", size == (1200, 2060) and colors > 20 and nonwhite > 0.03,
@@ -88,7 +88,7 @@ with tempfile.TemporaryDirectory() as out:
           ["Per driver and profile", "Per vehicle and profile", "Routes compared", "All items", "hilly_synthetic",
            "Where the energy goes, by cause", "Routes: who uses more, and why", "Uncertainty (P10", "Drivers compared"]))
     comps = sorted((out / "figures/compare").glob("*.png"))
-    check("comparison figures: one per route and vehicle", len(comps) == 4, str([c.name for c in comps]))
+    check("comparison figures: one per route and vehicle", len(comps) == 6, str([c.name for c in comps]))
     for c in comps[:1]:
         size, colors, nonwhite = not_blank(c)
         check(f"comparison {c.name} decodes and is not blank", colors > 20 and nonwhite > 0.03, f"{size} colors={colors}")
