@@ -221,6 +221,7 @@ insights! {
     CauseGradeWh = "cause_grade_wh", "Wh", "Net energy due to the route's grade.";
     CauseAuxStandingWh = "cause_aux_standing_wh", "Wh", "Auxiliary energy while standing.";
     CauseBaseWh = "cause_base_wh", "Wh", "What is left: cruising at the limits on a flat road with no stops.";
+    GradeRecoveredWh = "grade_recovered_wh", "Wh", "Of the energy spent climbing, what the descents gave back (not a part: net grade = climbing − recovered).";
     SignalsN = "signals_n", "1", "Traffic signals on the route.";
     StopsN = "stops_n", "1", "Stops (speed below 0.5 m/s) in the profile.";
     WhPerKmP10 = "wh_per_km_p10", "Wh/km", "10th percentile of Wh/km over the uncertainty stage's draws.";

@@ -30,6 +30,11 @@
 //! | E9   | E8's profile on a flat road                            | grade = E8 − E9        |
 //! |      | what is left: cruising at the limits, flat             | base = E9              |
 //!
+//! Beside the parts (not in the sum): `grade_recovered_wh`, how much of the
+//! energy E8 spends climbing (the grade force's share of its traction, see
+//! [`climb_of`]) the descents give back, so that net grade = climbing −
+//! recovered.
+//!
 //! *Filling a slowdown* ([`fill_dips`]): around the metre of a cause, the
 //! profile's dip — from the speed peak before it to the peak after it,
 //! within [`DIP_REACH_M`] — is raised to the lower of the two peaks and the
@@ -141,6 +146,33 @@ pub fn energy_of(veh: &Vehicle, t: &Trace, aux_standing: bool) -> Result<f64, St
         grade: &t.grade,
     };
     Ok(simulate_with(veh, &EnergyParams::default(), &x, Some(&aux_on))?.1.energy_wh)
+}
+
+/// The battery energy spent lifting the car on the climbs of `t`, Wh: the
+/// grade force's share of the traction intervals where it opposes motion
+/// (the energy stage's `grade_wh` split, its positive part). With the net
+/// grade energy it gives what the descents give back.
+pub fn climb_of(veh: &Vehicle, t: &Trace) -> Result<f64, String> {
+    let k = intervals(&t.time_s, &t.speed_mps)?;
+    let aux_on: Vec<bool> = k.speed_mean_mps.iter().map(|&v| v >= STANDING_MPS).collect();
+    let x = EnergyInput {
+        time_s: &t.time_s,
+        dt_s: &k.dt_s,
+        speed_mean_mps: &k.speed_mean_mps,
+        accel_mps2: &k.accel_mps2,
+        distance_m: &k.distance_m,
+        grade: &t.grade,
+    };
+    let (tr, _) = simulate_with(veh, &EnergyParams::default(), &x, Some(&aux_on))?;
+    let f_m = 1.0 / (veh.eta_driveline * veh.eta_motor);
+    let mut j = 0.0;
+    for i in 0..k.dt_s.len() {
+        if tr.p_wheel_w[i] >= 0.0 && tr.f_grade_n[i] > 0.0 {
+            let f_b = if tr.p_batt_w[i] >= 0.0 { 1.0 / veh.eta_battery } else { veh.eta_battery };
+            j += f_b * f_m * tr.f_grade_n[i] * k.speed_mean_mps[i] * k.dt_s[i];
+        }
+    }
+    Ok(j / 3600.0)
 }
 
 /// `t` with new speeds `v` on the same samples: each interval covers the
@@ -337,11 +369,15 @@ pub fn attribute(
     let track: Vec<f64> = grid.v_track_mps.iter().zip(&limit).map(|(t, l)| t.max(*l)).collect();
     let mut cruise = pid_trace(p, lut, &track, &vec![false; track.len()], grid.grade)?;
     let e_ref = energy_of(veh, &cruise, false)?;
+    let climb = climb_of(veh, &cruise)?;
     parts.push((Insight::CauseStyleWh, e - e_ref));
     cruise.grade.iter_mut().for_each(|g| *g = 0.0);
     let base = energy_of(veh, &cruise, false)?;
     parts.push((Insight::CauseGradeWh, e_ref - base));
     parts.push((Insight::CauseBaseWh, base));
+    // Not a part (the sum holds without it): of the climbing energy, what
+    // the descents gave back — climbing minus the net grade energy.
+    parts.push((Insight::GradeRecoveredWh, climb - (e_ref - base)));
     Ok((parts, e0))
 }
 
@@ -449,13 +485,15 @@ mod tests {
     #[test]
     fn the_parts_add_up_to_the_profile_energy() {
         let (parts, total) = run_on(400, None);
-        let sum: f64 = parts.iter().map(|p| p.1).sum();
+        let sum: f64 = parts.iter().filter(|p| p.0.column().starts_with("cause_")).map(|p| p.1).sum();
         assert!((sum - total).abs() < 1e-9, "{sum} vs {total}: {parts:?}");
         // The PID judged against itself: no speeding, and a style that is
         // only the residue of filling its stops against rerunning it without.
         let stops = part(&parts, Insight::CauseStopSignalWh);
         assert!(part(&parts, Insight::CauseSpeedingWh).abs() < 1e-3, "{parts:?}");
         assert!(part(&parts, Insight::CauseStyleWh).abs() < 0.2 * stops, "{parts:?}");
+        // The climb over 1500–1800 m is not given back (no descent).
+        assert!(part(&parts, Insight::GradeRecoveredWh).abs() < 0.02 * part(&parts, Insight::CauseGradeWh), "{parts:?}");
         for k in [Insight::CauseStopSignalWh, Insight::CauseCurveWh, Insight::CauseGradeWh, Insight::CauseBaseWh] {
             assert!(part(&parts, k) > 0.0, "{k:?}: {parts:?}");
         }
@@ -478,7 +516,7 @@ mod tests {
         let judged = Trace { time_s: t, speed_mps: v, grade: vec![0.0; n] };
         let (parts, total) = run_on(400, Some(judged));
         assert!(part(&parts, Insight::CauseSpeedingWh) > 0.0, "{parts:?}");
-        assert!((parts.iter().map(|p| p.1).sum::<f64>() - total).abs() < 1e-9);
+        assert!((parts.iter().filter(|p| p.0.column().starts_with("cause_")).map(|p| p.1).sum::<f64>() - total).abs() < 1e-9);
     }
 
     #[test]
@@ -505,6 +543,25 @@ mod tests {
                 assert!(cost.abs() < 1e-9, "a pass costs {cost} Wh");
             }
         }
+    }
+
+    #[test]
+    fn a_descent_gives_back_part_of_the_climb() {
+        // 12 m/s over 1 km up at 3 % then 1 km down at 3 %.
+        let n = 170;
+        let t: Vec<f64> = (0..n).map(|i| i as f64).collect();
+        let mut v = vec![12.0; n];
+        v[0] = 0.0;
+        v[1] = 6.0;
+        let grade: Vec<f64> = (0..n).map(|i| if (i as f64) * 12.0 < 1000.0 { 0.03 } else { -0.03 }).collect();
+        let hill = Trace { time_s: t.clone(), speed_mps: v.clone(), grade };
+        let flat = Trace { time_s: t, speed_mps: v, grade: vec![0.0; n] };
+        let veh = leaf();
+        let climb = climb_of(&veh, &hill).unwrap();
+        let net = energy_of(&veh, &hill, false).unwrap() - energy_of(&veh, &flat, false).unwrap();
+        let recovered = climb - net;
+        // Lifting 1521 kg by 30 m is 124 Wh at the wheels, more at the battery.
+        assert!(climb > 124.0 && recovered > 0.3 * climb && recovered < climb, "climb {climb}, net {net}");
     }
 
     #[test]

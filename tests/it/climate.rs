@@ -87,3 +87,24 @@ fn a_bad_weather_table_is_named_by_file_and_line() {
         assert!(!out.status.success() && err.contains(want) && err.contains("p.yaml"), "{table}: {err}");
     }
 }
+
+#[test]
+fn the_weather_table_may_be_parquet() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = pipeline(dir.path(), "");
+    let mut df = df!("route_id" => ["us06", "hwfet"], "temperature_c" => [-5.0, 35.0]).unwrap();
+    bev_batch::output::write_parquet(&dir.path().join("weather.parquet"), &mut df).unwrap();
+    let yaml = std::fs::read_to_string(&p).unwrap().replace("weather: weather.csv", "weather: weather.parquet");
+    std::fs::write(&p, yaml).unwrap();
+    let out = bin(&["run", "--quiet", p.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let agg = read_parquet(&dir.path().join("out/aggregates.parquet")).unwrap();
+    let m = agg.column("route_id").unwrap().str().unwrap().equal("us06") & agg.column("vehicle_id").unwrap().str().unwrap().equal("leaf");
+    assert_eq!(agg.filter(&m).unwrap().column("temperature_c").unwrap().f64().unwrap().get(0), Some(-5.0));
+    // A bad value names its row.
+    let mut bad = df!("route_id" => ["us06"], "temperature_c" => [300.0]).unwrap();
+    bev_batch::output::write_parquet(&dir.path().join("weather.parquet"), &mut bad).unwrap();
+    let out = bin(&["run", "--quiet", p.to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("weather.parquet:row 1: temperature_c: expected −60…60 °C, found 300"), "{err}");
+}

@@ -60,6 +60,7 @@ const AGG_COLUMNS: &[&str] = &[
     "cause_grade_wh",
     "cause_aux_standing_wh",
     "cause_base_wh",
+    "grade_recovered_wh",
     "signals_n",
     "stops_n",
     "wh_per_km_p10",

@@ -26,9 +26,11 @@ fn show(v: &Value) -> String {
 }
 
 /// Apply the pipeline's `weather:` table (a CSV with a header naming
-/// `route_id` and `temperature_c`, one row per route) to the routes. Every
-/// problem names the file and line: a route the pipeline does not have, a
-/// route given twice, a value that is not a temperature.
+/// `route_id` and `temperature_c`, or a Parquet file with those columns;
+/// one row per route) to the routes. Every problem names the file and line
+/// (CSV; the row for Parquet): a route the pipeline does not have, a route
+/// given twice, a value that is not a temperature. Routes carry no
+/// departure time, so the table is keyed by route alone.
 pub(super) fn apply_weather(cx: &mut Ctx<'_>, inputs: &mut Vec<InputFile>, routes: &mut [RouteSpec]) {
     let at = NodePath::root().key("weather");
     let Some(v) = cx.doc.get(&at).cloned() else { return };
@@ -37,24 +39,30 @@ pub(super) fn apply_weather(cx: &mut Ctx<'_>, inputs: &mut Vec<InputFile>, route
         return;
     };
     let file = cx.resolve(Path::new(p));
-    let text = match std::fs::read_to_string(&file) {
-        Ok(t) => t,
-        Err(e) => {
-            cx.err(&at, format!("cannot read {}: {e}", file.display()));
-            return;
+    let parquet = file.extension().is_some_and(|e| e == "parquet");
+    let rows = if parquet {
+        read_parquet_table(&file)
+    } else {
+        match std::fs::read_to_string(&file) {
+            Ok(text) => parse(&text),
+            Err(e) => {
+                cx.err(&at, format!("cannot read {}: {e}", file.display()));
+                return;
+            }
         }
     };
     inputs.push(InputFile { role: "weather".into(), path: file.clone() });
-    match parse(&text) {
-        Err((line, m)) => cx.err(&at, format!("{}:{line}: {m}", file.display())),
+    let line = if parquet { "row " } else { "" };
+    match rows {
+        Err((n, m)) => cx.err(&at, format!("{}:{line}{n}: {m}", file.display())),
         Ok(rows) => {
             let index: HashMap<&str, usize> = routes.iter().enumerate().map(|(i, r)| (r.id.as_str(), i)).collect();
             let mut set: Vec<Option<f64>> = vec![None; routes.len()];
             let mut errs = Vec::new();
-            for (line, id, t) in rows {
+            for (n, id, t) in rows {
                 match index.get(id.as_str()) {
-                    None => errs.push(format!("{}:{line}: route `{id}` is not a route of this pipeline", file.display())),
-                    Some(&i) if set[i].is_some() => errs.push(format!("{}:{line}: route `{id}` is given twice", file.display())),
+                    None => errs.push(format!("{}:{line}{n}: route `{id}` is not a route of this pipeline", file.display())),
+                    Some(&i) if set[i].is_some() => errs.push(format!("{}:{line}{n}: route `{id}` is given twice", file.display())),
                     Some(&i) => set[i] = Some(t),
                 }
             }
@@ -68,6 +76,28 @@ pub(super) fn apply_weather(cx: &mut Ctx<'_>, inputs: &mut Vec<InputFile>, route
             }
         }
     }
+}
+
+/// The rows of a Parquet table (`route_id` str, `temperature_c` f64), by
+/// row number from 1; the first problem as `(row, message)` (row 0: the file).
+fn read_parquet_table(file: &Path) -> Result<Vec<(usize, String, f64)>, (usize, String)> {
+    let df = crate::output::read_parquet(file).map_err(|e| (0, e.to_string()))?;
+    let ids = df.column("route_id").and_then(|c| c.str().cloned()).map_err(|_| (0, "expected a string column `route_id`".to_string()))?;
+    let temps = df
+        .column("temperature_c")
+        .and_then(|c| c.cast(&polars::prelude::DataType::Float64))
+        .map_err(|_| (0, "expected a numeric column `temperature_c`".to_string()))?;
+    let temps = temps.f64().map_err(|e| (0, e.to_string()))?.clone();
+    let mut rows = Vec::with_capacity(df.height());
+    for i in 0..df.height() {
+        let id = ids.get(i).ok_or((i + 1, "route_id is null".to_string()))?;
+        let t = temps.get(i).ok_or((i + 1, "temperature_c is null".to_string()))?;
+        if !RANGE_C.contains(&t) {
+            return Err((i + 1, format!("temperature_c: expected −60…60 °C, found {t}")));
+        }
+        rows.push((i + 1, id.to_string(), t));
+    }
+    Ok(rows)
 }
 
 /// `(line, route_id, temperature_c)` rows of the table; the first problem
