@@ -89,8 +89,8 @@ stages:
     after: [energy]
     profile: pid
   # P10/P50/P90 of Wh/km and SOC at arrival over 100 seeded draws of the
-  # signals (stop with probability 0.4), standing time, auxiliary load and
-  # payload.
+  # signals (stopped at with the driver's learned share, braking and standing
+  # time), the auxiliary load and the payload.
   - id: uncertainty
     type: uncertainty
     after: [energy_predicted]

@@ -230,4 +230,5 @@ insights! {
     SocEndP10 = "soc_end_p10", "1", "10th percentile of the SOC at arrival over the draws.";
     SocEndP50 = "soc_end_p50", "1", "Median SOC at arrival over the draws.";
     SocEndP90 = "soc_end_p90", "1", "90th percentile of the SOC at arrival over the draws.";
+    SignalStopShare = "signal_stop_share", "1", "The share of signals the draws stopped at (the driver's learned share, or the stage's).";
 }

@@ -67,7 +67,13 @@ impl Resources {
     /// The stages' view of these resources, with the item's vehicle (`None`
     /// in the route phase).
     pub fn context<'a>(&'a self, vehicle: Option<&'a Vehicle>) -> StageContext<'a> {
-        StageContext { vehicle, features: Some(&self.services), pid_tables: &self.pid_tables }
+        StageContext { vehicle, features: Some(&self.services), pid_tables: &self.pid_tables, driver_stops: None }
+    }
+
+    /// [`Resources::context`] of one item: its vehicle and its driver's learned stops.
+    pub fn item_context<'a>(&'a self, vehicle: &'a Vehicle, driver: usize) -> StageContext<'a> {
+        let stops = self.models.get(driver).and_then(|m| m.as_ref()).and_then(|m| m.contract.stops.as_ref());
+        StageContext { driver_stops: stops, ..self.context(Some(vehicle)) }
     }
 }
 

@@ -486,7 +486,7 @@ impl Run<'_> {
             Err(e) => Err(e.clone()),
             Ok(data) => catch_unwind(AssertUnwindSafe(|| {
                 let mut item = data.clone();
-                self.stages(Scope::Item, &self.res.context(Some(&vehicle.vehicle)), &mut item)?;
+                self.stages(Scope::Item, &self.res.item_context(&vehicle.vehicle, it.driver), &mut item)?;
                 self.sink.item_files(&item, &route.id, &driver.id, &vehicle.id)?;
                 Ok(item)
             }))

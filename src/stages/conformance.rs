@@ -141,7 +141,12 @@ impl Env {
     }
 
     fn ctx(&self, scope: Scope) -> StageContext<'_> {
-        StageContext { vehicle: (scope == Scope::Item).then_some(&self.vehicle), features: Some(&Fixture), pid_tables: &self.tables }
+        StageContext {
+            vehicle: (scope == Scope::Item).then_some(&self.vehicle),
+            features: Some(&Fixture),
+            pid_tables: &self.tables,
+            driver_stops: None,
+        }
     }
 }
 

@@ -123,6 +123,10 @@ pub struct StageContext<'a> {
     /// The PID's required-distance tables, one per parameter set of the
     /// pipeline's `pid` stages.
     pub pid_tables: &'a crate::dynamics::lut::Tables,
+    /// The item's driver's stop behaviour at signals, learned from their
+    /// trips (`bev-batch stops`), when the driver has a model that holds it;
+    /// `None` in the route phase.
+    pub driver_stops: Option<&'a crate::driver::stops::StopBehaviour>,
 }
 
 /// A stage failed on one item.

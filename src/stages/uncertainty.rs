@@ -16,7 +16,10 @@
 //!
 //! Each of `draws` draws: every signal is a stop with probability
 //! `signal_stop_share` (braking at `stop_decel_mps2` into it, pulling away
-//! at `stop_accel_mps2`, standing a uniform 0–2× `dwell_s`), the auxiliary
+//! at `stop_accel_mps2`, standing a uniform 0–2× `dwell_s`) — with
+//! `stops: driver` (the default) the item's driver's own share, braking,
+//! pulling away and standing time as learned from their trips (`bev-batch
+//! stops`, in the model) where the model holds them — the auxiliary
 //! load is normal about the vehicle's with s.d. `aux_sd_w` (≥ 0), the
 //! payload uniform in 0–`payload_max_kg`. The draws are seeded by `seed`
 //! and the route's grid (length and first point) only, so the bands do not
@@ -51,8 +54,11 @@ pub struct UncertaintyParams {
     pub profile: String,
     pub draws: usize,
     pub seed: u64,
+    /// Where the stop behaviour comes from: the driver's model (learned),
+    /// else these parameters; or always these parameters.
+    pub stops: StopSource,
     /// Probability of stopping at a traffic signal (0–1). The recorded
-    /// SUMO drivers stop at 36–41 % of them (docs/driver-models.md).
+    /// SUMO drivers stop at 30–41 % of them (docs/driver-models.md).
     pub signal_stop_share: f64,
     pub stop_decel_mps2: f64,
     pub stop_accel_mps2: f64,
@@ -75,6 +81,7 @@ impl Default for UncertaintyParams {
             profile: "predicted".into(),
             draws: 100,
             seed: 0,
+            stops: StopSource::Driver,
             signal_stop_share: 0.4,
             stop_decel_mps2: 1.5,
             stop_accel_mps2: 1.2,
@@ -83,6 +90,32 @@ impl Default for UncertaintyParams {
             payload_max_kg: 300.0,
             band_m: 100.0,
             pid: PidStageParams::default(),
+        }
+    }
+}
+
+/// `stops:` of the uncertainty stage.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum StopSource {
+    /// The item's driver's learned stops where its model has them, else the parameters.
+    Driver,
+    /// The stage's parameters for every driver.
+    Parameters,
+}
+
+impl UncertaintyParams {
+    /// The stop behaviour the draws use for a driver with `learned` stops.
+    pub fn behaviour(&self, learned: Option<&StopBehaviour>) -> StopBehaviour {
+        match (self.stops, learned) {
+            (StopSource::Driver, Some(b)) => b.clone(),
+            _ => StopBehaviour {
+                signals: 0,
+                stop_share: self.signal_stop_share,
+                decel_mps2: self.stop_decel_mps2,
+                accel_mps2: self.stop_accel_mps2,
+                dwell_s: self.dwell_s,
+            },
         }
     }
 }
@@ -170,8 +203,16 @@ pub struct Base<'a> {
     pub grade: &'a [f64],
 }
 
-/// Per draw: (Wh/km, SOC at arrival, SOC at the end of each band).
-pub fn draws(p: &UncertaintyParams, veh: &Vehicle, b: &Base<'_>, seed: u64, soc_start: f64) -> Result<Vec<(f64, f64, Vec<f64>)>, String> {
+/// Per draw: (Wh/km, SOC at arrival, SOC at the end of each band), with
+/// the signals stopped at as `stops` does.
+pub fn draws(
+    p: &UncertaintyParams,
+    stops: &StopBehaviour,
+    veh: &Vehicle,
+    b: &Base<'_>,
+    seed: u64,
+    soc_start: f64,
+) -> Result<Vec<(f64, f64, Vec<f64>)>, String> {
     let energy = EnergyParams { soc_start, ..EnergyParams::default() };
     let len = b.distance_m.last().copied().unwrap_or(0.0);
     let bands = (len / p.band_m).ceil().max(1.0) as usize;
@@ -180,15 +221,9 @@ pub fn draws(p: &UncertaintyParams, veh: &Vehicle, b: &Base<'_>, seed: u64, soc_
         // Independent streams per draw: the signals' draws, then 4 more.
         let s = seed ^ (k as u64).wrapping_mul(0xA24B_AED4_963E_E407);
         let u = |j: u64| draw(s, 1_000_000 + j);
-        let stops = StopBehaviour {
-            signals: b.signals.len(),
-            stop_share: p.signal_stop_share,
-            decel_mps2: p.stop_decel_mps2,
-            accel_mps2: p.stop_accel_mps2,
-            dwell_s: p.dwell_s * 2.0 * u(0),
-        };
+        let this = StopBehaviour { signals: b.signals.len(), dwell_s: stops.dwell_s * 2.0 * u(0), ..stops.clone() };
         let mut v = b.v_mps.to_vec();
-        let (standing, _) = apply(&mut v, b.signals, &stops, s);
+        let (standing, _) = apply(&mut v, b.signals, &this, s);
         let (_, t) = time_with_standing(b.distance_m, &v, &standing, V_FLOOR_MPS);
         let mut car = veh.clone();
         car.aux_power_w = (car.aux_power_w + p.aux_sd_w * normal(u(1), u(2))).max(0.0);
@@ -264,7 +299,9 @@ pub fn run(p: &UncertaintyParams, ctx: &StageContext<'_>, item: &mut ItemData) -
     let seed = p.seed
         ^ crate::driver::stops::seed("uncertainty", d.len(), (lat.first().copied().unwrap_or(0.0), lon.first().copied().unwrap_or(0.0)));
     let base = Base { distance_m: &d, v_mps: &v, signals: &signals, grade: &grade };
-    let out = draws(p, &veh, &base, seed, soc_start).map_err(|m| StageError::Invalid(format!("uncertainty of `{}`: {m}", p.profile)))?;
+    let stops = p.behaviour(ctx.driver_stops);
+    let out =
+        draws(p, &stops, &veh, &base, seed, soc_start).map_err(|m| StageError::Invalid(format!("uncertainty of `{}`: {m}", p.profile)))?;
     let sorted = |mut x: Vec<f64>| {
         x.sort_by(f64::total_cmp);
         x
@@ -300,6 +337,7 @@ pub fn run(p: &UncertaintyParams, ctx: &StageContext<'_>, item: &mut ItemData) -
         for (k, q) in [(Insight::SocEndP10, 0.1), (Insight::SocEndP50, 0.5), (Insight::SocEndP90, 0.9)] {
             s.insights.insert(k, quantile(&soc, q));
         }
+        s.insights.insert(Insight::SignalStopShare, stops.stop_share);
     } else {
         return Err(StageError::Invalid(format!(
             "no energy summary of profile `{}`: the uncertainty stage needs an energy stage for it upstream",
@@ -325,7 +363,7 @@ mod tests {
         v[0] = 0.0;
         let signals: Vec<usize> = (250..1900).step_by(250).collect();
         let grade = vec![0.0; 2000];
-        draws(p, &leaf(), &Base { distance_m: &d, v_mps: &v, signals: &signals, grade: &grade }, seed, 0.95).unwrap()
+        draws(p, &p.behaviour(None), &leaf(), &Base { distance_m: &d, v_mps: &v, signals: &signals, grade: &grade }, seed, 0.95).unwrap()
     }
 
     fn wpk(o: &[(f64, f64, Vec<f64>)]) -> Vec<f64> {
@@ -350,6 +388,10 @@ mod tests {
         // Always stopping costs more than never.
         let always = UncertaintyParams { signal_stop_share: 1.0, ..fixed.clone() };
         assert!(wpk(&run_with(&always, 7))[0] > w0[0] + 1.0);
+        // A driver's learned stops are used unless told otherwise.
+        let learned = StopBehaviour { signals: 50, stop_share: 0.9, decel_mps2: 2.0, accel_mps2: 2.0, dwell_s: 5.0 };
+        assert_eq!(p.behaviour(Some(&learned)), learned);
+        assert_eq!(UncertaintyParams { stops: StopSource::Parameters, ..p.clone() }.behaviour(Some(&learned)).stop_share, 0.4);
         // SOC bands end at the arrival SOC, below the start.
         let o = &a[0];
         assert_eq!(o.2.len(), 20);

@@ -180,7 +180,7 @@ pub fn evaluate(
     // Only the kinematics and energy stages run here, on recorded and
     // predicted profiles: no features, no PID.
     let no_tables = crate::dynamics::lut::Tables::new();
-    let ctx = StageContext { vehicle: Some(vehicle), features: None, pid_tables: &no_tables };
+    let ctx = StageContext { vehicle: Some(vehicle), features: None, pid_tables: &no_tables, driver_stops: None };
     let mut out = Vec::new();
     for (driver, model) in models {
         let test: Vec<&Trip> = trips.iter().filter(|t| &t.driver == driver && t.split == Split::Test).collect();

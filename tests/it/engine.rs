@@ -69,6 +69,7 @@ const AGG_COLUMNS: &[&str] = &[
     "soc_end_p10",
     "soc_end_p50",
     "soc_end_p90",
+    "signal_stop_share",
 ];
 
 #[test]
@@ -330,6 +331,12 @@ fn the_demo_pipeline_runs_from_the_committed_cache_and_does_not_depend_on_jobs()
             assert!(q(Insight::SocEndP10) <= q(Insight::SocEndP90));
         }
     }
+    // The uncertainty draws use each driver's learned stop share (from its model).
+    let share = |d: &str| {
+        let r = ra.rows.iter().find(|r| r.driver_id == d && r.profile.as_deref() == Some("predicted")).unwrap();
+        r.summary.as_ref().unwrap().insights[&Insight::SignalStopShare]
+    };
+    assert!((0.2..0.5).contains(&share("calm")) && share("calm") != share("aggressive"), "{} {}", share("calm"), share("aggressive"));
     // The urban route has signals, and the PID, which stops at each, pays for them.
     let pid = &ra.rows.iter().find(|r| r.route_id == "urban_helsinki" && r.profile.as_deref() == Some("pid")).unwrap();
     let pid = pid.summary.as_ref().unwrap();
