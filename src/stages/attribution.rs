@@ -57,10 +57,10 @@
 
 use serde::Deserialize;
 
-use super::energy::{route_temperature, simulate_with, EnergyInput, EnergyParams};
+use super::energy::{route_temperature, simulate_with, EnergyInput, EnergyParams, EnergySummary, EnergyTrace};
 use super::features::GRID;
-use super::kinematics::intervals;
-use super::pid::PidStageParams;
+use super::kinematics::{intervals, Intervals};
+use super::pid::{grade_at, PidStageParams};
 use super::reference::KPH;
 use super::{ColumnSpec, DType, Scope, StageContext, StageError};
 use crate::dynamics::command::{simulate as pid_simulate, RouteInput};
@@ -135,6 +135,12 @@ pub struct Trace {
 /// Battery energy of `t`, Wh; with `aux_standing` false the auxiliaries are
 /// off in the intervals where the car stands.
 pub fn energy_of(veh: &Vehicle, t: &Trace, aux_standing: bool) -> Result<f64, String> {
+    Ok(evaluate(veh, t, &EnergyParams::default(), aux_standing)?.2.energy_wh)
+}
+
+/// VT-CPEM on `t` as the kinematics and energy stages evaluate a profile;
+/// with `aux_standing` false the auxiliaries are off while standing.
+pub fn evaluate(veh: &Vehicle, t: &Trace, p: &EnergyParams, aux_standing: bool) -> Result<(Intervals, EnergyTrace, EnergySummary), String> {
     let k = intervals(&t.time_s, &t.speed_mps)?;
     let aux_on: Vec<bool> = k.speed_mean_mps.iter().map(|&v| aux_standing || v >= STANDING_MPS).collect();
     let x = EnergyInput {
@@ -145,7 +151,8 @@ pub fn energy_of(veh: &Vehicle, t: &Trace, aux_standing: bool) -> Result<f64, St
         distance_m: &k.distance_m,
         grade: &t.grade,
     };
-    Ok(simulate_with(veh, &EnergyParams::default(), &x, Some(&aux_on))?.1.energy_wh)
+    let (tr, s) = simulate_with(veh, p, &x, Some(&aux_on))?;
+    Ok((k, tr, s))
 }
 
 /// The battery energy spent lifting the car on the climbs of `t`, Wh: the
@@ -153,17 +160,7 @@ pub fn energy_of(veh: &Vehicle, t: &Trace, aux_standing: bool) -> Result<f64, St
 /// (the energy stage's `grade_wh` split, its positive part). With the net
 /// grade energy it gives what the descents give back.
 pub fn climb_of(veh: &Vehicle, t: &Trace) -> Result<f64, String> {
-    let k = intervals(&t.time_s, &t.speed_mps)?;
-    let aux_on: Vec<bool> = k.speed_mean_mps.iter().map(|&v| v >= STANDING_MPS).collect();
-    let x = EnergyInput {
-        time_s: &t.time_s,
-        dt_s: &k.dt_s,
-        speed_mean_mps: &k.speed_mean_mps,
-        accel_mps2: &k.accel_mps2,
-        distance_m: &k.distance_m,
-        grade: &t.grade,
-    };
-    let (tr, _) = simulate_with(veh, &EnergyParams::default(), &x, Some(&aux_on))?;
+    let (k, tr, _) = evaluate(veh, t, &EnergyParams::default(), false)?;
     let f_m = 1.0 / (veh.eta_driveline * veh.eta_motor);
     let mut j = 0.0;
     for i in 0..k.dt_s.len() {
@@ -261,19 +258,10 @@ pub fn fill_dips(t: &Trace, metres: &[usize]) -> Trace {
 /// stage samples it (grade interpolated at the simulated position).
 pub fn pid_trace(p: &PidStageParams, lut: &RequiredDistance, track: &[f64], stop: &[bool], grade: &[f64]) -> Result<Trace, String> {
     let r = pid_simulate(&p.pid, lut, &RouteInput { v_track_mps: track, stop }, p.sample_dt_s)?;
-    let g_at = |s: f64| {
-        if grade.is_empty() {
-            return 0.0;
-        }
-        let i = (s.floor().max(0.0) as usize).min(grade.len() - 1);
-        let f = (s - i as f64).clamp(0.0, 1.0);
-        let j = (i + 1).min(grade.len() - 1);
-        grade[i] + f * (grade[j] - grade[i])
-    };
     Ok(Trace {
         time_s: r.series.iter().map(|x| x[0]).collect(),
         speed_mps: r.series.iter().map(|x| x[2]).collect(),
-        grade: r.series.iter().map(|x| g_at(x[1])).collect(),
+        grade: r.series.iter().map(|x| grade_at(grade, x[1])).collect(),
     })
 }
 

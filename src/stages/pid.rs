@@ -101,6 +101,17 @@ impl super::Stage for PidStageParams {
     }
 }
 
+/// The per-metre `grade` at position `s` (m), linear between metres, held at the ends.
+pub fn grade_at(grade: &[f64], s: f64) -> f64 {
+    if grade.is_empty() {
+        return 0.0;
+    }
+    let i = (s.floor().max(0.0) as usize).min(grade.len() - 1);
+    let f = (s - i as f64).clamp(0.0, 1.0);
+    let j = (i + 1).min(grade.len() - 1);
+    grade[i] + f * (grade[j] - grade[i])
+}
+
 pub fn run(p: &PidStageParams, ctx: &StageContext<'_>, item: &mut ItemData) -> Result<(), StageError> {
     let track = item.f64s(GRID, "v_track_mps")?;
     let ty = item.i64s(GRID, "limit_type")?;
@@ -121,15 +132,7 @@ pub fn run(p: &PidStageParams, ctx: &StageContext<'_>, item: &mut ItemData) -> R
         ],
     )?;
     let n = r.series.len();
-    let g_at = |s: f64| {
-        if grade.is_empty() {
-            return 0.0;
-        }
-        let i = (s.floor().max(0.0) as usize).min(grade.len() - 1);
-        let f = (s - i as f64).clamp(0.0, 1.0);
-        let j = (i + 1).min(grade.len() - 1);
-        grade[i] + f * (grade[j] - grade[i])
-    };
+    let g_at = |s: f64| grade_at(&grade, s);
     let df = DataFrame::new(
         n,
         vec![

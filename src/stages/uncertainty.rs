@@ -30,11 +30,10 @@
 use polars::prelude::*;
 use serde::Deserialize;
 
-use super::attribution::Trace;
+use super::attribution::{evaluate, Trace};
 use super::driver::time_with_standing;
-use super::energy::{route_temperature, simulate, EnergyInput, EnergyParams};
+use super::energy::{route_temperature, EnergyParams};
 use super::features::GRID;
-use super::kinematics::intervals;
 use super::pid::PidStageParams;
 use super::{ColumnSpec, DType, Scope, StageContext, StageError};
 use crate::driver::stops::{apply, draw, signal_metres, StopBehaviour};
@@ -229,16 +228,7 @@ pub fn draws(
         car.aux_power_w = (car.aux_power_w + p.aux_sd_w * normal(u(1), u(2))).max(0.0);
         car.mass_kg += p.payload_max_kg * u(3);
         let tr = Trace { time_s: t, speed_mps: v, grade: b.grade.to_vec() };
-        let kin = intervals(&tr.time_s, &tr.speed_mps)?;
-        let x = EnergyInput {
-            time_s: &tr.time_s,
-            dt_s: &kin.dt_s,
-            speed_mean_mps: &kin.speed_mean_mps,
-            accel_mps2: &kin.accel_mps2,
-            distance_m: &kin.distance_m,
-            grade: &tr.grade,
-        };
-        let (trace, summary) = simulate(&car, &energy, &x)?;
+        let (_, trace, summary) = evaluate(&car, &tr, &energy, true)?;
         // SOC at the end of each band, by the grid's distance (per-metre rows).
         let soc_at: Vec<f64> = (1..=bands)
             .map(|j| {
