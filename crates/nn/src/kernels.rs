@@ -216,11 +216,24 @@ impl<'a> Mm<'a> {
 
     fn run(&self, c: &mut [f32]) {
         #[cfg(target_arch = "x86_64")]
-        if isa() == Isa::Avx512 {
+        match isa() {
             // SAFETY: the CPU has AVX-512F; the views were bounds-checked by the caller.
-            return unsafe { mm512::matmul(c, self) };
+            Isa::Avx512 => return unsafe { mm512::matmul(c, self) },
+            // No AVX2 tiles yet: the reference order, compiled with FMA. Without
+            // it `mul_add` is a software `fmaf` call, some 50× slower (an AVX2
+            // machine then spent minutes on what takes seconds).
+            // SAFETY: the CPU has AVX2 and FMA.
+            Isa::Avx2 => return unsafe { self.edge_fma(c, 0..self.m, 0..self.n) },
+            Isa::Base => {}
         }
         self.edge(c, 0..self.m, 0..self.n);
+    }
+
+    /// [`Mm::edge`] compiled with FMA (the same `mul_add`s, so the same bits).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn edge_fma(&self, c: &mut [f32], rows: std::ops::Range<usize>, cols: std::ops::Range<usize>) {
+        self.edge_body(c, rows, cols)
     }
 
     /// Where B's element (kk, j) is.
