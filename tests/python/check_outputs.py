@@ -56,8 +56,15 @@ with tempfile.TemporaryDirectory() as out:
     check("demo run exits 0 from the committed cache", r.returncode == 0 and "0 Valhalla requests" in r.stdout,
           r.stdout + r.stderr)
     agg = pl.read_parquet(f"{out}/aggregates.parquet")
-    check("demo: 3 routes x 2 drivers x 2 vehicles x 2 profiles",
-          agg.height == 24 and set(agg["profile"]) == {"pid", "predicted"} and set(agg["driver_id"]) == {"calm", "aggressive"})
+    check("demo: 3 routes x 2 drivers x 3 vehicles x 2 profiles",
+          agg.height == 36 and set(agg["profile"]) == {"pid", "predicted"} and set(agg["driver_id"]) == {"calm", "aggressive"}
+          and set(agg["vehicle_id"]) == {"leaf", "model3", "leaf_epa"}, str(agg.shape))
+    causes = [c for c in agg.columns if c.startswith("cause_")]
+    gap = agg.select((pl.sum_horizontal(causes) - pl.col("energy_wh")).abs().max()).item()
+    check("demo: the energy by cause adds up to energy_wh (polars)", len(causes) == 10 and gap < 1e-9, f"{len(causes)} parts, gap {gap}")
+    bands = agg.filter(pl.col("profile") == "predicted")
+    check("demo: P10 <= P50 <= P90 of Wh/km on every predicted row",
+          bands.height == 18 and bool(((bands["wh_per_km_p10"] <= bands["wh_per_km_p50"]) & (bands["wh_per_km_p50"] <= bands["wh_per_km_p90"])).all()))
     hilly = duckdb.connect().execute(
         f"select avg(wh_per_km) from '{out}/aggregates.parquet' where route_id = 'hilly_synthetic'").fetchone()[0]
     urban = agg.filter(pl.col("route_id") == "urban_helsinki")["wh_per_km"].mean()
