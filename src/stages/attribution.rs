@@ -57,9 +57,9 @@
 
 use serde::Deserialize;
 
-use super::energy::{route_temperature, simulate_with, EnergyInput, EnergyParams, EnergySummary, EnergyTrace};
+use super::energy::{route_temperature, simulate_trace, EnergyParams, EnergySummary, EnergyTrace};
 use super::features::GRID;
-use super::kinematics::{intervals, Intervals};
+use super::kinematics::Intervals;
 use super::pid::{grade_at, PidStageParams};
 use super::reference::KPH;
 use super::{ColumnSpec, DType, Scope, StageContext, StageError};
@@ -141,18 +141,7 @@ pub fn energy_of(veh: &Vehicle, t: &Trace, aux_standing: bool) -> Result<f64, St
 /// VT-CPEM on `t` as the kinematics and energy stages evaluate a profile;
 /// with `aux_standing` false the auxiliaries are off while standing.
 pub fn evaluate(veh: &Vehicle, t: &Trace, p: &EnergyParams, aux_standing: bool) -> Result<(Intervals, EnergyTrace, EnergySummary), String> {
-    let k = intervals(&t.time_s, &t.speed_mps)?;
-    let aux_on: Vec<bool> = k.speed_mean_mps.iter().map(|&v| aux_standing || v >= STANDING_MPS).collect();
-    let x = EnergyInput {
-        time_s: &t.time_s,
-        dt_s: &k.dt_s,
-        speed_mean_mps: &k.speed_mean_mps,
-        accel_mps2: &k.accel_mps2,
-        distance_m: &k.distance_m,
-        grade: &t.grade,
-    };
-    let (tr, s) = simulate_with(veh, p, &x, Some(&aux_on))?;
-    Ok((k, tr, s))
+    simulate_trace(veh, p, &t.time_s, &t.speed_mps, &t.grade, (!aux_standing).then_some(STANDING_MPS))
 }
 
 /// The battery energy spent lifting the car on the climbs of `t`, Wh: the
@@ -557,7 +546,7 @@ mod tests {
         let t: Vec<f64> = (0..11).map(|i| i as f64).collect();
         let tr = Trace { time_s: t, speed_mps: vec![20.0; 11], grade: vec![0.0; 11] };
         let c = capped(&tr, &vec![10.0; 1000]);
-        let k = intervals(&c.time_s, &c.speed_mps).unwrap();
+        let k = crate::stages::kinematics::intervals(&c.time_s, &c.speed_mps).unwrap();
         // 200 m at 20 m/s → the first sample at 20, then 10 m/s: ~200 m.
         assert!((k.distance_m.last().unwrap() - 200.0).abs() < 6.0, "{:?}", k.distance_m.last());
         assert!(c.time_s.last().unwrap() > &19.0);

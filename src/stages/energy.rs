@@ -44,7 +44,7 @@
 use polars::prelude::*;
 use serde::Deserialize;
 
-use super::kinematics::default_profile;
+use super::kinematics::{default_profile, intervals, Intervals};
 use super::{ColumnSpec, DType, StageContext, StageError};
 use crate::frames::{Insight, ItemData, AMBIENT};
 use crate::vehicle::Vehicle;
@@ -169,6 +169,31 @@ pub fn regen_efficiency(v: &Vehicle, a: f64) -> f64 {
 /// Run VT-CPEM over one profile.
 pub fn simulate(veh: &Vehicle, p: &EnergyParams, x: &EnergyInput<'_>) -> Result<(EnergyTrace, EnergySummary), String> {
     simulate_with(veh, p, x, None)
+}
+
+/// Kinematics then VT-CPEM on a speed–time trace, as a `kinematics` and an
+/// `energy` stage evaluate a profile; with `aux_off_below_mps`, the
+/// auxiliaries are off in the intervals slower than it (standing).
+pub fn simulate_trace(
+    veh: &Vehicle,
+    p: &EnergyParams,
+    time_s: &[f64],
+    speed_mps: &[f64],
+    grade: &[f64],
+    aux_off_below_mps: Option<f64>,
+) -> Result<(Intervals, EnergyTrace, EnergySummary), String> {
+    let k = intervals(time_s, speed_mps)?;
+    let aux_on: Option<Vec<bool>> = aux_off_below_mps.map(|lim| k.speed_mean_mps.iter().map(|&v| v >= lim).collect());
+    let x = EnergyInput {
+        time_s,
+        dt_s: &k.dt_s,
+        speed_mean_mps: &k.speed_mean_mps,
+        accel_mps2: &k.accel_mps2,
+        distance_m: &k.distance_m,
+        grade,
+    };
+    let (tr, s) = simulate_with(veh, p, &x, aux_on.as_deref())?;
+    Ok((k, tr, s))
 }
 
 /// [`simulate`] with the auxiliaries switched per interval: off where

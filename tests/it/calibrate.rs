@@ -7,8 +7,7 @@ use std::process::{Command, Output};
 
 use bev_batch::calibrate::{self, Param};
 use bev_batch::output::read_parquet;
-use bev_batch::stages::energy::{simulate, EnergyInput, EnergyParams};
-use bev_batch::stages::kinematics::intervals;
+use bev_batch::stages::energy::{simulate_trace, EnergyParams};
 use bev_batch::vehicle::{preset_text, Vehicle};
 
 fn root() -> PathBuf {
@@ -39,16 +38,7 @@ fn read_csv(path: &Path) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
 /// (energy Wh, Wh/km) of a vehicle on a CSV trace, computed here from the engine's pieces.
 fn energy_of(v: &Vehicle, path: &Path) -> (f64, f64) {
     let (t, speed, grade) = read_csv(path);
-    let k = intervals(&t, &speed).unwrap();
-    let input = EnergyInput {
-        time_s: &t,
-        dt_s: &k.dt_s,
-        speed_mean_mps: &k.speed_mean_mps,
-        accel_mps2: &k.accel_mps2,
-        distance_m: &k.distance_m,
-        grade: &grade,
-    };
-    let (_, s) = simulate(v, &EnergyParams::default(), &input).unwrap();
+    let (_, _, s) = simulate_trace(v, &EnergyParams::default(), &t, &speed, &grade, None).unwrap();
     (s.energy_wh, s.wh_per_km.unwrap())
 }
 
