@@ -76,10 +76,12 @@ drivers: setup build tiles
     "$BEV_BATCH_HOME/sumo-venv/bin/python" scripts/make_drivers.py --out data/drivers/sumo
     {{bin}} ingest pipelines/driver_data.yaml --out data/drivers/dataset --trips calm=data/drivers/sumo/calm.fcd.parquet normal=data/drivers/sumo/normal.fcd.parquet aggressive=data/drivers/sumo/aggressive.fcd.parquet
 
-# Resumable (`just train --resume`): generic model, per-persona fine-tunes, reports/driver_eval.md.
+# Resumable (`just train --resume`): generic model, per-persona fine-tunes and ensemble restarts, reports/driver_eval.md.
 train RESUME="": drivers
     {{bin}} train --data data/drivers/dataset --drivers calm normal aggressive --out models/generic.onnx {{train_budget}} {{RESUME}}
     for d in calm normal aggressive; do {{bin}} train --data data/drivers/dataset --drivers $d --init models/generic.onnx --out models/sumo_$d.onnx --driver-id $d {{tune_budget}} {{RESUME}}; done
+    # The demo drivers' model ensembles (the uncertainty stage's model spread): two more restarts each, seeds 8 and 9.
+    for d in calm aggressive; do for r in 1 2; do {{bin}} train --data data/drivers/dataset --drivers $d --init models/generic.onnx --out models/sumo_$d.r$r.onnx --driver-id $d --seed $((7 + r)) {{tune_budget}} {{RESUME}}; done; done
     {{bin}} evaluate pipelines/drivers_helsinki.yaml --data data/drivers/dataset --generic models/generic.onnx --out reports/driver_eval.md
 
 # How many trips a new driver needs to beat the generic model (Markdown table).

@@ -145,6 +145,12 @@ impl ItemData {
 /// when the route has a temperature (a source's or the `weather:` table's).
 pub const AMBIENT: &str = "ambient";
 
+/// The driver stage's model ensemble (`ensemble: true`), long format, one
+/// row per member and metre: `member` (0 is the driver's `model:`, 1… its
+/// `ensemble:` models in order), `distance_m` (m), `speed_mps` (m/s, each
+/// member's filtered per-metre profile, as `predicted.speed_mps`).
+pub const ENSEMBLE: &str = "ensemble";
+
 /// The uncertainty stage's SOC band: one row per stretch, `distance_m` (m,
 /// its end) and `soc_p10, soc_p50, soc_p90` (0–1) over the draws.
 pub const SOC_BAND: &str = "soc_band";
@@ -231,4 +237,6 @@ insights! {
     SocEndP50 = "soc_end_p50", "1", "Median SOC at arrival over the draws.";
     SocEndP90 = "soc_end_p90", "1", "90th percentile of the SOC at arrival over the draws.";
     SignalStopShare = "signal_stop_share", "1", "The share of signals the draws stopped at (the driver's learned share, or the stage's).";
+    ModelMembersN = "model_members_n", "1", "Driver models the draws were spread over (the model and its ensemble; 1 without one).";
+    WhPerKmModelSd = "wh_per_km_model_sd", "Wh/km", "Standard deviation of Wh/km over the ensemble's members alone (no stops drawn): the model's own uncertainty.";
 }

@@ -212,7 +212,7 @@ fn main() -> ExitCode {
                 // Driver models are checked against their contract here too,
                 // so a bad model is found without starting a run.
                 if p.drivers.iter().any(|d| d.model.is_some()) {
-                    if let Err(errs) = bev_batch::resources::load_models(&p, 1) {
+                    if let Err(errs) = bev_batch::resources::load_all_models(&p, 1) {
                         for e in &errs {
                             eprintln!("error: {e}");
                         }

@@ -42,6 +42,9 @@ pub struct Resources {
     /// Per driver of the pipeline (`None` for a driver without a model, or
     /// when not loaded).
     pub models: Vec<Option<Arc<DriverModel>>>,
+    /// Per driver, its `ensemble:` models (empty unless the driver stage has
+    /// `ensemble: true`).
+    pub ensembles: Vec<Vec<Arc<DriverModel>>>,
 }
 
 impl Resources {
@@ -57,11 +60,11 @@ impl Resources {
                     .or_insert_with(|| Arc::new(RequiredDistance::stored(&pp.pid, &p.cache_dir)));
             }
         }
-        let models = match needs.models {
-            Some(threads) if p.driver_stage().is_some() => load_models(p, threads)?,
-            _ => Vec::new(),
+        let (models, ensembles) = match needs.models {
+            Some(threads) if p.driver_stage().is_some() => load_all_models(p, threads)?,
+            _ => (Vec::new(), Vec::new()),
         };
-        Ok(Resources { services, pid_tables, models })
+        Ok(Resources { services, pid_tables, models, ensembles })
     }
 
     /// The stages' view of these resources, with the item's vehicle (`None`
@@ -108,6 +111,70 @@ pub fn load_models(p: &Pipeline, intra_threads: usize) -> Result<Vec<Option<Arc<
         if matches!(errs.last(), Some(DriverError::Runtime(_))) {
             break; // no library: every model would say the same
         }
+    }
+    if errs.is_empty() {
+        Ok(out)
+    } else {
+        Err(errs)
+    }
+}
+
+/// Every driver's model and ensemble ([`load_models`], [`load_ensembles`]),
+/// all problems of both together.
+pub type Models = (Vec<Option<Arc<DriverModel>>>, Vec<Vec<Arc<DriverModel>>>);
+pub fn load_all_models(p: &Pipeline, intra_threads: usize) -> Result<Models, Vec<DriverError>> {
+    let models = match load_models(p, intra_threads) {
+        // No library: the ensemble would say the same.
+        Err(e) if e.iter().any(|e| matches!(e, DriverError::Runtime(_))) => return Err(e),
+        r => r,
+    };
+    let ensembles = load_ensembles(p, intra_threads, models.as_ref().ok());
+    match (models, ensembles) {
+        (Ok(m), Ok(e)) => Ok((m, e)),
+        (m, e) => Err(m.err().unwrap_or_default().into_iter().chain(e.err().unwrap_or_default()).collect()),
+    }
+}
+
+/// Load every driver's `ensemble:` models when the driver stage runs them
+/// (`ensemble: true`): on the stage's runtime, each of the same driver as
+/// the driver's `model:` (`bev_batch.driver_id`, checked against `primary`
+/// when it loaded) and holding stops when the stage draws them.
+pub fn load_ensembles(
+    p: &Pipeline,
+    intra_threads: usize,
+    primary: Option<&Vec<Option<Arc<DriverModel>>>>,
+) -> Result<Vec<Vec<Arc<DriverModel>>>, Vec<DriverError>> {
+    let Some((_, dp)) = p.driver_stage().filter(|(_, dp)| dp.ensemble) else {
+        return Ok(p.drivers.iter().map(|_| Vec::new()).collect());
+    };
+    let mut out = Vec::new();
+    let mut errs = Vec::new();
+    for (d, spec) in p.drivers.iter().enumerate() {
+        let mut members = Vec::new();
+        let primary_id = primary.and_then(|m| m.get(d)).and_then(|m| m.as_ref()).map(|m| m.contract.driver_id.clone());
+        for path in &spec.ensemble {
+            match DriverModel::load_with(path, intra_threads, dp.runtime) {
+                Ok(m) => {
+                    let mut problems = Vec::new();
+                    if let Some(id) = primary_id.as_ref().filter(|id| **id != m.contract.driver_id) {
+                        problems.push(format!(
+                            "it is a model of driver `{}`, driver `{}`'s `model:` one of `{id}`: an ensemble is restarts of one driver's model",
+                            m.contract.driver_id, spec.id
+                        ));
+                    }
+                    if dp.stops == StopsMode::Drawn && m.contract.stops.is_none() {
+                        problems.push("the driver stage has `stops: drawn`, but this ensemble model has no `bev_batch.stops`".into());
+                    }
+                    if problems.is_empty() {
+                        members.push(Arc::new(m));
+                    } else {
+                        errs.push(DriverError::Contract { path: path.clone(), problems });
+                    }
+                }
+                Err(e) => errs.push(e),
+            }
+        }
+        out.push(members);
     }
     if errs.is_empty() {
         Ok(out)

@@ -65,6 +65,10 @@ pub struct DriverSpec {
     pub id: String,
     /// The driver's ONNX model, resolved against the pipeline file.
     pub model: Option<PathBuf>,
+    /// More models of the same driver (other training restarts), run beside
+    /// `model` by a driver stage with `ensemble: true`: the model's own
+    /// uncertainty in the uncertainty stage's draws.
+    pub ensemble: Vec<PathBuf>,
 }
 
 #[derive(Clone, Debug)]
@@ -278,7 +282,7 @@ fn compile_doc(file: &Path, doc: YamlDoc) -> Result<Pipeline, ConfigErrors> {
     check_driver_models(&mut cx, &drivers, &stages, !broken.is_empty());
     let mut drivers: Vec<DriverSpec> = drivers.into_iter().map(|(_, d)| d).collect();
     if drivers.is_empty() {
-        drivers.push(DriverSpec { id: NO_DRIVER.to_string(), model: None });
+        drivers.push(DriverSpec { id: NO_DRIVER.to_string(), model: None, ensemble: Vec::new() });
     }
     let valhalla = compile_valhalla(&mut cx);
     let cache_dir = match doc.get(&root.key("cache")) {

@@ -6,7 +6,8 @@
 //! speed of the main profile, with the signs, start and end, a colour bar
 //! and a scale bar. Drive cycles have no grid and no map.
 //!
-//! Panels against distance (km): speed (reference, PID, predicted, cycle…)
+//! Panels against distance (km): speed (reference, PID, predicted, cycle…,
+//! the model ensemble's range when the driver stage ran one)
 //! with signals ▲, stop signs ■, yield signs ✕ and curve stretches (limit
 //! type 2, shaded); grade; acceleration; power at the wheels, motor and
 //! battery; cumulative battery energy; SOC. Lines are reduced to at most
@@ -597,6 +598,23 @@ fn panels(item: &ItemData) -> Result<Vec<Panel>, String> {
         }
         let g: Vec<f64> = col(GRID, "grade")?.iter().map(|x| x * 100.0).collect();
         grade.series.push(Series { label: "grade".into(), color: RGBColor(120, 85, 40), pts: reduce(&d, &g) });
+    }
+    // The driver stage's model ensemble: the lowest and highest member speed per metre.
+    if item.frames.contains_key(crate::frames::ENSEMBLE) {
+        let (m, v) = (item.i64s(crate::frames::ENSEMBLE, "member").map_err(|e| e.to_string())?, col(crate::frames::ENSEMBLE, "speed_mps")?);
+        let d = km(col(crate::frames::ENSEMBLE, "distance_m")?);
+        let n = m.iter().filter(|&&k| k == 0).count();
+        let members = m.iter().max().map_or(0, |&k| k + 1);
+        if n > 0 && m.len() == n * members as usize {
+            let (mut lo, mut hi) = (vec![f64::INFINITY; n], vec![f64::NEG_INFINITY; n]);
+            for (i, x) in v.iter().enumerate() {
+                lo[i % n] = lo[i % n].min(x * 3.6);
+                hi[i % n] = hi[i % n].max(x * 3.6);
+            }
+            let color = RGBColor(250, 190, 130);
+            speed.series.push(Series { label: format!("ensemble max ({members} models)"), color, pts: reduce(&d[..n], &hi) });
+            speed.series.push(Series { label: format!("ensemble min ({members} models)"), color, pts: reduce(&d[..n], &lo) });
+        }
     }
     let profiles: Vec<&String> = item.summaries.keys().collect();
     for (k, prof) in profiles.iter().enumerate() {

@@ -32,6 +32,15 @@ pub const CAUSES: &[(Insight, &str, &str)] = &[
     (Insight::CauseAuxStandingWh, "auxiliaries while standing", "#2ca02c"),
 ];
 
+/// "± s.d. (members)" of a band row's model ensemble, "–" without one.
+fn model_spread(x: &[f64; 9]) -> String {
+    if x[8].is_finite() && x[7] > 1.0 {
+        format!("± {:.1} Wh/km ({})", x[8], x[7])
+    } else {
+        "–".into()
+    }
+}
+
 /// Routes and items listed (a fleet has too many to list all).
 pub const LISTED: usize = 20;
 
@@ -61,7 +70,7 @@ pub struct Insights {
     route: Option<(String, RouteRows)>,
     /// Sentences per route, the first [`LISTED`] routes with attribution.
     route_notes: Vec<(String, Vec<String>)>,
-    bands: Vec<(String, [f64; 7])>,
+    bands: Vec<(String, [f64; 9])>,
     bands_total: usize,
     /// (vehicle / profile, temperature) → (items, Σ Wh/km, Σ hvac W).
     climate: BTreeMap<(String, i64), (usize, f64, f64)>,
@@ -94,7 +103,17 @@ impl Insights {
             if self.bands.len() < LISTED {
                 let soc = |k| v.get(&k).copied().unwrap_or(f64::NAN);
                 let name = format!("{}+{}+{} / {}", r.route, r.driver, r.vehicle, r.profile);
-                let row = [r.wh_per_km, *p10, *p50, *p90, soc(Insight::SocEndP10), soc(Insight::SocEndP50), soc(Insight::SocEndP90)];
+                let row = [
+                    r.wh_per_km,
+                    *p10,
+                    *p50,
+                    *p90,
+                    soc(Insight::SocEndP10),
+                    soc(Insight::SocEndP50),
+                    soc(Insight::SocEndP90),
+                    soc(Insight::ModelMembersN),
+                    soc(Insight::WhPerKmModelSd),
+                ];
                 self.bands.push((name, row));
             }
         }
@@ -170,14 +189,14 @@ impl Insights {
             s.push_str("</ul>");
         }
         if !self.bands.is_empty() {
-            let _ = write!(s, "<h2>Uncertainty (P10 / P50 / P90 over the draws)</h2><table><tr><th class=\"l\">item / profile</th><th>Wh/km</th><th>P10</th><th>P50</th><th>P90</th><th class=\"l\">band</th><th>SOC at arrival P10</th><th>P50</th><th>P90</th></tr>");
+            let _ = write!(s, "<h2>Uncertainty (P10 / P50 / P90 over the draws)</h2><table><tr><th class=\"l\">item / profile</th><th>Wh/km</th><th>P10</th><th>P50</th><th>P90</th><th class=\"l\">band</th><th>SOC at arrival P10</th><th>P50</th><th>P90</th><th>model s.d. (members)</th></tr>");
             let (lo, hi) =
                 self.bands.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), (_, x)| (a.min(x[1]).min(x[0]), b.max(x[3]).max(x[0])));
             for (k, x) in &self.bands {
                 let _ = write!(
                     s,
-                    "<tr><td class=\"l\">{}</td><td>{:.1}</td><td>{:.1}</td><td>{:.1}</td><td>{:.1}</td><td class=\"l\">{}</td><td>{:.1} %</td><td>{:.1} %</td><td>{:.1} %</td></tr>",
-                    esc(k), x[0], x[1], x[2], x[3], band_svg(x, lo, hi), 100.0 * x[4], 100.0 * x[5], 100.0 * x[6]
+                    "<tr><td class=\"l\">{}</td><td>{:.1}</td><td>{:.1}</td><td>{:.1}</td><td>{:.1}</td><td class=\"l\">{}</td><td>{:.1} %</td><td>{:.1} %</td><td>{:.1} %</td><td>{}</td></tr>",
+                    esc(k), x[0], x[1], x[2], x[3], band_svg(x, lo, hi), 100.0 * x[4], 100.0 * x[5], 100.0 * x[6], model_spread(x)
                 );
             }
             s.push_str("</table>");
@@ -233,18 +252,19 @@ impl Insights {
             }
         }
         if !self.bands.is_empty() {
-            s.push_str("\n## Uncertainty (P10 / P50 / P90 over the draws)\n\n| item / profile | Wh/km | P10 | P50 | P90 | SOC at arrival P10 | P50 | P90 |\n|---|---|---|---|---|---|---|---|\n");
+            s.push_str("\n## Uncertainty (P10 / P50 / P90 over the draws)\n\n| item / profile | Wh/km | P10 | P50 | P90 | SOC at arrival P10 | P50 | P90 | model s.d. (members) |\n|---|---|---|---|---|---|---|---|---|\n");
             for (k, x) in &self.bands {
                 let _ = writeln!(
                     s,
-                    "| {k} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} % | {:.1} % | {:.1} % |",
+                    "| {k} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} % | {:.1} % | {:.1} % | {} |",
                     x[0],
                     x[1],
                     x[2],
                     x[3],
                     100.0 * x[4],
                     100.0 * x[5],
-                    100.0 * x[6]
+                    100.0 * x[6],
+                    model_spread(x)
                 );
             }
         }
@@ -347,7 +367,7 @@ fn bar_svg(wh: &BTreeMap<Insight, f64>, km: f64, hi: f64) -> String {
 }
 
 /// P10–P90 as a bar, P50 as a tick, the point estimate as a dot.
-fn band_svg(x: &[f64; 7], lo: f64, hi: f64) -> String {
+fn band_svg(x: &[f64; 9], lo: f64, hi: f64) -> String {
     let (w, h) = (200.0, 14.0);
     let at = |v: f64| 4.0 + (w - 8.0) * (v - lo) / (hi - lo).max(1e-9);
     format!(

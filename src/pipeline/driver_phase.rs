@@ -1,18 +1,18 @@
 //! The driver phase of a chunk of routes: each driver's model on all of the
 //! chunk's routes at once (batched windows), between the route stages and
 //! the per-vehicle stages; each route's prediction goes to the run's sink
-//! (`predictions/<route>+<driver>.parquet`).
-
-use std::panic::{catch_unwind, AssertUnwindSafe};
-use std::sync::Arc;
+//! (`predictions/<route>+<driver>.parquet`). With the driver stage's
+//! `ensemble: true` the driver's ensemble models run on the same batch.
 
 use rayon::prelude::*;
+use std::panic::{catch_unwind, AssertUnwindSafe};
 
 use super::sink::RunSink;
 use crate::config::Pipeline;
 use crate::driver::batch::BatchStats;
 use crate::driver::DriverModel;
 use crate::frames::ItemData;
+use crate::resources::Resources;
 use crate::stages::driver::DriverParams;
 
 type Data = Result<ItemData, String>;
@@ -23,14 +23,15 @@ pub(super) fn run(
     sink: &RunSink<'_>,
     stage: usize,
     params: &DriverParams,
-    models: &[Option<Arc<DriverModel>>],
+    res: &Resources,
     routes: &[usize],
     bases: &[Data],
 ) -> (Vec<Vec<Data>>, BatchStats) {
     let stage_id = &p.stages[stage].id;
     // Drivers run side by side: each has its own session, and a small
     // model's call is mostly fixed cost that one core would serialise.
-    let per_driver: Vec<(Vec<Data>, BatchStats)> = models
+    let per_driver: Vec<(Vec<Data>, BatchStats)> = res
+        .models
         .par_iter()
         .enumerate()
         .map(|(d, model)| {
@@ -39,9 +40,10 @@ pub(super) fn run(
                 return (bases.iter().map(|_| Err(format!("driver `{driver}` has no model"))).collect(), BatchStats::default());
             };
             let ok: Vec<&ItemData> = bases.iter().filter_map(|b| b.as_ref().ok()).collect();
+            let members: Vec<&DriverModel> = res.ensembles.get(d).map(|e| e.iter().map(|m| m.as_ref()).collect()).unwrap_or_default();
             // A panic here (a bug) fails this driver's routes of the chunk, not the run.
-            let (preds, s) =
-                catch_unwind(AssertUnwindSafe(|| crate::stages::driver::run_batched(params, model, &ok))).unwrap_or_else(|panic| {
+            let (preds, s) = catch_unwind(AssertUnwindSafe(|| crate::stages::driver::run_batched_ensemble(params, model, &members, &ok)))
+                .unwrap_or_else(|panic| {
                     let msg = super::panic_message(panic);
                     (ok.iter().map(|_| Err(msg.clone())).collect(), BatchStats::default())
                 });

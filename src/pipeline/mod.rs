@@ -275,7 +275,7 @@ impl<'p> Run<'p> {
         let Some((si, dp)) = self.p.driver_stage() else { return Vec::new() };
         let t0 = Instant::now();
         let routes: Vec<usize> = part.iter().map(|(ri, _)| *ri).collect();
-        let (by_driver, stats) = self.pool.install(|| driver_phase::run(self.p, &self.sink, si, dp, &self.res.models, &routes, bases));
+        let (by_driver, stats) = self.pool.install(|| driver_phase::run(self.p, &self.sink, si, dp, &self.res, &routes, bases));
         state.inference.add(&stats);
         self.busy[si].fetch_add(t0.elapsed().as_nanos() as u64, Ordering::Relaxed);
         by_driver

@@ -4,7 +4,7 @@
 //! `reads()`, and each declared read is really read (without it, the stage
 //! fails). The route processor runs on a fixture [`FeatureProvider`], so no
 //! Valhalla is needed; the driver stage on the shipped generic model through
-//! the native kernels.
+//! the native kernels (with itself as its ensemble).
 
 use std::collections::BTreeSet;
 use std::sync::Arc;
@@ -153,7 +153,8 @@ impl Env {
 /// Run `s` on `item` as the engine would (the driver stage batched, on `model`).
 fn run(s: &StageConfig, env: &Env, model: &DriverModel, item: &ItemData) -> Result<ItemData, String> {
     match s {
-        StageConfig::Driver(p) => super::driver::run_batched(p, model, &[item]).0.remove(0),
+        // Its ensemble: the same model again.
+        StageConfig::Driver(p) => super::driver::run_batched_ensemble(p, model, &[model], &[item]).0.remove(0),
         _ => {
             let mut out = item.clone();
             s.run(&env.ctx(s.scope()), &mut out).map_err(|e| e.to_string())?;
@@ -203,12 +204,12 @@ fn every_stage_writes_what_it_declares_and_reads_only_what_it_declares() {
     let pid = stage("{}", "pid");
     let kin_pid = stage("profile: pid", "kinematics");
     let energy_pid = stage("profile: pid", "energy");
-    let driver = stage("runtime: native", "driver");
+    let driver = stage("{runtime: native, ensemble: true}", "driver");
     let kin_pred = stage("profile: predicted", "kinematics");
     let energy_pred = stage("profile: predicted", "energy");
     let eco = stage("{}", "eco");
     let attribution = stage("{}", "attribution");
-    let uncertainty = stage("draws: 8", "uncertainty");
+    let uncertainty = stage("{draws: 8, ensemble: true}", "uncertainty");
     let env = Env::new(&pid);
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
     let model = DriverModel::load_with(&root.join("models/generic.onnx"), 1, Runtime::Native).unwrap();
@@ -244,4 +245,7 @@ fn every_stage_writes_what_it_declares_and_reads_only_what_it_declares() {
     assert!((parts - s.energy_wh).abs() < 1e-9, "the causes add up to {parts} Wh, the profile used {} Wh", s.energy_wh);
     let band = |k: Insight| s.insights[&k];
     assert!(band(Insight::WhPerKmP10) <= band(Insight::WhPerKmP50) && band(Insight::WhPerKmP50) <= band(Insight::WhPerKmP90));
+    // An ensemble of the model and itself: two members, no spread.
+    assert_eq!(item.frame(crate::frames::ENSEMBLE).unwrap().height(), 2 * (LEN_M + 1));
+    assert_eq!((band(Insight::ModelMembersN), band(Insight::WhPerKmModelSd)), (2.0, 0.0));
 }

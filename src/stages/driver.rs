@@ -11,7 +11,10 @@
 //!        standing time), `predicted.standing_s` (s standing at each metre:
 //!        0 unless `stops: drawn`), `predicted.grade` (rise/run),
 //!        `predicted.distance_grid_m` (m). With `stops: drawn` it also reads
-//!        `grid.lat`, `grid.lon` (deg), which seed the draws.
+//!        `grid.lat`, `grid.lon` (deg), which seed the draws. With
+//!        `ensemble: true` it also writes frame `ensemble`
+//!        ([`crate::frames::ENSEMBLE`]: `member`, `distance_m` (m),
+//!        `speed_mps` (m/s)), every member model's profile of the route.
 //!
 //! Unlike the other stages it runs on many routes at once (the engine calls
 //! [`run_batched`] between the route stages and the per-vehicle stages), so
@@ -27,7 +30,7 @@ use crate::driver::contract::{Contract, Source, DIST_NEXT_STOP_CAP_M, ROAD_FEATU
 use crate::driver::stops::StopBehaviour;
 use crate::driver::windows::{dist_next_stop, dist_prev_stop, RouteInputs};
 use crate::driver::{DriverModel, Runtime};
-use crate::frames::ItemData;
+use crate::frames::{ItemData, ENSEMBLE};
 use crate::yaml::NodePath;
 
 pub const PREDICTED: &str = "predicted";
@@ -62,6 +65,10 @@ pub struct DriverParams {
     /// pulling away as the driver does, the driver's standing time in the
     /// time base).
     pub stops: StopsMode,
+    /// Also run each driver's `ensemble:` models (restarts of its training)
+    /// and write their profiles as frame `ensemble`, for the uncertainty
+    /// stage's model spread. Costs one more inference per member.
+    pub ensemble: bool,
 }
 
 /// What the driver stage does at traffic signals (see [`DriverParams::stops`]).
@@ -84,6 +91,7 @@ impl Default for DriverParams {
             rollout: Rollout::Pid,
             seams: Seams::First,
             stops: StopsMode::Model,
+            ensemble: false,
         }
     }
 }
@@ -147,6 +155,20 @@ impl super::Stage for DriverParams {
             ColumnSpec::f64(p, "speed_mps", "m/s"),
             ColumnSpec::f64(p, "grade", "rise/run"),
         ]
+        .into_iter()
+        .chain(
+            self.ensemble
+                .then(|| {
+                    [
+                        ColumnSpec::new(ENSEMBLE, "member", DType::I64, "-"),
+                        ColumnSpec::f64(ENSEMBLE, "distance_m", "m"),
+                        ColumnSpec::f64(ENSEMBLE, "speed_mps", "m/s"),
+                    ]
+                })
+                .into_iter()
+                .flatten(),
+        )
+        .collect()
     }
 
     /// Scope `RouteDriverBatch`: the runner calls it batched across routes
@@ -247,6 +269,70 @@ pub fn time_with_standing(distance_m: &[f64], v: &[f64], standing: &[f64], v_flo
         *t += waited;
     }
     (a, t)
+}
+
+/// [`run_batched`] with the driver's ensemble `members` run too (when the
+/// stage has `ensemble: true`): each route's data also gets frame
+/// `ensemble`, the primary model's profile as member 0 and each member's
+/// after it. A member failing on a route fails the route.
+pub fn run_batched_ensemble(
+    p: &DriverParams,
+    model: &DriverModel,
+    members: &[&DriverModel],
+    routes: &[&ItemData],
+) -> (Vec<Result<ItemData, String>>, BatchStats) {
+    let (mut out, mut stats) = run_batched(p, model, routes);
+    if !p.ensemble {
+        return (out, stats);
+    }
+    let mut profiles: Vec<Vec<Result<Vec<f64>, String>>> = Vec::with_capacity(members.len());
+    for m in members {
+        let (preds, s) = run_batched(p, m, routes);
+        stats.add(&s);
+        profiles.push(
+            preds
+                .into_iter()
+                .map(|r| {
+                    r.and_then(|item| item.f64s(PREDICTED, "speed_mps").map_err(|e| e.to_string()))
+                        .map_err(|e| format!("ensemble member {} ({}): {e}", profiles.len() + 1, m.path.display()))
+                })
+                .collect(),
+        );
+    }
+    for (k, slot) in out.iter_mut().enumerate() {
+        let Ok(item) = slot else { continue };
+        let member_v: Result<Vec<Vec<f64>>, String> = profiles.iter().map(|p| p[k].clone()).collect();
+        let frame = member_v.and_then(|mv| ensemble_frame(item, &mv).map_err(|e| e.to_string()));
+        match frame {
+            Ok(df) => {
+                item.frames.insert(ENSEMBLE.to_string(), df);
+            }
+            Err(e) => *slot = Err(e),
+        }
+    }
+    (out, stats)
+}
+
+/// Frame `ensemble` of a route: its `predicted.speed_mps` as member 0, then
+/// `members`' profiles (each per metre of the grid).
+pub fn ensemble_frame(item: &ItemData, members: &[Vec<f64>]) -> Result<DataFrame, StageError> {
+    let d = item.f64s(GRID, "distance_m")?;
+    let primary = item.f64s(PREDICTED, "speed_mps")?;
+    let n = d.len();
+    let (mut member, mut dist, mut speed) = (Vec::new(), Vec::new(), Vec::new());
+    for (k, v) in std::iter::once(&primary).chain(members).enumerate() {
+        if v.len() != n {
+            return Err(StageError::Invalid(format!("ensemble member {k} has {} metres, the grid {n}", v.len())));
+        }
+        member.extend(std::iter::repeat_n(k as i64, n));
+        dist.extend_from_slice(&d);
+        speed.extend_from_slice(v);
+    }
+    DataFrame::new(
+        member.len(),
+        vec![Column::new("member".into(), member), Column::new("distance_m".into(), dist), Column::new("speed_mps".into(), speed)],
+    )
+    .map_err(|e| StageError::Invalid(format!("building `{ENSEMBLE}`: {e}")))
 }
 
 /// Run one driver's model on a set of routes' route-stage data: returns, per

@@ -24,8 +24,15 @@
 //! payload uniform in 0–`payload_max_kg`. The draws are seeded by `seed`
 //! and the route's grid (length and first point) only, so the bands do not
 //! depend on `--jobs` or plan order, and every driver and vehicle on a route
-//! meets the same signals red (paired comparisons). Not drawn: the driver
-//! model's own uncertainty (an ensemble of restarts is not shipped).
+//! meets the same signals red (paired comparisons).
+//!
+//! With `ensemble: true` the model's own uncertainty is drawn too: the
+//! stage reads the driver stage's frame `ensemble` (`member`, `speed_mps`
+//! m/s per metre; the driver stage needs `ensemble: true` and each driver
+//! `ensemble:` models, other restarts of its training) and draw k starts
+//! from member k mod M's profile instead of P's, so every member weighs the
+//! same. It also writes `model_members_n` and `wh_per_km_model_sd`, the
+//! spread of the members' own Wh/km with nothing else drawn.
 
 use polars::prelude::*;
 use serde::Deserialize;
@@ -38,7 +45,7 @@ use super::pid::PidStageParams;
 use super::{ColumnSpec, DType, Scope, StageContext, StageError};
 use crate::driver::stops::{apply, draw, signal_metres, StopBehaviour};
 use crate::dynamics::lut::RequiredDistance;
-use crate::frames::{Insight, ItemData};
+use crate::frames::{Insight, ItemData, ENSEMBLE};
 use crate::vehicle::Vehicle;
 use crate::yaml::NodePath;
 
@@ -69,6 +76,8 @@ pub struct UncertaintyParams {
     pub payload_max_kg: f64,
     /// Length of the stretches of the SOC band, m.
     pub band_m: f64,
+    /// Spread the draws over the driver model's ensemble (frame `ensemble`).
+    pub ensemble: bool,
     /// The pipeline's `pid` stage (copied in by the config compiler).
     #[serde(skip)]
     pub pid: PidStageParams,
@@ -88,6 +97,7 @@ impl Default for UncertaintyParams {
             aux_sd_w: 150.0,
             payload_max_kg: 300.0,
             band_m: 100.0,
+            ensemble: false,
             pid: PidStageParams::default(),
         }
     }
@@ -145,6 +155,9 @@ impl super::Stage for UncertaintyParams {
                 e.push((r.key(k), format!("expected {lo}–{hi}, found {v}")));
             }
         }
+        if self.ensemble && self.profile == "pid" {
+            e.push((r.key("ensemble"), "the PID profile has no model ensemble: `ensemble: true` needs `profile: predicted`".into()));
+        }
         e
     }
 
@@ -162,6 +175,10 @@ impl super::Stage for UncertaintyParams {
         } else {
             r.push(ColumnSpec::f64(&self.profile, "speed_mps", "m/s"));
             r.push(ColumnSpec::f64(&self.profile, "standing_s", "s"));
+        }
+        if self.ensemble {
+            r.push(ColumnSpec::new(ENSEMBLE, "member", DType::I64, "-"));
+            r.push(ColumnSpec::f64(ENSEMBLE, "speed_mps", "m/s"));
         }
         r
     }
@@ -193,11 +210,12 @@ pub fn quantile(v: &[f64], q: f64) -> f64 {
     }
 }
 
-/// One route's inputs to the draws: the per-metre profile without signal
-/// stops, the metres of the signals, grade per metre.
+/// One route's inputs to the draws: the per-metre profiles without signal
+/// stops (one, or one per ensemble member: draw k starts from profile
+/// k mod their number), the metres of the signals, grade per metre.
 pub struct Base<'a> {
     pub distance_m: &'a [f64],
-    pub v_mps: &'a [f64],
+    pub v_mps: &'a [Vec<f64>],
     pub signals: &'a [usize],
     pub grade: &'a [f64],
 }
@@ -221,7 +239,7 @@ pub fn draws(
         let s = seed ^ (k as u64).wrapping_mul(0xA24B_AED4_963E_E407);
         let u = |j: u64| draw(s, 1_000_000 + j);
         let this = StopBehaviour { signals: b.signals.len(), dwell_s: stops.dwell_s * 2.0 * u(0), ..stops.clone() };
-        let mut v = b.v_mps.to_vec();
+        let mut v = b.v_mps[k % b.v_mps.len()].clone();
         let (standing, _) = apply(&mut v, b.signals, &this, s);
         let (_, t) = time_with_standing(b.distance_m, &v, &standing, V_FLOOR_MPS);
         let mut car = veh.clone();
@@ -240,6 +258,44 @@ pub fn draws(
         out.push((summary.wh_per_km.unwrap_or(f64::NAN), summary.soc_end, soc_at));
     }
     Ok(out)
+}
+
+/// The members' per-metre profiles from frame `ensemble` (member 0 first),
+/// each checked to cover the grid's `n` metres.
+fn members(item: &ItemData, n: usize) -> Result<Vec<Vec<f64>>, StageError> {
+    let (member, speed) = (item.i64s(ENSEMBLE, "member")?, item.f64s(ENSEMBLE, "speed_mps")?);
+    let mut out: Vec<Vec<f64>> = Vec::new();
+    for (&m, &v) in member.iter().zip(&speed) {
+        let m = usize::try_from(m).map_err(|_| StageError::Invalid(format!("`{ENSEMBLE}.member` is {m}")))?;
+        if m >= out.len() {
+            out.resize_with(m + 1, Vec::new);
+        }
+        out[m].push(v);
+    }
+    match out.iter().enumerate().find(|(_, v)| v.len() != n) {
+        _ if out.is_empty() => Err(StageError::Invalid(format!("frame `{ENSEMBLE}` is empty"))),
+        Some((k, v)) => Err(StageError::Invalid(format!("ensemble member {k} has {} metres, the grid {n}", v.len()))),
+        None => Ok(out),
+    }
+}
+
+/// Standard deviation (n − 1) of the members' Wh/km on the vehicle as it
+/// is, with no stops drawn: the model ensemble's spread alone.
+pub fn model_sd(veh: &Vehicle, b: &Base<'_>, soc_start: f64) -> Result<f64, String> {
+    let energy = EnergyParams { soc_start, ..EnergyParams::default() };
+    let none = vec![0.0; b.distance_m.len()];
+    let mut w = Vec::with_capacity(b.v_mps.len());
+    for v in b.v_mps {
+        let (_, t) = time_with_standing(b.distance_m, v, &none, V_FLOOR_MPS);
+        let tr = Trace { time_s: t, speed_mps: v.clone(), grade: b.grade.to_vec() };
+        w.push(evaluate(veh, &tr, &energy, true)?.2.wh_per_km.unwrap_or(f64::NAN));
+    }
+    let n = w.len() as f64;
+    if w.len() < 2 {
+        return Ok(0.0);
+    }
+    let mean = w.iter().sum::<f64>() / n;
+    Ok((w.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt())
 }
 
 pub fn run(p: &UncertaintyParams, ctx: &StageContext<'_>, item: &mut ItemData) -> Result<(), StageError> {
@@ -288,7 +344,8 @@ pub fn run(p: &UncertaintyParams, ctx: &StageContext<'_>, item: &mut ItemData) -
     let soc_start = item.summaries.get(&p.profile).map_or(EnergyParams::default().soc_start, |s| s.soc_start);
     let seed = p.seed
         ^ crate::driver::stops::seed("uncertainty", d.len(), (lat.first().copied().unwrap_or(0.0), lon.first().copied().unwrap_or(0.0)));
-    let base = Base { distance_m: &d, v_mps: &v, signals: &signals, grade: &grade };
+    let profiles = if p.ensemble { members(item, d.len())? } else { vec![v] };
+    let base = Base { distance_m: &d, v_mps: &profiles, signals: &signals, grade: &grade };
     let stops = p.behaviour(ctx.driver_stops);
     let out =
         draws(p, &stops, &veh, &base, seed, soc_start).map_err(|m| StageError::Invalid(format!("uncertainty of `{}`: {m}", p.profile)))?;
@@ -328,6 +385,11 @@ pub fn run(p: &UncertaintyParams, ctx: &StageContext<'_>, item: &mut ItemData) -
             s.insights.insert(k, quantile(&soc, q));
         }
         s.insights.insert(Insight::SignalStopShare, stops.stop_share);
+        s.insights.insert(Insight::ModelMembersN, profiles.len() as f64);
+        if p.ensemble {
+            let sd = model_sd(&veh, &base, soc_start).map_err(|m| StageError::Invalid(format!("ensemble of `{}`: {m}", p.profile)))?;
+            s.insights.insert(Insight::WhPerKmModelSd, sd);
+        }
     } else {
         return Err(StageError::Invalid(format!(
             "no energy summary of profile `{}`: the uncertainty stage needs an energy stage for it upstream",
@@ -353,7 +415,7 @@ mod tests {
         v[0] = 0.0;
         let signals: Vec<usize> = (250..1900).step_by(250).collect();
         let grade = vec![0.0; 2000];
-        draws(p, &p.behaviour(None), &leaf(), &Base { distance_m: &d, v_mps: &v, signals: &signals, grade: &grade }, seed, 0.95).unwrap()
+        draws(p, &p.behaviour(None), &leaf(), &Base { distance_m: &d, v_mps: &[v], signals: &signals, grade: &grade }, seed, 0.95).unwrap()
     }
 
     fn wpk(o: &[(f64, f64, Vec<f64>)]) -> Vec<f64> {
@@ -386,5 +448,32 @@ mod tests {
         let o = &a[0];
         assert_eq!(o.2.len(), 20);
         assert!((o.2.last().unwrap() - o.1).abs() < 1e-12 && o.2[0] < 0.95 && o.1 < o.2[0], "{o:?}");
+    }
+
+    #[test]
+    fn an_ensemble_spreads_the_draws_over_its_members() {
+        let p = UncertaintyParams { signal_stop_share: 0.0, aux_sd_w: 0.0, payload_max_kg: 0.0, ensemble: true, ..Default::default() };
+        let d: Vec<f64> = (0..2000).map(|i| i as f64).collect();
+        let member = |v: f64| {
+            let mut x = vec![v; 2000];
+            x[0] = 0.0;
+            x
+        };
+        let grade = vec![0.0; 2000];
+        let run = |vs: &[Vec<f64>]| {
+            let b = Base { distance_m: &d, v_mps: vs, signals: &[], grade: &grade };
+            (draws(&p, &p.behaviour(None), &leaf(), &b, 7, 0.95).unwrap(), model_sd(&leaf(), &b, 0.95).unwrap())
+        };
+        // One member, nothing drawn: no spread at all.
+        let (one, sd1) = run(&[member(13.0)]);
+        assert_eq!(sd1, 0.0);
+        assert!(wpk(&one).windows(2).all(|w| (w[1] - w[0]).abs() < 1e-9));
+        // Two members that differ: the draws alternate between them, half each.
+        let (two, sd2) = run(&[member(13.0), member(20.0)]);
+        let w = wpk(&two);
+        let (lo, hi) = (w[0], w[w.len() - 1]);
+        assert!(hi > lo + 1.0, "{lo} {hi}");
+        assert_eq!(w.iter().filter(|&&x| (x - lo).abs() < 1e-9).count(), p.draws / 2);
+        assert!((sd2 - (hi - lo) / 2f64.sqrt()).abs() < 1e-9, "{sd2}");
     }
 }

@@ -290,6 +290,40 @@ fn drawn_stops_stop_at_signals_stand_there_and_are_refused_without_a_learned_beh
 }
 
 #[test]
+fn an_ensemble_runs_its_members_beside_the_model_and_refuses_another_drivers_model() {
+    use bev_batch::frames::Insight;
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).display().to_string();
+    let run = |ensemble: &str, runs_it: bool| {
+        let dir = tempfile::tempdir().unwrap();
+        let drivers = format!("  - {{id: calm, model: {root}/models/sumo_calm.onnx, ensemble: [{ensemble}]}}");
+        let path = pipeline_yaml(dir.path(), &drivers, &format!("ensemble: {runs_it}"));
+        let mut text = std::fs::read_to_string(&path).unwrap();
+        text.push_str(&format!("  - {{id: unc, type: uncertainty, after: [e_pred], draws: 20, ensemble: {runs_it}}}\n"));
+        std::fs::write(&path, text).unwrap();
+        let p = bev_batch::config::load_pipeline(&path).unwrap();
+        (bev_batch::pipeline::run(&p, &bev_batch::pipeline::RunOptions { jobs: Some(2), ..Default::default() }), dir)
+    };
+    let summary = |r: &bev_batch::pipeline::RunReport| {
+        r.rows.iter().find(|x| x.profile.as_deref() == Some("predicted")).and_then(|x| x.summary.clone()).unwrap()
+    };
+    let member = format!("{root}/models/sumo_calm.r1.onnx");
+    let (with, _d1) = run(&member, true);
+    let with = summary(&with.unwrap());
+    // The model's own profile is the point estimate; the members only spread the draws.
+    let (own, _d2) = run(&format!("{root}/models/sumo_calm.onnx"), true);
+    let own = summary(&own.unwrap());
+    assert_eq!(with.wh_per_km, own.wh_per_km);
+    assert_eq!(with.insights[&Insight::ModelMembersN], 2.0);
+    assert_eq!(own.insights[&Insight::WhPerKmModelSd], 0.0, "a model and itself do not differ");
+    let sd = with.insights[&Insight::WhPerKmModelSd];
+    assert!(sd > 0.01 && sd < 20.0, "two restarts of the calm driver differ a little: s.d. {sd} Wh/km");
+    // A model of another driver is not an ensemble member: refused before any route runs, naming it.
+    let (wrong, _d3) = run(&format!("{root}/models/sumo_aggressive.onnx"), true);
+    let e = format!("{:?}", wrong.expect_err("refused"));
+    assert!(e.contains("sumo_aggressive.onnx") && e.contains("driver `aggressive`"), "{e}");
+}
+
+#[test]
 fn the_engine_runs_both_profiles_for_each_driver_and_writes_predictions() {
     use polars::prelude::*;
     let dir = tempfile::tempdir().unwrap();

@@ -8,6 +8,10 @@ struct RawDriver {
     id: String,
     /// ONNX driver model (the driver-model contract); run by a `driver` stage.
     model: Option<PathBuf>,
+    /// More models of the same driver (restarts), for the uncertainty's
+    /// model ensemble; run when the driver stage has `ensemble: true`.
+    #[serde(default)]
+    ensemble: Vec<PathBuf>,
 }
 
 pub(super) fn compile_drivers(cx: &mut Ctx<'_>, inputs: &mut Vec<InputFile>) -> Vec<(NodePath, DriverSpec)> {
@@ -24,7 +28,23 @@ pub(super) fn compile_drivers(cx: &mut Ctx<'_>, inputs: &mut Vec<InputFile>) -> 
                 cx.err(&at.key("model"), format!("driver model file `{}` not found (at {})", raw.display(), m.display()));
             }
         }
-        out.push((at, DriverSpec { id: d.id, model }));
+        let mut ensemble = Vec::new();
+        for (k, raw) in d.ensemble.iter().enumerate() {
+            let m = cx.resolve(raw);
+            if m.is_file() {
+                inputs.push(InputFile { role: format!("driver_ensemble:{}:{k}", d.id), path: m.clone() });
+            } else {
+                cx.err(&at.key("ensemble").index(k), format!("ensemble model file `{}` not found (at {})", raw.display(), m.display()));
+            }
+            ensemble.push(m);
+        }
+        if !d.ensemble.is_empty() && d.model.is_none() {
+            cx.err(
+                &at.key("ensemble"),
+                format!("driver `{}` has `ensemble:` models but no `model:` (the ensemble is the model and these)", d.id),
+            );
+        }
+        out.push((at, DriverSpec { id: d.id, model, ensemble }));
     }
     out
 }
@@ -40,6 +60,23 @@ pub(super) fn check_driver_models(cx: &mut Ctx<'_>, drivers: &[(NodePath, Driver
         Some(st) => {
             for (at, d) in drivers.iter().filter(|(_, d)| d.model.is_none()) {
                 cx.err(at, format!("driver `{}` has no `model:`; stage `{}` (type driver) needs one per driver", d.id, st.id));
+            }
+            let runs_ensemble = matches!(&st.config, StageConfig::Driver(dp) if dp.ensemble);
+            for (at, d) in drivers.iter().filter(|(_, d)| d.model.is_some()) {
+                if runs_ensemble && d.ensemble.is_empty() {
+                    cx.err(at, format!(
+                        "driver `{}` has no `ensemble:` models; stage `{}` has `ensemble: true`, which runs at least one more model per driver (train them with `bev-batch train --seed N`)",
+                        d.id, st.id
+                    ));
+                } else if !runs_ensemble && !d.ensemble.is_empty() {
+                    cx.err(
+                        &at.key("ensemble"),
+                        format!(
+                            "driver `{}` has `ensemble:` models but stage `{}` does not run them (give it `ensemble: true`)",
+                            d.id, st.id
+                        ),
+                    );
+                }
             }
         }
         None if some_unparsed => {}
