@@ -41,6 +41,10 @@ freeway: setup build tiles
 winter: setup build tiles
     {{bin}} run pipelines/winter_vs_summer.yaml
 
+# Each SUMO driver's eco-delta against the calm driver (not the PID) on the demo's routes.
+eco: setup build tiles
+    {{bin}} run pipelines/eco_vs_calm.yaml
+
 # The EPA drive cycles on three BEVs.
 epa: build
     {{bin}} run pipelines/epa_cycles.yaml

@@ -2,7 +2,8 @@
 //! chunk's routes at once (batched windows), between the route stages and
 //! the per-vehicle stages; each route's prediction goes to the run's sink
 //! (`predictions/<route>+<driver>.parquet`). With the driver stage's
-//! `ensemble: true` the driver's ensemble models run on the same batch.
+//! `ensemble: true` the driver's ensemble models run on the same batch; with
+//! `reference_driver:` every driver's data gets that driver's profile.
 
 use rayon::prelude::*;
 use std::panic::{catch_unwind, AssertUnwindSafe};
@@ -69,5 +70,32 @@ pub(super) fn run(
         stats.add(&s);
         out.push(data);
     }
+    if let Some(rd) = params.reference_driver.as_ref().and_then(|id| p.drivers.iter().position(|d| &d.id == id)) {
+        with_reference(&mut out, rd, params.reference_driver.as_deref().unwrap_or_default());
+    }
     (out, stats)
+}
+
+/// Every driver's data on each route gets driver `rd`'s profile there
+/// (`reference_driver:`); where that failed, so does every driver's route.
+fn with_reference(out: &mut [Vec<Data>], rd: usize, id: &str) {
+    // Only the reference's profile is kept (not its whole route data).
+    let reference: Vec<Result<polars::prelude::DataFrame, String>> = out[rd]
+        .iter()
+        .map(|r| {
+            r.as_ref().map_err(Clone::clone).and_then(|r| r.frame(crate::stages::driver::PREDICTED).cloned().map_err(|e| e.to_string()))
+        })
+        .collect();
+    for data in out.iter_mut() {
+        for (slot, r) in data.iter_mut().zip(&reference) {
+            let Ok(item) = slot else { continue };
+            let attached = match r {
+                Ok(r) => crate::stages::driver::with_reference(item, r).map_err(|e| format!("reference driver `{id}`: {e}")),
+                Err(e) => Err(format!("reference driver `{id}` failed on this route: {e}")),
+            };
+            if let Err(e) = attached {
+                *slot = Err(e);
+            }
+        }
+    }
 }

@@ -12,7 +12,9 @@
 //!        0 unless `stops: drawn`), `predicted.grade` (rise/run),
 //!        `predicted.distance_grid_m` (m). With `stops: drawn` it also reads
 //!        `grid.lat`, `grid.lon` (deg), which seed the draws. With
-//!        `ensemble: true` it also writes frame `ensemble`
+//!        `reference_driver: D` it also writes frame `reference_driver`
+//!        (driver D's `predicted` columns on the same route), and with
+//!        `ensemble: true` frame `ensemble`
 //!        ([`crate::frames::ENSEMBLE`]: `member`, `distance_m` (m),
 //!        `speed_mps` (m/s)), every member model's profile of the route.
 //!
@@ -34,6 +36,9 @@ use crate::frames::{ItemData, ENSEMBLE};
 use crate::yaml::NodePath;
 
 pub const PREDICTED: &str = "predicted";
+/// With `reference_driver:`, that driver's `predicted` frame in every
+/// driver's item on the same route (a profile for an eco-delta).
+pub const REFERENCE_DRIVER: &str = "reference_driver";
 
 #[derive(Clone, Debug, PartialEq, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -69,6 +74,11 @@ pub struct DriverParams {
     /// and write their profiles as frame `ensemble`, for the uncertainty
     /// stage's model spread. Costs one more inference per member.
     pub ensemble: bool,
+    /// One of the pipeline's drivers whose profile every driver's item on a
+    /// route also carries, as frame `reference_driver` (the columns of
+    /// `predicted`): "the same route driven by the calm driver", for an
+    /// `eco` stage with `reference: reference_driver`.
+    pub reference_driver: Option<String>,
 }
 
 /// What the driver stage does at traffic signals (see [`DriverParams::stops`]).
@@ -92,6 +102,7 @@ impl Default for DriverParams {
             seams: Seams::First,
             stops: StopsMode::Model,
             ensemble: false,
+            reference_driver: None,
         }
     }
 }
@@ -144,31 +155,34 @@ impl super::Stage for DriverParams {
     }
 
     fn writes(&self) -> Vec<ColumnSpec> {
-        let p = PREDICTED;
-        vec![
-            ColumnSpec::f64(p, "distance_grid_m", "m"),
-            ColumnSpec::f64(p, "v_stitched_mps", "m/s"),
-            ColumnSpec::f64(p, "v_pred_mps", "m/s"),
-            ColumnSpec::f64(p, "a_pred_mps2", "m/s²"),
-            ColumnSpec::f64(p, "time_s", "s"),
-            ColumnSpec::f64(p, "standing_s", "s"),
-            ColumnSpec::f64(p, "speed_mps", "m/s"),
-            ColumnSpec::f64(p, "grade", "rise/run"),
-        ]
-        .into_iter()
-        .chain(
-            self.ensemble
-                .then(|| {
-                    [
-                        ColumnSpec::new(ENSEMBLE, "member", DType::I64, "-"),
-                        ColumnSpec::f64(ENSEMBLE, "distance_m", "m"),
-                        ColumnSpec::f64(ENSEMBLE, "speed_mps", "m/s"),
-                    ]
-                })
-                .into_iter()
-                .flatten(),
-        )
-        .collect()
+        let profile = |p: &'static str| {
+            [
+                ColumnSpec::f64(p, "distance_grid_m", "m"),
+                ColumnSpec::f64(p, "v_stitched_mps", "m/s"),
+                ColumnSpec::f64(p, "v_pred_mps", "m/s"),
+                ColumnSpec::f64(p, "a_pred_mps2", "m/s²"),
+                ColumnSpec::f64(p, "time_s", "s"),
+                ColumnSpec::f64(p, "standing_s", "s"),
+                ColumnSpec::f64(p, "speed_mps", "m/s"),
+                ColumnSpec::f64(p, "grade", "rise/run"),
+            ]
+        };
+        profile(PREDICTED)
+            .into_iter()
+            .chain(self.reference_driver.is_some().then(|| profile(REFERENCE_DRIVER)).into_iter().flatten())
+            .chain(
+                self.ensemble
+                    .then(|| {
+                        [
+                            ColumnSpec::new(ENSEMBLE, "member", DType::I64, "-"),
+                            ColumnSpec::f64(ENSEMBLE, "distance_m", "m"),
+                            ColumnSpec::f64(ENSEMBLE, "speed_mps", "m/s"),
+                        ]
+                    })
+                    .into_iter()
+                    .flatten(),
+            )
+            .collect()
     }
 
     /// Scope `RouteDriverBatch`: the runner calls it batched across routes
@@ -311,6 +325,17 @@ pub fn run_batched_ensemble(
         }
     }
     (out, stats)
+}
+
+/// Give `item` the reference driver's profile on the same route (its
+/// `predicted` frame) as frame [`REFERENCE_DRIVER`].
+pub fn with_reference(item: &mut ItemData, reference: &DataFrame) -> Result<(), StageError> {
+    let own = item.frame(PREDICTED)?.height();
+    if reference.height() != own {
+        return Err(StageError::Invalid(format!("the reference driver's profile has {} metres, this driver's {own}", reference.height())));
+    }
+    item.frames.insert(REFERENCE_DRIVER.to_string(), reference.clone());
+    Ok(())
 }
 
 /// Frame `ensemble` of a route: its `predicted.speed_mps` as member 0, then

@@ -324,6 +324,33 @@ fn an_ensemble_runs_its_members_beside_the_model_and_refuses_another_drivers_mod
 }
 
 #[test]
+fn an_eco_delta_against_a_reference_driver_is_the_difference_of_their_profiles() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).display().to_string();
+    let dir = tempfile::tempdir().unwrap();
+    let drivers =
+        format!("  - {{id: calm, model: {root}/models/sumo_calm.onnx}}\n  - {{id: aggressive, model: {root}/models/sumo_aggressive.onnx}}");
+    let path = pipeline_yaml(dir.path(), &drivers, "reference_driver: calm");
+    let mut text = std::fs::read_to_string(&path).unwrap();
+    text.push_str("  - {id: k_ref, type: kinematics, after: [driver], profile: reference_driver}\n");
+    text.push_str("  - {id: e_ref, type: energy, after: [k_ref], profile: reference_driver}\n");
+    text.push_str("  - {id: eco, type: eco, after: [e_pred, e_ref], reference: reference_driver}\n");
+    std::fs::write(&path, text).unwrap();
+    let p = bev_batch::config::load_pipeline(&path).unwrap();
+    let rep = bev_batch::pipeline::run(&p, &bev_batch::pipeline::RunOptions::default()).unwrap();
+    assert_eq!(rep.items_failed, 0, "{:?}", rep.rows);
+    let row = |d: &str, prof: &str| {
+        rep.rows.iter().find(|r| r.driver_id == d && r.profile.as_deref() == Some(prof)).and_then(|r| r.summary.clone()).unwrap()
+    };
+    let (calm, aggressive) = (row("calm", "predicted"), row("aggressive", "predicted"));
+    // Every driver's item carries the calm driver's profile, evaluated on its vehicle.
+    assert_eq!(row("aggressive", "reference_driver").wh_per_km, calm.wh_per_km);
+    assert_eq!(calm.eco_delta_wh_per_km, Some(0.0), "the reference driver against itself");
+    let delta = aggressive.eco_delta_wh_per_km.unwrap();
+    assert!((delta - (aggressive.wh_per_km.unwrap() - calm.wh_per_km.unwrap())).abs() < 1e-9, "{delta}");
+    assert!(delta > 0.0, "the aggressive driver uses more than the calm one: {delta} Wh/km");
+}
+
+#[test]
 fn the_engine_runs_both_profiles_for_each_driver_and_writes_predictions() {
     use polars::prelude::*;
     let dir = tempfile::tempdir().unwrap();

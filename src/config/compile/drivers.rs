@@ -61,6 +61,23 @@ pub(super) fn check_driver_models(cx: &mut Ctx<'_>, drivers: &[(NodePath, Driver
             for (at, d) in drivers.iter().filter(|(_, d)| d.model.is_none()) {
                 cx.err(at, format!("driver `{}` has no `model:`; stage `{}` (type driver) needs one per driver", d.id, st.id));
             }
+            if let StageConfig::Driver(dp) = &st.config {
+                if let Some(r) = dp.reference_driver.as_ref().filter(|r| !drivers.iter().any(|(_, d)| &d.id == *r)) {
+                    let ids: Vec<&str> = drivers.iter().map(|(_, d)| d.id.as_str()).collect();
+                    // At the stage's key (the stages are in DAG order here, not the file's).
+                    let at = match cx.doc.get(&NodePath::root().key("stages")) {
+                        Some(Value::Sequence(seq)) => seq
+                            .iter()
+                            .position(|v| v.get("id").and_then(Value::as_str) == Some(st.id.as_str()))
+                            .map(|i| NodePath::root().key("stages").index(i).key("reference_driver")),
+                        _ => None,
+                    };
+                    cx.err(
+                        &at.unwrap_or_else(NodePath::root),
+                        format!("`reference_driver: {r}` is not one of the drivers ({})", ids.join(", ")),
+                    );
+                }
+            }
             let runs_ensemble = matches!(&st.config, StageConfig::Driver(dp) if dp.ensemble);
             for (at, d) in drivers.iter().filter(|(_, d)| d.model.is_some()) {
                 if runs_ensemble && d.ensemble.is_empty() {
