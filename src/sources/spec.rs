@@ -11,6 +11,10 @@ pub struct RouteSpec {
     /// Ambient temperature, °C: the source's `temperature_c:` or the
     /// pipeline's `weather:` table (`None`: the vehicle's, if any).
     pub temperature_c: Option<f64>,
+    /// Departure, seconds since 1970-01-01T00:00 of the local calendar (no
+    /// time zone): a source's or an O-D pair's `departure:`; what a
+    /// time-keyed `weather:` table is looked up at.
+    pub departure_s: Option<i64>,
 }
 
 #[derive(Clone, Debug, PartialEq)]

@@ -108,3 +108,46 @@ fn the_weather_table_may_be_parquet() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && err.contains("weather.parquet:row 1: temperature_c: expected −60…60 °C, found 300"), "{err}");
 }
+
+/// A weather table keyed by time: the sources' departures look it up, the
+/// `*` rows serve every route without rows of its own, linearly between
+/// two times; a route without a departure, or departing outside the rows,
+/// is an error naming the table.
+#[test]
+fn a_timed_weather_table_is_read_at_each_departure() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = pipeline(dir.path(), "route_id,time,temperature_c\n*,2026-01-15T07:00,-10\n*,2026-01-15T09:00,-2\nus06,2026-01-15T08:00,5\n");
+    let yaml = std::fs::read_to_string(&p)
+        .unwrap()
+        .replace("udds.csv, temperature_c: 20}", "udds.csv, departure: \"2026-01-15T07:30\"}")
+        .replace("hwfet.csv, temperature_c: 20}", "hwfet.csv, departure: \"2026-01-15 08:00\"}")
+        .replace("us06.csv}", "us06.csv, departure: \"2026-01-15T08:00\"}");
+    std::fs::write(&p, &yaml).unwrap();
+    let out = bin(&["run", "--quiet", p.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let agg = read_parquet(&dir.path().join("out/aggregates.parquet")).unwrap();
+    let temp = |route: &str| {
+        let m =
+            agg.column("route_id").unwrap().str().unwrap().equal(route) & agg.column("vehicle_id").unwrap().str().unwrap().equal("leaf");
+        agg.filter(&m).unwrap().column("temperature_c").unwrap().f64().unwrap().get(0)
+    };
+    assert_eq!((temp("udds"), temp("hwfet"), temp("us06")), (Some(-8.0), Some(-6.0), Some(5.0)));
+    for (from, to, want) in [
+        ("udds.csv, departure: \"2026-01-15T07:30\"}", "udds.csv}", "route `udds` has no departure time"),
+        (
+            "2026-01-15T07:30",
+            "2026-01-15T09:30",
+            "route `udds` departs at 2026-01-15T09:30:00, outside the table's times for it (2026-01-15T07:00:00 – 2026-01-15T09:00:00)",
+        ),
+        (
+            "2026-01-15T07:30",
+            "2026-01-15T7h30",
+            "sources[0].departure: expected a local date and time like `2026-01-15T08:30`, found `2026-01-15T7h30`",
+        ),
+    ] {
+        std::fs::write(&p, yaml.replace(from, to)).unwrap();
+        let out = bin(&["validate", p.to_str().unwrap()]);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.code() == Some(1) && err.contains(want), "{to}: {err}");
+    }
+}

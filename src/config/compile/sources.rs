@@ -17,6 +17,9 @@ struct RawOdPair {
     id: String,
     from: [f64; 2],
     to: [f64; 2],
+    /// This trip's departure (`YYYY-MM-DDTHH:MM[:SS]`, local), over the source's.
+    #[serde(default)]
+    departure: Option<String>,
 }
 
 #[derive(Deserialize)]
@@ -59,9 +62,13 @@ pub(super) fn compile_sources(cx: &mut Ctx<'_>, inputs: &mut Vec<InputFile>) -> 
     let mut routes: Vec<RouteSpec> = Vec::new();
     let mut source_ids = HashSet::new();
     let mut route_at: HashMap<String, NodePath> = HashMap::new();
-    let mut temperatures: Vec<(usize, Option<f64>)> = Vec::new();
+    let mut temperatures: Vec<(usize, Option<f64>, Option<i64>)> = Vec::new();
+    // O-D pairs' own departures: (route id, departure).
+    let mut pair_departures: Vec<(String, i64)> = Vec::new();
     for (at, mut v) in cx.seq("sources", true) {
-        temperatures.push((routes.len(), super::weather::take_source_temperature(cx, &at, &mut v)));
+        let t = super::weather::take_source_temperature(cx, &at, &mut v);
+        let dep = super::weather::take_source_departure(cx, &at, &mut v);
+        temperatures.push((routes.len(), t, dep));
         let Some(ty) = entry_type(cx, &at, &v, SOURCE_TYPES, "source") else { continue };
         let mut add = |cx: &mut Ctx<'_>, id: String, source: &str, kind: RouteKind, path: &NodePath| {
             if let Some(prev) = route_at.get(&id) {
@@ -74,7 +81,7 @@ pub(super) fn compile_sources(cx: &mut Ctx<'_>, inputs: &mut Vec<InputFile>) -> 
                 return;
             }
             route_at.insert(id.clone(), path.clone());
-            routes.push(RouteSpec { id, source_id: source.to_string(), kind, temperature_c: None });
+            routes.push(RouteSpec { id, source_id: source.to_string(), kind, temperature_c: None, departure_s: None });
         };
         match ty.as_str() {
             "geojson" => {
@@ -120,7 +127,17 @@ pub(super) fn compile_sources(cx: &mut Ctx<'_>, inputs: &mut Vec<InputFile>) -> 
                             ok = false;
                         }
                     }
+                    let dep = pr.departure.as_ref().and_then(|d| match super::weather::parse_time(d) {
+                        Ok(t) => Some(t),
+                        Err(m) => {
+                            cx.err(&pat.key("departure"), m);
+                            None
+                        }
+                    });
                     if ok {
+                        if let Some(d) = dep {
+                            pair_departures.push((pr.id.clone(), d));
+                        }
                         add(
                             cx,
                             pr.id.clone(),
@@ -192,14 +209,26 @@ pub(super) fn compile_sources(cx: &mut Ctx<'_>, inputs: &mut Vec<InputFile>) -> 
             }
             route_at.insert(id.clone(), at.key("path"));
             inputs.push(InputFile { role: format!("source:{}", raw.id), path: f.clone() });
-            routes.push(RouteSpec { id, source_id: raw.id.clone(), kind: RouteKind::DriveCycle { path: f }, temperature_c: None });
+            routes.push(RouteSpec {
+                id,
+                source_id: raw.id.clone(),
+                kind: RouteKind::DriveCycle { path: f },
+                temperature_c: None,
+                departure_s: None,
+            });
         }
     }
-    // Each source's temperature on the routes it gave.
+    // Each source's temperature and departure on the routes it gave; a pair's own departure wins.
     let ends: Vec<usize> = temperatures.iter().skip(1).map(|t| t.0).chain([routes.len()]).collect();
-    for ((start, t), end) in temperatures.into_iter().zip(ends) {
+    for ((start, t, dep), end) in temperatures.into_iter().zip(ends) {
         for r in &mut routes[start..end] {
             r.temperature_c = t;
+            r.departure_s = dep;
+        }
+    }
+    for (id, d) in pair_departures {
+        if let Some(r) = routes.iter_mut().find(|r| r.id == id) {
+            r.departure_s = Some(d);
         }
     }
     routes
