@@ -118,7 +118,8 @@ impl Pipeline {
 /// The driver id of items when the pipeline names no drivers.
 pub const NO_DRIVER: &str = "none";
 
-const TOP_KEYS: &[&str] = &["name", "description", "output", "sources", "drivers", "vehicles", "stages", "valhalla", "cache", "weather"];
+const TOP_KEYS: &[&str] =
+    &["name", "description", "output", "sources", "drivers", "vehicles", "stages", "valhalla", "cache", "weather", "temperature_c"];
 
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -273,6 +274,7 @@ fn compile_doc(file: &Path, doc: YamlDoc) -> Result<Pipeline, ConfigErrors> {
 
     let mut inputs = vec![InputFile { role: "pipeline".into(), path: file.to_path_buf() }];
     let mut routes = compile_sources(&mut cx, &mut inputs);
+    weather::apply_pipeline_temperature(&mut cx, &mut routes);
     weather::apply_weather(&mut cx, &mut inputs, &mut routes);
     let drivers = compile_drivers(&mut cx, &mut inputs);
     let vehicles = compile_vehicles(&mut cx, &mut inputs);

@@ -151,3 +151,31 @@ fn a_timed_weather_table_is_read_at_each_departure() {
         assert!(out.status.code() == Some(1) && err.contains(want), "{to}: {err}");
     }
 }
+
+/// The pipeline's `temperature_c:` is every route's whose source gives
+/// none; the source's and the table's win over it, and it over a vehicle's.
+#[test]
+fn the_pipeline_temperature_is_the_default_of_every_route() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = pipeline(dir.path(), "route_id,temperature_c\nudds,-10\n");
+    let yaml = std::fs::read_to_string(&p).unwrap().replace("weather: weather.csv", "weather: weather.csv\ntemperature_c: 5");
+    std::fs::write(&p, &yaml).unwrap();
+    let out = bin(&["run", "--quiet", p.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let agg = read_parquet(&dir.path().join("out/aggregates.parquet")).unwrap();
+    let temp = |route: &str, veh: &str| {
+        let m = agg.column("route_id").unwrap().str().unwrap().equal(route) & agg.column("vehicle_id").unwrap().str().unwrap().equal(veh);
+        agg.filter(&m).unwrap().column("temperature_c").unwrap().f64().unwrap().get(0)
+    };
+    assert_eq!(
+        (temp("udds", "leaf"), temp("hwfet", "leaf"), temp("us06", "leaf"), temp("us06", "hot")),
+        (Some(-10.0), Some(20.0), Some(5.0), Some(5.0))
+    );
+    std::fs::write(&p, yaml.replace("temperature_c: 5", "temperature_c: 500")).unwrap();
+    let out = bin(&["validate", p.to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        out.status.code() == Some(1) && err.contains("temperature_c: expected an ambient temperature in −60…60 °C, found 500"),
+        "{err}"
+    );
+}

@@ -1,5 +1,5 @@
-//! Ambient temperature per route: a source's `temperature_c:` (all its
-//! routes) and the pipeline's `weather:` table (per route, or per route and
+//! Ambient temperature per route: the pipeline's `temperature_c:` (every
+//! route), a source's (all its routes, over the pipeline's) and the pipeline's `weather:` table (per route, or per route and
 //! time at its departure — a source's or O-D pair's `departure:` — winning
 //! over the source's). The energy stage adds the cabin's heating or cooling at that
 //! temperature (`Vehicle::at_ambient`).
@@ -24,6 +24,21 @@ pub(super) fn take_source_temperature(cx: &mut Ctx<'_>, at: &NodePath, v: &mut V
 
 fn show(v: &Value) -> String {
     serde_norway::to_string(v).map(|s| s.trim().to_string()).unwrap_or_else(|_| format!("{v:?}"))
+}
+
+/// The pipeline's top-level `temperature_c:` on every route whose source
+/// gave none (the `weather:` table, applied after, wins over both).
+pub(super) fn apply_pipeline_temperature(cx: &mut Ctx<'_>, routes: &mut [RouteSpec]) {
+    let at = NodePath::root().key("temperature_c");
+    let Some(raw) = cx.doc.get(&at).cloned() else { return };
+    match raw.as_f64() {
+        Some(t) if RANGE_C.contains(&t) => {
+            for r in routes.iter_mut().filter(|r| r.temperature_c.is_none()) {
+                r.temperature_c = Some(t);
+            }
+        }
+        _ => cx.err(&at, format!("expected an ambient temperature in −60…60 °C, found {}", show(&raw))),
+    }
 }
 
 /// Take a source entry's `departure:` (`YYYY-MM-DDTHH:MM[:SS]`, local) out
