@@ -23,11 +23,16 @@ sources:
 # (EIDM calm and aggressive, fine-tuned from the generic model; docs/driver-training.md).
 # The analytic personas of earlier versions are still
 # shipped (models/calm.onnx, brisk.onnx) and used by fleet_helsinki.yaml.
+# Each driver's ensemble: two more restarts of its training (seeds 8 and 9,
+# `just train`), run beside the model by the driver stage's `ensemble: true`;
+# the uncertainty stage spreads its draws over the three.
 drivers:
   - id: calm
     model: ../models/sumo_calm.onnx
+    ensemble: [../models/sumo_calm.r1.onnx, ../models/sumo_calm.r2.onnx]
   - id: aggressive
     model: ../models/sumo_aggressive.onnx
+    ensemble: [../models/sumo_aggressive.r1.onnx, ../models/sumo_aggressive.r2.onnx]
 vehicles:
   - id: leaf
     preset: nissan_leaf_2016
@@ -63,6 +68,7 @@ stages:
     after: [pid]
     cutoff_per_m: 0.1
     batch_size: 512
+    ensemble: true
   - id: kinematics_predicted
     type: kinematics
     after: [driver]
@@ -90,9 +96,11 @@ stages:
     profile: pid
   # P10/P50/P90 of Wh/km and SOC at arrival over 100 seeded draws of the
   # signals (stopped at with the driver's learned share, braking and standing
-  # time), the auxiliary load and the payload.
+  # time), the auxiliary load, the payload and the driver's model (its
+  # ensemble's members in turn).
   - id: uncertainty
     type: uncertainty
     after: [energy_predicted]
     profile: predicted
     draws: 100
+    ensemble: true

@@ -70,6 +70,8 @@ const AGG_COLUMNS: &[&str] = &[
     "soc_end_p50",
     "soc_end_p90",
     "signal_stop_share",
+    "model_members_n",
+    "wh_per_km_model_sd",
 ];
 
 #[test]
@@ -329,6 +331,9 @@ fn the_demo_pipeline_runs_from_the_committed_cache_and_does_not_depend_on_jobs()
             let q = |k: Insight| s.insights[&k];
             assert!(q(Insight::WhPerKmP10) < q(Insight::WhPerKmP50) && q(Insight::WhPerKmP50) < q(Insight::WhPerKmP90), "{s:?}");
             assert!(q(Insight::SocEndP10) <= q(Insight::SocEndP90));
+            // Spread over each driver's three models (the shipped one and two restarts), which differ.
+            assert_eq!(q(Insight::ModelMembersN), 3.0);
+            assert!(q(Insight::WhPerKmModelSd) > 0.0, "{s:?}");
         }
     }
     // The uncertainty draws use each driver's learned stop share (from its model).
