@@ -210,9 +210,10 @@ fn source_lines(spec: &Spec, rows: &[Row]) -> Vec<String> {
             Unit::WhPerKm => ("Wh/km", row.after_wh_per_km),
             Unit::Wh => ("Wh", row.after_energy_wh),
         };
-        let given = match t.basis {
-            Basis::Battery => String::new(),
-            Basis::Wall => format!(" (= {} {unit} at the wall × charge_efficiency {:.3})", t.given, t.value / t.given),
+        let given = match (t.basis, t.from_soc) {
+            (_, Some((soc, cap))) => format!(" (= SOC used {soc} × {cap} Wh capacity)"),
+            (Basis::Battery, None) => String::new(),
+            (Basis::Wall, None) => format!(" (= {} {unit} at the wall × charge_efficiency {:.3})", t.given, t.value / t.given),
         };
         let source = m.source.as_ref().map(|s| format!(" — {s}")).unwrap_or_default();
         out.push(format!(
@@ -396,5 +397,26 @@ mod tests {
         assert!(has("test_spec.yaml:7:") && has("measurements[1].cycle:") && has("none.csv"), "{msgs:#?}");
         assert!(has("test_spec.yaml:8:") && has("measurements[2].colour: unknown field"), "{msgs:#?}");
         assert_eq!(errs.len(), 6, "{msgs:#?}");
+    }
+
+    /// A logged trip's SOC drop is its energy: the share × the base vehicle's capacity.
+    #[test]
+    fn a_soc_target_is_the_share_of_the_capacity() {
+        let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("data/calibration/test_spec.yaml");
+        let parse = |m: &str| {
+            let text = format!("vehicle: {{preset: nissan_leaf_2016}}\nfree: [aux_power_w]\nmeasurements:\n  - {m}\n");
+            parse_spec(&YamlDoc::parse(&file, &text).unwrap())
+        };
+        let spec = parse("{trip: ../cycles/udds.csv, soc_used: 0.05}").unwrap();
+        let t = spec.measurements[0].target.as_ref().unwrap();
+        assert_eq!((t.unit, t.value, t.from_soc), (Unit::Wh, 0.05 * 24_000.0, Some((0.05, 24_000.0))));
+        for (m, want) in [
+            ("{trip: ../cycles/udds.csv, soc_used: 1.5}", "soc_used: expected the share of the battery used, in (0, 1], found 1.5"),
+            ("{trip: ../cycles/udds.csv, soc_used: 0.1, basis: wall}", "basis: a `soc_used:` target is measured in the battery"),
+            ("{trip: ../cycles/udds.csv, energy_wh: 900, soc_used: 0.1}", "soc_used: give one target"),
+        ] {
+            let msgs: Vec<String> = parse(m).unwrap_err().0.iter().map(|e| e.to_string()).collect();
+            assert!(msgs.iter().any(|x| x.contains("test_spec.yaml:4:") && x.contains(want)), "{m}: {msgs:#?}");
+        }
     }
 }

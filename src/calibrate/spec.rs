@@ -173,6 +173,17 @@ pub struct Target {
     /// The value as given, and on which basis (`wall` values are × `charge_efficiency`).
     pub given: f64,
     pub basis: Basis,
+    /// For a `soc_used:` target: the SOC drop and the capacity (Wh) it was taken of.
+    pub from_soc: Option<(f64, f64)>,
+}
+
+/// What converts a measurement's target to battery-side Wh or Wh/km.
+#[derive(Clone, Copy, Debug)]
+struct Conversions {
+    /// Wall → battery (`charge_efficiency:`).
+    charge_efficiency: Option<f64>,
+    /// The base vehicle's `battery_capacity_wh` (for `soc_used:`).
+    capacity_wh: Option<f64>,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -226,6 +237,8 @@ struct RawMeasurement {
     name: Option<String>,
     wh_per_km: Option<f64>,
     energy_wh: Option<f64>,
+    /// Share of the battery's capacity the trip used (a logged SOC drop, 0–1].
+    soc_used: Option<f64>,
     #[serde(default)]
     basis: Basis,
     source: Option<String>,
@@ -319,7 +332,8 @@ pub fn parse_spec(doc: &YamlDoc) -> Result<Spec, ConfigErrors> {
         }
         for (i, v) in seq.iter().enumerate() {
             let at = root.key(key).index(i);
-            if let Some(m) = measurement(doc, v, &at, &dir, fitted, charge_efficiency, &mut errs) {
+            let conv = Conversions { charge_efficiency, capacity_wh: vehicle.as_ref().map(|(_, v)| v.battery_capacity_wh) };
+            if let Some(m) = measurement(doc, v, &at, &dir, fitted, conv, &mut errs) {
                 lists[li].push(m);
             }
         }
@@ -383,7 +397,7 @@ fn measurement(
     at: &NodePath,
     dir: &Path,
     fitted: bool,
-    charge_efficiency: Option<f64>,
+    conv: Conversions,
     errs: &mut Vec<ConfigError>,
 ) -> Option<Measurement> {
     let raw: RawMeasurement = doc.deserialize(v, at).map_err(|e| errs.push(e)).ok()?;
@@ -396,16 +410,20 @@ fn measurement(
             return None;
         }
     };
-    let target = match (raw.wh_per_km, raw.energy_wh) {
-        (Some(x), None) => Some((Unit::WhPerKm, "wh_per_km", x)),
-        (None, Some(x)) => Some((Unit::Wh, "energy_wh", x)),
-        (None, None) if !fitted => None,
-        (None, None) => {
-            errs.push(doc.error(at, "a fitted measurement needs its target: `wh_per_km:` or `energy_wh:`"));
+    let given: Vec<(Unit, &str, f64)> =
+        [(Unit::WhPerKm, "wh_per_km", raw.wh_per_km), (Unit::Wh, "energy_wh", raw.energy_wh), (Unit::Wh, "soc_used", raw.soc_used)]
+            .into_iter()
+            .filter_map(|(u, k, x)| x.map(|x| (u, k, x)))
+            .collect();
+    let target = match given.as_slice() {
+        [one] => Some(*one),
+        [] if !fitted => None,
+        [] => {
+            errs.push(doc.error(at, "a fitted measurement needs its target: `wh_per_km:`, `energy_wh:` or `soc_used:`"));
             None
         }
-        (Some(_), Some(_)) => {
-            errs.push(doc.error(&at.key("energy_wh"), "give one target, `wh_per_km:` or `energy_wh:`, not both"));
+        [_, (_, second, _), ..] => {
+            errs.push(doc.error(&at.key(second), "give one target, `wh_per_km:`, `energy_wh:` or `soc_used:`, not two"));
             None
         }
     };
@@ -414,7 +432,19 @@ fn measurement(
             errs.push(doc.error(&at.key(key), format!("expected a finite number > 0, found {given}")));
             return None;
         }
-        let value = match (raw.basis, charge_efficiency) {
+        if key == "soc_used" {
+            if given > 1.0 {
+                errs.push(doc.error(&at.key(key), format!("expected the share of the battery used, in (0, 1], found {given}")));
+                return None;
+            }
+            if raw.basis == Basis::Wall {
+                errs.push(doc.error(&at.key("basis"), "a `soc_used:` target is measured in the battery: `basis: wall` does not apply"));
+                return None;
+            }
+            let cap = conv.capacity_wh?;
+            return Some(Target { unit, value: given * cap, given, basis: Basis::Battery, from_soc: Some((given, cap)) });
+        }
+        let value = match (raw.basis, conv.charge_efficiency) {
             (Basis::Battery, _) => given,
             (Basis::Wall, Some(c)) => given * c,
             (Basis::Wall, None) => {
@@ -422,7 +452,7 @@ fn measurement(
                 return None;
             }
         };
-        Some(Target { unit, value, given, basis: raw.basis })
+        Some(Target { unit, value, given, basis: raw.basis, from_soc: None })
     });
     let weight = raw.weight.unwrap_or(1.0);
     if !(weight.is_finite() && weight > 0.0) {
