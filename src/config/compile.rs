@@ -22,7 +22,7 @@ use crate::valhalla::{ValhallaSpec, ValhallaTarget};
 use crate::vehicle::{self, Vehicle};
 use crate::yaml::{ConfigError, ConfigErrors};
 use crate::yaml::{NodePath, YamlDoc};
-use drivers::{check_driver_models, compile_drivers};
+use drivers::{check_driver_models, check_reference_driver, compile_drivers};
 use sources::compile_sources;
 mod weather;
 use stages::compile_stages;
@@ -280,6 +280,7 @@ fn compile_doc(file: &Path, doc: YamlDoc) -> Result<Pipeline, ConfigErrors> {
     let vehicles = compile_vehicles(&mut cx, &mut inputs);
     let (mut stages, broken) = compile_stages(&mut cx);
     stages::inherit_pid(&mut cx, &mut stages);
+    check_reference_driver(&mut cx, &drivers, &stages);
     let stages = dag::check(&mut cx.errors, &doc, stages, &routes, &broken);
     check_driver_models(&mut cx, &drivers, &stages, !broken.is_empty());
     let mut drivers: Vec<DriverSpec> = drivers.into_iter().map(|(_, d)| d).collect();

@@ -233,16 +233,7 @@ pub fn route_inputs(item: &ItemData, c: &Contract) -> Result<RouteInputs, StageE
 pub fn apply(p: &DriverParams, item: &mut ItemData, mut pred: Prediction, model: &DriverModel) -> Result<(), StageError> {
     let d = item.f64s(GRID, "distance_m")?;
     let grade = item.f64s(GRID, "grade")?;
-    let mut standing = vec![0.0; d.len()];
-    if p.stops == StopsMode::Drawn {
-        let b = model.contract.stops.as_ref().ok_or_else(|| {
-            StageError::Invalid(format!(
-                "driver model `{}` has no `bev_batch.stops` (learn it with `bev-batch stops`)",
-                model.contract.driver_id
-            ))
-        })?;
-        standing = draw_stops(item, &mut pred.v_pred_mps, b, &model.contract.driver_id)?;
-    }
+    let standing = standing(p, item, &mut pred.v_pred_mps, model)?;
     let (a, t) = time_with_standing(&d, &pred.v_pred_mps, &standing, p.v_floor_mps);
     let n = d.len();
     let df = DataFrame::new(
@@ -261,6 +252,21 @@ pub fn apply(p: &DriverParams, item: &mut ItemData, mut pred: Prediction, model:
     .map_err(|e| StageError::Invalid(format!("building `{PREDICTED}`: {e}")))?;
     item.frames.insert(PREDICTED.to_string(), df);
     Ok(())
+}
+
+/// Seconds standing at each metre of profile `v`: none, unless the stage has
+/// `stops: drawn`, which first draws `model`'s driver's stops into `v`.
+fn standing(p: &DriverParams, item: &ItemData, v: &mut [f64], model: &DriverModel) -> Result<Vec<f64>, StageError> {
+    if p.stops != StopsMode::Drawn {
+        return Ok(vec![0.0; v.len()]);
+    }
+    let b = model.contract.stops.as_ref().ok_or_else(|| {
+        StageError::Invalid(format!(
+            "driver model `{}` has no `bev_batch.stops` (learn it with `bev-batch stops`)",
+            model.contract.driver_id
+        ))
+    })?;
+    draw_stops(item, v, b, &model.contract.driver_id)
 }
 
 /// Draw `b`'s stops at the route's traffic signals on its profile `v` (the
@@ -299,19 +305,17 @@ pub fn run_batched_ensemble(
     if !p.ensemble {
         return (out, stats);
     }
+    // A member's profile only (no copy of the route's data, no frame).
     let mut profiles: Vec<Vec<Result<Vec<f64>, String>>> = Vec::with_capacity(members.len());
-    for m in members {
-        let (preds, s) = run_batched(p, m, routes);
+    for (k, m) in members.iter().enumerate() {
+        let (preds, s) = predict(p, m, routes);
         stats.add(&s);
-        profiles.push(
-            preds
-                .into_iter()
-                .map(|r| {
-                    r.and_then(|item| item.f64s(PREDICTED, "speed_mps").map_err(|e| e.to_string()))
-                        .map_err(|e| format!("ensemble member {} ({}): {e}", profiles.len() + 1, m.path.display()))
-                })
-                .collect(),
-        );
+        let speeds = preds.into_iter().zip(routes).map(|(pred, r)| {
+            let mut v = pred?.v_pred_mps;
+            standing(p, r, &mut v, m).map_err(|e| e.to_string())?;
+            Ok(v)
+        });
+        profiles.push(speeds.map(|v| v.map_err(|e: String| format!("ensemble member {} ({}): {e}", k + 1, m.path.display()))).collect());
     }
     for (k, slot) in out.iter_mut().enumerate() {
         let Ok(item) = slot else { continue };
@@ -363,9 +367,7 @@ pub fn ensemble_frame(item: &ItemData, members: &[Vec<f64>]) -> Result<DataFrame
 /// Run one driver's model on a set of routes' route-stage data: returns, per
 /// route, that data with the `predicted` frame added (or the route's error).
 pub fn run_batched(p: &DriverParams, model: &DriverModel, routes: &[&ItemData]) -> (Vec<Result<ItemData, String>>, BatchStats) {
-    let c = &model.contract;
-    let inputs: Vec<Result<RouteInputs, String>> = routes.iter().map(|r| route_inputs(r, c).map_err(|e| e.to_string())).collect();
-    let (preds, stats) = predict_routes(model, &inputs, p.batch_size, p.cutoff_per_m, p.standstill_radius_m, p.rollout, p.seams);
+    let (preds, stats) = predict(p, model, routes);
     let out = routes
         .iter()
         .zip(preds)
@@ -377,4 +379,11 @@ pub fn run_batched(p: &DriverParams, model: &DriverModel, routes: &[&ItemData]) 
         })
         .collect();
     (out, stats)
+}
+
+/// The model's filtered prediction of each route, batched (the stage's settings).
+fn predict(p: &DriverParams, model: &DriverModel, routes: &[&ItemData]) -> (Vec<Result<Prediction, String>>, BatchStats) {
+    let inputs: Vec<Result<RouteInputs, String>> =
+        routes.iter().map(|r| route_inputs(r, &model.contract).map_err(|e| e.to_string())).collect();
+    predict_routes(model, &inputs, p.batch_size, p.cutoff_per_m, p.standstill_radius_m, p.rollout, p.seams)
 }

@@ -49,6 +49,18 @@ pub(super) fn compile_drivers(cx: &mut Ctx<'_>, inputs: &mut Vec<InputFile>) -> 
     out
 }
 
+/// A driver stage's `reference_driver:` must name one of the drivers (said
+/// at the stage's key; the stages still in file order, with their paths).
+pub(super) fn check_reference_driver(cx: &mut Ctx<'_>, drivers: &[(NodePath, DriverSpec)], stages: &[(NodePath, StageSpec)]) {
+    for (at, s) in stages {
+        let StageConfig::Driver(dp) = &s.config else { continue };
+        if let Some(r) = dp.reference_driver.as_ref().filter(|r| !drivers.iter().any(|(_, d)| &d.id == *r)) {
+            let ids: Vec<&str> = drivers.iter().map(|(_, d)| d.id.as_str()).collect();
+            cx.err(&at.key("reference_driver"), format!("`reference_driver: {r}` is not one of the drivers ({})", ids.join(", ")));
+        }
+    }
+}
+
 /// A `driver` stage needs a model for every driver; a model needs a `driver`
 /// stage (not said when a stage failed to parse: it may be that one).
 pub(super) fn check_driver_models(cx: &mut Ctx<'_>, drivers: &[(NodePath, DriverSpec)], stages: &[StageSpec], some_unparsed: bool) {
@@ -60,23 +72,6 @@ pub(super) fn check_driver_models(cx: &mut Ctx<'_>, drivers: &[(NodePath, Driver
         Some(st) => {
             for (at, d) in drivers.iter().filter(|(_, d)| d.model.is_none()) {
                 cx.err(at, format!("driver `{}` has no `model:`; stage `{}` (type driver) needs one per driver", d.id, st.id));
-            }
-            if let StageConfig::Driver(dp) = &st.config {
-                if let Some(r) = dp.reference_driver.as_ref().filter(|r| !drivers.iter().any(|(_, d)| &d.id == *r)) {
-                    let ids: Vec<&str> = drivers.iter().map(|(_, d)| d.id.as_str()).collect();
-                    // At the stage's key (the stages are in DAG order here, not the file's).
-                    let at = match cx.doc.get(&NodePath::root().key("stages")) {
-                        Some(Value::Sequence(seq)) => seq
-                            .iter()
-                            .position(|v| v.get("id").and_then(Value::as_str) == Some(st.id.as_str()))
-                            .map(|i| NodePath::root().key("stages").index(i).key("reference_driver")),
-                        _ => None,
-                    };
-                    cx.err(
-                        &at.unwrap_or_else(NodePath::root),
-                        format!("`reference_driver: {r}` is not one of the drivers ({})", ids.join(", ")),
-                    );
-                }
             }
             let runs_ensemble = matches!(&st.config, StageConfig::Driver(dp) if dp.ensemble);
             for (at, d) in drivers.iter().filter(|(_, d)| d.model.is_some()) {

@@ -63,14 +63,13 @@ pub(super) fn compile_sources(cx: &mut Ctx<'_>, inputs: &mut Vec<InputFile>) -> 
     let mut source_ids = HashSet::new();
     let mut route_at: HashMap<String, NodePath> = HashMap::new();
     let mut temperatures: Vec<(usize, Option<f64>, Option<i64>)> = Vec::new();
-    // O-D pairs' own departures: (route id, departure).
-    let mut pair_departures: Vec<(String, i64)> = Vec::new();
     for (at, mut v) in cx.seq("sources", true) {
         let t = super::weather::take_source_temperature(cx, &at, &mut v);
         let dep = super::weather::take_source_departure(cx, &at, &mut v);
         temperatures.push((routes.len(), t, dep));
         let Some(ty) = entry_type(cx, &at, &v, SOURCE_TYPES, "source") else { continue };
-        let mut add = |cx: &mut Ctx<'_>, id: String, source: &str, kind: RouteKind, path: &NodePath| {
+        // `departure`: the route's own (an O-D pair's), over its source's.
+        let mut add = |cx: &mut Ctx<'_>, id: String, source: &str, kind: RouteKind, path: &NodePath, departure: Option<i64>| {
             if let Some(prev) = route_at.get(&id) {
                 let prev = cx.doc.locate(prev);
                 cx.err(path, format!("route id `{id}` is already given by the source at {prev}"));
@@ -81,7 +80,7 @@ pub(super) fn compile_sources(cx: &mut Ctx<'_>, inputs: &mut Vec<InputFile>) -> 
                 return;
             }
             route_at.insert(id.clone(), path.clone());
-            routes.push(RouteSpec { id, source_id: source.to_string(), kind, temperature_c: None, departure_s: None });
+            routes.push(RouteSpec { id, source_id: source.to_string(), kind, temperature_c: None, departure_s: departure });
         };
         match ty.as_str() {
             "geojson" => {
@@ -107,10 +106,10 @@ pub(super) fn compile_sources(cx: &mut Ctx<'_>, inputs: &mut Vec<InputFile>) -> 
                                     Err(b) => b.id.clone(),
                                 };
                                 let id = named.filter(|x| valid_id(x)).unwrap_or_else(|| format!("{stem}-{i}"));
-                                add(cx, id, &raw.id, RouteKind::GeoJson { path: f.clone(), index: Some(i) }, &at.key("path"));
+                                add(cx, id, &raw.id, RouteKind::GeoJson { path: f.clone(), index: Some(i) }, &at.key("path"), None);
                             }
                         }
-                        _ => add(cx, stem, &raw.id, RouteKind::GeoJson { path: f.clone(), index: None }, &at.key("path")),
+                        _ => add(cx, stem, &raw.id, RouteKind::GeoJson { path: f.clone(), index: None }, &at.key("path"), None),
                     }
                 }
                 continue;
@@ -135,15 +134,13 @@ pub(super) fn compile_sources(cx: &mut Ctx<'_>, inputs: &mut Vec<InputFile>) -> 
                         }
                     });
                     if ok {
-                        if let Some(d) = dep {
-                            pair_departures.push((pr.id.clone(), d));
-                        }
                         add(
                             cx,
                             pr.id.clone(),
                             &raw.id,
                             RouteKind::Od { from: (pr.from[0], pr.from[1]), to: (pr.to[0], pr.to[1]) },
                             &pat.key("id"),
+                            dep,
                         );
                     }
                 }
@@ -173,7 +170,7 @@ pub(super) fn compile_sources(cx: &mut Ctx<'_>, inputs: &mut Vec<InputFile>) -> 
                     Ok(pairs) => {
                         let w = raw.n.to_string().len().max(4);
                         for (i, (o, d)) in pairs.into_iter().enumerate() {
-                            add(cx, format!("{}-{:0w$}", raw.id, i + 1), &raw.id, RouteKind::Od { from: o, to: d }, &at.key("n"));
+                            add(cx, format!("{}-{:0w$}", raw.id, i + 1), &raw.id, RouteKind::Od { from: o, to: d }, &at.key("n"), None);
                         }
                     }
                     Err(m) => cx.err(&at.key("n"), m),
@@ -218,17 +215,12 @@ pub(super) fn compile_sources(cx: &mut Ctx<'_>, inputs: &mut Vec<InputFile>) -> 
             });
         }
     }
-    // Each source's temperature and departure on the routes it gave; a pair's own departure wins.
+    // Each source's temperature and departure on the routes it gave (a pair's own departure wins).
     let ends: Vec<usize> = temperatures.iter().skip(1).map(|t| t.0).chain([routes.len()]).collect();
     for ((start, t, dep), end) in temperatures.into_iter().zip(ends) {
         for r in &mut routes[start..end] {
             r.temperature_c = t;
-            r.departure_s = dep;
-        }
-    }
-    for (id, d) in pair_departures {
-        if let Some(r) = routes.iter_mut().find(|r| r.id == id) {
-            r.departure_s = Some(d);
+            r.departure_s = r.departure_s.or(dep);
         }
     }
     routes

@@ -134,28 +134,34 @@ pub struct Row {
 pub fn resolve(rows: &[Row], routes: &[(&str, Option<i64>)]) -> (Vec<Option<f64>>, Vec<(Option<usize>, String)>) {
     let mut errs = Vec::new();
     let known: HashSet<&str> = routes.iter().map(|r| r.0).collect();
-    let mut by_route: HashMap<&str, Vec<&Row>> = HashMap::new();
+    // Each route's rows (and the `*` rows), first line of each time kept.
+    let mut first: HashMap<(&str, Option<i64>), usize> = HashMap::new();
+    let mut by_route: HashMap<&str, Vec<(Option<i64>, f64)>> = HashMap::new();
     for r in rows {
         if r.route_id != "*" && !known.contains(r.route_id.as_str()) {
             errs.push((Some(r.n), format!("route `{}` is not a route of this pipeline", r.route_id)));
             continue;
         }
-        let series = by_route.entry(r.route_id.as_str()).or_default();
-        if let Some(prev) = series.iter().find(|p| p.time_s == r.time_s) {
+        if let Some(&prev) = first.get(&(r.route_id.as_str(), r.time_s)) {
             let what = r.time_s.map_or(String::new(), |t| format!(" at {}", fmt_time(t)));
-            errs.push((Some(r.n), format!("route `{}` is given twice{what} (first on {})", r.route_id, prev.n)));
+            errs.push((Some(r.n), format!("route `{}` is given twice{what} (first on {prev})", r.route_id)));
             continue;
         }
-        series.push(r);
+        first.insert((r.route_id.as_str(), r.time_s), r.n);
+        by_route.entry(r.route_id.as_str()).or_default().push((r.time_s, r.temperature_c));
+    }
+    // Sorted by time once, for every route that reads them.
+    for series in by_route.values_mut() {
+        series.sort_by_key(|x| x.0);
     }
     let mut out = Vec::with_capacity(routes.len());
     for (id, departure) in routes {
-        let Some(series) = by_route.get(id).or_else(|| by_route.get("*")) else {
+        let Some(s) = by_route.get(id).or_else(|| by_route.get("*")) else {
             out.push(None);
             continue;
         };
-        if series[0].time_s.is_none() {
-            out.push(Some(series[0].temperature_c));
+        if s[0].0.is_none() {
+            out.push(Some(s[0].1));
             continue;
         }
         let Some(dep) = departure else {
@@ -166,28 +172,25 @@ pub fn resolve(rows: &[Row], routes: &[(&str, Option<i64>)]) -> (Vec<Option<f64>
             out.push(None);
             continue;
         };
-        let mut s: Vec<(i64, f64)> = series.iter().filter_map(|r| Some((r.time_s?, r.temperature_c))).collect();
-        s.sort_by_key(|x| x.0);
-        let (first, last) = (s[0].0, s[s.len() - 1].0);
-        if *dep < first || *dep > last {
+        // A table with a `time` column has a time on every row.
+        let (from, to) = (s[0].0.unwrap_or(i64::MIN), s[s.len() - 1].0.unwrap_or(i64::MAX));
+        if *dep < from || *dep > to {
             errs.push((
                 None,
                 format!(
                     "route `{id}` departs at {}, outside the table's times for it ({} – {})",
                     fmt_time(*dep),
-                    fmt_time(first),
-                    fmt_time(last)
+                    fmt_time(from),
+                    fmt_time(to)
                 ),
             ));
             out.push(None);
             continue;
         }
-        let k = s.partition_point(|x| x.0 <= *dep);
-        let t = if k == s.len() {
-            s[k - 1].1
-        } else {
-            let ((t0, c0), (t1, c1)) = (s[k - 1], s[k]);
-            c0 + (c1 - c0) * (dep - t0) as f64 / (t1 - t0) as f64
+        let k = s.partition_point(|x| x.0 <= Some(*dep));
+        let t = match (s[k - 1], s.get(k)) {
+            ((Some(t0), c0), Some(&(Some(t1), c1))) => c0 + (c1 - c0) * (dep - t0) as f64 / (t1 - t0) as f64,
+            ((_, c0), _) => c0,
         };
         out.push(Some(t));
     }
