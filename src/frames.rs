@@ -123,6 +123,14 @@ impl ItemData {
         })
     }
 
+    /// A string column (nulls are an error).
+    pub fn strs(&self, frame: &str, column: &str) -> Result<Vec<String>, FrameError> {
+        self.values(frame, column, |c| {
+            let ca = c.str().map_err(|_| format!("expected str, found {}", c.dtype()))?;
+            Ok((ca.null_count(), ca.iter().map(|s| s.unwrap_or("").to_string()).collect()))
+        })
+    }
+
     /// A boolean column (nulls are an error).
     pub fn bools(&self, frame: &str, column: &str) -> Result<Vec<bool>, FrameError> {
         self.values(frame, column, |c| {

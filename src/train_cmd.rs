@@ -47,6 +47,14 @@ pub struct TrainArgs {
     /// Fine-tune from this model (one written by `bev-batch train`).
     #[arg(long)]
     init: Option<PathBuf>,
+    /// Road features of the model: `base` (the shipped models') or `paper`
+    /// (base + elevation, absolute heading, road class, link, start-stop).
+    #[arg(long, default_value = "base")]
+    features: dataset::FeatureSet,
+    /// The paper's cell-state path: the decoder's cell starts from the
+    /// encoders' fused final cells (c^D) instead of zero.
+    #[arg(long)]
+    cell_path: bool,
     #[arg(long, default_value_t = 30)]
     epochs: usize,
     /// Epochs without a better validation loss before stopping.
@@ -103,6 +111,10 @@ pub struct EvaluateArgs {
     /// Evaluate these `DRIVER=MODEL` pairs instead of the pipeline's drivers.
     #[arg(long = "model", num_args = 1..)]
     models: Vec<String>,
+    /// Score every trip of the data, not only its test split (for data no
+    /// model was trained on, such as another map region).
+    #[arg(long)]
+    all_trips: bool,
 }
 
 #[derive(Args)]
@@ -278,6 +290,8 @@ fn train_model(a: TrainArgs) -> Result<ExitCode, Failure> {
     }
     o.drivers = a.drivers;
     o.init = a.init;
+    o.features = a.features;
+    o.cell_path = a.cell_path;
     o.epochs = a.epochs;
     o.patience = a.patience.max(1);
     o.batch = a.batch.max(1);
@@ -335,10 +349,11 @@ fn evaluate_models(a: EvaluateArgs) -> Result<ExitCode, Failure> {
     }
     let generic = load(&a.generic)?;
     let params = p.driver_stage().map(|(_, d)| d.clone()).unwrap_or_default();
-    let rows = evaluate::evaluate(&p, &trips, &models, &generic, &params)?;
+    let rows = evaluate::evaluate(&p, &trips, &models, &generic, &params, a.all_trips)?;
     let vehicle = p.vehicles.first().map(|v| v.id.clone()).unwrap_or_default();
     let header = format!(
-        "Test split of {} ({} trips), vehicle `{vehicle}`, models: {}; generic {}.\n",
+        "{} of {} ({} trips), vehicle `{vehicle}`, models: {}; generic {}.\n",
+        if a.all_trips { "Every trip" } else { "Test split" },
         data.iter().map(|d| d.display().to_string()).collect::<Vec<_>>().join(", "),
         rows.len(),
         named.iter().map(|(d, m)| format!("{d} = {}", m.display())).collect::<Vec<_>>().join(", "),

@@ -28,7 +28,15 @@ pub enum Source {
     DistNextStop,
     /// Distance since the previous stop point (or the route start), capped.
     DistPrevStop,
+    /// Valhalla's road class (a string on the grid) as its rank in
+    /// [`ROAD_CLASSES`]: 0 motorway … 7 service_other.
+    RoadClass,
 }
+
+/// Valhalla's road classes, most important first: `road_class` is fed to a
+/// model as the index here.
+pub const ROAD_CLASSES: [&str; 8] =
+    ["motorway", "trunk", "primary", "secondary", "tertiary", "unclassified", "residential", "service_other"];
 
 /// Cap of `dist_next_stop_m` and `dist_prev_stop_m`: beyond it a stop does
 /// not shape the speed.
@@ -43,6 +51,7 @@ pub const ROAD_FEATURES: &[(&str, Source, bool, &str)] = &[
     ("curvature", Source::F64, false, "0-15"),
     ("grade", Source::F64, false, "rise/run"),
     ("elevation_m", Source::F64, false, "m"),
+    ("heading_deg", Source::F64, false, "deg"),
     ("heading_change_deg", Source::F64, false, "deg"),
     ("v_ref_mps", Source::F64, false, "m/s"),
     ("v_track_mps", Source::F64, false, "m/s"),
@@ -54,6 +63,8 @@ pub const ROAD_FEATURES: &[(&str, Source, bool, &str)] = &[
     ("intersection", Source::Bool, true, "-"),
     ("roundabout", Source::Bool, true, "-"),
     ("link", Source::Bool, true, "-"),
+    ("start_stop", Source::Bool, true, "-"),
+    ("road_class", Source::RoadClass, true, "0-7"),
     ("limit_type", Source::I64, true, "1-3"),
 ];
 

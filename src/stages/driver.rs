@@ -28,7 +28,7 @@ use serde::Deserialize;
 use super::features::GRID;
 use super::{ColumnSpec, DType, StageError};
 use crate::driver::batch::{accel_and_time, predict_routes, BatchStats, Prediction, Rollout, Seams};
-use crate::driver::contract::{Contract, Source, DIST_NEXT_STOP_CAP_M, ROAD_FEATURES};
+use crate::driver::contract::{Contract, Source, DIST_NEXT_STOP_CAP_M, ROAD_CLASSES, ROAD_FEATURES};
 use crate::driver::stops::StopBehaviour;
 use crate::driver::windows::{dist_next_stop, dist_prev_stop, RouteInputs};
 use crate::driver::{DriverModel, Runtime};
@@ -142,6 +142,7 @@ impl super::Stage for DriverParams {
                 Source::F64 => r.push(ColumnSpec::f64(GRID, name, unit)),
                 Source::Bool => r.push(ColumnSpec::new(GRID, name, DType::Bool, unit)),
                 Source::I64 => r.push(ColumnSpec::new(GRID, name, DType::I64, unit)),
+                Source::RoadClass => r.push(ColumnSpec::new(GRID, name, DType::Str, "-")),
                 Source::DistNextStop | Source::DistPrevStop => {}
             }
         }
@@ -220,10 +221,25 @@ pub fn route_inputs(item: &ItemData, c: &Contract) -> Result<RouteInputs, StageE
             Source::I64 => item.i64s(GRID, f)?.into_iter().map(|x| x as f64).collect(),
             Source::DistNextStop => dist_next_stop(&dist, &limit, DIST_NEXT_STOP_CAP_M),
             Source::DistPrevStop => dist_prev_stop(&dist, &limit, DIST_NEXT_STOP_CAP_M),
+            Source::RoadClass => road_class_ranks(&item.strs(GRID, f)?)?,
         };
         road.push(col);
     }
     Ok(RouteInputs { v_mps, a_mps2, road })
+}
+
+/// Each metre's road class as its rank in [`ROAD_CLASSES`].
+fn road_class_ranks(classes: &[String]) -> Result<Vec<f64>, StageError> {
+    classes
+        .iter()
+        .enumerate()
+        .map(|(i, c)| match ROAD_CLASSES.iter().position(|k| k == c) {
+            Some(r) => Ok(r as f64),
+            None => {
+                Err(StageError::Invalid(format!("`{GRID}.road_class` is `{c}` at metre {i}; expected one of {}", ROAD_CLASSES.join(", "))))
+            }
+        })
+        .collect()
 }
 
 /// The `predicted` frame of one route and driver. With `stops: drawn`, the

@@ -35,6 +35,45 @@ pub const TRAIN_ROAD: &[&str] = &[
     "roundabout",
     "limit_type",
 ];
+/// The paper's inputs that [`TRAIN_ROAD`] leaves out: elevation, absolute
+/// heading, the edge's road class, the link flag and the start-stop
+/// indicator (a signal, stop or yield sign at the metre).
+pub const PAPER_EXTRA: &[&str] = &["elevation_m", "heading_deg", "road_class", "link", "start_stop"];
+
+/// Which road features `bev-batch train` gives a new model.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum FeatureSet {
+    /// [`TRAIN_ROAD`]: what the shipped models take.
+    #[default]
+    Base,
+    /// [`TRAIN_ROAD`] and [`PAPER_EXTRA`]: the paper's full feature set.
+    Paper,
+}
+
+impl FeatureSet {
+    pub fn names(self) -> Vec<String> {
+        let extra: &[&str] = if self == FeatureSet::Paper { PAPER_EXTRA } else { &[] };
+        TRAIN_ROAD.iter().chain(extra).map(|s| s.to_string()).collect()
+    }
+    pub fn label(self) -> &'static str {
+        match self {
+            FeatureSet::Base => "base",
+            FeatureSet::Paper => "paper",
+        }
+    }
+}
+
+impl std::str::FromStr for FeatureSet {
+    type Err = String;
+    fn from_str(s: &str) -> Result<FeatureSet, String> {
+        match s {
+            "base" => Ok(FeatureSet::Base),
+            "paper" => Ok(FeatureSet::Paper),
+            _ => Err(format!("feature set `{s}`; expected base or paper")),
+        }
+    }
+}
+
 pub const PAST_M: usize = 50;
 pub const FUTURE_M: usize = 100;
 pub const STRIDE_M: usize = 10;

@@ -167,14 +167,17 @@ fn recorded_time(t: &Trip, v_floor_mps: f64) -> Result<Vec<f64>, EvalError> {
     dataset::recorded_time(t, v_floor_mps).map_err(|e| EvalError::Invalid(e.to_string()))
 }
 
-/// Evaluate every test trip of the drivers the pipeline names. `models`
-/// maps driver id → personalized model; `generic` runs for all.
+/// Evaluate every test trip of the drivers the pipeline names (with
+/// `all_trips`, every trip whatever its split: data from a region no model
+/// was trained on). `models` maps driver id → personalized model; `generic`
+/// runs for all.
 pub fn evaluate(
     p: &Pipeline,
     trips: &[Trip],
     models: &BTreeMap<String, DriverModel>,
     generic: &DriverModel,
     params: &DriverParams,
+    all_trips: bool,
 ) -> Result<Vec<TripEval>, EvalError> {
     let vehicle = &p.vehicles.first().ok_or_else(|| EvalError::Invalid("the pipeline names no vehicle".into()))?.vehicle;
     // Only the kinematics and energy stages run here, on recorded and
@@ -183,7 +186,7 @@ pub fn evaluate(
     let ctx = StageContext { vehicle: Some(vehicle), features: None, pid_tables: &no_tables, driver_stops: None };
     let mut out = Vec::new();
     for (driver, model) in models {
-        let test: Vec<&Trip> = trips.iter().filter(|t| &t.driver == driver && t.split == Split::Test).collect();
+        let test: Vec<&Trip> = trips.iter().filter(|t| &t.driver == driver && (all_trips || t.split == Split::Test)).collect();
         if test.is_empty() {
             tracing::warn!("no test trips of driver `{driver}` in the data; not evaluated");
             continue;

@@ -47,6 +47,10 @@ pub struct TrainOptions {
     pub drivers: Vec<String>,
     /// Start from this model's weights (and keep its scaler).
     pub init: Option<PathBuf>,
+    /// The road features of a new model (a base model must have the same).
+    pub features: dataset::FeatureSet,
+    /// The paper's cell-state path (c^D; a base model must match).
+    pub cell_path: bool,
     pub epochs: usize,
     pub patience: usize,
     pub batch: usize,
@@ -78,6 +82,8 @@ impl TrainOptions {
             driver_id,
             drivers: Vec::new(),
             init: None,
+            features: dataset::FeatureSet::Base,
+            cell_path: false,
             epochs: 30,
             patience: 3,
             batch: 64,
@@ -115,6 +121,11 @@ pub struct TrainSummary {
     pub windows_train: usize,
     pub windows_validation: usize,
     pub init: Option<String>,
+    /// The feature set (`base`, `paper`) and whether the c^D path is on.
+    #[serde(default)]
+    pub features: String,
+    #[serde(default)]
+    pub cell_path: bool,
     pub epochs_run: usize,
     pub best_epoch: usize,
     /// MSE on the standardized speed.
@@ -184,7 +195,7 @@ struct Data {
     val_p: Vec<Prepared>,
     train_w: Vec<Window>,
     val_w: Vec<Window>,
-    n_road: usize,
+    arch: Arch,
     fingerprint: String,
 }
 
@@ -225,7 +236,7 @@ pub fn train(o: &TrainOptions) -> Result<TrainSummary, TrainError> {
     if o.restarts == 0 {
         return Err(TrainError::Invalid("--restarts must be at least 1".into()));
     }
-    let road: Vec<String> = dataset::TRAIN_ROAD.iter().map(|s| s.to_string()).collect();
+    let road = o.features.names();
     // The contract: a base model's when fine-tuning (its scaler, so the
     // weights keep meaning what they meant), else fitted to this data.
     let provisional = dataset::fit_contract(&o.driver_id, &road, &[]);
@@ -238,14 +249,24 @@ pub fn train(o: &TrainOptions) -> Result<TrainSummary, TrainError> {
                 .map_err(|e| TrainError::Invalid(format!("{}: {}", base.display(), e.join("; "))))?;
             if c.road_features != road || (c.past_m, c.future_m) != (dataset::PAST_M, dataset::FUTURE_M) {
                 return Err(TrainError::Invalid(format!(
-                    "{}: its features or window ({} m / {} m, {}) differ from the trainer's; cannot fine-tune from it",
+                    "{}: its features or window ({} m / {} m, {}) differ from the trainer's with --features {}; cannot fine-tune from it",
                     base.display(),
                     c.past_m,
                     c.future_m,
-                    c.road_features.join(",")
+                    c.road_features.join(","),
+                    o.features.label()
                 )));
             }
-            (c, Some(export::from_onnx(base)?))
+            let net = export::from_onnx(base)?;
+            if net.arch.cell_path != o.cell_path {
+                return Err(TrainError::Invalid(format!(
+                    "{}: it was trained {} the cell-state path; fine-tune it {}",
+                    base.display(),
+                    if net.arch.cell_path { "with" } else { "without" },
+                    if net.arch.cell_path { "with --cell-path" } else { "without --cell-path" }
+                )));
+            }
+            (c, Some(net))
         }
         None => (dataset::fit_contract(&o.driver_id, &road, &train_p), None),
     };
@@ -277,6 +298,8 @@ pub fn train(o: &TrainOptions) -> Result<TrainSummary, TrainError> {
         windows_train: train_w.len(),
         windows_validation: val_w.len(),
         init: o.init.as_ref().map(|p| p.display().to_string()),
+        features: o.features.label().to_string(),
+        cell_path: o.cell_path,
         lr: o.lr,
         batch: o.batch,
         windows_per_epoch: o.windows_per_epoch,
@@ -285,12 +308,22 @@ pub fn train(o: &TrainOptions) -> Result<TrainSummary, TrainError> {
     };
     let fingerprint = hex(&Sha256::digest(
         format!(
-            "native-1|{}|{:?}|{:?}|{}|{}|{:?}|{:?}|{}",
-            template.data_sha256, o.drivers, o.init, o.batch, o.lr, o.windows_per_epoch, o.max_train_trips, o.seed
+            "native-1|{}|{:?}|{:?}|{}|{}|{:?}|{:?}|{}|{}|{}",
+            template.data_sha256,
+            o.drivers,
+            o.init,
+            o.batch,
+            o.lr,
+            o.windows_per_epoch,
+            o.max_train_trips,
+            o.seed,
+            o.features.label(),
+            o.cell_path
         )
         .as_bytes(),
     ));
-    let data = Data { contract, base, train_p, val_p, train_w, val_w, n_road: road.len(), fingerprint };
+    let data =
+        Data { contract, base, train_p, val_p, train_w, val_w, arch: Arch::paper(road.len()).with_cell_path(o.cell_path), fingerprint };
     std::fs::create_dir_all(&o.checkpoint_dir).map_err(|e| TrainError::Invalid(format!("{}: {e}", o.checkpoint_dir.display())))?;
     let mut best = Best { val: f64::INFINITY, net: None };
     if let Some(b) = &data.base {
@@ -345,7 +378,7 @@ fn fit(o: &TrainOptions, d: &Data, restart: usize, template: &TrainSummary, best
     std::fs::create_dir_all(&dir).map_err(|e| ck(e.to_string()))?;
     let state_path = dir.join("state.json");
     let seed = o.seed.wrapping_add(restart as u64);
-    let mut net = d.base.clone().unwrap_or_else(|| DriverNet::init(Arch::paper(d.n_road), seed));
+    let mut net = d.base.clone().unwrap_or_else(|| DriverNet::init(d.arch.clone(), seed));
     let mut adam = Adam::new(net.p.len(), o.lr, 1e-7);
     let (mut start, mut best_r, mut bad) = (0usize, f64::INFINITY, 0usize);
     let mut summary = TrainSummary { seed, ..template.clone() };

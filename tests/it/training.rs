@@ -139,41 +139,54 @@ fn ingest_accepts_sumo_trips_and_rejects_broken_ones_with_reasons() {
     assert!(mean("aggressive") > mean("calm") * 1.1, "calm {} aggressive {}", mean("calm"), mean("aggressive"));
 }
 
-/// The trainer's forward pass and ONNX Runtime on the exported file agree.
+/// The trainer's forward pass and ONNX Runtime on the exported file agree,
+/// for both feature sets, with and without the cell-state path (c^D).
 #[test]
 fn exported_model_matches_the_trainer_within_1e_5() {
     let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("training-agree");
     std::fs::create_dir_all(&dir).unwrap();
-    let road: Vec<String> = dataset::TRAIN_ROAD.iter().map(|s| s.to_string()).collect();
-    let net = DriverNet::init(Arch::paper(road.len()), 11);
-    let mut c = dataset::fit_contract("agree", &road, &[]);
-    c.training = "{}".into();
-    let meta = dataset::contract_metadata(&c);
-    let path = dir.join("agree.onnx");
-    export::write(&path, &export::to_onnx(&net, c.past_m + 1, c.future_m, &meta)).unwrap();
-    let ort = DriverModel::load_with(&path, 1, Runtime::Ort).unwrap();
-    assert_eq!(Contract::from_metadata(&meta.into_iter().collect()).unwrap().road_features, road);
-    // Realistic scaled inputs: 5 windows of random values in [-2, 2].
-    let n = 5;
-    let (pp, fp) = ((c.past_m + 1) * c.n_past(), c.future_m * c.n_road());
-    let mut x = 0x1234_5678u64;
-    let mut rnd = || {
-        x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-        ((x >> 33) as f64 / (1u64 << 31) as f64 * 4.0 - 2.0) as f32
-    };
-    let past: Vec<f32> = (0..n * pp).map(|_| rnd()).collect();
-    let fut: Vec<f32> = (0..n * fp).map(|_| rnd()).collect();
-    let want = ort.predict(&past, &fut, n).unwrap();
-    let got = net.predict(&past, &fut, n, c.past_m + 1, c.future_m, 4);
-    assert_eq!(got.len(), want.len());
-    let worst = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
-    eprintln!("trainer vs ONNX Runtime: largest difference {worst:e} over {} outputs", got.len());
-    assert!(worst < 1e-5, "trainer vs ONNX Runtime: largest difference {worst}");
-    let spread = want.iter().cloned().fold(f32::MIN, f32::max) - want.iter().cloned().fold(f32::MAX, f32::min);
-    assert!(spread > 1e-3, "outputs should depend on the inputs (spread {spread})");
-    // And back: the weights read from the ONNX file give the same bits.
-    let back = export::from_onnx(&path).unwrap();
-    assert_eq!(back.predict(&past, &fut, n, c.past_m + 1, c.future_m, 4), got);
+    let mut outputs = Vec::new();
+    for (set, cell_path) in [(dataset::FeatureSet::Base, false), (dataset::FeatureSet::Base, true), (dataset::FeatureSet::Paper, true)] {
+        let what = format!("{} features, cell path {cell_path}", set.label());
+        let road = set.names();
+        let net = DriverNet::init(Arch::paper(road.len()).with_cell_path(cell_path), 11);
+        assert_eq!(net.arch.cell_path, cell_path);
+        let mut c = dataset::fit_contract("agree", &road, &[]);
+        c.training = "{}".into();
+        let meta = dataset::contract_metadata(&c);
+        let path = dir.join(format!("agree-{}-{cell_path}.onnx", set.label()));
+        export::write(&path, &export::to_onnx(&net, c.past_m + 1, c.future_m, &meta)).unwrap();
+        let ort = DriverModel::load_with(&path, 1, Runtime::Ort).unwrap();
+        assert_eq!(Contract::from_metadata(&meta.into_iter().collect()).unwrap().road_features, road);
+        // Realistic scaled inputs: 5 windows of random values in [-2, 2].
+        let n = 5;
+        let (pp, fp) = ((c.past_m + 1) * c.n_past(), c.future_m * c.n_road());
+        let mut x = 0x1234_5678u64;
+        let mut rnd = || {
+            x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((x >> 33) as f64 / (1u64 << 31) as f64 * 4.0 - 2.0) as f32
+        };
+        let past: Vec<f32> = (0..n * pp).map(|_| rnd()).collect();
+        let fut: Vec<f32> = (0..n * fp).map(|_| rnd()).collect();
+        let want = ort.predict(&past, &fut, n).unwrap();
+        let got = net.predict(&past, &fut, n, c.past_m + 1, c.future_m, 4);
+        assert_eq!(got.len(), want.len());
+        let worst = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+        eprintln!("{what}: trainer vs ONNX Runtime: largest difference {worst:e} over {} outputs", got.len());
+        assert!(worst < 1e-5, "{what}: trainer vs ONNX Runtime: largest difference {worst}");
+        let spread = want.iter().cloned().fold(f32::MIN, f32::max) - want.iter().cloned().fold(f32::MAX, f32::min);
+        assert!(spread > 1e-3, "{what}: outputs should depend on the inputs (spread {spread})");
+        // And back: the weights read from the ONNX file give the same bits,
+        // on the native engine too (the graph is recognised, c^D included).
+        let back = export::from_onnx(&path).unwrap();
+        assert_eq!(back.arch.cell_path, cell_path, "{what}");
+        assert_eq!(back.predict(&past, &fut, n, c.past_m + 1, c.future_m, 4), got);
+        let native = DriverModel::load_with(&path, 1, Runtime::Native).unwrap();
+        assert_eq!(native.predict(&past, &fut, n).unwrap(), got, "{what}: native engine");
+        outputs.push(got);
+    }
+    // Same seed, same base features: the c^D path changes the output.
+    assert_ne!(outputs[0], outputs[1], "the cell-state path changed nothing");
 }
 
 /// The LCG inputs `tests/burn_reference.rs` fed the burn trainer (commit
@@ -329,10 +342,43 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
     ]);
     assert!(!ok && se.contains("models/calm.onnx"), "{se}");
 
-    // Evaluation on the test split: every driver × profile in the report.
+    // The paper's full model: its feature set and the cell-state path.
+    let paper = dir.join("paper.onnx");
+    let ck4 = dir.join("ck4");
+    let tiny = ["--epochs", "1", "--batch", "8", "--windows-per-epoch", "16", "--val-windows", "16", "--quiet", "--checkpoint-dir"];
+    let mut args = vec!["train", "--data", d, "--out", paper.to_str().unwrap(), "--features", "paper", "--cell-path"];
+    args.extend(tiny);
+    args.push(ck4.to_str().unwrap());
+    let (ok, so, se) = run(&args);
+    assert!(ok, "training the paper's model failed:\n{so}\n{se}");
+    let pm = export::metadata(&paper).unwrap();
+    let ps: serde_json::Value = serde_json::from_str(&pm["bev_batch.training"]).unwrap();
+    assert_eq!((ps["features"].as_str(), ps["cell_path"].as_bool()), (Some("paper"), Some(true)), "{ps}");
+    let pc = Contract::from_metadata(&pm.clone().into_iter().collect()).unwrap();
+    for f in dataset::PAPER_EXTRA {
+        assert!(pc.road_features.iter().any(|x| x == f), "{f} is an input of the paper's model: {:?}", pc.road_features);
+    }
+    assert!(export::from_onnx(&paper).unwrap().arch.cell_path);
+    assert_eq!(DriverModel::load(&paper, 1).unwrap().runtime(), Runtime::Native, "the c^D graph runs natively");
+    // Fine-tuning it needs the same features and path; else a clear refusal.
+    let y = dir.join("y.onnx");
+    for (extra, says) in [(&["--features", "paper"][..], "cell-state path"), (&["--cell-path"][..], "--features base")] {
+        let mut args = vec!["train", "--data", d, "--init", paper.to_str().unwrap(), "--out", y.to_str().unwrap()];
+        args.extend(extra);
+        args.extend(["--epochs", "1", "--quiet"]);
+        let (ok, _, se) = run(&args);
+        assert!(!ok && se.contains("paper.onnx") && se.contains(says), "{extra:?}: {se}");
+    }
+    let z = dir.join("z.onnx");
+    let (ok, _, se) = run(&["train", "--data", d, "--out", z.to_str().unwrap(), "--features", "all"]);
+    assert!(!ok && se.contains("expected base or paper"), "{se}");
+
+    // Evaluation on the test split: every driver × profile in the report
+    // (the aggressive driver on the paper's model: its features and c^D
+    // through the driver stage on real matched routes).
     let edir = dir.join("eval");
     std::fs::create_dir_all(&edir).unwrap();
-    let drivers = format!("drivers:\n  - {{id: calm, model: {}}}\n  - {{id: aggressive, model: {}}}", tuned.display(), out.display());
+    let drivers = format!("drivers:\n  - {{id: calm, model: {}}}\n  - {{id: aggressive, model: {}}}", tuned.display(), paper.display());
     let p = pipeline(&edir, &drivers);
     let md = edir.join("eval.md");
     let table = edir.join("eval.parquet");

@@ -67,10 +67,20 @@ pub fn project_from(p: &LstmRef, n: usize, t: usize, x: &[f32], x_ld: usize, k: 
 
 /// Run the recurrence over projected gates `g` (n, t, 4H): `g` ends holding
 /// the gate activations, `c` (t, n, H) the cell states, `y` (n, t, H) the
-/// hidden states. `h0` (n, H) is the initial hidden state (zero if `None`);
-/// the cell starts at zero.
+/// hidden states. `h0` and `c0` (n, H) are the initial hidden and cell
+/// states (zero if `None`).
 #[allow(clippy::too_many_arguments)]
-pub fn forward(p: &LstmRef, n: usize, t: usize, g: &mut [f32], h0: Option<&[f32]>, y: &mut [f32], c: &mut [f32], reverse: bool) {
+pub fn forward(
+    p: &LstmRef,
+    n: usize,
+    t: usize,
+    g: &mut [f32],
+    h0: Option<&[f32]>,
+    c0: Option<&[f32]>,
+    y: &mut [f32],
+    c: &mut [f32],
+    reverse: bool,
+) {
     let (h, h4) = (p.h, 4 * p.h);
     for s in 0..t {
         let tt = at(s, t, reverse);
@@ -82,7 +92,7 @@ pub fn forward(p: &LstmRef, n: usize, t: usize, g: &mut [f32], h0: Option<&[f32]
         }
         let nh = n * h;
         let (c_prev, c_out): (Option<&[f32]>, &mut [f32]) = if s == 0 {
-            (None, &mut c[tt * nh..(tt + 1) * nh])
+            (c0, &mut c[tt * nh..(tt + 1) * nh])
         } else {
             let prev = at(s - 1, t, reverse);
             if prev < tt {
@@ -100,8 +110,11 @@ pub fn forward(p: &LstmRef, n: usize, t: usize, g: &mut [f32], h0: Option<&[f32]
 /// Backward of [`forward`]: `g` holds the activations and ends holding the
 /// pre-activation gradients dG (n, t, 4H); `dy` (n, t, H) holds dL/dy from
 /// the layer above and gets the recurrent part added (it is scratch after).
-/// Accumulates dR into `dr` and, with `h0`, dL/dh0 into `dh0`. dW, db and
-/// dx follow from dG by the caller (one GEMM each over all rows).
+/// Accumulates dR into `dr` and, with `init.h0`, dL/dh0 into `grad.dh0`
+/// (with `init.c0`, dL/dc0 into `grad.dc0`). `dc_last` (n, H) is dL/dc of
+/// the last step processed, when the cell state itself feeds a later layer
+/// (the encoders' final cells do, through the c^D path). dW, db and dx
+/// follow from dG by the caller (one GEMM each over all rows).
 #[allow(clippy::too_many_arguments)]
 pub fn backward(
     p: &LstmRef,
@@ -110,21 +123,29 @@ pub fn backward(
     g: &mut [f32],
     c: &[f32],
     y: &[f32],
-    h0: Option<&[f32]>,
+    init: Init,
     dy: &mut [f32],
-    mut dh0: Option<&mut [f32]>,
+    grad: InitGrad,
+    dc_last: Option<&[f32]>,
     dr: &mut [f32],
     reverse: bool,
     dc: &mut [f32],
 ) {
     let (h, h4, nh) = (p.h, 4 * p.h, n * p.h);
-    dc[..nh].fill(0.0);
+    let Init { h0, c0 } = init;
+    let InitGrad { mut dh0, dc0 } = grad;
+    match dc_last {
+        Some(d) => dc[..nh].copy_from_slice(&d[..nh]),
+        None => dc[..nh].fill(0.0),
+    }
     for s in (0..t).rev() {
         let tt = at(s, t, reverse);
-        let c_prev = (s > 0).then(|| {
+        let c_prev = if s > 0 {
             let prev = at(s - 1, t, reverse);
-            &c[prev * nh..(prev + 1) * nh]
-        });
+            Some(&c[prev * nh..(prev + 1) * nh])
+        } else {
+            c0
+        };
         cell_back(n, h, &mut g[tt * h4..], t * h4, &c[tt * nh..(tt + 1) * nh], c_prev, &dy[tt * h..], t * h, dc);
         let gv = Mat { off: tt * h4, rs: (t * h4) as isize, cs: 1 };
         if s > 0 {
@@ -145,6 +166,24 @@ pub fn backward(
         let first = at(0, t, reverse);
         gemm(h, h4, n, dr, Mat::rows(0, h4), true, h0, Mat::t(0, h), g, Mat { off: first * h4, rs: (t * h4) as isize, cs: 1 });
     }
+    // After the first step's cell pass, `dc` holds dL/dc0.
+    if let Some(d) = dc0 {
+        d[..nh].iter_mut().zip(&dc[..nh]).for_each(|(a, b)| *a += b);
+    }
+}
+
+/// A direction's initial states (`None`: zero).
+#[derive(Clone, Copy, Default)]
+pub struct Init<'a> {
+    pub h0: Option<&'a [f32]>,
+    pub c0: Option<&'a [f32]>,
+}
+
+/// Where [`backward`] adds dL/dh0 and dL/dc0 (`None`: not wanted).
+#[derive(Default)]
+pub struct InitGrad<'a> {
+    pub dh0: Option<&'a mut [f32]>,
+    pub dc0: Option<&'a mut [f32]>,
 }
 
 /// `dw[0..k] += xᵀ · dG` and `db += Σ dG` over `rows` rows (the parameter
@@ -167,7 +206,8 @@ pub fn col_sums(rows: usize, cols: usize, m: &[f32], out: &mut [f32]) {
 /// Inference form of [`project`] + [`forward`] in one: the input projection
 /// is done `block` steps at a time, just before the recurrence uses them, so
 /// the gates in flight are n × block × 4H (in L2) instead of n × t × 4H, and
-/// the cell states live in a two-step ring. Same operations in the same
+/// the cell states live in a two-step ring (after the last step, its cell
+/// states are `ring[((t - 1) % 2) · nH ..][..nH]`). Same operations in the same
 /// order as [`project_from`] then [`forward`] (same bits): per window the
 /// block's gates start from the bias plus `extra` (the decoder's h^D part),
 /// get x·W, then per step h·R and the cell.
@@ -180,7 +220,7 @@ pub fn forward_blocked(
     x_ld: usize,
     k: usize,
     extra: Option<&[f32]>,
-    h0: Option<&[f32]>,
+    init: Init,
     y: &mut [f32],
     ring: &mut [f32],
     gb: &mut [f32],
@@ -189,6 +229,7 @@ pub fn forward_blocked(
     packed: (Option<&Packed>, Option<&Packed>),
 ) {
     let (h, h4, nh) = (p.h, 4 * p.h, n * p.h);
+    let Init { h0, c0 } = init;
     let block = block.max(1);
     let (wp, rp) = packed;
     let mut start_row = vec![0f32; if extra.is_some() { h4 } else { 0 }];
@@ -234,7 +275,7 @@ pub fn forward_blocked(
             }
             let (a, b) = ring[..2 * nh].split_at_mut(nh);
             let (cur, prev) = if s % 2 == 0 { (a, b) } else { (b, a) };
-            let c_prev = (s > 0).then_some(&*prev);
+            let c_prev = if s > 0 { Some(&*prev) } else { c0 };
             cell(n, h, &mut gb[row * h4..], block * h4, c_prev, cur, &mut y[tt * h..], t * h);
         }
         s0 = s1;

@@ -5,8 +5,10 @@
 //! past (N, s_P+1, 2+n_r) ─ BiLSTM enc ─┐ final hidden states, both directions
 //! future (N, s_F, n_r) ── BiLSTM enc ─┴─ concat 4·enc → fusion dense layers
 //!     (ReLU + dropout …, last tanh, dec units) = h^D
-//! decoder LSTM dec: initial state h^D, fed [future ; h^D] (or future alone)
-//!     → BiLSTM dec → time-distributed dense → speed (N, s_F, 1)
+//! encoders' final cell states ─ concat 4·enc → dense (tanh, dec units) = c^D
+//!     (the cell-state path; without it the decoder's cell starts at zero)
+//! decoder LSTM dec: initial state h^D (and c^D), fed [future ; h^D] (or
+//!     future alone) → BiLSTM dec → time-distributed dense → speed (N, s_F, 1)
 //! ```
 //!
 //! All parameters live in one flat vector (`DriverNet::p`) whose layout
@@ -18,7 +20,7 @@
 use rayon::prelude::*;
 
 use crate::kernels::{gemm, matmul, Mat, Packed};
-use crate::lstm::{self, col_sums, LstmRef};
+use crate::lstm::{self, col_sums, Init, InitGrad, LstmRef};
 
 /// Activation of a fusion layer.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -39,12 +41,20 @@ pub struct Arch {
     pub fusion: Vec<(usize, Act)>,
     /// The decoder is fed [future ; h^D] (else future alone).
     pub feed_hd: bool,
+    /// The paper's cell-state path: the decoder's cell starts at c^D, a
+    /// dense tanh layer over the encoders' final cell states (else at zero).
+    pub cell_path: bool,
 }
 
 impl Arch {
     /// The network `bev-batch train` makes (the paper's sizes).
     pub fn paper(n_road: usize) -> Arch {
-        Arch { n_road, enc: 32, dec: 64, fusion: vec![(64, Act::Relu), (64, Act::Tanh)], feed_hd: true }
+        Arch { n_road, enc: 32, dec: 64, fusion: vec![(64, Act::Relu), (64, Act::Tanh)], feed_hd: true, cell_path: false }
+    }
+    /// [`Arch::paper`] with the cell-state path (c^D) on or off.
+    pub fn with_cell_path(mut self, on: bool) -> Arch {
+        self.cell_path = on;
+        self
     }
     pub fn n_past(&self) -> usize {
         self.n_road + 2
@@ -78,6 +88,9 @@ pub struct Layout {
     pub dec: LstmSlot,
     pub post: [LstmSlot; 2],
     pub td: DenseSlot,
+    /// The c^D layer (4·enc → dec), last in the vector so that a network
+    /// without it has the same layout as before the path existed.
+    pub cd: Option<DenseSlot>,
     pub len: usize,
 }
 
@@ -105,7 +118,8 @@ impl Layout {
             d_in = u;
         }
         let td = dense(2 * a.dec, 1);
-        Layout { enc_p, enc_f, fusion, dec, post, td, len: at }
+        let cd = a.cell_path.then(|| dense(4 * a.enc, a.dec));
+        Layout { enc_p, enc_f, fusion, dec, post, td, cd, len: at }
     }
 }
 
@@ -141,6 +155,10 @@ pub struct Tape {
     /// dropout scale per element (1 where none).
     fusion_out: Vec<Vec<f32>>,
     fusion_mask: Vec<Vec<f32>>,
+    /// The encoders' final cell states (n, 4·enc) and c^D (n, dec), with the
+    /// cell-state path (empty without).
+    fused_c: Vec<f32>,
+    cd: Vec<f32>,
     dec: Dir,
     post: [Dir; 2],
     pub out: Vec<f32>,
@@ -229,6 +247,8 @@ struct Workspace {
     post_f: Vec<f32>,
     post_b: Vec<f32>,
     fused: Vec<f32>,
+    fused_c: Vec<f32>,
+    cd: Vec<f32>,
     z: Vec<Vec<f32>>,
     gh: Vec<f32>,
 }
@@ -275,7 +295,7 @@ impl DriverNet {
             fill(&mut p[s.r..s.b], s.h, h4);
             p[s.b + 2 * s.h..s.b + 3 * s.h].fill(1.0);
         }
-        for d in layout.fusion.iter().chain([&layout.td]) {
+        for d in layout.fusion.iter().chain([&layout.td]).chain(layout.cd.as_ref()) {
             fill(&mut p[d.w..d.b], d.d_in, d.d_out);
         }
         DriverNet { arch, layout, p }
@@ -285,7 +305,7 @@ impl DriverNet {
     /// decoder's h^D input counted at every step, as ONNX runs it).
     pub fn flops_per_window(&self, tp: usize, tf: usize) -> f64 {
         let l = |s: &LstmSlot, t: usize| 2.0 * t as f64 * ((s.d_in + s.h) * 4 * s.h) as f64;
-        let dense: f64 = self.layout.fusion.iter().map(|d| 2.0 * (d.d_in * d.d_out) as f64).sum();
+        let dense: f64 = self.layout.fusion.iter().chain(self.layout.cd.as_ref()).map(|d| 2.0 * (d.d_in * d.d_out) as f64).sum();
         2.0 * l(&self.layout.enc_p[0], tp)
             + 2.0 * l(&self.layout.enc_f[0], tf)
             + l(&self.layout.dec, tf)
@@ -300,18 +320,19 @@ impl DriverNet {
     pub fn forward_tape(&self, past: &[f32], future: &[f32], n: usize, tp: usize, tf: usize, dropout: Option<(Dropout, usize)>) -> Tape {
         let (a, l, p) = (&self.arch, &self.layout, &self.p[..]);
         let (np, nr, e, d) = (a.n_past(), a.n_road, a.enc, a.dec);
-        let run = |slot: &LstmSlot, x: &[f32], ld: usize, k: usize, t: usize, h0: Option<&[f32]>, extra: Option<&[f32]>, rev: bool| {
+        let run = |slot: &LstmSlot, x: &[f32], ld: usize, k: usize, t: usize, init: Init, extra: Option<&[f32]>, rev: bool| {
             let w = lref(p, slot);
             let mut dir = Dir::new(n, t, slot.h);
             match extra {
                 Some(gh) => lstm::project_from(&w, n, t, x, ld, k, gh, &mut dir.g),
                 None => lstm::project(&w, n * t, x, 0, ld, k, &mut dir.g),
             }
-            lstm::forward(&w, n, t, &mut dir.g, h0, &mut dir.y, &mut dir.c, rev);
+            lstm::forward(&w, n, t, &mut dir.g, init.h0, init.c0, &mut dir.y, &mut dir.c, rev);
             dir
         };
-        let enc_p = [run(&l.enc_p[0], past, np, np, tp, None, None, false), run(&l.enc_p[1], past, np, np, tp, None, None, true)];
-        let enc_f = [run(&l.enc_f[0], future, nr, nr, tf, None, None, false), run(&l.enc_f[1], future, nr, nr, tf, None, None, true)];
+        let none = Init::default();
+        let enc_p = [run(&l.enc_p[0], past, np, np, tp, none, None, false), run(&l.enc_p[1], past, np, np, tp, none, None, true)];
+        let enc_f = [run(&l.enc_f[0], future, nr, nr, tf, none, None, false), run(&l.enc_f[1], future, nr, nr, tf, none, None, true)];
         // Final states: forward at the last step, backward at the first.
         let mut fused = vec![0f32; n * 4 * e];
         for w in 0..n {
@@ -320,6 +341,19 @@ impl DriverNet {
             row[e..2 * e].copy_from_slice(&enc_p[1].y[w * tp * e..(w * tp + 1) * e]);
             row[2 * e..3 * e].copy_from_slice(&enc_f[0].y[(w * tf + tf - 1) * e..(w * tf + tf) * e]);
             row[3 * e..].copy_from_slice(&enc_f[1].y[w * tf * e..(w * tf + 1) * e]);
+        }
+        // Final cells (step-major: forward at step t−1, backward at step 0) → c^D.
+        let (mut fused_c, mut cd) = (Vec::new(), Vec::new());
+        if let Some(s) = &l.cd {
+            fused_c = vec![0f32; n * 4 * e];
+            for (j, (dir, t)) in [(&enc_p[0], tp), (&enc_p[1], tp), (&enc_f[0], tf), (&enc_f[1], tf)].into_iter().enumerate() {
+                let step = if j % 2 == 0 { t - 1 } else { 0 };
+                for w in 0..n {
+                    fused_c[w * 4 * e + j * e..w * 4 * e + (j + 1) * e].copy_from_slice(&dir.c[(step * n + w) * e..(step * n + w + 1) * e]);
+                }
+            }
+            cd = vec![0f32; n * d];
+            dense(p, s, Act::Tanh, n, &fused_c, &mut cd);
         }
         let (mut fusion_out, mut fusion_mask) = (Vec::new(), Vec::new());
         let last = l.fusion.len() - 1;
@@ -348,13 +382,14 @@ impl DriverNet {
             matmul(n, 4 * d, d, &mut gh, 0, 4 * d, false, hd, Mat::rows(0, d), p, s.w + nr * 4 * d, 4 * d);
             gh
         });
-        let dec = run(&l.dec, future, nr, nr, tf, Some(hd), gh.as_deref(), false);
-        let post = [run(&l.post[0], &dec.y, d, d, tf, None, None, false), run(&l.post[1], &dec.y, d, d, tf, None, None, true)];
+        let dec_init = Init { h0: Some(hd), c0: l.cd.is_some().then_some(&cd[..]) };
+        let dec = run(&l.dec, future, nr, nr, tf, dec_init, gh.as_deref(), false);
+        let post = [run(&l.post[0], &dec.y, d, d, tf, none, None, false), run(&l.post[1], &dec.y, d, d, tf, none, None, true)];
         let td = &l.td;
         let mut out = vec![p[td.b]; n * tf];
         matmul(n * tf, 1, d, &mut out, 0, 1, true, &post[0].y, Mat::rows(0, d), p, td.w, 1);
         matmul(n * tf, 1, d, &mut out, 0, 1, true, &post[1].y, Mat::rows(0, d), p, td.w + d, 1);
-        Tape { n, tp, tf, enc_p, enc_f, fused, fusion_out, fusion_mask, dec, post, out }
+        Tape { n, tp, tf, enc_p, enc_f, fused, fusion_out, fusion_mask, fused_c, cd, dec, post, out }
     }
 
     /// Outputs (n, tf) of `n` windows, in chunks of `chunk` windows run in
@@ -420,8 +455,10 @@ impl DriverNet {
             grow(v, n * tf * d);
         }
         grow(&mut ws.fused, n * 4 * e);
+        grow(&mut ws.fused_c, n * 4 * e);
+        grow(&mut ws.cd, n * d);
         grow(&mut ws.gh, n * 4 * d);
-        let Workspace { g, c, y, dec, post_f, post_b, fused, z, gh } = ws;
+        let Workspace { g, c, y, dec, post_f, post_b, fused, fused_c, cd, z, gh } = ws;
         #[allow(clippy::too_many_arguments)]
         fn run(
             p: &[f32],
@@ -431,7 +468,7 @@ impl DriverNet {
             x: &[f32],
             k: usize,
             t: usize,
-            h0: Option<&[f32]>,
+            init: Init,
             extra: Option<&[f32]>,
             rev: bool,
             g: &mut [f32],
@@ -439,16 +476,37 @@ impl DriverNet {
             y: &mut [f32],
         ) {
             let w = lref(p, slot);
-            lstm::forward_blocked(&w, n, t, x, k, k, extra, h0, &mut y[..n * t * slot.h], c, g, rev, BLOCK, (pk.0.as_ref(), pk.1.as_ref()));
+            lstm::forward_blocked(
+                &w,
+                n,
+                t,
+                x,
+                k,
+                k,
+                extra,
+                init,
+                &mut y[..n * t * slot.h],
+                c,
+                g,
+                rev,
+                BLOCK,
+                (pk.0.as_ref(), pk.1.as_ref()),
+            );
         }
+        let none = Init::default();
         // Encoders: only their final states are kept.
         for (e_i, (slots, x, k, t, col)) in [(&l.enc_p, past, np, tp, 0), (&l.enc_f, future, nr, tf, 2)].into_iter().enumerate() {
             for (j, s) in slots.iter().enumerate() {
-                run(p, s, &packs[2 * e_i + j], n, x, k, t, None, None, j == 1, g, c, y);
+                run(p, s, &packs[2 * e_i + j], n, x, k, t, none, None, j == 1, g, c, y);
                 let step = if j == 0 { t - 1 } else { 0 };
+                // The last step's cells are in the ring's slot (t − 1) % 2.
+                let ring = ((t - 1) % 2) * n * e;
                 for w in 0..n {
                     let o = w * 4 * e + (col + j) * e;
                     fused[o..o + e].copy_from_slice(&y[(w * t + step) * e..(w * t + step + 1) * e]);
+                    if l.cd.is_some() {
+                        fused_c[o..o + e].copy_from_slice(&c[ring + w * e..ring + (w + 1) * e]);
+                    }
                 }
             }
         }
@@ -471,10 +529,17 @@ impl DriverNet {
         } else {
             None
         };
+        let c0 = match &l.cd {
+            Some(s) => {
+                dense(p, s, Act::Tanh, n, &fused_c[..n * 4 * e], &mut cd[..n * d]);
+                Some(&cd[..n * d])
+            }
+            None => None,
+        };
         let dec = &mut dec[..n * tf * d];
-        run(p, &l.dec, &packs[4], n, future, nr, tf, Some(hd), gh, false, g, c, dec);
-        run(p, &l.post[0], &packs[5], n, dec, d, tf, None, None, false, g, c, &mut post_f[..n * tf * d]);
-        run(p, &l.post[1], &packs[6], n, dec, d, tf, None, None, true, g, c, &mut post_b[..n * tf * d]);
+        run(p, &l.dec, &packs[4], n, future, nr, tf, Init { h0: Some(hd), c0 }, gh, false, g, c, dec);
+        run(p, &l.post[0], &packs[5], n, dec, d, tf, none, None, false, g, c, &mut post_f[..n * tf * d]);
+        run(p, &l.post[1], &packs[6], n, dec, d, tf, none, None, true, g, c, &mut post_b[..n * tf * d]);
         let td = &l.td;
         let out = &mut out[..n * tf];
         out.fill(p[td.b]);
@@ -507,17 +572,33 @@ impl DriverNet {
             let s = l.post[k];
             let dir = &mut tape.post[k];
             let (gw, gr, gb) = split3(grad, &s);
-            lstm::backward(&lref(p, &s), n, tf, &mut dir.g, &dir.c, &dir.y, None, dy, None, gr, k == 1, &mut dc);
+            lstm::backward(
+                &lref(p, &s),
+                n,
+                tf,
+                &mut dir.g,
+                &dir.c,
+                &dir.y,
+                Init::default(),
+                dy,
+                InitGrad::default(),
+                None,
+                gr,
+                k == 1,
+                &mut dc,
+            );
             lstm::project_back(4 * d, n * tf, &tape.dec.y, 0, d, d, &dir.g, gw, gb);
             gemm(n * tf, d, 4 * d, &mut ddec, Mat::rows(0, d), true, &dir.g, Mat::rows(0, 4 * d), &p[s.w..s.r], Mat::t(0, 4 * d));
         }
         // Decoder, started from h^D (and fed it).
         let hd_i = l.fusion.len() - 1;
         let mut dhd = vec![0f32; n * d];
+        let mut dcd = vec![0f32; if l.cd.is_some() { n * d } else { 0 }];
         {
             let s = l.dec;
             let (gw, gr, gb) = split3(grad, &s);
             let hd = &tape.fusion_out[hd_i];
+            let cell_path = l.cd.is_some();
             lstm::backward(
                 &lref(p, &s),
                 n,
@@ -525,9 +606,10 @@ impl DriverNet {
                 &mut tape.dec.g,
                 &tape.dec.c,
                 &tape.dec.y,
-                Some(hd),
+                Init { h0: Some(hd), c0: cell_path.then_some(&tape.cd[..]) },
                 &mut ddec,
-                Some(&mut dhd),
+                InitGrad { dh0: Some(&mut dhd), dc0: cell_path.then_some(&mut dcd[..]) },
+                None,
                 gr,
                 false,
                 &mut dc,
@@ -567,8 +649,19 @@ impl DriverNet {
             gemm(n, s.d_in, s.d_out, &mut dx, Mat::rows(0, s.d_in), false, &dz, Mat::rows(0, s.d_out), &p[s.w..s.b], Mat::t(0, s.d_out));
             dz = dx;
         }
-        // Encoders: only their final states reach the fusion.
+        // The c^D layer: dL/d(final encoder cells), (n, 4·enc).
+        let dfused_c = l.cd.map(|s| {
+            dcd.iter_mut().zip(&tape.cd).for_each(|(g, y)| *g *= 1.0 - y * y);
+            let (gw, gb) = grad[s.w..s.b + s.d_out].split_at_mut(s.b - s.w);
+            gemm(s.d_in, s.d_out, n, gw, Mat::rows(0, s.d_out), true, &tape.fused_c, Mat::t(0, s.d_in), &dcd, Mat::rows(0, s.d_out));
+            col_sums(n, s.d_out, &dcd, gb);
+            let mut dx = vec![0f32; n * s.d_in];
+            gemm(n, s.d_in, s.d_out, &mut dx, Mat::rows(0, s.d_in), false, &dcd, Mat::rows(0, s.d_out), &p[s.w..s.b], Mat::t(0, s.d_out));
+            dx
+        });
+        // Encoders: only their final states reach the fusion (and c^D).
         let dfused = dz;
+        let mut dc_last = take(n * e);
         for (k, (slots, dirs, x, t, k_in)) in
             [(l.enc_p, &mut tape.enc_p, past, tp, np), (l.enc_f, &mut tape.enc_f, future, tf, nr)].into_iter().enumerate()
         {
@@ -579,13 +672,33 @@ impl DriverNet {
                     let step = if j == 0 { t - 1 } else { 0 };
                     dy[(w * t + step) * e..(w * t + step + 1) * e].copy_from_slice(&dfused[w * 4 * e + col..w * 4 * e + col + e]);
                 }
+                if let Some(dfc) = &dfused_c {
+                    for w in 0..n {
+                        dc_last[w * e..(w + 1) * e].copy_from_slice(&dfc[w * 4 * e + col..w * 4 * e + col + e]);
+                    }
+                }
                 let (gw, gr, gb) = split3(grad, s);
-                lstm::backward(&lref(p, s), n, t, &mut dir.g, &dir.c, &dir.y, None, &mut dy, None, gr, j == 1, &mut dc);
+                let seed = dfused_c.is_some().then_some(&dc_last[..]);
+                lstm::backward(
+                    &lref(p, s),
+                    n,
+                    t,
+                    &mut dir.g,
+                    &dir.c,
+                    &dir.y,
+                    Init::default(),
+                    &mut dy,
+                    InitGrad::default(),
+                    seed,
+                    gr,
+                    j == 1,
+                    &mut dc,
+                );
                 lstm::project_back(4 * e, n * t, x, 0, k_in, k_in, &dir.g, gw, gb);
                 give(dy);
             }
         }
-        for v in [dc, dyf, dyb, ddec] {
+        for v in [dc, dyf, dyb, ddec, dc_last] {
             give(v);
         }
     }
@@ -689,12 +802,15 @@ mod tests {
     }
 
     /// Every parameter's gradient against central differences of the loss
-    /// (both variants of the family, a tiny network, no dropout).
+    /// (both variants of the family, with and without the cell-state path, a
+    /// tiny network, no dropout).
     #[test]
     fn gradients_match_finite_differences() {
         for arch in [
-            Arch { n_road: 3, enc: 3, dec: 4, fusion: vec![(5, Act::Relu), (4, Act::Tanh)], feed_hd: true },
-            Arch { n_road: 2, enc: 2, dec: 3, fusion: vec![(3, Act::Tanh)], feed_hd: false },
+            Arch { n_road: 3, enc: 3, dec: 4, fusion: vec![(5, Act::Relu), (4, Act::Tanh)], feed_hd: true, cell_path: false },
+            Arch { n_road: 2, enc: 2, dec: 3, fusion: vec![(3, Act::Tanh)], feed_hd: false, cell_path: false },
+            Arch { n_road: 3, enc: 3, dec: 4, fusion: vec![(5, Act::Relu), (4, Act::Tanh)], feed_hd: true, cell_path: true },
+            Arch { n_road: 2, enc: 2, dec: 3, fusion: vec![(3, Act::Tanh)], feed_hd: false, cell_path: true },
         ] {
             let mut net = DriverNet::init(arch.clone(), 3);
             // Non-zero biases so that no ReLU sits at its kink.
@@ -723,12 +839,21 @@ mod tests {
                 assert!(err < 2e-2, "{arch:?}: parameter {i}: backward {} vs finite difference {fd}", grad[i]);
             }
             assert!(worst > 0.0);
+            if let Some(cd) = net.layout.cd {
+                // The path is live: the loss depends on c^D's weights.
+                assert!(grad[cd.w..cd.b].iter().any(|g| g.abs() > 1e-6), "{arch:?}: no gradient reaches c^D");
+            }
         }
     }
 
     #[test]
     fn outputs_do_not_depend_on_chunking_or_batch_position() {
-        let arch = Arch::paper(4);
+        for cell_path in [false, true] {
+            chunking_and_position(Arch::paper(4).with_cell_path(cell_path));
+        }
+    }
+
+    fn chunking_and_position(arch: Arch) {
         let net = DriverNet::init(arch.clone(), 5);
         let (tp, tf) = (11, 13);
         let n = 37;

@@ -75,7 +75,9 @@ impl G {
             domain: String::new(),
         });
     }
-    fn lstm(&mut self, name: &str, x: &str, p: &[f32], dirs: &[LstmSlot], initial_h: Option<&str>) {
+    /// An `LSTM` node; `initial` its initial (h, c) inputs, `yc` whether its
+    /// final cell states are an output too (`{name}_Yc`).
+    fn lstm(&mut self, name: &str, x: &str, p: &[f32], dirs: &[LstmSlot], initial: (Option<&str>, Option<&str>), yc: bool) {
         let (h, d_in) = (dirs[0].h, dirs[0].d_in);
         let (mut w, mut r, mut b) = (Vec::new(), Vec::new(), Vec::new());
         for s in dirs {
@@ -90,11 +92,16 @@ impl G {
         self.init_f(&rn, &[nd, 4 * h, h], r);
         self.init_f(&bn, &[nd, 8 * h], b);
         let mut inputs = vec![x, wn.as_str(), rn.as_str(), bn.as_str()];
-        if let Some(h0) = initial_h {
-            inputs.extend(["", h0]);
+        match initial {
+            (Some(h0), Some(c0)) => inputs.extend(["", h0, c0]),
+            (Some(h0), None) => inputs.extend(["", h0]),
+            (None, Some(c0)) => inputs.extend(["", "", c0]),
+            (None, None) => {}
         }
         let attrs = vec![attr_i("hidden_size", h as i64), attr_s("direction", if nd == 2 { "bidirectional" } else { "forward" })];
-        self.node("LSTM", &inputs, &[&format!("{name}_Y"), &format!("{name}_Yh")], attrs);
+        let (y, yh, ycn) = (format!("{name}_Y"), format!("{name}_Yh"), format!("{name}_Yc"));
+        let outputs: Vec<&str> = if yc { vec![&y, &yh, &ycn] } else { vec![&y, &yh] };
+        self.node("LSTM", &inputs, &outputs, attrs);
     }
     fn dense(&mut self, name: &str, p: &[f32], w: usize, b: usize, d_in: usize, d_out: usize) {
         self.init_f(&format!("{name}_W"), &[d_in, d_out], p[w..b].to_vec());
@@ -122,14 +129,26 @@ pub fn graph(net: &DriverNet, tp: usize, tf: usize) -> GraphProto {
     let mut g = G { nodes: Vec::new(), inits: Vec::new() };
     g.node("Transpose", &["past"], &["past_t"], vec![attr_ints("perm", &[1, 0, 2])]);
     g.node("Transpose", &["future"], &["fut_t"], vec![attr_ints("perm", &[1, 0, 2])]);
-    g.lstm("enc_p", "past_t", p, &l.enc_p, None);
-    g.lstm("enc_f", "fut_t", p, &l.enc_f, None);
+    let cell_path = l.cd.is_some();
+    g.lstm("enc_p", "past_t", p, &l.enc_p, (None, None), cell_path);
+    g.lstm("enc_f", "fut_t", p, &l.enc_f, (None, None), cell_path);
     g.init_i("flat", vec![0, -1]);
     for e in ["enc_p", "enc_f"] {
         g.node("Transpose", &[&format!("{e}_Yh")], &[&format!("{e}_hb")], vec![attr_ints("perm", &[1, 0, 2])]);
         g.node("Reshape", &[&format!("{e}_hb"), "flat"], &[&format!("{e}_h")], vec![]);
     }
     g.node("Concat", &["enc_p_h", "enc_f_h"], &["fused_in"], vec![attr_i("axis", 1)]);
+    // The cell-state path: the encoders' final cells (same order) → c^D.
+    if let Some(s) = &l.cd {
+        for e in ["enc_p", "enc_f"] {
+            g.node("Transpose", &[&format!("{e}_Yc")], &[&format!("{e}_cb")], vec![attr_ints("perm", &[1, 0, 2])]);
+            g.node("Reshape", &[&format!("{e}_cb"), "flat"], &[&format!("{e}_c")], vec![]);
+        }
+        g.node("Concat", &["enc_p_c", "enc_f_c"], &["fused_c"], vec![attr_i("axis", 1)]);
+        g.dense("fuse_c", p, s.w, s.b, s.d_in, s.d_out);
+        g.node("Gemm", &["fused_c", "fuse_c_W", "fuse_c_b"], &["fuse_c_lin"], vec![]);
+        g.node("Tanh", &["fuse_c_lin"], &["c_d"], vec![]);
+    }
     let mut x = "fused_in".to_string();
     for (k, (s, &(_, act))) in l.fusion.iter().zip(&a.fusion).enumerate() {
         let name = format!("fuse{}", k + 1);
@@ -143,6 +162,9 @@ pub fn graph(net: &DriverNet, tp: usize, tf: usize) -> GraphProto {
     g.init_i("ax0", vec![0]);
     g.init_i("ax1", vec![1]);
     g.node("Unsqueeze", &["h_d", "ax0"], &["h_d0"], vec![]);
+    if cell_path {
+        g.node("Unsqueeze", &["c_d", "ax0"], &["c_d0"], vec![]);
+    }
     let dec_in = if a.feed_hd {
         g.init_i("fed_shape", vec![tf as i64, 1, 1]);
         g.node("Expand", &["h_d0", "fed_shape"], &["fed"], vec![]);
@@ -151,9 +173,9 @@ pub fn graph(net: &DriverNet, tp: usize, tf: usize) -> GraphProto {
     } else {
         "fut_t"
     };
-    g.lstm("dec", dec_in, p, &[l.dec], Some("h_d0"));
+    g.lstm("dec", dec_in, p, &[l.dec], (Some("h_d0"), cell_path.then_some("c_d0")), false);
     g.node("Squeeze", &["dec_Y", "ax1"], &["dec_seq"], vec![]);
-    g.lstm("post", "dec_seq", p, &l.post, None);
+    g.lstm("post", "dec_seq", p, &l.post, (None, None), false);
     g.node("Transpose", &["post_Y"], &["post_b"], vec![attr_ints("perm", &[2, 0, 1, 3])]);
     g.init_i("seq_flat", vec![0, 0, -1]);
     g.node("Reshape", &["post_b", "seq_flat"], &["post_seq"], vec![]);
@@ -278,11 +300,12 @@ pub fn import(m: &ModelProto) -> Result<Imported, String> {
     // as we name them; else the paper's.
     let enc = size("enc_p_R", 2).unwrap_or(32);
     let dec = size("dec_R", 2).unwrap_or(64);
+    let cell_path = g.initializer.iter().any(|t| t.name == "fuse_c_W");
     let variants = [
-        Arch { n_road, enc, dec, fusion: vec![(2 * enc, Act::Relu), (dec, Act::Tanh)], feed_hd: true },
-        Arch { n_road, enc, dec, fusion: vec![(dec, Act::Tanh)], feed_hd: false },
-        Arch { n_road, enc, dec, fusion: vec![(dec, Act::Tanh)], feed_hd: true },
-        Arch { n_road, enc, dec, fusion: vec![(2 * enc, Act::Relu), (dec, Act::Tanh)], feed_hd: false },
+        Arch { n_road, enc, dec, fusion: vec![(2 * enc, Act::Relu), (dec, Act::Tanh)], feed_hd: true, cell_path },
+        Arch { n_road, enc, dec, fusion: vec![(dec, Act::Tanh)], feed_hd: false, cell_path },
+        Arch { n_road, enc, dec, fusion: vec![(dec, Act::Tanh)], feed_hd: true, cell_path },
+        Arch { n_road, enc, dec, fusion: vec![(2 * enc, Act::Relu), (dec, Act::Tanh)], feed_hd: false, cell_path },
     ];
     let mut why = Vec::new();
     for arch in variants {
@@ -334,6 +357,10 @@ fn read_weights(net: &mut DriverNet, w: &HashMap<String, &TensorProto>) -> Resul
     }
     p[l.td.w..l.td.b].copy_from_slice(&get("td_W")?);
     p[l.td.b] = get("td_b")?[0];
+    if let Some(s) = l.cd {
+        p[s.w..s.b].copy_from_slice(&get("fuse_c_W")?);
+        p[s.b..s.b + s.d_out].copy_from_slice(&get("fuse_c_b")?);
+    }
     Ok(())
 }
 
@@ -343,7 +370,11 @@ mod tests {
 
     #[test]
     fn export_then_import_gives_the_same_network() {
-        for arch in [Arch::paper(5), Arch { n_road: 3, enc: 4, dec: 6, fusion: vec![(6, Act::Tanh)], feed_hd: false }] {
+        for arch in [
+            Arch::paper(5),
+            Arch::paper(5).with_cell_path(true),
+            Arch { n_road: 3, enc: 4, dec: 6, fusion: vec![(6, Act::Tanh)], feed_hd: false, cell_path: false },
+        ] {
             let net = DriverNet::init(arch, 11);
             let m = to_model(&net, 7, 9, &BTreeMap::new());
             let back = import(&decode(&encode(&m)).unwrap()).unwrap();
