@@ -403,3 +403,16 @@ fn predict(p: &DriverParams, model: &DriverModel, routes: &[&ItemData]) -> (Vec<
         routes.iter().map(|r| route_inputs(r, &model.contract).map_err(|e| e.to_string())).collect();
     predict_routes(model, &inputs, p.batch_size, p.cutoff_per_m, p.standstill_radius_m, p.rollout, p.seams)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn road_classes_are_ranked_and_an_unknown_one_is_named() {
+        let c = |v: &[&str]| v.iter().map(|s| s.to_string()).collect::<Vec<_>>();
+        assert_eq!(road_class_ranks(&c(&["motorway", "residential", "service_other"])).unwrap(), vec![0.0, 6.0, 7.0]);
+        let e = road_class_ranks(&c(&["primary", "cycleway"])).unwrap_err().to_string();
+        assert!(e.contains("`cycleway` at metre 1") && e.contains("motorway"), "{e}");
+    }
+}
