@@ -10,6 +10,12 @@ python := BEV_BATCH_HOME / "venv/bin/python"
 # generic model as the best of 2 restarts.
 train_budget := "--epochs 60 --patience 3 --batch 64 --restarts 2"
 tune_budget := "--epochs 60 --patience 3 --batch 64"
+# The ablation's networks are trained from scratch, each on the same budget
+# (sampled epochs, so four fit in well under an hour on 2 cores).
+# The personas `just drivers` simulates and ingests, and those `just loo` holds out in turn.
+personas_trips := "calm=data/drivers/sumo/calm.fcd.parquet normal=data/drivers/sumo/normal.fcd.parquet aggressive=data/drivers/sumo/aggressive.fcd.parquet eco=data/drivers/sumo/eco.fcd.parquet brisk=data/drivers/sumo/brisk.fcd.parquet cruiser=data/drivers/sumo/cruiser.fcd.parquet racer=data/drivers/sumo/racer.fcd.parquet"
+loo_held_out := "calm normal aggressive eco brisk cruiser racer"
+ablation_budget := "--epochs 20 --patience 3 --batch 64 --windows-per-epoch 15000 --val-windows 4000 --seed 7"
 
 # List recipes.
 default:
@@ -74,19 +80,37 @@ bench: setup tiles
 fuzz SECONDS="600":
     scripts/fuzz.sh {{SECONDS}}
 
-# SUMO driver traces (3 EIDM personas × 260 trips) → training data in data/drivers/.
+# SUMO driver traces (7 EIDM personas × 260 trips) → training data in data/drivers/.
 drivers: setup build tiles
     scripts/setup.sh sumo
     "$BEV_BATCH_HOME/sumo-venv/bin/python" scripts/make_drivers.py --out data/drivers/sumo
-    {{bin}} ingest pipelines/driver_data.yaml --out data/drivers/dataset --trips calm=data/drivers/sumo/calm.fcd.parquet normal=data/drivers/sumo/normal.fcd.parquet aggressive=data/drivers/sumo/aggressive.fcd.parquet
+    {{bin}} ingest pipelines/driver_data.yaml --out data/drivers/dataset --trips {{ personas_trips }}
 
-# Resumable (`just train --resume`): generic model, per-persona fine-tunes and ensemble restarts, reports/driver_eval.md.
+# Resumable (`just train --resume`): generic model, fine-tunes, ensembles, reports/driver_eval.md with its ablation, leave-one-persona-out and second-region sections.
 train RESUME="": drivers
     {{bin}} train --data data/drivers/dataset --drivers calm normal aggressive --out models/generic.onnx {{train_budget}} {{RESUME}}
     for d in calm normal aggressive; do {{bin}} train --data data/drivers/dataset --drivers $d --init models/generic.onnx --out models/sumo_$d.onnx --driver-id $d {{tune_budget}} {{RESUME}}; done
     # The demo drivers' model ensembles (the uncertainty stage's model spread): two more restarts each, seeds 8 and 9.
     for d in calm aggressive; do for r in 1 2; do {{bin}} train --data data/drivers/dataset --drivers $d --init models/generic.onnx --out models/sumo_$d.r$r.onnx --driver-id $d --seed $((7 + r)) {{tune_budget}} {{RESUME}}; done; done
     {{bin}} evaluate pipelines/drivers_helsinki.yaml --data data/drivers/dataset --generic models/generic.onnx --out reports/driver_eval.md
+    scripts/ablation.sh {{bin}} reports/driver_eval.md {{ablation_budget}}
+    scripts/loo.sh {{bin}} reports/driver_eval.md "{{ loo_held_out }}" "{{ablation_budget}}" "{{tune_budget}}" data/drivers/dataset
+    just --no-deps second-region
+
+# The paper's full model ablated (feature set × c^D × rollout) into reports/driver_eval.md.
+ablation: drivers
+    scripts/ablation.sh {{bin}} reports/driver_eval.md {{ablation_budget}}
+
+# Leave one persona out (HELD: the personas held out in turn) into reports/driver_eval.md.
+loo HELD=loo_held_out: drivers
+    scripts/loo.sh {{bin}} reports/driver_eval.md "{{HELD}}" "{{ablation_budget}}" "{{tune_budget}}" data/drivers/dataset
+
+# The Helsinki-trained models on the second region (SUMO traces on the Kotka map) into reports/driver_eval.md.
+second-region: setup build tiles
+    scripts/setup.sh sumo
+    "$BEV_BATCH_HOME/sumo-venv/bin/python" scripts/make_drivers.py --pbf "$BEV_BATCH_HOME/osm/Kotka.osm.pbf" --trips 80 --personas calm normal aggressive --out data/drivers/sumo_kotka
+    {{bin}} ingest pipelines/driver_data_kotka.yaml --out data/drivers/dataset_kotka --trips calm=data/drivers/sumo_kotka/calm.fcd.parquet normal=data/drivers/sumo_kotka/normal.fcd.parquet aggressive=data/drivers/sumo_kotka/aggressive.fcd.parquet
+    scripts/second_region.sh {{bin}} reports/driver_eval.md data/drivers/dataset_kotka
 
 # How many trips a new driver needs to beat the generic model (Markdown table).
 few-trips DRIVER="aggressive": build

@@ -3,7 +3,8 @@
 
     python scripts/make_drivers.py --out DIR [--trips 260] [--seed 7]
 
-Three personas (`calm`, `normal`, `aggressive`) drive the *same* random trips
+Seven personas (`calm`, `normal`, `aggressive` — the shipped models' — and
+`eco`, `brisk`, `cruiser`, `racer`; `--personas` picks some) drive the *same* random trips
 over the same routes on a network converted from the same OSM extract the
 Valhalla tiles are built from. Each persona runs in its own simulation (so
 the personas never share the road), vehicles depart 25 s apart, and SUMO
@@ -43,6 +44,19 @@ PERSONAS = {
                    speedDev=0.05, delta=4, jerkmax=3.0, epsilonacc=0.6, taccmax=1.6, sigma=0.15),
     "aggressive": dict(accel=2.8, decel=3.8, emergencyDecel=8.0, tau=0.8, minGap=1.8, speedFactor=1.15,
                        speedDev=0.05, delta=5, jerkmax=6.0, epsilonacc=0.3, taccmax=0.9, sigma=0.2),
+    # Four more, so that a generic model sees more than three drivers and a
+    # persona can be left out of it (`scripts/loo.sh`): they span speed
+    # factor 0.85-1.25, acceleration 1-3.5 m/s² and headway 0.8-2 s, and two
+    # of them break the link between speed and acceleration (a slow driver
+    # who pulls away hard, a fast one who accelerates gently).
+    "eco": dict(accel=1.0, decel=1.5, emergencyDecel=6.0, tau=2.0, minGap=3.5, speedFactor=0.85,
+                speedDev=0.03, delta=2, jerkmax=1.2, epsilonacc=1.2, taccmax=3.0, sigma=0.05),
+    "brisk": dict(accel=3.0, decel=3.4, emergencyDecel=8.0, tau=1.5, minGap=2.2, speedFactor=0.95,
+                  speedDev=0.05, delta=4, jerkmax=5.0, epsilonacc=0.4, taccmax=1.0, sigma=0.15),
+    "cruiser": dict(accel=1.3, decel=2.0, emergencyDecel=7.0, tau=1.6, minGap=2.8, speedFactor=1.2,
+                    speedDev=0.04, delta=3, jerkmax=2.0, epsilonacc=0.9, taccmax=2.2, sigma=0.1),
+    "racer": dict(accel=3.5, decel=4.5, emergencyDecel=9.0, tau=0.9, minGap=1.5, speedFactor=1.25,
+                  speedDev=0.06, delta=6, jerkmax=8.0, epsilonacc=0.2, taccmax=0.7, sigma=0.25),
 }
 FCD_PERIOD_S = 0.5
 STEP_S = 0.1
@@ -63,6 +77,8 @@ def main():
     ap.add_argument("--trips", type=int, default=260, help="random trips per persona (default 260)")
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--min-distance-m", type=float, default=500)
+    ap.add_argument("--personas", nargs="+", choices=list(PERSONAS), default=list(PERSONAS),
+                    help="which personas to simulate (default: all)")
     a = ap.parse_args()
 
     import sumo  # the eclipse-sumo wheel
@@ -107,7 +123,8 @@ def main():
             edges = v.find("route").get("edges")
             w.writerow([f"t{k:04d}", k * DEPART_EVERY_S, edges, round(sum(edge_len.get(x, 0) for x in edges.split()), 1)])
 
-    for name, params in PERSONAS.items():
+    for name in a.personas:
+        params = PERSONAS[name]
         root = ET.Element("routes")
         vt = dict(id=name, vClass="passenger", carFollowModel="EIDM", **{k: str(v) for k, v in params.items()})
         ET.SubElement(root, "vType", vt)
@@ -123,7 +140,8 @@ def main():
             "--time-to-teleport", "-1"], p(f"sumo-{name}.log"), env)
         print(f"make_drivers: {name}: {len(vehicles)} trips → {p(name + '.fcd.parquet')}")
     with open(p("personas.json"), "w") as f:
-        json.dump({"model": "EIDM", "step_s": STEP_S, "fcd_period_s": FCD_PERIOD_S, "personas": PERSONAS,
+        json.dump({"model": "EIDM", "step_s": STEP_S, "fcd_period_s": FCD_PERIOD_S,
+                   "personas": {k: PERSONAS[k] for k in a.personas},
                    "trips": len(vehicles), "seed": a.seed}, f, indent=1)
 
 

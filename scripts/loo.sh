@@ -1,0 +1,51 @@
+#!/usr/bin/env bash
+# A fair test on drivers the generic model never saw: leave one persona out.
+#
+#   scripts/loo.sh BIN REPORT "HELD-OUT…" "GENERIC FLAGS" "TUNE FLAGS" DATA…
+#
+# For each held-out persona P: a generic model trained on every other
+# persona in DATA (`GENERIC FLAGS`), P's model fine-tuned from it on P's
+# training trips only (`TUNE FLAGS`), and `bev-batch evaluate` on P's test
+# trips (routes no model saw) with that generic model beside it. Appends (or
+# replaces) the "Leave one persona out" section of REPORT, one row per
+# persona with the issue's bar beside it. Models and logs go to out/loo/.
+set -euo pipefail
+bin=$1 report=$2 held=$3 gen_flags=$4 tune_flags=$5
+shift 5
+data=("$@")
+out=out/loo
+mkdir -p "$out"
+# Every persona in the data: its per-driver Parquet files.
+all=$(for d in "${data[@]}"; do ls "$d"/*.parquet; done | xargs -n1 basename | sed 's/\.parquet$//' | sort -u | tr '\n' ' ')
+rows=""
+for p in $held; do
+  others=$(echo $all | tr ' ' '\n' | grep -vx "$p" | tr '\n' ' ')
+  gen="$out/generic_without_$p.onnx"
+  # shellcheck disable=SC2086
+  "$bin" train --data "${data[@]}" --drivers $others --out "$gen" --driver-id "generic_without_$p" \
+    --checkpoint-dir "$out/generic_without_$p.ckpt" --quiet $gen_flags >"$out/train_generic_without_$p.log" 2>&1
+  own="$out/$p.onnx"
+  # shellcheck disable=SC2086
+  "$bin" train --data "${data[@]}" --drivers "$p" --init "$gen" --out "$own" --driver-id "$p" \
+    --checkpoint-dir "$out/$p.ckpt" --quiet $tune_flags >"$out/train_$p.log" 2>&1
+  "$bin" evaluate pipelines/drivers_helsinki.yaml --model "$p=$own" --data "${data[@]}" --generic "$gen" \
+    --out "$out/eval_$p.md" >"$out/eval_$p.log" 2>&1
+  # Columns of evaluate's table: 5 MAE, 8 Wh/km vs true, 11 signals passed below 5 km/h.
+  col() { grep "^| $p | $1 |" "$out/eval_$p.md" | awk -F'|' -v c="$2" '{gsub(/^ +| +$/, "", $c); print $c}'; }
+  rows+="| $p | $(col true 10) | $(col personalized 5) / $(col personalized 8) | $(col stops 5) / $(col stops 8) / $(col stops 10) | $(col generic 5) / $(col generic 8) | $(col pid 8) |"$'\n'
+done
+section="## Leave one persona out
+
+Made by \`scripts/loo.sh\` (\`just loo\`, run by \`just train\`). Per held-out persona: a generic model trained on
+the other personas (\`$gen_flags\`), the persona's model fine-tuned from it on its own training trips
+(\`$tune_flags\`), scored on its test trips (routes no model saw), Leaf. \`personalized\`: the paper's
+inference; \`stops\`: crossfaded seams and the driver's stops drawn at signals, its Wh/km against the
+trace in its recorded time (standing included); the others' against the trace on the floored time base.
+The bar: personalized Wh/km within ±3 %, at least 2× closer than the PID's and the generic model's,
+MAE below the generic model's, signal stop share within ±10 points.
+
+| held out | signals stopped at (true) | personalized: MAE km/h / Wh/km vs true | stops: MAE / Wh/km vs recorded / signals stopped at | generic: MAE / Wh/km vs true | PID: Wh/km vs true |
+|---|---|---|---|---|---|
+$rows"
+printf '%s' "$section" | python3 scripts/report_section.py "$report"
+printf '%s' "$section"

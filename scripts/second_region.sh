@@ -1,0 +1,29 @@
+#!/usr/bin/env bash
+# The Helsinki-trained models on the second map region.
+#
+#   scripts/second_region.sh BIN REPORT DATA…
+#
+# DATA: trips ingested on the Kotka map (`just second-region`). Every trip is
+# scored (no model saw this region), with the shipped personalized models,
+# `models/generic.onnx` and the PID, Leaf; the evaluation goes to
+# out/second_region/eval.md and its summary (or a replacement of it) into
+# REPORT's "Second region" section.
+set -euo pipefail
+bin=$1 report=$2
+shift 2
+out=out/second_region
+mkdir -p "$out"
+"$bin" evaluate pipelines/drivers_helsinki.yaml --data "$@" --generic models/generic.onnx --all-trips \
+  --out "$out/eval.md" >"$out/eval.log" 2>&1
+{
+  echo "## Second region: Kotka (E18), models trained on Helsinki only"
+  echo
+  echo "Made by \`scripts/second_region.sh\` (\`just second-region\`, run by \`just train\`): the three personas"
+  echo "driven by SUMO on the Kotka map (the pyrosm wheel's suburban extract, with the E18 motorway; no DEM"
+  echo "covers it, so grades are 0), ingested with \`pipelines/driver_data_kotka.yaml\`, every trip scored"
+  echo "with the shipped models (trained on Helsinki only). Reported even where it misses."
+  echo
+  sed -n '/^| driver | profile |/,/^$/p' "$out/eval.md"
+  sed -n '/^Drivers by true Wh\/km/,/^$/p' "$out/eval.md"
+} | python3 scripts/report_section.py "$report"
+cat "$out/eval.md"
