@@ -115,6 +115,10 @@ pub struct EvaluateArgs {
     /// model was trained on, such as another map region).
     #[arg(long)]
     all_trips: bool,
+    /// Score only trips kept whole by `ingest`, not the pieces of split ones
+    /// (a piece's ends are where the log broke, not where the car stopped).
+    #[arg(long)]
+    whole_trips: bool,
 }
 
 #[derive(Args)]
@@ -349,11 +353,13 @@ fn evaluate_models(a: EvaluateArgs) -> Result<ExitCode, Failure> {
     }
     let generic = load(&a.generic)?;
     let params = p.driver_stage().map(|(_, d)| d.clone()).unwrap_or_default();
-    let rows = evaluate::evaluate(&p, &trips, &models, &generic, &params, a.all_trips)?;
+    let sel = evaluate::Selection { all_splits: a.all_trips, whole_trips: a.whole_trips };
+    let rows = evaluate::evaluate(&p, &trips, &models, &generic, &params, sel)?;
     let vehicle = p.vehicles.first().map(|v| v.id.clone()).unwrap_or_default();
     let header = format!(
-        "{} of {} ({} trips), vehicle `{vehicle}`, models: {}; generic {}.\n",
+        "{}{} of {} ({} trips), vehicle `{vehicle}`, models: {}; generic {}.\n",
         if a.all_trips { "Every trip" } else { "Test split" },
+        if a.whole_trips { " (trips kept whole only, no pieces)" } else { "" },
         data.iter().map(|d| d.display().to_string()).collect::<Vec<_>>().join(", "),
         rows.len(),
         named.iter().map(|(d, m)| format!("{d} = {}", m.display())).collect::<Vec<_>>().join(", "),

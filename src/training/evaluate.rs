@@ -167,17 +167,35 @@ fn recorded_time(t: &Trip, v_floor_mps: f64) -> Result<Vec<f64>, EvalError> {
     dataset::recorded_time(t, v_floor_mps).map_err(|e| EvalError::Invalid(e.to_string()))
 }
 
-/// Evaluate every test trip of the drivers the pipeline names (with
-/// `all_trips`, every trip whatever its split: data from a region no model
-/// was trained on). `models` maps driver id → personalized model; `generic`
-/// runs for all.
+/// Which trips [`evaluate`] scores.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Selection {
+    /// Every trip whatever its split (data from a region no model was
+    /// trained on), not only the test split.
+    pub all_splits: bool,
+    /// Only trips `ingest` kept whole, not the pieces of a split one
+    /// (`<trip>#k`): a piece starts and ends where the log broke, moving,
+    /// while every profile but the true one starts from and brakes to a
+    /// standstill there, as at a trip's real ends.
+    pub whole_trips: bool,
+}
+
+impl Selection {
+    fn takes(&self, t: &Trip) -> bool {
+        (self.all_splits || t.split == Split::Test) && !(self.whole_trips && t.trip.contains('#'))
+    }
+}
+
+/// Evaluate the trips `sel` takes (by default every test trip) of the
+/// drivers the pipeline names. `models` maps driver id → personalized
+/// model; `generic` runs for all.
 pub fn evaluate(
     p: &Pipeline,
     trips: &[Trip],
     models: &BTreeMap<String, DriverModel>,
     generic: &DriverModel,
     params: &DriverParams,
-    all_trips: bool,
+    sel: Selection,
 ) -> Result<Vec<TripEval>, EvalError> {
     let vehicle = &p.vehicles.first().ok_or_else(|| EvalError::Invalid("the pipeline names no vehicle".into()))?.vehicle;
     // Only the kinematics and energy stages run here, on recorded and
@@ -186,7 +204,7 @@ pub fn evaluate(
     let ctx = StageContext { vehicle: Some(vehicle), features: None, pid_tables: &no_tables, driver_stops: None };
     let mut out = Vec::new();
     for (driver, model) in models {
-        let test: Vec<&Trip> = trips.iter().filter(|t| &t.driver == driver && (all_trips || t.split == Split::Test)).collect();
+        let test: Vec<&Trip> = trips.iter().filter(|t| &t.driver == driver && sel.takes(t)).collect();
         if test.is_empty() {
             tracing::warn!("no test trips of driver `{driver}` in the data; not evaluated");
             continue;
@@ -568,6 +586,17 @@ pub fn table(rows: &[TripEval]) -> PolarsResult<DataFrame> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_selection_takes_test_trips_and_with_whole_trips_no_pieces() {
+        let trip = |name: &str, split| Trip { driver: "d".into(), trip: name.into(), split, item: ItemData::default(), v_true_mps: vec![] };
+        let (whole, piece, train) = (trip("t1", Split::Test), trip("t2#1", Split::Test), trip("t3", Split::Train));
+        let takes = |sel: Selection| [&whole, &piece, &train].map(|t| sel.takes(t));
+        assert_eq!(takes(Selection::default()), [true, true, false]);
+        assert_eq!(takes(Selection { whole_trips: true, ..Default::default() }), [true, false, false]);
+        assert_eq!(takes(Selection { all_splits: true, ..Default::default() }), [true, true, true]);
+        assert_eq!(takes(Selection { all_splits: true, whole_trips: true }), [true, false, true]);
+    }
 
     fn row(driver: &str, trip: &str, true_whk: f64, flat_whk: f64) -> TripEval {
         let m = |w: f64| ProfileMetrics { wh_per_km: w, ..Default::default() };

@@ -420,6 +420,26 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
         let x = df.column(c).unwrap().f64().unwrap().into_no_null_iter().collect::<Vec<_>>();
         assert!(x.len() == whk.len() && x.iter().all(|v| v.is_finite() && *v >= 0.0), "{c}: {x:?}");
     }
+    // Every split, whole trips only: the header says so, no piece is scored.
+    let whole = edir.join("whole.parquet");
+    let (ok, so, se) = run(&[
+        "evaluate",
+        p.to_str().unwrap(),
+        "--data",
+        d,
+        "--generic",
+        out.to_str().unwrap(),
+        "--out",
+        edir.join("whole.md").to_str().unwrap(),
+        "--table",
+        whole.to_str().unwrap(),
+        "--all-trips",
+        "--whole-trips",
+    ]);
+    assert!(ok && so.starts_with("Every trip (trips kept whole only, no pieces)"), "{so}\n{se}");
+    let df = bev_batch::output::read_parquet(&whole).unwrap();
+    let trips: Vec<String> = df.column("trip_id").unwrap().str().unwrap().iter().map(|s| s.unwrap_or("").to_string()).collect();
+    assert!(trips.len() > whk.len() && trips.iter().all(|t| !t.contains('#')), "{trips:?}");
 }
 
 /// A trip that leaves the road for a while (a parking lot, a private road:
