@@ -92,9 +92,9 @@ train RESUME="": drivers
     for d in calm normal aggressive; do {{bin}} train --data data/drivers/dataset --drivers $d --init models/generic.onnx --out models/sumo_$d.onnx --driver-id $d {{tune_budget}} {{RESUME}}; done
     # The demo drivers' model ensembles (the uncertainty stage's model spread): two more restarts each, seeds 8 and 9.
     for d in calm aggressive; do for r in 1 2; do {{bin}} train --data data/drivers/dataset --drivers $d --init models/generic.onnx --out models/sumo_$d.r$r.onnx --driver-id $d --seed $((7 + r)) {{tune_budget}} {{RESUME}}; done; done
-    {{bin}} evaluate pipelines/drivers_helsinki.yaml --data data/drivers/dataset --generic models/generic.onnx --out reports/driver_eval.md
-    scripts/ablation.sh {{bin}} reports/driver_eval.md {{ablation_budget}}
-    scripts/loo.sh {{bin}} reports/driver_eval.md "{{ loo_held_out }}" "{{ablation_budget}}" "{{tune_budget}}" data/drivers/dataset
+    scripts/eval_report.sh {{bin}} reports/driver_eval.md
+    RESUME="{{RESUME}}" scripts/ablation.sh {{bin}} reports/driver_eval.md {{ablation_budget}}
+    RESUME="{{RESUME}}" scripts/loo.sh {{bin}} reports/driver_eval.md "{{ loo_held_out }}" "{{ablation_budget}}" "{{tune_budget}}" data/drivers/dataset
     just --no-deps second-region
 
 # The paper's full model ablated (feature set × c^D × rollout) into reports/driver_eval.md.

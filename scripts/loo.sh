@@ -9,6 +9,7 @@
 # trips (routes no model saw) with that generic model beside it. Appends (or
 # replaces) the "Leave one persona out" section of REPORT, one row per
 # persona with the issue's bar beside it. Models and logs go to out/loo/.
+# With RESUME=--resume, trainings that finished are not run again.
 set -euo pipefail
 bin=$1 report=$2 held=$3 gen_flags=$4 tune_flags=$5
 shift 5
@@ -23,29 +24,33 @@ for p in $held; do
   gen="$out/generic_without_$p.onnx"
   # shellcheck disable=SC2086
   "$bin" train --data "${data[@]}" --drivers $others --out "$gen" --driver-id "generic_without_$p" \
-    --checkpoint-dir "$out/generic_without_$p.ckpt" --quiet $gen_flags >"$out/train_generic_without_$p.log" 2>&1
+    --checkpoint-dir "$out/generic_without_$p.ckpt" --quiet $gen_flags ${RESUME:-} >"$out/train_generic_without_$p.log" 2>&1
   own="$out/$p.onnx"
   # shellcheck disable=SC2086
   "$bin" train --data "${data[@]}" --drivers "$p" --init "$gen" --out "$own" --driver-id "$p" \
-    --checkpoint-dir "$out/$p.ckpt" --quiet $tune_flags >"$out/train_$p.log" 2>&1
+    --checkpoint-dir "$out/$p.ckpt" --quiet $tune_flags ${RESUME:-} >"$out/train_$p.log" 2>&1
   "$bin" evaluate pipelines/drivers_helsinki.yaml --model "$p=$own" --data "${data[@]}" --generic "$gen" \
     --out "$out/eval_$p.md" >"$out/eval_$p.log" 2>&1
+  "$bin" evaluate pipelines/drivers_helsinki.yaml --model "$p=$own" --data "${data[@]}" --generic "$gen" \
+    --whole-trips --out "$out/eval_${p}_whole.md" >"$out/eval_${p}_whole.log" 2>&1
   # Columns of evaluate's table: 5 MAE, 8 Wh/km vs true, 11 signals passed below 5 km/h.
-  col() { grep "^| $p | $1 |" "$out/eval_$p.md" | awk -F'|' -v c="$2" '{gsub(/^ +| +$/, "", $c); print $c}'; }
-  rows+="| $p | $(col true 10) | $(col personalized 5) / $(col personalized 8) | $(col stops 5) / $(col stops 8) / $(col stops 10) | $(col generic 5) / $(col generic 8) | $(col pid 8) |"$'\n'
+  col() { grep "^| $p | $1 |" "$out/eval_$p${3:-}.md" | awk -F'|' -v c="$2" '{gsub(/^ +| +$/, "", $c); print $c}'; }
+  rows+="| $p | $(col true 10) | $(col personalized 5) / $(col personalized 8) | $(col crossfade 5) / $(col crossfade 8) | $(col stops 5) / $(col stops 8) / $(col stops 10) | $(col crossfade 8 _whole) / $(col stops 8 _whole) / $(col pid 8 _whole) | $(col generic 5) / $(col generic 8) | $(col pid 8) |"$'\n'
 done
 section="## Leave one persona out
 
 Made by \`scripts/loo.sh\` (\`just loo\`, run by \`just train\`). Per held-out persona: a generic model trained on
 the other personas (\`$gen_flags\`), the persona's model fine-tuned from it on its own training trips
 (\`$tune_flags\`), scored on its test trips (routes no model saw), Leaf. \`personalized\`: the paper's
-inference; \`stops\`: crossfaded seams and the driver's stops drawn at signals, its Wh/km against the
+inference; \`crossfade\`: with crossfaded seams; \`stops\`: crossfaded and the driver's stops drawn at signals, its Wh/km against the
 trace in its recorded time (standing included); the others' against the trace on the floored time base.
-The bar: personalized Wh/km within ±3 %, at least 2× closer than the PID's and the generic model's,
+\`whole trips\`: the same, scored only on the test trips \`ingest\` kept whole (a split trip's pieces start
+and end moving, where every profile but the true one starts from and brakes to a standstill).
+The issue's bar: personalized Wh/km within ±3 %, at least 2× closer than the PID's and the generic model's,
 MAE below the generic model's, signal stop share within ±10 points.
 
-| held out | signals stopped at (true) | personalized: MAE km/h / Wh/km vs true | stops: MAE / Wh/km vs recorded / signals stopped at | generic: MAE / Wh/km vs true | PID: Wh/km vs true |
-|---|---|---|---|---|---|
+| held out | signals stopped at (true) | personalized: MAE km/h / Wh/km vs true | crossfade: MAE / Wh/km vs true | stops: MAE / Wh/km vs recorded / signals stopped at | whole trips: crossfade / stops / PID Wh/km | generic: MAE / Wh/km vs true | PID: Wh/km vs true |
+|---|---|---|---|---|---|---|---|
 $rows"
 printf '%s' "$section" | python3 scripts/report_section.py "$report"
 printf '%s' "$section"
