@@ -10,8 +10,10 @@
 # ablated), then `bev-batch evaluate` scores it as every persona's model on
 # their held-out test trips, once with each rollout. Appends (or replaces) the
 # "Ablation" section of REPORT (Markdown). Models and logs go to out/ablation/.
-# With RESUME=--resume, trainings that finished are not run again.
+# With RESUME=--resume, a training with a checkpoint continues from it (one
+# that finished is not run again); one without starts afresh.
 set -euo pipefail
+resume() { if [ -n "${RESUME:-}" ] && [ -f "$1/r0/state.json" ]; then echo --resume; fi; }
 bin=$1 report=$2
 shift 2
 out=out/ablation
@@ -25,7 +27,7 @@ for variant in base:off base:on paper:off paper:on; do
   flags=(--features "$set")
   [ "$cd" = on ] && flags+=(--cell-path)
   "$bin" train --data data/drivers/dataset --drivers $drivers --out "$m" --driver-id "abl_$name" "${flags[@]}" \
-    --checkpoint-dir "$out/$name.ckpt" --quiet "$@" ${RESUME:-} >"$out/train_$name.log" 2>&1
+    --checkpoint-dir "$out/$name.ckpt" --quiet "$@" $(resume "$out/$name.ckpt") >"$out/train_$name.log" 2>&1
   # "…: best epoch 7 of 10 (validation loss 0.2012, RMSE 5.31 km/h; …), restart …, 2.1 s (…)"
   val=$(grep -o 'validation loss [0-9.]*' "$out/train_$name.log" | tail -1 | awk '{print $3}')
   wall=$(grep -o ', [0-9]* s (' "$out/train_$name.log" | tail -1 | tr -dc '0-9')

@@ -9,8 +9,10 @@
 # trips (routes no model saw) with that generic model beside it. Appends (or
 # replaces) the "Leave one persona out" section of REPORT, one row per
 # persona with the issue's bar beside it. Models and logs go to out/loo/.
-# With RESUME=--resume, trainings that finished are not run again.
+# With RESUME=--resume, a training with a checkpoint continues from it (one
+# that finished is not run again); one without starts afresh.
 set -euo pipefail
+resume() { if [ -n "${RESUME:-}" ] && [ -f "$1/r0/state.json" ]; then echo --resume; fi; }
 bin=$1 report=$2 held=$3 gen_flags=$4 tune_flags=$5
 shift 5
 data=("$@")
@@ -24,11 +26,11 @@ for p in $held; do
   gen="$out/generic_without_$p.onnx"
   # shellcheck disable=SC2086
   "$bin" train --data "${data[@]}" --drivers $others --out "$gen" --driver-id "generic_without_$p" \
-    --checkpoint-dir "$out/generic_without_$p.ckpt" --quiet $gen_flags ${RESUME:-} >"$out/train_generic_without_$p.log" 2>&1
+    --checkpoint-dir "$out/generic_without_$p.ckpt" --quiet $gen_flags $(resume "$out/generic_without_$p.ckpt") >"$out/train_generic_without_$p.log" 2>&1
   own="$out/$p.onnx"
   # shellcheck disable=SC2086
   "$bin" train --data "${data[@]}" --drivers "$p" --init "$gen" --out "$own" --driver-id "$p" \
-    --checkpoint-dir "$out/$p.ckpt" --quiet $tune_flags ${RESUME:-} >"$out/train_$p.log" 2>&1
+    --checkpoint-dir "$out/$p.ckpt" --quiet $tune_flags $(resume "$out/$p.ckpt") >"$out/train_$p.log" 2>&1
   "$bin" evaluate pipelines/drivers_helsinki.yaml --model "$p=$own" --data "${data[@]}" --generic "$gen" \
     --out "$out/eval_$p.md" >"$out/eval_$p.log" 2>&1
   "$bin" evaluate pipelines/drivers_helsinki.yaml --model "$p=$own" --data "${data[@]}" --generic "$gen" \
