@@ -440,9 +440,10 @@ fn model_cmd(files: &[PathBuf]) -> ExitCode {
                 println!("  windows: past {} m, future {} m, stride {} m", c.past_m, c.future_m, c.stride_m);
                 println!(
                     "  runtime (auto): {}",
-                    match m.runtime() {
-                        bev_batch::driver::Runtime::Native => "native kernels (the paper's architecture family)",
-                        _ => "ONNX Runtime (not the paper's architecture family)",
+                    match m.native() {
+                        Some(n) if n.arch.cell_path => "native kernels (the paper's architecture family, with the cell-state path c^D)",
+                        Some(_) => "native kernels (the paper's architecture family)",
+                        None => "ONNX Runtime (not the paper's architecture family)",
                     }
                 );
                 let names =

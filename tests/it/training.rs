@@ -360,6 +360,8 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
     }
     assert!(export::from_onnx(&paper).unwrap().arch.cell_path);
     assert_eq!(DriverModel::load(&paper, 1).unwrap().runtime(), Runtime::Native, "the c^D graph runs natively");
+    let (ok, so, se) = run(&["model", paper.to_str().unwrap()]);
+    assert!(ok && so.contains("with the cell-state path c^D") && so.contains("road_class"), "{so}\n{se}");
     // Fine-tuning it needs the same features and path; else a clear refusal.
     let y = dir.join("y.onnx");
     for (extra, says) in [(&["--features", "paper"][..], "cell-state path"), (&["--cell-path"][..], "--features base")] {
