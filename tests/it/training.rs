@@ -382,20 +382,16 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
     std::fs::create_dir_all(&edir).unwrap();
     let drivers = format!("drivers:\n  - {{id: calm, model: {}}}\n  - {{id: aggressive, model: {}}}", tuned.display(), paper.display());
     let p = pipeline(&edir, &drivers);
-    let md = edir.join("eval.md");
-    let table = edir.join("eval.parquet");
-    let (ok, so, se) = run(&[
-        "evaluate",
-        p.to_str().unwrap(),
-        "--data",
-        d,
-        "--generic",
-        out.to_str().unwrap(),
-        "--out",
-        md.to_str().unwrap(),
-        "--table",
-        table.to_str().unwrap(),
-    ]);
+    // `evaluate` into <name>.md and <name>.parquet, with `extra` flags.
+    let evaluate = |name: &str, extra: &[&str]| {
+        let (md, table) = (edir.join(format!("{name}.md")), edir.join(format!("{name}.parquet")));
+        let mut args = vec!["evaluate", p.to_str().unwrap(), "--data", d, "--generic", out.to_str().unwrap()];
+        args.extend(["--out", md.to_str().unwrap(), "--table", table.to_str().unwrap()]);
+        args.extend(extra);
+        let (ok, so, se) = run(&args);
+        (ok, so, se, md, table)
+    };
+    let (ok, so, se, md, table) = evaluate("eval", &[]);
     assert!(ok, "evaluate failed:\n{so}\n{se}");
     let text = std::fs::read_to_string(&md).unwrap();
     for d in ["calm", "aggressive"] {
@@ -423,21 +419,7 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
         assert!(x.len() == whk.len() && x.iter().all(|v| v.is_finite() && *v >= 0.0), "{c}: {x:?}");
     }
     // Every split, whole trips only: the header says so, no piece is scored.
-    let whole = edir.join("whole.parquet");
-    let (ok, so, se) = run(&[
-        "evaluate",
-        p.to_str().unwrap(),
-        "--data",
-        d,
-        "--generic",
-        out.to_str().unwrap(),
-        "--out",
-        edir.join("whole.md").to_str().unwrap(),
-        "--table",
-        whole.to_str().unwrap(),
-        "--all-trips",
-        "--whole-trips",
-    ]);
+    let (ok, so, se, _, whole) = evaluate("whole", &["--all-trips", "--whole-trips"]);
     assert!(ok && so.starts_with("Every trip (trips kept whole only, no pieces)"), "{so}\n{se}");
     let df = bev_batch::output::read_parquet(&whole).unwrap();
     let trips: Vec<String> = df.column("trip_id").unwrap().str().unwrap().iter().map(|s| s.unwrap_or("").to_string()).collect();
