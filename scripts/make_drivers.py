@@ -15,6 +15,14 @@ Written to DIR: `<persona>.fcd.parquet` per persona, `trips.csv` (trip id,
 route edges, route length), `personas.json` (the EIDM parameter sets), and
 the intermediate network (`helsinki.net.xml`), routes and SUMO logs.
 
+Posted limits: SUMO drives a way's `maxspeed` tag where it has one, and where
+it has none, the limit Valhalla gives that way's class (its `default_speed`
+table, links at 0.85 of their class): the limit the route processor puts in
+the features. SUMO's own defaults (tertiary 80, secondary 100, motorway
+142 km/h) would make the simulated drivers obey signs the features do not
+show; on the Kotka extract, where 94 % of the driven distance has no tag,
+that alone put every model 24–28 % under the recorded Wh/km.
+
 Everything is seeded (randomTrips' seed, SUMO's `--seed`), so a rerun with
 the same versions reproduces the traces. Needs the `eclipse-sumo` wheel
 (`scripts/setup.sh sumo`) and `osmium` (Debian's osmium-tool): netconvert
@@ -58,6 +66,11 @@ PERSONAS = {
     "racer": dict(accel=3.5, decel=4.5, emergencyDecel=9.0, tau=0.9, minGap=1.5, speedFactor=1.25,
                   speedDev=0.06, delta=6, jerkmax=8.0, epsilonacc=0.2, taccmax=0.7, sigma=0.25),
 }
+# Valhalla's `default_speed` by road class, km/h (its lua/graph.lua; the
+# `speed_limit_kph` the route processor reports for a way with no maxspeed).
+VALHALLA_DEFAULT_KPH = {"motorway": 105, "trunk": 90, "primary": 75, "secondary": 60, "tertiary": 50,
+                        "unclassified": 40, "residential": 35, "service": 25}
+LINK_FACTOR = 0.85
 FCD_PERIOD_S = 0.5
 STEP_S = 0.1
 DEPART_EVERY_S = 25
@@ -68,6 +81,21 @@ def sh(cmd, log, env):
         r = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env=env)
     if r.returncode != 0:
         sys.exit(f"make_drivers: `{' '.join(cmd[:2])} …` failed (exit {r.returncode}); see {log}")
+
+
+def typemap_with_valhalla_defaults(src, dst):
+    """SUMO's OSM typemap with Valhalla's class defaults as the lane speeds."""
+    tree = ET.parse(src)
+    for t in tree.getroot().iter("type"):
+        kind = t.get("id", "")
+        if not kind.startswith("highway."):
+            continue
+        cls = kind[len("highway."):]
+        base = cls[: -len("_link")] if cls.endswith("_link") else cls
+        if base in VALHALLA_DEFAULT_KPH:
+            kph = VALHALLA_DEFAULT_KPH[base] * (LINK_FACTOR if base != cls else 1.0)
+            t.set("speed", f"{kph / 3.6:.2f}")
+    tree.write(dst)
 
 
 def main():
@@ -94,8 +122,9 @@ def main():
     if not os.path.exists(p("helsinki.osm")):
         sh(["osmium", "cat", a.pbf, "-o", p("helsinki.osm"), "--overwrite"], p("osmium.log"), env)
     if not os.path.exists(p("helsinki.net.xml")):
+        typemap_with_valhalla_defaults(os.path.join(home, "data/typemap/osmNetconvert.typ.xml"), p("typemap.typ.xml"))
         sh([bin_("netconvert"), "--osm-files", p("helsinki.osm"),
-            "--type-files", os.path.join(home, "data/typemap/osmNetconvert.typ.xml"),
+            "--type-files", p("typemap.typ.xml"),
             "--geometry.remove", "--ramps.guess", "--roundabouts.guess", "--junctions.join",
             "--tls.guess-signals", "--tls.discard-simple", "--tls.join",
             "--keep-edges.by-vclass", "passenger", "--remove-edges.isolated",

@@ -225,6 +225,7 @@ macro_rules! insights {
 insights! {
     TemperatureC = "temperature_c", "°C", "Ambient temperature the profile was evaluated at (energy stage).";
     HvacW = "hvac_w", "W", "Cabin heating/cooling power added to the auxiliaries at that temperature.";
+    DriverBeyondTrainingShare = "driver_beyond_training_share", "1", "Share of a driver profile's metres beyond its model's training data (driver stage, `beyond_training:`).";
     CauseStopSignalWh = "cause_stop_signal_wh", "Wh", "Energy due to stopping at traffic signals (attribution stage).";
     CauseStopSignWh = "cause_stop_sign_wh", "Wh", "Energy due to stopping at stop signs.";
     CauseYieldWh = "cause_yield_wh", "Wh", "Energy due to stopping at yield signs.";

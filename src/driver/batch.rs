@@ -71,6 +71,9 @@ pub struct Prediction {
     pub v_stitched_mps: Vec<f64>,
     /// After the zero-phase low-pass, m/s (≥ 0).
     pub v_pred_mps: Vec<f64>,
+    /// Per metre: beyond the model's training data (`driver::domain`); set
+    /// by the driver stage, empty until then.
+    pub beyond_training: Vec<bool>,
 }
 
 /// A failed call: the message, and the (window, step) of a non-finite output.
@@ -293,7 +296,7 @@ pub fn predict_routes(
             s.map(|Stitched { v, .. }| {
                 let mut v_pred_mps: Vec<f64> = filtfilt(&v, cutoff_per_m).into_iter().map(|x| x.max(0.0)).collect();
                 keep_standstills(&v, &mut v_pred_mps, standstill_radius_m);
-                Prediction { v_stitched_mps: v, v_pred_mps }
+                Prediction { v_stitched_mps: v, v_pred_mps, beyond_training: Vec::new() }
             })
         })
         .collect();

@@ -8,9 +8,11 @@
 //! - [`batch`]: windows of many routes gathered into batched calls.
 //! - [`filter`]: first-order Butterworth, zero-phase forward–backward.
 //! - [`stops`]: a driver's stop/pass behaviour at signals, learned and drawn.
+//! - [`domain`]: where a route leaves a model's training data.
 
 pub mod batch;
 pub mod contract;
+pub mod domain;
 pub mod filter;
 pub mod model;
 pub mod stops;

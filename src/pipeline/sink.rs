@@ -219,7 +219,8 @@ impl<'p> RunSink<'p> {
 }
 
 /// Columns: `route_id, driver_id, distance_m, v_pid_mps, a_pid_mps2,
-/// v_stitched_mps, v_pred_mps, a_pred_mps2, time_s, standing_s, grade`.
+/// v_stitched_mps, v_pred_mps, a_pred_mps2, time_s, standing_s, grade,
+/// beyond_training`.
 fn predictions_frame(item: &ItemData, route: &str, driver: &str) -> PolarsResult<DataFrame> {
     let g = &item.frames[GRID];
     let p = &item.frames[PREDICTED];
@@ -238,6 +239,7 @@ fn predictions_frame(item: &ItemData, route: &str, driver: &str) -> PolarsResult
             p.column("time_s")?.clone(),
             p.column("standing_s")?.clone(),
             p.column("grade")?.clone(),
+            p.column("beyond_training")?.clone(),
         ],
     )
 }

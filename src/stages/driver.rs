@@ -10,7 +10,10 @@
 //!        (v·dv/ds, m/s²), `predicted.time_s` (s, from Δs/v̄ plus the
 //!        standing time), `predicted.standing_s` (s standing at each metre:
 //!        0 unless `stops: drawn`), `predicted.grade` (rise/run),
-//!        `predicted.distance_grid_m` (m). With `stops: drawn` it also reads
+//!        `predicted.distance_grid_m` (m), `predicted.beyond_training`
+//!        (bool: the metre's prediction depends on a speed input beyond the
+//!        model's training data, `driver::domain`; with `beyond_training:
+//!        pid` it is the PID's speed there). With `stops: drawn` it also reads
 //!        `grid.lat`, `grid.lon` (deg), which seed the draws. With
 //!        `reference_driver: D` it also writes frame `reference_driver`
 //!        (driver D's `predicted` columns on the same route), and with
@@ -29,6 +32,7 @@ use super::features::GRID;
 use super::{ColumnSpec, DType, StageError};
 use crate::driver::batch::{accel_and_time, predict_routes, BatchStats, Prediction, Rollout, Seams};
 use crate::driver::contract::{Contract, Source, DIST_NEXT_STOP_CAP_M, ROAD_CLASSES, ROAD_FEATURES};
+use crate::driver::domain;
 use crate::driver::stops::StopBehaviour;
 use crate::driver::windows::{dist_next_stop, dist_prev_stop, RouteInputs};
 use crate::driver::{DriverModel, Runtime};
@@ -79,6 +83,25 @@ pub struct DriverParams {
     /// `predicted`): "the same route driven by the calm driver", for an
     /// `eco` stage with `reference: reference_driver`.
     pub reference_driver: Option<String>,
+    /// Where a route's speed limits (or edge, reference, tracked speeds)
+    /// are more than `domain_z` s.d. above the model's training mean: `pid`
+    /// (that stretch is driven by the PID profile, crossfaded in and out
+    /// over 50 m) or `model` (the model's prediction, extrapolated). Either
+    /// way the metres are marked in `predicted.beyond_training` and their
+    /// share is the aggregates' `driver_beyond_training_share`.
+    pub beyond_training: BeyondTraining,
+    /// Threshold of `beyond_training`, training s.d. above the training mean.
+    pub domain_z: f64,
+}
+
+/// What the driver stage does beyond a model's training data (see
+/// [`DriverParams::beyond_training`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum BeyondTraining {
+    #[default]
+    Pid,
+    Model,
 }
 
 /// What the driver stage does at traffic signals (see [`DriverParams::stops`]).
@@ -103,6 +126,8 @@ impl Default for DriverParams {
             stops: StopsMode::Model,
             ensemble: false,
             reference_driver: None,
+            beyond_training: BeyondTraining::Pid,
+            domain_z: 4.0,
         }
     }
 }
@@ -123,6 +148,9 @@ impl super::Stage for DriverParams {
         }
         if !(self.v_floor_mps > 0.0 && self.v_floor_mps <= 5.0) {
             e.push((r.key("v_floor_mps"), format!("expected 0 < v_floor ≤ 5 m/s, found {}", self.v_floor_mps)));
+        }
+        if !(self.domain_z >= 1.0 && self.domain_z <= 50.0) {
+            e.push((r.key("domain_z"), format!("expected 1–50 training s.d., found {}", self.domain_z)));
         }
         if self.standstill_radius_m > 200 {
             e.push((r.key("standstill_radius_m"), format!("expected 0–200 m, found {}", self.standstill_radius_m)));
@@ -166,6 +194,7 @@ impl super::Stage for DriverParams {
                 ColumnSpec::f64(p, "standing_s", "s"),
                 ColumnSpec::f64(p, "speed_mps", "m/s"),
                 ColumnSpec::f64(p, "grade", "rise/run"),
+                ColumnSpec::new(p, "beyond_training", DType::Bool, "-"),
             ]
         };
         profile(PREDICTED)
@@ -263,6 +292,7 @@ pub fn apply(p: &DriverParams, item: &mut ItemData, mut pred: Prediction, model:
             Column::new("standing_s".into(), standing),
             Column::new("speed_mps".into(), pred.v_pred_mps),
             Column::new("grade".into(), grade),
+            Column::new("beyond_training".into(), if pred.beyond_training.len() == n { pred.beyond_training } else { vec![false; n] }),
         ],
     )
     .map_err(|e| StageError::Invalid(format!("building `{PREDICTED}`: {e}")))?;
@@ -397,11 +427,46 @@ pub fn run_batched(p: &DriverParams, model: &DriverModel, routes: &[&ItemData]) 
     (out, stats)
 }
 
-/// The model's filtered prediction of each route, batched (the stage's settings).
+/// The model's filtered prediction of each route, batched (the stage's
+/// settings), with the metres beyond the model's training marked and, with
+/// `beyond_training: pid`, driven by the PID profile.
 fn predict(p: &DriverParams, model: &DriverModel, routes: &[&ItemData]) -> (Vec<Result<Prediction, String>>, BatchStats) {
     let inputs: Vec<Result<RouteInputs, String>> =
         routes.iter().map(|r| route_inputs(r, &model.contract).map_err(|e| e.to_string())).collect();
-    predict_routes(model, &inputs, p.batch_size, p.cutoff_per_m, p.standstill_radius_m, p.rollout, p.seams)
+    let (mut preds, stats) = predict_routes(model, &inputs, p.batch_size, p.cutoff_per_m, p.standstill_radius_m, p.rollout, p.seams);
+    // One warning per call, not per route: a study of 10 000 motorway routes
+    // should say it once per chunk, with the worst case.
+    let (mut routes_beyond, mut metres_beyond, mut metres) = (0usize, 0usize, 0usize);
+    let mut worst: Option<(String, f64, f64, f64)> = None;
+    for (pred, inp) in preds.iter_mut().zip(&inputs) {
+        let (Ok(pred), Ok(inp)) = (pred, inp) else { continue };
+        let b = domain::beyond_training(inp, &model.contract, p.domain_z);
+        if let Some(w) = &b.worst {
+            routes_beyond += 1;
+            metres += inp.len();
+            metres_beyond += b.metres.iter().filter(|&&m| m).count();
+            if worst.as_ref().is_none_or(|x| w.1 > x.1) {
+                worst = Some(w.clone());
+            }
+            if p.beyond_training == BeyondTraining::Pid {
+                domain::fall_back(&mut pred.v_pred_mps, &inp.v_mps, &b.metres);
+            }
+        }
+        pred.beyond_training = b.metres;
+    }
+    if let Some((feature, max, mean, sd)) = worst {
+        tracing::warn!(
+            "driver `{}`: {routes_beyond} of {} routes leave the model's training data ({:.0} % of their metres; {feature} up to {max:.1}, trained on {mean:.1} ± {sd:.1}); {}",
+            model.contract.driver_id,
+            routes.len(),
+            100.0 * metres_beyond as f64 / metres.max(1) as f64,
+            match p.beyond_training {
+                BeyondTraining::Pid => "the PID profile drives those stretches (beyond_training: pid)",
+                BeyondTraining::Model => "the model's extrapolation is kept (beyond_training: model)",
+            }
+        );
+    }
+    (preds, stats)
 }
 
 #[cfg(test)]

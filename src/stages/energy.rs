@@ -331,6 +331,13 @@ pub fn run(p: &EnergyParams, ctx: &StageContext<'_>, item: &mut ItemData) -> Res
         summary.insights.insert(Insight::TemperatureC, t);
         summary.insights.insert(Insight::HvacW, vehicle.aux_power_w - base.aux_power_w);
     }
+    // A driver stage's profile marks the metres beyond its model's training
+    // data (optional column: the PID and recorded profiles have none).
+    if let Ok(b) = item.bools(f, "beyond_training") {
+        if !b.is_empty() {
+            summary.insights.insert(Insight::DriverBeyondTrainingShare, b.iter().filter(|&&x| x).count() as f64 / b.len() as f64);
+        }
+    }
     item.set_columns(
         f,
         vec![

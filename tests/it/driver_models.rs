@@ -290,6 +290,55 @@ fn drawn_stops_stop_at_signals_stand_there_and_are_refused_without_a_learned_beh
 }
 
 #[test]
+fn a_route_beyond_the_models_training_is_marked_and_driven_by_the_pid_there() {
+    use bev_batch::frames::Insight;
+    use polars::prelude::*;
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).display().to_string();
+    // The demo's urban route has 40 km/h stretches; the calm model's training
+    // limits are 33.5 ± 4.8 km/h: beyond 1 s.d. they are out, within 4 none is.
+    let run = |driver: &str| {
+        let dir = tempfile::tempdir().unwrap();
+        let path = pipeline_yaml(dir.path(), &format!("  - {{id: calm, model: {root}/models/sumo_calm.onnx}}"), driver);
+        let p = bev_batch::config::load_pipeline(&path).unwrap();
+        let rep = bev_batch::pipeline::run(&p, &bev_batch::pipeline::RunOptions::default()).unwrap();
+        assert_eq!(rep.items_failed, 0, "{:?}", rep.rows);
+        let f = std::fs::File::open(dir.path().join("out/predictions/urban_helsinki+calm.parquet")).unwrap();
+        let pred = ParquetReader::new(f).finish().unwrap();
+        let summary = rep.rows.iter().find(|r| r.profile.as_deref() == Some("predicted")).unwrap().summary.clone().unwrap();
+        (pred, summary)
+    };
+    let col = |df: &DataFrame, c: &str| df.column(c).unwrap().f64().unwrap().into_no_null_iter().collect::<Vec<f64>>();
+    let marks = |df: &DataFrame| df.column("beyond_training").unwrap().bool().unwrap().iter().map(|b| b.unwrap()).collect::<Vec<bool>>();
+    let (inside, s_inside) = run("batch_size: 100");
+    let (kept, s_kept) = run("batch_size: 100, domain_z: 1.0, beyond_training: model");
+    let (guarded, s_guarded) = run("batch_size: 100, domain_z: 1.0");
+    assert!(marks(&inside).iter().all(|&b| !b));
+    assert_eq!(s_inside.insights[&Insight::DriverBeyondTrainingShare], 0.0);
+    let m = marks(&guarded);
+    let share = m.iter().filter(|&&b| b).count() as f64 / m.len() as f64;
+    assert!(share > 0.05 && share < 1.0, "some of the route is beyond 1 s.d.: {share}");
+    assert_eq!(s_guarded.insights[&Insight::DriverBeyondTrainingShare], share);
+    assert_eq!(s_kept.insights[&Insight::DriverBeyondTrainingShare], share);
+    assert_eq!(marks(&kept), m);
+    // `model` keeps the extrapolation: the profile is the in-domain run's.
+    assert_eq!(col(&kept, "v_pred_mps"), col(&inside, "v_pred_mps"));
+    // `pid` drives the marked metres with the PID's speed, and blends only near them.
+    let (v, v_pid, v_model) = (col(&guarded, "v_pred_mps"), col(&guarded, "v_pid_mps"), col(&inside, "v_pred_mps"));
+    let mut replaced = 0;
+    for k in 0..v.len() {
+        let near = (k.saturating_sub(60)..(k + 60).min(v.len())).any(|j| m[j]);
+        if m[k] {
+            assert_eq!(v[k], v_pid[k], "metre {k} is beyond: the PID's speed");
+            replaced += (v_model[k] != v_pid[k]) as usize;
+        } else if !near {
+            assert_eq!(v[k], v_model[k], "metre {k} is far from the marked stretches: the model's");
+        }
+    }
+    assert!(replaced > 0, "the PID's speed differs from the model's somewhere it was replaced");
+    assert_ne!(s_guarded.wh_per_km, s_kept.wh_per_km);
+}
+
+#[test]
 fn an_ensemble_runs_its_members_beside_the_model_and_refuses_another_drivers_model() {
     use bev_batch::frames::Insight;
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).display().to_string();

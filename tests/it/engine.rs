@@ -50,6 +50,7 @@ const AGG_COLUMNS: &[&str] = &[
     "error",
     "temperature_c",
     "hvac_w",
+    "driver_beyond_training_share",
     "cause_stop_signal_wh",
     "cause_stop_sign_wh",
     "cause_yield_wh",

@@ -1,0 +1,184 @@
+//! Where a route leaves a driver model's training data, and what the driver
+//! stage does there (`beyond_training:`).
+//!
+//! A model only knows the speeds it was trained on. The shipped models saw
+//! central Helsinki, speed limits 10–40 km/h; on a 105 km/h motorway their
+//! standardized `speed_limit_kph` input is 15 s.d. above the training mean,
+//! the LSTM's gates saturate and the profile is noise (on the Kotka extract:
+//! 14 km/h speed MAE where the PID has 7). The stage therefore marks every
+//! metre whose prediction depends on such an input, and by default drives
+//! those metres with the PID profile instead, crossfaded in and out.
+//!
+//! Only the inputs that set the profile's speed scale are checked
+//! ([`SPEED_SCALE_FEATURES`]), and only upwards: a low limit or a standstill
+//! is in every training set, and the heavy-tailed features (curvature,
+//! heading change, grade) have metres beyond 4 s.d. in the training data
+//! itself, so a threshold in s.d. would flag what the model did see.
+
+use super::contract::Contract;
+use super::windows::RouteInputs;
+
+/// The road features that set the speed scale of a profile.
+pub const SPEED_SCALE_FEATURES: [&str; 4] = ["speed_limit_kph", "edge_speed_kph", "v_ref_mps", "v_track_mps"];
+
+/// Metres over which the PID profile is crossfaded in before, and out after,
+/// a stretch beyond the training data.
+pub const RAMP_M: usize = 50;
+
+/// What a route's speed-scale inputs did beyond the training data.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Beyond {
+    /// Per metre: its prediction depends on an input more than `z` s.d.
+    /// above the model's training mean (the window reach included).
+    pub metres: Vec<bool>,
+    /// The first such feature, its largest value on the route and the
+    /// model's training mean and s.d. of it (for the warning).
+    pub worst: Option<(String, f64, f64, f64)>,
+}
+
+impl Beyond {
+    pub fn share(&self) -> f64 {
+        if self.metres.is_empty() {
+            return 0.0;
+        }
+        self.metres.iter().filter(|&&b| b).count() as f64 / self.metres.len() as f64
+    }
+}
+
+/// Which metres of `inp` are beyond `c`'s training data at threshold `z` s.d.
+///
+/// A window starting at metre i reads inputs i − s_P … i + s_F and keeps its
+/// predictions for i + 1 … i + stride (2 × stride with crossfaded seams): an
+/// input at metre k reaches the predictions of k − s_F … k + s_P + 2 × stride,
+/// and all of them are marked.
+pub fn beyond_training(inp: &RouteInputs, c: &Contract, z: f64) -> Beyond {
+    let n = inp.len();
+    let mut out = vec![false; n];
+    let mut worst = None;
+    for (j, name) in c.road_features.iter().enumerate() {
+        let Some(scale) = c.road_scales()[j].filter(|_| SPEED_SCALE_FEATURES.contains(&name.as_str())) else { continue };
+        let limit = scale.mean + z * scale.std;
+        let col = &inp.road[j];
+        if col.iter().any(|&x| x > limit) {
+            out.iter_mut().zip(col).for_each(|(o, &x)| *o |= x > limit);
+            if worst.is_none() {
+                let max = col.iter().copied().fold(f64::MIN, f64::max);
+                worst = Some((name.clone(), max, scale.mean, scale.std));
+            }
+        }
+    }
+    Beyond { metres: dilate(&out, c.future_m, c.past_m + 2 * c.stride_m), worst }
+}
+
+/// `b` with every marked metre's mark spread `back` metres back and `ahead`
+/// metres ahead.
+fn dilate(b: &[bool], back: usize, ahead: usize) -> Vec<bool> {
+    let n = b.len();
+    let mut out = vec![false; n];
+    for (k, _) in b.iter().enumerate().filter(|(_, &x)| x) {
+        let lo = k.saturating_sub(back);
+        let hi = (k + ahead).min(n.saturating_sub(1));
+        out[lo..=hi].iter_mut().for_each(|o| *o = true);
+    }
+    out
+}
+
+/// Replace `v` by `v_pid` on the marked metres, with a linear crossfade over
+/// [`RAMP_M`] metres on either side of each marked stretch.
+pub fn fall_back(v: &mut [f64], v_pid: &[f64], marked: &[bool]) {
+    let n = v.len().min(v_pid.len()).min(marked.len());
+    // Distance to the nearest marked metre, capped beyond the ramp.
+    let far = RAMP_M + 1;
+    let mut d = vec![far; n];
+    let mut last = None;
+    for m in 0..n {
+        if marked[m] {
+            last = Some(m);
+        }
+        if let Some(l) = last {
+            d[m] = (m - l).min(far);
+        }
+    }
+    last = None;
+    for m in (0..n).rev() {
+        if marked[m] {
+            last = Some(m);
+        }
+        if let Some(l) = last {
+            d[m] = d[m].min((l - m).min(far));
+        }
+    }
+    for m in 0..n {
+        let w = 1.0 - (d[m] as f64 / far as f64);
+        if w > 0.0 {
+            v[m] = (1.0 - w) * v[m] + w * v_pid[m];
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::driver::contract::Scale;
+
+    fn contract(features: &[&str]) -> Contract {
+        let mut scales = vec![Some(Scale { mean: 8.0, std: 2.0 }), Some(Scale { mean: 0.0, std: 1.0 })];
+        scales.extend(features.iter().map(|f| if *f == "traffic_signal" { None } else { Some(Scale { mean: 30.0, std: 5.0 }) }));
+        Contract {
+            driver_id: "d".into(),
+            past_m: 5,
+            future_m: 10,
+            stride_m: 2,
+            road_features: features.iter().map(|s| s.to_string()).collect(),
+            past_scales: scales,
+            speed_scale: Scale { mean: 8.0, std: 2.0 },
+            kind: String::new(),
+            training: String::new(),
+            flops_per_window: None,
+            stops: None,
+        }
+    }
+
+    fn inputs(road: Vec<Vec<f64>>) -> RouteInputs {
+        let n = road[0].len();
+        RouteInputs { v_mps: vec![5.0; n], a_mps2: vec![0.0; n], road }
+    }
+
+    #[test]
+    fn a_limit_above_the_training_marks_its_reach_and_names_the_feature() {
+        let c = contract(&["curvature", "speed_limit_kph"]);
+        let mut limit = vec![30.0; 100];
+        limit[50] = 60.0; // (60 − 30) / 5 = 6 s.d.
+        let curvature = vec![99.0; 100]; // far out, but not a speed-scale feature
+        let b = beyond_training(&inputs(vec![curvature, limit]), &c, 4.0);
+        let marked: Vec<usize> = (0..100).filter(|&m| b.metres[m]).collect();
+        // Metre 50 reaches predictions 50 − s_F … 50 + s_P + 2 × stride.
+        assert_eq!(marked, (40..=59).collect::<Vec<_>>());
+        assert_eq!(b.worst, Some(("speed_limit_kph".into(), 60.0, 30.0, 5.0)));
+        assert!((b.share() - 0.20).abs() < 1e-12);
+        // At 7 s.d. nothing is beyond; low values never are.
+        assert!(beyond_training(&inputs(vec![vec![0.0; 100], vec![0.0; 100]]), &c, 4.0).metres.iter().all(|&m| !m));
+        assert_eq!(beyond_training(&inputs(vec![vec![0.0; 100], b_limit(60.0)]), &c, 7.0).share(), 0.0);
+    }
+
+    fn b_limit(x: f64) -> Vec<f64> {
+        vec![x; 100]
+    }
+
+    #[test]
+    fn the_pid_profile_is_crossfaded_in_over_the_ramp() {
+        let n = 400;
+        let mut marked = vec![false; n];
+        marked[200..250].iter_mut().for_each(|m| *m = true);
+        let mut v = vec![10.0; n];
+        fall_back(&mut v, &vec![20.0; n], &marked);
+        assert_eq!(v[100], 10.0, "beyond the ramp the model's profile stays");
+        assert_eq!(v[220], 20.0, "on a marked metre the PID's");
+        assert!(v[175] > 10.0 && v[175] < 20.0 && v[190] > v[175], "rising across the ramp: {} {}", v[175], v[190]);
+        assert!(v[260] > v[280] && v[280] > 10.0 && v[310] == 10.0);
+        // Nothing marked: nothing changes.
+        let mut u = vec![10.0; n];
+        fall_back(&mut u, &vec![20.0; n], &vec![false; n]);
+        assert!(u.iter().all(|&x| x == 10.0));
+    }
+}
