@@ -23,6 +23,13 @@ mkdir -p "$out"
   echo "covers it, so grades are 0), ingested with \`pipelines/driver_data_kotka.yaml\`, every trip scored"
   echo "with the shipped models (trained on Helsinki only). Reported even where it misses."
   echo
+  echo "Kotka's limits are 35–105 km/h (94 % of its driven distance has no maxspeed tag: the personas drive"
+  echo "Valhalla's class default there, the limit the features carry, \`scripts/make_drivers.py\`); the"
+  echo "Helsinki training trips saw 10–40 km/h. Where a route's speed inputs are more than 4 training s.d."
+  echo "above the model's training mean, the driver stage drives the PID profile × the driver's learned"
+  echo "cruise ratio (\`beyond_training: pid\`, docs/driver-models.md); \`generic\` is scaled by the"
+  echo "generic model's ratio (all drivers'), \`pid\` is the PID profile as it is."
+  echo
   sed -n '/^| driver | profile |/,/^$/p' "$out/eval.md"
   sed -n '/^Drivers by true Wh\/km/,/^$/p' "$out/eval.md"
 } | python3 scripts/report_section.py "$report"

@@ -115,7 +115,7 @@ enum Command {
     Train(train_cmd::TrainArgs),
     /// Evaluate driver models on their drivers' held-out test trips.
     Evaluate(train_cmd::EvaluateArgs),
-    /// Learn drivers' stop behaviour at signals from their training trips into a model.
+    /// Learn drivers' stop behaviour at signals and cruise ratio from their training trips into a model.
     Stops(train_cmd::StopsArgs),
     /// Fit a vehicle's free parameters to measured energy (least squares over
     /// the VT-CPEM stage) and write the fitted vehicle file.
@@ -467,6 +467,12 @@ fn model_cmd(files: &[PathBuf]) -> ExitCode {
                         b.dwell_s
                     ),
                     None => println!("  stops: none learned (`stops: drawn` refuses it; `bev-batch stops` learns them)"),
+                }
+                match c.cruise_ratio {
+                    Some(r) => println!("  cruise ratio: {r:.3} × the reference speed (beyond the training data: the PID profile × it)"),
+                    None => println!(
+                        "  cruise ratio: none learned (beyond the training data: the PID profile as it is; `bev-batch stops` learns it)"
+                    ),
                 }
                 if !c.training.is_empty() {
                     println!("  training: {}", c.training);

@@ -133,8 +133,9 @@ pub struct StopsArgs {
     drivers: Vec<String>,
 }
 
-/// Learn the drivers' behaviour at signals from their training trips and
-/// store it in the model (what `train` does for the models it writes).
+/// Learn the drivers' behaviour at signals and their cruise ratio from their
+/// training trips and store both in the model (what `train` does for the
+/// models it writes).
 pub fn stops_cmd(a: StopsArgs) -> ExitCode {
     exit(stops(a))
 }
@@ -153,14 +154,19 @@ fn stops(a: StopsArgs) -> Result<ExitCode, Failure> {
         .ok_or_else(|| Failure(format!("the {} training trips pass no traffic signal", train.len())))?;
     let json = serde_json::to_string(&b).unwrap_or_default();
     bev_batch::training::export::set_metadata(&a.model, "bev_batch.stops", &json)?;
+    let ratio = dataset::learn_cruise_ratio(&train)?;
+    if let Some(r) = ratio {
+        bev_batch::training::export::set_metadata(&a.model, "bev_batch.cruise_ratio", &format!("{r:.4}"))?;
+    }
     println!(
-        "{}: stops at {:.0} % of {} signals, brakes {:.2} m/s², pulls away {:.2} m/s², stands {:.1} s (from {} training trips)",
+        "{}: stops at {:.0} % of {} signals, brakes {:.2} m/s², pulls away {:.2} m/s², stands {:.1} s; cruises at {} (from {} training trips)",
         a.model.display(),
         b.stop_share * 100.0,
         b.signals,
         b.decel_mps2,
         b.accel_mps2,
         b.dwell_s,
+        ratio.map_or("no learned ratio".to_string(), |r| format!("{r:.3} × the reference speed")),
         train.len()
     );
     Ok(ExitCode::SUCCESS)

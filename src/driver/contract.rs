@@ -102,6 +102,10 @@ pub struct Contract {
     /// `bev_batch.stops`: the driver's behaviour at signals, learned from
     /// their trips (what the driver stage's `stops: drawn` draws from).
     pub stops: Option<crate::driver::stops::StopBehaviour>,
+    /// `bev_batch.cruise_ratio`: the driver's speed over the reference speed
+    /// while cruising, learned from their trips (`driver::domain`); what the
+    /// driver stage scales the PID profile by beyond the model's training.
+    pub cruise_ratio: Option<f64>,
 }
 
 impl Contract {
@@ -227,6 +231,14 @@ impl Contract {
                 None
             }
         };
+        let cruise_ratio = match meta.get("bev_batch.cruise_ratio").map(|s| (s, s.trim().parse::<f64>())) {
+            None => None,
+            Some((_, Ok(r))) if r > 0.3 && r < 2.0 => Some(r),
+            Some((s, _)) => {
+                errs.push(format!("`bev_batch.cruise_ratio`: expected a ratio between 0.3 and 2, found `{s}`"));
+                None
+            }
+        };
         if !errs.is_empty() {
             return Err(errs);
         }
@@ -242,6 +254,7 @@ impl Contract {
             training: meta.get("bev_batch.training").cloned().unwrap_or_default(),
             flops_per_window,
             stops,
+            cruise_ratio,
         })
     }
 }
@@ -288,6 +301,19 @@ mod tests {
         m.insert("bev_batch.stops".into(), "{\"share\": 1}".into());
         let e = Contract::from_metadata(&m).unwrap_err().join("\n");
         assert!(e.contains("`bev_batch.stops`: expected JSON"), "{e}");
+    }
+
+    #[test]
+    fn reads_the_cruise_ratio_and_refuses_one_out_of_range() {
+        let mut m = meta();
+        assert_eq!(Contract::from_metadata(&m).unwrap().cruise_ratio, None);
+        m.insert("bev_batch.cruise_ratio".into(), "1.12".into());
+        assert_eq!(Contract::from_metadata(&m).unwrap().cruise_ratio, Some(1.12));
+        for bad in ["7", "fast"] {
+            m.insert("bev_batch.cruise_ratio".into(), bad.into());
+            let e = Contract::from_metadata(&m).unwrap_err().join("\n");
+            assert!(e.contains("`bev_batch.cruise_ratio`: expected a ratio between 0.3 and 2"), "{e}");
+        }
     }
 
     #[test]

@@ -5,15 +5,21 @@
 //! central Helsinki, speed limits 10–40 km/h; on a 105 km/h motorway their
 //! standardized `speed_limit_kph` input is 15 s.d. above the training mean,
 //! the LSTM's gates saturate and the profile is noise (on the Kotka extract:
-//! 14 km/h speed MAE where the PID has 7). The stage therefore marks every
+//! speed MAE 11–16 km/h where the PID has 4–10). The stage therefore marks every
 //! metre whose prediction depends on such an input, and by default drives
-//! those metres with the PID profile instead, crossfaded in and out.
+//! those metres with the (scaled) PID profile instead, crossfaded in and out.
 //!
 //! Only the inputs that set the profile's speed scale are checked
 //! ([`SPEED_SCALE_FEATURES`]), and only upwards: a low limit or a standstill
 //! is in every training set, and the heavy-tailed features (curvature,
 //! heading change, grade) have metres beyond 4 s.d. in the training data
 //! itself, so a threshold in s.d. would flag what the model did see.
+//!
+//! The PID profile alone would drive every driver alike there. What does
+//! carry over from one road to a faster one is how far above or below the
+//! reference speed a driver cruises ([`learn_cruise_ratio`], stored in the
+//! model as `bev_batch.cruise_ratio`): beyond the training data the stage
+//! drives the PID profile scaled by it.
 
 use super::contract::Contract;
 use super::windows::RouteInputs;
@@ -83,9 +89,50 @@ fn dilate(b: &[bool], back: usize, ahead: usize) -> Vec<bool> {
     out
 }
 
-/// Replace `v` by `v_pid` on the marked metres, with a linear crossfade over
-/// [`RAMP_M`] metres on either side of each marked stretch.
-pub fn fall_back(v: &mut [f64], v_pid: &[f64], marked: &[bool]) {
+/// Metres kept clear of any curve or stop point (limit type 2 or 3) for a
+/// metre to count as cruising: before it (pulling away) and after it (braking).
+const CRUISE_CLEAR_BEHIND_M: usize = 100;
+const CRUISE_CLEAR_AHEAD_M: usize = 150;
+
+/// A driver's cruise ratio from their recorded trips, each (recorded speed
+/// m/s, reference speed `v_ref_mps` m/s, `limit_type`) per metre: the median
+/// of speed / reference over the metres of limit type 1 (the speed limit
+/// rules) with no other limit type within 100 m behind or 150 m ahead and a
+/// reference above 3 m/s. `None` when no metre cruises.
+pub fn learn_cruise_ratio(trips: &[(&[f64], &[f64], &[i64])]) -> Option<f64> {
+    let mut ratios = Vec::new();
+    for &(v, v_ref, limit) in trips {
+        let n = v.len().min(v_ref.len()).min(limit.len());
+        // Distance since the last, and to the next, metre that is not type 1.
+        let mut since = vec![usize::MAX; n];
+        let mut last = None;
+        for m in 0..n {
+            if limit[m] != 1 {
+                last = Some(m);
+            }
+            since[m] = last.map_or(usize::MAX, |l| m - l);
+        }
+        let mut next = None;
+        for m in (0..n).rev() {
+            if limit[m] != 1 {
+                next = Some(m);
+            }
+            let until = next.map_or(usize::MAX, |x| x - m);
+            if since[m] > CRUISE_CLEAR_BEHIND_M && until > CRUISE_CLEAR_AHEAD_M && v_ref[m] > 3.0 && v[m].is_finite() {
+                ratios.push(v[m] / v_ref[m]);
+            }
+        }
+    }
+    if ratios.is_empty() {
+        return None;
+    }
+    ratios.sort_by(f64::total_cmp);
+    Some(ratios[ratios.len() / 2])
+}
+
+/// Replace `v` by `ratio` × `v_pid` on the marked metres, with a linear
+/// crossfade over [`RAMP_M`] metres on either side of each marked stretch.
+pub fn fall_back(v: &mut [f64], v_pid: &[f64], marked: &[bool], ratio: f64) {
     let n = v.len().min(v_pid.len()).min(marked.len());
     // Distance to the nearest marked metre, capped beyond the ramp.
     let far = RAMP_M + 1;
@@ -111,7 +158,7 @@ pub fn fall_back(v: &mut [f64], v_pid: &[f64], marked: &[bool]) {
     for m in 0..n {
         let w = 1.0 - (d[m] as f64 / far as f64);
         if w > 0.0 {
-            v[m] = (1.0 - w) * v[m] + w * v_pid[m];
+            v[m] = (1.0 - w) * v[m] + w * ratio * v_pid[m];
         }
     }
 }
@@ -136,6 +183,7 @@ mod tests {
             training: String::new(),
             flops_per_window: None,
             stops: None,
+            cruise_ratio: None,
         }
     }
 
@@ -166,19 +214,35 @@ mod tests {
     }
 
     #[test]
+    fn the_cruise_ratio_is_the_median_over_metres_clear_of_curves_and_stops() {
+        let n = 1000;
+        // A stop point at metre 500: braking before it, pulling away after it.
+        let limit: Vec<i64> = (0..n).map(|m| if m == 500 { 3 } else { 1 }).collect();
+        let v_ref = vec![10.0; n];
+        let v: Vec<f64> = (0..n).map(|m| if (350..=600).contains(&m) { 2.0 } else { 11.5 }).collect();
+        let r = learn_cruise_ratio(&[(&v, &v_ref, &limit)]).unwrap();
+        assert!((r - 1.15).abs() < 1e-12, "the slow metres around the stop are not cruising: {r}");
+        // Only curves and stops: nothing cruises.
+        assert_eq!(learn_cruise_ratio(&[(&v, &v_ref, &vec![2; n])]), None);
+    }
+
+    #[test]
     fn the_pid_profile_is_crossfaded_in_over_the_ramp() {
         let n = 400;
         let mut marked = vec![false; n];
         marked[200..250].iter_mut().for_each(|m| *m = true);
         let mut v = vec![10.0; n];
-        fall_back(&mut v, &vec![20.0; n], &marked);
+        fall_back(&mut v, &vec![20.0; n], &marked, 1.0);
         assert_eq!(v[100], 10.0, "beyond the ramp the model's profile stays");
         assert_eq!(v[220], 20.0, "on a marked metre the PID's");
         assert!(v[175] > 10.0 && v[175] < 20.0 && v[190] > v[175], "rising across the ramp: {} {}", v[175], v[190]);
         assert!(v[260] > v[280] && v[280] > 10.0 && v[310] == 10.0);
         // Nothing marked: nothing changes.
         let mut u = vec![10.0; n];
-        fall_back(&mut u, &vec![20.0; n], &vec![false; n]);
+        fall_back(&mut u, &vec![20.0; n], &vec![false; n], 1.0);
+        let mut w = vec![10.0; n];
+        fall_back(&mut w, &vec![20.0; n], &marked, 1.1);
+        assert!((w[220] - 22.0).abs() < 1e-12, "scaled by the driver's cruise ratio: {}", w[220]);
         assert!(u.iter().all(|&x| x == 10.0));
     }
 }

@@ -123,6 +123,7 @@ mod tests {
             training: String::new(),
             flops_per_window: None,
             stops: None,
+            cruise_ratio: None,
         }
     }
 

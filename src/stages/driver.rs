@@ -85,8 +85,9 @@ pub struct DriverParams {
     pub reference_driver: Option<String>,
     /// Where a route's speed limits (or edge, reference, tracked speeds)
     /// are more than `domain_z` s.d. above the model's training mean: `pid`
-    /// (that stretch is driven by the PID profile, crossfaded in and out
-    /// over 50 m) or `model` (the model's prediction, extrapolated). Either
+    /// (that stretch is driven by the PID profile scaled by the driver's
+    /// `bev_batch.cruise_ratio`, crossfaded in and out over 50 m) or `model`
+    /// (the model's prediction, extrapolated). Either
     /// way the metres are marked in `predicted.beyond_training` and their
     /// share is the aggregates' `driver_beyond_training_share`.
     pub beyond_training: BeyondTraining,
@@ -438,6 +439,7 @@ fn predict(p: &DriverParams, model: &DriverModel, routes: &[&ItemData]) -> (Vec<
     // should say it once per chunk, with the worst case.
     let (mut routes_beyond, mut metres_beyond, mut metres) = (0usize, 0usize, 0usize);
     let mut worst: Option<(String, f64, f64, f64)> = None;
+    let ratio = model.contract.cruise_ratio.unwrap_or(1.0);
     for (pred, inp) in preds.iter_mut().zip(&inputs) {
         let (Ok(pred), Ok(inp)) = (pred, inp) else { continue };
         let b = domain::beyond_training(inp, &model.contract, p.domain_z);
@@ -449,7 +451,7 @@ fn predict(p: &DriverParams, model: &DriverModel, routes: &[&ItemData]) -> (Vec<
                 worst = Some(w.clone());
             }
             if p.beyond_training == BeyondTraining::Pid {
-                domain::fall_back(&mut pred.v_pred_mps, &inp.v_mps, &b.metres);
+                domain::fall_back(&mut pred.v_pred_mps, &inp.v_mps, &b.metres, ratio);
             }
         }
         pred.beyond_training = b.metres;
@@ -460,9 +462,10 @@ fn predict(p: &DriverParams, model: &DriverModel, routes: &[&ItemData]) -> (Vec<
             model.contract.driver_id,
             routes.len(),
             100.0 * metres_beyond as f64 / metres.max(1) as f64,
-            match p.beyond_training {
-                BeyondTraining::Pid => "the PID profile drives those stretches (beyond_training: pid)",
-                BeyondTraining::Model => "the model's extrapolation is kept (beyond_training: model)",
+            match (p.beyond_training, model.contract.cruise_ratio) {
+                (BeyondTraining::Pid, Some(r)) => format!("the PID profile × the driver's cruise ratio {r:.3} drives those stretches (beyond_training: pid)"),
+                (BeyondTraining::Pid, None) => "the PID profile drives those stretches (beyond_training: pid; the model has no bev_batch.cruise_ratio)".to_string(),
+                (BeyondTraining::Model, _) => "the model's extrapolation is kept (beyond_training: model)".to_string(),
             }
         );
     }

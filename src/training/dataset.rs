@@ -219,6 +219,7 @@ pub fn fit_contract(driver_id: &str, road: &[String], train: &[Prepared]) -> Con
         training: String::new(),
         flops_per_window: None,
         stops: None,
+        cruise_ratio: None,
     }
 }
 
@@ -246,6 +247,7 @@ pub fn contract_metadata(c: &Contract) -> std::collections::BTreeMap<String, Str
     ]
     .into_iter()
     .chain(c.stops.as_ref().map(|b| ("stops", serde_json::to_string(b).unwrap_or_default())))
+    .chain(c.cruise_ratio.map(|r| ("cruise_ratio", format!("{r:.4}"))))
     .map(|(k, v)| (format!("bev_batch.{k}"), v))
     .collect()
 }
@@ -276,6 +278,18 @@ pub fn learn_stops(trips: &[&Trip], v_floor_mps: f64) -> Result<Option<crate::dr
     let rec: Vec<crate::driver::stops::Recorded> =
         learned.iter().map(|(v, s, t)| crate::driver::stops::Recorded { v_mps: v, traffic_signal: s, time_s: t }).collect();
     Ok(crate::driver::stops::learn(&rec))
+}
+
+/// The cruise ratio of the drivers of `trips` (`driver::domain::learn_cruise_ratio`);
+/// `None` when they never cruise.
+pub fn learn_cruise_ratio(trips: &[&Trip]) -> Result<Option<f64>, DataError> {
+    let mut cols = Vec::new();
+    for t in trips {
+        let bad = |e: crate::frames::FrameError| DataError::File { file: format!("trip {}", t.trip), message: e.to_string() };
+        cols.push((t.v_true_mps.clone(), t.item.f64s(GRID, "v_ref_mps").map_err(bad)?, t.item.i64s(GRID, "limit_type").map_err(bad)?));
+    }
+    let rec: Vec<(&[f64], &[f64], &[i64])> = cols.iter().map(|(v, r, l)| (v.as_slice(), r.as_slice(), l.as_slice())).collect();
+    Ok(crate::driver::domain::learn_cruise_ratio(&rec))
 }
 
 /// A window: trip index and start metre.

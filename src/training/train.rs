@@ -275,6 +275,9 @@ pub fn train(o: &TrainOptions) -> Result<TrainSummary, TrainError> {
     // The drivers' behaviour at signals, from the same training trips (what
     // the driver stage's `stops: drawn` draws from).
     contract.stops = dataset::learn_stops(&train_trips, crate::stages::driver::DriverParams::default().v_floor_mps)?;
+    // And their speed over the reference while cruising (what the driver
+    // stage scales the PID profile by beyond the model's training data).
+    contract.cruise_ratio = dataset::learn_cruise_ratio(&train_trips)?;
     let train_w = dataset::windows(&train_p, &contract);
     let mut val_w = dataset::windows(&val_p, &contract);
     let mut rng = SplitMix64::new(o.seed ^ 0x5EED);

@@ -270,10 +270,12 @@ fn drawn_stops_stop_at_signals_stand_there_and_are_refused_without_a_learned_beh
     assert!(stops >= 1, "the calm driver stops at some of the demo route's signals");
     assert!(col(&plain_pred, "standing_s").iter().all(|&w| w == 0.0));
     let v = col(&drawn_pred, "v_pred_mps");
+    let dwell = DriverModel::load(&Path::new(&root).join("models/sumo_calm.onnx"), 1).unwrap().contract.stops.unwrap().dwell_s;
+    assert!(dwell > 10.0 && dwell < 40.0, "the calm persona's learned standing time: {dwell}");
     for (m, w) in standing.iter().enumerate() {
         if *w > 0.0 {
             assert_eq!(v[m], 0.0, "a drawn stop is a standstill at metre {m}");
-            assert!((w - 24.3).abs() < 0.1, "the calm driver's learned standing time: {w}");
+            assert!((w - dwell).abs() < 1e-9, "the calm driver's learned standing time: {w}");
         }
     }
     let (t_plain, t_drawn) = (col(&plain_pred, "time_s"), col(&drawn_pred, "time_s"));
@@ -322,13 +324,17 @@ fn a_route_beyond_the_models_training_is_marked_and_driven_by_the_pid_there() {
     assert_eq!(marks(&kept), m);
     // `model` keeps the extrapolation: the profile is the in-domain run's.
     assert_eq!(col(&kept, "v_pred_mps"), col(&inside, "v_pred_mps"));
-    // `pid` drives the marked metres with the PID's speed, and blends only near them.
+    // `pid` drives the marked metres with the PID's speed × the driver's
+    // cruise ratio, and blends only near them.
+    let ratio = DriverModel::load(&Path::new(&root).join("models/sumo_calm.onnx"), 1).unwrap().contract.cruise_ratio.unwrap();
+    assert!(ratio > 0.8 && ratio < 1.0, "the calm persona cruises below the limit: {ratio}");
     let (v, v_pid, v_model) = (col(&guarded, "v_pred_mps"), col(&guarded, "v_pid_mps"), col(&inside, "v_pred_mps"));
+    let v_pid: Vec<f64> = v_pid.iter().map(|x| x * ratio).collect();
     let mut replaced = 0;
     for k in 0..v.len() {
         let near = (k.saturating_sub(60)..(k + 60).min(v.len())).any(|j| m[j]);
         if m[k] {
-            assert_eq!(v[k], v_pid[k], "metre {k} is beyond: the PID's speed");
+            assert!((v[k] - v_pid[k]).abs() < 1e-12, "metre {k} is beyond: the PID's speed × the cruise ratio");
             replaced += (v_model[k] != v_pid[k]) as usize;
         } else if !near {
             assert_eq!(v[k], v_model[k], "metre {k} is far from the marked stretches: the model's");
