@@ -121,7 +121,9 @@ def main():
         sys.exit(f"make_drivers: {a.pbf} not found (run `just setup`)")
     if not os.path.exists(p("helsinki.osm")):
         sh(["osmium", "cat", a.pbf, "-o", p("helsinki.osm"), "--overwrite"], p("osmium.log"), env)
-    if not os.path.exists(p("helsinki.net.xml")):
+    # A network converted before the typemap carried Valhalla's defaults has
+    # no typemap.typ.xml beside it: convert again.
+    if not os.path.exists(p("helsinki.net.xml")) or not os.path.exists(p("typemap.typ.xml")):
         typemap_with_valhalla_defaults(os.path.join(home, "data/typemap/osmNetconvert.typ.xml"), p("typemap.typ.xml"))
         sh([bin_("netconvert"), "--osm-files", p("helsinki.osm"),
             "--type-files", p("typemap.typ.xml"),
