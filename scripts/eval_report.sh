@@ -24,3 +24,34 @@ python3 scripts/report_section.py --head "$report" <out/driver_eval_test.md
   echo
   cat out/driver_eval_whole.md
 } | python3 scripts/report_section.py "$report"
+# The smoothing constant: the same whole-trip evaluation at three cutoffs
+# (the driver stage's `cutoff_per_m` edited in a copy of the pipeline).
+sweep=out/cutoff_sweep
+mkdir -p "$sweep"
+for c in 0.05 0.1 0.2; do
+  sed "s/^    cutoff_per_m: .*/    cutoff_per_m: $c/" pipelines/drivers_helsinki.yaml >pipelines/.cutoff_$c.yaml
+  "$bin" evaluate pipelines/.cutoff_$c.yaml --data data/drivers/dataset --generic models/generic.onnx \
+    --whole-trips --out "$sweep/c$c.md" >/dev/null
+  rm pipelines/.cutoff_$c.yaml
+done
+python3 - "$sweep" <<'PY' | python3 scripts/report_section.py "$report"
+import sys
+cut = ["0.05", "0.1", "0.2"]
+rows = {}
+for c in cut:
+    for line in open(f"{sys.argv[1]}/c{c}.md"):
+        f = [x.strip() for x in line.split("|")]
+        if len(f) == 13 and f[2] in ("personalized", "crossfade", "stops"):
+            rows.setdefault((f[1], f[2]), {})[c] = (float(f[6]), f[7], f[11])
+print("## Smoothing constant: `cutoff_per_m` on whole test trips\n")
+print("Made by `scripts/eval_report.sh`: the whole-trip evaluation above with the driver stage's")
+print("`cutoff_per_m` at 0.05, 0.1 (the pipeline's) and 0.2. Wh/km (against the true trace; `stops` against")
+print("`recorded_time`), its change from 0.05 to 0.1, and the 95th percentile of |jerk| against the true trace's.\n")
+print("| driver | profile | Wh/km @ 0.05 | @ 0.1 | @ 0.2 | 0.05 → 0.1 | p95 \\|jerk\\| @ 0.05 | @ 0.1 | @ 0.2 |")
+print("|---|---|---|---|---|---|---|---|---|")
+for (d, p), r in rows.items():
+    swing = 100 * (r["0.1"][0] / r["0.05"][0] - 1)
+    wh = " | ".join(f"{r[c][0]:.1f} ({r[c][1]})" for c in cut)
+    jerk = " | ".join(r[c][2] for c in cut)
+    print(f"| {d} | {p} | {wh} | {swing:+.1f} % | {jerk} |")
+PY
