@@ -447,7 +447,9 @@ fn predict(p: &DriverParams, model: &DriverModel, routes: &[&ItemData]) -> (Vec<
             routes_beyond += 1;
             metres += inp.len();
             metres_beyond += b.metres.iter().filter(|&&m| m).count();
-            if worst.as_ref().is_none_or(|x| w.1 > x.1) {
+            // Worst by training s.d. (the features have different units).
+            let z = |x: &(String, f64, f64, f64)| (x.1 - x.2) / x.3;
+            if worst.as_ref().is_none_or(|x| z(w) > z(x)) {
                 worst = Some(w.clone());
             }
             if p.beyond_training == BeyondTraining::Pid {
