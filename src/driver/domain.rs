@@ -37,9 +37,25 @@ pub struct Beyond {
     /// Per metre: its prediction depends on an input more than `z` s.d.
     /// above the model's training mean (the window reach included).
     pub metres: Vec<bool>,
-    /// The first such feature, its largest value on the route and the
-    /// model's training mean and s.d. of it (for the warning).
-    pub worst: Option<(String, f64, f64, f64)>,
+    /// The feature furthest beyond the training, for the warning.
+    pub worst: Option<Excess>,
+}
+
+/// A feature's largest value on a route against the model's training mean
+/// and s.d. of it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Excess {
+    pub feature: String,
+    pub max: f64,
+    pub mean: f64,
+    pub sd: f64,
+}
+
+impl Excess {
+    /// Training s.d. above the training mean (features differ in units).
+    pub fn sd_above(&self) -> f64 {
+        (self.max - self.mean) / self.sd
+    }
 }
 
 impl Beyond {
@@ -60,16 +76,17 @@ impl Beyond {
 pub fn beyond_training(inp: &RouteInputs, c: &Contract, z: f64) -> Beyond {
     let n = inp.len();
     let mut out = vec![false; n];
-    let mut worst = None;
+    let mut worst: Option<Excess> = None;
     for (j, name) in c.road_features.iter().enumerate() {
         let Some(scale) = c.road_scales()[j].filter(|_| SPEED_SCALE_FEATURES.contains(&name.as_str())) else { continue };
         let limit = scale.mean + z * scale.std;
         let col = &inp.road[j];
         if col.iter().any(|&x| x > limit) {
             out.iter_mut().zip(col).for_each(|(o, &x)| *o |= x > limit);
-            if worst.is_none() {
-                let max = col.iter().copied().fold(f64::MIN, f64::max);
-                worst = Some((name.clone(), max, scale.mean, scale.std));
+            let max = col.iter().copied().fold(f64::MIN, f64::max);
+            let e = Excess { feature: name.clone(), max, mean: scale.mean, sd: scale.std };
+            if worst.as_ref().is_none_or(|w| e.sd_above() > w.sd_above()) {
+                worst = Some(e);
             }
         }
     }
@@ -202,15 +219,11 @@ mod tests {
         let marked: Vec<usize> = (0..100).filter(|&m| b.metres[m]).collect();
         // Metre 50 reaches predictions 50 − s_F … 50 + s_P + 2 × stride.
         assert_eq!(marked, (40..=59).collect::<Vec<_>>());
-        assert_eq!(b.worst, Some(("speed_limit_kph".into(), 60.0, 30.0, 5.0)));
+        assert_eq!(b.worst, Some(Excess { feature: "speed_limit_kph".into(), max: 60.0, mean: 30.0, sd: 5.0 }));
         assert!((b.share() - 0.20).abs() < 1e-12);
         // At 7 s.d. nothing is beyond; low values never are.
         assert!(beyond_training(&inputs(vec![vec![0.0; 100], vec![0.0; 100]]), &c, 4.0).metres.iter().all(|&m| !m));
-        assert_eq!(beyond_training(&inputs(vec![vec![0.0; 100], b_limit(60.0)]), &c, 7.0).share(), 0.0);
-    }
-
-    fn b_limit(x: f64) -> Vec<f64> {
-        vec![x; 100]
+        assert_eq!(beyond_training(&inputs(vec![vec![0.0; 100], vec![60.0; 100]]), &c, 7.0).share(), 0.0);
     }
 
     #[test]

@@ -438,7 +438,7 @@ fn predict(p: &DriverParams, model: &DriverModel, routes: &[&ItemData]) -> (Vec<
     // One warning per call, not per route: a study of 10 000 motorway routes
     // should say it once per chunk, with the worst case.
     let (mut routes_beyond, mut metres_beyond, mut metres) = (0usize, 0usize, 0usize);
-    let mut worst: Option<(String, f64, f64, f64)> = None;
+    let mut worst: Option<domain::Excess> = None;
     let ratio = model.contract.cruise_ratio.unwrap_or(1.0);
     for (pred, inp) in preds.iter_mut().zip(&inputs) {
         let (Ok(pred), Ok(inp)) = (pred, inp) else { continue };
@@ -447,9 +447,7 @@ fn predict(p: &DriverParams, model: &DriverModel, routes: &[&ItemData]) -> (Vec<
             routes_beyond += 1;
             metres += inp.len();
             metres_beyond += b.metres.iter().filter(|&&m| m).count();
-            // Worst by training s.d. (the features have different units).
-            let z = |x: &(String, f64, f64, f64)| (x.1 - x.2) / x.3;
-            if worst.as_ref().is_none_or(|x| z(w) > z(x)) {
+            if worst.as_ref().is_none_or(|x| w.sd_above() > x.sd_above()) {
                 worst = Some(w.clone());
             }
             if p.beyond_training == BeyondTraining::Pid {
@@ -458,7 +456,7 @@ fn predict(p: &DriverParams, model: &DriverModel, routes: &[&ItemData]) -> (Vec<
         }
         pred.beyond_training = b.metres;
     }
-    if let Some((feature, max, mean, sd)) = worst {
+    if let Some(domain::Excess { feature, max, mean, sd }) = worst {
         tracing::warn!(
             "driver `{}`: {routes_beyond} of {} routes leave the model's training data ({:.0} % of their metres; {feature} up to {max:.1}, trained on {mean:.1} ± {sd:.1}); {}",
             model.contract.driver_id,
