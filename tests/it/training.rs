@@ -251,6 +251,10 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
     let (ok, so, se) = run(&["model", out.to_str().unwrap()]);
     assert!(ok, "bev-batch model refused the trained model:\n{so}\n{se}");
     let meta = export::metadata(&out).unwrap();
+    // The drivers' cruise ratio, learned from the same training trips.
+    let ratio: f64 = meta.get("bev_batch.cruise_ratio").expect("train writes bev_batch.cruise_ratio").parse().unwrap();
+    assert!(ratio > 0.7 && ratio < 1.3, "calm and aggressive together cruise near the limit: {ratio}");
+    assert!(so.contains(&format!("cruise ratio: {ratio:.3}")), "{so}");
     let summary: serde_json::Value = serde_json::from_str(&meta["bev_batch.training"]).unwrap();
     assert_eq!(summary["epochs_run"], 2);
     let drivers = summary["drivers"].as_array().unwrap();
