@@ -146,9 +146,38 @@ pub enum Seams {
     /// normalised: every seam becomes a linear crossfade of two windows
     /// over `stride` metres, so the speed no longer jumps there.
     Crossfade,
+    /// Every prediction of every window (its whole s_F horizon), weighted by
+    /// a triangle rising over the first s_F / 2 metres and falling over the
+    /// second, and normalised: each metre is the weighted mean of the
+    /// s_F / stride windows that predict it. Two windows still disagree by
+    /// a few km/h; crossfading only two of them leaves that disagreement as
+    /// a wobble at the stride's period, which the low-pass then decides the
+    /// energy of. Averaging all of them removes it before the filter does
+    /// (docs/driver-models.md, "Seams").
+    Overlap,
 }
 
-/// One route's stitched profile, and for [`Seams::Crossfade`] the weighted
+impl Seams {
+    /// Half the triangle's base: the metres over which a window's weight
+    /// rises (and then falls); 0 for [`Seams::First`].
+    fn half_m(self, c: &super::contract::Contract) -> usize {
+        match self {
+            Seams::First => 0,
+            Seams::Crossfade => c.stride_m.max(1),
+            Seams::Overlap => (c.future_m / 2).max(1),
+        }
+    }
+
+    /// How many of each window's predictions go into the profile.
+    pub fn kept_m(self, c: &super::contract::Contract) -> usize {
+        match self {
+            Seams::First => c.stride_m,
+            _ => 2 * self.half_m(c),
+        }
+    }
+}
+
+/// One route's stitched profile, and for the weighted seams the weighted
 /// sums it is the ratio of.
 struct Stitched {
     v: Vec<f64>,
@@ -158,26 +187,24 @@ struct Stitched {
 
 impl Stitched {
     fn new(v_pid: &[f64], seams: Seams) -> Stitched {
-        let n = if seams == Seams::Crossfade { v_pid.len() } else { 0 };
+        let n = if seams == Seams::First { 0 } else { v_pid.len() };
         Stitched { v: v_pid.to_vec(), sum: vec![0.0; n], weight: vec![0.0; n] }
     }
 
     /// Put window `i`'s standardized predictions in.
     fn put(&mut self, c: &super::contract::Contract, i: usize, pred: &[f32], seams: Seams) {
-        match seams {
-            Seams::First => stitch(&mut self.v, c, i, pred),
-            Seams::Crossfade => {
-                let s = c.stride_m.max(1);
-                let keep = (2 * s).min(pred.len()).min(self.v.len() - 1 - i);
-                let sc = c.speed_scale;
-                for k in 0..keep {
-                    let w = (k + 1).min(2 * s - k) as f64 / s as f64;
-                    let m = i + 1 + k;
-                    self.sum[m] += w * (pred[k] as f64 * sc.std + sc.mean).max(0.0);
-                    self.weight[m] += w;
-                    self.v[m] = self.sum[m] / self.weight[m];
-                }
-            }
+        if seams == Seams::First {
+            return stitch(&mut self.v, c, i, pred);
+        }
+        let h = seams.half_m(c);
+        let keep = (2 * h).min(pred.len()).min(self.v.len() - 1 - i);
+        let sc = c.speed_scale;
+        for k in 0..keep {
+            let w = (k + 1).min(2 * h - k) as f64 / h as f64;
+            let m = i + 1 + k;
+            self.sum[m] += w * (pred[k] as f64 * sc.std + sc.mean).max(0.0);
+            self.weight[m] += w;
+            self.v[m] = self.sum[m] / self.weight[m];
         }
     }
 }
@@ -394,6 +421,40 @@ mod tests {
         let mut off = before.clone();
         keep_standstills(&stitched, &mut off, 0);
         assert_eq!(off, before);
+    }
+
+    /// Window w (starting at metre 4 + 2w) predicts the constant w: where the
+    /// windows overlap, each metre is the triangle-weighted mean of every
+    /// window that predicts it, and the weights are normalised.
+    #[test]
+    fn overlap_averages_every_window_that_predicts_a_metre() {
+        let c = crate::driver::contract::Contract::for_tests(4, 8, 2);
+        assert_eq!((Seams::First.kept_m(&c), Seams::Crossfade.kept_m(&c), Seams::Overlap.kept_m(&c)), (2, 4, 8));
+        let n = 40;
+        let mut st = Stitched::new(&vec![99.0; n], Seams::Overlap);
+        let starts: Vec<usize> = (4..n - 1).step_by(2).collect();
+        for (w, &i) in starts.iter().enumerate() {
+            st.put(&c, i, &[w as f32; 8], Seams::Overlap);
+        }
+        // Metre 20: windows at 12, 14, 16, 18 (w = 4…7) reach it at leads
+        // 8, 6, 4, 2 (k = 7, 5, 3, 1), weights min(k + 1, 8 − k) / 4.
+        let want = (1.0 * 4.0 + 3.0 * 5.0 + 4.0 * 6.0 + 2.0 * 7.0) / (1.0 + 3.0 + 4.0 + 2.0);
+        assert!((st.v[20] - want).abs() < 1e-12, "{} against {want}", st.v[20]);
+        // Constant predictions give that constant wherever windows reach.
+        let mut flat = Stitched::new(&vec![99.0; n], Seams::Overlap);
+        for &i in &starts {
+            flat.put(&c, i, &[3.0; 8], Seams::Overlap);
+        }
+        assert_eq!(&flat.v[..5], &[99.0; 5], "the past before the first window stays the PID's");
+        assert!(flat.v[5..].iter().all(|&v| (v - 3.0).abs() < 1e-12));
+        // Crossfade reaches only two windows: at metre 20, those at 16 and 18.
+        let mut xf = Stitched::new(&vec![99.0; n], Seams::Crossfade);
+        for (w, &i) in starts.iter().enumerate() {
+            xf.put(&c, i, &[w as f32; 8], Seams::Crossfade);
+        }
+        // k = 3 (weight min(4, 1) / 2) and k = 1 (weight min(2, 3) / 2).
+        let want = (0.5 * 6.0 + 1.0 * 7.0) / 1.5;
+        assert!((xf.v[20] - want).abs() < 1e-12, "{} against {want}", xf.v[20]);
     }
 
     #[test]

@@ -108,6 +108,28 @@ pub struct Contract {
     pub cruise_ratio: Option<f64>,
 }
 
+#[cfg(test)]
+impl Contract {
+    /// A contract for unit tests: these window sizes, no road features, unit
+    /// scales; tests override the fields they need.
+    pub fn for_tests(past_m: usize, future_m: usize, stride_m: usize) -> Contract {
+        Contract {
+            driver_id: "t".into(),
+            past_m,
+            future_m,
+            stride_m,
+            road_features: Vec::new(),
+            past_scales: Vec::new(),
+            speed_scale: Scale { mean: 0.0, std: 1.0 },
+            kind: String::new(),
+            training: String::new(),
+            flops_per_window: None,
+            stops: None,
+            cruise_ratio: None,
+        }
+    }
+}
+
 impl Contract {
     pub fn n_road(&self) -> usize {
         self.road_features.len()

@@ -70,10 +70,10 @@ impl Beyond {
 /// Which metres of `inp` are beyond `c`'s training data at threshold `z` s.d.
 ///
 /// A window starting at metre i reads inputs i − s_P … i + s_F and keeps its
-/// predictions for i + 1 … i + stride (2 × stride with crossfaded seams): an
-/// input at metre k reaches the predictions of k − s_F … k + s_P + 2 × stride,
-/// and all of them are marked.
-pub fn beyond_training(inp: &RouteInputs, c: &Contract, z: f64) -> Beyond {
+/// predictions for i + 1 … i + `kept_m` (stride, 2 × stride or s_F by the
+/// seams, `Seams::kept_m`): an input at metre k reaches the predictions of
+/// k − s_F … k + s_P + `kept_m`, and all of them are marked.
+pub fn beyond_training(inp: &RouteInputs, c: &Contract, z: f64, kept_m: usize) -> Beyond {
     let n = inp.len();
     let mut out = vec![false; n];
     let mut worst: Option<Excess> = None;
@@ -90,7 +90,7 @@ pub fn beyond_training(inp: &RouteInputs, c: &Contract, z: f64) -> Beyond {
             }
         }
     }
-    Beyond { metres: dilate(&out, c.future_m, c.past_m + 2 * c.stride_m), worst }
+    Beyond { metres: dilate(&out, c.future_m, c.past_m + kept_m), worst }
 }
 
 /// `b` with every marked metre's mark spread `back` metres back and `ahead`
@@ -190,17 +190,10 @@ mod tests {
         scales.extend(features.iter().map(|f| if *f == "traffic_signal" { None } else { Some(Scale { mean: 30.0, std: 5.0 }) }));
         Contract {
             driver_id: "d".into(),
-            past_m: 5,
-            future_m: 10,
-            stride_m: 2,
             road_features: features.iter().map(|s| s.to_string()).collect(),
             past_scales: scales,
             speed_scale: Scale { mean: 8.0, std: 2.0 },
-            kind: String::new(),
-            training: String::new(),
-            flops_per_window: None,
-            stops: None,
-            cruise_ratio: None,
+            ..Contract::for_tests(5, 10, 2)
         }
     }
 
@@ -215,15 +208,15 @@ mod tests {
         let mut limit = vec![30.0; 100];
         limit[50] = 60.0; // (60 − 30) / 5 = 6 s.d.
         let curvature = vec![99.0; 100]; // far out, but not a speed-scale feature
-        let b = beyond_training(&inputs(vec![curvature, limit]), &c, 4.0);
+        let b = beyond_training(&inputs(vec![curvature, limit]), &c, 4.0, 2 * c.stride_m);
         let marked: Vec<usize> = (0..100).filter(|&m| b.metres[m]).collect();
         // Metre 50 reaches predictions 50 − s_F … 50 + s_P + 2 × stride.
         assert_eq!(marked, (40..=59).collect::<Vec<_>>());
         assert_eq!(b.worst, Some(Excess { feature: "speed_limit_kph".into(), max: 60.0, mean: 30.0, sd: 5.0 }));
         assert!((b.share() - 0.20).abs() < 1e-12);
         // At 7 s.d. nothing is beyond; low values never are.
-        assert!(beyond_training(&inputs(vec![vec![0.0; 100], vec![0.0; 100]]), &c, 4.0).metres.iter().all(|&m| !m));
-        assert_eq!(beyond_training(&inputs(vec![vec![0.0; 100], vec![60.0; 100]]), &c, 7.0).share(), 0.0);
+        assert!(beyond_training(&inputs(vec![vec![0.0; 100], vec![0.0; 100]]), &c, 4.0, 2 * c.stride_m).metres.iter().all(|&m| !m));
+        assert_eq!(beyond_training(&inputs(vec![vec![0.0; 100], vec![60.0; 100]]), &c, 7.0, 2 * c.stride_m).share(), 0.0);
     }
 
     #[test]

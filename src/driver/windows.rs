@@ -112,18 +112,10 @@ mod tests {
 
     fn contract() -> Contract {
         Contract {
-            driver_id: "t".into(),
-            past_m: 5,
-            future_m: 4,
-            stride_m: 2,
             road_features: vec!["grade".into()],
             past_scales: vec![Some(Scale { mean: 1.0, std: 2.0 }), Some(Scale { mean: 0.0, std: 1.0 }), None],
             speed_scale: Scale { mean: 1.0, std: 2.0 },
-            kind: String::new(),
-            training: String::new(),
-            flops_per_window: None,
-            stops: None,
-            cruise_ratio: None,
+            ..Contract::for_tests(5, 4, 2)
         }
     }
 

@@ -65,8 +65,9 @@ pub struct DriverParams {
     /// training) or `autoregressive` (the model's own prediction).
     pub rollout: Rollout,
     /// How consecutive windows join: `first` (each window's first `stride`
-    /// predictions, the paper's) or `crossfade` (a linear crossfade of two
-    /// windows over each seam).
+    /// predictions, the paper's), `crossfade` (a linear crossfade of two
+    /// windows over each seam) or `overlap` (each metre the triangle-weighted
+    /// mean of every window that predicts it).
     pub seams: Seams,
     /// At traffic signals: `model` (what the model predicts: it passes
     /// nearly all) or `drawn` (stop or pass per signal, drawn with the
@@ -442,7 +443,7 @@ fn predict(p: &DriverParams, model: &DriverModel, routes: &[&ItemData]) -> (Vec<
     let ratio = model.contract.cruise_ratio.unwrap_or(1.0);
     for (pred, inp) in preds.iter_mut().zip(&inputs) {
         let (Ok(pred), Ok(inp)) = (pred, inp) else { continue };
-        let b = domain::beyond_training(inp, &model.contract, p.domain_z);
+        let b = domain::beyond_training(inp, &model.contract, p.domain_z, p.seams.kept_m(&model.contract));
         if let Some(w) = &b.worst {
             routes_beyond += 1;
             metres += inp.len();

@@ -76,9 +76,12 @@ pub enum EvalError {
 /// every other profile, and in its own recorded time, standing at red
 /// lights included: `recorded_time`); the driver's model with the
 /// pipeline's driver-stage settings, then with `rollout: autoregressive`
-/// (past states from its own prediction) and with `seams: crossfade`
-/// (windows crossfaded at their seams); the generic model; the PID profile.
-pub const PROFILES: [&str; 8] = ["true", "recorded_time", "personalized", "autoregressive", "crossfade", "stops", "generic", "pid"];
+/// (past states from its own prediction), with `seams: crossfade` (windows
+/// crossfaded at their seams) and with `seams: overlap` (every window's
+/// whole horizon averaged); the latter with the driver's stops drawn
+/// (`stops`); the generic model; the PID profile.
+pub const PROFILES: [&str; 9] =
+    ["true", "recorded_time", "personalized", "autoregressive", "crossfade", "overlap", "stops", "generic", "pid"];
 
 /// Energy of a speed profile on a trip's grid, through the pipeline's
 /// `kinematics` and `energy` stages with `profile: predicted`.
@@ -225,6 +228,8 @@ pub fn evaluate(
         let (own_ar, _) = run_batched(&ar, model, &items);
         let xf = DriverParams { seams: crate::driver::batch::Seams::Crossfade, ..params.clone() };
         let (own_xf, _) = run_batched(&xf, model, &items);
+        let ov = DriverParams { seams: crate::driver::batch::Seams::Overlap, ..params.clone() };
+        let (own_ov, _) = run_batched(&ov, model, &items);
         let (gen, _) = run_batched(params, generic, &items);
         let from = model.contract.past_m;
         for (k, t) in test.iter().enumerate() {
@@ -236,9 +241,9 @@ pub fn evaluate(
                 it.f64s(PREDICTED, "speed_mps").map_err(|e| EvalError::Invalid(e.to_string()))
             };
             let recorded = recorded_time(t, params.v_floor_mps)?;
-            // The crossfaded profile with the driver's stops drawn per signal
-            // and their standing time in its time base.
-            let mut with_stops = pred(&own_xf[k])?;
+            // The overlap-averaged profile with the driver's stops drawn per
+            // signal and their standing time in its time base.
+            let mut with_stops = pred(&own_ov[k])?;
             let d = t.item.f64s(GRID, "distance_m").map_err(|e| EvalError::Invalid(e.to_string()))?;
             let stops_time = match &behaviour {
                 Some(b) => {
@@ -248,12 +253,13 @@ pub fn evaluate(
                 }
                 None => None,
             };
-            let series: [(&'static str, Vec<f64>, Option<Vec<f64>>); 8] = [
+            let series: [(&'static str, Vec<f64>, Option<Vec<f64>>); 9] = [
                 ("true", t.v_true_mps.clone(), None),
                 ("recorded_time", t.v_true_mps.clone(), Some(recorded)),
                 ("personalized", pred(&own[k])?, None),
                 ("autoregressive", pred(&own_ar[k])?, None),
                 ("crossfade", pred(&own_xf[k])?, None),
+                ("overlap", pred(&own_ov[k])?, None),
                 ("stops", with_stops, stops_time),
                 ("generic", pred(&gen[k])?, None),
                 ("pid", pid, None),
@@ -396,8 +402,9 @@ pub fn report(rows: &[TripEval], header: &str) -> String {
         md,
         "`recorded_time`: the true trace in its own recorded time (standing at red lights included; `Wh/km vs true`: what the floored time base leaves out). \
          `autoregressive`: the personalized model with `rollout: autoregressive` (past states from its own prediction); \
-         `crossfade`: with `seams: crossfade` (windows crossfaded at their seams). \
-         `stops`: the crossfaded profile with the driver's stops drawn at each signal (seeded; the stop share, braking, pulling away and standing time \
+         `crossfade`: with `seams: crossfade` (windows crossfaded at their seams); \
+         `overlap`: with `seams: overlap` (each metre the weighted mean of every window that predicts it). \
+         `stops`: the overlap profile with the driver's stops drawn at each signal (seeded; the stop share, braking, pulling away and standing time \
          from the model's `bev_batch.stops`, else learned from the driver's training trips in the data) and their standing time in its time base; its `Wh/km vs true` is against `recorded_time`. \
          p95 |a| and |jerk| in time, against the true trace's in brackets.\n"
     );
@@ -415,14 +422,14 @@ pub fn report(rows: &[TripEval], header: &str) -> String {
                 );
             }
             None => {
-                let _ = writeln!(md, "- {d}: no signal in the training trips; `stops` is the crossfaded profile as it is.");
+                let _ = writeln!(md, "- {d}: no signal in the training trips; `stops` is the overlap profile as it is.");
             }
         }
     }
     let _ = writeln!(md);
     let truth = ranking(&s, "true");
     let _ = writeln!(md, "Drivers by true Wh/km (lowest first): {}.", truth.join(" < "));
-    for name in ["personalized", "autoregressive", "crossfade", "stops", "generic", "pid"] {
+    for name in ["personalized", "autoregressive", "crossfade", "overlap", "stops", "generic", "pid"] {
         let r = ranking(&s, name);
         let _ = writeln!(
             md,
@@ -508,7 +515,7 @@ pub fn paired(rows: &[TripEval], a: &str, b: &str, profile: &str) -> Option<Pair
 /// never ranks a pair right.
 fn paired_report(rows: &[TripEval]) -> String {
     let drivers: Vec<&str> = rows.iter().map(|r| r.driver.as_str()).collect::<std::collections::BTreeSet<_>>().into_iter().collect();
-    let profiles = ["personalized", "autoregressive", "crossfade", "stops", "generic", "pid"];
+    let profiles = ["personalized", "autoregressive", "crossfade", "overlap", "stops", "generic", "pid"];
     let mut md = String::from("\nPaired over the test trips both drivers drove: Wh/km of the first minus the second, mean and 95 % interval (Student's t over the per-trip differences). ");
     md.push_str("A difference counts when its interval excludes 0 and it is at least 1 % of the pair's Wh/km. ");
     md.push_str("A pair counts when the true difference does; a profile ranks it right when its own does, on the same side.\n\n");

@@ -119,7 +119,7 @@ fn batching_across_routes_does_not_change_predictions_and_bad_routes_stay_alone(
     assert!(short.v_pred_mps.iter().all(|&v| (v - 5.0).abs() < 1e-12));
 }
 
-/// `seams: crossfade` joins windows without the jump at each seam, and
+/// `seams: crossfade` and `seams: overlap` join windows without the jump at each seam, and
 /// `rollout: autoregressive` feeds each window the model's own earlier
 /// prediction; both keep predictions independent of how routes are batched.
 #[test]
@@ -131,6 +131,7 @@ fn crossfaded_seams_do_not_jump_and_the_autoregressive_rollout_feeds_back_its_pr
     let run = |batch, rollout, seams| predict_routes(&m, &inputs, batch, 0.1, 15, rollout, seams).0;
     let first = run(512, Rollout::Pid, Seams::First);
     let fade = run(512, Rollout::Pid, Seams::Crossfade);
+    let overlap = run(512, Rollout::Pid, Seams::Overlap);
     // The largest step from one metre to the next: at the seams for `first`.
     let steps = |v: &[f64], seam: bool| -> f64 {
         (c.past_m + 2..v.len() - 1)
@@ -145,6 +146,16 @@ fn crossfaded_seams_do_not_jump_and_the_autoregressive_rollout_feeds_back_its_pr
         assert!(seam_b < 0.5 * seam_a, "crossfaded seams: {seam_b} against {seam_a}");
         // Before the first window and inside the first stride, both agree.
         assert!(a[..=c.past_m + c.stride_m].iter().zip(&b[..]).all(|(x, y)| (x - y).abs() < 1e-9));
+    }
+    // `overlap` averages every window's whole horizon: no jump at the seams
+    // either, and the same first stride (only the first window reaches it).
+    for (a, o) in first.iter().zip(&overlap) {
+        let (a, o) = (&a.as_ref().unwrap().v_stitched_mps, &o.as_ref().unwrap().v_stitched_mps);
+        let (seam_a, seam_o) = (steps(a, true), steps(o, true));
+        assert!(seam_o < 0.5 * seam_a, "overlap seams: {seam_o} against {seam_a}");
+        assert!(a[..=c.past_m + c.stride_m].iter().zip(&o[..]).all(|(x, y)| (x - y).abs() < 1e-9));
+        let moved = a.iter().zip(o).filter(|(x, y)| (*x - *y).abs() > 1e-3).count();
+        assert!(moved > 100, "overlap changed only {moved} metres");
     }
     let ar = run(512, Rollout::Autoregressive, Seams::First);
     let ar_small = run(3, Rollout::Autoregressive, Seams::First);
