@@ -18,9 +18,10 @@ python3 scripts/report_section.py --head "$report" <out/driver_eval_test.md
 {
   echo "## Whole test trips only"
   echo
-  echo "The same evaluation on the test trips \`ingest\` kept whole (\`--whole-trips\`): a split trip's pieces"
-  echo "start and end moving, where every profile but the true one starts from and brakes to a standstill,"
-  echo "which biases the PID's and the drawn stops' energy up on pieces."
+  echo "The same evaluation on the test trips \`ingest\` kept whole (\`--whole-trips\`). A split trip's pieces"
+  echo "start and end moving; \`ingest\` runs their PID profile (and so the models' past) from the recorded"
+  echo "speed at the first metre and without a stop at the last, but the drawn stops and the models' own"
+  echo "predictions know nothing of the cut, so pieces still weigh on their energy."
   echo
   cat out/driver_eval_whole.md
 } | python3 scripts/report_section.py "$report"

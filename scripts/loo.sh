@@ -10,7 +10,10 @@
 # replaces) the "Leave one persona out" section of REPORT, one row per
 # persona with the issue's bar beside it. Models and logs go to out/loo/.
 # With RESUME=--resume, a training with a checkpoint continues from it (one
-# that finished is not run again); one without starts afresh.
+# that finished is not run again); one without starts afresh. With
+# SCORE_ONLY=1 the models already in out/loo/ are scored as they are (after
+# a change to inference or to how the data is ingested; a persona without
+# its two models is still trained).
 set -euo pipefail
 resume() { if [ -n "${RESUME:-}" ] && [ -f "$1/r0/state.json" ]; then echo --resume; fi; }
 bin=$1 report=$2 held=$3 gen_flags=$4 tune_flags=$5
@@ -24,13 +27,15 @@ rows=""
 for p in $held; do
   others=$(echo $all | tr ' ' '\n' | grep -vx "$p" | tr '\n' ' ')
   gen="$out/generic_without_$p.onnx"
-  # shellcheck disable=SC2086
-  "$bin" train --data "${data[@]}" --drivers $others --out "$gen" --driver-id "generic_without_$p" \
-    --checkpoint-dir "$out/generic_without_$p.ckpt" --quiet $gen_flags $(resume "$out/generic_without_$p.ckpt") >"$out/train_generic_without_$p.log" 2>&1
   own="$out/$p.onnx"
-  # shellcheck disable=SC2086
-  "$bin" train --data "${data[@]}" --drivers "$p" --init "$gen" --out "$own" --driver-id "$p" \
-    --checkpoint-dir "$out/$p.ckpt" --quiet $tune_flags $(resume "$out/$p.ckpt") >"$out/train_$p.log" 2>&1
+  if [ -z "${SCORE_ONLY:-}" ] || [ ! -f "$gen" ] || [ ! -f "$own" ]; then
+    # shellcheck disable=SC2086
+    "$bin" train --data "${data[@]}" --drivers $others --out "$gen" --driver-id "generic_without_$p" \
+      --checkpoint-dir "$out/generic_without_$p.ckpt" --quiet $gen_flags $(resume "$out/generic_without_$p.ckpt") >"$out/train_generic_without_$p.log" 2>&1
+    # shellcheck disable=SC2086
+    "$bin" train --data "${data[@]}" --drivers "$p" --init "$gen" --out "$own" --driver-id "$p" \
+      --checkpoint-dir "$out/$p.ckpt" --quiet $tune_flags $(resume "$out/$p.ckpt") >"$out/train_$p.log" 2>&1
+  fi
   "$bin" evaluate pipelines/drivers_helsinki.yaml --model "$p=$own" --data "${data[@]}" --generic "$gen" \
     --out "$out/eval_$p.md" >"$out/eval_$p.log" 2>&1
   "$bin" evaluate pipelines/drivers_helsinki.yaml --model "$p=$own" --data "${data[@]}" --generic "$gen" \
@@ -48,9 +53,10 @@ inference; \`crossfade\`: with crossfaded seams; \`overlap\`: every window's who
 \`stops\`: overlap and the driver's stops drawn at signals, its Wh/km against the
 trace in its recorded time (standing included); the others' against the trace on the floored time base.
 \`whole trips\`: the same, scored only on the test trips \`ingest\` kept whole (a split trip's pieces start
-and end moving, where every profile but the true one starts from and brakes to a standstill).
+and end moving: the PID, and so the models' past, starts and ends as recorded, the drawn stops do not know the cut).
 The issue's bar: personalized Wh/km within ±3 %, at least 2× closer than the PID's and the generic model's,
-MAE below the generic model's, signal stop share within ±10 points.
+MAE below the generic model's, signal stop share within ±10 points.${SCORE_ONLY:+
+Scored with \`SCORE_ONLY=1\`: the models already in out/loo/, as they were trained, on the data as it is now.}
 
 | held out | signals stopped at (true) | personalized: MAE km/h / Wh/km vs true | crossfade: MAE / Wh/km vs true | overlap: MAE / Wh/km vs true | stops: MAE / Wh/km vs recorded / signals stopped at | whole trips: crossfade / overlap / stops / PID Wh/km | generic: MAE / Wh/km vs true | PID: Wh/km vs true |
 |---|---|---|---|---|---|---|---|---|

@@ -31,9 +31,9 @@ mkdir -p "$out"
   echo "generic model's ratio (all drivers'), \`pid\` is the PID profile as it is."
   echo
   sed -n '/^| driver | profile |/,/^$/p' "$out/eval.md"
-  echo "Beyond the training data (the driver stage's warnings, once per model):"
+  echo "Beyond the training data (the driver stage's warnings, the first per driver: the seams' reach moves the share a little):"
   echo
-  grep -o 'driver `[^`]*`: [0-9]* of [0-9]* routes leave.*' "$out/eval.log" | sed 's/\x1b\[[0-9;]*m//g' | sort -u | sed 's/^/- /'
+  grep -o 'driver `[^`]*`: [0-9]* of [0-9]* routes leave.*' "$out/eval.log" | sed 's/\x1b\[[0-9;]*m//g' | awk '!seen[$2]++' | sort | sed 's/^/- /'
   echo
   sed -n '/^Drivers by true Wh\/km/,/^$/p' "$out/eval.md"
 } | python3 scripts/report_section.py "$report"

@@ -13,7 +13,10 @@
 //!
 //! An event is entered when its remaining distance falls to the required
 //! distance from the look-up table (`lut`); events are looked for within the
-//! worst-case stopping horizon. The destination is a stop.
+//! worst-case stopping horizon. The destination is a stop, and the vehicle
+//! starts at rest, unless [`Ends`] say otherwise: a piece cut out of a
+//! longer recorded drive starts and ends moving, and a PID that starts from
+//! rest and brakes to a stop there adds energy no driver spent.
 
 use super::controller::{step, State};
 use super::lut::{aim, law, RequiredDistance, AIM_MARGIN_MPS};
@@ -37,8 +40,32 @@ pub struct RouteInput<'a> {
     pub stop: &'a [bool],
 }
 
+/// How a route begins and ends.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Ends {
+    /// Speed at metre 0, m/s (0: from rest).
+    pub v_start_mps: f64,
+    /// `true`: the destination is a stop. `false`: the route ends moving,
+    /// at the tracking speed there, and the simulation ends when the vehicle
+    /// passes the last metre. Not at a recorded end speed: that is the
+    /// driver's, and the PID is the profile that does not depend on one.
+    pub stop_at_end: bool,
+}
+
+impl Ends {
+    /// A route driven from rest to a stop at its destination.
+    pub const AT_REST: Ends = Ends { v_start_mps: 0.0, stop_at_end: true };
+
+    /// The ends of a recorded drive with speed `v` on the grid: a moving end
+    /// (above `moving_mps`) is kept as it is, a slower one is a rest.
+    pub fn of_recorded(v: &[f64], moving_mps: f64) -> Ends {
+        let (first, last) = (v.first().copied().unwrap_or(0.0), v.last().copied().unwrap_or(0.0));
+        Ends { v_start_mps: if first > moving_mps { first } else { 0.0 }, stop_at_end: last <= moving_mps }
+    }
+}
+
 /// The simulation on the 1 m grid, plus a fixed-step time series.
-#[derive(Clone, Debug, Default)]
+#[derive(Clone, Debug, Default, PartialEq)]
 pub struct PidResult {
     pub time_s: Vec<f64>,
     pub v_mps: Vec<f64>,
@@ -51,8 +78,15 @@ pub struct PidResult {
     pub steps: u64,
 }
 
-/// Events from the per-metre tracking speeds and stop flags.
+/// Events from the per-metre tracking speeds and stop flags; the
+/// destination is a stop.
 pub fn events(r: &RouteInput<'_>, v_min: f64) -> Vec<Event> {
+    events_with(r, v_min, Ends::AT_REST)
+}
+
+/// Events from the per-metre tracking speeds and stop flags, and the
+/// destination a stop if `ends` has it so.
+pub fn events_with(r: &RouteInput<'_>, v_min: f64, ends: Ends) -> Vec<Event> {
     let n = r.v_track_mps.len();
     let mut ev = Vec::new();
     for i in 1..n {
@@ -64,7 +98,7 @@ pub fn events(r: &RouteInput<'_>, v_min: f64) -> Vec<Event> {
             ev.push(Event { s_m: i as f64, v_t: b, stop: false });
         }
     }
-    if n > 1 {
+    if n > 1 && ends.stop_at_end {
         ev.push(Event { s_m: (n - 1) as f64, v_t: 0.0, stop: true });
     }
     ev
@@ -84,9 +118,15 @@ struct Active {
     latched: bool,
 }
 
-/// Simulate the route. Fails (instead of hanging) if the vehicle does not
-/// arrive within a generous time bound.
+/// Simulate the route from rest to a stop at its destination. Fails
+/// (instead of hanging) if the vehicle does not arrive within a generous
+/// time bound.
 pub fn simulate(p: &PidParams, lut: &RequiredDistance, r: &RouteInput<'_>, sample_dt_s: f64) -> Result<PidResult, String> {
+    simulate_with(p, lut, r, Ends::AT_REST, sample_dt_s)
+}
+
+/// [`simulate`] with the route's [`Ends`].
+pub fn simulate_with(p: &PidParams, lut: &RequiredDistance, r: &RouteInput<'_>, ends: Ends, sample_dt_s: f64) -> Result<PidResult, String> {
     let n = r.v_track_mps.len();
     if r.stop.len() != n {
         return Err(format!("{} tracking speeds but {} stop flags", n, r.stop.len()));
@@ -94,27 +134,38 @@ pub fn simulate(p: &PidParams, lut: &RequiredDistance, r: &RouteInput<'_>, sampl
     if let Some(i) = r.v_track_mps.iter().position(|v| !v.is_finite() || *v < 0.0) {
         return Err(format!("metre {i}: tracking speed must be finite and ≥ 0, found {}", r.v_track_mps[i]));
     }
+    if !ends.v_start_mps.is_finite() || ends.v_start_mps < 0.0 {
+        return Err(format!("the route's start speed must be finite and ≥ 0, found {}", ends.v_start_mps));
+    }
     let mut out = PidResult::default();
     if n == 0 {
         return Ok(out);
     }
     let end = (n - 1) as f64;
     let track = |s: f64| r.v_track_mps[(s.floor() as usize).min(n - 1)].max(p.v_min_mps);
-    let evs = events(r, p.v_min_mps);
+    let evs = events_with(r, p.v_min_mps, ends);
     let mut consumed = vec![false; evs.len()];
-    let mut x = State::default();
+    let mut x = State { v: ends.v_start_mps, ..State::default() };
     let mut active: Vec<Active> = Vec::new();
     let t_max = 120.0 + 20.0 * end / p.v_min_mps;
     let mut next_metre = 1usize;
     let mut next_sample = 0.0;
     out.time_s.push(0.0);
-    out.v_mps.push(0.0);
+    out.v_mps.push(x.v);
     out.a_mps2.push(0.0);
     out.jerk_mps3.push(0.0);
     let mut first_open = 0usize;
 
-    // Until the destination stop is consumed (the vehicle is at rest there).
-    while !consumed.last().copied().unwrap_or(true) {
+    // Until the destination stop is consumed (the vehicle is at rest there),
+    // or for a moving end until the vehicle is past the last metre.
+    let arrived = |consumed: &[bool], x: &State| {
+        if ends.stop_at_end {
+            consumed.last().copied().unwrap_or(true)
+        } else {
+            n == 1 || x.s >= end
+        }
+    };
+    while !arrived(&consumed, &x) {
         // Events behind the vehicle are done (a passed slowdown, a stop overrun and then halted).
         while first_open < evs.len() && (consumed[first_open] || (!evs[first_open].stop && evs[first_open].s_m <= x.s)) {
             first_open += 1;
@@ -192,10 +243,11 @@ pub fn simulate(p: &PidParams, lut: &RequiredDistance, r: &RouteInput<'_>, sampl
             return Err(format!("the vehicle did not reach the end of the route (at {:.1} of {end} m after {:.0} s)", x.s, x.t));
         }
     }
-    // Halted at the destination within the tolerance: the last metres are at rest.
+    // Halted at the destination within the tolerance: the last metres are at
+    // rest (a moving end has them all, but for a one-metre route).
     while out.time_s.len() < n {
         out.time_s.push(x.t);
-        out.v_mps.push(0.0);
+        out.v_mps.push(if ends.stop_at_end { 0.0 } else { x.v });
         out.a_mps2.push(0.0);
         out.jerk_mps3.push(0.0);
     }

@@ -19,7 +19,7 @@ use polars::prelude::*;
 
 use super::features::GRID;
 use super::{ColumnSpec, DType, StageContext, StageError};
-use crate::dynamics::command::{simulate, RouteInput};
+use crate::dynamics::command::{simulate_with, Ends, RouteInput};
 use crate::dynamics::lut::RequiredDistance;
 use crate::dynamics::PidParams;
 use crate::frames::ItemData;
@@ -113,6 +113,13 @@ pub fn grade_at(grade: &[f64], s: f64) -> f64 {
 }
 
 pub fn run(p: &PidStageParams, ctx: &StageContext<'_>, item: &mut ItemData) -> Result<(), StageError> {
+    run_with(p, ctx, item, Ends::AT_REST)
+}
+
+/// The stage on a route with these [`Ends`]: `ingest` reruns it on a
+/// recorded piece that starts or ends moving, so the PID profile (and the
+/// models' past states, which are the PID's) start and end as the driver did.
+pub fn run_with(p: &PidStageParams, ctx: &StageContext<'_>, item: &mut ItemData, ends: Ends) -> Result<(), StageError> {
     let track = item.f64s(GRID, "v_track_mps")?;
     let ty = item.i64s(GRID, "limit_type")?;
     let grade = item.f64s(GRID, "grade")?;
@@ -120,7 +127,7 @@ pub fn run(p: &PidStageParams, ctx: &StageContext<'_>, item: &mut ItemData) -> R
     let lut = ctx.pid_tables.get(&RequiredDistance::key(&p.pid)).ok_or_else(|| {
         StageError::Invalid("internal error (please report): no required-distance table was built for this stage's parameters".into())
     })?;
-    let r = simulate(&p.pid, lut, &RouteInput { v_track_mps: &track, stop: &stop }, p.sample_dt_s)
+    let r = simulate_with(&p.pid, lut, &RouteInput { v_track_mps: &track, stop: &stop }, ends, p.sample_dt_s)
         .map_err(|m| StageError::Invalid(format!("PID: {m}")))?;
     item.set_columns(
         GRID,

@@ -31,11 +31,12 @@ use sha2::{Digest, Sha256};
 use super::recorded::{RecordedTrip, MAX_GAP_S};
 use crate::config::Pipeline;
 use crate::driver::batch::accel_and_time;
+use crate::dynamics::command::Ends;
 use crate::features::geometry::haversine_m;
 use crate::features::GRID;
 use crate::frames::ItemData;
 use crate::resources::{Needs, Resources};
-use crate::stages::{Scope, StageError};
+use crate::stages::{Scope, StageConfig, StageError};
 
 /// Acceptance thresholds of a match.
 #[derive(Clone, Debug)]
@@ -218,6 +219,10 @@ enum Failure {
     Disagrees(String),
 }
 
+/// Recorded speed above which a piece's first or last metre counts as
+/// moving (a rest below it: a log's first sample at walking pace).
+const MOVING_END_MPS: f64 = 1.0;
+
 /// A matched piece: its grid with the recorded speed on it.
 struct Matched {
     df: DataFrame,
@@ -321,6 +326,22 @@ fn match_piece(p: &Pipeline, res: &Resources, lim: &MatchLimits, trip: &Recorded
     }
     let (v, t) = on_grid(&d, &s, &trip.speed_mps, &trip.time_s);
     let (a, _) = accel_and_time(&d, &v, 0.1);
+    // A piece that starts or ends moving (cut out of a longer drive, or a
+    // log that begins in traffic): the PID starts and ends as the driver did.
+    let ends = Ends::of_recorded(&v, MOVING_END_MPS);
+    // The PID stage and the route-phase stages after it run again.
+    if ends != Ends::AT_REST {
+        let ctx = res.context(None);
+        let from = p.stages.iter().position(|s| matches!(s.config, StageConfig::Pid(_))).unwrap_or(p.stages.len());
+        for (st, phase) in p.stages.iter().zip(p.phases()).skip(from) {
+            let ran = match &st.config {
+                StageConfig::Pid(pp) => crate::stages::pid::run_with(pp, &ctx, &mut item, ends),
+                c if phase == Scope::Route => c.run(&ctx, &mut item),
+                _ => Ok(()),
+            };
+            ran.map_err(|e| Failure::Drop(format!("stage `{}` with the recorded ends ({ends:?}): {e}", st.id)))?;
+        }
+    }
     let mut df = item.frames.shift_remove(GRID).unwrap();
     for c in [Column::new("v_true_mps".into(), v), Column::new("a_true_mps2".into(), a), Column::new("time_true_s".into(), t)] {
         df.with_column(c).map_err(|e| Failure::Drop(e.to_string()))?;

@@ -1,7 +1,7 @@
 //! PID vehicle dynamics on synthetic and pathological routes: limits, stops,
 //! curves, no NaN or hang. (Real routes: tests/route_processor.rs.)
 
-use bev_batch::dynamics::command::{events, simulate, PidResult, RouteInput};
+use bev_batch::dynamics::command::{events, simulate, simulate_with, Ends, PidResult, RouteInput};
 use bev_batch::dynamics::PidParams;
 use bev_batch::stages::pid::lut_for;
 
@@ -143,4 +143,38 @@ fn a_stop_right_after_a_speed_drop_is_not_run_through() {
         let (s, at) = *r.halts.iter().find(|h| h.0 == stop_at as f64).expect("the stop is consumed");
         assert!(at <= s + 1e-6 && s - at <= p.stop_tolerance_m, "{from}→{to} at {drop_at}, stop {stop_at}: halted at {at}");
     }
+}
+
+/// A piece cut out of a longer drive starts and ends moving: the PID starts
+/// at the recorded speed, still stops at a stop inside the piece, and ends
+/// moving at the tracking speed instead of braking to a halt.
+#[test]
+fn a_piece_that_starts_and_ends_moving_is_driven_so() {
+    let p = PidParams::default();
+    let lut = lut_for(&p);
+    let n = 800;
+    let track = vec![kph(50.0); n];
+    let mut stop = vec![false; n];
+    stop[400] = true;
+    let r = RouteInput { v_track_mps: &track, stop: &stop };
+    let rest = simulate(&p, &lut, &r, 0.1).unwrap();
+    assert_eq!(rest, simulate_with(&p, &lut, &r, Ends::AT_REST, 0.1).unwrap(), "AT_REST is the plain simulation");
+    let open = simulate_with(&p, &lut, &r, Ends { v_start_mps: kph(40.0), stop_at_end: false }, 0.1).unwrap();
+    check_bounds(&open, &track, &p);
+    assert_eq!((rest.v_mps[0], open.v_mps[0]), (0.0, kph(40.0)));
+    assert!(open.v_mps[1] > kph(39.0), "starts at speed: {}", open.v_mps[1]);
+    assert_eq!(open.halts.iter().map(|h| h.0).collect::<Vec<_>>(), vec![400.0], "the stop inside, not the end");
+    let at = open.halts[0].1;
+    assert!(at <= 400.0 + 1e-6 && 400.0 - at <= p.stop_tolerance_m, "halted at {at} m");
+    assert!(open.v_mps[200] > kph(45.0), "at 200 m {} km/h", open.v_mps[200] * 3.6);
+    assert_eq!(rest.v_mps[n - 1], 0.0);
+    assert!((open.v_mps[n - 1] - kph(50.0)).abs() < 0.5, "ends moving at the limit: {} km/h", open.v_mps[n - 1] * 3.6);
+    // The time runs on past the halt and the end is crossed, not waited at.
+    assert!(open.time_s[n - 1] < rest.time_s[n - 1]);
+    // A bad start speed is refused, not simulated.
+    assert!(simulate_with(&p, &lut, &r, Ends { v_start_mps: f64::NAN, stop_at_end: true }, 0.1).is_err());
+    assert!(simulate_with(&p, &lut, &r, Ends { v_start_mps: -1.0, stop_at_end: true }, 0.1).is_err());
+    // From a recorded profile: ends at walking pace count as rests.
+    assert_eq!(Ends::of_recorded(&[0.4, 8.0, 0.9], 1.0), Ends::AT_REST);
+    assert_eq!(Ends::of_recorded(&[6.0, 8.0, 3.0], 1.0), Ends { v_start_mps: 6.0, stop_at_end: false });
 }

@@ -482,6 +482,7 @@ fn ingest_keeps_the_matched_pieces_around_a_stretch_off_the_road() {
         l.split(',').nth(i).unwrap().to_string()
     };
     let trips = dataset::load(&[out.join("bob.parquet")]).unwrap();
+    let mut moving_cuts = 0;
     for (name, off) in &off_times {
         let l = report.lines().find(|l| l.contains(&format!("\"{name}\""))).unwrap();
         assert_eq!(col(l, "status"), "accepted", "{l}");
@@ -495,6 +496,22 @@ fn ingest_keeps_the_matched_pieces_around_a_stretch_off_the_road() {
             let times = t.item.f64s("grid", "time_true_s").unwrap();
             assert!(times.iter().all(|x| *x < lo || *x > hi), "{}: holds samples off the road ({lo}–{hi} s)", t.trip);
             assert_eq!(t.v_true_mps.len(), times.len());
+            // Where the piece starts or ends moving, so does its PID profile
+            // (the models' past states): no start from rest, no halt at a cut.
+            let pid = t.item.f64s("grid", "v_pid_mps").unwrap();
+            let (v0, v1) = (t.v_true_mps[0], *t.v_true_mps.last().unwrap());
+            if v0 > 1.0 {
+                assert_eq!(pid[0], v0, "{}: the PID starts at the recorded {v0} m/s", t.trip);
+            } else {
+                assert_eq!(pid[0], 0.0, "{}", t.trip);
+            }
+            if v1 > 1.0 {
+                assert!(*pid.last().unwrap() > 1.0, "{}: the PID halts at a cut ({v1} m/s recorded)", t.trip);
+            } else {
+                assert_eq!(*pid.last().unwrap(), 0.0, "{}", t.trip);
+            }
+            moving_cuts += usize::from(v0 > 1.0) + usize::from(v1 > 1.0);
         }
     }
+    assert!(moving_cuts >= 2, "the stretch off the road is cut while moving: {moving_cuts} moving ends");
 }
