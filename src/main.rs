@@ -115,7 +115,7 @@ enum Command {
     Train(train_cmd::TrainArgs),
     /// Evaluate driver models on their drivers' held-out test trips.
     Evaluate(train_cmd::EvaluateArgs),
-    /// Learn drivers' stop behaviour at signals and cruise ratio from their training trips into a model.
+    /// Learn drivers' stop behaviour at signals and cruise ratio from their training trips, and the model's rollout from their validation trips, into a model.
     Stops(train_cmd::StopsArgs),
     /// Fit a vehicle's free parameters to measured energy (least squares over
     /// the VT-CPEM stage) and write the fitted vehicle file.
@@ -473,6 +473,16 @@ fn model_cmd(files: &[PathBuf]) -> ExitCode {
                     None => println!(
                         "  cruise ratio: none learned (beyond the training data: the PID profile as it is; `bev-batch stops` learns it)"
                     ),
+                }
+                match &c.rollout {
+                    Some(r) => println!(
+                        "  rollout: `{}` for `rollout: auto` (validation speed MAE {:.3} km/h with pid, {:.3} autoregressive, {} trips)",
+                        serde_json::to_value(r.chosen).ok().and_then(|v| v.as_str().map(String::from)).unwrap_or_default(),
+                        r.mae_pid_kph,
+                        r.mae_autoregressive_kph,
+                        r.trips
+                    ),
+                    None => println!("  rollout: none chosen (`rollout: auto` runs pid; `bev-batch stops` chooses it)"),
                 }
                 if !c.training.is_empty() {
                     println!("  training: {}", c.training);

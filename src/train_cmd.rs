@@ -134,8 +134,8 @@ pub struct StopsArgs {
 }
 
 /// Learn the drivers' behaviour at signals and their cruise ratio from their
-/// training trips and store both in the model (what `train` does for the
-/// models it writes).
+/// training trips, and choose the model's rollout on their validation trips,
+/// and store all three in the model (what `train` does for the models it writes).
 pub fn stops_cmd(a: StopsArgs) -> ExitCode {
     exit(stops(a))
 }
@@ -158,8 +158,11 @@ fn stops(a: StopsArgs) -> Result<ExitCode, Failure> {
     if let Some(r) = ratio {
         bev_batch::training::export::set_metadata(&a.model, "bev_batch.cruise_ratio", &format!("{r:.4}"))?;
     }
+    let val: Vec<&dataset::Trip> =
+        trips.iter().filter(|t| t.split == dataset::Split::Validation && (a.drivers.is_empty() || a.drivers.contains(&t.driver))).collect();
+    let rollout = choose_rollout(&a.model, &val)?;
     println!(
-        "{}: stops at {:.0} % of {} signals, brakes {:.2} m/s², pulls away {:.2} m/s², stands {:.1} s; cruises at {} (from {} training trips)",
+        "{}: stops at {:.0} % of {} signals, brakes {:.2} m/s², pulls away {:.2} m/s², stands {:.1} s; cruises at {} (from {} training trips); {rollout}",
         a.model.display(),
         b.stop_share * 100.0,
         b.signals,
@@ -318,6 +321,10 @@ fn train_model(a: TrainArgs) -> Result<ExitCode, Failure> {
         o.checkpoint_dir = c;
     }
     let s = train::train(&o)?;
+    let (_, trips) = load_trips(&o.data)?;
+    let val: Vec<&dataset::Trip> =
+        trips.iter().filter(|t| t.split == dataset::Split::Validation && (o.drivers.is_empty() || o.drivers.contains(&t.driver))).collect();
+    let rollout = choose_rollout(&o.out, &val)?;
     println!(
         "{}: best epoch {} of {} (validation loss {:.4}, RMSE {:.2} km/h; {}), restart {} of {}, {} training windows, {:.0} s ({:.0} windows/s)",
         o.out.display(),
@@ -332,7 +339,27 @@ fn train_model(a: TrainArgs) -> Result<ExitCode, Failure> {
         s.wall_s,
         s.windows_per_s
     );
+    println!("{}: {rollout}", o.out.display());
     Ok(ExitCode::SUCCESS)
+}
+
+/// Choose the rollout of the model at `path` on validation trips `val`
+/// (`training::rollout`), store it as `bev_batch.rollout`, and say what was chosen.
+fn choose_rollout(path: &Path, val: &[&dataset::Trip]) -> Result<String, Failure> {
+    let model = bev_batch::driver::model::DriverModel::load(path, 1)?;
+    match bev_batch::training::rollout::choose(&model, val)? {
+        Some(r) => {
+            bev_batch::training::export::set_metadata(path, "bev_batch.rollout", &serde_json::to_string(&r).unwrap_or_default())?;
+            Ok(format!(
+                "rollout `{}` for `rollout: auto` (validation speed MAE {:.3} km/h with `pid`, {:.3} with `autoregressive`, {} trips)",
+                if r.chosen == bev_batch::driver::batch::Rollout::Autoregressive { "autoregressive" } else { "pid" },
+                r.mae_pid_kph,
+                r.mae_autoregressive_kph,
+                r.trips
+            ))
+        }
+        None => Ok("no rollout chosen (no validation metre to predict): `rollout: auto` runs `pid`".into()),
+    }
 }
 
 pub fn evaluate_cmd(a: EvaluateArgs) -> ExitCode {

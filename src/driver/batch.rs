@@ -118,7 +118,7 @@ fn call(
 }
 
 /// Where a window's past vehicle states (speed, acceleration) come from.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Deserialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Deserialize, serde::Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Rollout {
     /// The PID profile's, as in training (the paper's inference): every
@@ -131,6 +131,55 @@ pub enum Rollout {
     /// waves, the k-th window of every route in one call, each seeing what
     /// the previous windows predicted. The first s_P metres stay the PID's.
     Autoregressive,
+    /// The one the model's `bev_batch.rollout` names: chosen by `train` (or
+    /// `bev-batch stops`) as the one with the lower speed error on the
+    /// driver's validation trips. `pid` for a model without it.
+    Auto,
+}
+
+impl Rollout {
+    /// `Auto` resolved for model contract `c`; the others as they are.
+    pub fn resolve(self, c: &super::contract::Contract) -> Rollout {
+        match self {
+            Rollout::Auto => c.rollout.as_ref().map_or(Rollout::Pid, |r| r.chosen),
+            r => r,
+        }
+    }
+}
+
+/// `bev_batch.rollout`: the rollout a model runs best with, and the evidence.
+#[derive(Clone, Debug, PartialEq, serde::Deserialize, serde::Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct RolloutChoice {
+    /// `pid` or `autoregressive` (never `auto`).
+    pub chosen: Rollout,
+    /// Speed MAE on the validation trips from metre s_P on, km/h, with each.
+    pub mae_pid_kph: f64,
+    pub mae_autoregressive_kph: f64,
+    /// Validation trips it was measured on.
+    pub trips: usize,
+}
+
+impl RolloutChoice {
+    /// The choice by the lower of the two errors (a tie keeps the paper's `pid`).
+    pub fn by_error(mae_pid_kph: f64, mae_autoregressive_kph: f64, trips: usize) -> RolloutChoice {
+        let chosen = if mae_autoregressive_kph < mae_pid_kph { Rollout::Autoregressive } else { Rollout::Pid };
+        RolloutChoice { chosen, mae_pid_kph, mae_autoregressive_kph, trips }
+    }
+
+    /// What is wrong with a stored choice.
+    pub fn check(&self) -> Vec<String> {
+        let mut e = Vec::new();
+        if self.chosen == Rollout::Auto {
+            e.push("`chosen` must be `pid` or `autoregressive`, not `auto`".to_string());
+        }
+        for (k, v) in [("mae_pid_kph", self.mae_pid_kph), ("mae_autoregressive_kph", self.mae_autoregressive_kph)] {
+            if !(v.is_finite() && v >= 0.0) {
+                e.push(format!("`{k}` must be a finite error ≥ 0, found {v}"));
+            }
+        }
+        e
+    }
 }
 
 /// How consecutive windows' predictions are joined.
@@ -285,7 +334,7 @@ pub fn predict_routes(
     let starts: Vec<Vec<usize>> =
         routes.iter().map(|r| r.as_ref().map(|r| window_starts(r.len(), c).collect()).unwrap_or_default()).collect();
     stats.windows = starts.iter().map(|s| s.len() as u64).sum();
-    match rollout {
+    match rollout.resolve(c) {
         Rollout::Pid => {
             let windows: Vec<(usize, usize)> = starts.iter().enumerate().flat_map(|(ri, s)| s.iter().map(move |&i| (ri, i))).collect();
             for batch in windows.chunks(batch_size.max(1)) {
@@ -296,7 +345,7 @@ pub fn predict_routes(
                 }
             }
         }
-        Rollout::Autoregressive => {
+        Rollout::Autoregressive | Rollout::Auto => {
             let mut rolled: Vec<Result<RouteInputs, String>> = routes.to_vec();
             let waves = starts.iter().map(Vec::len).max().unwrap_or(0);
             for k in 0..waves {

@@ -106,6 +106,9 @@ pub struct Contract {
     /// while cruising, learned from their trips (`driver::domain`); what the
     /// driver stage scales the PID profile by beyond the model's training.
     pub cruise_ratio: Option<f64>,
+    /// `bev_batch.rollout`: the rollout chosen on the driver's validation
+    /// trips, for the driver stage's `rollout: auto`.
+    pub rollout: Option<crate::driver::batch::RolloutChoice>,
 }
 
 #[cfg(test)]
@@ -126,6 +129,7 @@ impl Contract {
             flops_per_window: None,
             stops: None,
             cruise_ratio: None,
+            rollout: None,
         }
     }
 }
@@ -261,6 +265,19 @@ impl Contract {
                 None
             }
         };
+        let rollout = match meta.get("bev_batch.rollout").map(|s| serde_json::from_str::<crate::driver::batch::RolloutChoice>(s)) {
+            None => None,
+            Some(Ok(r)) => {
+                errs.extend(r.check().into_iter().map(|e| format!("`bev_batch.rollout`: {e}")));
+                Some(r)
+            }
+            Some(Err(e)) => {
+                errs.push(format!(
+                    "`bev_batch.rollout`: expected JSON {{\"chosen\", \"mae_pid_kph\", \"mae_autoregressive_kph\", \"trips\"}}: {e}"
+                ));
+                None
+            }
+        };
         if !errs.is_empty() {
             return Err(errs);
         }
@@ -277,6 +294,7 @@ impl Contract {
             flops_per_window,
             stops,
             cruise_ratio,
+            rollout,
         })
     }
 }
@@ -323,6 +341,31 @@ mod tests {
         m.insert("bev_batch.stops".into(), "{\"share\": 1}".into());
         let e = Contract::from_metadata(&m).unwrap_err().join("\n");
         assert!(e.contains("`bev_batch.stops`: expected JSON"), "{e}");
+    }
+
+    #[test]
+    fn reads_the_rollout_choice_and_refuses_a_bad_one() {
+        let mut m = meta();
+        assert_eq!(Contract::from_metadata(&m).unwrap().rollout, None);
+        m.insert(
+            "bev_batch.rollout".into(),
+            r#"{"chosen":"autoregressive","mae_pid_kph":2.5,"mae_autoregressive_kph":2.4,"trips":12}"#.into(),
+        );
+        let c = Contract::from_metadata(&m).unwrap();
+        assert_eq!(c.rollout.as_ref().unwrap().chosen, crate::driver::batch::Rollout::Autoregressive);
+        assert_eq!(crate::driver::batch::Rollout::Auto.resolve(&c), crate::driver::batch::Rollout::Autoregressive);
+        assert_eq!(crate::driver::batch::Rollout::Pid.resolve(&c), crate::driver::batch::Rollout::Pid);
+        for (bad, why) in [
+            (r#"{"chosen":"auto","mae_pid_kph":2.5,"mae_autoregressive_kph":2.4,"trips":12}"#, "not `auto`"),
+            (r#"{"chosen":"pid","mae_pid_kph":-1,"mae_autoregressive_kph":2.4,"trips":12}"#, "`mae_pid_kph` must be a finite error"),
+            (r#"{"chosen":"sideways"}"#, "expected JSON"),
+        ] {
+            m.insert("bev_batch.rollout".into(), bad.into());
+            let e = Contract::from_metadata(&m).unwrap_err().join("; ");
+            assert!(e.contains("`bev_batch.rollout`") && e.contains(why), "{e}");
+        }
+        m.remove("bev_batch.rollout");
+        assert_eq!(crate::driver::batch::Rollout::Auto.resolve(&Contract::from_metadata(&m).unwrap()), crate::driver::batch::Rollout::Pid);
     }
 
     #[test]

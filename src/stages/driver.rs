@@ -62,7 +62,9 @@ pub struct DriverParams {
     /// `driver::batch::keep_standstills`.
     pub standstill_radius_m: usize,
     /// Past vehicle states of each window: `pid` (the PID profile's, as in
-    /// training) or `autoregressive` (the model's own prediction).
+    /// training), `autoregressive` (the model's own prediction) or `auto`
+    /// (the one the model's `bev_batch.rollout` names, chosen on its
+    /// validation trips; `pid` without it).
     pub rollout: Rollout,
     /// How consecutive windows join: `first` (each window's first `stride`
     /// predictions, the paper's), `crossfade` (a linear crossfade of two

@@ -220,6 +220,7 @@ pub fn fit_contract(driver_id: &str, road: &[String], train: &[Prepared]) -> Con
         flops_per_window: None,
         stops: None,
         cruise_ratio: None,
+        rollout: None,
     }
 }
 
@@ -248,6 +249,7 @@ pub fn contract_metadata(c: &Contract) -> std::collections::BTreeMap<String, Str
     .into_iter()
     .chain(c.stops.as_ref().map(|b| ("stops", serde_json::to_string(b).unwrap_or_default())))
     .chain(c.cruise_ratio.map(|r| ("cruise_ratio", format!("{r:.4}"))))
+    .chain(c.rollout.as_ref().map(|r| ("rollout", serde_json::to_string(r).unwrap_or_default())))
     .map(|(k, v)| (format!("bev_batch.{k}"), v))
     .collect()
 }

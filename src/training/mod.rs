@@ -2,11 +2,13 @@
 //! map-matched training data on the 1 m grid (`recorded`, `ingest`), the
 //! trainer's windows (`dataset`), training with checkpoints and restarts on
 //! the native kernels of `bev-nn` (`train`), ONNX export in the driver-model
-//! contract (`export`) and held-out evaluation (`evaluate`).
+//! contract (`export`), the rollout chosen on validation trips (`rollout`)
+//! and held-out evaluation (`evaluate`).
 
 pub mod dataset;
 pub mod evaluate;
 pub mod export;
 pub mod ingest;
 pub mod recorded;
+pub mod rollout;
 pub mod train;

@@ -159,6 +159,27 @@ fn crossfaded_seams_do_not_jump_and_the_autoregressive_rollout_feeds_back_its_pr
     }
     let ar = run(512, Rollout::Autoregressive, Seams::First);
     let ar_small = run(3, Rollout::Autoregressive, Seams::First);
+    // `auto` runs what the model's `bev_batch.rollout` names: the shipped
+    // model chose `pid` on its validation trips; a copy told otherwise runs
+    // the autoregressive rollout.
+    assert_eq!(m.contract.rollout.as_ref().map(|r| r.chosen), Some(Rollout::Pid));
+    let auto = run(512, Rollout::Auto, Seams::First);
+    let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("rollout-auto");
+    std::fs::create_dir_all(&dir).unwrap();
+    let told = dir.join("ar.onnx");
+    std::fs::copy(Path::new(env!("CARGO_MANIFEST_DIR")).join("models/sumo_calm.onnx"), &told).unwrap();
+    bev_batch::training::export::set_metadata(
+        &told,
+        "bev_batch.rollout",
+        r#"{"chosen":"autoregressive","mae_pid_kph":2.2,"mae_autoregressive_kph":2.1,"trips":40}"#,
+    )
+    .unwrap();
+    let m_ar = DriverModel::load(&told, 1).unwrap();
+    let auto_ar = predict_routes(&m_ar, &inputs, 512, 0.1, 15, Rollout::Auto, Seams::First).0;
+    for (((a, f), x), y) in auto.iter().zip(&first).zip(&auto_ar).zip(&ar) {
+        assert_eq!(a.as_ref().unwrap().v_pred_mps, f.as_ref().unwrap().v_pred_mps, "auto with `pid` chosen");
+        assert_eq!(x.as_ref().unwrap().v_pred_mps, y.as_ref().unwrap().v_pred_mps, "auto with `autoregressive` chosen");
+    }
     for ((a, b), f) in ar.iter().zip(&ar_small).zip(&first) {
         let (a, b, f) = (a.as_ref().unwrap(), b.as_ref().unwrap(), f.as_ref().unwrap());
         assert_eq!(a.v_pred_mps, b.v_pred_mps, "batch size changed an autoregressive prediction");

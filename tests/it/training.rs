@@ -255,6 +255,15 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
     let ratio: f64 = meta.get("bev_batch.cruise_ratio").expect("train writes bev_batch.cruise_ratio").parse().unwrap();
     assert!(ratio > 0.7 && ratio < 1.3, "calm and aggressive together cruise near the limit: {ratio}");
     assert!(so.contains(&format!("cruise ratio: {ratio:.3}")), "{so}");
+    // The rollout chosen on the validation trips, with both errors: the
+    // lower one's, and `bev-batch model` says which.
+    let r: serde_json::Value = serde_json::from_str(meta.get("bev_batch.rollout").expect("train writes bev_batch.rollout")).unwrap();
+    let (pid, ar) = (r["mae_pid_kph"].as_f64().unwrap(), r["mae_autoregressive_kph"].as_f64().unwrap());
+    assert!(pid.is_finite() && ar.is_finite() && pid != ar, "{r}");
+    let chosen = if ar < pid { "autoregressive" } else { "pid" };
+    assert_eq!(r["chosen"], chosen, "{r}");
+    assert!(r["trips"].as_u64().unwrap() > 0, "{r}");
+    assert!(so.contains(&format!("rollout: `{chosen}` for `rollout: auto`")), "{so}");
     let summary: serde_json::Value = serde_json::from_str(&meta["bev_batch.training"]).unwrap();
     assert_eq!(summary["epochs_run"], 2);
     let drivers = summary["drivers"].as_array().unwrap();
