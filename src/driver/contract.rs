@@ -108,7 +108,31 @@ pub struct Contract {
     pub cruise_ratio: Option<f64>,
     /// `bev_batch.rollout`: the rollout chosen on the driver's validation
     /// trips, for the driver stage's `rollout: auto`.
-    pub rollout: Option<crate::driver::batch::RolloutChoice>,
+    pub rollout: Option<crate::driver::rollout::RolloutChoice>,
+}
+
+/// Metadata `key` as JSON of a `T` (`expected` names its fields), and what
+/// `check` finds wrong with it, into `errs` with the key named; `None`
+/// without the key or with an error.
+fn json_key<T: serde::de::DeserializeOwned>(
+    meta: &HashMap<String, String>,
+    key: &str,
+    expected: &str,
+    check: impl Fn(&T) -> Vec<String>,
+    errs: &mut Vec<String>,
+) -> Option<T> {
+    match serde_json::from_str::<T>(meta.get(key)?) {
+        Ok(v) => {
+            let bad = check(&v);
+            let ok = bad.is_empty();
+            errs.extend(bad.into_iter().map(|e| format!("`{key}`: {e}")));
+            ok.then_some(v)
+        }
+        Err(e) => {
+            errs.push(format!("`{key}`: expected JSON {expected}: {e}"));
+            None
+        }
+    }
 }
 
 #[cfg(test)]
@@ -244,19 +268,13 @@ impl Contract {
         }
         let speed_scale = past_scales[0].unwrap_or(Scale { mean: 0.0, std: 1.0 });
         let flops_per_window = meta.get("bev_batch.flops_per_window").and_then(|s| s.parse().ok());
-        let stops = match meta.get("bev_batch.stops").map(|s| serde_json::from_str::<crate::driver::stops::StopBehaviour>(s)) {
-            None => None,
-            Some(Ok(b)) => {
-                errs.extend(b.check().into_iter().map(|e| format!("`bev_batch.stops`: {e}")));
-                Some(b)
-            }
-            Some(Err(e)) => {
-                errs.push(format!(
-                    "`bev_batch.stops`: expected JSON {{\"signals\", \"stop_share\", \"decel_mps2\", \"accel_mps2\", \"dwell_s\"}}: {e}"
-                ));
-                None
-            }
-        };
+        let stops = json_key(
+            meta,
+            "bev_batch.stops",
+            r#"{"signals", "stop_share", "decel_mps2", "accel_mps2", "dwell_s"}"#,
+            crate::driver::stops::StopBehaviour::check,
+            &mut errs,
+        );
         let cruise_ratio = match meta.get("bev_batch.cruise_ratio").map(|s| (s, s.trim().parse::<f64>())) {
             None => None,
             Some((_, Ok(r))) if r > 0.3 && r < 2.0 => Some(r),
@@ -265,19 +283,13 @@ impl Contract {
                 None
             }
         };
-        let rollout = match meta.get("bev_batch.rollout").map(|s| serde_json::from_str::<crate::driver::batch::RolloutChoice>(s)) {
-            None => None,
-            Some(Ok(r)) => {
-                errs.extend(r.check().into_iter().map(|e| format!("`bev_batch.rollout`: {e}")));
-                Some(r)
-            }
-            Some(Err(e)) => {
-                errs.push(format!(
-                    "`bev_batch.rollout`: expected JSON {{\"chosen\", \"mae_pid_kph\", \"mae_autoregressive_kph\", \"trips\"}}: {e}"
-                ));
-                None
-            }
-        };
+        let rollout = json_key(
+            meta,
+            "bev_batch.rollout",
+            r#"{"chosen", "mae_pid_kph", "mae_autoregressive_kph", "trips"}"#,
+            crate::driver::rollout::RolloutChoice::check,
+            &mut errs,
+        );
         if !errs.is_empty() {
             return Err(errs);
         }
@@ -352,9 +364,9 @@ mod tests {
             r#"{"chosen":"autoregressive","mae_pid_kph":2.5,"mae_autoregressive_kph":2.4,"trips":12}"#.into(),
         );
         let c = Contract::from_metadata(&m).unwrap();
-        assert_eq!(c.rollout.as_ref().unwrap().chosen, crate::driver::batch::Rollout::Autoregressive);
-        assert_eq!(crate::driver::batch::Rollout::Auto.resolve(&c), crate::driver::batch::Rollout::Autoregressive);
-        assert_eq!(crate::driver::batch::Rollout::Pid.resolve(&c), crate::driver::batch::Rollout::Pid);
+        assert_eq!(c.rollout.as_ref().unwrap().chosen, crate::driver::rollout::Rollout::Autoregressive);
+        assert_eq!(crate::driver::rollout::Rollout::Auto.resolve(c.rollout.as_ref()), crate::driver::rollout::Rollout::Autoregressive);
+        assert_eq!(crate::driver::rollout::Rollout::Pid.resolve(c.rollout.as_ref()), crate::driver::rollout::Rollout::Pid);
         for (bad, why) in [
             (r#"{"chosen":"auto","mae_pid_kph":2.5,"mae_autoregressive_kph":2.4,"trips":12}"#, "not `auto`"),
             (r#"{"chosen":"pid","mae_pid_kph":-1,"mae_autoregressive_kph":2.4,"trips":12}"#, "`mae_pid_kph` must be a finite error"),
@@ -365,7 +377,10 @@ mod tests {
             assert!(e.contains("`bev_batch.rollout`") && e.contains(why), "{e}");
         }
         m.remove("bev_batch.rollout");
-        assert_eq!(crate::driver::batch::Rollout::Auto.resolve(&Contract::from_metadata(&m).unwrap()), crate::driver::batch::Rollout::Pid);
+        assert_eq!(
+            crate::driver::rollout::Rollout::Auto.resolve(Contract::from_metadata(&m).unwrap().rollout.as_ref()),
+            crate::driver::rollout::Rollout::Pid
+        );
     }
 
     #[test]

@@ -6,6 +6,7 @@
 //!   built once per driver and shared.
 //! - [`windows`]: stride-s windows on the 1 m grid and stitching.
 //! - [`batch`]: windows of many routes gathered into batched calls.
+//! - [`rollout`]: where a window's past states come from, and a model's choice of it.
 //! - [`filter`]: first-order Butterworth, zero-phase forward–backward.
 //! - [`stops`]: a driver's stop/pass behaviour at signals, learned and drawn.
 //! - [`domain`]: where a route leaves a model's training data.
@@ -15,6 +16,7 @@ pub mod contract;
 pub mod domain;
 pub mod filter;
 pub mod model;
+pub mod rollout;
 pub mod stops;
 pub mod windows;
 
