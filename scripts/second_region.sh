@@ -25,8 +25,8 @@ mkdir -p "$out"
   echo
   echo "Kotka's limits are 35–105 km/h (94 % of its driven distance has no maxspeed tag: the personas drive"
   echo "Valhalla's class default there, the limit the features carry, \`scripts/make_drivers.py\`); the"
-  echo "Helsinki training trips saw 10–40 km/h. Where a route's speed inputs are more than 4 training s.d."
-  echo "above the model's training mean, the driver stage drives the PID profile × the driver's learned"
+  echo "Helsinki training trips saw 10–40 km/h. Where a route's speed inputs are more than 5 % above the"
+  echo "largest the model's training trips had (\`bev_batch.training_max\`), the driver stage drives the PID profile × the driver's learned"
   echo "cruise ratio (\`beyond_training: pid\`, docs/driver-models.md); \`generic\` is scaled by the"
   echo "generic model's ratio (all drivers'), \`pid\` is the PID profile as it is."
   echo

@@ -474,6 +474,19 @@ fn model_cmd(files: &[PathBuf]) -> ExitCode {
                         "  cruise ratio: none learned (beyond the training data: the PID profile as it is; `bev-batch stops` learns it)"
                     ),
                 }
+                if c.training_max.is_empty() {
+                    println!(
+                        "  training range: none stored (the guard takes {} s.d. above the training mean; `bev-batch stops` learns it)",
+                        bev_batch::driver::domain::DEFAULT_Z
+                    );
+                } else {
+                    let r: Vec<String> = c.training_max.iter().map(|(k, v)| format!("{k} ≤ {v:.1}")).collect();
+                    println!(
+                        "  training range: {} (beyond it × {:.2}: the driver stage's guard)",
+                        r.join(", "),
+                        1.0 + bev_batch::driver::domain::RANGE_MARGIN
+                    );
+                }
                 match &c.rollout {
                     Some(r) => println!(
                         "  rollout: `{}` for `rollout: auto` (validation speed MAE {:.3} km/h with pid, {:.3} autoregressive, {} trips)",

@@ -134,8 +134,9 @@ pub struct StopsArgs {
 }
 
 /// Learn the drivers' behaviour at signals and their cruise ratio from their
-/// training trips, and choose the model's rollout on their validation trips,
-/// and store all three in the model (what `train` does for the models it writes).
+/// training trips, and the range of the speed inputs in them, choose the
+/// model's rollout on their validation trips, and store all four in the
+/// model (what `train` does for the models it writes).
 pub fn stops_cmd(a: StopsArgs) -> ExitCode {
     exit(stops(a))
 }
@@ -157,6 +158,11 @@ fn stops(a: StopsArgs) -> Result<ExitCode, Failure> {
     let ratio = dataset::learn_cruise_ratio(&train)?;
     if let Some(r) = ratio {
         bev_batch::training::export::set_metadata(&a.model, "bev_batch.cruise_ratio", &format!("{r:.4}"))?;
+    }
+    let features = bev_batch::driver::DriverModel::load(&a.model, 1)?.contract.road_features;
+    let range = dataset::learn_training_max(&train, &features)?;
+    if !range.is_empty() {
+        bev_batch::training::export::set_metadata(&a.model, "bev_batch.training_max", &serde_json::to_string(&range).unwrap_or_default())?;
     }
     let val: Vec<&dataset::Trip> =
         trips.iter().filter(|t| t.split == dataset::Split::Validation && (a.drivers.is_empty() || a.drivers.contains(&t.driver))).collect();

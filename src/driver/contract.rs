@@ -109,6 +109,10 @@ pub struct Contract {
     /// `bev_batch.rollout`: the rollout chosen on the driver's validation
     /// trips, for the driver stage's `rollout: auto`.
     pub rollout: Option<crate::driver::rollout::RolloutChoice>,
+    /// `bev_batch.training_max`: the largest value of each speed-scale input
+    /// in the model's training trips (`driver::domain`: beyond it, the
+    /// driver stage's guard takes over).
+    pub training_max: std::collections::BTreeMap<String, f64>,
 }
 
 /// Metadata `key` as JSON of a `T` (`expected` names its fields), and what
@@ -154,6 +158,7 @@ impl Contract {
             stops: None,
             cruise_ratio: None,
             rollout: None,
+            training_max: Default::default(),
         }
     }
 }
@@ -290,6 +295,16 @@ impl Contract {
             crate::driver::rollout::RolloutChoice::check,
             &mut errs,
         );
+        let training_max = json_key(
+            meta,
+            "bev_batch.training_max",
+            r#"{"<feature>": <largest training value>, …}"#,
+            |m: &std::collections::BTreeMap<String, f64>| {
+                m.iter().filter(|(_, v)| !v.is_finite()).map(|(k, v)| format!("`{k}` must be finite, found {v}")).collect()
+            },
+            &mut errs,
+        )
+        .unwrap_or_default();
         if !errs.is_empty() {
             return Err(errs);
         }
@@ -307,6 +322,7 @@ impl Contract {
             stops,
             cruise_ratio,
             rollout,
+            training_max,
         })
     }
 }
@@ -353,6 +369,17 @@ mod tests {
         m.insert("bev_batch.stops".into(), "{\"share\": 1}".into());
         let e = Contract::from_metadata(&m).unwrap_err().join("\n");
         assert!(e.contains("`bev_batch.stops`: expected JSON"), "{e}");
+    }
+
+    #[test]
+    fn reads_the_training_range_and_refuses_a_bad_one() {
+        let mut m = meta();
+        assert!(Contract::from_metadata(&m).unwrap().training_max.is_empty());
+        m.insert("bev_batch.training_max".into(), r#"{"speed_limit_kph": 40.0, "v_ref_mps": 11.1}"#.into());
+        assert_eq!(Contract::from_metadata(&m).unwrap().training_max["speed_limit_kph"], 40.0);
+        m.insert("bev_batch.training_max".into(), r#"{"speed_limit_kph": "fast"}"#.into());
+        let e = Contract::from_metadata(&m).unwrap_err().join("; ");
+        assert!(e.contains("`bev_batch.training_max`: expected JSON"), "{e}");
     }
 
     #[test]

@@ -9,6 +9,15 @@
 //! metre whose prediction depends on such an input, and by default drives
 //! those metres with the (scaled) PID profile instead, crossfaded in and out.
 //!
+//! Beyond means above the largest value of the input in the model's
+//! training trips (`bev_batch.training_max`, learned by `train`) by more
+//! than [`RANGE_MARGIN`]; for a model without that range, or with the
+//! stage's `domain_z` set, more than z s.d. above the training mean. The
+//! range is the stricter test where it matters: the Helsinki trips saw limits
+//! up to 40 km/h, 1.4 s.d. above their mean, so a 50 km/h road is outside
+//! what the models saw but only 3.4 s.d. above it; at 4 s.d. the models
+//! drove such roads (Kotka's 45–50 km/h trips) 7–16 % short in energy.
+//!
 //! Only the inputs that set the profile's speed scale are checked
 //! ([`SPEED_SCALE_FEATURES`]), and only upwards: a low limit or a standstill
 //! is in every training set, and the heavy-tailed features (curvature,
@@ -27,6 +36,14 @@ use super::windows::RouteInputs;
 /// The road features that set the speed scale of a profile.
 pub const SPEED_SCALE_FEATURES: [&str; 4] = ["speed_limit_kph", "edge_speed_kph", "v_ref_mps", "v_track_mps"];
 
+/// How far above the training range an input may go before it counts as
+/// beyond it (a fraction of the largest training value).
+pub const RANGE_MARGIN: f64 = 0.05;
+
+/// The threshold in training s.d. above the mean, for a model without a
+/// stored training range.
+pub const DEFAULT_Z: f64 = 4.0;
+
 /// Metres over which the PID profile is crossfaded in before, and out after,
 /// a stretch beyond the training data.
 pub const RAMP_M: usize = 50;
@@ -42,19 +59,28 @@ pub struct Beyond {
 }
 
 /// A feature's largest value on a route against the model's training mean
-/// and s.d. of it.
+/// and s.d. of it, and its training range when the model has one.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Excess {
     pub feature: String,
     pub max: f64,
     pub mean: f64,
     pub sd: f64,
+    pub trained_max: Option<f64>,
 }
 
 impl Excess {
     /// Training s.d. above the training mean (features differ in units).
     pub fn sd_above(&self) -> f64 {
         (self.max - self.mean) / self.sd
+    }
+
+    /// What the model was trained on, for the warning.
+    pub fn trained(&self) -> String {
+        match self.trained_max {
+            Some(m) => format!("trained up to {m:.1}"),
+            None => format!("trained on {:.1} ± {:.1}", self.mean, self.sd),
+        }
     }
 }
 
@@ -67,24 +93,30 @@ impl Beyond {
     }
 }
 
-/// Which metres of `inp` are beyond `c`'s training data at threshold `z` s.d.
+/// Which metres of `inp` are beyond `c`'s training data: above its training
+/// range by more than [`RANGE_MARGIN`], or, with `z` given (or without a
+/// stored range), more than `z` ([`DEFAULT_Z`]) s.d. above the training mean.
 ///
 /// A window starting at metre i reads inputs i − s_P … i + s_F and keeps its
 /// predictions for i + 1 … i + `kept_m` (stride, 2 × stride or s_F by the
 /// seams, `Seams::kept_m`): an input at metre k reaches the predictions of
 /// k − s_F … k + s_P + `kept_m`, and all of them are marked.
-pub fn beyond_training(inp: &RouteInputs, c: &Contract, z: f64, kept_m: usize) -> Beyond {
+pub fn beyond_training(inp: &RouteInputs, c: &Contract, z: Option<f64>, kept_m: usize) -> Beyond {
     let n = inp.len();
     let mut out = vec![false; n];
     let mut worst: Option<Excess> = None;
     for (j, name) in c.road_features.iter().enumerate() {
         let Some(scale) = c.road_scales()[j].filter(|_| SPEED_SCALE_FEATURES.contains(&name.as_str())) else { continue };
-        let limit = scale.mean + z * scale.std;
+        let trained_max = if z.is_none() { c.training_max.get(name).copied() } else { None };
+        let limit = match trained_max {
+            Some(m) => m + RANGE_MARGIN * m.abs(),
+            None => scale.mean + z.unwrap_or(DEFAULT_Z) * scale.std,
+        };
         let col = &inp.road[j];
         if col.iter().any(|&x| x > limit) {
             out.iter_mut().zip(col).for_each(|(o, &x)| *o |= x > limit);
             let max = col.iter().copied().fold(f64::MIN, f64::max);
-            let e = Excess { feature: name.clone(), max, mean: scale.mean, sd: scale.std };
+            let e = Excess { feature: name.clone(), max, mean: scale.mean, sd: scale.std, trained_max };
             if worst.as_ref().is_none_or(|w| e.sd_above() > w.sd_above()) {
                 worst = Some(e);
             }
@@ -208,15 +240,34 @@ mod tests {
         let mut limit = vec![30.0; 100];
         limit[50] = 60.0; // (60 − 30) / 5 = 6 s.d.
         let curvature = vec![99.0; 100]; // far out, but not a speed-scale feature
-        let b = beyond_training(&inputs(vec![curvature, limit]), &c, 4.0, 2 * c.stride_m);
+        let b = beyond_training(&inputs(vec![curvature, limit]), &c, Some(4.0), 2 * c.stride_m);
         let marked: Vec<usize> = (0..100).filter(|&m| b.metres[m]).collect();
         // Metre 50 reaches predictions 50 − s_F … 50 + s_P + 2 × stride.
         assert_eq!(marked, (40..=59).collect::<Vec<_>>());
-        assert_eq!(b.worst, Some(Excess { feature: "speed_limit_kph".into(), max: 60.0, mean: 30.0, sd: 5.0 }));
+        assert_eq!(b.worst, Some(Excess { feature: "speed_limit_kph".into(), max: 60.0, mean: 30.0, sd: 5.0, trained_max: None }));
         assert!((b.share() - 0.20).abs() < 1e-12);
         // At 7 s.d. nothing is beyond; low values never are.
-        assert!(beyond_training(&inputs(vec![vec![0.0; 100], vec![0.0; 100]]), &c, 4.0, 2 * c.stride_m).metres.iter().all(|&m| !m));
-        assert_eq!(beyond_training(&inputs(vec![vec![0.0; 100], vec![60.0; 100]]), &c, 7.0, 2 * c.stride_m).share(), 0.0);
+        assert!(beyond_training(&inputs(vec![vec![0.0; 100], vec![0.0; 100]]), &c, Some(4.0), 2 * c.stride_m).metres.iter().all(|&m| !m));
+        assert_eq!(beyond_training(&inputs(vec![vec![0.0; 100], vec![60.0; 100]]), &c, Some(7.0), 2 * c.stride_m).share(), 0.0);
+    }
+
+    /// With a stored training range, beyond is above it (+ 5 %), however few
+    /// s.d. that is; `z` set overrides the range; no range falls back to 4 s.d.
+    #[test]
+    fn the_training_range_decides_unless_z_is_set() {
+        let mut c = contract(&["speed_limit_kph"]);
+        c.training_max.insert("speed_limit_kph".into(), 40.0);
+        let mut limit = vec![30.0; 100];
+        limit[50] = 45.0; // 3 s.d. above the mean, 12.5 % above the range
+        limit[70] = 41.0; // within the margin
+        let inp = inputs(vec![limit]);
+        let b = beyond_training(&inp, &c, None, 2 * c.stride_m);
+        assert_eq!((0..100).filter(|&m| b.metres[m]).collect::<Vec<_>>(), (40..=59).collect::<Vec<_>>());
+        let w = b.worst.unwrap();
+        assert_eq!((w.trained_max, w.trained()), (Some(40.0), "trained up to 40.0".to_string()));
+        assert_eq!(beyond_training(&inp, &c, Some(4.0), 2 * c.stride_m).share(), 0.0, "z set: 3 s.d. is within 4");
+        c.training_max.clear();
+        assert_eq!(beyond_training(&inp, &c, None, 2 * c.stride_m).share(), 0.0, "no range: 4 s.d.");
     }
 
     #[test]

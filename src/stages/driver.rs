@@ -87,15 +87,18 @@ pub struct DriverParams {
     /// `eco` stage with `reference: reference_driver`.
     pub reference_driver: Option<String>,
     /// Where a route's speed limits (or edge, reference, tracked speeds)
-    /// are more than `domain_z` s.d. above the model's training mean: `pid`
+    /// are beyond the model's training data (see `domain_z`): `pid`
     /// (that stretch is driven by the PID profile scaled by the driver's
     /// `bev_batch.cruise_ratio`, crossfaded in and out over 50 m) or `model`
     /// (the model's prediction, extrapolated). Either
     /// way the metres are marked in `predicted.beyond_training` and their
     /// share is the aggregates' `driver_beyond_training_share`.
     pub beyond_training: BeyondTraining,
-    /// Threshold of `beyond_training`, training s.d. above the training mean.
-    pub domain_z: f64,
+    /// Threshold of `beyond_training`: unset, above the model's training
+    /// range (`bev_batch.training_max`, + 5 %), or 4 s.d. above its
+    /// training mean for a model without one; set, this many training s.d.
+    /// above the mean for every model.
+    pub domain_z: Option<f64>,
 }
 
 /// What the driver stage does beyond a model's training data (see
@@ -131,7 +134,7 @@ impl Default for DriverParams {
             ensemble: false,
             reference_driver: None,
             beyond_training: BeyondTraining::Pid,
-            domain_z: 4.0,
+            domain_z: None,
         }
     }
 }
@@ -153,8 +156,8 @@ impl super::Stage for DriverParams {
         if !(self.v_floor_mps > 0.0 && self.v_floor_mps <= 5.0) {
             e.push((r.key("v_floor_mps"), format!("expected 0 < v_floor ≤ 5 m/s, found {}", self.v_floor_mps)));
         }
-        if !(self.domain_z >= 1.0 && self.domain_z <= 50.0) {
-            e.push((r.key("domain_z"), format!("expected 1–50 training s.d., found {}", self.domain_z)));
+        if let Some(z) = self.domain_z.filter(|z| !(*z >= 1.0 && *z <= 50.0)) {
+            e.push((r.key("domain_z"), format!("expected 1–50 training s.d., found {z}")));
         }
         if self.standstill_radius_m > 200 {
             e.push((r.key("standstill_radius_m"), format!("expected 0–200 m, found {}", self.standstill_radius_m)));
@@ -459,15 +462,20 @@ fn predict(p: &DriverParams, model: &DriverModel, routes: &[&ItemData]) -> (Vec<
         }
         pred.beyond_training = b.metres;
     }
-    if let Some(domain::Excess { feature, max, mean, sd }) = worst {
+    if let Some(w) = worst {
         tracing::warn!(
-            "driver `{}`: {routes_beyond} of {} routes leave the model's training data ({:.0} % of their metres; {feature} up to {max:.1}, trained on {mean:.1} ± {sd:.1}); {}",
+            "driver `{}`: {routes_beyond} of {} routes leave the model's training data ({:.0} % of their metres; {} up to {:.1}, {}); {}",
             model.contract.driver_id,
             routes.len(),
             100.0 * metres_beyond as f64 / metres.max(1) as f64,
+            w.feature,
+            w.max,
+            w.trained(),
             match (p.beyond_training, model.contract.cruise_ratio) {
-                (BeyondTraining::Pid, Some(r)) => format!("the PID profile × the driver's cruise ratio {r:.3} drives those stretches (beyond_training: pid)"),
-                (BeyondTraining::Pid, None) => "the PID profile drives those stretches (beyond_training: pid; the model has no bev_batch.cruise_ratio)".to_string(),
+                (BeyondTraining::Pid, Some(r)) =>
+                    format!("the PID profile × the driver's cruise ratio {r:.3} drives those stretches (beyond_training: pid)"),
+                (BeyondTraining::Pid, None) =>
+                    "the PID profile drives those stretches (beyond_training: pid; the model has no bev_batch.cruise_ratio)".to_string(),
                 (BeyondTraining::Model, _) => "the model's extrapolation is kept (beyond_training: model)".to_string(),
             }
         );

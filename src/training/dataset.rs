@@ -221,6 +221,7 @@ pub fn fit_contract(driver_id: &str, road: &[String], train: &[Prepared]) -> Con
         stops: None,
         cruise_ratio: None,
         rollout: None,
+        training_max: Default::default(),
     }
 }
 
@@ -250,6 +251,7 @@ pub fn contract_metadata(c: &Contract) -> std::collections::BTreeMap<String, Str
     .chain(c.stops.as_ref().map(|b| ("stops", serde_json::to_string(b).unwrap_or_default())))
     .chain(c.cruise_ratio.map(|r| ("cruise_ratio", format!("{r:.4}"))))
     .chain(c.rollout.as_ref().map(|r| ("rollout", serde_json::to_string(r).unwrap_or_default())))
+    .chain((!c.training_max.is_empty()).then(|| ("training_max", serde_json::to_string(&c.training_max).unwrap_or_default())))
     .map(|(k, v)| (format!("bev_batch.{k}"), v))
     .collect()
 }
@@ -280,6 +282,27 @@ pub fn learn_stops(trips: &[&Trip], v_floor_mps: f64) -> Result<Option<crate::dr
     let rec: Vec<crate::driver::stops::Recorded> =
         learned.iter().map(|(v, s, t)| crate::driver::stops::Recorded { v_mps: v, traffic_signal: s, time_s: t }).collect();
     Ok(crate::driver::stops::learn(&rec))
+}
+
+/// The largest value of each of `features` that is a speed-scale input
+/// (`driver::domain::SPEED_SCALE_FEATURES`) over the metres of `trips`: the
+/// model's training range, `bev_batch.training_max`.
+pub fn learn_training_max(trips: &[&Trip], features: &[String]) -> Result<std::collections::BTreeMap<String, f64>, DataError> {
+    let mut out = std::collections::BTreeMap::new();
+    for f in features.iter().filter(|f| crate::driver::domain::SPEED_SCALE_FEATURES.contains(&f.as_str())) {
+        let mut max = f64::NEG_INFINITY;
+        for t in trips {
+            let col = t
+                .item
+                .f64s(GRID, f)
+                .map_err(|e| DataError::File { file: format!("trip {} of {}", t.trip, t.driver), message: e.to_string() })?;
+            max = col.iter().copied().filter(|x| x.is_finite()).fold(max, f64::max);
+        }
+        if max.is_finite() {
+            out.insert(f.clone(), max);
+        }
+    }
+    Ok(out)
 }
 
 /// The cruise ratio of the drivers of `trips` (`driver::domain::learn_cruise_ratio`);

@@ -278,6 +278,7 @@ pub fn train(o: &TrainOptions) -> Result<TrainSummary, TrainError> {
     // And their speed over the reference while cruising (what the driver
     // stage scales the PID profile by beyond the model's training data).
     contract.cruise_ratio = dataset::learn_cruise_ratio(&train_trips)?;
+    contract.training_max = dataset::learn_training_max(&train_trips, &contract.road_features)?;
     let train_w = dataset::windows(&train_p, &contract);
     let mut val_w = dataset::windows(&val_p, &contract);
     let mut rng = SplitMix64::new(o.seed ^ 0x5EED);

@@ -255,6 +255,12 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
     let ratio: f64 = meta.get("bev_batch.cruise_ratio").expect("train writes bev_batch.cruise_ratio").parse().unwrap();
     assert!(ratio > 0.7 && ratio < 1.3, "calm and aggressive together cruise near the limit: {ratio}");
     assert!(so.contains(&format!("cruise ratio: {ratio:.3}")), "{so}");
+    // The training range of the speed inputs, and `bev-batch model` shows it.
+    let range: std::collections::BTreeMap<String, f64> =
+        serde_json::from_str(meta.get("bev_batch.training_max").expect("train writes bev_batch.training_max")).unwrap();
+    let lim = range["speed_limit_kph"];
+    assert!((30.0..=60.0).contains(&lim), "the fixtures' limits: {range:?}");
+    assert!(so.contains("training range: ") && so.contains(&format!("speed_limit_kph ≤ {lim:.1}")), "{so}");
     // The rollout chosen on the validation trips, with both errors: the
     // lower one's, and `bev-batch model` says which.
     let r: serde_json::Value = serde_json::from_str(meta.get("bev_batch.rollout").expect("train writes bev_batch.rollout")).unwrap();
