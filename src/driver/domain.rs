@@ -179,10 +179,32 @@ pub fn learn_cruise_ratio(trips: &[(&[f64], &[f64], &[i64])]) -> Option<f64> {
     Some(ratios[ratios.len() / 2])
 }
 
-/// Replace `v` by `ratio` × `v_pid` on the marked metres, with a linear
-/// crossfade over [`RAMP_M`] metres on either side of each marked stretch.
-pub fn fall_back(v: &mut [f64], v_pid: &[f64], marked: &[bool], ratio: f64) {
-    let n = v.len().min(v_pid.len()).min(marked.len());
+/// `v` (m/s on the 1 m grid) capped so that it never speeds up faster than
+/// `accel_mps2` nor slows down faster than `decel_mps2` (v² changes by at
+/// most 2·a per metre): a forward pass, then a backward one. Only lowers.
+pub fn limit_accel(v: &mut [f64], accel_mps2: f64, decel_mps2: f64) {
+    for m in 1..v.len() {
+        v[m] = v[m].min((v[m - 1] * v[m - 1] + 2.0 * accel_mps2).sqrt());
+    }
+    for m in (0..v.len().saturating_sub(1)).rev() {
+        v[m] = v[m].min((v[m + 1] * v[m + 1] + 2.0 * decel_mps2).sqrt());
+    }
+}
+
+/// Replace `v` by the driver's version of the PID profile on the marked
+/// metres, with a linear crossfade over [`RAMP_M`] metres on either side of
+/// each marked stretch: `ratio` × `v_pid`, and with `accel` (the driver's
+/// pulling away and braking, m/s², `bev_batch.stops`) no harder than the
+/// driver accelerates and brakes. The PID's own limits are the same for
+/// every driver (3.6 m/s² at the 95th percentile on the Helsinki trips,
+/// where the calm persona stays under 1.2): scaled but not limited, the
+/// fallback drove Kotka's calm trips 4 % over their recorded energy.
+pub fn fall_back(v: &mut [f64], v_pid: &[f64], marked: &[bool], ratio: f64, accel: Option<(f64, f64)>) {
+    let mut target: Vec<f64> = v_pid.iter().map(|x| ratio * x).collect();
+    if let Some((a, d)) = accel {
+        limit_accel(&mut target, a, d);
+    }
+    let n = v.len().min(target.len()).min(marked.len());
     // Distance to the nearest marked metre, capped beyond the ramp.
     let far = RAMP_M + 1;
     let mut d = vec![far; n];
@@ -207,7 +229,7 @@ pub fn fall_back(v: &mut [f64], v_pid: &[f64], marked: &[bool], ratio: f64) {
     for m in 0..n {
         let w = 1.0 - (d[m] as f64 / far as f64);
         if w > 0.0 {
-            v[m] = (1.0 - w) * v[m] + w * ratio * v_pid[m];
+            v[m] = (1.0 - w) * v[m] + w * target[m];
         }
     }
 }
@@ -289,17 +311,35 @@ mod tests {
         let mut marked = vec![false; n];
         marked[200..250].iter_mut().for_each(|m| *m = true);
         let mut v = vec![10.0; n];
-        fall_back(&mut v, &vec![20.0; n], &marked, 1.0);
+        fall_back(&mut v, &vec![20.0; n], &marked, 1.0, None);
         assert_eq!(v[100], 10.0, "beyond the ramp the model's profile stays");
         assert_eq!(v[220], 20.0, "on a marked metre the PID's");
         assert!(v[175] > 10.0 && v[175] < 20.0 && v[190] > v[175], "rising across the ramp: {} {}", v[175], v[190]);
         assert!(v[260] > v[280] && v[280] > 10.0 && v[310] == 10.0);
         // Nothing marked: nothing changes.
         let mut u = vec![10.0; n];
-        fall_back(&mut u, &vec![20.0; n], &vec![false; n], 1.0);
+        fall_back(&mut u, &vec![20.0; n], &vec![false; n], 1.0, None);
         let mut w = vec![10.0; n];
-        fall_back(&mut w, &vec![20.0; n], &marked, 1.1);
+        fall_back(&mut w, &vec![20.0; n], &marked, 1.1, None);
         assert!((w[220] - 22.0).abs() < 1e-12, "scaled by the driver's cruise ratio: {}", w[220]);
         assert!(u.iter().all(|&x| x == 10.0));
+    }
+
+    /// The driver's acceleration and braking cap the PID's: from rest at
+    /// metre 0 to 20 m/s and back to rest at the end, v² grows by at most
+    /// 2·a per metre and falls by at most 2·d.
+    #[test]
+    fn the_fallback_accelerates_and_brakes_as_the_driver_does() {
+        let n = 600;
+        let pid: Vec<f64> = (0..n).map(|m| if m == 0 || m == n - 1 { 0.0 } else { 20.0 }).collect();
+        let mut v = pid.clone();
+        limit_accel(&mut v, 1.0, 2.0);
+        assert!((v[50] - 10.0).abs() < 1e-9, "√(2 · 1 · 50) = 10: {}", v[50]);
+        assert_eq!(v[300], 20.0);
+        assert!((v[n - 1 - 25] - 10.0).abs() < 1e-9, "√(2 · 2 · 25) = 10: {}", v[n - 26]);
+        assert!(v.iter().zip(&pid).all(|(a, b)| a <= b), "only lowers");
+        let mut w = vec![5.0; n];
+        fall_back(&mut w, &pid, &vec![true; n], 1.1, Some((1.0, 2.0)));
+        assert!((w[50] - 10.0).abs() < 1e-9 && (w[300] - 22.0).abs() < 1e-9, "{} {}", w[50], w[300]);
     }
 }

@@ -89,7 +89,9 @@ pub struct DriverParams {
     /// Where a route's speed limits (or edge, reference, tracked speeds)
     /// are beyond the model's training data (see `domain_z`): `pid`
     /// (that stretch is driven by the PID profile scaled by the driver's
-    /// `bev_batch.cruise_ratio`, crossfaded in and out over 50 m) or `model`
+    /// `bev_batch.cruise_ratio` and accelerating and braking no harder than
+    /// the driver does at signals, `bev_batch.stops`, crossfaded in and out
+    /// over 50 m) or `model`
     /// (the model's prediction, extrapolated). Either
     /// way the metres are marked in `predicted.beyond_training` and their
     /// share is the aggregates' `driver_beyond_training_share`.
@@ -457,7 +459,8 @@ fn predict(p: &DriverParams, model: &DriverModel, routes: &[&ItemData]) -> (Vec<
                 worst = Some(w.clone());
             }
             if p.beyond_training == BeyondTraining::Pid {
-                domain::fall_back(&mut pred.v_pred_mps, &inp.v_mps, &b.metres, ratio);
+                let accel = model.contract.stops.as_ref().map(|s| (s.accel_mps2, s.decel_mps2));
+                domain::fall_back(&mut pred.v_pred_mps, &inp.v_mps, &b.metres, ratio, accel);
             }
         }
         pred.beyond_training = b.metres;
@@ -472,8 +475,13 @@ fn predict(p: &DriverParams, model: &DriverModel, routes: &[&ItemData]) -> (Vec<
             w.max,
             w.trained(),
             match (p.beyond_training, model.contract.cruise_ratio) {
-                (BeyondTraining::Pid, Some(r)) =>
-                    format!("the PID profile × the driver's cruise ratio {r:.3} drives those stretches (beyond_training: pid)"),
+                (BeyondTraining::Pid, Some(r)) => format!(
+                    "the PID profile × the driver's cruise ratio {r:.3}{} drives those stretches (beyond_training: pid)",
+                    model.contract.stops.as_ref().map_or(String::new(), |s| format!(
+                        ", accelerating ≤ {:.2} and braking ≤ {:.2} m/s² as the driver does,",
+                        s.accel_mps2, s.decel_mps2
+                    ))
+                ),
                 (BeyondTraining::Pid, None) =>
                     "the PID profile drives those stretches (beyond_training: pid; the model has no bev_batch.cruise_ratio)".to_string(),
                 (BeyondTraining::Model, _) => "the model's extrapolation is kept (beyond_training: model)".to_string(),

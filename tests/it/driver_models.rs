@@ -357,16 +357,21 @@ fn a_route_beyond_the_models_training_is_marked_and_driven_by_the_pid_there() {
     // `model` keeps the extrapolation: the profile is the in-domain run's.
     assert_eq!(col(&kept, "v_pred_mps"), col(&inside, "v_pred_mps"));
     // `pid` drives the marked metres with the PID's speed × the driver's
-    // cruise ratio, and blends only near them.
-    let ratio = DriverModel::load(&Path::new(&root).join("models/sumo_calm.onnx"), 1).unwrap().contract.cruise_ratio.unwrap();
+    // cruise ratio, accelerating and braking no harder than the driver does
+    // at signals, and blends only near them.
+    let c = DriverModel::load(&Path::new(&root).join("models/sumo_calm.onnx"), 1).unwrap().contract;
+    let (ratio, stops) = (c.cruise_ratio.unwrap(), c.stops.unwrap());
     assert!(ratio > 0.8 && ratio < 1.0, "the calm persona cruises below the limit: {ratio}");
     let (v, v_pid, v_model) = (col(&guarded, "v_pred_mps"), col(&guarded, "v_pid_mps"), col(&inside, "v_pred_mps"));
-    let v_pid: Vec<f64> = v_pid.iter().map(|x| x * ratio).collect();
+    let scaled: Vec<f64> = v_pid.iter().map(|x| x * ratio).collect();
+    let mut v_pid = scaled.clone();
+    bev_batch::driver::domain::limit_accel(&mut v_pid, stops.accel_mps2, stops.decel_mps2);
+    assert!(v_pid.iter().zip(&scaled).filter(|(a, b)| a < b).count() > 50, "the calm driver pulls away more gently than the PID");
     let mut replaced = 0;
     for k in 0..v.len() {
         let near = (k.saturating_sub(60)..(k + 60).min(v.len())).any(|j| m[j]);
         if m[k] {
-            assert!((v[k] - v_pid[k]).abs() < 1e-12, "metre {k} is beyond: the PID's speed × the cruise ratio");
+            assert!((v[k] - v_pid[k]).abs() < 1e-12, "metre {k} is beyond: the PID's speed × the cruise ratio, the driver's acceleration");
             replaced += (v_model[k] != v_pid[k]) as usize;
         } else if !near {
             assert_eq!(v[k], v_model[k], "metre {k} is far from the marked stretches: the model's");
