@@ -161,7 +161,9 @@ fn stops(a: StopsArgs) -> Result<ExitCode, Failure> {
     }
     let features = bev_batch::driver::DriverModel::load(&a.model, 1)?.contract.road_features;
     let range = dataset::learn_training_max(&train, &features)?;
-    if !range.is_empty() {
+    if range.is_empty() {
+        bev_batch::training::export::remove_metadata(&a.model, "bev_batch.training_max")?;
+    } else {
         bev_batch::training::export::set_metadata(&a.model, "bev_batch.training_max", &serde_json::to_string(&range).unwrap_or_default())?;
     }
     let val: Vec<&dataset::Trip> =
@@ -364,7 +366,10 @@ fn choose_rollout(path: &Path, val: &[&dataset::Trip]) -> Result<String, Failure
                 r.trips
             ))
         }
-        None => Ok("no rollout chosen (no validation metre to predict): `rollout: auto` runs `pid`".into()),
+        None => {
+            bev_batch::training::export::remove_metadata(path, "bev_batch.rollout")?;
+            Ok("no rollout chosen (no validation metre to predict): `rollout: auto` runs `pid`".into())
+        }
     }
 }
 

@@ -132,7 +132,7 @@ pub enum Seams {
     /// over `stride` metres, so the speed no longer jumps there.
     Crossfade,
     /// Every prediction of every window (its whole s_F horizon), weighted by
-    /// a triangle rising over the first s_F / 2 metres and falling over the
+    /// a triangle rising over the first half of it and falling over the
     /// second, and normalised: each metre is the weighted mean of the
     /// s_F / stride windows that predict it. Two windows still disagree by
     /// a few km/h; crossfading only two of them leaves that disagreement as
@@ -143,21 +143,13 @@ pub enum Seams {
 }
 
 impl Seams {
-    /// Half the triangle's base: the metres over which a window's weight
-    /// rises (and then falls); 0 for [`Seams::First`].
-    fn half_m(self, c: &super::contract::Contract) -> usize {
-        match self {
-            Seams::First => 0,
-            Seams::Crossfade => c.stride_m.max(1),
-            Seams::Overlap => (c.future_m / 2).max(1),
-        }
-    }
-
-    /// How many of each window's predictions go into the profile.
+    /// How many of each window's predictions go into the profile: the
+    /// triangle's base for the weighted seams.
     pub fn kept_m(self, c: &super::contract::Contract) -> usize {
         match self {
             Seams::First => c.stride_m,
-            _ => 2 * self.half_m(c),
+            Seams::Crossfade => 2 * c.stride_m.max(1),
+            Seams::Overlap => c.future_m,
         }
     }
 }
@@ -181,11 +173,13 @@ impl Stitched {
         if seams == Seams::First {
             return stitch(&mut self.v, c, i, pred);
         }
-        let h = seams.half_m(c);
-        let keep = (2 * h).min(pred.len()).min(self.v.len() - 1 - i);
+        // A triangle over the kept predictions, rising from lead 1 and
+        // falling to the last (its scale cancels in the ratio).
+        let span = seams.kept_m(c);
+        let keep = span.min(pred.len()).min(self.v.len() - 1 - i);
         let sc = c.speed_scale;
         for k in 0..keep {
-            let w = (k + 1).min(2 * h - k) as f64 / h as f64;
+            let w = (k + 1).min(span - k) as f64;
             let m = i + 1 + k;
             self.sum[m] += w * (pred[k] as f64 * sc.std + sc.mean).max(0.0);
             self.weight[m] += w;

@@ -60,7 +60,8 @@ impl Ends {
     /// (above `moving_mps`) is kept as it is, a slower one is a rest.
     pub fn of_recorded(v: &[f64], moving_mps: f64) -> Ends {
         let (first, last) = (v.first().copied().unwrap_or(0.0), v.last().copied().unwrap_or(0.0));
-        Ends { v_start_mps: if first > moving_mps { first } else { 0.0 }, stop_at_end: last <= moving_mps }
+        // NaN counts as a rest at either end.
+        Ends { v_start_mps: if first > moving_mps { first } else { 0.0 }, stop_at_end: last.is_nan() || last <= moving_mps }
     }
 }
 
@@ -90,7 +91,9 @@ pub fn events_with(r: &RouteInput<'_>, v_min: f64, ends: Ends) -> Vec<Event> {
     let n = r.v_track_mps.len();
     let mut ev = Vec::new();
     for i in 1..n {
-        if r.stop[i] && !r.stop[i - 1] {
+        // A stop flag at the last metre of a route that ends moving (a cut
+        // at a junction) is not a stop: the recording went on through it.
+        if r.stop[i] && !r.stop[i - 1] && (ends.stop_at_end || i < n - 1) {
             ev.push(Event { s_m: i as f64, v_t: 0.0, stop: true });
         }
         let (a, b) = (r.v_track_mps[i - 1].max(v_min), r.v_track_mps[i].max(v_min));

@@ -64,7 +64,7 @@ pub struct DriverParams {
     /// Past vehicle states of each window: `pid` (the PID profile's, as in
     /// training), `autoregressive` (the model's own prediction) or `auto`
     /// (the one the model's `bev_batch.rollout` names, chosen on its
-    /// validation trips; `pid` without it).
+    /// validation trips with the paper's seams, `first`; `pid` without it).
     pub rollout: Rollout,
     /// How consecutive windows join: `first` (each window's first `stride`
     /// predictions, the paper's), `crossfade` (a linear crossfade of two

@@ -51,6 +51,17 @@ pub fn set_metadata(path: &Path, key: &str, value: &str) -> Result<(), ExportErr
     write(path, &m)
 }
 
+/// Remove `key` from the metadata of a model written by `bev-batch train`
+/// (a value learned again from data that no longer supports it).
+pub fn remove_metadata(path: &Path, key: &str) -> Result<(), ExportError> {
+    let mut m = read_model(path)?;
+    if m.metadata_props.iter().any(|e| e.key == key) {
+        m.metadata_props.retain(|e| e.key != key);
+        write(path, &m)?;
+    }
+    Ok(())
+}
+
 /// The metadata of an ONNX file.
 pub fn metadata(path: &Path) -> Result<BTreeMap<String, String>, ExportError> {
     let m = read_model(path)?;

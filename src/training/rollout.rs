@@ -15,15 +15,19 @@ use crate::driver::model::DriverModel;
 use crate::stages::driver::{run_batched, DriverParams, PREDICTED};
 
 /// Speed MAE of `model` run with `rollout` over `trips`, km/h, pooled over
-/// their predicted metres.
+/// their predicted metres (NaN when there is none).
 fn mae_kph(model: &DriverModel, trips: &[&Trip], rollout: Rollout) -> Result<f64, String> {
     let p = DriverParams { rollout, ..DriverParams::default() };
     let items: Vec<_> = trips.iter().map(|t| &t.item).collect();
     let (out, _) = run_batched(&p, model, &items);
     let (mut sum, mut n) = (0.0, 0usize);
+    // A trip the driver stage fails on is left out (as the engine leaves out
+    // a failed route), not the whole choice.
     for (t, r) in trips.iter().zip(&out) {
-        let item = r.as_ref().map_err(|e| format!("trip {}: {e}", t.trip))?;
-        let v = item.f64s(PREDICTED, "speed_mps").map_err(|e| format!("trip {}: {e}", t.trip))?;
+        let Some(v) = r.as_ref().ok().and_then(|item| item.f64s(PREDICTED, "speed_mps").ok()) else {
+            tracing::warn!("trip {}: the driver stage failed on it; left out of the rollout choice", t.trip);
+            continue;
+        };
         for (a, b) in v.iter().zip(&t.v_true_mps).skip(model.contract.past_m) {
             sum += (a - b).abs() * 3.6;
             n += 1;

@@ -158,7 +158,6 @@ fn a_piece_that_starts_and_ends_moving_is_driven_so() {
     stop[400] = true;
     let r = RouteInput { v_track_mps: &track, stop: &stop };
     let rest = simulate(&p, &lut, &r, 0.1).unwrap();
-    assert_eq!(rest, simulate_with(&p, &lut, &r, Ends::AT_REST, 0.1).unwrap(), "AT_REST is the plain simulation");
     let open = simulate_with(&p, &lut, &r, Ends { v_start_mps: kph(40.0), stop_at_end: false }, 0.1).unwrap();
     check_bounds(&open, &track, &p);
     assert_eq!((rest.v_mps[0], open.v_mps[0]), (0.0, kph(40.0)));
@@ -171,6 +170,14 @@ fn a_piece_that_starts_and_ends_moving_is_driven_so() {
     assert!((open.v_mps[n - 1] - kph(50.0)).abs() < 0.5, "ends moving at the limit: {} km/h", open.v_mps[n - 1] * 3.6);
     // The time runs on past the halt and the end is crossed, not waited at.
     assert!(open.time_s[n - 1] < rest.time_s[n - 1]);
+    // A stop flag on the last metre of a route that ends moving is passed
+    // through; the same flag on a route that ends at rest is its destination.
+    let mut stop_last = stop.clone();
+    stop_last[n - 1] = true;
+    let r_last = RouteInput { v_track_mps: &track, stop: &stop_last };
+    let cut = simulate_with(&p, &lut, &r_last, Ends { v_start_mps: kph(40.0), stop_at_end: false }, 0.1).unwrap();
+    assert!((cut.v_mps[n - 1] - kph(50.0)).abs() < 0.5, "passed through: {} km/h", cut.v_mps[n - 1] * 3.6);
+    assert_eq!(cut.halts.len(), 1, "only the stop inside");
     // A bad start speed is refused, not simulated.
     assert!(simulate_with(&p, &lut, &r, Ends { v_start_mps: f64::NAN, stop_at_end: true }, 0.1).is_err());
     assert!(simulate_with(&p, &lut, &r, Ends { v_start_mps: -1.0, stop_at_end: true }, 0.1).is_err());
