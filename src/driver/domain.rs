@@ -191,19 +191,28 @@ pub fn limit_accel(v: &mut [f64], accel_mps2: f64, decel_mps2: f64) {
     }
 }
 
-/// Replace `v` by the driver's version of the PID profile on the marked
-/// metres, with a linear crossfade over [`RAMP_M`] metres on either side of
-/// each marked stretch: `ratio` × `v_pid`, and with `accel` (the driver's
-/// pulling away and braking, m/s², `bev_batch.stops`) no harder than the
-/// driver accelerates and brakes. The PID's own limits are the same for
-/// every driver (3.6 m/s² at the 95th percentile on the Helsinki trips,
-/// where the calm persona stays under 1.2): scaled but not limited, the
-/// fallback drove Kotka's calm trips 4 % over their recorded energy.
-pub fn fall_back(v: &mut [f64], v_pid: &[f64], marked: &[bool], ratio: f64, accel: Option<(f64, f64)>) {
+/// The driver's version of the PID profile, what the marked metres are
+/// driven by: `ratio` × `v_pid`; with `accel` (the driver's pulling away and
+/// braking, m/s², `bev_batch.stops`) no harder than the driver accelerates
+/// and brakes; then the same zero-phase low-pass (`cutoff_per_m`) as the
+/// model's prediction it replaces, so its corners are as smooth. The PID's
+/// own limits are the same for every driver (3.6 m/s² at the 95th
+/// percentile on the Helsinki trips, where the calm persona stays under
+/// 1.2): scaled but not limited, the fallback drove Kotka's calm trips 4 %
+/// over their recorded energy; limited but not filtered, its constant
+/// accelerations left p95 |jerk| 70 % under the true traces'.
+pub fn fallback_target(v_pid: &[f64], ratio: f64, accel: Option<(f64, f64)>, cutoff_per_m: f64) -> Vec<f64> {
     let mut target: Vec<f64> = v_pid.iter().map(|x| ratio * x).collect();
     if let Some((a, d)) = accel {
         limit_accel(&mut target, a, d);
+        target = super::filter::filtfilt(&target, cutoff_per_m).into_iter().map(|x| x.max(0.0)).collect();
     }
+    target
+}
+
+/// Replace `v` by `target` on the marked metres, with a linear crossfade
+/// over [`RAMP_M`] metres on either side of each marked stretch.
+pub fn fall_back(v: &mut [f64], target: &[f64], marked: &[bool]) {
     let n = v.len().min(target.len()).min(marked.len());
     // Distance to the nearest marked metre, capped beyond the ramp.
     let far = RAMP_M + 1;
@@ -311,16 +320,16 @@ mod tests {
         let mut marked = vec![false; n];
         marked[200..250].iter_mut().for_each(|m| *m = true);
         let mut v = vec![10.0; n];
-        fall_back(&mut v, &vec![20.0; n], &marked, 1.0, None);
+        fall_back(&mut v, &vec![20.0; n], &marked);
         assert_eq!(v[100], 10.0, "beyond the ramp the model's profile stays");
         assert_eq!(v[220], 20.0, "on a marked metre the PID's");
         assert!(v[175] > 10.0 && v[175] < 20.0 && v[190] > v[175], "rising across the ramp: {} {}", v[175], v[190]);
         assert!(v[260] > v[280] && v[280] > 10.0 && v[310] == 10.0);
         // Nothing marked: nothing changes.
         let mut u = vec![10.0; n];
-        fall_back(&mut u, &vec![20.0; n], &vec![false; n], 1.0, None);
+        fall_back(&mut u, &vec![20.0; n], &vec![false; n]);
         let mut w = vec![10.0; n];
-        fall_back(&mut w, &vec![20.0; n], &marked, 1.1, None);
+        fall_back(&mut w, &fallback_target(&vec![20.0; n], 1.1, None, 0.1), &marked);
         assert!((w[220] - 22.0).abs() < 1e-12, "scaled by the driver's cruise ratio: {}", w[220]);
         assert!(u.iter().all(|&x| x == 10.0));
     }
@@ -338,8 +347,19 @@ mod tests {
         assert_eq!(v[300], 20.0);
         assert!((v[n - 1 - 25] - 10.0).abs() < 1e-9, "√(2 · 2 · 25) = 10: {}", v[n - 26]);
         assert!(v.iter().zip(&pid).all(|(a, b)| a <= b), "only lowers");
+        // The target: scaled, limited, then low-passed like a prediction
+        // (the cruise in the middle stays, the ramps' corners are rounded).
+        let t = fallback_target(&pid, 1.1, Some((1.0, 2.0)), 0.1);
+        assert!((t[300] - 22.0).abs() < 1e-9, "{}", t[300]);
+        assert!((t[50] - 10.0).abs() < 0.2, "on the ramp, near √(2 · 1 · 50): {}", t[50]);
+        assert!(t.iter().all(|&x| x >= 0.0));
+        let mut limited = pid.iter().map(|x| 1.1 * x).collect::<Vec<_>>();
+        limit_accel(&mut limited, 1.0, 2.0);
+        // Where the limited ramp meets the cruise (22² / 2 = 242 m) the
+        // corner is rounded.
+        assert!(t[242] < limited[242], "the corner is rounded: {} vs {}", t[242], limited[242]);
         let mut w = vec![5.0; n];
-        fall_back(&mut w, &pid, &vec![true; n], 1.1, Some((1.0, 2.0)));
-        assert!((w[50] - 10.0).abs() < 1e-9 && (w[300] - 22.0).abs() < 1e-9, "{} {}", w[50], w[300]);
+        fall_back(&mut w, &t, &vec![true; n]);
+        assert_eq!(w, t);
     }
 }

@@ -90,7 +90,8 @@ pub struct DriverParams {
     /// are beyond the model's training data (see `domain_z`): `pid`
     /// (that stretch is driven by the PID profile scaled by the driver's
     /// `bev_batch.cruise_ratio` and accelerating and braking no harder than
-    /// the driver does at signals, `bev_batch.stops`, crossfaded in and out
+    /// the driver does at signals, `bev_batch.stops`, low-passed like a
+    /// prediction, crossfaded in and out
     /// over 50 m) or `model`
     /// (the model's prediction, extrapolated). Either
     /// way the metres are marked in `predicted.beyond_training` and their
@@ -460,7 +461,8 @@ fn predict(p: &DriverParams, model: &DriverModel, routes: &[&ItemData]) -> (Vec<
             }
             if p.beyond_training == BeyondTraining::Pid {
                 let accel = model.contract.stops.as_ref().map(|s| (s.accel_mps2, s.decel_mps2));
-                domain::fall_back(&mut pred.v_pred_mps, &inp.v_mps, &b.metres, ratio, accel);
+                let target = domain::fallback_target(&inp.v_mps, ratio, accel, p.cutoff_per_m);
+                domain::fall_back(&mut pred.v_pred_mps, &target, &b.metres);
             }
         }
         pred.beyond_training = b.metres;

@@ -364,9 +364,12 @@ fn a_route_beyond_the_models_training_is_marked_and_driven_by_the_pid_there() {
     assert!(ratio > 0.8 && ratio < 1.0, "the calm persona cruises below the limit: {ratio}");
     let (v, v_pid, v_model) = (col(&guarded, "v_pred_mps"), col(&guarded, "v_pid_mps"), col(&inside, "v_pred_mps"));
     let scaled: Vec<f64> = v_pid.iter().map(|x| x * ratio).collect();
-    let mut v_pid = scaled.clone();
-    bev_batch::driver::domain::limit_accel(&mut v_pid, stops.accel_mps2, stops.decel_mps2);
-    assert!(v_pid.iter().zip(&scaled).filter(|(a, b)| a < b).count() > 50, "the calm driver pulls away more gently than the PID");
+    let mut limited = scaled.clone();
+    bev_batch::driver::domain::limit_accel(&mut limited, stops.accel_mps2, stops.decel_mps2);
+    assert!(limited.iter().zip(&scaled).filter(|(a, b)| a < b).count() > 50, "the calm driver pulls away more gently than the PID");
+    // … and low-passed like the prediction it replaces (the stage's cutoff, 0.1 /m).
+    let cutoff = bev_batch::stages::driver::DriverParams::default().cutoff_per_m;
+    let v_pid = bev_batch::driver::domain::fallback_target(&v_pid, ratio, Some((stops.accel_mps2, stops.decel_mps2)), cutoff);
     let mut replaced = 0;
     for k in 0..v.len() {
         let near = (k.saturating_sub(60)..(k + 60).min(v.len())).any(|j| m[j]);
