@@ -490,7 +490,7 @@ fn model_cmd(files: &[PathBuf]) -> ExitCode {
                 match &c.rollout {
                     Some(r) => println!(
                         "  rollout: `{}` for `rollout: auto` (validation speed MAE {:.3} km/h with pid, {:.3} autoregressive, {} trips)",
-                        serde_json::to_value(r.chosen).ok().and_then(|v| v.as_str().map(String::from)).unwrap_or_default(),
+                        r.chosen.name(),
                         r.mae_pid_kph,
                         r.mae_autoregressive_kph,
                         r.trips

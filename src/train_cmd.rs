@@ -360,7 +360,7 @@ fn choose_rollout(path: &Path, val: &[&dataset::Trip]) -> Result<String, Failure
             bev_batch::training::export::set_metadata(path, "bev_batch.rollout", &serde_json::to_string(&r).unwrap_or_default())?;
             Ok(format!(
                 "rollout `{}` for `rollout: auto` (validation speed MAE {:.3} km/h with `pid`, {:.3} with `autoregressive`, {} trips)",
-                if r.chosen == bev_batch::driver::batch::Rollout::Autoregressive { "autoregressive" } else { "pid" },
+                r.chosen.name(),
                 r.mae_pid_kph,
                 r.mae_autoregressive_kph,
                 r.trips

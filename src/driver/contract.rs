@@ -139,26 +139,43 @@ fn json_key<T: serde::de::DeserializeOwned>(
     }
 }
 
-#[cfg(test)]
 impl Contract {
-    /// A contract for unit tests: these window sizes, no road features, unit
-    /// scales; tests override the fields they need.
-    pub fn for_tests(past_m: usize, future_m: usize, stride_m: usize) -> Contract {
+    /// A contract with these windows, road features and scalers and nothing
+    /// learned beside them (no stops, cruise ratio, rollout or training
+    /// range): what `train` fits before it learns those.
+    pub fn unannotated(
+        driver_id: &str,
+        windows: (usize, usize, usize),
+        road_features: Vec<String>,
+        past_scales: Vec<Option<Scale>>,
+    ) -> Contract {
+        let (past_m, future_m, stride_m) = windows;
         Contract {
-            driver_id: "t".into(),
+            driver_id: driver_id.into(),
             past_m,
             future_m,
             stride_m,
-            road_features: Vec::new(),
-            past_scales: Vec::new(),
-            speed_scale: Scale { mean: 0.0, std: 1.0 },
-            kind: String::new(),
+            road_features,
+            speed_scale: past_scales.first().copied().flatten().unwrap_or(Scale { mean: 0.0, std: 1.0 }),
+            past_scales,
+            kind: "learned".into(),
             training: String::new(),
             flops_per_window: None,
             stops: None,
             cruise_ratio: None,
             rollout: None,
             training_max: Default::default(),
+        }
+    }
+
+    /// A contract for unit tests: these window sizes, no road features, unit
+    /// scales; tests override the fields they need.
+    #[cfg(test)]
+    pub fn for_tests(past_m: usize, future_m: usize, stride_m: usize) -> Contract {
+        Contract {
+            driver_id: "t".into(),
+            kind: String::new(),
+            ..Contract::unannotated("t", (past_m, future_m, stride_m), Vec::new(), Vec::new())
         }
     }
 }

@@ -23,6 +23,15 @@ pub enum Rollout {
 }
 
 impl Rollout {
+    /// Its name in a pipeline and in `bev_batch.rollout`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Rollout::Pid => "pid",
+            Rollout::Autoregressive => "autoregressive",
+            Rollout::Auto => "auto",
+        }
+    }
+
     /// `Auto` resolved with a model's stored `choice`; the others as they are.
     pub fn resolve(self, choice: Option<&RolloutChoice>) -> Rollout {
         match self {

@@ -207,22 +207,7 @@ pub fn fit_contract(driver_id: &str, road: &[String], train: &[Prepared]) -> Con
         let categorical = road_feature(name).map(|r| r.1).unwrap_or(false);
         past_scales.push(if categorical { None } else { Some(scale(acc[2 + f])) });
     }
-    Contract {
-        driver_id: driver_id.into(),
-        past_m: PAST_M,
-        future_m: FUTURE_M,
-        stride_m: STRIDE_M,
-        road_features: road.to_vec(),
-        speed_scale: past_scales[0].unwrap(),
-        past_scales,
-        kind: "learned".into(),
-        training: String::new(),
-        flops_per_window: None,
-        stops: None,
-        cruise_ratio: None,
-        rollout: None,
-        training_max: Default::default(),
-    }
+    Contract::unannotated(driver_id, (PAST_M, FUTURE_M, STRIDE_M), road.to_vec(), past_scales)
 }
 
 /// The contract's metadata keys (`bev_batch.*`), as the engine reads them.

@@ -429,7 +429,8 @@ pub fn report(rows: &[TripEval], header: &str) -> String {
     let _ = writeln!(md);
     let truth = ranking(&s, "true");
     let _ = writeln!(md, "Drivers by true Wh/km (lowest first): {}.", truth.join(" < "));
-    for name in ["personalized", "autoregressive", "crossfade", "overlap", "stops", "generic", "pid"] {
+    // Every profile but the true trace's two.
+    for name in &PROFILES[2..] {
         let r = ranking(&s, name);
         let _ = writeln!(
             md,
@@ -515,7 +516,7 @@ pub fn paired(rows: &[TripEval], a: &str, b: &str, profile: &str) -> Option<Pair
 /// never ranks a pair right.
 fn paired_report(rows: &[TripEval]) -> String {
     let drivers: Vec<&str> = rows.iter().map(|r| r.driver.as_str()).collect::<std::collections::BTreeSet<_>>().into_iter().collect();
-    let profiles = ["personalized", "autoregressive", "crossfade", "overlap", "stops", "generic", "pid"];
+    let profiles = &PROFILES[2..];
     let mut md = String::from("\nPaired over the test trips both drivers drove: Wh/km of the first minus the second, mean and 95 % interval (Student's t over the per-trip differences). ");
     md.push_str("A difference counts when its interval excludes 0 and it is at least 1 % of the pair's Wh/km. ");
     md.push_str("A pair counts when the true difference does; a profile ranks it right when its own does, on the same side.\n\n");
