@@ -42,12 +42,13 @@ rows = {}
 for c in cut:
     for line in open(f"{sys.argv[1]}/c{c}.md"):
         f = [x.strip() for x in line.split("|")]
-        if len(f) == 13 and f[2] in ("personalized", "crossfade", "overlap", "stops"):
+        if len(f) == 13 and f[2] in ("paper", "crossfade", "overlap", "personalized", "generic"):
             rows.setdefault((f[1], f[2]), {})[c] = (float(f[6]), f[7], f[11])
 print("## Smoothing constant: `cutoff_per_m` on whole test trips\n")
 print("Made by `scripts/eval_report.sh`: the whole-trip evaluation above with the driver stage's")
-print("`cutoff_per_m` at 0.05, 0.1 (the pipeline's) and 0.2. Wh/km (against the true trace; `stops` against")
-print("`recorded_time`), its change from 0.05 to 0.1, and the 95th percentile of |jerk| against the true trace's.\n")
+print("`cutoff_per_m` at 0.05, 0.1 (the pipeline's) and 0.2. Wh/km (against the true trace; `personalized` and")
+print("`generic`, with drawn stops, against `recorded_time`), its change from 0.05 to 0.1, and the 95th percentile")
+print("of |jerk| against the true trace's. `personalized` is the engine's estimate (the driver stage's defaults).\n")
 print("| driver | profile | Wh/km @ 0.05 | @ 0.1 | @ 0.2 | 0.05 → 0.1 | p95 \\|jerk\\| @ 0.05 | @ 0.1 | @ 0.2 |")
 print("|---|---|---|---|---|---|---|---|---|")
 for (d, p), r in rows.items():

@@ -42,23 +42,25 @@ for p in $held; do
     --whole-trips --out "$out/eval_${p}_whole.md" >"$out/eval_${p}_whole.log" 2>&1
   # Columns of evaluate's table: 5 MAE, 8 Wh/km vs true, 11 signals passed below 5 km/h.
   col() { grep "^| $p | $1 |" "$out/eval_$p${3:-}.md" | awk -F'|' -v c="$2" '{gsub(/^ +| +$/, "", $c); print $c}'; }
-  rows+="| $p | $(col true 10) | $(col personalized 5) / $(col personalized 8) | $(col crossfade 5) / $(col crossfade 8) | $(col overlap 5) / $(col overlap 8) | $(col stops 5) / $(col stops 8) / $(col stops 10) | $(col crossfade 8 _whole) / $(col overlap 8 _whole) / $(col stops 8 _whole) / $(col pid 8 _whole) | $(col generic 5) / $(col generic 8) | $(col pid 8) |"$'\n'
+  rows+="| $p | $(col true 10) | $(col personalized 5) / $(col personalized 8) / $(col personalized 10) | $(col personalized 8 _whole) / $(col generic 8 _whole) / $(col pid 8 _whole) | $(col paper 5) / $(col paper 8) | $(col crossfade 5) / $(col crossfade 8) | $(col overlap 5) / $(col overlap 8) | $(col generic 5) / $(col generic 8) | $(col pid 8) |"$'\n'
 done
 section="## Leave one persona out
 
 Made by \`scripts/loo.sh\` (\`just loo\`, run by \`just train\`). Per held-out persona: a generic model trained on
 the other personas (\`$gen_flags\`), the persona's model fine-tuned from it on its own training trips
-(\`$tune_flags\`), scored on its test trips (routes no model saw), Leaf. \`personalized\`: the paper's
-inference; \`crossfade\`: with crossfaded seams; \`overlap\`: every window's whole horizon averaged (\`seams: overlap\`);
-\`stops\`: overlap and the driver's stops drawn at signals, its Wh/km against the
-trace in its recorded time (standing included); the others' against the trace on the floored time base.
+(\`$tune_flags\`), scored on its test trips (routes no model saw), Leaf. \`personalized\`: the engine's estimate
+(the driver stage's defaults: \`seams: overlap\`, the driver's stops drawn at signals, its Wh/km against the
+trace in its recorded time, standing included); \`generic\`: the generic model the same way with its own learned
+stops (the average of the other personas'); \`paper\`: the paper's inference (\`seams: first\`, the model's own
+signals); \`crossfade\`, \`overlap\`: with those seams and the model's own signals; the last three and the PID
+against the trace on the floored time base.
 \`whole trips\`: the same, scored only on the test trips \`ingest\` kept whole (a split trip's pieces start
 and end moving: the PID, and so the models' past, starts and ends as recorded, the drawn stops do not know the cut).
 The issue's bar: personalized Wh/km within ±3 %, at least 2× closer than the PID's and the generic model's,
 MAE below the generic model's, signal stop share within ±10 points.${SCORE_ONLY:+
 Scored with \`SCORE_ONLY=1\`: the models already in out/loo/, as they were trained, on the data as it is now.}
 
-| held out | signals stopped at (true) | personalized: MAE km/h / Wh/km vs true | crossfade: MAE / Wh/km vs true | overlap: MAE / Wh/km vs true | stops: MAE / Wh/km vs recorded / signals stopped at | whole trips: crossfade / overlap / stops / PID Wh/km | generic: MAE / Wh/km vs true | PID: Wh/km vs true |
+| held out | signals stopped at (true) | personalized: MAE km/h / Wh/km vs true / signals stopped at | whole trips: personalized / generic / PID Wh/km vs true | paper: MAE / Wh/km | crossfade: MAE / Wh/km | overlap: MAE / Wh/km | generic: MAE / Wh/km | PID: Wh/km |
 |---|---|---|---|---|---|---|---|---|
 $rows"
 printf '%s' "$section" | python3 scripts/report_section.py "$report"

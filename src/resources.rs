@@ -101,7 +101,16 @@ pub fn load_models(p: &Pipeline, intra_threads: usize) -> Result<Vec<Option<Arc<
                         problems: vec!["the driver stage has `stops: drawn`, but the model has no `bev_batch.stops` (for a model `bev-batch train` wrote, learn it from the driver's trips with `bev-batch stops MODEL --data DIR`)".into()],
                     });
                 }
-                Ok(m) => out.push(Some(Arc::new(m))),
+                Ok(m) => {
+                    if params.is_some_and(|dp| dp.stops == StopsMode::Auto) && m.contract.stops.is_none() {
+                        tracing::warn!(
+                            "driver `{}`: model {} has no `bev_batch.stops`, so its signals are as the model predicts them (`stops: auto`; learn them with `bev-batch stops MODEL --data DIR`)",
+                            d.id,
+                            path.display()
+                        );
+                    }
+                    out.push(Some(Arc::new(m)))
+                }
                 Err(e) => {
                     out.push(None);
                     errs.push(e);

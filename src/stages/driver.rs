@@ -9,11 +9,11 @@
 //!        `predicted.speed_mps` (filtered, m/s), `predicted.a_pred_mps2`
 //!        (v·dv/ds, m/s²), `predicted.time_s` (s, from Δs/v̄ plus the
 //!        standing time), `predicted.standing_s` (s standing at each metre:
-//!        0 unless `stops: drawn`), `predicted.grade` (rise/run),
+//!        0 unless the driver's stops are drawn), `predicted.grade` (rise/run),
 //!        `predicted.distance_grid_m` (m), `predicted.beyond_training`
 //!        (bool: the metre's prediction depends on a speed input beyond the
 //!        model's training data, `driver::domain`; with `beyond_training:
-//!        pid` it is the PID's speed there). With `stops: drawn` it also reads
+//!        pid` it is the PID's speed there). Unless `stops: model` it also reads
 //!        `grid.lat`, `grid.lon` (deg), which seed the draws. With
 //!        `reference_driver: D` it also writes frame `reference_driver`
 //!        (driver D's `predicted` columns on the same route), and with
@@ -66,16 +66,22 @@ pub struct DriverParams {
     /// (the one the model's `bev_batch.rollout` names, chosen on its
     /// validation trips with the paper's seams, `first`; `pid` without it).
     pub rollout: Rollout,
-    /// How consecutive windows join: `first` (each window's first `stride`
-    /// predictions, the paper's), `crossfade` (a linear crossfade of two
-    /// windows over each seam) or `overlap` (each metre the triangle-weighted
-    /// mean of every window that predicts it).
+    /// How consecutive windows join: `overlap` (the default: each metre the
+    /// triangle-weighted mean of every window that predicts it), `first`
+    /// (each window's first `stride` predictions, the paper's) or
+    /// `crossfade` (a linear crossfade of two windows over each seam). Not
+    /// the paper's by default: with `first` the 10 m seams are steps that
+    /// the low-pass filter alone smooths, so the energy follows its cutoff
+    /// (reports/driver_eval.md, "Smoothing constant").
     pub seams: Seams,
-    /// At traffic signals: `model` (what the model predicts: it passes
-    /// nearly all) or `drawn` (stop or pass per signal, drawn with the
-    /// driver's stop share from the model's `bev_batch.stops`, braking and
-    /// pulling away as the driver does, the driver's standing time in the
-    /// time base).
+    /// At traffic signals: `auto` (the default: `drawn` for a model holding
+    /// `bev_batch.stops`, `model` for one without, and `model` when an
+    /// `uncertainty` stage judges this stage's profile, since it draws the
+    /// stops itself), `model` (what the model predicts, the paper's: it
+    /// passes nearly all signals) or `drawn` (stop or pass per signal,
+    /// drawn with the driver's stop share from the model's
+    /// `bev_batch.stops`, braking and pulling away as the driver does, the
+    /// driver's standing time in the time base).
     pub stops: StopsMode,
     /// Also run each driver's `ensemble:` models (restarts of its training)
     /// and write their profiles as frame `ensemble`, for the uncertainty
@@ -119,8 +125,22 @@ pub enum BeyondTraining {
 #[serde(rename_all = "snake_case")]
 pub enum StopsMode {
     #[default]
+    Auto,
     Model,
     Drawn,
+}
+
+impl StopsMode {
+    /// Whether a model draws its driver's stops: `has_stops`, whether it
+    /// holds `bev_batch.stops` (`drawn` without them is refused when the
+    /// models load, `resources::load_models`).
+    pub fn draws(self, has_stops: bool) -> bool {
+        match self {
+            StopsMode::Model => false,
+            StopsMode::Drawn => true,
+            StopsMode::Auto => has_stops,
+        }
+    }
 }
 
 impl Default for DriverParams {
@@ -132,8 +152,8 @@ impl Default for DriverParams {
             v_floor_mps: 0.1,
             standstill_radius_m: 15,
             rollout: Rollout::Pid,
-            seams: Seams::First,
-            stops: StopsMode::Model,
+            seams: Seams::Overlap,
+            stops: StopsMode::Auto,
             ensemble: false,
             reference_driver: None,
             beyond_training: BeyondTraining::Pid,
@@ -185,7 +205,7 @@ impl super::Stage for DriverParams {
             }
         }
         r.push(ColumnSpec::f64(GRID, "grade", "rise/run"));
-        if self.stops == StopsMode::Drawn {
+        if self.stops != StopsMode::Model {
             // The route's first point seeds the draws.
             r.push(ColumnSpec::f64(GRID, "lat", "deg"));
             r.push(ColumnSpec::f64(GRID, "lon", "deg"));
@@ -310,10 +330,11 @@ pub fn apply(p: &DriverParams, item: &mut ItemData, mut pred: Prediction, model:
     Ok(())
 }
 
-/// Seconds standing at each metre of profile `v`: none, unless the stage has
-/// `stops: drawn`, which first draws `model`'s driver's stops into `v`.
+/// Seconds standing at each metre of profile `v`: none, unless the stage
+/// draws `model`'s driver's stops (`stops: drawn`, or `auto` with a
+/// model that holds them), which it first draws into `v`.
 fn standing(p: &DriverParams, item: &ItemData, v: &mut [f64], model: &DriverModel) -> Result<Vec<f64>, StageError> {
-    if p.stops != StopsMode::Drawn {
+    if !p.stops.draws(model.contract.stops.is_some()) {
         return Ok(vec![0.0; v.len()]);
     }
     let b = model.contract.stops.as_ref().ok_or_else(|| {

@@ -9,7 +9,7 @@
 //!        `v_track_mps` (m/s) and `limit_type` (the PID is rerun without its
 //!        signal stops), otherwise `P.speed_mps` (m/s, per metre: the
 //!        driver stage's `predicted`) and `P.standing_s` (s, which must be
-//!        0: the draws place the stops; use the driver stage's `stops: model`).
+//!        0: the draws place the stops; the driver stage's `stops: auto` is `model` then).
 //! Writes frame `soc_band`, one row per `band_m` of the route: `distance_m`
 //!        (m, the end of the stretch), `soc_p10, soc_p50, soc_p90` (0–1);
 //!        and on P's summary `wh_per_km_p10/p50/p90`, `soc_end_p10/p50/p90`.

@@ -52,6 +52,10 @@ pub struct ProfileMetrics {
     /// (a = v·dv/ds, jerk = v·da/ds): what the 95th percentiles are taken of.
     pub abs_a: Vec<f64>,
     pub abs_jerk: Vec<f64>,
+    /// Whether the profile's time base has standing time in it (drawn
+    /// stops): its Wh/km is then compared with the trace in its recorded
+    /// time ([`reference_of`]).
+    pub recorded_base: bool,
 }
 
 /// One row of the per-trip table.
@@ -74,14 +78,16 @@ pub enum EvalError {
 
 /// The profiles compared: the recorded trace (on the floored time base like
 /// every other profile, and in its own recorded time, standing at red
-/// lights included: `recorded_time`); the driver's model with the
-/// pipeline's driver-stage settings, then with `rollout: autoregressive`
-/// (past states from its own prediction), with `seams: crossfade` (windows
-/// crossfaded at their seams) and with `seams: overlap` (every window's
-/// whole horizon averaged); the latter with the driver's stops drawn
-/// (`stops`); the generic model; the PID profile.
+/// lights included: `recorded_time`); the driver's model with the paper's
+/// inference (`paper`: `seams: first`, the model's own signals, the PID's
+/// past states), then with `rollout: autoregressive` (past states from its
+/// own prediction), with `seams: crossfade` (windows crossfaded at their
+/// seams) and with `seams: overlap` (every window's whole horizon
+/// averaged); the driver stage as the pipeline sets it with the driver's
+/// stops drawn (`personalized`: by default `seams: overlap`, `stops: auto`,
+/// the engine's estimate); the generic model; the PID profile.
 pub const PROFILES: [&str; 9] =
-    ["true", "recorded_time", "personalized", "autoregressive", "crossfade", "overlap", "stops", "generic", "pid"];
+    ["true", "recorded_time", "paper", "autoregressive", "crossfade", "overlap", "personalized", "generic", "pid"];
 
 /// Energy of a speed profile on a trip's grid, through the pipeline's
 /// `kinematics` and `energy` stages with `profile: predicted`.
@@ -158,6 +164,7 @@ fn metrics(v: &[f64], truth: &[f64], from: usize, signals: &[usize]) -> ProfileM
         wh_per_km: f64::NAN,
         signal_min_kph: signals.iter().map(|&i| near(i)).collect(),
         metres: n,
+        recorded_base: false,
     }
 }
 
@@ -223,14 +230,18 @@ pub fn evaluate(
             }
         };
         let items: Vec<&ItemData> = test.iter().map(|t| &t.item).collect();
-        let (own, _) = run_batched(params, model, &items);
-        let ar = DriverParams { rollout: crate::driver::batch::Rollout::Autoregressive, ..params.clone() };
-        let (own_ar, _) = run_batched(&ar, model, &items);
-        let xf = DriverParams { seams: crate::driver::batch::Seams::Crossfade, ..params.clone() };
-        let (own_xf, _) = run_batched(&xf, model, &items);
-        let ov = DriverParams { seams: crate::driver::batch::Seams::Overlap, ..params.clone() };
-        let (own_ov, _) = run_batched(&ov, model, &items);
-        let (gen, _) = run_batched(params, generic, &items);
+        use crate::driver::batch::{Rollout, Seams};
+        use crate::stages::driver::StopsMode;
+        // The model's own signals in every model profile; `personalized`
+        // draws the driver's stops on the pipeline's seams below.
+        let own_signals = DriverParams { stops: StopsMode::Model, ..params.clone() };
+        let run = |seams: Seams, rollout: Rollout| run_batched(&DriverParams { seams, rollout, ..own_signals.clone() }, model, &items).0;
+        let paper = run(Seams::First, Rollout::Pid);
+        let own_ar = run(Seams::First, Rollout::Autoregressive);
+        let own_xf = run(Seams::Crossfade, Rollout::Pid);
+        let own_ov = run(Seams::Overlap, Rollout::Pid);
+        let own = run_batched(&own_signals, model, &items).0;
+        let (gen, _) = run_batched(&own_signals, generic, &items);
         let from = model.contract.past_m;
         for (k, t) in test.iter().enumerate() {
             let sig = signals(&t.item);
@@ -241,31 +252,37 @@ pub fn evaluate(
                 it.f64s(PREDICTED, "speed_mps").map_err(|e| EvalError::Invalid(e.to_string()))
             };
             let recorded = recorded_time(t, params.v_floor_mps)?;
-            // The overlap-averaged profile with the driver's stops drawn per
-            // signal and their standing time in its time base.
-            let mut with_stops = pred(&own_ov[k])?;
+            // The pipeline's profile with stops drawn per signal (as the
+            // driver stage draws them) and their standing time in its time
+            // base: the driver's (the model's, else the training trips'
+            // behaviour) and, for the generic model, its own average
+            // driver's. The draws are seeded as in the driver stage, by the
+            // model's driver and the route: the generic model's are the
+            // same whoever drives, so it cannot rank drivers by its draws.
             let d = t.item.f64s(GRID, "distance_m").map_err(|e| EvalError::Invalid(e.to_string()))?;
-            let stops_time = match &behaviour {
-                Some(b) => {
-                    let standing =
-                        draw_stops(&t.item, &mut with_stops, b, driver).map_err(|e| EvalError::Invalid(format!("trip {}: {e}", t.trip)))?;
-                    Some(time_with_standing(&d, &with_stops, &standing, params.v_floor_mps).1)
-                }
-                None => None,
-            };
+            let drawn =
+                |mut v: Vec<f64>, b: Option<&stops::StopBehaviour>, seed: &str| -> Result<(Vec<f64>, Option<Vec<f64>>), EvalError> {
+                    let Some(b) = b else { return Ok((v, None)) };
+                    let standing = draw_stops(&t.item, &mut v, b, seed).map_err(|e| EvalError::Invalid(format!("trip {}: {e}", t.trip)))?;
+                    let time = time_with_standing(&d, &v, &standing, params.v_floor_mps).1;
+                    Ok((v, Some(time)))
+                };
+            let (with_stops, stops_time) = drawn(pred(&own[k])?, behaviour.as_ref(), &model.contract.driver_id)?;
+            let (generic_v, generic_time) = drawn(pred(&gen[k])?, generic.contract.stops.as_ref(), &generic.contract.driver_id)?;
             let series: [(&'static str, Vec<f64>, Option<Vec<f64>>); 9] = [
                 ("true", t.v_true_mps.clone(), None),
                 ("recorded_time", t.v_true_mps.clone(), Some(recorded)),
-                ("personalized", pred(&own[k])?, None),
+                ("paper", pred(&paper[k])?, None),
                 ("autoregressive", pred(&own_ar[k])?, None),
                 ("crossfade", pred(&own_xf[k])?, None),
                 ("overlap", pred(&own_ov[k])?, None),
-                ("stops", with_stops, stops_time),
-                ("generic", pred(&gen[k])?, None),
+                ("personalized", with_stops, stops_time),
+                ("generic", generic_v, generic_time),
                 ("pid", pid, None),
             ];
             for (name, v, time) in series {
                 let mut m = metrics(&v, &t.v_true_mps, from, &sig);
+                m.recorded_base = time.is_some() && name != "recorded_time";
                 m.wh_per_km = energy_of(p, &t.item, &v, time, &ctx).map_err(|e| EvalError::Invalid(format!("trip {}: {e}", t.trip)))?;
                 profiles.insert(name, m);
             }
@@ -297,10 +314,11 @@ fn mean(xs: impl Iterator<Item = f64>) -> f64 {
 }
 
 /// What a profile's Wh/km is compared with: the true trace on the same time
-/// base — its recorded time for `stops`, whose time base has the driver's
-/// standing time in it, the floored base for the others.
-pub fn reference_of(profile: &str) -> &'static str {
-    if profile == "stops" {
+/// base — its recorded time for a profile whose time base has standing time
+/// in it (drawn stops: `personalized`, and `generic` for a generic model
+/// holding stops), the floored base for the others.
+pub fn reference_of(m: &ProfileMetrics) -> &'static str {
+    if m.recorded_base {
         "recorded_time"
     } else {
         "true"
@@ -337,7 +355,7 @@ pub fn summarize(rows: &[TripEval]) -> BTreeMap<String, BTreeMap<&'static str, [
                     .sqrt(),
                     whk,
                     mean(rs.iter().map(|r| {
-                        let reference = r.profiles[reference_of(name)].wh_per_km;
+                        let reference = r.profiles[reference_of(&r.profiles[name])].wh_per_km;
                         (r.profiles[name].wh_per_km - reference) / reference * 100.0
                     })),
                     mean(sig.iter().cloned()),
@@ -401,11 +419,13 @@ pub fn report(rows: &[TripEval], header: &str) -> String {
     let _ = writeln!(
         md,
         "`recorded_time`: the true trace in its own recorded time (standing at red lights included; `Wh/km vs true`: what the floored time base leaves out). \
-         `autoregressive`: the personalized model with `rollout: autoregressive` (past states from its own prediction); \
+         `paper`: the driver's model with the paper's inference (`seams: first`, each window's first 10 m; the model's own signals; the PID's past states); \
+         `autoregressive`: the same with `rollout: autoregressive` (past states from its own prediction); \
          `crossfade`: with `seams: crossfade` (windows crossfaded at their seams); \
          `overlap`: with `seams: overlap` (each metre the weighted mean of every window that predicts it). \
-         `stops`: the overlap profile with the driver's stops drawn at each signal (seeded; the stop share, braking, pulling away and standing time \
-         from the model's `bev_batch.stops`, else learned from the driver's training trips in the data) and their standing time in its time base; its `Wh/km vs true` is against `recorded_time`. \
+         `personalized`: the engine's estimate, the driver stage as the pipeline sets it (by default `seams: overlap`, `stops: auto`) with the driver's stops drawn at each signal (seeded; the stop share, braking, pulling away and standing time \
+         from the model's `bev_batch.stops`, else learned from the driver's training trips in the data) and their standing time in its time base; `generic`: the generic model the same way, with its own `bev_batch.stops` (the average driver's) where it holds them. \
+         A profile with drawn stops has its `Wh/km vs true` against `recorded_time`. \
          p95 |a| and |jerk| in time, against the true trace's in brackets.\n"
     );
     for (d, b) in rows.iter().map(|r| (&r.driver, &r.stops)).collect::<BTreeMap<_, _>>() {
@@ -422,7 +442,10 @@ pub fn report(rows: &[TripEval], header: &str) -> String {
                 );
             }
             None => {
-                let _ = writeln!(md, "- {d}: no signal in the training trips; `stops` is the overlap profile as it is.");
+                let _ = writeln!(
+                    md,
+                    "- {d}: no signal in the training trips; `personalized` is the pipeline's profile as the model predicts it."
+                );
             }
         }
     }

@@ -6,18 +6,21 @@
 //! `train` (and `bev-batch stops`, for a model already written) runs both on
 //! the validation trips and stores the one with the lower speed error as
 //! `bev_batch.rollout`, for the driver stage's `rollout: auto`. Measured with
-//! the driver stage's default settings otherwise (the paper's seams), on the
-//! metres a model predicts (from s_P on).
+//! the driver stage's default settings otherwise (`seams: overlap`) and the
+//! model's own signals (`stops: model`), on the metres a model predicts
+//! (from s_P on).
 
 use super::dataset::Trip;
 use crate::driver::batch::{Rollout, RolloutChoice};
 use crate::driver::model::DriverModel;
-use crate::stages::driver::{run_batched, DriverParams, PREDICTED};
+use crate::stages::driver::{run_batched, DriverParams, StopsMode, PREDICTED};
 
 /// Speed MAE of `model` run with `rollout` over `trips`, km/h, pooled over
 /// their predicted metres (NaN when there is none).
 fn mae_kph(model: &DriverModel, trips: &[&Trip], rollout: Rollout) -> Result<f64, String> {
-    let p = DriverParams { rollout, ..DriverParams::default() };
+    // The model's own signals: a drawn stop is the same in both rollouts
+    // and would only add the draw's error to both.
+    let p = DriverParams { rollout, stops: StopsMode::Model, ..DriverParams::default() };
     let items: Vec<_> = trips.iter().map(|t| &t.item).collect();
     let (out, _) = run_batched(&p, model, &items);
     let (mut sum, mut n) = (0.0, 0usize);

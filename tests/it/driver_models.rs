@@ -237,7 +237,8 @@ fn pipeline(dir: &Path) -> PathBuf {
 fn pipeline_with(dir: &Path, model: &str) -> PathBuf {
     let r = Path::new(env!("CARGO_MANIFEST_DIR")).display().to_string();
     let drivers = format!("  - {{id: paper, model: {r}/{model}}}\n  - {{id: hold, model: {r}/tests/fixtures/models/hold_last.onnx}}");
-    pipeline_yaml(dir, &drivers, "batch_size: 100")
+    // The paper's seams: the stitched profile is checked against them.
+    pipeline_yaml(dir, &drivers, "batch_size: 100, seams: first")
 }
 
 /// The demo's stages on its urban route with `drivers` (YAML list lines)
@@ -321,6 +322,14 @@ fn drawn_stops_stop_at_signals_stand_there_and_are_refused_without_a_learned_beh
     let (refused, _, _d4) = run("models/calm.onnx", "drawn", 1);
     let e = format!("{:?}", refused.expect_err("refused"));
     assert!(e.contains("calm.onnx") && e.contains("bev_batch.stops") && e.contains("bev-batch stops"), "{e}");
+    // `stops: auto` (the default) draws them for a model that learned them,
+    // and leaves a model without them to its own signals.
+    let (auto, auto_pred, _d5) = run("models/sumo_calm.onnx", "auto", 1);
+    assert_eq!(whkm(&auto.unwrap()), whkm(&drawn));
+    assert_eq!(col(&auto_pred.unwrap(), "v_pred_mps"), v, "auto draws the learned stops");
+    let (none, none_pred, _d6) = run("models/calm.onnx", "auto", 1);
+    assert_eq!(none.expect("auto runs a model without stops").items_failed, 0);
+    assert!(col(&none_pred.unwrap(), "standing_s").iter().all(|&w| w == 0.0));
 }
 
 #[test]
@@ -343,9 +352,10 @@ fn a_route_beyond_the_models_training_is_marked_and_driven_by_the_pid_there() {
     };
     let col = |df: &DataFrame, c: &str| df.column(c).unwrap().f64().unwrap().into_no_null_iter().collect::<Vec<f64>>();
     let marks = |df: &DataFrame| df.column("beyond_training").unwrap().bool().unwrap().iter().map(|b| b.unwrap()).collect::<Vec<bool>>();
-    let (inside, s_inside) = run("batch_size: 100");
-    let (kept, s_kept) = run("batch_size: 100, domain_z: 1.0, beyond_training: model");
-    let (guarded, s_guarded) = run("batch_size: 100, domain_z: 1.0");
+    // The model's own signals: a drawn stop would cap the fallback there.
+    let (inside, s_inside) = run("batch_size: 100, stops: model");
+    let (kept, s_kept) = run("batch_size: 100, stops: model, domain_z: 1.0, beyond_training: model");
+    let (guarded, s_guarded) = run("batch_size: 100, stops: model, domain_z: 1.0");
     assert!(marks(&inside).iter().all(|&b| !b));
     assert_eq!(s_inside.insights[&Insight::DriverBeyondTrainingShare], 0.0);
     let m = marks(&guarded);

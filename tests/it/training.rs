@@ -414,7 +414,7 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
     assert!(ok, "evaluate failed:\n{so}\n{se}");
     let text = std::fs::read_to_string(&md).unwrap();
     for d in ["calm", "aggressive"] {
-        for prof in ["true", "recorded_time", "personalized", "autoregressive", "crossfade", "overlap", "stops", "generic", "pid"] {
+        for prof in ["true", "recorded_time", "paper", "autoregressive", "crossfade", "overlap", "personalized", "generic", "pid"] {
             assert!(text.contains(&format!("| {d} | {prof} |")), "{d}/{prof} missing:\n{text}");
         }
     }
