@@ -47,8 +47,10 @@ pub struct TrainArgs {
     /// Fine-tune from this model (one written by `bev-batch train`).
     #[arg(long)]
     init: Option<PathBuf>,
-    /// Road features of the model: `base` (the shipped models') or `paper`
-    /// (base + elevation, absolute heading, road class, link, start-stop).
+    /// Road features of the model: `base` (the shipped models'), `paper`
+    /// (base + elevation, absolute heading, road class, link, start-stop)
+    /// or `stops` (base + `signal_stop`: whether the driver stops at each
+    /// signal, from the trace; drawn by the driver stage at inference).
     #[arg(long, default_value = "base")]
     features: dataset::FeatureSet,
     /// The paper's cell-state path: the decoder's cell starts from the

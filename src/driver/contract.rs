@@ -31,6 +31,11 @@ pub enum Source {
     /// Valhalla's road class (a string on the grid) as its rank in
     /// [`ROAD_CLASSES`]: 0 motorway … 7 service_other.
     RoadClass,
+    /// Whether the driver stops at the traffic signal within
+    /// `stops::STOP_RADIUS_M` (1) or passes it (0): in training from the
+    /// recorded trace, at inference from the driver stage's draws
+    /// (`driver::stops::stop_input`).
+    SignalStop,
 }
 
 /// Valhalla's road classes, most important first: `road_class` is fed to a
@@ -66,6 +71,7 @@ pub const ROAD_FEATURES: &[(&str, Source, bool, &str)] = &[
     ("start_stop", Source::Bool, true, "-"),
     ("road_class", Source::RoadClass, true, "0-7"),
     ("limit_type", Source::I64, true, "1-3"),
+    ("signal_stop", Source::SignalStop, true, "-"),
 ];
 
 pub fn road_feature(name: &str) -> Option<(Source, bool)> {

@@ -65,6 +65,33 @@ pub fn signal_metres(signal: &[bool]) -> Vec<usize> {
     (0..signal.len()).filter(|&i| signal[i] && (i == 0 || !signal[i - 1])).collect()
 }
 
+/// The signals of `signals` a recorded trace `v` stops at (speed below
+/// [`STOPPED_MPS`] within [`STOP_RADIUS_M`]): what the `signal_stop` input
+/// is in training.
+pub fn stopped_in_trace(v: &[f64], signals: &[usize]) -> Vec<usize> {
+    signals.iter().copied().filter(|&at| stop_near(v, at).is_some()).collect()
+}
+
+/// The signals of `signals` whose seeded draw is a stop with `b`'s share
+/// (the same draws [`apply`] makes).
+pub fn drawn_stops(signals: &[usize], b: &StopBehaviour, seed: u64) -> Vec<usize> {
+    signals.iter().enumerate().filter(|&(k, _)| draw(seed, k as u64) < b.stop_share).map(|(_, &at)| at).collect()
+}
+
+/// The `signal_stop` input of an `n`-metre route: `value` within
+/// [`STOP_RADIUS_M`] of each signal of `stopped`, 0 elsewhere. A model
+/// reading it learns a stop and a pass as two behaviours, not their mean.
+pub fn stop_input(n: usize, stopped: &[usize], value: f64) -> Vec<f64> {
+    let mut x = vec![0.0; n];
+    for &at in stopped {
+        let (lo, hi) = (at.saturating_sub(STOP_RADIUS_M), (at + STOP_RADIUS_M).min(n.saturating_sub(1)));
+        for v in x.iter_mut().take(hi + 1).skip(lo) {
+            *v = value;
+        }
+    }
+    x
+}
+
 /// The metre of least speed within [`STOP_RADIUS_M`] of `at`, if the speed
 /// there is below [`STOPPED_MPS`].
 fn stop_near(v: &[f64], at: usize) -> Option<usize> {
@@ -254,5 +281,27 @@ mod tests {
         assert_eq!(v, w);
         assert_ne!(apply(&mut vec![10.0; 100_001], &signals, &b, 43).1, 0);
         assert!((0..1000).all(|k| (0.0..1.0).contains(&draw(9, k))));
+    }
+
+    /// The `signal_stop` input marks the signals the draws stop at (those
+    /// where `apply` brakes to 0), or those the trace stopped at.
+    #[test]
+    fn the_stop_input_marks_the_drawn_or_recorded_stops() {
+        let b = StopBehaviour { signals: 10, stop_share: 0.4, decel_mps2: 2.0, accel_mps2: 1.0, dwell_s: 0.0 };
+        let signals: Vec<usize> = (1..60).map(|k| k * 100).collect();
+        let drawn = drawn_stops(&signals, &b, 5);
+        let mut v = vec![10.0; 6_100];
+        apply(&mut v, &signals, &b, 5);
+        assert_eq!(drawn, signals.iter().copied().filter(|&at| v[at] == 0.0).collect::<Vec<_>>());
+        assert!(!drawn.is_empty() && drawn.len() < signals.len());
+        let x = stop_input(6_100, &drawn, 1.0);
+        let at = drawn[0];
+        assert_eq!((x[at - STOP_RADIUS_M], x[at + STOP_RADIUS_M], x[at - STOP_RADIUS_M - 1]), (1.0, 1.0, 0.0));
+        assert_eq!(x.iter().filter(|&&y| y == 1.0).count(), drawn.len() * (2 * STOP_RADIUS_M + 1));
+        // From a recorded trace: the stop at 150, not the pass.
+        let (stop, _, _) = trip(true);
+        let (pass, _, _) = trip(false);
+        assert_eq!(stopped_in_trace(&stop, &[150]), vec![150]);
+        assert!(stopped_in_trace(&pass, &[150]).is_empty());
     }
 }

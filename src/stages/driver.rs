@@ -201,7 +201,7 @@ impl super::Stage for DriverParams {
                 Source::Bool => r.push(ColumnSpec::new(GRID, name, DType::Bool, unit)),
                 Source::I64 => r.push(ColumnSpec::new(GRID, name, DType::I64, unit)),
                 Source::RoadClass => r.push(ColumnSpec::new(GRID, name, DType::Str, "-")),
-                Source::DistNextStop | Source::DistPrevStop => {}
+                Source::DistNextStop | Source::DistPrevStop | Source::SignalStop => {}
             }
         }
         r.push(ColumnSpec::f64(GRID, "grade", "rise/run"));
@@ -253,8 +253,18 @@ impl super::Stage for DriverParams {
 }
 
 /// One route's model inputs in the model's feature order; non-finite values
-/// are an error naming the column and metre.
+/// are an error naming the column and metre. A model reading `signal_stop`
+/// needs it from the caller ([`route_inputs_with`]).
 pub fn route_inputs(item: &ItemData, c: &Contract) -> Result<RouteInputs, StageError> {
+    route_inputs_with(item, c, None)
+}
+
+/// [`route_inputs`] with the route's `signal_stop` column (per metre: 1
+/// near a signal the driver stops at, `driver::stops::stop_input`), which
+/// is not on the grid: the recorded trace's stops in training, the drawn
+/// ones at inference.
+pub fn route_inputs_with(item: &ItemData, c: &Contract, signal_stop: Option<Vec<f64>>) -> Result<RouteInputs, StageError> {
+    let mut signal_stop = signal_stop;
     let finite = |name: &str, v: Vec<f64>| -> Result<Vec<f64>, StageError> {
         match v.iter().position(|x| !x.is_finite()) {
             Some(i) => Err(StageError::Invalid(format!("`{GRID}.{name}` is {} at metre {i}", v[i]))),
@@ -281,6 +291,11 @@ pub fn route_inputs(item: &ItemData, c: &Contract) -> Result<RouteInputs, StageE
             Source::DistNextStop => dist_next_stop(&dist, &limit, DIST_NEXT_STOP_CAP_M),
             Source::DistPrevStop => dist_prev_stop(&dist, &limit, DIST_NEXT_STOP_CAP_M),
             Source::RoadClass => road_class_ranks(&item.strs(GRID, f)?)?,
+            Source::SignalStop => signal_stop.take().ok_or_else(|| {
+                StageError::Invalid(
+                    "the model reads `signal_stop` (whether the driver stops at each signal), which this caller does not give".into(),
+                )
+            })?,
         };
         road.push(col);
     }
@@ -344,6 +359,30 @@ fn standing(p: &DriverParams, item: &ItemData, v: &mut [f64], model: &DriverMode
         ))
     })?;
     draw_stops(item, v, b, &model.contract.driver_id)
+}
+
+/// The `signal_stop` input of a model that reads it (`None` for one that
+/// does not): 1 near each signal where the driver's seeded draw is a stop —
+/// the draws [`draw_stops`] makes, so the model predicts the stop or pass
+/// that the profile then has — when the stage draws stops; with `stops:
+/// model` (or no learned share) the driver's stop share (or 0) at every
+/// signal: the model's expectation.
+pub fn signal_stop(p: &DriverParams, model: &DriverModel, item: &ItemData) -> Result<Option<Vec<f64>>, StageError> {
+    use crate::driver::stops;
+    if !model.contract.road_features.iter().any(|f| f == "signal_stop") {
+        return Ok(None);
+    }
+    let signals = stops::signal_metres(&item.bools(GRID, "traffic_signal")?);
+    let n = item.f64s(GRID, "distance_m")?.len();
+    Ok(Some(match model.contract.stops.as_ref() {
+        Some(b) if p.stops.draws(true) => {
+            let first = (item.f64s(GRID, "lat")?.first().copied().unwrap_or(0.0), item.f64s(GRID, "lon")?.first().copied().unwrap_or(0.0));
+            let seed = stops::seed(&model.contract.driver_id, n, first);
+            stops::stop_input(n, &stops::drawn_stops(&signals, b, seed), 1.0)
+        }
+        Some(b) => stops::stop_input(n, &signals, b.stop_share),
+        None => vec![0.0; n],
+    }))
 }
 
 /// Draw `b`'s stops at the route's traffic signals on its profile `v` (the
@@ -462,8 +501,10 @@ pub fn run_batched(p: &DriverParams, model: &DriverModel, routes: &[&ItemData]) 
 /// settings), with the metres beyond the model's training marked and, with
 /// `beyond_training: pid`, driven by the PID profile.
 fn predict(p: &DriverParams, model: &DriverModel, routes: &[&ItemData]) -> (Vec<Result<Prediction, String>>, BatchStats) {
-    let inputs: Vec<Result<RouteInputs, String>> =
-        routes.iter().map(|r| route_inputs(r, &model.contract).map_err(|e| e.to_string())).collect();
+    let inputs: Vec<Result<RouteInputs, String>> = routes
+        .iter()
+        .map(|r| signal_stop(p, model, r).and_then(|stop| route_inputs_with(r, &model.contract, stop)).map_err(|e| e.to_string()))
+        .collect();
     let (mut preds, stats) = predict_routes(model, &inputs, p.batch_size, p.cutoff_per_m, p.standstill_radius_m, p.rollout, p.seams);
     // One warning per call, not per route: a study of 10 000 motorway routes
     // should say it once per chunk, with the worst case.

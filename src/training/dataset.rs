@@ -13,7 +13,7 @@ use crate::driver::contract::{road_feature, Contract, Scale, CONTRACT, VEHICLE_F
 use crate::driver::windows::{fill_window, window_starts, RouteInputs};
 use crate::features::GRID;
 use crate::frames::ItemData;
-use crate::stages::driver::route_inputs;
+use crate::stages::driver::route_inputs_with;
 
 /// The road features of the models `bev-batch train` makes: the paper's
 /// (limits, curvature, grade, heading change, distances to stops, the sign
@@ -48,17 +48,26 @@ pub enum FeatureSet {
     Base,
     /// [`TRAIN_ROAD`] and [`PAPER_EXTRA`]: the paper's full feature set.
     Paper,
+    /// [`TRAIN_ROAD`] and `signal_stop`: whether the driver stops at each
+    /// signal, so the model learns a stop and a pass instead of their mean
+    /// (at inference the driver stage draws it).
+    Stops,
 }
 
 impl FeatureSet {
     pub fn names(self) -> Vec<String> {
-        let extra: &[&str] = if self == FeatureSet::Paper { PAPER_EXTRA } else { &[] };
+        let extra: &[&str] = match self {
+            FeatureSet::Base => &[],
+            FeatureSet::Paper => PAPER_EXTRA,
+            FeatureSet::Stops => &["signal_stop"],
+        };
         TRAIN_ROAD.iter().chain(extra).map(|s| s.to_string()).collect()
     }
     pub fn label(self) -> &'static str {
         match self {
             FeatureSet::Base => "base",
             FeatureSet::Paper => "paper",
+            FeatureSet::Stops => "stops",
         }
     }
 }
@@ -69,7 +78,8 @@ impl std::str::FromStr for FeatureSet {
         match s {
             "base" => Ok(FeatureSet::Base),
             "paper" => Ok(FeatureSet::Paper),
-            _ => Err(format!("feature set `{s}`; expected base or paper")),
+            "stops" => Ok(FeatureSet::Stops),
+            _ => Err(format!("feature set `{s}`; expected base, paper or stops")),
         }
     }
 }
@@ -168,7 +178,14 @@ pub fn prepare(trips: &[&Trip], contract: &Contract) -> Result<Vec<Prepared>, Da
     trips
         .iter()
         .map(|t| {
-            let inputs = route_inputs(&t.item, contract)
+            // A model reading `signal_stop` learns from the trace whether
+            // the driver stopped at each signal.
+            let stop = contract.road_features.iter().any(|f| f == "signal_stop").then(|| {
+                let signals = crate::driver::stops::signal_metres(&t.item.bools(GRID, "traffic_signal").unwrap_or_default());
+                let stopped = crate::driver::stops::stopped_in_trace(&t.v_true_mps, &signals);
+                crate::driver::stops::stop_input(t.v_true_mps.len(), &stopped, 1.0)
+            });
+            let inputs = route_inputs_with(&t.item, contract, stop)
                 .map_err(|e| DataError::File { file: format!("trip {} of {}", t.trip, t.driver), message: e.to_string() })?;
             Ok(Prepared { inputs, target: t.v_true_mps.clone() })
         })

@@ -392,7 +392,17 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
     }
     let z = dir.join("z.onnx");
     let (ok, _, se) = run(&["train", "--data", d, "--out", z.to_str().unwrap(), "--features", "all"]);
-    assert!(!ok && se.contains("expected base or paper"), "{se}");
+    assert!(!ok && se.contains("expected base, paper or stops"), "{se}");
+    // The stop/go input: learned from the traces' stops, drawn at inference.
+    let stopsm = dir.join("stops.onnx");
+    let mut args = vec!["train", "--data", d, "--out", stopsm.to_str().unwrap(), "--features", "stops", "--drivers", "calm"];
+    args.extend(tiny);
+    let ck5 = dir.join("ck5");
+    args.push(ck5.to_str().unwrap());
+    let (ok, so, se) = run(&args);
+    assert!(ok, "training with the stop input failed:\n{so}\n{se}");
+    let sc = DriverModel::load(&stopsm, 1).unwrap().contract;
+    assert!(sc.road_features.iter().any(|f| f == "signal_stop") && sc.stops.is_some(), "{:?}", sc.road_features);
 
     // Evaluation on the test split: every driver × profile in the report
     // (the aggressive driver on the paper's model: its features and c^D
@@ -419,6 +429,11 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
         }
     }
     assert!(text.contains("Drivers by true Wh/km") && text.contains("p95 \\|jerk\\| m/s³"), "{text}");
+    // The stop-input model as calm's: the driver stage draws its input.
+    let calm_stops = format!("calm={}", stopsm.display());
+    let (ok, so, se, md_stops, _) = evaluate("eval_stops", &["--model", &calm_stops]);
+    assert!(ok, "evaluate with the stop-input model failed:\n{so}\n{se}");
+    assert!(std::fs::read_to_string(&md_stops).unwrap().contains("| calm | personalized |"));
     // Ranking by paired differences with intervals.
     assert!(text.contains("| aggressive − calm |") && text.contains("- pid: ranks "), "{text}");
     let df = bev_batch::output::read_parquet(&table).unwrap();
