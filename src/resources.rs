@@ -174,6 +174,13 @@ pub fn load_ensembles(
                     if dp.stops == StopsMode::Drawn && m.contract.stops.is_none() {
                         problems.push("the driver stage has `stops: drawn`, but this ensemble model has no `bev_batch.stops`".into());
                     }
+                    if dp.stops == StopsMode::Auto && m.contract.stops.is_none() {
+                        tracing::warn!(
+                            "driver `{}`: ensemble model {} has no `bev_batch.stops`, so its profile has the model's own signals (`stops: auto`) where the others may have drawn stops",
+                            spec.id,
+                            path.display()
+                        );
+                    }
                     if problems.is_empty() {
                         members.push(Arc::new(m));
                     } else {

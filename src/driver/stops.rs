@@ -72,10 +72,11 @@ pub fn stopped_in_trace(v: &[f64], signals: &[usize]) -> Vec<usize> {
     signals.iter().copied().filter(|&at| stop_near(v, at).is_some()).collect()
 }
 
-/// The signals of `signals` whose seeded draw is a stop with `b`'s share
-/// (the same draws [`apply`] makes).
-pub fn drawn_stops(signals: &[usize], b: &StopBehaviour, seed: u64) -> Vec<usize> {
-    signals.iter().enumerate().filter(|&(k, _)| draw(seed, k as u64) < b.stop_share).map(|(_, &at)| at).collect()
+/// The signals of `signals` on an `n`-metre route whose seeded draw is a
+/// stop with `b`'s share: those [`apply`] stops at (the same draws, and
+/// none at the route's first or last metre).
+pub fn drawn_stops(signals: &[usize], n: usize, b: &StopBehaviour, seed: u64) -> Vec<usize> {
+    signals.iter().enumerate().filter(|&(k, &at)| at != 0 && at + 1 < n && draw(seed, k as u64) < b.stop_share).map(|(_, &at)| at).collect()
 }
 
 /// The `signal_stop` input of an `n`-metre route: `value` within
@@ -288,8 +289,9 @@ mod tests {
     #[test]
     fn the_stop_input_marks_the_drawn_or_recorded_stops() {
         let b = StopBehaviour { signals: 10, stop_share: 0.4, decel_mps2: 2.0, accel_mps2: 1.0, dwell_s: 0.0 };
-        let signals: Vec<usize> = (1..60).map(|k| k * 100).collect();
-        let drawn = drawn_stops(&signals, &b, 5);
+        let mut signals: Vec<usize> = (1..60).map(|k| k * 100).collect();
+        signals.extend([0, 6_099]); // never stopped at: the route's ends
+        let drawn = drawn_stops(&signals, 6_100, &b, 5);
         let mut v = vec![10.0; 6_100];
         apply(&mut v, &signals, &b, 5);
         assert_eq!(drawn, signals.iter().copied().filter(|&at| v[at] == 0.0).collect::<Vec<_>>());

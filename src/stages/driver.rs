@@ -291,11 +291,15 @@ pub fn route_inputs_with(item: &ItemData, c: &Contract, signal_stop: Option<Vec<
             Source::DistNextStop => dist_next_stop(&dist, &limit, DIST_NEXT_STOP_CAP_M),
             Source::DistPrevStop => dist_prev_stop(&dist, &limit, DIST_NEXT_STOP_CAP_M),
             Source::RoadClass => road_class_ranks(&item.strs(GRID, f)?)?,
-            Source::SignalStop => signal_stop.take().ok_or_else(|| {
-                StageError::Invalid(
-                    "the model reads `signal_stop` (whether the driver stops at each signal), which this caller does not give".into(),
-                )
-            })?,
+            Source::SignalStop => match signal_stop.take() {
+                Some(x) if x.len() == v_mps.len() => x,
+                Some(x) => return Err(StageError::Invalid(format!("`signal_stop` has {} metres, the route {}", x.len(), v_mps.len()))),
+                None => {
+                    return Err(StageError::Invalid(
+                        "the model reads `signal_stop` (whether the driver stops at each signal), which this caller does not give".into(),
+                    ))
+                }
+            },
         };
         road.push(col);
     }
@@ -365,8 +369,9 @@ fn standing(p: &DriverParams, item: &ItemData, v: &mut [f64], model: &DriverMode
 /// does not): 1 near each signal where the driver's seeded draw is a stop —
 /// the draws [`draw_stops`] makes, so the model predicts the stop or pass
 /// that the profile then has — when the stage draws stops; with `stops:
-/// model` (or no learned share) the driver's stop share (or 0) at every
-/// signal: the model's expectation.
+/// model` (or no learned share) 0, a pass at every signal (the input is
+/// 0 or 1 in training; where an uncertainty stage judges the profile it
+/// draws the stops on that pass profile itself).
 pub fn signal_stop(p: &DriverParams, model: &DriverModel, item: &ItemData) -> Result<Option<Vec<f64>>, StageError> {
     use crate::driver::stops;
     if !model.contract.road_features.iter().any(|f| f == "signal_stop") {
@@ -378,10 +383,9 @@ pub fn signal_stop(p: &DriverParams, model: &DriverModel, item: &ItemData) -> Re
         Some(b) if p.stops.draws(true) => {
             let first = (item.f64s(GRID, "lat")?.first().copied().unwrap_or(0.0), item.f64s(GRID, "lon")?.first().copied().unwrap_or(0.0));
             let seed = stops::seed(&model.contract.driver_id, n, first);
-            stops::stop_input(n, &stops::drawn_stops(&signals, b, seed), 1.0)
+            stops::stop_input(n, &stops::drawn_stops(&signals, n, b, seed), 1.0)
         }
-        Some(b) => stops::stop_input(n, &signals, b.stop_share),
-        None => vec![0.0; n],
+        _ => vec![0.0; n],
     }))
 }
 

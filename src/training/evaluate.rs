@@ -240,8 +240,13 @@ pub fn evaluate(
         let own_ar = run(Seams::First, Rollout::Autoregressive);
         let own_xf = run(Seams::Crossfade, Rollout::Pid);
         let own_ov = run(Seams::Overlap, Rollout::Pid);
-        let own = run_batched(&own_signals, model, &items).0;
-        let (gen, _) = run_batched(&own_signals, generic, &items);
+        // The pipeline's own settings: with `stops: auto` or `drawn` the stage
+        // draws the stops (and a model reading `signal_stop` gets the same
+        // draws as its input); drawing them again below changes nothing
+        // (the same seed caps the same signals), and draws them for a model
+        // whose behaviour is learned from the data instead.
+        let own = run_batched(params, model, &items).0;
+        let (gen, _) = run_batched(params, generic, &items);
         let from = model.contract.past_m;
         for (k, t) in test.iter().enumerate() {
             let sig = signals(&t.item);

@@ -401,8 +401,31 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
     args.push(ck5.to_str().unwrap());
     let (ok, so, se) = run(&args);
     assert!(ok, "training with the stop input failed:\n{so}\n{se}");
-    let sc = DriverModel::load(&stopsm, 1).unwrap().contract;
+    let sm = DriverModel::load(&stopsm, 1).unwrap();
+    let sc = sm.contract.clone();
     assert!(sc.road_features.iter().any(|f| f == "signal_stop") && sc.stops.is_some(), "{:?}", sc.road_features);
+    // At inference the input is 1 exactly near the signals the stage's draws
+    // stop at (the stops `draw_stops` brakes the profile to 0 at), and with
+    // `stops: model` a pass (0) everywhere.
+    use bev_batch::stages::driver::{draw_stops, signal_stop, DriverParams, StopsMode};
+    let trips = dataset::load(&[data.join("calm.parquet")]).unwrap();
+    let with_signals: Vec<_> = trips.iter().filter(|t| t.item.bools("grid", "traffic_signal").unwrap().iter().any(|&b| b)).collect();
+    assert!(!with_signals.is_empty());
+    let (mut stopped_somewhere, mut passed_somewhere) = (false, false);
+    for t in with_signals {
+        let x = signal_stop(&DriverParams::default(), &sm, &t.item).unwrap().unwrap();
+        let mut v = vec![10.0; x.len()];
+        draw_stops(&t.item, &mut v, sc.stops.as_ref().unwrap(), &sc.driver_id).unwrap();
+        let signals = bev_batch::driver::stops::signal_metres(&t.item.bools("grid", "traffic_signal").unwrap());
+        for at in signals.into_iter().filter(|&at| at > 0 && at + 1 < x.len()) {
+            assert_eq!(x[at], if v[at] == 0.0 { 1.0 } else { 0.0 }, "trip {} signal at {at}", t.trip);
+            stopped_somewhere |= v[at] == 0.0;
+            passed_somewhere |= v[at] > 0.0;
+        }
+        let model_p = DriverParams { stops: StopsMode::Model, ..DriverParams::default() };
+        assert!(signal_stop(&model_p, &sm, &t.item).unwrap().unwrap().iter().all(|&y| y == 0.0));
+    }
+    assert!(stopped_somewhere && passed_somewhere, "the calm driver stops at some signals and passes others");
 
     // Evaluation on the test split: every driver × profile in the report
     // (the aggressive driver on the paper's model: its features and c^D
