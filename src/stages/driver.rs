@@ -253,17 +253,12 @@ impl super::Stage for DriverParams {
 }
 
 /// One route's model inputs in the model's feature order; non-finite values
-/// are an error naming the column and metre. A model reading `signal_stop`
-/// needs it from the caller ([`route_inputs_with`]).
-pub fn route_inputs(item: &ItemData, c: &Contract) -> Result<RouteInputs, StageError> {
-    route_inputs_with(item, c, None)
-}
-
-/// [`route_inputs`] with the route's `signal_stop` column (per metre: 1
-/// near a signal the driver stops at, `driver::stops::stop_input`), which
-/// is not on the grid: the recorded trace's stops in training, the drawn
-/// ones at inference.
-pub fn route_inputs_with(item: &ItemData, c: &Contract, signal_stop: Option<Vec<f64>>) -> Result<RouteInputs, StageError> {
+/// are an error naming the column and metre. `signal_stop` is the route's
+/// `signal_stop` column for a model that reads it (per metre: 1 near a
+/// signal the driver stops at, `driver::stops::stop_input`), which is not
+/// on the grid: the recorded trace's stops in training, the drawn ones at
+/// inference ([`signal_stop`]).
+pub fn route_inputs(item: &ItemData, c: &Contract, signal_stop: Option<Vec<f64>>) -> Result<RouteInputs, StageError> {
     let mut signal_stop = signal_stop;
     let finite = |name: &str, v: Vec<f64>| -> Result<Vec<f64>, StageError> {
         match v.iter().position(|x| !x.is_finite()) {
@@ -377,25 +372,31 @@ pub fn signal_stop(p: &DriverParams, model: &DriverModel, item: &ItemData) -> Re
     if !model.contract.road_features.iter().any(|f| f == "signal_stop") {
         return Ok(None);
     }
-    let signals = stops::signal_metres(&item.bools(GRID, "traffic_signal")?);
     let n = item.f64s(GRID, "distance_m")?.len();
     Ok(Some(match model.contract.stops.as_ref() {
         Some(b) if p.stops.draws(true) => {
-            let first = (item.f64s(GRID, "lat")?.first().copied().unwrap_or(0.0), item.f64s(GRID, "lon")?.first().copied().unwrap_or(0.0));
-            let seed = stops::seed(&model.contract.driver_id, n, first);
+            let (signals, seed) = signal_draws(item, n, &model.contract.driver_id)?;
             stops::stop_input(n, &stops::drawn_stops(&signals, n, b, seed), 1.0)
         }
         _ => vec![0.0; n],
     }))
 }
 
+/// The route's traffic signals and the seed of `driver`'s draws at them
+/// (from the driver and the route's grid: its length `n` and first point),
+/// shared by the drawn stops and the `signal_stop` input so both see the
+/// same draws.
+fn signal_draws(item: &ItemData, n: usize, driver: &str) -> Result<(Vec<usize>, u64), StageError> {
+    let signals = crate::driver::stops::signal_metres(&item.bools(GRID, "traffic_signal")?);
+    let first = (item.f64s(GRID, "lat")?.first().copied().unwrap_or(0.0), item.f64s(GRID, "lon")?.first().copied().unwrap_or(0.0));
+    Ok((signals, crate::driver::stops::seed(driver, n, first)))
+}
+
 /// Draw `b`'s stops at the route's traffic signals on its profile `v` (the
 /// draws seeded by `driver` and the route's grid); returns the standing time
 /// per metre, s.
 pub fn draw_stops(item: &ItemData, v: &mut [f64], b: &StopBehaviour, driver: &str) -> Result<Vec<f64>, StageError> {
-    let signals = crate::driver::stops::signal_metres(&item.bools(GRID, "traffic_signal")?);
-    let first = (item.f64s(GRID, "lat")?.first().copied().unwrap_or(0.0), item.f64s(GRID, "lon")?.first().copied().unwrap_or(0.0));
-    let seed = crate::driver::stops::seed(driver, v.len(), first);
+    let (signals, seed) = signal_draws(item, v.len(), driver)?;
     Ok(crate::driver::stops::apply(v, &signals, b, seed).0)
 }
 
@@ -507,7 +508,7 @@ pub fn run_batched(p: &DriverParams, model: &DriverModel, routes: &[&ItemData]) 
 fn predict(p: &DriverParams, model: &DriverModel, routes: &[&ItemData]) -> (Vec<Result<Prediction, String>>, BatchStats) {
     let inputs: Vec<Result<RouteInputs, String>> = routes
         .iter()
-        .map(|r| signal_stop(p, model, r).and_then(|stop| route_inputs_with(r, &model.contract, stop)).map_err(|e| e.to_string()))
+        .map(|r| signal_stop(p, model, r).and_then(|stop| route_inputs(r, &model.contract, stop)).map_err(|e| e.to_string()))
         .collect();
     let (mut preds, stats) = predict_routes(model, &inputs, p.batch_size, p.cutoff_per_m, p.standstill_radius_m, p.rollout, p.seams);
     // One warning per call, not per route: a study of 10 000 motorway routes

@@ -13,7 +13,7 @@ use crate::driver::contract::{road_feature, Contract, Scale, CONTRACT, VEHICLE_F
 use crate::driver::windows::{fill_window, window_starts, RouteInputs};
 use crate::features::GRID;
 use crate::frames::ItemData;
-use crate::stages::driver::route_inputs_with;
+use crate::stages::driver::route_inputs;
 
 /// The road features of the models `bev-batch train` makes: the paper's
 /// (limits, curvature, grade, heading change, distances to stops, the sign
@@ -185,7 +185,7 @@ pub fn prepare(trips: &[&Trip], contract: &Contract) -> Result<Vec<Prepared>, Da
                 let stopped = crate::driver::stops::stopped_in_trace(&t.v_true_mps, &signals);
                 crate::driver::stops::stop_input(t.v_true_mps.len(), &stopped, 1.0)
             });
-            let inputs = route_inputs_with(&t.item, contract, stop)
+            let inputs = route_inputs(&t.item, contract, stop)
                 .map_err(|e| DataError::File { file: format!("trip {} of {}", t.trip, t.driver), message: e.to_string() })?;
             Ok(Prepared { inputs, target: t.v_true_mps.clone() })
         })
