@@ -1,9 +1,9 @@
-//! The two primitives everything else is built from: a strided f32 GEMM (the
-//! `gemm` crate, single-threaded per call: parallelism is over windows, one
-//! rayon task per chunk) and the fused LSTM cell (gate nonlinearities, cell
-//! and hidden update in one pass over a step's gates, in cache).
+//! The two primitives everything else is built from: a strided f32 GEMM
+//! (single-threaded per call: parallelism is over windows, one rayon task
+//! per chunk) and the fused LSTM cell (gate nonlinearities, cell and hidden
+//! update in one pass over a step's gates, in cache).
 //!
-//! On AVX-512 the cell and the forward GEMM are written with intrinsics;
+//! On AVX-512 the cell and the GEMM are written with intrinsics;
 //! elsewhere they are plain loops (autovectorised where the compiler can).
 //! The nonlinearities use our own `exp` (Cody–Waite reduction, degree-6
 //! polynomial in fused multiply-adds, relative error ~1e-7); on AVX-512 the
@@ -44,25 +44,35 @@ fn extent(m: Mat, r: usize, c: usize) -> usize {
 }
 
 /// `c[cm] (=|+=) a[am] · b[bm]`, bounds-checked against the slices (a bad
-/// view panics here, never reads out of bounds).
+/// view panics here, never reads out of bounds): the backward pass's GEMM.
+/// On AVX-512 it runs on [`matmul`]'s tiles — A may have any strides; a B
+/// that is not row-major (a transposed weight) is first copied row-major,
+/// k·n moves against m·k·n multiply-adds; C must be row-major (`cs` 1), as
+/// every gradient buffer is. Elsewhere it is the `gemm` crate, whose AVX2
+/// tiles beat [`matmul`]'s scalar fallback. Not the `gemm` crate on AVX-512:
+/// its build here has AVX2 tiles only, and it packs B on every call — the
+/// recurrent backward calls it once per step with the same R — so a third
+/// of training time went to packing and half-width FMAs (docs/driver-models.md).
 #[allow(clippy::too_many_arguments)]
 pub fn gemm(m: usize, n: usize, k: usize, c: &mut [f32], cm: Mat, acc: bool, a: &[f32], am: Mat, b: &[f32], bm: Mat) {
     if m == 0 || n == 0 {
         return;
     }
-    if k == 0 {
-        if !acc {
-            for i in 0..m {
-                for j in 0..n {
-                    c[cm.off + i * cm.rs as usize + j * cm.cs as usize] = 0.0;
-                }
-            }
-        }
-        return;
-    }
+    assert_eq!(cm.cs, 1, "gemm: C must be row-major");
+    assert!(cm.rs >= 0 && am.rs >= 0 && am.cs >= 0 && bm.rs >= 0 && bm.cs >= 0, "gemm: negative stride");
     assert!(extent(cm, m, n) < c.len(), "gemm: C view out of bounds");
-    assert!(extent(am, m, k) < a.len(), "gemm: A view out of bounds");
-    assert!(extent(bm, k, n) < b.len(), "gemm: B view out of bounds");
+    if k > 0 {
+        assert!(extent(am, m, k) < a.len(), "gemm: A view out of bounds");
+        assert!(extent(bm, k, n) < b.len(), "gemm: B view out of bounds");
+    }
+    let c_rs = cm.rs as usize;
+    if isa() == Isa::Avx512 || k == 0 {
+        if bm.cs == 1 || k == 0 {
+            return matmul(m, n, k, c, cm.off, c_rs, acc, a, am, b, bm.off, bm.rs as usize);
+        }
+        let bt = row_major(b, bm, k, n);
+        return matmul(m, n, k, c, cm.off, c_rs, acc, a, am, &bt, 0, n);
+    }
     // SAFETY: every element the views address is inside its slice (checked
     // above), `c` is borrowed mutably and so aliases neither input.
     unsafe {
@@ -90,12 +100,23 @@ pub fn gemm(m: usize, n: usize, k: usize, c: &mut [f32], cm: Mat, acc: bool, a: 
     }
 }
 
+/// The (r × c) view `m` of `x`, copied row-major.
+pub fn row_major(x: &[f32], m: Mat, r: usize, c: usize) -> Vec<f32> {
+    let (rs, cs) = (m.rs as usize, m.cs as usize);
+    let mut out = Vec::with_capacity(r * c);
+    for i in 0..r {
+        out.extend((0..c).map(|j| x[m.off + i * rs + j * cs]));
+    }
+    out
+}
+
 /// `C (m×n) (=|+=) A (m×k) · B (k×n)` for the forward pass, with a fixed
 /// reduction order: every element is its start value (C's, or 0) followed
 /// by one fused multiply-add per k in increasing k. Its bits therefore do
 /// not depend on m, on the row's position or on the tile it falls in —
 /// which makes a window's prediction independent of the batch it is in, a
-/// property the `gemm` crate does not promise (its small-m paths reorder).
+/// property the `gemm` crate (the non-AVX-512 fallback of [`gemm`]) does not
+/// promise (its small-m paths reorder).
 /// A has any strides; B is row-major (`b_ld`), C row-major (`c_rs`).
 #[allow(clippy::too_many_arguments)]
 pub fn matmul(
@@ -853,6 +874,53 @@ mod tests {
         let at = [1.0, 4.0, 2.0, 5.0, 3.0, 6.0]; // Aᵀ stored row-major (3×2)
         gemm(2, 2, 3, &mut c, Mat::rows(0, 2), true, &at, Mat::t(0, 2), &b, Mat::rows(0, 2));
         assert_eq!(c, [116.0, 128.0, 278.0, 308.0]);
+    }
+
+    #[test]
+    fn gemm_is_the_reference_order_for_every_view() {
+        // Every view the backward pass uses (A plain or transposed, B plain
+        // or transposed, C a strided row block), accumulating or not, against
+        // one mul_add per k in increasing k: bitwise where the tiles run,
+        // within rounding where the `gemm` crate does.
+        let mut x = 7u64;
+        let mut rnd = || {
+            x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (x >> 40) as f32 / (1u64 << 24) as f32 - 0.5
+        };
+        for &(m, n, k) in &[(16, 64, 256), (64, 256, 49), (7, 33, 5), (1, 1, 1), (9, 18, 70)] {
+            let a: Vec<f32> = (0..m * k).map(|_| rnd()).collect();
+            let b: Vec<f32> = (0..k * n).map(|_| rnd()).collect();
+            let c0: Vec<f32> = (0..m * (n + 3)).map(|_| rnd()).collect();
+            for (at, bt, acc) in [(false, false, false), (true, false, true), (false, true, true), (true, true, false)] {
+                let (am, bm) = (if at { Mat::t(0, m) } else { Mat::rows(0, k) }, if bt { Mat::t(0, k) } else { Mat::rows(0, n) });
+                // Stored so that the view reads the same logical A (m × k) and B (k × n).
+                let a_st: Vec<f32> = if at { (0..k * m).map(|i| a[(i % m) * k + i / m]).collect() } else { a.clone() };
+                let b_st: Vec<f32> = if bt { (0..n * k).map(|i| b[(i % k) * n + i / k]).collect() } else { b.clone() };
+                let mut c = c0.clone();
+                gemm(m, n, k, &mut c, Mat::rows(2, n + 3), acc, &a_st, am, &b_st, bm);
+                for i in 0..m {
+                    for j in 0..n {
+                        let mut r = if acc { c0[2 + i * (n + 3) + j] } else { 0.0 };
+                        for kk in 0..k {
+                            r = a[i * k + kk].mul_add(b[kk * n + j], r);
+                        }
+                        let got = c[2 + i * (n + 3) + j];
+                        if isa() == Isa::Avx512 {
+                            assert_eq!(got.to_bits(), r.to_bits(), "({m}, {n}, {k}) {at} {bt} {acc} at ({i}, {j})");
+                        } else {
+                            assert!((got - r).abs() < 1e-4, "({m}, {n}, {k}) {at} {bt} {acc} at ({i}, {j})");
+                        }
+                    }
+                }
+                // Outside the C view nothing moved.
+                for (q, (v, w)) in c.iter().zip(&c0).enumerate() {
+                    let (i, j) = ((q as isize - 2).div_euclid((n + 3) as isize), (q as isize - 2).rem_euclid((n + 3) as isize));
+                    if i < 0 || i >= m as isize || j >= n as isize {
+                        assert_eq!(v, w, "element {q} outside the view");
+                    }
+                }
+            }
+        }
     }
 
     #[test]

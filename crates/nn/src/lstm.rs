@@ -9,7 +9,7 @@
 //! the projected gates) and one fused cell pass: no allocation in the loop.
 //! Gate order is ONNX's: i, o, f, c.
 
-use crate::kernels::{cell, cell_back, gemm, matmul, matmul_packed, Mat, Packed};
+use crate::kernels::{cell, cell_back, gemm, matmul, matmul_packed, row_major, Mat, Packed};
 
 /// Weights of one direction: `w` (d_in, 4H), `r` (H, 4H), `b` (4H).
 #[derive(Clone, Copy, Debug)]
@@ -46,7 +46,17 @@ pub fn project(p: &LstmRef, rows: usize, x: &[f32], x_off: usize, x_ld: usize, k
     for row in g[..rows * h4].chunks_exact_mut(h4) {
         row.copy_from_slice(p.b);
     }
-    matmul(rows, h4, k, g, 0, h4, true, x, Mat::rows(x_off, x_ld), p.w, 0, h4);
+    times_w(p, rows, k, g, x, Mat::rows(x_off, x_ld));
+}
+
+/// `g (rows, 4H) += x · w[0..k]`, W packed first (see [`Packed`]: a 1 KiB
+/// row stride aliases in L1) when 4H allows — the same bits either way.
+fn times_w(p: &LstmRef, rows: usize, k: usize, g: &mut [f32], x: &[f32], xm: Mat) {
+    let h4 = 4 * p.h;
+    match Packed::new(p.w, 0, h4, k, h4) {
+        Some(wp) if rows > 1 => matmul_packed(rows, g, 0, h4, true, None, x, xm, &wp),
+        _ => matmul(rows, h4, k, g, 0, h4, true, x, xm, p.w, 0, h4),
+    }
 }
 
 /// [`project`] for `n` windows of `t` steps whose gates start from the bias
@@ -62,7 +72,7 @@ pub fn project_from(p: &LstmRef, n: usize, t: usize, x: &[f32], x_ld: usize, k: 
             row.copy_from_slice(first);
         }
     }
-    matmul(n * t, h4, k, g, 0, h4, true, x, Mat::rows(0, x_ld), p.w, 0, h4);
+    times_w(p, n * t, k, g, x, Mat::rows(0, x_ld));
 }
 
 /// Run the recurrence over projected gates `g` (n, t, 4H): `g` ends holding
@@ -82,13 +92,19 @@ pub fn forward(
     reverse: bool,
 ) {
     let (h, h4) = (p.h, 4 * p.h);
+    // R packed once for all t steps (same bits as unpacked; see `Packed`).
+    let rp = Packed::new(p.r, 0, h4, h, h4);
+    let rec = |g: &mut [f32], a: &[f32], am: Mat, tt: usize| match &rp {
+        Some(rp) => matmul_packed(n, g, tt * h4, t * h4, true, None, a, am, rp),
+        None => matmul(n, h4, h, g, tt * h4, t * h4, true, a, am, p.r, 0, h4),
+    };
     for s in 0..t {
         let tt = at(s, t, reverse);
         if s > 0 {
             let prev = at(s - 1, t, reverse);
-            matmul(n, h4, h, g, tt * h4, t * h4, true, y, Mat { off: prev * h, rs: (t * h) as isize, cs: 1 }, p.r, 0, h4);
+            rec(g, y, Mat { off: prev * h, rs: (t * h) as isize, cs: 1 }, tt);
         } else if let Some(h0) = h0 {
-            matmul(n, h4, h, g, tt * h4, t * h4, true, h0, Mat::rows(0, h), p.r, 0, h4);
+            rec(g, h0, Mat::rows(0, h), tt);
         }
         let nh = n * h;
         let (c_prev, c_out): (Option<&[f32]>, &mut [f32]) = if s == 0 {
@@ -138,6 +154,9 @@ pub fn backward(
         Some(d) => dc[..nh].copy_from_slice(&d[..nh]),
         None => dc[..nh].fill(0.0),
     }
+    // dL/dh_{t-1} += dG_t · Rᵀ every step: Rᵀ (4H, H) made row-major once,
+    // not once per step.
+    let rt = row_major(p.r, Mat::t(0, h4), h4, h);
     for s in (0..t).rev() {
         let tt = at(s, t, reverse);
         let c_prev = if s > 0 {
@@ -150,22 +169,28 @@ pub fn backward(
         let gv = Mat { off: tt * h4, rs: (t * h4) as isize, cs: 1 };
         if s > 0 {
             let prev = at(s - 1, t, reverse);
-            gemm(n, h, h4, dy, Mat { off: prev * h, rs: (t * h) as isize, cs: 1 }, true, g, gv, p.r, Mat::t(0, h4));
+            gemm(n, h, h4, dy, Mat { off: prev * h, rs: (t * h) as isize, cs: 1 }, true, g, gv, &rt, Mat::rows(0, h));
         } else if let Some(d) = dh0.as_deref_mut() {
-            gemm(n, h, h4, d, Mat::rows(0, h), true, g, gv, p.r, Mat::t(0, h4));
+            gemm(n, h, h4, d, Mat::rows(0, h), true, g, gv, &rt, Mat::rows(0, h));
         }
     }
-    // dR = Σ h_{t-1}ᵀ dG_t, one GEMM per window over its t-1 step pairs.
-    if t > 1 {
-        let (y0, g0) = if reverse { (h, 0) } else { (0, h4) };
-        for w in 0..n {
-            gemm(h, h4, t - 1, dr, Mat::rows(0, h4), true, y, Mat::t(w * t * h + y0, h), g, Mat::rows(w * t * h4 + g0, h4));
+    // dR = Σ h_{t-1}ᵀ dG_t over every (window, step) at once: row (w, s) of
+    // `prev` is the state step s of window w started from — the previous
+    // step's y, or h0 (zero without one) at the first step — so one GEMM
+    // over n·t rows replaces n small ones and the h0 term.
+    let mut prev = vec![0f32; n * t * h];
+    for w in 0..n {
+        for s in 0..t {
+            let tt = at(s, t, reverse);
+            let row = &mut prev[(w * t + tt) * h..][..h];
+            if s > 0 {
+                row.copy_from_slice(&y[(w * t + at(s - 1, t, reverse)) * h..][..h]);
+            } else if let Some(h0) = h0 {
+                row.copy_from_slice(&h0[w * h..(w + 1) * h]);
+            }
         }
     }
-    if let Some(h0) = h0 {
-        let first = at(0, t, reverse);
-        gemm(h, h4, n, dr, Mat::rows(0, h4), true, h0, Mat::t(0, h), g, Mat { off: first * h4, rs: (t * h4) as isize, cs: 1 });
-    }
+    gemm(h, h4, n * t, dr, Mat::rows(0, h4), true, &prev, Mat::t(0, h), g, Mat::rows(0, h4));
     // After the first step's cell pass, `dc` holds dL/dc0.
     if let Some(d) = dc0 {
         d[..nh].iter_mut().zip(&dc[..nh]).for_each(|(a, b)| *a += b);
