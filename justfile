@@ -5,17 +5,19 @@ export BEV_BATCH_HOME := env_var_or_default("BEV_BATCH_HOME", home_directory() /
 export CARGO_TARGET_DIR := env_var_or_default("CARGO_TARGET_DIR", justfile_directory() / "target")
 bin := CARGO_TARGET_DIR / "debug/bev-batch"
 python := BEV_BATCH_HOME / "venv/bin/python"
-# How the shipped models are trained (docs/driver-training.md): full epochs
-# until early stopping (the epoch cap is a safety net, not a budget), the
-# generic model as the best of 2 restarts.
-train_budget := "--epochs 60 --patience 3 --batch 64 --restarts 2"
-tune_budget := "--epochs 60 --patience 3 --batch 64"
-# The ablation's networks are trained from scratch, each on the same budget
-# (sampled epochs, so four fit in well under an hour on 2 cores).
+# How the shipped models are trained (docs/driver-training.md): epochs of
+# sampled windows until early stopping (patience 3; the epoch cap bounds the
+# time), Adam at 1e-3 from scratch and 3e-4 to fine-tune — the paper's 1e-4
+# (`train`'s default) reached the same validation loss in 2–3× the windows,
+# which put `just train` over two hours; one restart (a second gained 0.6 %).
+train_budget := "--epochs 30 --patience 3 --batch 64 --lr 1e-3 --windows-per-epoch 20000 --val-windows 6000"
+tune_budget := "--epochs 20 --patience 3 --batch 64 --lr 3e-4 --windows-per-epoch 10000"
+# The ablation's networks and the leave-one-out generic models are trained
+# from scratch, each on the same smaller budget.
 # The personas `just drivers` simulates and ingests, and those `just loo` holds out in turn.
 personas_trips := "calm=data/drivers/sumo/calm.fcd.parquet normal=data/drivers/sumo/normal.fcd.parquet aggressive=data/drivers/sumo/aggressive.fcd.parquet eco=data/drivers/sumo/eco.fcd.parquet brisk=data/drivers/sumo/brisk.fcd.parquet cruiser=data/drivers/sumo/cruiser.fcd.parquet racer=data/drivers/sumo/racer.fcd.parquet"
 loo_held_out := "calm normal aggressive eco brisk cruiser racer"
-ablation_budget := "--epochs 20 --patience 3 --batch 64 --windows-per-epoch 15000 --val-windows 4000 --seed 7"
+ablation_budget := "--epochs 12 --patience 3 --batch 64 --lr 1e-3 --windows-per-epoch 12000 --val-windows 4000 --seed 7"
 
 # List recipes.
 default:
