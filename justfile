@@ -6,12 +6,12 @@ export CARGO_TARGET_DIR := env_var_or_default("CARGO_TARGET_DIR", justfile_direc
 bin := CARGO_TARGET_DIR / "debug/bev-batch"
 python := BEV_BATCH_HOME / "venv/bin/python"
 # How the shipped models are trained (docs/driver-training.md): epochs of
-# sampled windows until early stopping (patience 3; the epoch cap bounds the
-# time), Adam at 1e-3 from scratch and 3e-4 to fine-tune — the paper's 1e-4
-# (`train`'s default) reached the same validation loss in 2–3× the windows,
-# which put `just train` over two hours; one restart (a second gained 0.6 %).
-train_budget := "--epochs 30 --patience 3 --batch 64 --lr 1e-3 --windows-per-epoch 20000 --val-windows 6000"
-tune_budget := "--epochs 20 --patience 3 --batch 64 --lr 3e-4 --windows-per-epoch 10000"
+# sampled windows until early stopping (the epoch cap bounds the time), Adam
+# at 1e-3 — the paper's 1e-4 (`train`'s default) reached the same validation
+# loss in 2–3× the windows, which put `just train` over two hours; one
+# restart (a second gained 0.6 %).
+train_budget := "--epochs 40 --patience 5 --batch 64 --lr 1e-3 --windows-per-epoch 15000 --val-windows 6000"
+tune_budget := "--epochs 30 --patience 4 --batch 64 --lr 1e-3 --windows-per-epoch 8000"
 # The ablation's networks and the leave-one-out generic models are trained
 # from scratch, each on the same smaller budget.
 # The personas `just drivers` simulates and ingests, and those `just loo` holds out in turn.
