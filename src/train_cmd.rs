@@ -66,6 +66,10 @@ pub struct TrainArgs {
     batch: usize,
     #[arg(long, default_value_t = 1e-4)]
     lr: f64,
+    /// After an epoch without a better validation loss, multiply the
+    /// learning rate by this (0 < F ≤ 1; 1: constant, the paper's).
+    #[arg(long, default_value_t = 1.0)]
+    lr_decay: f64,
     /// Windows drawn per epoch (default: all training windows).
     #[arg(long)]
     windows_per_epoch: Option<usize>,
@@ -319,6 +323,10 @@ fn train_model(a: TrainArgs) -> Result<ExitCode, Failure> {
     o.patience = a.patience.max(1);
     o.batch = a.batch.max(1);
     o.lr = a.lr;
+    if !(a.lr_decay > 0.0 && a.lr_decay <= 1.0) {
+        return Err(format!("--lr-decay {}: expected a factor in (0, 1] (1: a constant rate)", a.lr_decay).into());
+    }
+    o.lr_decay = a.lr_decay;
     o.windows_per_epoch = a.windows_per_epoch;
     o.val_windows = a.val_windows;
     o.max_train_trips = a.max_train_trips;

@@ -55,6 +55,11 @@ pub struct TrainOptions {
     pub patience: usize,
     pub batch: usize,
     pub lr: f64,
+    /// After an epoch that does not improve the validation loss, the
+    /// learning rate is multiplied by this for the epochs after it (1: the
+    /// paper's constant rate). A high rate gets near a minimum in few
+    /// windows, then its steps are too large to settle there.
+    pub lr_decay: f64,
     /// Windows drawn (without replacement) per epoch; `None`: all.
     pub windows_per_epoch: Option<usize>,
     /// Validation windows (a fixed, seeded subset); `None`: all.
@@ -88,6 +93,7 @@ impl TrainOptions {
             patience: 3,
             batch: 64,
             lr: 1e-4,
+            lr_decay: 1.0,
             windows_per_epoch: None,
             val_windows: None,
             max_train_trips: None,
@@ -135,6 +141,11 @@ pub struct TrainSummary {
     pub val_loss: Vec<f64>,
     pub stopped: String,
     pub lr: f64,
+    /// `--lr-decay` when it was below 1, and the rate the last epoch ran at.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lr_decay: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lr_last: Option<f64>,
     pub batch: usize,
     pub windows_per_epoch: Option<usize>,
     pub seed: u64,
@@ -159,6 +170,9 @@ struct State {
     /// The restart ended by early stopping or its time budget: nothing to
     /// resume (one that reached `--epochs` continues under a higher one).
     finished: bool,
+    /// The learning rate of the next epoch (`--lr-decay`; absent: `--lr`).
+    #[serde(default)]
+    lr: Option<f64>,
     summary: TrainSummary,
 }
 
@@ -305,27 +319,30 @@ pub fn train(o: &TrainOptions) -> Result<TrainSummary, TrainError> {
         features: o.features.label().to_string(),
         cell_path: o.cell_path,
         lr: o.lr,
+        lr_decay: (o.lr_decay < 1.0).then_some(o.lr_decay),
         batch: o.batch,
         windows_per_epoch: o.windows_per_epoch,
         seed: o.seed,
         ..Default::default()
     };
-    let fingerprint = hex(&Sha256::digest(
-        format!(
-            "native-1|{}|{:?}|{:?}|{}|{}|{:?}|{:?}|{}|{}|{}",
-            template.data_sha256,
-            o.drivers,
-            o.init,
-            o.batch,
-            o.lr,
-            o.windows_per_epoch,
-            o.max_train_trips,
-            o.seed,
-            o.features.label(),
-            o.cell_path
-        )
-        .as_bytes(),
-    ));
+    let mut fp = format!(
+        "native-1|{}|{:?}|{:?}|{}|{}|{:?}|{:?}|{}|{}|{}",
+        template.data_sha256,
+        o.drivers,
+        o.init,
+        o.batch,
+        o.lr,
+        o.windows_per_epoch,
+        o.max_train_trips,
+        o.seed,
+        o.features.label(),
+        o.cell_path
+    );
+    // A decaying rate is another run (old checkpoints keep their fingerprint).
+    if o.lr_decay < 1.0 {
+        fp += &format!("|decay {}", o.lr_decay);
+    }
+    let fingerprint = hex(&Sha256::digest(fp.as_bytes()));
     let data =
         Data { contract, base, train_p, val_p, train_w, val_w, arch: Arch::paper(road.len()).with_cell_path(o.cell_path), fingerprint };
     std::fs::create_dir_all(&o.checkpoint_dir).map_err(|e| TrainError::Invalid(format!("{}: {e}", o.checkpoint_dir.display())))?;
@@ -401,7 +418,7 @@ fn fit(o: &TrainOptions, d: &Data, restart: usize, template: &TrainSummary, best
                 )));
             }
             net = export::from_onnx(&dir.join("model.onnx"))?;
-            adam = read_adam(&dir.join("adam.bin"), o.lr).map_err(ck)?;
+            adam = read_adam(&dir.join("adam.bin"), s.lr.unwrap_or(o.lr)).map_err(ck)?;
             (start, best_r, bad) = (s.epoch, s.best, s.bad_epochs);
             summary = s.summary;
             if let Ok(b) = export::from_onnx(&dir.join("best.onnx")) {
@@ -483,6 +500,10 @@ fn fit(o: &TrainOptions, d: &Data, restart: usize, template: &TrainSummary, best
             }
         } else {
             bad += 1;
+            adam.lr *= o.lr_decay;
+        }
+        if o.lr_decay < 1.0 {
+            summary.lr_last = Some(adam.lr);
         }
         if bad >= o.patience {
             stopped = format!("early stopping: no improvement in {} epochs", o.patience);
@@ -495,7 +516,15 @@ fn fit(o: &TrainOptions, d: &Data, restart: usize, template: &TrainSummary, best
         // Checkpoint after the epoch (model, optimizer, bookkeeping).
         export::write(&dir.join("model.onnx"), &export::to_onnx(&net, c.past_m + 1, c.future_m, &BTreeMap::new()))?;
         write_adam(&dir.join("adam.bin"), &adam).map_err(ck)?;
-        let st = State { fingerprint: d.fingerprint.clone(), epoch, best: best_r, bad_epochs: bad, finished, summary: summary.clone() };
+        let st = State {
+            fingerprint: d.fingerprint.clone(),
+            epoch,
+            best: best_r,
+            bad_epochs: bad,
+            finished,
+            lr: Some(adam.lr),
+            summary: summary.clone(),
+        };
         crate::output::write_atomic(&state_path, |f| {
             use std::io::Write;
             f.write_all(serde_json::to_string_pretty(&st).unwrap_or_default().as_bytes())

@@ -306,6 +306,41 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
     assert_eq!(s2["best_val_loss"].as_f64().unwrap(), losses[kept]);
     assert!(losses[kept] <= losses[1 - kept]);
     assert!(s2["windows_per_s"].as_f64().unwrap() > 0.0);
+    // --lr-decay: every epoch that does not beat the best so far halves the
+    // rate of the epochs after it, across a resume too; a factor outside
+    // (0, 1] is refused naming the flag.
+    let dec = dir.join("decay.onnx");
+    let ck4 = dir.join("ck4");
+    let decay_run = |epochs: &str, resume: bool| {
+        let mut args = vec!["train", "--data", d, "--out", dec.to_str().unwrap(), "--epochs", epochs, "--patience", "9"];
+        args.extend(["--lr", "0.05", "--lr-decay", "0.5", "--batch", "8", "--windows-per-epoch", "16", "--val-windows", "16", "--quiet"]);
+        args.extend(["--checkpoint-dir", ck4.to_str().unwrap()]);
+        if resume {
+            args.push("--resume");
+        }
+        let (ok, so, se) = run(&args);
+        assert!(ok, "train --lr-decay failed:\n{so}\n{se}");
+        serde_json::from_str::<serde_json::Value>(&export::metadata(&dec).unwrap()["bev_batch.training"]).unwrap()
+    };
+    decay_run("3", false);
+    let sd = decay_run("6", true);
+    let vals: Vec<f64> = sd["val_loss"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+    assert_eq!(vals.len(), 6);
+    let mut best = f64::INFINITY;
+    let mut bad = 0;
+    for &v in &vals {
+        if v < best {
+            best = v;
+        } else {
+            bad += 1;
+        }
+    }
+    assert!(bad > 0, "a rate of 0.05 on 16 windows has epochs that do not improve: {vals:?}");
+    assert_eq!(sd["lr_decay"], 0.5);
+    let want = 0.05 * 0.5f64.powi(bad as i32);
+    assert!((sd["lr_last"].as_f64().unwrap() - want).abs() < 1e-12 * want, "{bad} epochs without improvement: {sd}");
+    let (ok, _, se) = run(&["train", "--data", d, "--out", dec.to_str().unwrap(), "--lr-decay", "0", "--quiet"]);
+    assert!(!ok && se.contains("--lr-decay 0") && se.contains("(0, 1]"), "{se}");
     // Fine-tuning from the model: epoch 0's validation loss is the base model's, not a random one's.
     let tuned = dir.join("calm_tuned.onnx");
     let ck2 = dir.join("ck2");
