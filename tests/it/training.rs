@@ -337,7 +337,7 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
     }
     assert!(bad > 0, "a rate of 0.05 on 16 windows has epochs that do not improve: {vals:?}");
     assert_eq!(sd["lr_decay"], 0.5);
-    let want = 0.05 * 0.5f64.powi(bad as i32);
+    let want = 0.05 * 0.5f64.powi(bad);
     assert!((sd["lr_last"].as_f64().unwrap() - want).abs() < 1e-12 * want, "{bad} epochs without improvement: {sd}");
     let (ok, _, se) = run(&["train", "--data", d, "--out", dec.to_str().unwrap(), "--lr-decay", "0", "--quiet"]);
     assert!(!ok && se.contains("--lr-decay 0") && se.contains("(0, 1]"), "{se}");
