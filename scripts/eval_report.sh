@@ -57,3 +57,30 @@ for (d, p), r in rows.items():
     jerk = " | ".join(r[c][2] for c in cut)
     print(f"| {d} | {p} | {wh} | {swing:+.1f} % | {jerk} |")
 PY
+# How the shipped models were trained: each model's own training summary
+# (`bev_batch.training`, as `bev-batch model` prints it), so the table is
+# always the models' and not a copy.
+for m in generic sumo_calm sumo_normal sumo_aggressive sumo_calm.r1 sumo_calm.r2 sumo_aggressive.r1 sumo_aggressive.r2; do
+  if [ -f "models/$m.onnx" ]; then printf '%s\t' "$m"; "$bin" model "models/$m.onnx" | sed -n 's/^  training: //p'; fi
+done | python3 -c "$(cat <<'PY'
+import json, sys
+print("## How the models were trained\n")
+print("Made by `scripts/eval_report.sh` from each shipped model's training summary (`bev-batch model M`), as")
+print("`just train` trained them on this 2-core machine (debug build; the native kernels of `crates/nn` are")
+print("compiled optimised in every profile). Validation loss: MSE of the standardized speed over the validation")
+print("windows of the model's drivers.\n")
+print("| model | from | drivers | training windows | windows per epoch | Adam lr (decay; last) | epochs run (best) | stopped | validation loss (RMSE km/h) | windows/s | wall s |")
+print("|---|---|---|---|---|---|---|---|---|---|---|")
+for line in sys.stdin:
+    name, js = line.rstrip("\n").split("\t", 1)
+    t = json.loads(js)
+    base = t["init"].split("/")[-1] if t.get("init") else "scratch"
+    lr = "%g" % t["lr"]
+    if t.get("lr_decay"):
+        lr += " (× %g; %.2g)" % (t["lr_decay"], t["lr_last"])
+    wpe = t.get("windows_per_epoch") or "all"
+    print("| %s.onnx | %s | %s | %d | %s | %s | %d (%d) | %s | %.4f (%.2f) | %.0f | %.0f |" % (
+        name, base, " ".join(t["drivers"]), t["windows_train"], wpe, lr, t["epochs_run"], t["best_epoch"],
+        t["stopped"], t["best_val_loss"], t["best_val_rmse_kph"], t.get("windows_per_s", 0), t["wall_s"]))
+PY
+)" | python3 scripts/report_section.py "$report"
