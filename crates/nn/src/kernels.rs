@@ -3,8 +3,9 @@
 //! per chunk) and the fused LSTM cell (gate nonlinearities, cell and hidden
 //! update in one pass over a step's gates, in cache).
 //!
-//! On AVX-512 the cell and the GEMM are written with intrinsics;
-//! elsewhere they are plain loops (autovectorised where the compiler can).
+//! On AVX-512 the cell and the GEMM are written with intrinsics; elsewhere
+//! the cell and the forward GEMM are plain loops (autovectorised where the
+//! compiler can) and the backward GEMM is the `gemm` crate's AVX2 tiles.
 //! The nonlinearities use our own `exp` (Cody–Waite reduction, degree-6
 //! polynomial in fused multiply-adds, relative error ~1e-7); on AVX-512 the
 //! reciprocal in sigmoid and tanh is the 14-bit estimate refined by one
@@ -52,7 +53,7 @@ fn extent(m: Mat, r: usize, c: usize) -> usize {
 /// tiles beat [`matmul`]'s scalar fallback. Not the `gemm` crate on AVX-512:
 /// its build here has AVX2 tiles only, and it packs B on every call — the
 /// recurrent backward calls it once per step with the same R — so a third
-/// of training time went to packing and half-width FMAs (docs/driver-models.md).
+/// of training time went to packing and half-width FMAs (docs/driver-training.md, "Speed").
 #[allow(clippy::too_many_arguments)]
 pub fn gemm(m: usize, n: usize, k: usize, c: &mut [f32], cm: Mat, acc: bool, a: &[f32], am: Mat, b: &[f32], bm: Mat) {
     if m == 0 || n == 0 {
