@@ -9,16 +9,17 @@ python := BEV_BATCH_HOME / "venv/bin/python"
 # sampled windows until early stopping (the epoch cap bounds the time), Adam
 # at 1e-3 halved after every epoch that does not improve — the paper's
 # constant 1e-4 (`train`'s default) reached the same validation loss in 2–3×
-# the windows, which put `just train` over two hours; one restart (a second
-# gained 0.6 %).
-train_budget := "--epochs 40 --patience 5 --batch 64 --lr 1e-3 --lr-decay 0.5 --windows-per-epoch 15000 --val-windows 6000"
-tune_budget := "--epochs 30 --patience 4 --batch 64 --lr 1e-3 --lr-decay 0.5 --windows-per-epoch 8000"
+# the windows, which put `just train` over two hours; stopping once the rate
+# is below 1e-5 (the epochs after it moved the best validation loss by
+# < 1 %); one restart (a second gained 0.6 %).
+train_budget := "--epochs 40 --patience 5 --batch 64 --lr 1e-3 --lr-decay 0.5 --lr-min 1e-5 --windows-per-epoch 15000 --val-windows 6000"
+tune_budget := "--epochs 30 --patience 4 --batch 64 --lr 1e-3 --lr-decay 0.5 --lr-min 1e-5 --windows-per-epoch 8000"
 # The ablation's networks and the leave-one-out generic models are trained
 # from scratch, each on the same smaller budget.
 # The personas `just drivers` simulates and ingests, and those `just loo` holds out in turn.
 personas_trips := "calm=data/drivers/sumo/calm.fcd.parquet normal=data/drivers/sumo/normal.fcd.parquet aggressive=data/drivers/sumo/aggressive.fcd.parquet eco=data/drivers/sumo/eco.fcd.parquet brisk=data/drivers/sumo/brisk.fcd.parquet cruiser=data/drivers/sumo/cruiser.fcd.parquet racer=data/drivers/sumo/racer.fcd.parquet"
 loo_held_out := "calm normal aggressive eco brisk cruiser racer"
-ablation_budget := "--epochs 12 --patience 3 --batch 64 --lr 1e-3 --lr-decay 0.5 --windows-per-epoch 12000 --val-windows 4000 --seed 7"
+ablation_budget := "--epochs 12 --patience 3 --batch 64 --lr 1e-3 --lr-decay 0.5 --lr-min 1e-5 --windows-per-epoch 12000 --val-windows 4000 --seed 7"
 
 # List recipes.
 default:

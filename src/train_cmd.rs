@@ -70,6 +70,9 @@ pub struct TrainArgs {
     /// learning rate by this (0 < F ≤ 1; 1: constant, the paper's).
     #[arg(long, default_value_t = 1.0)]
     lr_decay: f64,
+    /// Stop once `--lr-decay` takes the rate below this.
+    #[arg(long)]
+    lr_min: Option<f64>,
     /// Windows drawn per epoch (default: all training windows).
     #[arg(long)]
     windows_per_epoch: Option<usize>,
@@ -327,6 +330,15 @@ fn train_model(a: TrainArgs) -> Result<ExitCode, Failure> {
         return Err(format!("--lr-decay {}: expected a factor in (0, 1] (1: a constant rate)", a.lr_decay).into());
     }
     o.lr_decay = a.lr_decay;
+    if let Some(m) = a.lr_min {
+        if !(m > 0.0 && m < a.lr) {
+            return Err(format!("--lr-min {m}: expected a rate above 0 and below --lr {}", a.lr).into());
+        }
+        if a.lr_decay >= 1.0 {
+            return Err(format!("--lr-min {m}: the rate only falls with --lr-decay below 1 (it is {})", a.lr_decay).into());
+        }
+    }
+    o.lr_min = a.lr_min;
     o.windows_per_epoch = a.windows_per_epoch;
     o.val_windows = a.val_windows;
     o.max_train_trips = a.max_train_trips;

@@ -32,8 +32,10 @@ use crate::driver::contract::Contract;
 use crate::sources::od::SplitMix64;
 
 /// Windows per parallel forward + backward task (fixed: it sets the order
-/// in which gradients are added, not the thread count).
-pub const SUB_BATCH: usize = 16;
+/// in which gradients are added, not the thread count). 8 rather than 16:
+/// a task's tape then stays in a core's L2, +10 % windows/s on one thread
+/// and +18 % on two (`cargo bench -p bev-nn --bench lstm -- training`).
+pub const SUB_BATCH: usize = 8;
 /// Dropout after the fusion layer (the paper's 0.25).
 pub const DROPOUT: f32 = 0.25;
 
@@ -60,6 +62,10 @@ pub struct TrainOptions {
     /// paper's constant rate). A high rate gets near a minimum in few
     /// windows, then its steps are too large to settle there.
     pub lr_decay: f64,
+    /// Stop once a decay takes the rate below this: the epochs after it
+    /// move the weights too little to pay for their time (the simulated
+    /// floors on `just train`'s models are in docs/driver-training.md).
+    pub lr_min: Option<f64>,
     /// Windows drawn (without replacement) per epoch; `None`: all.
     pub windows_per_epoch: Option<usize>,
     /// Validation windows (a fixed, seeded subset); `None`: all.
@@ -94,6 +100,7 @@ impl TrainOptions {
             batch: 64,
             lr: 1e-4,
             lr_decay: 1.0,
+            lr_min: None,
             windows_per_epoch: None,
             val_windows: None,
             max_train_trips: None,
@@ -146,6 +153,9 @@ pub struct TrainSummary {
     pub lr_decay: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub lr_last: Option<f64>,
+    /// `--lr-min`, when set.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lr_min: Option<f64>,
     pub batch: usize,
     pub windows_per_epoch: Option<usize>,
     pub seed: u64,
@@ -194,7 +204,7 @@ pub fn evaluate_loss(net: &DriverNet, trips: &[Prepared], c: &Contract, ws: &[Wi
     let (mut sum, mut n) = (0.0, 0usize);
     for chunk in ws.chunks(batch.max(1)) {
         let b = dataset::batch(trips, c, chunk);
-        let out = net.predict(&b.past, &b.future, b.n, c.past_m + 1, c.future_m, SUB_BATCH);
+        let out = net.predict(&b.past, &b.future, b.n, c.past_m + 1, c.future_m, bev_nn::net::PREDICT_CHUNK);
         sum += out.iter().zip(&b.target).map(|(o, t)| ((o - t) as f64).powi(2)).sum::<f64>();
         n += b.target.len();
     }
@@ -320,6 +330,7 @@ pub fn train(o: &TrainOptions) -> Result<TrainSummary, TrainError> {
         cell_path: o.cell_path,
         lr: o.lr,
         lr_decay: (o.lr_decay < 1.0).then_some(o.lr_decay),
+        lr_min: o.lr_min,
         batch: o.batch,
         windows_per_epoch: o.windows_per_epoch,
         seed: o.seed,
@@ -507,6 +518,9 @@ fn fit(o: &TrainOptions, d: &Data, restart: usize, template: &TrainSummary, best
         }
         if bad >= o.patience {
             stopped = format!("early stopping: no improvement in {} epochs", o.patience);
+            finished = true;
+        } else if let Some(m) = o.lr_min.filter(|&m| adam.lr < m) {
+            stopped = format!("learning rate {:.3e} below --lr-min {m:e}", adam.lr);
             finished = true;
         } else if o.time_budget_min.is_some_and(|m| run_start.elapsed().as_secs_f64() > m * 60.0) {
             stopped = format!("time budget of {} min reached", o.time_budget_min.unwrap_or(0.0));

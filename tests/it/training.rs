@@ -341,6 +341,28 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
     assert!((sd["lr_last"].as_f64().unwrap() - want).abs() < 1e-12 * want, "{bad} epochs without improvement: {sd}");
     let (ok, _, se) = run(&["train", "--data", d, "--out", dec.to_str().unwrap(), "--lr-decay", "0", "--quiet"]);
     assert!(!ok && se.contains("--lr-decay 0") && se.contains("(0, 1]"), "{se}");
+    // --lr-min: the same run stops at its first epoch without improvement
+    // (the halved rate is below the floor), its epochs until then the same.
+    let floor = dir.join("floor.onnx");
+    let mut args = vec!["train", "--data", d, "--out", floor.to_str().unwrap(), "--epochs", "9", "--patience", "9"];
+    args.extend(["--lr", "0.05", "--lr-decay", "0.5", "--lr-min", "0.03", "--batch", "8", "--windows-per-epoch", "16"]);
+    let ck5 = dir.join("ck5");
+    args.extend(["--val-windows", "16", "--quiet", "--checkpoint-dir", ck5.to_str().unwrap()]);
+    let (ok, so, se) = run(&args);
+    assert!(ok, "train --lr-min failed:\n{so}\n{se}");
+    let sf: serde_json::Value = serde_json::from_str(&export::metadata(&floor).unwrap()["bev_batch.training"]).unwrap();
+    let first_bad = (1..vals.len()).find(|&i| vals[..i].iter().any(|&b| vals[i] >= b)).expect("an epoch without improvement");
+    let fv: Vec<f64> = sf["val_loss"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+    assert_eq!(fv, vals[..=first_bad], "{sf}");
+    assert!(sf["stopped"].as_str().unwrap().contains("below --lr-min"), "{sf}");
+    assert_eq!(sf["lr_min"], 0.03);
+    for (extra, want) in [(&["--lr-min", "0.01"][..], "--lr-decay below 1"), (&["--lr-decay", "0.5", "--lr-min", "0.2"], "below --lr 0.05")]
+    {
+        let mut args = vec!["train", "--data", d, "--out", floor.to_str().unwrap(), "--lr", "0.05", "--quiet"];
+        args.extend(extra);
+        let (ok, _, se) = run(&args);
+        assert!(!ok && se.contains("--lr-min") && se.contains(want), "{extra:?}: {se}");
+    }
     // Fine-tuning from the model: epoch 0's validation loss is the base model's, not a random one's.
     let tuned = dir.join("calm_tuned.onnx");
     let ck2 = dir.join("ck2");

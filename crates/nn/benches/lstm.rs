@@ -160,7 +160,9 @@ fn main() {
     println!("|---|---|---|---|---|---|---|");
     let nmax = 4096;
     let (past, fut, tgt) = inputs(nmax, tp, np, tf, nr);
-    for threads in [1usize, 2] {
+    // `cargo bench -p bev-nn --bench lstm -- training`: the training table only.
+    let inference = !std::env::args().any(|a| a == "training");
+    for threads in [1usize, 2].into_iter().filter(|_| inference) {
         let p = pool(threads);
         let peak = if threads == 1 { peak1 } else { peak2 };
         let mut session = ort_env.as_ref().and_then(|env| {
@@ -201,29 +203,38 @@ fn main() {
         }
     }
 
-    println!("\n| threads | training windows/s (batch 64: forward + backward + Adam) |");
-    println!("|---|---|");
-    for threads in [1usize, 2] {
-        let p = pool(threads);
-        let mut n2 = net.clone();
-        let mut adam = Adam::new(n2.p.len(), 1e-4, 1e-7);
-        let b = 64;
-        let sub = 16;
-        let s = time(3, || {
-            p.install(|| {
-                let (_, g) = n2.loss_and_grad(
-                    &past[..b * tp * np],
-                    &fut[..b * tf * nr],
-                    &tgt[..b * tf],
-                    b,
-                    tp,
-                    tf,
-                    Some(Dropout { rate: 0.25, seed: 1 }),
-                    sub,
-                );
-                adam.step(&mut n2.p, &g);
-            })
-        });
-        println!("| {threads} | {:.0} |", b as f64 / s);
+    // Training: every (threads, sub-batch) once per round, rounds
+    // interleaved, so a slow spell of a shared machine lands on all of them.
+    let cases = [(1usize, 16usize), (1, 8), (2, 16), (2, 8)];
+    let mut runs: Vec<Vec<f64>> = vec![Vec::new(); cases.len()];
+    for _ in 0..REPS {
+        for (k, &(threads, sub)) in cases.iter().enumerate() {
+            let p = pool(threads);
+            let mut n2 = net.clone();
+            let mut adam = Adam::new(n2.p.len(), 1e-4, 1e-7);
+            let b = 64;
+            runs[k].push(time(1, || {
+                p.install(|| {
+                    let (_, g) = n2.loss_and_grad(
+                        &past[..b * tp * np],
+                        &fut[..b * tf * nr],
+                        &tgt[..b * tf],
+                        b,
+                        tp,
+                        tf,
+                        Some(Dropout { rate: 0.25, seed: 1 }),
+                        sub,
+                    );
+                    adam.step(&mut n2.p, &g);
+                })
+            }));
+        }
+    }
+    println!("\n| threads | sub-batch | training windows/s (batch 64: forward + backward + Adam) |");
+    println!("|---|---|---|");
+    for (k, &(threads, sub)) in cases.iter().enumerate() {
+        let t = &mut runs[k];
+        t.sort_by(f64::total_cmp);
+        println!("| {threads} | {sub} | {:.0} ({:.0}) |", 64.0 / t[0], 64.0 / t[t.len() / 2]);
     }
 }
