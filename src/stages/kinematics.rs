@@ -10,6 +10,10 @@
 //! `m·a·v̄·dt = ½·m·(v_i² − v_{i−1}²)` telescopes, so a closed cycle's inertial
 //! energy is exactly zero before efficiencies — a forward or backward
 //! difference at the sample speed would leave a spurious residue.
+//!
+//! A profile on the route's 1 m grid (with `{profile}.distance_grid_m`)
+//! whose time base holds standing keeps the grid's distance on the
+//! intervals where the car stands ([`stand_on_grid`]).
 
 use polars::prelude::*;
 use serde::Deserialize;
@@ -108,10 +112,38 @@ pub fn intervals(time_s: &[f64], speed_mps: &[f64]) -> Result<Intervals, String>
     Ok(out)
 }
 
+/// A profile on the 1 m grid whose time base holds standing (the driver
+/// stage's drawn stops, a recorded trace in its own time) has intervals that
+/// last longer than covering their metre at the mean of their end speeds
+/// would: the car covers the metre, then stands. Integrating v̄·dt there
+/// drives on while it stands — 20–30 m per red light, 4–6 % of a recorded
+/// urban trip — and Wh/km is divided by that distance. On such an interval
+/// the distance is the grid's Δs (v̄ = Δs/dt) and the acceleration the one
+/// over the metre covered, (v₁² − v₀²)/2Δs, so the inertial work is still
+/// ½m(v₁² − v₀²) and regeneration sees the braking, not a crawl; every
+/// other interval is left exactly as it is.
+pub fn stand_on_grid(k: &mut Intervals, speed_mps: &[f64], distance_grid_m: &[f64]) {
+    let mut dist = 0.0;
+    for i in 1..k.dt_s.len().min(distance_grid_m.len()).min(speed_mps.len()) {
+        let ds = distance_grid_m[i] - distance_grid_m[i - 1];
+        let (v0, v1) = (speed_mps[i - 1], speed_mps[i]);
+        if ds > 0.0 && k.speed_mean_mps[i] * k.dt_s[i] > ds * (1.0 + 1e-9) {
+            k.speed_mean_mps[i] = ds / k.dt_s[i];
+            k.accel_mps2[i] = (v1 * v1 - v0 * v0) / (2.0 * ds);
+        }
+        dist += k.speed_mean_mps[i] * k.dt_s[i];
+        k.distance_m[i] = dist;
+    }
+}
+
 pub fn run(p: &KinematicsParams, item: &mut ItemData) -> Result<(), StageError> {
     let t = item.f64s(&p.profile, "time_s")?;
     let v = item.f64s(&p.profile, "speed_mps")?;
-    let k = intervals(&t, &v).map_err(|m| StageError::Invalid(format!("{}: {m}", p.profile)))?;
+    let mut k = intervals(&t, &v).map_err(|m| StageError::Invalid(format!("{}: {m}", p.profile)))?;
+    // Only profiles on the route's grid carry it (a drive cycle has no grid).
+    if let Ok(grid) = item.f64s(&p.profile, "distance_grid_m") {
+        stand_on_grid(&mut k, &v, &grid);
+    }
     item.set_columns(
         &p.profile,
         vec![
@@ -137,6 +169,28 @@ mod tests {
         let k = intervals(&t, &v).unwrap();
         let work: f64 = (0..50).map(|i| k.accel_mps2[i] * k.speed_mean_mps[i] * k.dt_s[i]).sum();
         assert!(work.abs() < 1e-9, "{work}");
+    }
+
+    /// A metre braked into a stop, 25 s standing, a metre pulling away: on
+    /// the grid the distance is the 2 m driven, not 2 m plus v̄ × 25 s, the
+    /// inertial work still telescopes, and the braking metre's deceleration
+    /// is the one of covering it; intervals without standing do not move.
+    #[test]
+    fn standing_on_the_grid_adds_time_not_distance() {
+        let v = [2.0, 0.0, 2.0, 2.0];
+        let d = [0.0, 1.0, 2.0, 3.0];
+        let t = [0.0, 1.0 + 25.0, 27.0, 27.5];
+        let mut k = intervals(&t, &v).unwrap();
+        let plain = k.clone();
+        assert!(plain.distance_m[3] > 20.0, "v̄·dt drives on while standing: {:?}", plain.distance_m);
+        stand_on_grid(&mut k, &v, &d);
+        assert!((k.distance_m[3] - 3.0).abs() < 1e-12, "{:?}", k.distance_m);
+        assert_eq!(k.dt_s, plain.dt_s, "the standing time stays");
+        assert!((k.accel_mps2[1] + 2.0).abs() < 1e-12, "braking 2 m/s over 1 m: {}", k.accel_mps2[1]);
+        assert_eq!((k.speed_mean_mps[2], k.accel_mps2[2]), (plain.speed_mean_mps[2], plain.accel_mps2[2]));
+        assert_eq!((k.speed_mean_mps[3], k.accel_mps2[3]), (plain.speed_mean_mps[3], plain.accel_mps2[3]));
+        let work: f64 = (1..4).map(|i| k.accel_mps2[i] * k.speed_mean_mps[i] * k.dt_s[i]).sum();
+        assert!(work.abs() < 1e-12, "½(v₃² − v₀²) = 0: {work}");
     }
 
     #[test]
