@@ -99,7 +99,7 @@ train RESUME="": drivers
     scripts/eval_report.sh {{bin}} reports/driver_eval.md
     RESUME="{{RESUME}}" scripts/ablation.sh {{bin}} reports/driver_eval.md {{ablation_budget}}
     RESUME="{{RESUME}}" scripts/loo.sh {{bin}} reports/driver_eval.md "{{ loo_held_out }}" "{{ablation_budget}}" "{{tune_budget}}" data/drivers/dataset
-    just --no-deps second-region
+    just --no-deps bin={{bin}} second-region
 
 # The paper's full model ablated (feature set × c^D × rollout) into reports/driver_eval.md.
 ablation: drivers
