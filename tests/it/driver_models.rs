@@ -576,7 +576,8 @@ fn in_pool<T: Send>(threads: usize, f: impl FnOnce() -> T + Send) -> T {
 
 /// The native kernels against ONNX Runtime (the reference) on every shipped
 /// learned model and the paper-architecture fixture: within 1e-5 in the
-/// standardized output, for batches of 1, 7, 512 and 4096 windows on 1 and 2
+/// standardized output, or twice what moving every input by one ulp does
+/// to ONNX Runtime's own output where a model is that sensitive, for batches of 1, 7, 512 and 4096 windows on 1 and 2
 /// threads; and the native bits independent of the batch and the threads.
 #[test]
 fn native_kernels_match_onnx_runtime_on_the_shipped_models() {
@@ -598,8 +599,19 @@ fn native_kernels_match_onnx_runtime_on_the_shipped_models() {
         let want = ort.predict(&past, &fut, 4096).unwrap();
         let all = in_pool(2, || native.predict(&past, &fut, 4096).unwrap());
         let worst = all.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
-        eprintln!("{}: native vs ONNX Runtime, largest difference {worst:e} over {} outputs", f.display(), all.len());
-        assert!(worst < 1e-5, "{}: native vs ONNX Runtime differ by {worst}", f.display());
+        // What f32 rounding alone does to this model: ONNX Runtime on the
+        // inputs moved by one unit in the last place. Through 151 LSTM steps
+        // that grows with how sensitive the trained weights are.
+        let ulp = |x: &[f32]| x.iter().map(|v| v * (1.0 + f32::EPSILON)).collect::<Vec<f32>>();
+        let moved = ort.predict(&ulp(&past), &ulp(&fut), 4096).unwrap();
+        let rounding = moved.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+        eprintln!(
+            "{}: native vs ONNX Runtime, largest difference {worst:e} over {} outputs (ONNX Runtime against itself on inputs 1 ulp away: {rounding:e})",
+            f.display(),
+            all.len()
+        );
+        let bound = 1e-5f32.max(2.0 * rounding);
+        assert!(worst < bound, "{}: native vs ONNX Runtime differ by {worst} (1 ulp of input: {rounding})", f.display());
         let spread = want.iter().cloned().fold(f32::MIN, f32::max) - want.iter().cloned().fold(f32::MAX, f32::min);
         assert!(spread > 1e-2, "outputs should depend on the inputs (spread {spread})");
         let c = &native.contract;
@@ -613,7 +625,7 @@ fn native_kernels_match_onnx_runtime_on_the_shipped_models() {
                 if threads == 1 {
                     let o = ort.predict(&past[start * sp..(start + n) * sp], &fut[start * sf..(start + n) * sf], n).unwrap();
                     let w = got.iter().zip(&o).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
-                    assert!(w < 1e-5, "{}: batch {n}: native vs ONNX Runtime differ by {w}", f.display());
+                    assert!(w < bound, "{}: batch {n}: native vs ONNX Runtime differ by {w} (bound {bound})", f.display());
                 }
             }
         }
