@@ -577,8 +577,9 @@ fn in_pool<T: Send>(threads: usize, f: impl FnOnce() -> T + Send) -> T {
 /// The native kernels against ONNX Runtime (the reference) on every shipped
 /// learned model and the paper-architecture fixture: within 1e-5 in the
 /// standardized output, or twice what moving every input by one ulp does
-/// to ONNX Runtime's own output where a model is that sensitive, for batches of 1, 7, 512 and 4096 windows on 1 and 2
-/// threads; and the native bits independent of the batch and the threads.
+/// to ONNX Runtime's own output where a model is that sensitive, for
+/// batches of 1, 7, 512 and 4096 windows on 1 and 2 threads; and the native
+/// bits independent of the batch and the threads.
 #[test]
 fn native_kernels_match_onnx_runtime_on_the_shipped_models() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));

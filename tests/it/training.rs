@@ -327,12 +327,13 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
     let vals: Vec<f64> = sd["val_loss"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
     assert_eq!(vals.len(), 6);
     let mut best = f64::INFINITY;
-    let mut bad = 0;
-    for &v in &vals {
+    let (mut bad, mut first_bad) = (0, None);
+    for (i, &v) in vals.iter().enumerate() {
         if v < best {
             best = v;
         } else {
             bad += 1;
+            first_bad = first_bad.or(Some(i));
         }
     }
     assert!(bad > 0, "a rate of 0.05 on 16 windows has epochs that do not improve: {vals:?}");
@@ -351,7 +352,7 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
     let (ok, so, se) = run(&args);
     assert!(ok, "train --lr-min failed:\n{so}\n{se}");
     let sf: serde_json::Value = serde_json::from_str(&export::metadata(&floor).unwrap()["bev_batch.training"]).unwrap();
-    let first_bad = (1..vals.len()).find(|&i| vals[..i].iter().any(|&b| vals[i] >= b)).expect("an epoch without improvement");
+    let first_bad = first_bad.expect("an epoch without improvement");
     let fv: Vec<f64> = sf["val_loss"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
     assert_eq!(fv, vals[..=first_bad], "{sf}");
     assert!(sf["stopped"].as_str().unwrap().contains("below --lr-min"), "{sf}");

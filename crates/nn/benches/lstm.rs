@@ -35,11 +35,6 @@ fn ort_library() -> PathBuf {
     home.join("onnxruntime-1.31.1/libonnxruntime.so.1.31.1")
 }
 
-/// Median seconds of `reps` runs of `f` (after one warm-up).
-fn time(reps: usize, f: impl FnMut()) -> f64 {
-    times(reps, f).0
-}
-
 /// (median, least) seconds of `reps` runs of `f` (after one warm-up). The
 /// least is what the share of the peak uses: the peak is a best of 5 too,
 /// and on a shared machine noise only ever slows a run down, so best against
@@ -205,29 +200,31 @@ fn main() {
 
     // Training: every (threads, sub-batch) once per round, rounds
     // interleaved, so a slow spell of a shared machine lands on all of them.
+    // One pool, network and optimizer per case, warmed up once.
     let cases = [(1usize, 16usize), (1, 8), (2, 16), (2, 8)];
+    let b = 64;
+    let mut setups: Vec<_> = cases.iter().map(|&(threads, _)| (pool(threads), net.clone(), Adam::new(net.p.len(), 1e-4, 1e-7))).collect();
     let mut runs: Vec<Vec<f64>> = vec![Vec::new(); cases.len()];
-    for _ in 0..REPS {
-        for (k, &(threads, sub)) in cases.iter().enumerate() {
-            let p = pool(threads);
-            let mut n2 = net.clone();
-            let mut adam = Adam::new(n2.p.len(), 1e-4, 1e-7);
-            let b = 64;
-            runs[k].push(time(1, || {
-                p.install(|| {
-                    let (_, g) = n2.loss_and_grad(
-                        &past[..b * tp * np],
-                        &fut[..b * tf * nr],
-                        &tgt[..b * tf],
-                        b,
-                        tp,
-                        tf,
-                        Some(Dropout { rate: 0.25, seed: 1 }),
-                        sub,
-                    );
-                    adam.step(&mut n2.p, &g);
-                })
-            }));
+    for round in 0..=REPS {
+        for (k, &(_, sub)) in cases.iter().enumerate() {
+            let (p, n2, adam) = &mut setups[k];
+            let start = Instant::now();
+            p.install(|| {
+                let (_, g) = n2.loss_and_grad(
+                    &past[..b * tp * np],
+                    &fut[..b * tf * nr],
+                    &tgt[..b * tf],
+                    b,
+                    tp,
+                    tf,
+                    Some(Dropout { rate: 0.25, seed: 1 }),
+                    sub,
+                );
+                adam.step(&mut n2.p, &g);
+            });
+            if round > 0 {
+                runs[k].push(start.elapsed().as_secs_f64());
+            }
         }
     }
     println!("\n| threads | sub-batch | training windows/s (batch 64: forward + backward + Adam) |");
@@ -235,6 +232,6 @@ fn main() {
     for (k, &(threads, sub)) in cases.iter().enumerate() {
         let t = &mut runs[k];
         t.sort_by(f64::total_cmp);
-        println!("| {threads} | {sub} | {:.0} ({:.0}) |", 64.0 / t[0], 64.0 / t[t.len() / 2]);
+        println!("| {threads} | {sub} | {:.0} ({:.0}) |", b as f64 / t[0], b as f64 / t[t.len() / 2]);
     }
 }
