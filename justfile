@@ -116,9 +116,9 @@ second-region: setup build tiles
     {{bin}} ingest pipelines/driver_data_kotka.yaml --out data/drivers/dataset_kotka --trips calm=data/drivers/sumo_kotka/calm.fcd.parquet normal=data/drivers/sumo_kotka/normal.fcd.parquet aggressive=data/drivers/sumo_kotka/aggressive.fcd.parquet
     scripts/second_region.sh {{bin}} reports/driver_eval.md data/drivers/dataset_kotka
 
-# How many trips a new driver needs to beat the generic model (Markdown table).
-few-trips DRIVER="aggressive": build
-    scripts/few_trips.sh {{bin}} {{DRIVER}} "5 10 20 40" {{tune_budget}}
+# How many trips a new driver needs to beat the generic model: the report's "How many trips" section.
+few-trips DRIVERS="aggressive normal": build
+    scripts/few_trips.sh {{bin}} reports/driver_eval.md "{{DRIVERS}}" "1 5 20 40" {{tune_budget}}
 
 # The crate's import graph: cycles and upward imports (exit 1 on either; CI runs it).
 imports:

@@ -42,7 +42,7 @@ rows = {}
 for c in cut:
     for line in open(f"{sys.argv[1]}/c{c}.md"):
         f = [x.strip() for x in line.split("|")]
-        if len(f) == 13 and f[2] in ("paper", "crossfade", "overlap", "personalized", "generic"):
+        if len(f) == 14 and f[2] in ("paper", "crossfade", "overlap", "personalized", "generic"):
             rows.setdefault((f[1], f[2]), {})[c] = (float(f[6]), f[7], f[11])
 print("## Smoothing constant: `cutoff_per_m` on whole test trips\n")
 print("Made by `scripts/eval_report.sh`: the whole-trip evaluation above with the driver stage's")

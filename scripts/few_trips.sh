@@ -2,26 +2,50 @@
 # How many trips does a new driver need before a model fine-tuned from the
 # generic one beats the generic model on that driver's held-out test trips?
 #
-#   scripts/few_trips.sh BIN DRIVER "N1 N2 …" [train flags…]
+#   scripts/few_trips.sh BIN REPORT "DRIVER…" "N1 N2 …" [train flags…]
 #
-# For each N: `bev-batch train --init models/generic.onnx --drivers DRIVER
-# --max-train-trips N`, then `bev-batch evaluate` on DRIVER's test split; prints
-# one Markdown row per N (speed MAE/RMSE and Wh/km error of the fine-tuned
-# model next to the generic model's). Models go to out/few_trips/.
+# For each DRIVER and N: `bev-batch train --init models/generic.onnx
+# --drivers DRIVER --max-train-trips N`, then `bev-batch evaluate
+# --whole-trips` on DRIVER's test split, beside the shipped model
+# (models/sumo_DRIVER.onnx, trained on all its training trips). Writes (or
+# replaces) REPORT's "How many trips beat the generic model" section: one
+# Markdown table per driver (speed MAE/RMSE and Wh/km error of the
+# fine-tuned model next to the generic model's). Models and logs go to
+# out/few_trips/.
 set -euo pipefail
-bin=$1 driver=$2 counts=$3
-shift 3
+bin=$1 report=$2 drivers=$3 counts=$4
+shift 4
 out=out/few_trips
 mkdir -p "$out"
-echo "| training trips | fine-tuned MAE km/h | RMSE km/h | Wh/km vs true | generic MAE km/h | RMSE km/h | Wh/km vs true |"
-echo "|---|---|---|---|---|---|---|"
-for n in $counts; do
-  m="$out/${driver}_$n.onnx"
-  "$bin" train --data data/drivers/dataset --drivers "$driver" --init models/generic.onnx --out "$m" \
-    --driver-id "$driver" --max-train-trips "$n" --quiet --checkpoint-dir "$out/${driver}_$n.ckpt" "$@" >"$out/train_${driver}_$n.log" 2>&1
-  "$bin" evaluate pipelines/drivers_helsinki.yaml --model "$driver=$m" --data data/drivers/dataset \
-    --generic models/generic.onnx --out "$out/eval_${driver}_$n.md" >/dev/null
-  own=$(grep "^| $driver | personalized |" "$out/eval_${driver}_$n.md" | awk -F'|' '{print $5"|"$6"|"$8}')
-  gen=$(grep "^| $driver | generic |" "$out/eval_${driver}_$n.md" | awk -F'|' '{print $5"|"$6"|"$8}')
-  echo "| $n |$own|$gen|"
+# Columns of evaluate's table: 5 MAE, 6 RMSE, 8 Wh/km vs true.
+cols() { grep "^| $1 | $2 |" "$3" | awk -F'|' '{gsub(/ /, "", $5); gsub(/ /, "", $6); gsub(/^ +| +$/, "", $8); print $5 " | " $6 " | " $8}'; }
+trips() { grep "^| $1 | personalized |" "$2" | awk -F'|' '{gsub(/ /, "", $4); print $4}'; }
+section="## How many trips beat the generic model
+
+Made by \`scripts/few_trips.sh\` (\`just few-trips\`; not part of \`just train\`): fine-tuned from \`generic.onnx\`
+on the first N training trips of one persona (\`$*\`, to early stopping), evaluated on its whole test
+trips (\`--whole-trips\`) beside the shipped model, trained on all of them. Wh/km against the true trace in
+its recorded time (the drawn stops' standing included)."
+for d in $drivers; do
+  rows=""
+  for n in $counts; do
+    m="$out/${d}_$n.onnx"
+    "$bin" train --data data/drivers/dataset --drivers "$d" --init models/generic.onnx --out "$m" \
+      --driver-id "$d" --max-train-trips "$n" --quiet --checkpoint-dir "$out/${d}_$n.ckpt" "$@" >"$out/train_${d}_$n.log" 2>&1
+    "$bin" evaluate pipelines/drivers_helsinki.yaml --model "$d=$m" --data data/drivers/dataset \
+      --generic models/generic.onnx --whole-trips --out "$out/eval_${d}_$n.md" >"$out/eval_${d}_$n.log" 2>&1
+    rows+="| $n | $(cols "$d" personalized "$out/eval_${d}_$n.md") | $(cols "$d" generic "$out/eval_${d}_$n.md") |"$'\n'
+  done
+  "$bin" evaluate pipelines/drivers_helsinki.yaml --data data/drivers/dataset --generic models/generic.onnx \
+    --whole-trips --out "$out/eval_${d}_shipped.md" >"$out/eval_${d}_shipped.log" 2>&1
+  rows+="| all (shipped) | $(cols "$d" personalized "$out/eval_${d}_shipped.md") | $(cols "$d" generic "$out/eval_${d}_shipped.md") |"$'\n'
+  section+="
+
+**$d** ($(trips "$d" "$out/eval_${d}_shipped.md") whole test trips)
+
+| training trips | fine-tuned MAE km/h | RMSE km/h | Wh/km vs true | generic MAE km/h | RMSE km/h | Wh/km vs true |
+|---|---|---|---|---|---|---|
+${rows%$'\n'}"
 done
+echo "$section" | python3 scripts/report_section.py "$report"
+echo "$section"

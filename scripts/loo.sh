@@ -11,9 +11,12 @@
 # persona with the issue's bar beside it. Models and logs go to out/loo/.
 # With RESUME=--resume, a training with a checkpoint continues from it (one
 # that finished is not run again); one without starts afresh. With
-# SCORE_ONLY=1 the models already in out/loo/ are scored as they are (after
-# a change to inference or to how the data is ingested; a persona without
-# its two models is still trained).
+# SCORE_ONLY=1 the models already in out/loo/ are scored with their weights
+# as they are, their stop behaviour learned again from the data (`bev-batch
+# stops`, the fine-tuned one with its generic model as the prior: what
+# `train` would store now), after a change to inference, to how
+# stops are learned or to how the data is ingested; a persona without its
+# two models is still trained.
 set -euo pipefail
 resume() { if [ -n "${RESUME:-}" ] && [ -f "$1/r0/state.json" ]; then echo --resume; fi; }
 bin=$1 report=$2 held=$3 gen_flags=$4 tune_flags=$5
@@ -35,14 +38,18 @@ for p in $held; do
     # shellcheck disable=SC2086
     "$bin" train --data "${data[@]}" --drivers "$p" --init "$gen" --out "$own" --driver-id "$p" \
       --checkpoint-dir "$out/$p.ckpt" --quiet $tune_flags $(resume "$out/$p.ckpt") >"$out/train_$p.log" 2>&1
+  else
+    # shellcheck disable=SC2086
+    "$bin" stops "$gen" --data "${data[@]}" --drivers $others >"$out/stops_generic_without_$p.log" 2>&1
+    "$bin" stops "$own" --data "${data[@]}" --drivers "$p" --prior "$gen" >"$out/stops_$p.log" 2>&1
   fi
   "$bin" evaluate pipelines/drivers_helsinki.yaml --model "$p=$own" --data "${data[@]}" --generic "$gen" \
     --out "$out/eval_$p.md" >"$out/eval_$p.log" 2>&1
   "$bin" evaluate pipelines/drivers_helsinki.yaml --model "$p=$own" --data "${data[@]}" --generic "$gen" \
     --whole-trips --out "$out/eval_${p}_whole.md" >"$out/eval_${p}_whole.log" 2>&1
-  # Columns of evaluate's table: 5 MAE, 8 Wh/km vs true, 11 signals passed below 5 km/h.
+  # Columns of evaluate's table: 5 MAE, 8 Wh/km vs true, 10 signals passed below 5 km/h, 13 pooled Wh/km vs true.
   col() { grep "^| $p | $1 |" "$out/eval_$p${3:-}.md" | awk -F'|' -v c="$2" '{gsub(/^ +| +$/, "", $c); print $c}'; }
-  rows+="| $p | $(col true 10) | $(col personalized 5) / $(col personalized 8) / $(col personalized 10) | $(col personalized 8 _whole) / $(col generic 8 _whole) / $(col pid 8 _whole) | $(col paper 5) / $(col paper 8) | $(col crossfade 5) / $(col crossfade 8) | $(col overlap 5) / $(col overlap 8) | $(col generic 5) / $(col generic 8) | $(col pid 8) |"$'\n'
+  rows+="| $p | $(col true 10) | $(col personalized 5) / $(col personalized 8) / $(col personalized 10) | $(col personalized 8 _whole) / $(col generic 8 _whole) / $(col pid 8 _whole) | $(col personalized 13 _whole) / $(col generic 13 _whole) / $(col pid 13 _whole) | $(col paper 5) / $(col paper 8) | $(col crossfade 5) / $(col crossfade 8) | $(col overlap 5) / $(col overlap 8) | $(col generic 5) / $(col generic 8) | $(col pid 8) |"$'\n'
 done
 section="## Leave one persona out
 
@@ -56,12 +63,14 @@ signals); \`crossfade\`, \`overlap\`: with those seams and the model's own signa
 against the trace on the floored time base.
 \`whole trips\`: the same, scored only on the test trips \`ingest\` kept whole (a split trip's pieces start
 and end moving: the PID, and so the models' past, starts and ends as recorded, the drawn stops do not know the cut).
+Wh/km vs true is the mean of the trips' errors; \`pooled\`, the error of all trips' energy over all their distance
+(what a fleet's total is off by; a short trip weighs less).
 The issue's bar: personalized Wh/km within ±3 %, at least 2× closer than the PID's and the generic model's,
 MAE below the generic model's, signal stop share within ±10 points.${SCORE_ONLY:+
-Scored with \`SCORE_ONLY=1\`: the models already in out/loo/, as they were trained, on the data as it is now.}
+Scored with \`SCORE_ONLY=1\`: the weights already in out/loo/, as they were trained, their stops learned again (\`bev-batch stops\`), on the data as it is now.}
 
-| held out | signals stopped at (true) | personalized: MAE km/h / Wh/km vs true / signals stopped at | whole trips: personalized / generic / PID Wh/km vs true | paper: MAE / Wh/km | crossfade: MAE / Wh/km | overlap: MAE / Wh/km | generic: MAE / Wh/km | PID: Wh/km |
-|---|---|---|---|---|---|---|---|---|
+| held out | signals stopped at (true) | personalized: MAE km/h / Wh/km vs true / signals stopped at | whole trips: personalized / generic / PID Wh/km vs true | whole trips, pooled: personalized / generic / PID | paper: MAE / Wh/km | crossfade: MAE / Wh/km | overlap: MAE / Wh/km | generic: MAE / Wh/km | PID: Wh/km |
+|---|---|---|---|---|---|---|---|---|---|
 $rows"
 printf '%s' "$section" | python3 scripts/report_section.py "$report"
 printf '%s' "$section"

@@ -140,6 +140,10 @@ pub struct StopsArgs {
     /// The drivers whose training trips it is learned from (default: all).
     #[arg(long, num_args = 1..)]
     drivers: Vec<String>,
+    /// A model whose `bev_batch.stops` the learned behaviour is shrunk
+    /// towards (the one MODEL was fine-tuned from, as `train --init` does).
+    #[arg(long)]
+    prior: Option<PathBuf>,
 }
 
 /// Learn the drivers' behaviour at signals and their cruise ratio from their
@@ -160,7 +164,17 @@ fn stops(a: StopsArgs) -> Result<ExitCode, Failure> {
             if a.drivers.is_empty() { String::new() } else { format!(" of {}", a.drivers.join(", ")) }
         )));
     }
-    let b = dataset::learn_stops(&train, bev_batch::stages::driver::DriverParams::default().v_floor_mps)?
+    let prior = match &a.prior {
+        Some(p) => Some(
+            bev_batch::driver::DriverModel::load(p, 1)?
+                .contract
+                .stops
+                .ok_or_else(|| Failure(format!("--prior {}: the model holds no `bev_batch.stops`", p.display())))?,
+        ),
+        None => None,
+    };
+    let own = dataset::learn_stops(&train, bev_batch::stages::driver::DriverParams::default().v_floor_mps)?;
+    let b = bev_batch::driver::stops::with_prior(own, prior.as_ref())
         .ok_or_else(|| Failure(format!("the {} training trips pass no traffic signal", train.len())))?;
     let json = serde_json::to_string(&b).unwrap_or_default();
     bev_batch::training::export::set_metadata(&a.model, "bev_batch.stops", &json)?;

@@ -5,11 +5,12 @@
 //! driver does, and the energy of neither. Instead each driver's stop
 //! behaviour is learned from their recorded trips ([`learn`]): the share of
 //! signals they stop at, how hard they brake into and pull away from a stop,
-//! and how long they stand. A profile then gets, per signal, a seeded draw
-//! (stop with that share, [`apply`]): at a stop the speed follows the
-//! driver's braking and pulling-away envelopes down to 0 and back to the
-//! model's profile, and the driver's mean standing time goes into the time
-//! base (the auxiliaries run while the car waits).
+//! and how long they stand, in the queue before the line included. A
+//! profile then gets, per signal, a seeded draw (stop with that share,
+//! [`apply`]): at a stop the speed follows the driver's braking and
+//! pulling-away envelopes down to 0 and back to the model's profile, and
+//! the driver's mean standing time goes into the time base (the auxiliaries
+//! run while the car waits).
 //!
 //! Pure functions of per-metre columns on the 1 m grid (`v` in m/s).
 
@@ -20,6 +21,12 @@ use serde::{Deserialize, Serialize};
 pub const STOP_RADIUS_M: usize = 15;
 /// Below this a recorded car is standing, m/s.
 pub const STOPPED_MPS: f64 = 1.0;
+/// A car standing this many metres before a signal (not past the previous
+/// one) is in its queue: it stopped for that signal. On the Helsinki test
+/// trips two thirds of the standing away from the ±15 m of a signal stop is
+/// 15–40 m before a signal.
+pub const QUEUE_M: usize = 40;
+
 /// Distances from the stop metre over which braking and pulling away are
 /// measured (v² = 2·a·d), m.
 const ENVELOPE_M: std::ops::RangeInclusive<usize> = 5..=30;
@@ -37,7 +44,7 @@ pub struct StopBehaviour {
     /// Pulling away from it, m/s² (the same over 5–30 m after it).
     pub accel_mps2: f64,
     /// Mean standing time per stop, s (recorded time beyond what crossing
-    /// the metres around the stop at 0.5 m/s would take).
+    /// the metres of the queue and around the stop at 0.5 m/s would take).
     pub dwell_s: f64,
 }
 
@@ -66,10 +73,10 @@ pub fn signal_metres(signal: &[bool]) -> Vec<usize> {
 }
 
 /// The signals of `signals` a recorded trace `v` stops at (speed below
-/// [`STOPPED_MPS`] within [`STOP_RADIUS_M`]): what the `signal_stop` input
-/// is in training.
+/// [`STOPPED_MPS`] in the queue before it or within [`STOP_RADIUS_M`] of
+/// it, [`stop_near`]): what the `signal_stop` input is in training.
 pub fn stopped_in_trace(v: &[f64], signals: &[usize]) -> Vec<usize> {
-    signals.iter().copied().filter(|&at| stop_near(v, at).is_some()).collect()
+    (0..signals.len()).filter(|&k| stop_near(v, signals, k).is_some()).map(|k| signals[k]).collect()
 }
 
 /// The signals of `signals` on an `n`-metre route whose seeded draw is a
@@ -93,10 +100,31 @@ pub fn stop_input(n: usize, stopped: &[usize], value: f64) -> Vec<f64> {
     x
 }
 
-/// The metre of least speed within [`STOP_RADIUS_M`] of `at`, if the speed
-/// there is below [`STOPPED_MPS`].
-fn stop_near(v: &[f64], at: usize) -> Option<usize> {
-    let (lo, hi) = (at.saturating_sub(STOP_RADIUS_M), (at + STOP_RADIUS_M).min(v.len().saturating_sub(1)));
+/// The metres signal `k` of `signals` answers for: its queue, from
+/// [`QUEUE_M`] before it (but past the previous signal's
+/// [`STOP_RADIUS_M`]), to [`STOP_RADIUS_M`] after it.
+fn approach(n: usize, signals: &[usize], k: usize) -> (usize, usize) {
+    let at = signals[k];
+    (
+        at.saturating_sub(QUEUE_M).max(past_previous(signals, k)).min(at.saturating_sub(STOP_RADIUS_M)),
+        (at + STOP_RADIUS_M).min(n.saturating_sub(1)),
+    )
+}
+
+/// The first metre past the [`STOP_RADIUS_M`] of the signal before signal
+/// `k` (0 for the first).
+fn past_previous(signals: &[usize], k: usize) -> usize {
+    if k > 0 {
+        signals[k - 1] + STOP_RADIUS_M + 1
+    } else {
+        0
+    }
+}
+
+/// The metre of least speed in the approach of signal `k` of `signals`
+/// ([`approach`]), if the speed there is below [`STOPPED_MPS`].
+fn stop_near(v: &[f64], signals: &[usize], k: usize) -> Option<usize> {
+    let (lo, hi) = approach(v.len(), signals, k);
     let m = (lo..=hi).min_by(|&a, &b| v[a].total_cmp(&v[b]))?;
     (v[m] < STOPPED_MPS).then_some(m)
 }
@@ -125,12 +153,13 @@ pub fn learn(trips: &[Recorded<'_>]) -> Option<StopBehaviour> {
     let (mut dec, mut acc, mut dwell) = (Vec::new(), Vec::new(), Vec::new());
     for t in trips {
         let n = t.v_mps.len();
-        for at in signal_metres(t.traffic_signal) {
+        let at_all = signal_metres(t.traffic_signal);
+        for (k, &at) in at_all.iter().enumerate() {
             if at < STOP_RADIUS_M || at + STOP_RADIUS_M >= n {
                 continue;
             }
             signals += 1;
-            let Some(m) = stop_near(t.v_mps, at) else { continue };
+            let Some(m) = stop_near(t.v_mps, &at_all, k) else { continue };
             stops += 1;
             for d in ENVELOPE_M {
                 if m >= d {
@@ -140,7 +169,11 @@ pub fn learn(trips: &[Recorded<'_>]) -> Option<StopBehaviour> {
                     acc.push(t.v_mps[m + d].powi(2) / (2.0 * d as f64));
                 }
             }
-            let (lo, hi) = (m.saturating_sub(STOP_RADIUS_M), (m + STOP_RADIUS_M).min(n - 1));
+            // The standing in the queue and around the stop (not the
+            // previous signal's).
+            let (q, _) = approach(n, &at_all, k);
+            let lo = q.min(m.saturating_sub(STOP_RADIUS_M)).max(past_previous(&at_all, k)).min(m);
+            let hi = (m + STOP_RADIUS_M).max(at + STOP_RADIUS_M).min(n - 1);
             let pace: f64 = (lo + 1..=hi).map(|k| 1.0 / (0.5 * (t.v_mps[k] + t.v_mps[k - 1])).max(0.5)).sum();
             dwell.push((t.time_s[hi] - t.time_s[lo] - pace).max(0.0));
         }
@@ -154,6 +187,33 @@ pub fn learn(trips: &[Recorded<'_>]) -> Option<StopBehaviour> {
         decel_mps2: median(dec).unwrap_or(1.5),
         accel_mps2: median(acc).unwrap_or(1.5),
         dwell_s: if dwell.is_empty() { 0.0 } else { dwell.iter().sum::<f64>() / dwell.len() as f64 },
+    })
+}
+
+/// How many signals' worth of evidence the prior behaviour of
+/// [`with_prior`] counts as: about five urban trips. A driver fine-tuned on
+/// one trip (8 signals) otherwise gets a share from 8 draws of a coin; one
+/// fine-tuned on 1 500 signals moves by under 1 % of its share.
+pub const PRIOR_SIGNALS: f64 = 40.0;
+
+/// A driver's behaviour learned from few trips, shrunk towards `prior` (the
+/// behaviour of the model it is fine-tuned from, the average driver's): the
+/// share as (stops + k·p₀)/(signals + k) with k = [`PRIOR_SIGNALS`], and the
+/// braking, pulling away and standing time as means weighted by the stops
+/// behind them (the driver's own, and the prior's k·p₀). Without a prior the
+/// driver's own; without signals of their own, the prior's.
+pub fn with_prior(own: Option<StopBehaviour>, prior: Option<&StopBehaviour>) -> Option<StopBehaviour> {
+    let Some(p) = prior else { return own };
+    let b = own.unwrap_or(StopBehaviour { signals: 0, ..p.clone() });
+    let (n, k) = (b.signals as f64, PRIOR_SIGNALS);
+    let (stops, prior_stops) = (b.stop_share * n, k * p.stop_share);
+    let w = |x: f64, x0: f64| if stops + prior_stops > 0.0 { (stops * x + prior_stops * x0) / (stops + prior_stops) } else { x0 };
+    Some(StopBehaviour {
+        signals: b.signals,
+        stop_share: (stops + prior_stops) / (n + k),
+        decel_mps2: w(b.decel_mps2, p.decel_mps2),
+        accel_mps2: w(b.accel_mps2, p.accel_mps2),
+        dwell_s: w(b.dwell_s, p.dwell_s),
     })
 }
 
@@ -267,6 +327,44 @@ mod tests {
         let mut w = vec![12.0; 300];
         assert_eq!(apply(&mut w, &[150], &never, 7).1, 0);
         assert!(w.iter().all(|&x| x == 12.0));
+    }
+
+    /// A car standing in the queue 30 m before the line stopped for that
+    /// signal, and its standing there is its dwell.
+    #[test]
+    fn a_stop_in_the_queue_counts() {
+        let n = 300;
+        let v: Vec<f64> = (0..n)
+            .map(|m| if m <= 120 { (4.0 * (120 - m) as f64).sqrt().min(12.0) } else { (2.0 * (m - 120) as f64).sqrt().min(12.0) })
+            .collect();
+        let sig: Vec<bool> = (0..n).map(|m| (150..153).contains(&m)).collect();
+        let mut t = vec![0.0; n];
+        for m in 1..n {
+            t[m] = t[m - 1] + 1.0 / (0.5 * (v[m] + v[m - 1])).max(0.5) + if m == 121 { 20.0 } else { 0.0 };
+        }
+        assert_eq!(stopped_in_trace(&v, &[150]), vec![150]);
+        let b = learn(&[Recorded { v_mps: &v, traffic_signal: &sig, time_s: &t }]).unwrap();
+        assert_eq!(b.stop_share, 1.0);
+        assert!((b.dwell_s - 20.0).abs() < 0.5, "{b:?}");
+        // Not before the previous signal: that queue is the previous one's.
+        assert_eq!(stopped_in_trace(&v, &[110, 150]), vec![110]);
+    }
+
+    /// Eight signals say little; fifteen hundred say nearly all.
+    #[test]
+    fn few_signals_lean_on_the_prior() {
+        let prior = StopBehaviour { signals: 4600, stop_share: 0.34, decel_mps2: 1.5, accel_mps2: 1.2, dwell_s: 24.0 };
+        let few = StopBehaviour { signals: 8, stop_share: 5.0 / 8.0, decel_mps2: 1.6, accel_mps2: 1.2, dwell_s: 31.0 };
+        let b = with_prior(Some(few.clone()), Some(&prior)).unwrap();
+        assert!((b.stop_share - (5.0 + 40.0 * 0.34) / 48.0).abs() < 1e-12, "{b:?}");
+        assert!(b.dwell_s > 24.0 && b.dwell_s < 31.0 && b.signals == 8, "{b:?}");
+        let many = StopBehaviour { signals: 1500, stop_share: 0.30, ..few.clone() };
+        let m = with_prior(Some(many), Some(&prior)).unwrap();
+        assert!((m.stop_share - 0.30).abs() < 0.002, "{m:?}");
+        assert_eq!(with_prior(Some(few.clone()), None), Some(few));
+        let none = with_prior(None, Some(&prior)).unwrap();
+        assert_eq!((none.signals, none.stop_share, none.dwell_s), (0, 0.34, 24.0));
+        assert!(with_prior(None, None).is_none());
     }
 
     #[test]

@@ -63,6 +63,9 @@ pub struct ProfileMetrics {
 pub struct TripEval {
     pub driver: String,
     pub trip: String,
+    /// The trip's length on its grid, km: the weight of its Wh/km in the
+    /// pooled error (every trip's energy over every trip's distance).
+    pub distance_km: f64,
     /// One of [`PROFILES`].
     pub profiles: BTreeMap<&'static str, ProfileMetrics>,
     /// The driver's stop behaviour, learned from their training trips (the
@@ -242,9 +245,8 @@ pub fn evaluate(
         let own_ov = run(Seams::Overlap, Rollout::Pid);
         // The pipeline's own settings: with `stops: auto` or `drawn` the stage
         // draws the stops (and a model reading `signal_stop` gets the same
-        // draws as its input); drawing them again below changes nothing
-        // (the same seed caps the same signals), and draws them for a model
-        // whose behaviour is learned from the data instead.
+        // draws as its input); for a model without its own behaviour they
+        // are drawn below, with the one learned from the data.
         let own = run_batched(params, model, &items).0;
         let (gen, _) = run_batched(params, generic, &items);
         let from = model.contract.past_m;
@@ -265,15 +267,26 @@ pub fn evaluate(
             // model's driver and the route: the generic model's are the
             // same whoever drives, so it cannot rank drivers by its draws.
             let d = t.item.f64s(GRID, "distance_m").map_err(|e| EvalError::Invalid(e.to_string()))?;
-            let drawn =
-                |mut v: Vec<f64>, b: Option<&stops::StopBehaviour>, seed: &str| -> Result<(Vec<f64>, Option<Vec<f64>>), EvalError> {
-                    let Some(b) = b else { return Ok((v, None)) };
-                    let standing = draw_stops(&t.item, &mut v, b, seed).map_err(|e| EvalError::Invalid(format!("trip {}: {e}", t.trip)))?;
-                    let time = time_with_standing(&d, &v, &standing, params.v_floor_mps).1;
-                    Ok((v, Some(time)))
+            let drawn = |r: &Result<ItemData, String>,
+                         m: &crate::driver::DriverModel,
+                         b: Option<&stops::StopBehaviour>|
+             -> Result<(Vec<f64>, Option<Vec<f64>>), EvalError> {
+                let bad = |e: String| EvalError::Invalid(format!("trip {}: {e}", t.trip));
+                let mut v = pred(r)?;
+                let standing = if params.stops.draws(m.contract.stops.is_some()) {
+                    // Drawn by the stage: its standing time.
+                    let it = r.as_ref().map_err(|e| bad(e.clone()))?;
+                    it.f64s(PREDICTED, "standing_s").map_err(|e| bad(e.to_string()))?
+                } else if let Some(b) = b {
+                    draw_stops(&t.item, &mut v, b, &m.contract.driver_id).map_err(|e| bad(e.to_string()))?
+                } else {
+                    return Ok((v, None));
                 };
-            let (with_stops, stops_time) = drawn(pred(&own[k])?, behaviour.as_ref(), &model.contract.driver_id)?;
-            let (generic_v, generic_time) = drawn(pred(&gen[k])?, generic.contract.stops.as_ref(), &generic.contract.driver_id)?;
+                let time = time_with_standing(&d, &v, &standing, params.v_floor_mps).1;
+                Ok((v, Some(time)))
+            };
+            let (with_stops, stops_time) = drawn(&own[k], model, behaviour.as_ref())?;
+            let (generic_v, generic_time) = drawn(&gen[k], generic, generic.contract.stops.as_ref())?;
             let series: [(&'static str, Vec<f64>, Option<Vec<f64>>); 9] = [
                 ("true", t.v_true_mps.clone(), None),
                 ("recorded_time", t.v_true_mps.clone(), Some(recorded)),
@@ -291,7 +304,8 @@ pub fn evaluate(
                 m.wh_per_km = energy_of(p, &t.item, &v, time, &ctx).map_err(|e| EvalError::Invalid(format!("trip {}: {e}", t.trip)))?;
                 profiles.insert(name, m);
             }
-            out.push(TripEval { driver: driver.clone(), trip: t.trip.clone(), profiles, stops: behaviour.clone() });
+            let distance_km = d.last().copied().unwrap_or(0.0) / 1000.0;
+            out.push(TripEval { driver: driver.clone(), trip: t.trip.clone(), distance_km, profiles, stops: behaviour.clone() });
         }
     }
     if out.is_empty() {
@@ -340,9 +354,12 @@ fn quantile(mut xs: Vec<f64>, q: f64) -> f64 {
 }
 
 /// Per driver and profile: (MAE, RMSE, Wh/km, Wh/km error %, mean signal
-/// min, share of signals stopped at, p95 |a|, p95 |jerk| over all metres).
-pub fn summarize(rows: &[TripEval]) -> BTreeMap<String, BTreeMap<&'static str, [f64; 8]>> {
-    let mut out: BTreeMap<String, BTreeMap<&'static str, [f64; 8]>> = BTreeMap::new();
+/// min, share of signals stopped at, p95 |a|, p95 |jerk| over all metres,
+/// pooled Wh/km error %). The Wh/km error is the mean of the trips' errors;
+/// the pooled one that of all trips' energy over all their distance, what a
+/// fleet's total would be off by (short trips weigh less).
+pub fn summarize(rows: &[TripEval]) -> BTreeMap<String, BTreeMap<&'static str, [f64; 9]>> {
+    let mut out: BTreeMap<String, BTreeMap<&'static str, [f64; 9]>> = BTreeMap::new();
     let drivers: Vec<String> = rows.iter().map(|r| r.driver.clone()).collect::<std::collections::BTreeSet<_>>().into_iter().collect();
     for d in drivers {
         let rs: Vec<&TripEval> = rows.iter().filter(|r| r.driver == d).collect();
@@ -367,6 +384,12 @@ pub fn summarize(rows: &[TripEval]) -> BTreeMap<String, BTreeMap<&'static str, [
                     if sig.is_empty() { f64::NAN } else { sig.iter().filter(|&&x| x < STOPPED_KPH).count() as f64 / sig.len() as f64 },
                     quantile(ms.iter().flat_map(|m| m.abs_a.iter().copied()).collect(), 0.95),
                     quantile(ms.iter().flat_map(|m| m.abs_jerk.iter().copied()).collect(), 0.95),
+                    {
+                        let pooled = |of: &dyn Fn(&TripEval) -> f64| rs.iter().map(|r| of(r) * r.distance_km).sum::<f64>();
+                        let own = pooled(&|r| r.profiles[name].wh_per_km);
+                        let reference = pooled(&|r| r.profiles[reference_of(&r.profiles[name])].wh_per_km);
+                        (own - reference) / reference * 100.0
+                    },
                 ],
             );
         }
@@ -375,7 +398,7 @@ pub fn summarize(rows: &[TripEval]) -> BTreeMap<String, BTreeMap<&'static str, [
 }
 
 /// Order of drivers by a profile's mean Wh/km (lowest first).
-pub fn ranking(s: &BTreeMap<String, BTreeMap<&'static str, [f64; 8]>>, profile: &str) -> Vec<String> {
+pub fn ranking(s: &BTreeMap<String, BTreeMap<&'static str, [f64; 9]>>, profile: &str) -> Vec<String> {
     let mut v: Vec<(String, f64)> = s.iter().map(|(d, m)| (d.clone(), m[profile][2])).collect();
     v.sort_by(|a, b| a.1.total_cmp(&b.1));
     v.into_iter().map(|x| x.0).collect()
@@ -386,18 +409,18 @@ pub fn report(rows: &[TripEval], header: &str) -> String {
     let s = summarize(rows);
     let mut md = String::new();
     let _ = writeln!(md, "{header}");
-    let _ = writeln!(md, "| driver | profile | test trips | speed MAE km/h | speed RMSE km/h | Wh/km | Wh/km vs true | min speed near signals km/h | signals passed below 5 km/h | p95 \\|a\\| m/s² | p95 \\|jerk\\| m/s³ |");
-    let _ = writeln!(md, "|---|---|---|---|---|---|---|---|---|---|---|");
+    let _ = writeln!(md, "| driver | profile | test trips | speed MAE km/h | speed RMSE km/h | Wh/km | Wh/km vs true | min speed near signals km/h | signals passed below 5 km/h | p95 \\|a\\| m/s² | p95 \\|jerk\\| m/s³ | Wh/km vs true, pooled |");
+    let _ = writeln!(md, "|---|---|---|---|---|---|---|---|---|---|---|---|");
     for (d, m) in &s {
         let n = rows.iter().filter(|r| &r.driver == d).count();
         for name in PROFILES {
             let x = m[name];
-            let (mae, rmse, err) = if name == "true" {
-                ("–".into(), "–".into(), "–".into())
+            let (mae, rmse, err, pooled) = if name == "true" {
+                ("–".into(), "–".into(), "–".into(), "–".into())
             } else if name == "recorded_time" {
-                ("–".into(), "–".into(), format!("{:+.1} %", x[3]))
+                ("–".into(), "–".into(), format!("{:+.1} %", x[3]), format!("{:+.1} %", x[8]))
             } else {
-                (format!("{:.2}", x[0]), format!("{:.2}", x[1]), format!("{:+.1} %", x[3]))
+                (format!("{:.2}", x[0]), format!("{:.2}", x[1]), format!("{:+.1} %", x[3]), format!("{:+.1} %", x[8]))
             };
             let vs = |k: usize| {
                 if name == "true" || name == "recorded_time" {
@@ -408,7 +431,7 @@ pub fn report(rows: &[TripEval], header: &str) -> String {
             };
             let _ = writeln!(
                 md,
-                "| {d} | {name} | {n} | {mae} | {rmse} | {:.1} | {err} | {} | {} | {:.2}{} | {:.2}{} |",
+                "| {d} | {name} | {n} | {mae} | {rmse} | {:.1} | {err} | {} | {} | {:.2}{} | {:.2}{} | {pooled} |",
                 x[2],
                 // No signal on the trips: nothing to show.
                 if x[4].is_finite() { format!("{:.1}", x[4]) } else { "no signals".into() },
@@ -430,7 +453,8 @@ pub fn report(rows: &[TripEval], header: &str) -> String {
          `overlap`: with `seams: overlap` (each metre the weighted mean of every window that predicts it). \
          `personalized`: the engine's estimate, the driver stage as the pipeline sets it (by default `seams: overlap`, `stops: auto`) with the driver's stops drawn at each signal (seeded; the stop share, braking, pulling away and standing time \
          from the model's `bev_batch.stops`, else learned from the driver's training trips in the data) and their standing time in its time base; `generic`: the generic model the same way, with its own `bev_batch.stops` (the average driver's) where it holds them. \
-         A profile with drawn stops has its `Wh/km vs true` against `recorded_time`. \
+         A profile with drawn stops has its `Wh/km vs true` against `recorded_time`; `Wh/km vs true` is the mean of the trips' errors, \
+         `pooled` the error of all trips' energy over all their distance (what a fleet's total is off by; a short trip weighs less). \
          p95 |a| and |jerk| in time, against the true trace's in brackets.\n"
     );
     for (d, b) in rows.iter().map(|r| (&r.driver, &r.stops)).collect::<BTreeMap<_, _>>() {
@@ -587,10 +611,11 @@ fn paired_report(rows: &[TripEval]) -> String {
 /// The per-trip table (one row per trip and profile).
 pub fn table(rows: &[TripEval]) -> PolarsResult<DataFrame> {
     let (mut d, mut t, mut p, mut mae, mut rmse, mut whk, mut sig) = (vec![], vec![], vec![], vec![], vec![], vec![], vec![]);
-    let (mut a95, mut j95) = (vec![], vec![]);
+    let (mut a95, mut j95, mut km) = (vec![], vec![], vec![]);
     for r in rows {
         for name in PROFILES {
             let m = &r.profiles[name];
+            km.push(r.distance_km);
             d.push(r.driver.clone());
             t.push(r.trip.clone());
             p.push(name.to_string());
@@ -609,6 +634,7 @@ pub fn table(rows: &[TripEval]) -> PolarsResult<DataFrame> {
             Column::new("driver_id".into(), d),
             Column::new("trip_id".into(), t),
             Column::new("profile".into(), p),
+            Column::new("distance_km".into(), km),
             Column::new("speed_mae_kph".into(), mae),
             Column::new("speed_rmse_kph".into(), rmse),
             Column::new("wh_per_km".into(), whk),
@@ -639,7 +665,26 @@ mod tests {
         let mut profiles = BTreeMap::new();
         profiles.insert("true", m(true_whk));
         profiles.insert("pid", m(flat_whk));
-        TripEval { driver: driver.into(), trip: trip.into(), profiles, stops: None }
+        TripEval { driver: driver.into(), trip: trip.into(), distance_km: 1.0, profiles, stops: None }
+    }
+
+    /// The mean of the trips' errors weighs a 1 km trip as much as a 9 km
+    /// one; the pooled error is the fleet's total energy over its distance.
+    #[test]
+    fn the_pooled_error_weighs_trips_by_their_distance() {
+        let trip = |name: &str, km: f64, true_whk: f64, pid_whk: f64| {
+            let profiles = PROFILES
+                .iter()
+                .map(|&p| (p, ProfileMetrics { wh_per_km: if p == "pid" { pid_whk } else { true_whk }, ..Default::default() }))
+                .collect();
+            TripEval { driver: "a".into(), trip: name.into(), distance_km: km, profiles, stops: None }
+        };
+        let rows = [trip("short", 1.0, 200.0, 220.0), trip("long", 9.0, 100.0, 100.0)];
+        let pid = summarize(&rows)["a"]["pid"];
+        assert!((pid[3] - 5.0).abs() < 1e-9, "mean of +10 % and 0 %: {}", pid[3]);
+        assert!((pid[8] - (1120.0 / 1100.0 - 1.0) * 100.0).abs() < 1e-9, "pooled: {}", pid[8]);
+        let md = report(&rows, "");
+        assert!(md.contains("| a | pid | 2 |") && md.contains("| +5.0 % |") && md.contains("| +1.8 % |"), "{md}");
     }
 
     #[test]

@@ -297,8 +297,12 @@ pub fn train(o: &TrainOptions) -> Result<TrainSummary, TrainError> {
     contract.driver_id = o.driver_id.clone();
     contract.stride_m = dataset::STRIDE_M;
     // The drivers' behaviour at signals, from the same training trips (what
-    // the driver stage's `stops: drawn` draws from).
-    contract.stops = dataset::learn_stops(&train_trips, crate::stages::driver::DriverParams::default().v_floor_mps)?;
+    // the driver stage's `stops: drawn` draws from); fine-tuned, shrunk
+    // towards the behaviour of the model it starts from (few trips give few
+    // signals).
+    let prior = if o.init.is_some() { contract.stops.take() } else { None };
+    let own = dataset::learn_stops(&train_trips, crate::stages::driver::DriverParams::default().v_floor_mps)?;
+    contract.stops = crate::driver::stops::with_prior(own, prior.as_ref());
     // And their speed over the reference while cruising (what the driver
     // stage scales the PID profile by beyond the model's training data).
     contract.cruise_ratio = dataset::learn_cruise_ratio(&train_trips)?;

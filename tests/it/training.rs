@@ -400,6 +400,24 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
         assert!(v.iter().zip(&b[k]).all(|(x, y)| (x - y).abs() < 1e-9), "fine-tuning keeps the base model's scaler: {k}");
     }
     assert!(tuned_meta["bev_batch.kind"].contains("fine-tuned"));
+    // Its stops: calm's own, shrunk towards the base model's (few trips,
+    // few signals); `bev-batch stops --prior` learns the same into a copy,
+    // and without the prior, calm's own.
+    let stops_of = |m: &Path| DriverModel::load(m, 1).unwrap().contract.stops.unwrap();
+    let calm_train: Vec<dataset::Trip> =
+        dataset::load(&[data.join("calm.parquet")]).unwrap().into_iter().filter(|t| t.split == dataset::Split::Train).collect();
+    let own = dataset::learn_stops(&calm_train.iter().collect::<Vec<_>>(), 0.1).unwrap().unwrap();
+    let (prior, shrunk) = (stops_of(&out), stops_of(&tuned));
+    assert_eq!(Some(shrunk.clone()), bev_batch::driver::stops::with_prior(Some(own.clone()), Some(&prior)));
+    assert!(own.stop_share != prior.stop_share && shrunk.stop_share != own.stop_share, "{own:?} {prior:?}");
+    let relearned = dir.join("calm_relearned.onnx");
+    std::fs::copy(&tuned, &relearned).unwrap();
+    let (ok, so, se) = run(&["stops", relearned.to_str().unwrap(), "--data", d, "--drivers", "calm", "--prior", out.to_str().unwrap()]);
+    assert!(ok, "{so}\n{se}");
+    assert_eq!(stops_of(&relearned), shrunk);
+    let (ok, so, se) = run(&["stops", relearned.to_str().unwrap(), "--data", d, "--drivers", "calm"]);
+    assert!(ok, "{so}\n{se}");
+    assert_eq!(stops_of(&relearned), own);
     // The restart's best is the base model's loss until an epoch beats it.
     let ts: serde_json::Value = serde_json::from_str(&tuned_meta["bev_batch.training"]).unwrap();
     let r0 = ts["restart_val_loss"][0].as_f64().unwrap();
