@@ -434,7 +434,9 @@ fn an_eco_delta_against_a_reference_driver_is_the_difference_of_their_profiles()
     let dir = tempfile::tempdir().unwrap();
     let drivers =
         format!("  - {{id: calm, model: {root}/models/sumo_calm.onnx}}\n  - {{id: aggressive, model: {root}/models/sumo_aggressive.onnx}}");
-    let path = pipeline_yaml(dir.path(), &drivers, "reference_driver: calm");
+    // The models' own signals: with drawn stops one route is one draw per
+    // signal, and calm may meet more red lights than aggressive there.
+    let path = pipeline_yaml(dir.path(), &drivers, "reference_driver: calm, stops: model");
     let mut text = std::fs::read_to_string(&path).unwrap();
     text.push_str("  - {id: k_ref, type: kinematics, after: [driver], profile: reference_driver}\n");
     text.push_str("  - {id: e_ref, type: energy, after: [k_ref], profile: reference_driver}\n");

@@ -404,20 +404,27 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
     // few signals); `bev-batch stops --prior` learns the same into a copy,
     // and without the prior, calm's own.
     let stops_of = |m: &Path| DriverModel::load(m, 1).unwrap().contract.stops.unwrap();
+    // Equal but for the last digit the model's JSON keeps.
+    let same = |a: &bev_batch::driver::stops::StopBehaviour, b: &bev_batch::driver::stops::StopBehaviour| {
+        a.signals == b.signals
+            && [(a.stop_share, b.stop_share), (a.decel_mps2, b.decel_mps2), (a.accel_mps2, b.accel_mps2), (a.dwell_s, b.dwell_s)]
+                .iter()
+                .all(|(x, y)| (x - y).abs() <= 1e-12 * x.abs().max(1.0))
+    };
     let calm_train: Vec<dataset::Trip> =
         dataset::load(&[data.join("calm.parquet")]).unwrap().into_iter().filter(|t| t.split == dataset::Split::Train).collect();
     let own = dataset::learn_stops(&calm_train.iter().collect::<Vec<_>>(), 0.1).unwrap().unwrap();
     let (prior, shrunk) = (stops_of(&out), stops_of(&tuned));
-    assert_eq!(Some(shrunk.clone()), bev_batch::driver::stops::with_prior(Some(own.clone()), Some(&prior)));
+    assert!(same(&shrunk, &bev_batch::driver::stops::with_prior(Some(own.clone()), Some(&prior)).unwrap()), "{shrunk:?}");
     assert!(own.stop_share != prior.stop_share && shrunk.stop_share != own.stop_share, "{own:?} {prior:?}");
     let relearned = dir.join("calm_relearned.onnx");
     std::fs::copy(&tuned, &relearned).unwrap();
     let (ok, so, se) = run(&["stops", relearned.to_str().unwrap(), "--data", d, "--drivers", "calm", "--prior", out.to_str().unwrap()]);
     assert!(ok, "{so}\n{se}");
-    assert_eq!(stops_of(&relearned), shrunk);
+    assert!(same(&stops_of(&relearned), &shrunk), "{:?}", stops_of(&relearned));
     let (ok, so, se) = run(&["stops", relearned.to_str().unwrap(), "--data", d, "--drivers", "calm"]);
     assert!(ok, "{so}\n{se}");
-    assert_eq!(stops_of(&relearned), own);
+    assert!(same(&stops_of(&relearned), &own), "{:?}", stops_of(&relearned));
     // The restart's best is the base model's loss until an epoch beats it.
     let ts: serde_json::Value = serde_json::from_str(&tuned_meta["bev_batch.training"]).unwrap();
     let r0 = ts["restart_val_loss"][0].as_f64().unwrap();
