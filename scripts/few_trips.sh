@@ -26,6 +26,10 @@ Made by \`scripts/few_trips.sh\` (\`just few-trips\`; not part of \`just train\`
 on the first N training trips of one persona (\`$*\`, to early stopping), evaluated on its whole test
 trips (\`--whole-trips\`) beside the shipped model, trained on all of them. Wh/km against the true trace in
 its recorded time (the drawn stops' standing included)."
+# The shipped models, once for every driver.
+shipped="$out/eval_shipped.md"
+"$bin" evaluate pipelines/drivers_helsinki.yaml --data data/drivers/dataset --generic models/generic.onnx \
+  --whole-trips --out "$shipped" >"$out/eval_shipped.log" 2>&1
 for d in $drivers; do
   rows=""
   for n in $counts; do
@@ -36,12 +40,10 @@ for d in $drivers; do
       --generic models/generic.onnx --whole-trips --out "$out/eval_${d}_$n.md" >"$out/eval_${d}_$n.log" 2>&1
     rows+="| $n | $(cols "$d" personalized "$out/eval_${d}_$n.md") | $(cols "$d" generic "$out/eval_${d}_$n.md") |"$'\n'
   done
-  "$bin" evaluate pipelines/drivers_helsinki.yaml --data data/drivers/dataset --generic models/generic.onnx \
-    --whole-trips --out "$out/eval_${d}_shipped.md" >"$out/eval_${d}_shipped.log" 2>&1
-  rows+="| all (shipped) | $(cols "$d" personalized "$out/eval_${d}_shipped.md") | $(cols "$d" generic "$out/eval_${d}_shipped.md") |"$'\n'
+  rows+="| all (shipped) | $(cols "$d" personalized "$shipped") | $(cols "$d" generic "$shipped") |"$'\n'
   section+="
 
-**$d** ($(trips "$d" "$out/eval_${d}_shipped.md") whole test trips)
+**$d** ($(trips "$d" "$shipped") whole test trips)
 
 | training trips | fine-tuned MAE km/h | RMSE km/h | Wh/km vs true | generic MAE km/h | RMSE km/h | Wh/km vs true |
 |---|---|---|---|---|---|---|

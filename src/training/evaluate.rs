@@ -273,15 +273,13 @@ pub fn evaluate(
              -> Result<(Vec<f64>, Option<Vec<f64>>), EvalError> {
                 let bad = |e: String| EvalError::Invalid(format!("trip {}: {e}", t.trip));
                 let mut v = pred(r)?;
-                let standing = if params.stops.draws(m.contract.stops.is_some()) {
-                    // Drawn by the stage: its standing time.
+                if params.stops.draws(m.contract.stops.is_some()) {
+                    // Drawn by the stage: its time base, standing included.
                     let it = r.as_ref().map_err(|e| bad(e.clone()))?;
-                    it.f64s(PREDICTED, "standing_s").map_err(|e| bad(e.to_string()))?
-                } else if let Some(b) = b {
-                    draw_stops(&t.item, &mut v, b, &m.contract.driver_id).map_err(|e| bad(e.to_string()))?
-                } else {
-                    return Ok((v, None));
-                };
+                    return Ok((v, Some(it.f64s(PREDICTED, "time_s").map_err(|e| bad(e.to_string()))?)));
+                }
+                let Some(b) = b else { return Ok((v, None)) };
+                let standing = draw_stops(&t.item, &mut v, b, &m.contract.driver_id).map_err(|e| bad(e.to_string()))?;
                 let time = time_with_standing(&d, &v, &standing, params.v_floor_mps).1;
                 Ok((v, Some(time)))
             };

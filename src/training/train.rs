@@ -300,7 +300,7 @@ pub fn train(o: &TrainOptions) -> Result<TrainSummary, TrainError> {
     // the driver stage's `stops: drawn` draws from); fine-tuned, shrunk
     // towards the behaviour of the model it starts from (few trips give few
     // signals).
-    let prior = if o.init.is_some() { contract.stops.take() } else { None };
+    let prior = contract.stops.take(); // the init model's (none from scratch)
     let own = dataset::learn_stops(&train_trips, crate::stages::driver::DriverParams::default().v_floor_mps)?;
     contract.stops = crate::driver::stops::with_prior(own, prior.as_ref());
     // And their speed over the reference while cruising (what the driver
