@@ -48,8 +48,9 @@ pub struct ProfileMetrics {
     /// Minimum speed near each signal, km/h.
     pub signal_min_kph: Vec<f64>,
     pub metres: usize,
-    /// |a| (m/s²) and |jerk| (m/s³) of every evaluated metre, in time
-    /// (a = v·dv/ds, jerk = v·da/ds): what the 95th percentiles are taken of.
+    /// |a| (m/s²) and |jerk| (m/s³) at the trip's log period, in the
+    /// profile's own time base, moving samples from metre s_P on
+    /// ([`sampled`]): what the 95th percentiles are taken of.
     pub abs_a: Vec<f64>,
     pub abs_jerk: Vec<f64>,
     /// Whether the profile's time base has standing time in it (drawn
@@ -66,6 +67,10 @@ pub struct TripEval {
     /// The trip's length on its grid, km: the weight of its Wh/km in the
     /// pooled error (every trip's energy over every trip's distance).
     pub distance_km: f64,
+    /// The sample period of the trip's log ([`log_period_s`]; 1 s where it
+    /// cannot tell), s: every profile's p95 |a| and |jerk| `at the log's
+    /// rate` are taken at it.
+    pub log_period_s: f64,
     /// One of [`PROFILES`].
     pub profiles: BTreeMap<&'static str, ProfileMetrics>,
     /// The driver's stop behaviour, learned from their training trips (the
@@ -128,7 +133,81 @@ fn energy_of(p: &Pipeline, item: &ItemData, v: &[f64], time_s: Option<Vec<f64>>,
     it.summaries.get(PREDICTED).and_then(|s| s.wh_per_km).ok_or_else(|| "no Wh/km (zero distance?)".to_string())
 }
 
-fn metrics(v: &[f64], truth: &[f64], from: usize, signals: &[usize]) -> ProfileMetrics {
+/// Below this speed a sample counts as standing, m/s: standing has no
+/// acceleration, and how long it lasts is the time base's business (drawn
+/// dwell, recorded, or the floor), not the profile's smoothness.
+const MOVING_MPS: f64 = 0.5;
+
+/// |a| (m/s²) and |jerk| (m/s³) at the logs' rate: `v` (on the grid) sampled
+/// every `period_s` of its time base `t` from metre `from` on, linear in time
+/// between metres; a = Δv/period, jerk = Δa/period; samples standing at both
+/// ends ([`MOVING_MPS`]) are left out.
+///
+/// Why not per metre: a true trace is a log put on the metre grid linearly
+/// in distance, so between two samples its acceleration is constant and at
+/// every sample it jumps. Differenced over a metre, that jump is a jerk of
+/// v·Δa/2 m: spikes set by the logger's rate and the speed, not the driver.
+/// A profile compared with a log can only be compared at the log's rate
+/// ([`log_period_s`]).
+pub fn sampled(v: &[f64], t: &[f64], from: usize, period_s: f64) -> (Vec<f64>, Vec<f64>) {
+    let n = v.len().min(t.len());
+    if from + 1 >= n || period_s <= 0.0 {
+        return (Vec::new(), Vec::new());
+    }
+    let mut s = Vec::new();
+    let (mut i, mut k) = (from, 0usize);
+    loop {
+        let x = t[from] + k as f64 * period_s;
+        if x > t[n - 1] {
+            break;
+        }
+        while i + 2 < n && t[i + 1] < x {
+            i += 1;
+        }
+        let span = t[i + 1] - t[i];
+        let w = if span > 0.0 { ((x - t[i]) / span).clamp(0.0, 1.0) } else { 1.0 };
+        s.push(v[i] + w * (v[i + 1] - v[i]));
+        k += 1;
+    }
+    let a: Vec<f64> = s.windows(2).map(|w| (w[1] - w[0]) / period_s).collect();
+    let moving = |k: usize| s[k] >= MOVING_MPS;
+    let abs_a = (0..a.len()).filter(|&k| moving(k) || moving(k + 1)).map(|k| a[k].abs()).collect();
+    let abs_jerk =
+        (1..a.len()).filter(|&k| moving(k - 1) || moving(k) || moving(k + 1)).map(|k| ((a[k] - a[k - 1]) / period_s).abs()).collect();
+    (abs_a, abs_jerk)
+}
+
+/// The sample period of a log put on the grid (`v` linear in distance between
+/// samples, `t` its recorded time), s: the median time between the metres
+/// where v bends, over metres moving fast enough (7 m/s) that samples even
+/// half a second apart lie more than 3 m apart, so that the two metres one
+/// sample bends never touch the next one's. `None` with fewer than 10
+/// bends (a log as dense as the grid: every metre bends).
+pub fn log_period_s(v: &[f64], t: &[f64]) -> Option<f64> {
+    let n = v.len().min(t.len());
+    // A sample between metres m and m+1 bends the line at both: one bend.
+    let mut bends = Vec::new();
+    let mut last = None;
+    for m in 1..n.saturating_sub(1) {
+        let bent = (v[m + 1] - 2.0 * v[m] + v[m - 1]).abs() > 1e-9 && v[m] >= 7.0;
+        if bent && last != Some(m - 1) {
+            bends.push(t[m]);
+        }
+        if bent {
+            last = Some(m);
+        }
+    }
+    if bends.len() < 10 {
+        return None;
+    }
+    let mut gaps: Vec<f64> = bends.windows(2).map(|w| w[1] - w[0]).filter(|g| *g > 0.0).collect();
+    gaps.sort_by(f64::total_cmp);
+    gaps.get(gaps.len() / 2).copied()
+}
+
+/// A profile's metrics against the true trace; `t` its time base (s at each
+/// metre), `period_s` the trip's log period ([`sampled`]).
+fn metrics(v: &[f64], t: &[f64], truth: &[f64], from: usize, signals: &[usize], period_s: f64) -> ProfileMetrics {
     let (mut ae, mut se, mut n) = (0.0, 0.0, 0usize);
     for i in from..v.len().min(truth.len()) {
         let e = (v[i] - truth[i]) * 3.6;
@@ -140,28 +219,10 @@ fn metrics(v: &[f64], truth: &[f64], from: usize, signals: &[usize]) -> ProfileM
         let (lo, hi) = (i.saturating_sub(SIGNAL_RADIUS_M), (i + SIGNAL_RADIUS_M).min(v.len() - 1));
         v[lo..=hi].iter().cloned().fold(f64::INFINITY, f64::min) * 3.6
     };
-    let a: Vec<f64> = (0..v.len())
-        .map(|i| {
-            let (lo, hi) = (i.saturating_sub(1), (i + 1).min(v.len() - 1));
-            if hi > lo {
-                v[i] * (v[hi] - v[lo]) / (hi - lo) as f64
-            } else {
-                0.0
-            }
-        })
-        .collect();
-    let jerk = |i: usize| {
-        let (lo, hi) = (i.saturating_sub(1), (i + 1).min(v.len() - 1));
-        if hi > lo {
-            v[i] * (a[hi] - a[lo]) / (hi - lo) as f64
-        } else {
-            0.0
-        }
-    };
-    let range = from.min(v.len())..v.len().min(truth.len());
+    let (abs_a, abs_jerk) = sampled(v, t, from, period_s);
     ProfileMetrics {
-        abs_a: range.clone().map(|i| a[i].abs()).collect(),
-        abs_jerk: range.map(|i| jerk(i).abs()).collect(),
+        abs_a,
+        abs_jerk,
         mae_kph: ae / n.max(1) as f64,
         rmse_kph: (se / n.max(1) as f64).sqrt(),
         wh_per_km: f64::NAN,
@@ -259,6 +320,7 @@ pub fn evaluate(
                 it.f64s(PREDICTED, "speed_mps").map_err(|e| EvalError::Invalid(e.to_string()))
             };
             let recorded = recorded_time(t, params.v_floor_mps)?;
+            let period_s = log_period_s(&t.v_true_mps, &recorded).unwrap_or(1.0);
             // The pipeline's profile with stops drawn per signal (as the
             // driver stage draws them) and their standing time in its time
             // base: the driver's (the model's, else the training trips'
@@ -297,13 +359,21 @@ pub fn evaluate(
                 ("pid", pid, None),
             ];
             for (name, v, time) in series {
-                let mut m = metrics(&v, &t.v_true_mps, from, &sig);
+                let base = time.clone().unwrap_or_else(|| accel_and_time(&d, &v, params.v_floor_mps).1);
+                let mut m = metrics(&v, &base, &t.v_true_mps, from, &sig, period_s);
                 m.recorded_base = time.is_some() && name != "recorded_time";
                 m.wh_per_km = energy_of(p, &t.item, &v, time, &ctx).map_err(|e| EvalError::Invalid(format!("trip {}: {e}", t.trip)))?;
                 profiles.insert(name, m);
             }
             let distance_km = d.last().copied().unwrap_or(0.0) / 1000.0;
-            out.push(TripEval { driver: driver.clone(), trip: t.trip.clone(), distance_km, profiles, stops: behaviour.clone() });
+            out.push(TripEval {
+                driver: driver.clone(),
+                trip: t.trip.clone(),
+                distance_km,
+                log_period_s: period_s,
+                profiles,
+                stops: behaviour.clone(),
+            });
         }
     }
     if out.is_empty() {
@@ -453,7 +523,13 @@ pub fn report(rows: &[TripEval], header: &str) -> String {
          from the model's `bev_batch.stops`, else learned from the driver's training trips in the data) and their standing time in its time base; `generic`: the generic model the same way, with its own `bev_batch.stops` (the average driver's) where it holds them. \
          A profile with drawn stops has its `Wh/km vs true` against `recorded_time`; `Wh/km vs true` is the mean of the trips' errors, \
          `pooled` the error of all trips' energy over all their distance (what a fleet's total is off by; a short trip weighs less). \
-         p95 |a| and |jerk| in time, against the true trace's in brackets.\n"
+         p95 |a| and |jerk|: over each profile's moving time in its own time base, sampled at the trip's log period \
+         (read off the true trace, median {:.2} s here), against the true trace's in brackets.\n",
+        {
+            let mut p: Vec<f64> = rows.iter().map(|r| r.log_period_s).collect();
+            p.sort_by(f64::total_cmp);
+            p.get(p.len() / 2).copied().unwrap_or(f64::NAN)
+        }
     );
     for (d, b) in rows.iter().map(|r| (&r.driver, &r.stops)).collect::<BTreeMap<_, _>>() {
         match b {
@@ -609,11 +685,12 @@ fn paired_report(rows: &[TripEval]) -> String {
 /// The per-trip table (one row per trip and profile).
 pub fn table(rows: &[TripEval]) -> PolarsResult<DataFrame> {
     let (mut d, mut t, mut p, mut mae, mut rmse, mut whk, mut sig) = (vec![], vec![], vec![], vec![], vec![], vec![], vec![]);
-    let (mut a95, mut j95, mut km) = (vec![], vec![], vec![]);
+    let (mut a95, mut j95, mut km, mut period) = (vec![], vec![], vec![], vec![]);
     for r in rows {
         for name in PROFILES {
             let m = &r.profiles[name];
             km.push(r.distance_km);
+            period.push(r.log_period_s);
             d.push(r.driver.clone());
             t.push(r.trip.clone());
             p.push(name.to_string());
@@ -639,6 +716,7 @@ pub fn table(rows: &[TripEval]) -> PolarsResult<DataFrame> {
             Column::new("signal_min_speed_kph".into(), sig),
             Column::new("abs_accel_p95_mps2".into(), a95),
             Column::new("abs_jerk_p95_mps3".into(), j95),
+            Column::new("log_period_s".into(), period),
         ],
     )
 }
@@ -663,7 +741,7 @@ mod tests {
         let mut profiles = BTreeMap::new();
         profiles.insert("true", m(true_whk));
         profiles.insert("pid", m(flat_whk));
-        TripEval { driver: driver.into(), trip: trip.into(), distance_km: 1.0, profiles, stops: None }
+        TripEval { driver: driver.into(), trip: trip.into(), distance_km: 1.0, log_period_s: 1.0, profiles, stops: None }
     }
 
     /// The mean of the trips' errors weighs a 1 km trip as much as a 9 km
@@ -675,7 +753,7 @@ mod tests {
                 .iter()
                 .map(|&p| (p, ProfileMetrics { wh_per_km: if p == "pid" { pid_whk } else { true_whk }, ..Default::default() }))
                 .collect();
-            TripEval { driver: "a".into(), trip: name.into(), distance_km: km, profiles, stops: None }
+            TripEval { driver: "a".into(), trip: name.into(), distance_km: km, log_period_s: 1.0, profiles, stops: None }
         };
         let rows = [trip("short", 1.0, 200.0, 220.0), trip("long", 9.0, 100.0, 100.0)];
         let pid = summarize(&rows)["a"]["pid"];
@@ -727,5 +805,71 @@ mod tests {
         let d = paired(&tiny, "a", "b", "true").unwrap();
         assert!(d.half_width < 0.1 && d.mean > 0.9, "{d:?}");
         assert_eq!(d.sign(), 0);
+    }
+
+    /// A smooth drive logged at 1 Hz and put on the metre grid linearly in
+    /// distance (as `ingest` does) is, sampled at the log's rate, the drive
+    /// it was; on the grid its kinks at every sample are a jerk several times
+    /// the drive's. The log's period is read off the bends. Standing counts
+    /// for neither.
+    #[test]
+    fn a_log_has_the_drive_s_jerk_at_the_log_s_rate() {
+        // v(t) = 15 + 3 sin(2πt/12) m/s, integrated finely, then on the grid.
+        let (mut tt, mut ss, mut vv) = (vec![0.0], vec![0.0], vec![15.0]);
+        let speed = |t: f64| 15.0 + 3.0 * (2.0 * std::f64::consts::PI * t / 12.0).sin();
+        while tt.len() < 300_000 {
+            let t = tt.last().unwrap() + 0.001;
+            ss.push(ss.last().unwrap() + speed(t - 0.0005) * 0.001);
+            tt.push(t);
+            vv.push(speed(t));
+        }
+        let on_grid = |s: &[f64], v: &[f64], t: &[f64]| {
+            let metres = s.last().unwrap().floor() as usize;
+            let (mut vo, mut to, mut k) = (vec![], vec![], 0usize);
+            for m in 0..=metres {
+                let x = m as f64;
+                while k + 2 < s.len() && s[k + 1] < x {
+                    k += 1;
+                }
+                let w = ((x - s[k]) / (s[k + 1] - s[k])).clamp(0.0, 1.0);
+                vo.push(v[k] + w * (v[k + 1] - v[k]));
+                to.push(t[k] + w * (t[k + 1] - t[k]));
+            }
+            (vo, to)
+        };
+        let (v_drive, t_drive) = on_grid(&ss, &vv, &tt);
+        let log = |every: usize| {
+            let pick = |x: &[f64]| (0..tt.len()).step_by(every).map(|k| x[k]).collect::<Vec<_>>();
+            on_grid(&pick(&ss), &pick(&vv), &pick(&tt))
+        };
+        let (v_log, t_log) = log(1000);
+        let period = log_period_s(&v_log, &t_log).unwrap();
+        assert!((period - 1.0).abs() < 0.05, "{period}");
+        let (v2, t2) = log(500);
+        assert!((log_period_s(&v2, &t2).unwrap() - 0.5).abs() < 0.03);
+        assert_eq!(log_period_s(&v_drive[..5], &t_drive[..5]), None);
+        let p95 = |x: Vec<f64>| quantile(x, 0.95);
+        let (drive, logged) = (sampled(&v_drive, &t_drive, 0, period), sampled(&v_log, &t_log, 0, period));
+        // The drive's jerk, d²v/dt², peaks at 3·(2π/12)² = 0.82 m/s³; a
+        // second difference over 1 s, at 3·4·sin²(π/12) = 0.80.
+        let (jd, jl) = (p95(drive.1), p95(logged.1.clone()));
+        assert!((jd - 0.80).abs() < 0.04 && (jl / jd - 1.0).abs() < 0.05, "at the log's rate: drive {jd}, log {jl}");
+        assert!((p95(logged.0) / p95(drive.0) - 1.0).abs() < 0.05);
+        // Per metre, as `evaluate` once took it: a = v·dv/ds, jerk = v·da/ds.
+        let grid = |v: &[f64]| {
+            let d = |x: &[f64], i: usize| v[i] * (x[i + 1] - x[i - 1]) / 2.0;
+            let a: Vec<f64> = (0..v.len()).map(|i| if i == 0 || i + 1 == v.len() { 0.0 } else { d(v, i) }).collect();
+            p95((2..v.len() - 2).map(|i| d(&a, i).abs()).collect())
+        };
+        let (gd, gl) = (grid(&v_drive), grid(&v_log));
+        assert!((gd / 0.82 - 1.0).abs() < 0.05 && gl > 3.0 * gd, "on the grid: drive {gd}, log {gl}");
+        // Standing 30 s on metres 500–502 (a hard stop, then the time base
+        // holds still): a few samples more, not thirty.
+        let mut t_stand = t_log.clone();
+        let mut v_stand = v_log.clone();
+        t_stand.iter_mut().skip(502).for_each(|t| *t += 30.0);
+        v_stand[500..=502].fill(0.0);
+        let n_stand = sampled(&v_stand, &t_stand, 0, period).1.len();
+        assert!(n_stand >= logged.1.len() && n_stand < logged.1.len() + 6, "standing left out: {n_stand} against {}", logged.1.len());
     }
 }
