@@ -51,6 +51,39 @@ for p in $held; do
   col() { grep "^| $p | $1 |" "$out/eval_$p${3:-}.md" | awk -F'|' -v c="$2" '{gsub(/^ +| +$/, "", $c); print $c}'; }
   rows+="| $p | $(col true 10) | $(col personalized 5) / $(col personalized 8) / $(col personalized 10) | $(col personalized 8 _whole) / $(col generic 8 _whole) / $(col pid 8 _whole) | $(col personalized 13 _whole) / $(col generic 13 _whole) / $(col pid 13 _whole) | $(col paper 5) / $(col paper 8) | $(col crossfade 5) / $(col crossfade 8) | $(col overlap 5) / $(col overlap 8) | $(col generic 5) / $(col generic 8) | $(col pid 8) |"$'\n'
 done
+# The held-out personas ranked against each other, each by its own
+# leave-one-out model (no model saw the persona it scores), paired over the
+# whole test trips they both drove. `--generic` is only required by
+# `evaluate`: its rows are not shown (the shipped generic model saw three of
+# the personas).
+models=()
+for p in $held; do models+=("$p=$out/$p.onnx"); done
+"$bin" evaluate pipelines/drivers_helsinki.yaml --model "${models[@]}" --data "${data[@]}" --generic models/generic.onnx \
+  --whole-trips --out "$out/eval_ranking.md" >"$out/eval_ranking.log" 2>&1
+ranking=$(python3 - "$out/eval_ranking.md" <<'PY'
+import sys
+lines = open(sys.argv[1]).read().splitlines()
+keep = ("personalized", "pid")
+out = []
+for i, l in enumerate(lines):
+    if l.startswith("Drivers by true Wh/km"):
+        out.append(l)
+        out += [x for x in lines[i + 1:] if x.startswith("- ") and x[2:].split(":")[0] in keep and "order" in x]
+        out.append("")
+    if l.startswith("| pair |"):
+        head = [c.strip() for c in l.strip("|").split("|")]
+        cols = [head.index(c) for c in ("pair", "trips", "true") + keep]
+        for row in lines[i:]:
+            if not row.startswith("|"):
+                break
+            cells = [c.strip() for c in row.strip("|").split("|")]
+            out.append("| " + " | ".join(cells[c] for c in cols) + " |")
+        out.append("")
+    if l.startswith("- ") and "pairs right" in l and l[2:].split(":")[0] in keep:
+        out.append(l)
+print("\n".join(out))
+PY
+)
 section="## Leave one persona out
 
 Made by \`scripts/loo.sh\` (\`just loo\`, run by \`just train\`). Per held-out persona: a generic model trained on
@@ -71,6 +104,13 @@ Scored with \`SCORE_ONLY=1\`: the weights already in out/loo/, as they were trai
 
 | held out | signals stopped at (true) | personalized: MAE km/h / Wh/km vs true / signals stopped at | whole trips: personalized / generic / PID Wh/km vs true | whole trips, pooled: personalized / generic / PID | paper: MAE / Wh/km | crossfade: MAE / Wh/km | overlap: MAE / Wh/km | generic: MAE / Wh/km | PID: Wh/km |
 |---|---|---|---|---|---|---|---|---|---|
-$rows"
+$rows
+**Ranked against each other** (whole test trips): every held-out persona by its own leave-one-out model,
+the personalized profile and the PID against the true traces, paired over the trips both drove (a difference
+counts when its 95 % interval excludes 0 and it is at least 1 % of the pair's Wh/km; a pair counts when the
+true difference does).
+
+$ranking
+"
 printf '%s' "$section" | python3 scripts/report_section.py "$report"
 printf '%s' "$section"
