@@ -140,8 +140,8 @@ const MOVING_MPS: f64 = 0.5;
 
 /// |a| (m/s²) and |jerk| (m/s³) at the logs' rate: `v` (on the grid) sampled
 /// every `period_s` of its time base `t` from metre `from` on, linear in time
-/// between metres; a = Δv/period, jerk = Δa/period; samples standing at both
-/// ends ([`MOVING_MPS`]) are left out.
+/// between metres; a = Δv/period, jerk = Δa/period; an |a| or |jerk| whose
+/// samples all stand ([`MOVING_MPS`]) is left out.
 ///
 /// Why not per metre: a true trace is a log put on the metre grid linearly
 /// in distance, so between two samples its acceleration is constant and at
@@ -178,29 +178,44 @@ pub fn sampled(v: &[f64], t: &[f64], from: usize, period_s: f64) -> (Vec<f64>, V
 }
 
 /// The sample period of a log put on the grid (`v` linear in distance between
-/// samples, `t` its recorded time), s: the median time between the metres
-/// where v bends, over metres moving fast enough (7 m/s) that samples even
-/// half a second apart lie more than 3 m apart, so that the two metres one
-/// sample bends never touch the next one's. `None` with fewer than 10
-/// bends (a log as dense as the grid: every metre bends).
+/// samples, `t` its recorded time), s: the median time between the samples
+/// where v bends (each placed where the lines on either side of it meet),
+/// over metres moving fast enough (7 m/s) that samples of a
+/// log at 2 Hz or slower lie more than 3 m apart, so that the two metres one
+/// sample bends never touch the next one's (a denser log reads as slower
+/// than it is). `None` with fewer than 10 gaps between bends (a log as
+/// dense as the grid: every metre bends).
 pub fn log_period_s(v: &[f64], t: &[f64]) -> Option<f64> {
     let n = v.len().min(t.len());
-    // A sample between metres m and m+1 bends the line at both: one bend.
-    let mut bends = Vec::new();
-    let mut last = None;
-    for m in 1..n.saturating_sub(1) {
-        let bent = (v[m + 1] - 2.0 * v[m] + v[m - 1]).abs() > 1e-9 && v[m] >= 7.0;
-        if bent && last != Some(m - 1) {
-            bends.push(t[m]);
+    let bent = |m: usize| m >= 1 && m + 1 < n && v[m] >= 7.0 && (v[m + 1] - 2.0 * v[m] + v[m - 1]).abs() > 1e-9;
+    // Each run of bent metres: one sample (a run of one: at that metre; of
+    // two, m and m+1: where the line through m−1, m meets the one through
+    // m+1, m+2), at the time interpolated there; a longer run (samples
+    // closer than the grid) is no sample to time, and breaks the sequence.
+    let mut bends: Vec<Option<f64>> = Vec::new();
+    let mut m = 1;
+    while m + 1 < n {
+        if !bent(m) {
+            m += 1;
+            continue;
         }
-        if bent {
-            last = Some(m);
-        }
+        let len = (m..n).take_while(|&k| bent(k)).count();
+        bends.push(match len {
+            1 => Some(t[m]),
+            2 if m >= 2 && m + 2 < n => {
+                let (s1, s2) = (v[m] - v[m - 1], v[m + 2] - v[m + 1]);
+                // v[m] + s1·x = v[m+1] + s2·(x − 1), x metres past m.
+                let x = if (s1 - s2).abs() > 1e-12 { ((v[m + 1] - s2 - v[m]) / (s1 - s2)).clamp(0.0, 1.0) } else { 0.5 };
+                Some(t[m] + x * (t[m + 1] - t[m]))
+            }
+            _ => None,
+        });
+        m += len;
     }
-    if bends.len() < 10 {
+    let mut gaps: Vec<f64> = bends.windows(2).filter_map(|w| Some(w[1]? - w[0]?)).filter(|g| *g > 0.0).collect();
+    if gaps.len() < 10 {
         return None;
     }
-    let mut gaps: Vec<f64> = bends.windows(2).map(|w| w[1] - w[0]).filter(|g| *g > 0.0).collect();
     gaps.sort_by(f64::total_cmp);
     gaps.get(gaps.len() / 2).copied()
 }
@@ -844,9 +859,9 @@ mod tests {
         };
         let (v_log, t_log) = log(1000);
         let period = log_period_s(&v_log, &t_log).unwrap();
-        assert!((period - 1.0).abs() < 0.05, "{period}");
+        assert!((period - 1.0).abs() < 0.005, "{period}");
         let (v2, t2) = log(500);
-        assert!((log_period_s(&v2, &t2).unwrap() - 0.5).abs() < 0.03);
+        assert!((log_period_s(&v2, &t2).unwrap() - 0.5).abs() < 0.005);
         assert_eq!(log_period_s(&v_drive[..5], &t_drive[..5]), None);
         let p95 = |x: Vec<f64>| quantile(x, 0.95);
         let (drive, logged) = (sampled(&v_drive, &t_drive, 0, period), sampled(&v_log, &t_log, 0, period));

@@ -555,7 +555,7 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
     assert!(mean_of("recorded_time") > mean_of("true"), "recorded {} vs floored {}", mean_of("recorded_time"), mean_of("true"));
     // Smoothness per trip and profile, at the log period read off the true trace (the fixture logs at 1 Hz).
     let period = df.column("log_period_s").unwrap().f64().unwrap().into_no_null_iter().collect::<Vec<_>>();
-    assert!(period.iter().all(|p| (p - 1.0).abs() < 0.02), "{period:?}");
+    assert!(period.iter().all(|p| (p - 1.0).abs() < 0.005), "{period:?}");
     for c in ["abs_accel_p95_mps2", "abs_jerk_p95_mps3"] {
         let x = df.column(c).unwrap().f64().unwrap().into_no_null_iter().collect::<Vec<_>>();
         assert!(x.len() == whk.len() && x.iter().all(|v| v.is_finite() && *v >= 0.0), "{c}: {x:?}");
