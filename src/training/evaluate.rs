@@ -509,7 +509,10 @@ pub fn report(rows: &[TripEval], header: &str) -> String {
                 if name == "true" || name == "recorded_time" {
                     String::new()
                 } else {
-                    format!(" ({:+.0} %)", (x[k] / m["true"][k] - 1.0) * 100.0)
+                    // Against the trace as the profiles are timed (Δs/v̄), and
+                    // in its recorded time, which is smoother at slow metres.
+                    let rel = |of: &str| (x[k] / m[of][k] - 1.0) * 100.0;
+                    format!(" ({:+.0} %; recorded {:+.0} %)", rel("true"), rel("recorded_time"))
                 }
             };
             let _ = writeln!(
@@ -539,7 +542,8 @@ pub fn report(rows: &[TripEval], header: &str) -> String {
          A profile with drawn stops has its `Wh/km vs true` against `recorded_time`; `Wh/km vs true` is the mean of the trips' errors, \
          `pooled` the error of all trips' energy over all their distance (what a fleet's total is off by; a short trip weighs less). \
          p95 |a| and |jerk|: over each profile's moving time in its own time base, sampled at the trip's log period \
-         (read off the true trace, median {:.2} s here), against the true trace's in brackets.\n",
+         (read off the true trace, median {:.2} s here); in brackets against the `true` row's (the trace timed as every profile is, Δs/v̄), \
+         then against `recorded_time`'s (the same trace in its recorded time, smoother at slow metres such as queues).\n",
         {
             let mut p: Vec<f64> = rows.iter().map(|r| r.log_period_s).collect();
             p.sort_by(f64::total_cmp);
