@@ -46,10 +46,29 @@ for p in $held; do
   "$bin" evaluate pipelines/drivers_helsinki.yaml --model "$p=$own" --data "${data[@]}" --generic "$gen" \
     --out "$out/eval_$p.md" >"$out/eval_$p.log" 2>&1
   "$bin" evaluate pipelines/drivers_helsinki.yaml --model "$p=$own" --data "${data[@]}" --generic "$gen" \
-    --whole-trips --out "$out/eval_${p}_whole.md" >"$out/eval_${p}_whole.log" 2>&1
+    --whole-trips --out "$out/eval_${p}_whole.md" --table "$out/eval_${p}_whole.parquet" >"$out/eval_${p}_whole.log" 2>&1
+  # The mean per-trip Wh/km error's 95 % interval (Student's t), personalized and generic, whole trips.
+  spread=$("$BEV_BATCH_HOME/venv/bin/python" - "$out/eval_${p}_whole.parquet" <<'PY'
+import sys, math
+import pyarrow.parquet as pq
+t = pq.read_table(sys.argv[1]).to_pydict()
+wh = {}
+for d, trip, prof, w in zip(t["driver_id"], t["trip_id"], t["profile"], t["wh_per_km"]):
+    wh.setdefault(trip, {})[prof] = w
+def half(prof):
+    e = [(r[prof] - r["recorded_time"]) / r["recorded_time"] * 100 for r in wh.values()]
+    n = len(e)
+    m = sum(e) / n
+    sd = math.sqrt(sum((x - m) ** 2 for x in e) / (n - 1))
+    z, df = 1.959964, n - 1
+    tq = z + (z**3 + z) / (4 * df) + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * df**2)
+    return f"{m:+.1f} ± {tq * sd / math.sqrt(n):.1f} %"
+print(f"{half('personalized')} / {half('generic')}")
+PY
+)
   # Columns of evaluate's table: 5 MAE, 8 Wh/km vs true, 10 signals passed below 5 km/h, 13 pooled Wh/km vs true.
   col() { grep "^| $p | $1 |" "$out/eval_$p${3:-}.md" | awk -F'|' -v c="$2" '{gsub(/^ +| +$/, "", $c); print $c}'; }
-  rows+="| $p | $(col true 10) | $(col personalized 5) / $(col personalized 8) / $(col personalized 10) | $(col personalized 8 _whole) / $(col generic 8 _whole) / $(col pid 8 _whole) | $(col personalized 13 _whole) / $(col generic 13 _whole) / $(col pid 13 _whole) | $(col paper 5) / $(col paper 8) | $(col crossfade 5) / $(col crossfade 8) | $(col overlap 5) / $(col overlap 8) | $(col generic 5) / $(col generic 8) | $(col pid 8) |"$'\n'
+  rows+="| $p | $(col true 10) | $(col personalized 5) / $(col personalized 8) / $(col personalized 10) | $(col personalized 8 _whole) / $(col generic 8 _whole) / $(col pid 8 _whole) | $(col personalized 13 _whole) / $(col generic 13 _whole) / $(col pid 13 _whole) | $spread | $(col paper 5) / $(col paper 8) | $(col crossfade 5) / $(col crossfade 8) | $(col overlap 5) / $(col overlap 8) | $(col generic 5) / $(col generic 8) | $(col pid 8) |"$'\n'
 done
 # The held-out personas ranked against each other, each by its own
 # leave-one-out model (no model saw the persona it scores), paired over the
@@ -97,13 +116,14 @@ against the trace on the floored time base.
 \`whole trips\`: the same, scored only on the test trips \`ingest\` kept whole (a split trip's pieces start
 and end moving: the PID, and so the models' past, starts and ends as recorded, the drawn stops do not know the cut).
 Wh/km vs true is the mean of the trips' errors; \`pooled\`, the error of all trips' energy over all their distance
-(what a fleet's total is off by; a short trip weighs less).
+(what a fleet's total is off by; a short trip weighs less); the interval, Student's t over the trips' errors, is how
+far the mean error itself is known (a personalized model can only be shown closer than the generic one by more than that).
 The issue's bar: personalized Wh/km within ±3 %, at least 2× closer than the PID's and the generic model's,
 MAE below the generic model's, signal stop share within ±10 points.${SCORE_ONLY:+
 Scored with \`SCORE_ONLY=1\`: the weights already in out/loo/, as they were trained, their stops learned again (\`bev-batch stops\`), on the data as it is now.}
 
-| held out | signals stopped at (true) | personalized: MAE km/h / Wh/km vs true / signals stopped at | whole trips: personalized / generic / PID Wh/km vs true | whole trips, pooled: personalized / generic / PID | paper: MAE / Wh/km | crossfade: MAE / Wh/km | overlap: MAE / Wh/km | generic: MAE / Wh/km | PID: Wh/km |
-|---|---|---|---|---|---|---|---|---|---|
+| held out | signals stopped at (true) | personalized: MAE km/h / Wh/km vs true / signals stopped at | whole trips: personalized / generic / PID Wh/km vs true | whole trips, pooled: personalized / generic / PID | whole trips, mean error and its 95 % interval: personalized / generic | paper: MAE / Wh/km | crossfade: MAE / Wh/km | overlap: MAE / Wh/km | generic: MAE / Wh/km | PID: Wh/km |
+|---|---|---|---|---|---|---|---|---|---|---|
 $rows
 **Ranked against each other** (whole test trips): every held-out persona by its own leave-one-out model,
 the personalized profile and the PID against the true traces, paired over the trips both drove (a difference
