@@ -68,8 +68,7 @@ pub struct TripEval {
     /// pooled error (every trip's energy over every trip's distance).
     pub distance_km: f64,
     /// The sample period of the trip's log ([`log_period_s`]; 1 s where it
-    /// cannot tell), s: every profile's p95 |a| and |jerk| `at the log's
-    /// rate` are taken at it.
+    /// cannot tell), s: every profile's |a| and |jerk| are sampled at it.
     pub log_period_s: f64,
     /// One of [`PROFILES`].
     pub profiles: BTreeMap<&'static str, ProfileMetrics>,
@@ -97,17 +96,17 @@ pub enum EvalError {
 pub const PROFILES: [&str; 9] =
     ["true", "recorded_time", "paper", "autoregressive", "crossfade", "overlap", "personalized", "generic", "pid"];
 
-/// Energy of a speed profile on a trip's grid, through the pipeline's
-/// `kinematics` and `energy` stages with `profile: predicted`.
-fn energy_of(p: &Pipeline, item: &ItemData, v: &[f64], time_s: Option<Vec<f64>>, ctx: &StageContext<'_>) -> Result<f64, String> {
+/// Energy of a speed profile on a trip's grid with its time base `time_s`,
+/// through the pipeline's `kinematics` and `energy` stages with `profile:
+/// predicted`.
+fn energy_of(p: &Pipeline, item: &ItemData, v: &[f64], time_s: Vec<f64>, ctx: &StageContext<'_>) -> Result<f64, String> {
     let mut it = ItemData::default();
     let d = item.f64s(GRID, "distance_m").map_err(|e| e.to_string())?;
     let grade = item.f64s(GRID, "grade").map_err(|e| e.to_string())?;
-    let (_, t) = accel_and_time(&d, v, 0.1);
     let df = DataFrame::new(
         d.len(),
         vec![
-            Column::new("time_s".into(), time_s.unwrap_or(t)),
+            Column::new("time_s".into(), time_s),
             Column::new("speed_mps".into(), v.to_vec()),
             Column::new("grade".into(), grade),
             Column::new("distance_grid_m".into(), d),
@@ -374,10 +373,13 @@ pub fn evaluate(
                 ("pid", pid, None),
             ];
             for (name, v, time) in series {
-                let base = time.clone().unwrap_or_else(|| accel_and_time(&d, &v, params.v_floor_mps).1);
+                // One time base per profile, for its smoothness and its energy:
+                // its own (standing or recorded) or Δs/v̄ with the stage's floor.
+                let recorded_base = time.is_some() && name != "recorded_time";
+                let base = time.unwrap_or_else(|| accel_and_time(&d, &v, params.v_floor_mps).1);
                 let mut m = metrics(&v, &base, &t.v_true_mps, from, &sig, period_s);
-                m.recorded_base = time.is_some() && name != "recorded_time";
-                m.wh_per_km = energy_of(p, &t.item, &v, time, &ctx).map_err(|e| EvalError::Invalid(format!("trip {}: {e}", t.trip)))?;
+                m.recorded_base = recorded_base;
+                m.wh_per_km = energy_of(p, &t.item, &v, base, &ctx).map_err(|e| EvalError::Invalid(format!("trip {}: {e}", t.trip)))?;
                 profiles.insert(name, m);
             }
             let distance_km = d.last().copied().unwrap_or(0.0) / 1000.0;
