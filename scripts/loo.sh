@@ -108,9 +108,10 @@ section="## Leave one persona out
 Made by \`scripts/loo.sh\` (\`just loo\`, run by \`just train\`). Per held-out persona: a generic model trained on
 the other personas (\`$gen_flags\`), the persona's model fine-tuned from it on its own training trips
 (\`$tune_flags\`), scored on its test trips (routes no model saw), Leaf. \`personalized\`: the engine's estimate
-(the driver stage's defaults: \`seams: overlap\`, the driver's stops drawn at signals, its Wh/km against the
-trace in its recorded time, standing included); \`generic\`: the generic model the same way with its own learned
-stops (the average of the other personas'); \`paper\`: the paper's inference (\`seams: first\`, the model's own
+(the driver stage's defaults, \`seams: overlap\`, with the driver's stops drawn at signals: the expected drive,
+its MAE and Wh/km the means over \`evaluate\`'s 32 seeded drives per trip, its Wh/km against the trace in its
+recorded time, standing included); \`generic\`: the generic model the same way with its own learned
+stops (the average of the other personas'; the drives are seeded by the route, so both meet the same signals red); \`paper\`: the paper's inference (\`seams: first\`, the model's own
 signals); \`crossfade\`, \`overlap\`: with those seams and the model's own signals; the last three and the PID
 against the trace on the floored time base.
 \`whole trips\`: the same, scored only on the test trips \`ingest\` kept whole (a split trip's pieces start

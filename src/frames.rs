@@ -242,9 +242,11 @@ insights! {
     WhPerKmP10 = "wh_per_km_p10", "Wh/km", "10th percentile of Wh/km over the uncertainty stage's draws.";
     WhPerKmP50 = "wh_per_km_p50", "Wh/km", "Median Wh/km over the draws.";
     WhPerKmP90 = "wh_per_km_p90", "Wh/km", "90th percentile of Wh/km over the draws.";
+    WhPerKmMean = "wh_per_km_mean", "Wh/km", "Mean Wh/km over the draws: the route's expected consumption.";
     SocEndP10 = "soc_end_p10", "1", "10th percentile of the SOC at arrival over the draws.";
     SocEndP50 = "soc_end_p50", "1", "Median SOC at arrival over the draws.";
     SocEndP90 = "soc_end_p90", "1", "90th percentile of the SOC at arrival over the draws.";
+    SocEndMean = "soc_end_mean", "1", "Mean SOC at arrival over the draws.";
     SignalStopShare = "signal_stop_share", "1", "The share of signals the draws stopped at (the driver's learned share, or the stage's).";
     ModelMembersN = "model_members_n", "1", "Driver models the draws were spread over (the model and its ensemble; 1 without one).";
     WhPerKmModelSd = "wh_per_km_model_sd", "Wh/km", "Standard deviation of Wh/km over the ensemble's members alone (no stops drawn): the model's own uncertainty.";

@@ -128,6 +128,12 @@ pub struct EvaluateArgs {
     /// (a piece's ends are where the log broke, not where the car stopped).
     #[arg(long)]
     whole_trips: bool,
+    /// Drives per trip of the profiles with drawn stops (`personalized`,
+    /// `generic`): their Wh/km is the mean over these draws of which
+    /// signals are red and how long they last, as the uncertainty stage's
+    /// `wh_per_km_mean`. 1 scores a single drive.
+    #[arg(long, default_value_t = 32, value_parser = clap::value_parser!(u32).range(1..=10_000))]
+    draws: u32,
 }
 
 #[derive(Args)]
@@ -434,7 +440,7 @@ fn evaluate_models(a: EvaluateArgs) -> Result<ExitCode, Failure> {
     let generic = load(&a.generic)?;
     let params = p.driver_stage().map(|(_, d)| d.clone()).unwrap_or_default();
     let sel = evaluate::Selection { all_splits: a.all_trips, whole_trips: a.whole_trips };
-    let rows = evaluate::evaluate(&p, &trips, &models, &generic, &params, sel)?;
+    let rows = evaluate::evaluate(&p, &trips, &models, &generic, &params, sel, a.draws as usize)?;
     let vehicle = p.vehicles.first().map(|v| v.id.clone()).unwrap_or_default();
     let header = format!(
         "{}{} of {} ({} trips), vehicle `{vehicle}`, models: {}; generic {}.\n",

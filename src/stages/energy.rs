@@ -182,7 +182,27 @@ pub fn simulate_trace(
     grade: &[f64],
     aux_off_below_mps: Option<f64>,
 ) -> Result<(Intervals, EnergyTrace, EnergySummary), String> {
-    let k = intervals(time_s, speed_mps)?;
+    simulate_on_grid(veh, p, time_s, speed_mps, grade, None, aux_off_below_mps)
+}
+
+/// [`simulate_trace`] of a profile on the route's grid (`distance_grid_m`,
+/// m, per sample) when given: as the `kinematics` stage does for one, the
+/// intervals where the car stands keep the grid's distance
+/// ([`super::kinematics::stand_on_grid`]), so standing time (drawn stops)
+/// adds time, not distance.
+pub fn simulate_on_grid(
+    veh: &Vehicle,
+    p: &EnergyParams,
+    time_s: &[f64],
+    speed_mps: &[f64],
+    grade: &[f64],
+    distance_grid_m: Option<&[f64]>,
+    aux_off_below_mps: Option<f64>,
+) -> Result<(Intervals, EnergyTrace, EnergySummary), String> {
+    let mut k = intervals(time_s, speed_mps)?;
+    if let Some(grid) = distance_grid_m {
+        super::kinematics::stand_on_grid(&mut k, speed_mps, grid);
+    }
     let aux_on: Option<Vec<bool>> = aux_off_below_mps.map(|lim| k.speed_mean_mps.iter().map(|&v| v >= lim).collect());
     let x = EnergyInput {
         time_s,

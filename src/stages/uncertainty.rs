@@ -12,7 +12,10 @@
 //!        0: the draws place the stops; the driver stage's `stops: auto` is `model` then).
 //! Writes frame `soc_band`, one row per `band_m` of the route: `distance_m`
 //!        (m, the end of the stretch), `soc_p10, soc_p50, soc_p90` (0–1);
-//!        and on P's summary `wh_per_km_p10/p50/p90`, `soc_end_p10/p50/p90`.
+//!        and on P's summary `wh_per_km_p10/p50/p90`, `soc_end_p10/p50/p90`
+//!        and their means `wh_per_km_mean`, `soc_end_mean` (the expected
+//!        consumption; each draw's energy on the grid, its standing adding
+//!        time, not distance: [`on_grid`]).
 //!
 //! Each of `draws` draws: every signal is a stop with probability
 //! `signal_stop_share` (braking at `stop_decel_mps2` into it, pulling away
@@ -37,14 +40,16 @@
 use polars::prelude::*;
 use serde::Deserialize;
 
-use super::attribution::{evaluate, Trace};
 use super::driver::time_with_standing;
 use super::energy::{route_temperature, EnergyParams};
+use super::energy::{simulate_on_grid, EnergyTrace};
 use super::features::GRID;
+use super::kinematics::Intervals;
 use super::pid::PidStageParams;
 use super::{ColumnSpec, DType, Scope, StageContext, StageError};
 use crate::driver::stops::{apply, draw, signal_metres, StopBehaviour};
 use crate::dynamics::lut::RequiredDistance;
+use crate::frames::EnergySummary;
 use crate::frames::{Insight, ItemData, ENSEMBLE};
 use crate::vehicle::Vehicle;
 use crate::yaml::NodePath;
@@ -220,6 +225,48 @@ pub struct Base<'a> {
     pub grade: &'a [f64],
 }
 
+/// One drawn drive of a route: the speed per metre (m/s) with the draw's
+/// signal stops in it and its time base (s), standing included.
+pub struct Drive {
+    pub v_mps: Vec<f64>,
+    pub time_s: Vec<f64>,
+}
+
+/// Draw `k` of the stage's draws seeded by `seed`: the drive (the signals
+/// stopped at with `stops`' share, braking and pulling away, each stop
+/// standing a uniform 0–2× its dwell) and the vehicle it is driven with
+/// (the auxiliary load and payload drawn). `evaluate` scores the same
+/// drives, with `aux_sd_w` and `payload_max_kg` at 0.
+pub fn drive(p: &UncertaintyParams, stops: &StopBehaviour, veh: &Vehicle, b: &Base<'_>, seed: u64, k: usize) -> (Drive, Vehicle) {
+    // Independent streams per draw: the signals' draws, then 4 more.
+    let s = seed ^ (k as u64).wrapping_mul(0xA24B_AED4_963E_E407);
+    let u = |j: u64| draw(s, 1_000_000 + j);
+    let this = StopBehaviour { signals: b.signals.len(), dwell_s: stops.dwell_s * 2.0 * u(0), ..stops.clone() };
+    let mut v = b.v_mps[k % b.v_mps.len()].clone();
+    let (standing, _) = apply(&mut v, b.signals, &this, s);
+    let (_, time_s) = time_with_standing(b.distance_m, &v, &standing, V_FLOOR_MPS);
+    let mut car = veh.clone();
+    car.aux_power_w = (car.aux_power_w + p.aux_sd_w * normal(u(1), u(2))).max(0.0);
+    car.mass_kg += p.payload_max_kg * u(3);
+    (Drive { v_mps: v, time_s }, car)
+}
+
+/// Energy of a drive on the route's grid: its standing adds time, not
+/// distance (as the `kinematics` stage evaluates a profile on the grid).
+/// Integrating v̄·dt instead drives on at half the speed of the metre
+/// before each stop for the whole dwell, ~17 m per 20 s stop, which
+/// lowered every draw's Wh/km by that distance.
+pub fn on_grid(veh: &Vehicle, d: &Drive, b: &Base<'_>, p: &EnergyParams) -> Result<(Intervals, EnergyTrace, EnergySummary), String> {
+    simulate_on_grid(veh, p, &d.time_s, &d.v_mps, b.grade, Some(b.distance_m), None)
+}
+
+/// The seed of a route's draws: the stage's `seed` and the route's grid
+/// (its length `n` and first point) only, not the driver, so every driver
+/// and vehicle on a route meets the same signals red.
+pub fn route_seed(seed: u64, n: usize, first: (f64, f64)) -> u64 {
+    seed ^ crate::driver::stops::seed("uncertainty", n, first)
+}
+
 /// Per draw: (Wh/km, SOC at arrival, SOC at the end of each band), with
 /// the signals stopped at as `stops` does.
 pub fn draws(
@@ -235,18 +282,8 @@ pub fn draws(
     let bands = (len / p.band_m).ceil().max(1.0) as usize;
     let mut out = Vec::with_capacity(p.draws);
     for k in 0..p.draws {
-        // Independent streams per draw: the signals' draws, then 4 more.
-        let s = seed ^ (k as u64).wrapping_mul(0xA24B_AED4_963E_E407);
-        let u = |j: u64| draw(s, 1_000_000 + j);
-        let this = StopBehaviour { signals: b.signals.len(), dwell_s: stops.dwell_s * 2.0 * u(0), ..stops.clone() };
-        let mut v = b.v_mps[k % b.v_mps.len()].clone();
-        let (standing, _) = apply(&mut v, b.signals, &this, s);
-        let (_, t) = time_with_standing(b.distance_m, &v, &standing, V_FLOOR_MPS);
-        let mut car = veh.clone();
-        car.aux_power_w = (car.aux_power_w + p.aux_sd_w * normal(u(1), u(2))).max(0.0);
-        car.mass_kg += p.payload_max_kg * u(3);
-        let tr = Trace { time_s: t, speed_mps: v, grade: b.grade.to_vec() };
-        let (_, trace, summary) = evaluate(&car, &tr, &energy, true)?;
+        let (drive, car) = drive(p, stops, veh, b, seed, k);
+        let (_, trace, summary) = on_grid(&car, &drive, b, &energy)?;
         // SOC at the end of each band, by the grid's distance (per-metre rows).
         let soc_at: Vec<f64> = (1..=bands)
             .map(|j| {
@@ -287,8 +324,8 @@ pub fn model_sd(veh: &Vehicle, b: &Base<'_>, soc_start: f64) -> Result<f64, Stri
     let mut w = Vec::with_capacity(b.v_mps.len());
     for v in b.v_mps {
         let (_, t) = time_with_standing(b.distance_m, v, &none, V_FLOOR_MPS);
-        let tr = Trace { time_s: t, speed_mps: v.clone(), grade: b.grade.to_vec() };
-        w.push(evaluate(veh, &tr, &energy, true)?.2.wh_per_km.unwrap_or(f64::NAN));
+        let drive = Drive { v_mps: v.clone(), time_s: t };
+        w.push(on_grid(veh, &drive, b, &energy)?.2.wh_per_km.unwrap_or(f64::NAN));
     }
     let n = w.len() as f64;
     if w.len() < 2 {
@@ -342,8 +379,7 @@ pub fn run(p: &UncertaintyParams, ctx: &StageContext<'_>, item: &mut ItemData) -
         .ok_or_else(|| StageError::Invalid("the uncertainty stage needs a vehicle".into()))?
         .at_ambient(route_temperature(item)?);
     let soc_start = item.summaries.get(&p.profile).map_or(EnergyParams::default().soc_start, |s| s.soc_start);
-    let seed = p.seed
-        ^ crate::driver::stops::seed("uncertainty", d.len(), (lat.first().copied().unwrap_or(0.0), lon.first().copied().unwrap_or(0.0)));
+    let seed = route_seed(p.seed, d.len(), (lat.first().copied().unwrap_or(0.0), lon.first().copied().unwrap_or(0.0)));
     let profiles = if p.ensemble { members(item, d.len())? } else { vec![v] };
     let base = Base { distance_m: &d, v_mps: &profiles, signals: &signals, grade: &grade };
     let stops = p.behaviour(ctx.driver_stops);
@@ -384,6 +420,11 @@ pub fn run(p: &UncertaintyParams, ctx: &StageContext<'_>, item: &mut ItemData) -
         for (k, q) in [(Insight::SocEndP10, 0.1), (Insight::SocEndP50, 0.5), (Insight::SocEndP90, 0.9)] {
             s.insights.insert(k, quantile(&soc, q));
         }
+        // The expectation beside the percentiles: what a route costs on
+        // average over what varies (a fleet's total is the sum of these).
+        let mean = |x: &[f64]| x.iter().sum::<f64>() / x.len() as f64;
+        s.insights.insert(Insight::WhPerKmMean, mean(&wpk));
+        s.insights.insert(Insight::SocEndMean, mean(&soc));
         s.insights.insert(Insight::SignalStopShare, stops.stop_share);
         s.insights.insert(Insight::ModelMembersN, profiles.len() as f64);
         if p.ensemble {
@@ -448,6 +489,50 @@ mod tests {
         let o = &a[0];
         assert_eq!(o.2.len(), 20);
         assert!((o.2.last().unwrap() - o.1).abs() < 1e-12 && o.2[0] < 0.95 && o.1 < o.2[0], "{o:?}");
+    }
+
+    /// The mean over many drives is the route's expected consumption: with
+    /// stops far enough apart not to touch, the energy with no stop plus,
+    /// per signal, the stop share times what stopping there (braking, the
+    /// mean standing, pulling away) adds. A draw that stopped at a wrong
+    /// share, or stood on average other than the dwell, misses it.
+    #[test]
+    fn the_mean_of_the_drives_is_the_expected_consumption() {
+        let p = UncertaintyParams { draws: 4000, aux_sd_w: 0.0, payload_max_kg: 0.0, ..Default::default() };
+        let d: Vec<f64> = (0..2000).map(|i| i as f64).collect();
+        let mut v = vec![13.0; 2000];
+        v[0] = 0.0;
+        let signals: Vec<usize> = (250..1900).step_by(250).collect();
+        let grade = vec![0.0; 2000];
+        let b = p.behaviour(None);
+        let km = 1999.0 / 1000.0;
+        let base = Base { distance_m: &d, v_mps: &[v.clone()], signals: &signals, grade: &grade };
+        let soc = EnergyParams { soc_start: 0.95, ..EnergyParams::default() };
+        let energy = |v: &[f64], standing: &[f64]| {
+            let (_, time_s) = time_with_standing(&d, v, standing, V_FLOOR_MPS);
+            let e = on_grid(&leaf(), &Drive { v_mps: v.to_vec(), time_s }, &base, &soc).unwrap().2;
+            // Standing adds time, not distance.
+            assert!((e.distance_km - km).abs() < 1e-9, "{}", e.distance_km);
+            e.energy_wh
+        };
+        let none = energy(&v, &vec![0.0; 2000]);
+        let mut expected = none;
+        for &at in &signals {
+            let mut one = v.clone();
+            let (standing, n) = apply(&mut one, &[at], &StopBehaviour { stop_share: 1.0, ..b.clone() }, 0);
+            assert_eq!(n, 1);
+            expected += b.stop_share * (energy(&one, &standing) - none);
+        }
+        let w: Vec<f64> = draws(&p, &b, &leaf(), &base, 11, 0.95).unwrap().iter().map(|o| o.0).collect();
+        let mean = w.iter().sum::<f64>() / w.len() as f64;
+        assert!((mean / (expected / km) - 1.0).abs() < 0.005, "mean {mean} vs expected {} Wh/km", expected / km);
+        // One drive is not it: the drives spread well beyond that.
+        let (lo, hi) = w.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &x| (a.min(x), b.max(x)));
+        assert!(hi - lo > 0.05 * mean, "{lo} {hi}");
+        // `drive` is the draws' drive: its Wh/km is the draw's.
+        let (k3, _) = drive(&p, &b, &leaf(), &base, 11, 3);
+        let e3 = on_grid(&leaf(), &k3, &base, &soc).unwrap().2;
+        assert!((e3.wh_per_km.unwrap() - w[3]).abs() < 1e-9, "{e3:?} vs {}", w[3]);
     }
 
     #[test]

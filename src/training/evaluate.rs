@@ -9,7 +9,12 @@
 //! |a| and |jerk| (how smooth the profile is: the window sawtooth shows
 //! there), and whether the drivers' predicted Wh/km rank as their true Wh/km
 //! do. The personalized model runs twice: with the PID's past states (as in
-//! training) and rolled out on its own prediction (`autoregressive`).
+//! training) and rolled out on its own prediction (`autoregressive`). The
+//! engine's estimate (`personalized`, and `generic` the same way) is the
+//! expected drive: the mean over seeded drives of the driver's stops drawn
+//! at the signals, the uncertainty stage's drives with nothing else drawn.
+//! One drive is a sample of which lights were red; scored against one true
+//! trip it adds its own noise to the trip's.
 //!
 //! Every profile, the true one included, gets its time base from its speed
 //! on the grid (Δs / v̄ with the driver stage's floor), so Wh/km differences
@@ -30,7 +35,8 @@ use crate::driver::batch::accel_and_time;
 use crate::driver::{stops, DriverModel};
 use crate::features::GRID;
 use crate::frames::ItemData;
-use crate::stages::driver::{draw_stops, run_batched, time_with_standing, DriverParams, PREDICTED};
+use crate::stages::driver::{run_batched, DriverParams, PREDICTED};
+use crate::stages::uncertainty::{self, route_seed, Base, UncertaintyParams};
 use crate::stages::{StageConfig, StageContext};
 
 /// Radius around a signal in which the minimum speed is taken, m.
@@ -72,6 +78,9 @@ pub struct TripEval {
     pub log_period_s: f64,
     /// One of [`PROFILES`].
     pub profiles: BTreeMap<&'static str, ProfileMetrics>,
+    /// Drives per trip of the profiles with drawn stops (`personalized`,
+    /// `generic`): their metrics are over these.
+    pub draws: usize,
     /// The driver's stop behaviour, learned from their training trips (the
     /// same for each of their rows; `None`: no signal in them).
     pub stops: Option<stops::StopBehaviour>,
@@ -284,7 +293,11 @@ pub fn evaluate(
     generic: &DriverModel,
     params: &DriverParams,
     sel: Selection,
+    draws: usize,
 ) -> Result<Vec<TripEval>, EvalError> {
+    if draws == 0 {
+        return Err(EvalError::Invalid("draws: expected at least 1 drive per trip".into()));
+    }
     let vehicle = &p.vehicles.first().ok_or_else(|| EvalError::Invalid("the pipeline names no vehicle".into()))?.vehicle;
     // Only the kinematics and energy stages run here, on recorded and
     // predicted profiles: no features, no PID.
@@ -322,8 +335,11 @@ pub fn evaluate(
         // draws the stops (and a model reading `signal_stop` gets the same
         // draws as its input); for a model without its own behaviour they
         // are drawn below, with the one learned from the data.
-        let own = run_batched(params, model, &items).0;
-        let (gen, _) = run_batched(params, generic, &items);
+        // The pipeline's settings with the model's own signals (a pass at each
+        // signal, as the uncertainty stage reads it): the drives below draw
+        // the stops on it.
+        let own = run_batched(&own_signals, model, &items).0;
+        let (gen, _) = run_batched(&own_signals, generic, &items);
         let from = model.contract.past_m;
         for (k, t) in test.iter().enumerate() {
             let sig = signals(&t.item);
@@ -335,43 +351,53 @@ pub fn evaluate(
             };
             let recorded = recorded_time(t, params.v_floor_mps)?;
             let period_s = log_period_s(&t.v_true_mps, &recorded).unwrap_or(1.0);
-            // The pipeline's profile with stops drawn per signal (as the
-            // driver stage draws them) and their standing time in its time
-            // base: the driver's (the model's, else the training trips'
-            // behaviour) and, for the generic model, its own average
-            // driver's. The draws are seeded as in the driver stage, by the
-            // model's driver and the route: the generic model's are the
-            // same whoever drives, so it cannot rank drivers by its draws.
             let d = t.item.f64s(GRID, "distance_m").map_err(|e| EvalError::Invalid(e.to_string()))?;
-            let drawn = |r: &Result<ItemData, String>,
-                         m: &crate::driver::DriverModel,
-                         b: Option<&stops::StopBehaviour>|
-             -> Result<(Vec<f64>, Option<Vec<f64>>), EvalError> {
-                let bad = |e: String| EvalError::Invalid(format!("trip {}: {e}", t.trip));
-                let mut v = pred(r)?;
-                if params.stops.draws(m.contract.stops.is_some()) {
-                    // Drawn by the stage: its time base, standing included.
-                    let it = r.as_ref().map_err(|e| bad(e.clone()))?;
-                    return Ok((v, Some(it.f64s(PREDICTED, "time_s").map_err(|e| bad(e.to_string()))?)));
+            let grade = t.item.f64s(GRID, "grade").map_err(|e| EvalError::Invalid(e.to_string()))?;
+            let first = (
+                t.item.f64s(GRID, "lat").ok().and_then(|x| x.first().copied()).unwrap_or(0.0),
+                t.item.f64s(GRID, "lon").ok().and_then(|x| x.first().copied()).unwrap_or(0.0),
+            );
+            let trip_err = |e: String| EvalError::Invalid(format!("trip {}: {e}", t.trip));
+            // The engine's estimate: the mean over `draws` drives of the
+            // pipeline's profile with the driver's stops drawn per signal and
+            // their standing time in the time base (the uncertainty stage's
+            // drives and `wh_per_km_mean`, with nothing else drawn): the
+            // driver's behaviour (the model's, else the training trips') and,
+            // for the generic model, its own average driver's. Seeded by the
+            // route only, so every model on a trip meets the same signals red.
+            let expected = |v: Vec<f64>, b: Option<&stops::StopBehaviour>| -> Result<ProfileMetrics, EvalError> {
+                let Some(b) = b else {
+                    let base = accel_and_time(&d, &v, params.v_floor_mps).1;
+                    let mut m = metrics(&v, &base, &t.v_true_mps, from, &sig, period_s);
+                    m.wh_per_km = energy_of(p, &t.item, &v, base, &ctx).map_err(trip_err)?;
+                    return Ok(m);
+                };
+                let up = UncertaintyParams { draws, aux_sd_w: 0.0, payload_max_kg: 0.0, ..UncertaintyParams::default() };
+                let profiles = [v];
+                let base = Base { distance_m: &d, v_mps: &profiles, signals: &sig, grade: &grade };
+                let seed = route_seed(up.seed, d.len(), first);
+                let mut all = Vec::with_capacity(draws);
+                for k in 0..draws {
+                    let (drive, _) = uncertainty::drive(&up, b, vehicle, &base, seed, k);
+                    let mut m = metrics(&drive.v_mps, &drive.time_s, &t.v_true_mps, from, &sig, period_s);
+                    m.wh_per_km = energy_of(p, &t.item, &drive.v_mps, drive.time_s, &ctx).map_err(trip_err)?;
+                    all.push(m);
                 }
-                let Some(b) = b else { return Ok((v, None)) };
-                let standing = draw_stops(&t.item, &mut v, b, &m.contract.driver_id).map_err(|e| bad(e.to_string()))?;
-                let time = time_with_standing(&d, &v, &standing, params.v_floor_mps).1;
-                Ok((v, Some(time)))
+                Ok(ProfileMetrics { recorded_base: true, ..mean_of(all) })
             };
-            let (with_stops, stops_time) = drawn(&own[k], model, behaviour.as_ref())?;
-            let (generic_v, generic_time) = drawn(&gen[k], generic, generic.contract.stops.as_ref())?;
-            let series: [(&'static str, Vec<f64>, Option<Vec<f64>>); 9] = [
+            let personalized = expected(pred(&own[k])?, behaviour.as_ref())?;
+            let generic_m = expected(pred(&gen[k])?, generic.contract.stops.as_ref())?;
+            let series: [(&'static str, Vec<f64>, Option<Vec<f64>>); 7] = [
                 ("true", t.v_true_mps.clone(), None),
                 ("recorded_time", t.v_true_mps.clone(), Some(recorded)),
                 ("paper", pred(&paper[k])?, None),
                 ("autoregressive", pred(&own_ar[k])?, None),
                 ("crossfade", pred(&own_xf[k])?, None),
                 ("overlap", pred(&own_ov[k])?, None),
-                ("personalized", with_stops, stops_time),
-                ("generic", generic_v, generic_time),
                 ("pid", pid, None),
             ];
+            profiles.insert("personalized", personalized);
+            profiles.insert("generic", generic_m);
             for (name, v, time) in series {
                 // One time base per profile, for its smoothness and its energy:
                 // its own (standing or recorded) or Δs/v̄ with the stage's floor.
@@ -389,6 +415,7 @@ pub fn evaluate(
                 distance_km,
                 log_period_s: period_s,
                 profiles,
+                draws,
                 stops: behaviour.clone(),
             });
         }
@@ -402,6 +429,24 @@ pub fn evaluate(
         )));
     }
     Ok(out)
+}
+
+/// One profile's metrics over several drives of a trip (its drawn stops):
+/// MAE, RMSE and Wh/km their means (an expectation, not one drive), |a|,
+/// |jerk| and the speeds near signals pooled.
+fn mean_of(drives: Vec<ProfileMetrics>) -> ProfileMetrics {
+    let n = drives.len().max(1) as f64;
+    let mut m = ProfileMetrics { wh_per_km: 0.0, ..ProfileMetrics::default() };
+    for x in drives {
+        m.mae_kph += x.mae_kph / n;
+        m.rmse_kph += x.rmse_kph / n;
+        m.wh_per_km += x.wh_per_km / n;
+        m.metres = x.metres;
+        m.signal_min_kph.extend(x.signal_min_kph);
+        m.abs_a.extend(x.abs_a);
+        m.abs_jerk.extend(x.abs_jerk);
+    }
+    m
 }
 
 fn mean(xs: impl Iterator<Item = f64>) -> f64 {
@@ -539,13 +584,15 @@ pub fn report(rows: &[TripEval], header: &str) -> String {
          `autoregressive`: the same with `rollout: autoregressive` (past states from its own prediction); \
          `crossfade`: with `seams: crossfade` (windows crossfaded at their seams); \
          `overlap`: with `seams: overlap` (each metre the weighted mean of every window that predicts it). \
-         `personalized`: the engine's estimate, the driver stage as the pipeline sets it (by default `seams: overlap`, `stops: auto`) with the driver's stops drawn at each signal (seeded; the stop share, braking, pulling away and standing time \
-         from the model's `bev_batch.stops`, else learned from the driver's training trips in the data) and their standing time in its time base; `generic`: the generic model the same way, with its own `bev_batch.stops` (the average driver's) where it holds them. \
+         `personalized`: the engine's estimate, the expected drive: the driver stage as the pipeline sets it (by default `seams: overlap`) on the model's own signals, with the driver's stops drawn at each signal over {} seeded drives per trip \
+         (the stop share, braking, pulling away and standing time from the model's `bev_batch.stops`, else learned from the driver's training trips in the data; the standing in each drive's time base), \
+         its MAE and Wh/km the means over the drives (the uncertainty stage's `wh_per_km_mean`), its p95 and signal columns over all of them; `generic`: the generic model the same way, with its own `bev_batch.stops` (the average driver's) where it holds them. \
          A profile with drawn stops has its `Wh/km vs true` against `recorded_time`; `Wh/km vs true` is the mean of the trips' errors, \
          `pooled` the error of all trips' energy over all their distance (what a fleet's total is off by; a short trip weighs less). \
          p95 |a| and |jerk|: over each profile's moving time in its own time base, sampled at the trip's log period \
          (read off the true trace, median {:.2} s here); in brackets against the `true` row's (the trace timed as every profile is, Δs/v̄), \
          then against `recorded_time`'s (the same trace in its recorded time, smoother at slow metres such as queues).\n",
+        rows.first().map_or(0, |r| r.draws),
         {
             let mut p: Vec<f64> = rows.iter().map(|r| r.log_period_s).collect();
             p.sort_by(f64::total_cmp);
@@ -762,11 +809,34 @@ mod tests {
         let mut profiles = BTreeMap::new();
         profiles.insert("true", m(true_whk));
         profiles.insert("pid", m(flat_whk));
-        TripEval { driver: driver.into(), trip: trip.into(), distance_km: 1.0, log_period_s: 1.0, profiles, stops: None }
+        TripEval { driver: driver.into(), trip: trip.into(), distance_km: 1.0, log_period_s: 1.0, profiles, draws: 1, stops: None }
     }
 
     /// The mean of the trips' errors weighs a 1 km trip as much as a 9 km
     /// one; the pooled error is the fleet's total energy over its distance.
+    /// Over several drives of a trip the errors and the energy are means
+    /// (the expected drive), the samples of |a|, |jerk| and the speeds near
+    /// signals are pooled: a drive that stopped at a signal and one that
+    /// passed it both count.
+    #[test]
+    fn drives_are_averaged_and_their_samples_pooled() {
+        let drive = |mae: f64, wh: f64, near: f64| ProfileMetrics {
+            mae_kph: mae,
+            rmse_kph: 2.0 * mae,
+            wh_per_km: wh,
+            signal_min_kph: vec![near],
+            metres: 100,
+            abs_a: vec![mae],
+            abs_jerk: vec![wh],
+            recorded_base: false,
+        };
+        let m = mean_of(vec![drive(1.0, 150.0, 0.0), drive(3.0, 170.0, 30.0)]);
+        assert_eq!((m.mae_kph, m.rmse_kph, m.wh_per_km, m.metres), (2.0, 4.0, 160.0, 100));
+        assert_eq!((m.signal_min_kph, m.abs_a, m.abs_jerk), (vec![0.0, 30.0], vec![1.0, 3.0], vec![150.0, 170.0]));
+        let one = mean_of(vec![drive(1.0, 150.0, 0.0)]);
+        assert_eq!((one.mae_kph, one.wh_per_km), (1.0, 150.0));
+    }
+
     #[test]
     fn the_pooled_error_weighs_trips_by_their_distance() {
         let trip = |name: &str, km: f64, true_whk: f64, pid_whk: f64| {
@@ -774,7 +844,7 @@ mod tests {
                 .iter()
                 .map(|&p| (p, ProfileMetrics { wh_per_km: if p == "pid" { pid_whk } else { true_whk }, ..Default::default() }))
                 .collect();
-            TripEval { driver: "a".into(), trip: name.into(), distance_km: km, log_period_s: 1.0, profiles, stops: None }
+            TripEval { driver: "a".into(), trip: name.into(), distance_km: km, log_period_s: 1.0, profiles, draws: 1, stops: None }
         };
         let rows = [trip("short", 1.0, 200.0, 220.0), trip("long", 9.0, 100.0, 100.0)];
         let pid = summarize(&rows)["a"]["pid"];

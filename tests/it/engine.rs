@@ -331,6 +331,11 @@ fn the_demo_pipeline_runs_from_the_committed_cache_and_does_not_depend_on_jobs()
         if r.profile.as_deref() == Some("predicted") {
             let q = |k: Insight| s.insights[&k];
             assert!(q(Insight::WhPerKmP10) < q(Insight::WhPerKmP50) && q(Insight::WhPerKmP50) < q(Insight::WhPerKmP90), "{s:?}");
+            // The expected consumption, within the band; the profile itself
+            // passes every signal (the draws put the stops in), so it costs less.
+            assert!(q(Insight::WhPerKmP10) < q(Insight::WhPerKmMean) && q(Insight::WhPerKmMean) < q(Insight::WhPerKmP90), "{s:?}");
+            assert!(s.wh_per_km.unwrap() < q(Insight::WhPerKmMean), "{s:?}");
+            assert!(q(Insight::SocEndP10) <= q(Insight::SocEndMean) && q(Insight::SocEndMean) <= q(Insight::SocEndP90), "{s:?}");
             assert!(q(Insight::SocEndP10) <= q(Insight::SocEndP90));
             // Spread over each driver's three models (the shipped one and two restarts), which differ.
             assert_eq!(q(Insight::ModelMembersN), 3.0);

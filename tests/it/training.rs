@@ -560,6 +560,17 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
         let x = df.column(c).unwrap().f64().unwrap().into_no_null_iter().collect::<Vec<_>>();
         assert!(x.len() == whk.len() && x.iter().all(|v| v.is_finite() && *v >= 0.0), "{c}: {x:?}");
     }
+    // The drawn profiles are the mean over `--draws` drives (32 by default,
+    // in the legend): one drive scores differently, none is refused.
+    assert!(text.contains("over 32 seeded drives per trip"), "{text}");
+    let (ok, so, se, one, _) = evaluate("one_drive", &["--draws", "1"]);
+    assert!(ok && so.contains("over 1 seeded drives per trip"), "{so}\n{se}");
+    let personalized = |md: &std::path::Path| -> Vec<String> {
+        std::fs::read_to_string(md).unwrap().lines().filter(|l| l.contains("| personalized |")).map(String::from).collect()
+    };
+    assert_ne!(personalized(&one), personalized(&md), "one drive is the mean of 32?");
+    let (ok, _, se, _, _) = evaluate("no_drive", &["--draws", "0"]);
+    assert!(!ok && se.contains("--draws") && se.contains("0"), "{se}");
     // Every split, whole trips only: the header says so, no piece is scored.
     let (ok, so, se, _, whole) = evaluate("whole", &["--all-trips", "--whole-trips"]);
     assert!(ok && so.starts_with("Every trip (trips kept whole only, no pieces)"), "{so}\n{se}");
