@@ -280,7 +280,6 @@ fn compile_doc(file: &Path, doc: YamlDoc) -> Result<Pipeline, ConfigErrors> {
     let vehicles = compile_vehicles(&mut cx, &mut inputs);
     let (mut stages, broken) = compile_stages(&mut cx);
     stages::inherit_pid(&mut cx, &mut stages);
-    stages::resolve_driver_stops(&mut cx, &mut stages);
     check_reference_driver(&mut cx, &drivers, &stages);
     let stages = dag::check(&mut cx.errors, &doc, stages, &routes, &broken);
     check_driver_models(&mut cx, &drivers, &stages, !broken.is_empty());

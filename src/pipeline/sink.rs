@@ -219,8 +219,8 @@ impl<'p> RunSink<'p> {
 }
 
 /// Columns: `route_id, driver_id, distance_m, v_pid_mps, a_pid_mps2,
-/// v_stitched_mps, v_pred_mps, a_pred_mps2, time_s, standing_s, grade,
-/// beyond_training`.
+/// v_stitched_mps, v_pred_mps, v_pass_mps, a_pred_mps2, time_s, standing_s,
+/// grade, beyond_training`.
 fn predictions_frame(item: &ItemData, route: &str, driver: &str) -> PolarsResult<DataFrame> {
     let g = &item.frames[GRID];
     let p = &item.frames[PREDICTED];
@@ -235,6 +235,7 @@ fn predictions_frame(item: &ItemData, route: &str, driver: &str) -> PolarsResult
             g.column("a_pid_mps2")?.clone(),
             p.column("v_stitched_mps")?.clone(),
             p.column("v_pred_mps")?.clone(),
+            p.column("v_pass_mps")?.clone(),
             p.column("a_pred_mps2")?.clone(),
             p.column("time_s")?.clone(),
             p.column("standing_s")?.clone(),

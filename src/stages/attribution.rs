@@ -4,7 +4,9 @@
 //! against a counterfactual profile the engine computes itself.
 //!
 //! Reads  `P.time_s` (s), `P.speed_mps` (m/s), `P.grade` (rise/run) of the
-//!        judged profile `P` (default `predicted`), and on the 1 m grid
+//!        judged profile `P` (default `predicted`; a profile on the grid
+//!        also `P.distance_grid_m`, m, where it has it: see
+//!        [`Trace::grid_m`]), and on the 1 m grid
 //!        `grid.v_track_mps` (m/s), `grid.limit_type` (1–3),
 //!        `grid.speed_limit_kph` (km/h), `grid.grade` (rise/run),
 //!        `grid.traffic_signal, stop_sign, yield_sign` (bool).
@@ -57,7 +59,7 @@
 
 use serde::Deserialize;
 
-use super::energy::{route_temperature, simulate_trace, EnergyParams, EnergySummary, EnergyTrace};
+use super::energy::{route_temperature, simulate_on_grid, EnergyParams, EnergySummary, EnergyTrace};
 use super::features::GRID;
 use super::kinematics::Intervals;
 use super::pid::{grade_at, PidStageParams};
@@ -130,6 +132,15 @@ pub struct Trace {
     pub time_s: Vec<f64>,
     pub speed_mps: Vec<f64>,
     pub grade: Vec<f64>,
+    /// Each sample's distance on the route's 1 m grid, m, for a profile on
+    /// the grid (`P.distance_grid_m`), whose time base may hold standing
+    /// (the driver's drawn stops): its distances are the grid's, as the
+    /// `kinematics` stage takes them. Integrating v̄·dt instead drives on at
+    /// half the speed of the metre before a stop for the whole wait, ~17 m
+    /// per 20 s stop, so every later metre's limit and cause were looked up
+    /// that far ahead and the wait was not standing. `None` for a trace
+    /// sampled in time (the PID's).
+    pub grid_m: Option<Vec<f64>>,
 }
 
 /// Battery energy of `t`, Wh; with `aux_standing` false the auxiliaries are
@@ -141,7 +152,7 @@ pub fn energy_of(veh: &Vehicle, t: &Trace, aux_standing: bool) -> Result<f64, St
 /// VT-CPEM on `t` as the kinematics and energy stages evaluate a profile;
 /// with `aux_standing` false the auxiliaries are off while standing.
 pub fn evaluate(veh: &Vehicle, t: &Trace, p: &EnergyParams, aux_standing: bool) -> Result<(Intervals, EnergyTrace, EnergySummary), String> {
-    simulate_trace(veh, p, &t.time_s, &t.speed_mps, &t.grade, (!aux_standing).then_some(STANDING_MPS))
+    simulate_on_grid(veh, p, &t.time_s, &t.speed_mps, &t.grade, t.grid_m.as_deref(), (!aux_standing).then_some(STANDING_MPS))
 }
 
 /// The battery energy spent lifting the car on the climbs of `t`, Wh: the
@@ -163,7 +174,10 @@ pub fn climb_of(veh: &Vehicle, t: &Trace) -> Result<f64, String> {
 
 /// `t` with new speeds `v` on the same samples: each interval covers the
 /// distance it covered before at its new mean speed, so the time base is
-/// rebuilt (an interval that stood still keeps its time).
+/// rebuilt (an interval that stood still keeps its time). On the grid an
+/// interval whose speeds did not change keeps its time exactly, and one
+/// that changed covers its metre at the new mean speed, keeping the
+/// standing in it only while the car still stops there.
 pub fn retimed(t: &Trace, v: Vec<f64>) -> Trace {
     let n = t.time_s.len();
     let mut time_s = Vec::with_capacity(n);
@@ -175,14 +189,27 @@ pub fn retimed(t: &Trace, v: Vec<f64>) -> Trace {
         let dt = t.time_s[i] - t.time_s[i - 1];
         let vm = 0.5 * (t.speed_mps[i - 1] + t.speed_mps[i]);
         let vm_new = 0.5 * (v[i - 1] + v[i]);
-        let dt_new = if vm_new > 1e-9 && vm * dt > 1e-9 { vm * dt / vm_new } else { dt };
+        let dt_new = match &t.grid_m {
+            Some(_) if v[i - 1] == t.speed_mps[i - 1] && v[i] == t.speed_mps[i] => dt,
+            Some(g) => {
+                let ds = g[i] - g[i - 1];
+                let standing = if vm > 1e-9 { (dt - ds / vm).max(0.0) } else { dt };
+                let moving = if vm_new > 1e-9 { ds / vm_new } else { dt - standing };
+                moving + if v[i - 1].min(v[i]) < STANDING_MPS { standing } else { 0.0 }
+            }
+            None if vm_new > 1e-9 && vm * dt > 1e-9 => vm * dt / vm_new,
+            None => dt,
+        };
         time_s.push(time_s[i - 1] + dt_new);
     }
-    Trace { time_s, speed_mps: v, grade: t.grade.clone() }
+    Trace { time_s, speed_mps: v, grade: t.grade.clone(), grid_m: t.grid_m.clone() }
 }
 
-/// Distance travelled at each sample of `t`, m.
+/// Distance travelled at each sample of `t`, m (on the grid, the grid's).
 fn odometer(t: &Trace) -> Vec<f64> {
+    if let Some(g) = &t.grid_m {
+        return g.clone();
+    }
     let mut d = vec![0.0; t.time_s.len()];
     for i in 1..d.len() {
         d[i] = d[i - 1] + 0.5 * (t.speed_mps[i - 1] + t.speed_mps[i]) * (t.time_s[i] - t.time_s[i - 1]);
@@ -251,6 +278,7 @@ pub fn pid_trace(p: &PidStageParams, lut: &RequiredDistance, track: &[f64], stop
         time_s: r.series.iter().map(|x| x[0]).collect(),
         speed_mps: r.series.iter().map(|x| x[2]).collect(),
         grade: r.series.iter().map(|x| grade_at(grade, x[1])).collect(),
+        grid_m: None,
     })
 }
 
@@ -371,7 +399,13 @@ pub struct GridRules<'a> {
 
 pub fn run(p: &AttributionParams, ctx: &StageContext<'_>, item: &mut ItemData) -> Result<(), StageError> {
     let f = &p.profile;
-    let judged = Trace { time_s: item.f64s(f, "time_s")?, speed_mps: item.f64s(f, "speed_mps")?, grade: item.f64s(f, "grade")? };
+    // A profile on the grid (the driver stage's) keeps the grid's distances.
+    let judged = Trace {
+        time_s: item.f64s(f, "time_s")?,
+        speed_mps: item.f64s(f, "speed_mps")?,
+        grade: item.f64s(f, "grade")?,
+        grid_m: item.f64s(f, "distance_grid_m").ok(),
+    };
     let (track, ty, limit, grade) =
         (item.f64s(GRID, "v_track_mps")?, item.i64s(GRID, "limit_type")?, item.f64s(GRID, "speed_limit_kph")?, item.f64s(GRID, "grade")?);
     let (signal, stop_sign, yield_sign) =
@@ -490,7 +524,7 @@ mod tests {
         let n = 400;
         let t: Vec<f64> = (0..n).map(|i| i as f64 * 0.5).collect();
         let v: Vec<f64> = (0..n).map(|i| (i as f64 * 0.5 * 2.0).min(60.0 * KPH)).collect();
-        let judged = Trace { time_s: t, speed_mps: v, grade: vec![0.0; n] };
+        let judged = Trace { time_s: t, speed_mps: v, grade: vec![0.0; n], grid_m: None };
         let (parts, total) = run_on(400, Some(judged));
         assert!(part(&parts, Insight::CauseSpeedingWh) > 0.0, "{parts:?}");
         assert!((parts.iter().filter(|p| p.0.column().starts_with("cause_")).map(|p| p.1).sum::<f64>() - total).abs() < 1e-9);
@@ -506,7 +540,7 @@ mod tests {
                 .collect();
             let d: Vec<f64> = (0..=1000).map(|m| m as f64).collect();
             let (_, t) = crate::stages::driver::time_with_standing(&d, &v, &vec![0.0; 1001], 0.1);
-            Trace { time_s: t, speed_mps: v, grade: vec![0.0; 1001] }
+            Trace { time_s: t, speed_mps: v, grade: vec![0.0; 1001], grid_m: None }
         };
         let veh = leaf();
         for stop in [false, true] {
@@ -531,8 +565,8 @@ mod tests {
         v[0] = 0.0;
         v[1] = 6.0;
         let grade: Vec<f64> = (0..n).map(|i| if (i as f64) * 12.0 < 1000.0 { 0.03 } else { -0.03 }).collect();
-        let hill = Trace { time_s: t.clone(), speed_mps: v.clone(), grade };
-        let flat = Trace { time_s: t, speed_mps: v, grade: vec![0.0; n] };
+        let hill = Trace { time_s: t.clone(), speed_mps: v.clone(), grade, grid_m: None };
+        let flat = Trace { time_s: t, speed_mps: v, grade: vec![0.0; n], grid_m: None };
         let veh = leaf();
         let climb = climb_of(&veh, &hill).unwrap();
         let net = energy_of(&veh, &hill, false).unwrap() - energy_of(&veh, &flat, false).unwrap();
@@ -541,10 +575,51 @@ mod tests {
         assert!(climb > 124.0 && recovered > 0.3 * climb && recovered < climb, "climb {climb}, net {net}");
     }
 
+    /// A profile on the grid with drawn stops (the driver stage's): each
+    /// stop stands 20 s at the signal. On the grid that wait is standing —
+    /// the auxiliaries' share is the waits' — and the parts still add up to
+    /// the energy the kinematics and energy stages give it; without the
+    /// grid, v̄·dt had the car creep ~20 m through each wait at 1 m/s, not
+    /// standing at all, and every later metre out of place.
+    #[test]
+    fn drawn_stops_on_the_grid_stand_and_add_up() {
+        use crate::driver::stops::{apply, StopBehaviour};
+        let (track, _, _, grade, signal) = road(400);
+        let n = track.len();
+        let grid_m: Vec<f64> = (0..n).map(|i| i as f64).collect();
+        let mut v: Vec<f64> =
+            (0..n).map(|i| (track[i]).min((2.0 * 1.5 * i as f64).sqrt()).min((2.0 * 1.5 * (n - 1 - i) as f64).sqrt())).collect();
+        let signals = crate::driver::stops::signal_metres(&signal);
+        let b = StopBehaviour { signals: 0, stop_share: 1.0, decel_mps2: 1.5, accel_mps2: 1.2, dwell_s: 20.0 };
+        let (standing, stopped) = apply(&mut v, &signals, &b, 1);
+        assert_eq!(stopped, signals.len());
+        let (_, time_s) = crate::stages::driver::time_with_standing(&grid_m, &v, &standing, 0.1);
+        let judged = Trace { time_s, speed_mps: v, grade: grade.clone(), grid_m: Some(grid_m) };
+        let veh = leaf();
+        let (parts, total) = run_on(400, Some(judged.clone()));
+        let sum: f64 = parts.iter().filter(|p| p.0.column().starts_with("cause_")).map(|p| p.1).sum();
+        assert!((sum - total).abs() < 1e-9, "{sum} vs {total}");
+        // The energy stage's: kinematics on the grid, then VT-CPEM.
+        let stage =
+            simulate_on_grid(&veh, &EnergyParams::default(), &judged.time_s, &judged.speed_mps, &grade, judged.grid_m.as_deref(), None)
+                .unwrap()
+                .2;
+        assert!((stage.energy_wh - total).abs() < 1e-9 && (stage.distance_km - 1.999).abs() < 1e-9, "{stage:?} vs {total}");
+        // The waits' auxiliaries, at the battery.
+        let waits = signals.len() as f64 * 20.0 * veh.aux_power_w / veh.eta_battery / 3600.0;
+        let aux = part(&parts, Insight::CauseAuxStandingWh);
+        assert!(aux > waits && aux < 1.1 * waits, "aux while standing {aux} Wh, the waits' {waits} Wh");
+        // The stops themselves (braking, pulling away) are the signals'.
+        assert!(part(&parts, Insight::CauseStopSignalWh) > 0.0, "{parts:?}");
+        // Without the grid the waits are a crawl, not standing.
+        let (parts, _) = run_on(400, Some(Trace { grid_m: None, ..judged }));
+        assert!(part(&parts, Insight::CauseAuxStandingWh) < 0.5 * waits, "{parts:?}");
+    }
+
     #[test]
     fn capping_keeps_the_distance() {
         let t: Vec<f64> = (0..11).map(|i| i as f64).collect();
-        let tr = Trace { time_s: t, speed_mps: vec![20.0; 11], grade: vec![0.0; 11] };
+        let tr = Trace { time_s: t, speed_mps: vec![20.0; 11], grade: vec![0.0; 11], grid_m: None };
         let c = capped(&tr, &vec![10.0; 1000]);
         let k = crate::stages::kinematics::intervals(&c.time_s, &c.speed_mps).unwrap();
         // 200 m at 20 m/s → the first sample at 20, then 10 m/s: ~200 m.

@@ -6,7 +6,9 @@
 //!        may ask for ([`ROAD_FEATURES`], each in its grid unit).
 //! Writes frame `predicted`, one row per metre: `predicted.v_stitched_mps`
 //!        (window predictions before filtering), `predicted.v_pred_mps` and
-//!        `predicted.speed_mps` (filtered, m/s), `predicted.a_pred_mps2`
+//!        `predicted.speed_mps` (filtered, m/s, with the drawn stops),
+//!        `predicted.v_pass_mps` (m/s: the same before the stops were drawn,
+//!        what an uncertainty stage draws its drives on), `predicted.a_pred_mps2`
 //!        (v·dv/ds, m/s²), `predicted.time_s` (s, from Δs/v̄ plus the
 //!        standing time), `predicted.standing_s` (s standing at each metre:
 //!        0 unless the driver's stops are drawn), `predicted.grade` (rise/run),
@@ -19,7 +21,8 @@
 //!        (driver D's `predicted` columns on the same route), and with
 //!        `ensemble: true` frame `ensemble`
 //!        ([`crate::frames::ENSEMBLE`]: `member`, `distance_m` (m),
-//!        `speed_mps` (m/s)), every member model's profile of the route.
+//!        `speed_mps` (m/s)), every member model's profile of the route
+//!        before any stop is drawn (member 0: `predicted.v_pass_mps`).
 //!
 //! Unlike the other stages it runs on many routes at once (the engine calls
 //! [`run_batched`] between the route stages and the per-vehicle stages), so
@@ -75,9 +78,7 @@ pub struct DriverParams {
     /// (reports/driver_eval.md, "Smoothing constant").
     pub seams: Seams,
     /// At traffic signals: `auto` (the default: `drawn` for a model holding
-    /// `bev_batch.stops`, `model` for one without, and `model` when an
-    /// `uncertainty` stage judges this stage's profile, since it draws the
-    /// stops itself), `model` (what the model predicts, the paper's: it
+    /// `bev_batch.stops`, `model` for one without), `model` (what the model predicts, the paper's: it
     /// passes nearly all signals) or `drawn` (stop or pass per signal,
     /// drawn with the driver's stop share from the model's
     /// `bev_batch.stops`, braking and pulling away as the driver does, the
@@ -219,6 +220,7 @@ impl super::Stage for DriverParams {
                 ColumnSpec::f64(p, "distance_grid_m", "m"),
                 ColumnSpec::f64(p, "v_stitched_mps", "m/s"),
                 ColumnSpec::f64(p, "v_pred_mps", "m/s"),
+                ColumnSpec::f64(p, "v_pass_mps", "m/s"),
                 ColumnSpec::f64(p, "a_pred_mps2", "m/s²"),
                 ColumnSpec::f64(p, "time_s", "s"),
                 ColumnSpec::f64(p, "standing_s", "s"),
@@ -317,11 +319,11 @@ fn road_class_ranks(classes: &[String]) -> Result<Vec<f64>, StageError> {
 
 /// The `predicted` frame of one route and driver. With `stops: drawn`, the
 /// driver's stops are drawn at the route's signals first (seeded by the
-/// driver and the route, so the same route and driver always stop at the
-/// same signals), and the standing time goes into `time_s`.
+/// route, [`signal_draws`]), and the standing time goes into `time_s`.
 pub fn apply(p: &DriverParams, item: &mut ItemData, mut pred: Prediction, model: &DriverModel) -> Result<(), StageError> {
     let d = item.f64s(GRID, "distance_m")?;
     let grade = item.f64s(GRID, "grade")?;
+    let v_pass = pred.v_pred_mps.clone();
     let standing = standing(p, item, &mut pred.v_pred_mps, model)?;
     let (a, t) = time_with_standing(&d, &pred.v_pred_mps, &standing, p.v_floor_mps);
     let n = d.len();
@@ -331,6 +333,7 @@ pub fn apply(p: &DriverParams, item: &mut ItemData, mut pred: Prediction, model:
             Column::new("distance_grid_m".into(), d),
             Column::new("v_stitched_mps".into(), pred.v_stitched_mps),
             Column::new("v_pred_mps".into(), pred.v_pred_mps.clone()),
+            Column::new("v_pass_mps".into(), v_pass),
             Column::new("a_pred_mps2".into(), a),
             Column::new("time_s".into(), t),
             Column::new("standing_s".into(), standing),
@@ -357,7 +360,7 @@ fn standing(p: &DriverParams, item: &ItemData, v: &mut [f64], model: &DriverMode
             model.contract.driver_id
         ))
     })?;
-    draw_stops(item, v, b, &model.contract.driver_id)
+    draw_stops(item, v, b)
 }
 
 /// The `signal_stop` input of a model that reads it (`None` for one that
@@ -365,8 +368,9 @@ fn standing(p: &DriverParams, item: &ItemData, v: &mut [f64], model: &DriverMode
 /// the draws [`draw_stops`] makes, so the model predicts the stop or pass
 /// that the profile then has — when the stage draws stops; with `stops:
 /// model` (or no learned share) 0, a pass at every signal (the input is
-/// 0 or 1 in training; where an uncertainty stage judges the profile it
-/// draws the stops on that pass profile itself).
+/// 0 or 1 in training; an uncertainty stage draws its drives on
+/// `v_pass_mps`, which for such a model with drawn stops is its prediction
+/// for those stops: give it `stops: model` for a pass at every signal).
 pub fn signal_stop(p: &DriverParams, model: &DriverModel, item: &ItemData) -> Result<Option<Vec<f64>>, StageError> {
     use crate::driver::stops;
     if !model.contract.road_features.iter().any(|f| f == "signal_stop") {
@@ -375,28 +379,32 @@ pub fn signal_stop(p: &DriverParams, model: &DriverModel, item: &ItemData) -> Re
     let n = item.f64s(GRID, "distance_m")?.len();
     Ok(Some(match model.contract.stops.as_ref() {
         Some(b) if p.stops.draws(true) => {
-            let (signals, seed) = signal_draws(item, n, &model.contract.driver_id)?;
+            let (signals, seed) = signal_draws(item, n)?;
             stops::stop_input(n, &stops::drawn_stops(&signals, n, b, seed), 1.0)
         }
         _ => vec![0.0; n],
     }))
 }
 
-/// The route's traffic signals and the seed of `driver`'s draws at them
-/// (from the driver and the route's grid: its length `n` and first point),
-/// shared by the drawn stops and the `signal_stop` input so both see the
-/// same draws.
-fn signal_draws(item: &ItemData, n: usize, driver: &str) -> Result<(Vec<usize>, u64), StageError> {
+/// The route's traffic signals and the seed of the draws at them, shared by
+/// the drawn stops and the `signal_stop` input so both see the same draws.
+/// From the route's grid only (its length `n` and first point), not the
+/// driver: each signal gets one uniform number per route and a driver stops
+/// where it falls below their share, so every driver on a route meets the
+/// same lights red and a driver who stops more often stops at those and
+/// more. Two drivers' Wh/km then differ by how they drive, not by which
+/// lights each happened to catch.
+fn signal_draws(item: &ItemData, n: usize) -> Result<(Vec<usize>, u64), StageError> {
     let signals = crate::driver::stops::signal_metres(&item.bools(GRID, "traffic_signal")?);
     let first = (item.f64s(GRID, "lat")?.first().copied().unwrap_or(0.0), item.f64s(GRID, "lon")?.first().copied().unwrap_or(0.0));
-    Ok((signals, crate::driver::stops::seed(driver, n, first)))
+    Ok((signals, crate::driver::stops::seed("signals", n, first)))
 }
 
 /// Draw `b`'s stops at the route's traffic signals on its profile `v` (the
-/// draws seeded by `driver` and the route's grid); returns the standing time
-/// per metre, s.
-pub fn draw_stops(item: &ItemData, v: &mut [f64], b: &StopBehaviour, driver: &str) -> Result<Vec<f64>, StageError> {
-    let (signals, seed) = signal_draws(item, v.len(), driver)?;
+/// draws seeded by the route's grid, [`signal_draws`]); returns the
+/// standing time per metre, s.
+pub fn draw_stops(item: &ItemData, v: &mut [f64], b: &StopBehaviour) -> Result<Vec<f64>, StageError> {
+    let (signals, seed) = signal_draws(item, v.len())?;
     Ok(crate::driver::stops::apply(v, &signals, b, seed).0)
 }
 
@@ -429,13 +437,11 @@ pub fn run_batched_ensemble(
     // A member's profile only (no copy of the route's data, no frame).
     let mut profiles: Vec<Vec<Result<Vec<f64>, String>>> = Vec::with_capacity(members.len());
     for (k, m) in members.iter().enumerate() {
+        // Before any stop is drawn, as member 0 (`v_pass_mps`): the
+        // uncertainty stage draws its drives on each member.
         let (preds, s) = predict(p, m, routes);
         stats.add(&s);
-        let speeds = preds.into_iter().zip(routes).map(|(pred, r)| {
-            let mut v = pred?.v_pred_mps;
-            standing(p, r, &mut v, m).map_err(|e| e.to_string())?;
-            Ok(v)
-        });
+        let speeds = preds.into_iter().map(|pred| pred.map(|x| x.v_pred_mps));
         profiles.push(speeds.map(|v| v.map_err(|e: String| format!("ensemble member {} ({}): {e}", k + 1, m.path.display()))).collect());
     }
     for (k, slot) in out.iter_mut().enumerate() {
@@ -463,11 +469,12 @@ pub fn with_reference(item: &mut ItemData, reference: &DataFrame) -> Result<(), 
     Ok(())
 }
 
-/// Frame `ensemble` of a route: its `predicted.speed_mps` as member 0, then
-/// `members`' profiles (each per metre of the grid).
+/// Frame `ensemble` of a route: its `predicted.v_pass_mps` (before the
+/// stops were drawn) as member 0, then `members`' profiles (each per metre
+/// of the grid, no stop drawn).
 pub fn ensemble_frame(item: &ItemData, members: &[Vec<f64>]) -> Result<DataFrame, StageError> {
     let d = item.f64s(GRID, "distance_m")?;
-    let primary = item.f64s(PREDICTED, "speed_mps")?;
+    let primary = item.f64s(PREDICTED, "v_pass_mps")?;
     let n = d.len();
     let (mut member, mut dist, mut speed) = (Vec::new(), Vec::new(), Vec::new());
     for (k, v) in std::iter::once(&primary).chain(members).enumerate() {

@@ -7,9 +7,9 @@
 //!        `grid.lon` (deg, they seed the draws), `grid.grade` (rise/run),
 //!        and the judged profile: for `profile: pid` the grid's
 //!        `v_track_mps` (m/s) and `limit_type` (the PID is rerun without its
-//!        signal stops), otherwise `P.speed_mps` (m/s, per metre: the
-//!        driver stage's `predicted`) and `P.standing_s` (s, which must be
-//!        0: the draws place the stops; the driver stage's `stops: auto` is `model` then).
+//!        signal stops), otherwise `P.v_pass_mps` (m/s, per metre: the
+//!        driver stage's profile before it drew the driver's stops; the
+//!        draws place them, so `P` itself stays one drive with its own).
 //! Writes frame `soc_band`, one row per `band_m` of the route: `distance_m`
 //!        (m, the end of the stretch), `soc_p10, soc_p50, soc_p90` (0–1);
 //!        and on P's summary `wh_per_km_p10/p50/p90`, `soc_end_p10/p50/p90`
@@ -178,8 +178,7 @@ impl super::Stage for UncertaintyParams {
             r.push(ColumnSpec::f64(GRID, "v_track_mps", "m/s"));
             r.push(ColumnSpec::new(GRID, "limit_type", DType::I64, "1-3"));
         } else {
-            r.push(ColumnSpec::f64(&self.profile, "speed_mps", "m/s"));
-            r.push(ColumnSpec::f64(&self.profile, "standing_s", "s"));
+            r.push(ColumnSpec::f64(&self.profile, "v_pass_mps", "m/s"));
         }
         if self.ensemble {
             r.push(ColumnSpec::new(ENSEMBLE, "member", DType::I64, "-"));
@@ -357,14 +356,7 @@ pub fn run(p: &UncertaintyParams, ctx: &StageContext<'_>, item: &mut ItemData) -
         .map_err(|m| StageError::Invalid(format!("PID: {m}")))?;
         r.v_mps
     } else {
-        let standing = item.f64s(&p.profile, "standing_s")?;
-        if standing.iter().any(|&s| s > 0.0) {
-            return Err(StageError::Invalid(format!(
-                "profile `{}` already has stops drawn (standing_s > 0): the uncertainty stage draws them itself; give the driver stage `stops: model`",
-                p.profile
-            )));
-        }
-        item.f64s(&p.profile, "speed_mps")?
+        item.f64s(&p.profile, "v_pass_mps")?
     };
     if v.len() != d.len() {
         return Err(StageError::Invalid(format!(

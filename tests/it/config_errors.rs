@@ -65,15 +65,15 @@ fn shipped_pipelines_validate() {
     }
 }
 
-/// `stops: auto` draws the driver's stops, unless an uncertainty stage
-/// judges the driver's profile: it draws them itself, so the driver stage
-/// leaves them to the model.
+/// `stops: auto` draws the driver's stops, with an uncertainty stage too:
+/// `predicted` is one drive, with its stops, and the uncertainty stage draws
+/// its drives on the profile before them (`v_pass_mps`).
 #[test]
-fn stops_auto_leaves_the_stops_to_an_uncertainty_stage() {
+fn stops_auto_draws_the_stops_with_an_uncertainty_stage_too() {
     use bev_batch::stages::driver::StopsMode;
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines");
     let stops = |f: &str| load_pipeline(&dir.join(f)).unwrap().driver_stage().map(|(_, dp)| dp.stops);
-    assert_eq!(stops("urban_vs_hilly.yaml"), Some(StopsMode::Model), "its uncertainty stage judges `predicted`");
+    assert_eq!(stops("urban_vs_hilly.yaml"), Some(StopsMode::Auto), "its uncertainty stage judges `predicted`");
     assert_eq!(stops("drivers_helsinki.yaml"), Some(StopsMode::Auto));
     assert!(StopsMode::Auto.draws(true) && !StopsMode::Auto.draws(false));
     assert!(StopsMode::Drawn.draws(true) && !StopsMode::Model.draws(true));

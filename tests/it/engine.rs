@@ -314,9 +314,17 @@ fn the_demo_pipeline_runs_from_the_committed_cache_and_does_not_depend_on_jobs()
             }
         }
         // The PID profile does not depend on the driver; the predicted one does,
-        // and the aggressive persona spends more on the urban route than the calm one.
+        // and the aggressive persona is expected to spend more on the urban
+        // route than the calm one (over the uncertainty stage's drives: one
+        // drive each is a sample of which lights were red).
         assert_eq!(whkm("urban_helsinki", "calm", v, "pid"), whkm("urban_helsinki", "aggressive", v, "pid"));
-        assert!(whkm("urban_helsinki", "aggressive", v, "predicted") > whkm("urban_helsinki", "calm", v, "predicted"), "{v}");
+        let mean = |d: &str| {
+            let r = ra.rows.iter().find(|r| {
+                r.route_id == "urban_helsinki" && r.driver_id == d && r.vehicle_id == v && r.profile.as_deref() == Some("predicted")
+            });
+            r.unwrap().summary.as_ref().unwrap().insights[&bev_batch::frames::Insight::WhPerKmMean]
+        };
+        assert!(mean("aggressive") > mean("calm"), "{v}");
     }
     let s = &ra.rows.iter().find(|r| r.route_id == "hilly_synthetic").unwrap().summary.as_ref().unwrap();
     assert!(s.grade_wh.abs() < s.energy_wh && s.soc_end < s.soc_start);
@@ -331,10 +339,8 @@ fn the_demo_pipeline_runs_from_the_committed_cache_and_does_not_depend_on_jobs()
         if r.profile.as_deref() == Some("predicted") {
             let q = |k: Insight| s.insights[&k];
             assert!(q(Insight::WhPerKmP10) < q(Insight::WhPerKmP50) && q(Insight::WhPerKmP50) < q(Insight::WhPerKmP90), "{s:?}");
-            // The expected consumption, within the band; the profile itself
-            // passes every signal (the draws put the stops in), so it costs less.
+            // The expected consumption, within the band.
             assert!(q(Insight::WhPerKmP10) < q(Insight::WhPerKmMean) && q(Insight::WhPerKmMean) < q(Insight::WhPerKmP90), "{s:?}");
-            assert!(s.wh_per_km.unwrap() < q(Insight::WhPerKmMean), "{s:?}");
             assert!(q(Insight::SocEndP10) <= q(Insight::SocEndMean) && q(Insight::SocEndMean) <= q(Insight::SocEndP90), "{s:?}");
             assert!(q(Insight::SocEndP10) <= q(Insight::SocEndP90));
             // Spread over each driver's three models (the shipped one and two restarts), which differ.
@@ -342,6 +348,20 @@ fn the_demo_pipeline_runs_from_the_committed_cache_and_does_not_depend_on_jobs()
             assert!(q(Insight::WhPerKmModelSd) > 0.0, "{s:?}");
         }
     }
+    // `predicted` is one drive with the driver's stops drawn, under the
+    // uncertainty stage too: the learned drivers stand at some signals
+    // (an interval of the trajectory that lasts seconds at a crawl).
+    let mut waits = 0;
+    for route in ["urban_helsinki", "fastest_road"] {
+        for d in ["calm", "aggressive"] {
+            let t = read_parquet(&a.path().join(format!("trajectories/{route}+{d}+leaf.parquet"))).unwrap();
+            let col = |c: &str| t.column(c).unwrap().f64().unwrap().into_no_null_iter().collect::<Vec<_>>();
+            let prof: Vec<String> = t.column("profile").unwrap().str().unwrap().iter().map(|x| x.unwrap_or("").to_string()).collect();
+            let (time, vm) = (col("time_s"), col("speed_mean_mps"));
+            waits += (1..time.len()).filter(|&i| prof[i] == "predicted" && time[i] - time[i - 1] > 5.0 && vm[i] < 0.5).count();
+        }
+    }
+    assert!(waits > 0, "no learned driver stood at a signal in the demo");
     // The uncertainty draws use each driver's learned stop share (from its model).
     let share = |d: &str| {
         let r = ra.rows.iter().find(|r| r.driver_id == d && r.profile.as_deref() == Some("predicted")).unwrap();

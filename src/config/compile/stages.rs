@@ -94,38 +94,3 @@ pub(super) fn inherit_pid(cx: &mut Ctx<'_>, stages: &mut [(NodePath, StageSpec)]
         }
     }
 }
-
-/// The driver stage's `stops: auto` when an `uncertainty` stage judges one
-/// of its profiles (`predicted`, `reference_driver`): that stage draws the
-/// signals' stops itself, a hundred times, so the driver stage leaves them
-/// to the model (`model`) instead of drawing them once under the draws.
-/// With `stops: drawn` they would be drawn twice: an error at the
-/// uncertainty stage's `profile:`.
-pub(super) fn resolve_driver_stops(cx: &mut Ctx<'_>, stages: &mut [(NodePath, StageSpec)]) {
-    use crate::stages::driver::{StopsMode, PREDICTED, REFERENCE_DRIVER};
-    let judged: Vec<(NodePath, String)> = stages
-        .iter()
-        .filter_map(|(at, s)| match &s.config {
-            StageConfig::Uncertainty(u) if [PREDICTED, REFERENCE_DRIVER].contains(&u.profile.as_str()) => {
-                Some((at.key("profile"), u.profile.clone()))
-            }
-            _ => None,
-        })
-        .collect();
-    let Some((at_profile, profile)) = judged.into_iter().next() else { return };
-    for (at, s) in stages.iter_mut() {
-        let StageConfig::Driver(dp) = &mut s.config else { continue };
-        match dp.stops {
-            StopsMode::Auto => dp.stops = StopsMode::Model,
-            StopsMode::Drawn => cx.err(
-                &at_profile,
-                format!(
-                    "the uncertainty stage draws the stops on `{profile}` itself, but driver stage `{}` draws them already (`stops: drawn` at {}); give it `stops: model` or `auto`",
-                    s.id,
-                    at.key("stops")
-                ),
-            ),
-            StopsMode::Model => {}
-        }
-    }
-}

@@ -1,0 +1,16 @@
+# expect: 16:86: stages[6].draws: expected 2–100000 draws, found 1
+valhalla: {url: "http://127.0.0.1:9", dataset: x}
+sources:
+  - {id: r, type: geojson, path: ../../../data/routes/urban_helsinki.geojson}
+drivers:
+  - {id: calm, model: ../../../models/sumo_calm.onnx}
+vehicles:
+  - {id: leaf, preset: nissan_leaf_2016}
+stages:
+  - {id: features, type: features}
+  - {id: reference, type: reference, after: [features]}
+  - {id: pid, type: pid, after: [reference]}
+  - {id: driver, type: driver, after: [pid], stops: drawn}
+  - {id: kin, type: kinematics, after: [driver], profile: predicted}
+  - {id: energy, type: energy, after: [kin], profile: predicted}
+  - {id: uncertainty, type: uncertainty, after: [energy], profile: predicted, draws: 1}
