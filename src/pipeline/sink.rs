@@ -36,6 +36,14 @@ pub fn predictions_path(out_dir: &Path, route: &str, driver: &str) -> PathBuf {
 /// Hold `<out>/.lock` for the run: two runs writing one directory would
 /// interleave their journals and outputs. The OS releases it when the
 /// process ends, killed or not.
+///
+/// A lock just released can stay held for a moment: the lock belongs to
+/// the open file, and a child process that another thread of this process
+/// is starting (a Valhalla server) holds a copy of every open file from its
+/// fork until its exec closes them. A run that starts in that moment would
+/// be refused as if another run held the directory (seen once in the test
+/// suite, where runs and servers start in parallel), so a held lock is
+/// retried for [`LOCK_WAIT`] before the run is refused.
 pub fn lock(out_dir: &Path) -> Result<File, RunError> {
     let path = out_dir.join(".lock");
     let f = std::fs::OpenOptions::new()
@@ -44,12 +52,19 @@ pub fn lock(out_dir: &Path) -> Result<File, RunError> {
         .write(true)
         .open(&path)
         .map_err(|source| OutputError::Io { path: path.clone(), source })?;
-    match f.try_lock() {
-        Ok(()) => Ok(f),
-        Err(std::fs::TryLockError::WouldBlock) => Err(RunError::Locked(out_dir.to_path_buf())),
-        Err(std::fs::TryLockError::Error(source)) => Err(OutputError::Io { path, source }.into()),
+    let start = std::time::Instant::now();
+    loop {
+        match f.try_lock() {
+            Ok(()) => return Ok(f),
+            Err(std::fs::TryLockError::WouldBlock) if start.elapsed() < LOCK_WAIT => std::thread::sleep(LOCK_WAIT / 40),
+            Err(std::fs::TryLockError::WouldBlock) => return Err(RunError::Locked(out_dir.to_path_buf())),
+            Err(std::fs::TryLockError::Error(source)) => return Err(OutputError::Io { path, source }.into()),
+        }
     }
 }
+
+/// How long a held output lock is retried before the run is refused.
+pub const LOCK_WAIT: std::time::Duration = std::time::Duration::from_secs(2);
 
 impl<'p> RunSink<'p> {
     /// Create and lock the directory, and remove the temporary files of a
@@ -243,4 +258,29 @@ fn predictions_frame(item: &ItemData, route: &str, driver: &str) -> PolarsResult
             p.column("beyond_training")?.clone(),
         ],
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A lock released within [`LOCK_WAIT`] (a forked child's copy of the
+    /// file closing at its exec) is taken; one held beyond it is refused.
+    #[test]
+    fn a_lock_released_in_a_moment_is_taken_one_held_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let open = || std::fs::OpenOptions::new().create(true).truncate(false).write(true).open(dir.path().join(".lock")).unwrap();
+        let held = open();
+        held.try_lock().unwrap();
+        let released = std::thread::spawn(move || {
+            std::thread::sleep(std::time::Duration::from_millis(200));
+            drop(held);
+        });
+        let f = lock(dir.path()).expect("taken once released");
+        released.join().unwrap();
+        drop(f);
+        let held = open();
+        held.try_lock().unwrap();
+        assert!(matches!(lock(dir.path()), Err(RunError::Locked(_))));
+    }
 }
