@@ -262,11 +262,12 @@ pub fn apply(v: &mut [f64], signals: &[usize], b: &StopBehaviour, seed: u64) -> 
     (standing, stopped)
 }
 
-/// A seed for one route and driver: from the driver id and the route's
-/// grid (its length and first point), so it does not depend on plan order.
-pub fn seed(driver: &str, n: usize, first: (f64, f64)) -> u64 {
+/// A seed from a tag (the driver stage's `"signals"`, the uncertainty
+/// stage's `"uncertainty"`) and a route's grid (its length and first point),
+/// so it does not depend on plan order or the driver.
+pub fn seed(tag: &str, n: usize, first: (f64, f64)) -> u64 {
     use sha2::Digest;
-    let h = sha2::Sha256::digest(format!("{driver}|{n}|{:.7}|{:.7}", first.0, first.1).as_bytes());
+    let h = sha2::Sha256::digest(format!("{tag}|{n}|{:.7}|{:.7}", first.0, first.1).as_bytes());
     u64::from_le_bytes(h[..8].try_into().unwrap_or([0; 8]))
 }
 

@@ -599,7 +599,8 @@ fn panels(item: &ItemData) -> Result<Vec<Panel>, String> {
         let g: Vec<f64> = col(GRID, "grade")?.iter().map(|x| x * 100.0).collect();
         grade.series.push(Series { label: "grade".into(), color: RGBColor(120, 85, 40), pts: reduce(&d, &g) });
     }
-    // The driver stage's model ensemble: the lowest and highest member speed per metre.
+    // The driver stage's model ensemble: the lowest and highest member speed
+    // per metre, before any stop is drawn (the uncertainty stage's drives).
     if item.frames.contains_key(crate::frames::ENSEMBLE) {
         let (m, v) = (item.i64s(crate::frames::ENSEMBLE, "member").map_err(|e| e.to_string())?, col(crate::frames::ENSEMBLE, "speed_mps")?);
         let d = km(col(crate::frames::ENSEMBLE, "distance_m")?);
@@ -612,8 +613,8 @@ fn panels(item: &ItemData) -> Result<Vec<Panel>, String> {
                 hi[i % n] = hi[i % n].max(x * 3.6);
             }
             let color = RGBColor(250, 190, 130);
-            speed.series.push(Series { label: format!("ensemble max ({members} models)"), color, pts: reduce(&d[..n], &hi) });
-            speed.series.push(Series { label: format!("ensemble min ({members} models)"), color, pts: reduce(&d[..n], &lo) });
+            speed.series.push(Series { label: format!("ensemble max ({members} models, no stops)"), color, pts: reduce(&d[..n], &hi) });
+            speed.series.push(Series { label: format!("ensemble min ({members} models, no stops)"), color, pts: reduce(&d[..n], &lo) });
         }
     }
     let profiles: Vec<&String> = item.summaries.keys().collect();

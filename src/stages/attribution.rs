@@ -72,6 +72,10 @@ use crate::vehicle::Vehicle;
 
 /// Below this interval mean speed a car is standing, m/s.
 pub const STANDING_MPS: f64 = 0.5;
+/// A profile on the grid covers a metre at no less than this (the driver
+/// stage's default `v_floor_mps`): what [`retimed`] takes as the time of
+/// covering it, the rest of an interval being standing, m/s.
+const GRID_FLOOR_MPS: f64 = 0.1;
 /// How far before and after a cause's metre its slowdown is looked for, m.
 pub const DIP_REACH_M: f64 = 250.0;
 /// A speed rise smaller than this inside a slowdown (the model's ripple)
@@ -192,10 +196,11 @@ pub fn retimed(t: &Trace, v: Vec<f64>) -> Trace {
         let dt_new = match &t.grid_m {
             Some(_) if v[i - 1] == t.speed_mps[i - 1] && v[i] == t.speed_mps[i] => dt,
             Some(g) => {
+                // Covering the metre takes Δs / v̄ at the floor the driver
+                // stage's time base has; the rest of the interval stood.
                 let ds = g[i] - g[i - 1];
-                let standing = if vm > 1e-9 { (dt - ds / vm).max(0.0) } else { dt };
-                let moving = if vm_new > 1e-9 { ds / vm_new } else { dt - standing };
-                moving + if v[i - 1].min(v[i]) < STANDING_MPS { standing } else { 0.0 }
+                let standing = (dt - ds / vm.max(GRID_FLOOR_MPS)).max(0.0);
+                ds / vm_new.max(GRID_FLOOR_MPS) + if v[i - 1].min(v[i]) < STANDING_MPS { standing } else { 0.0 }
             }
             None if vm_new > 1e-9 && vm * dt > 1e-9 => vm * dt / vm_new,
             None => dt,
@@ -599,7 +604,8 @@ mod tests {
         let (parts, total) = run_on(400, Some(judged.clone()));
         let sum: f64 = parts.iter().filter(|p| p.0.column().starts_with("cause_")).map(|p| p.1).sum();
         assert!((sum - total).abs() < 1e-9, "{sum} vs {total}");
-        // The energy stage's: kinematics on the grid, then VT-CPEM.
+        // The distance is the grid's (the demo test checks the parts against
+        // the energy stage's energy itself).
         let stage =
             simulate_on_grid(&veh, &EnergyParams::default(), &judged.time_s, &judged.speed_mps, &grade, judged.grid_m.as_deref(), None)
                 .unwrap()
@@ -611,6 +617,14 @@ mod tests {
         assert!(aux > waits && aux < 1.1 * waits, "aux while standing {aux} Wh, the waits' {waits} Wh");
         // The stops themselves (braking, pulling away) are the signals'.
         assert!(part(&parts, Insight::CauseStopSignalWh) > 0.0, "{parts:?}");
+        // Retimed on the grid: capping above every speed changes nothing,
+        // the waits included; filling the slowdowns at the signals takes
+        // the waits out of the time base with the braking.
+        let c = capped(&judged, &vec![100.0; n]);
+        assert_eq!(c.time_s, judged.time_s);
+        let f = fill_dips(&judged, &signals);
+        let lost = judged.time_s[n - 1] - f.time_s[n - 1];
+        assert!(lost > 20.0 * signals.len() as f64 && lost < 40.0 * signals.len() as f64, "{lost} s");
         // Without the grid the waits are a crawl, not standing.
         let (parts, _) = run_on(400, Some(Trace { grid_m: None, ..judged }));
         assert!(part(&parts, Insight::CauseAuxStandingWh) < 0.5 * waits, "{parts:?}");

@@ -320,10 +320,19 @@ fn road_class_ranks(classes: &[String]) -> Result<Vec<f64>, StageError> {
 /// The `predicted` frame of one route and driver. With `stops: drawn`, the
 /// driver's stops are drawn at the route's signals first (seeded by the
 /// route, [`signal_draws`]), and the standing time goes into `time_s`.
-pub fn apply(p: &DriverParams, item: &mut ItemData, mut pred: Prediction, model: &DriverModel) -> Result<(), StageError> {
+/// `v_pass`: the model's profile with a pass at every signal where it
+/// differs from `pred` (a model reading `signal_stop` whose input the draws
+/// set); `None`, `pred`'s before the stops are drawn.
+pub fn apply(
+    p: &DriverParams,
+    item: &mut ItemData,
+    mut pred: Prediction,
+    model: &DriverModel,
+    v_pass: Option<Vec<f64>>,
+) -> Result<(), StageError> {
     let d = item.f64s(GRID, "distance_m")?;
     let grade = item.f64s(GRID, "grade")?;
-    let v_pass = pred.v_pred_mps.clone();
+    let v_pass = v_pass.unwrap_or_else(|| pred.v_pred_mps.clone());
     let standing = standing(p, item, &mut pred.v_pred_mps, model)?;
     let (a, t) = time_with_standing(&d, &pred.v_pred_mps, &standing, p.v_floor_mps);
     let n = d.len();
@@ -368,9 +377,8 @@ fn standing(p: &DriverParams, item: &ItemData, v: &mut [f64], model: &DriverMode
 /// the draws [`draw_stops`] makes, so the model predicts the stop or pass
 /// that the profile then has — when the stage draws stops; with `stops:
 /// model` (or no learned share) 0, a pass at every signal (the input is
-/// 0 or 1 in training; an uncertainty stage draws its drives on
-/// `v_pass_mps`, which for such a model with drawn stops is its prediction
-/// for those stops: give it `stops: model` for a pass at every signal).
+/// 0 or 1 in training; `v_pass_mps`, what an uncertainty stage draws its
+/// drives on, is then a second prediction with 0, [`run_batched`]).
 pub fn signal_stop(p: &DriverParams, model: &DriverModel, item: &ItemData) -> Result<Option<Vec<f64>>, StageError> {
     use crate::driver::stops;
     if !model.contract.road_features.iter().any(|f| f == "signal_stop") {
@@ -439,7 +447,7 @@ pub fn run_batched_ensemble(
     for (k, m) in members.iter().enumerate() {
         // Before any stop is drawn, as member 0 (`v_pass_mps`): the
         // uncertainty stage draws its drives on each member.
-        let (preds, s) = predict(p, m, routes);
+        let (preds, s) = predict(&DriverParams { stops: StopsMode::Model, ..p.clone() }, m, routes);
         stats.add(&s);
         let speeds = preds.into_iter().map(|pred| pred.map(|x| x.v_pred_mps));
         profiles.push(speeds.map(|v| v.map_err(|e: String| format!("ensemble member {} ({}): {e}", k + 1, m.path.display()))).collect());
@@ -495,14 +503,27 @@ pub fn ensemble_frame(item: &ItemData, members: &[Vec<f64>]) -> Result<DataFrame
 /// Run one driver's model on a set of routes' route-stage data: returns, per
 /// route, that data with the `predicted` frame added (or the route's error).
 pub fn run_batched(p: &DriverParams, model: &DriverModel, routes: &[&ItemData]) -> (Vec<Result<ItemData, String>>, BatchStats) {
-    let (preds, stats) = predict(p, model, routes);
+    let (preds, mut stats) = predict(p, model, routes);
+    // A model reading `signal_stop` predicts for the drawn stops: its pass
+    // profile (`v_pass_mps`, what an uncertainty stage draws its drives on)
+    // is a second prediction with a pass at every signal.
+    let reads_stops = model.contract.road_features.iter().any(|f| f == "signal_stop");
+    let mut passes: Vec<Option<Result<Prediction, String>>> = if reads_stops && p.stops.draws(model.contract.stops.is_some()) {
+        let (pass, s) = predict(&DriverParams { stops: StopsMode::Model, ..p.clone() }, model, routes);
+        stats.add(&s);
+        pass.into_iter().map(Some).collect()
+    } else {
+        routes.iter().map(|_| None).collect()
+    };
     let out = routes
         .iter()
         .zip(preds)
-        .map(|(r, pred)| {
+        .zip(passes.iter_mut())
+        .map(|((r, pred), pass)| {
             let pred = pred?;
+            let v_pass = pass.take().transpose()?.map(|x| x.v_pred_mps);
             let mut item = (*r).clone();
-            apply(p, &mut item, pred, model).map_err(|e| e.to_string())?;
+            apply(p, &mut item, pred, model, v_pass).map_err(|e| e.to_string())?;
             Ok(item)
         })
         .collect();

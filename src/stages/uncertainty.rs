@@ -234,16 +234,25 @@ pub struct Drive {
 /// Draw `k` of the stage's draws seeded by `seed`: the drive (the signals
 /// stopped at with `stops`' share, braking and pulling away, each stop
 /// standing a uniform 0–2× its dwell) and the vehicle it is driven with
-/// (the auxiliary load and payload drawn). `evaluate` scores the same
-/// drives, with `aux_sd_w` and `payload_max_kg` at 0.
-pub fn drive(p: &UncertaintyParams, stops: &StopBehaviour, veh: &Vehicle, b: &Base<'_>, seed: u64, k: usize) -> (Drive, Vehicle) {
+/// (the auxiliary load and payload drawn); the time base from Δs / v̄
+/// floored at `v_floor_mps` (the driver stage's). `evaluate` scores the
+/// same drives, with `aux_sd_w` and `payload_max_kg` at 0.
+pub fn drive(
+    p: &UncertaintyParams,
+    stops: &StopBehaviour,
+    veh: &Vehicle,
+    b: &Base<'_>,
+    seed: u64,
+    k: usize,
+    v_floor_mps: f64,
+) -> (Drive, Vehicle) {
     // Independent streams per draw: the signals' draws, then 4 more.
     let s = seed ^ (k as u64).wrapping_mul(0xA24B_AED4_963E_E407);
     let u = |j: u64| draw(s, 1_000_000 + j);
     let this = StopBehaviour { signals: b.signals.len(), dwell_s: stops.dwell_s * 2.0 * u(0), ..stops.clone() };
     let mut v = b.v_mps[k % b.v_mps.len()].clone();
     let (standing, _) = apply(&mut v, b.signals, &this, s);
-    let (_, time_s) = time_with_standing(b.distance_m, &v, &standing, V_FLOOR_MPS);
+    let (_, time_s) = time_with_standing(b.distance_m, &v, &standing, v_floor_mps);
     let mut car = veh.clone();
     car.aux_power_w = (car.aux_power_w + p.aux_sd_w * normal(u(1), u(2))).max(0.0);
     car.mass_kg += p.payload_max_kg * u(3);
@@ -281,7 +290,7 @@ pub fn draws(
     let bands = (len / p.band_m).ceil().max(1.0) as usize;
     let mut out = Vec::with_capacity(p.draws);
     for k in 0..p.draws {
-        let (drive, car) = drive(p, stops, veh, b, seed, k);
+        let (drive, car) = drive(p, stops, veh, b, seed, k, V_FLOOR_MPS);
         let (_, trace, summary) = on_grid(&car, &drive, b, &energy)?;
         // SOC at the end of each band, by the grid's distance (per-metre rows).
         let soc_at: Vec<f64> = (1..=bands)
@@ -522,7 +531,7 @@ mod tests {
         let (lo, hi) = w.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &x| (a.min(x), b.max(x)));
         assert!(hi - lo > 0.05 * mean, "{lo} {hi}");
         // `drive` is the draws' drive: its Wh/km is the draw's.
-        let (k3, _) = drive(&p, &b, &leaf(), &base, 11, 3);
+        let (k3, _) = drive(&p, &b, &leaf(), &base, 11, 3, V_FLOOR_MPS);
         let e3 = on_grid(&leaf(), &k3, &base, &soc).unwrap().2;
         assert!((e3.wh_per_km.unwrap() - w[3]).abs() < 1e-9, "{e3:?} vs {}", w[3]);
     }

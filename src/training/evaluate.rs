@@ -331,13 +331,9 @@ pub fn evaluate(
         let own_ar = run(Seams::First, Rollout::Autoregressive);
         let own_xf = run(Seams::Crossfade, Rollout::Pid);
         let own_ov = run(Seams::Overlap, Rollout::Pid);
-        // The pipeline's own settings: with `stops: auto` or `drawn` the stage
-        // draws the stops (and a model reading `signal_stop` gets the same
-        // draws as its input); for a model without its own behaviour they
-        // are drawn below, with the one learned from the data.
         // The pipeline's settings with the model's own signals (a pass at each
-        // signal, as the uncertainty stage reads it): the drives below draw
-        // the stops on it.
+        // signal, the driver stage's `v_pass_mps` that the uncertainty stage
+        // reads): the drives below draw the stops on it.
         let own = run_batched(&own_signals, model, &items).0;
         let (gen, _) = run_batched(&own_signals, generic, &items);
         let from = model.contract.past_m;
@@ -378,7 +374,7 @@ pub fn evaluate(
                 let seed = route_seed(up.seed, d.len(), first);
                 let mut all = Vec::with_capacity(draws);
                 for k in 0..draws {
-                    let (drive, _) = uncertainty::drive(&up, b, vehicle, &base, seed, k);
+                    let (drive, _) = uncertainty::drive(&up, b, vehicle, &base, seed, k, params.v_floor_mps);
                     let mut m = metrics(&drive.v_mps, &drive.time_s, &t.v_true_mps, from, &sig, period_s);
                     m.wh_per_km = energy_of(p, &t.item, &drive.v_mps, drive.time_s, &ctx).map_err(trip_err)?;
                     all.push(m);
@@ -432,20 +428,22 @@ pub fn evaluate(
 }
 
 /// One profile's metrics over several drives of a trip (its drawn stops):
-/// MAE, RMSE and Wh/km their means (an expectation, not one drive), |a|,
-/// |jerk| and the speeds near signals pooled.
+/// MAE and Wh/km their means (an expectation, not one drive), RMSE the root
+/// of their mean square error (over every drive's metres), |a|, |jerk| and
+/// the speeds near signals pooled.
 fn mean_of(drives: Vec<ProfileMetrics>) -> ProfileMetrics {
     let n = drives.len().max(1) as f64;
     let mut m = ProfileMetrics { wh_per_km: 0.0, ..ProfileMetrics::default() };
     for x in drives {
         m.mae_kph += x.mae_kph / n;
-        m.rmse_kph += x.rmse_kph / n;
+        m.rmse_kph += x.rmse_kph.powi(2) / n;
         m.wh_per_km += x.wh_per_km / n;
         m.metres = x.metres;
         m.signal_min_kph.extend(x.signal_min_kph);
         m.abs_a.extend(x.abs_a);
         m.abs_jerk.extend(x.abs_jerk);
     }
+    m.rmse_kph = m.rmse_kph.sqrt();
     m
 }
 
@@ -831,7 +829,9 @@ mod tests {
             recorded_base: false,
         };
         let m = mean_of(vec![drive(1.0, 150.0, 0.0), drive(3.0, 170.0, 30.0)]);
-        assert_eq!((m.mae_kph, m.rmse_kph, m.wh_per_km, m.metres), (2.0, 4.0, 160.0, 100));
+        // RMSE over both drives' metres: √((2² + 6²)/2), not the mean of 2 and 6.
+        assert_eq!((m.mae_kph, m.wh_per_km, m.metres), (2.0, 160.0, 100));
+        assert!((m.rmse_kph - 20f64.sqrt()).abs() < 1e-12, "{}", m.rmse_kph);
         assert_eq!((m.signal_min_kph, m.abs_a, m.abs_jerk), (vec![0.0, 30.0], vec![1.0, 3.0], vec![150.0, 170.0]));
         let one = mean_of(vec![drive(1.0, 150.0, 0.0)]);
         assert_eq!((one.mae_kph, one.wh_per_km), (1.0, 150.0));

@@ -351,19 +351,23 @@ fn the_demo_pipeline_runs_from_the_committed_cache_and_does_not_depend_on_jobs()
         }
     }
     // `predicted` is one drive with the driver's stops drawn, under the
-    // uncertainty stage too: the learned drivers stand at some signals
-    // (an interval of the trajectory that lasts seconds at a crawl).
-    let mut waits = 0;
+    // uncertainty stage too: the learned drivers stand at some signals, at
+    // the same ones (the draws are the route's), and their profile before
+    // the stops (what the uncertainty stage draws on) stands nowhere.
     for route in ["urban_helsinki", "fastest_road"] {
+        let mut stood = Vec::new();
         for d in ["calm", "aggressive"] {
-            let t = read_parquet(&a.path().join(format!("trajectories/{route}+{d}+leaf.parquet"))).unwrap();
+            let t = read_parquet(&a.path().join(format!("predictions/{route}+{d}.parquet"))).unwrap();
             let col = |c: &str| t.column(c).unwrap().f64().unwrap().into_no_null_iter().collect::<Vec<_>>();
-            let prof: Vec<String> = t.column("profile").unwrap().str().unwrap().iter().map(|x| x.unwrap_or("").to_string()).collect();
-            let (time, vm) = (col("time_s"), col("speed_mean_mps"));
-            waits += (1..time.len()).filter(|&i| prof[i] == "predicted" && time[i] - time[i - 1] > 5.0 && vm[i] < 0.5).count();
+            let (standing, v, v_pass) = (col("standing_s"), col("v_pred_mps"), col("v_pass_mps"));
+            let at: Vec<usize> = (0..standing.len()).filter(|&i| standing[i] > 0.0).collect();
+            assert!(!at.is_empty() && at.iter().all(|&i| v[i] == 0.0), "{route} {d}: stands at {at:?}");
+            assert!(at.iter().any(|&i| v_pass[i] > 0.0), "{route} {d}: the profile before the stops stands there too");
+            stood.push(at);
         }
+        // Aggressive stops at fewer signals (30 % against 36 %), at some of calm's.
+        assert!(stood[1].iter().all(|i| stood[0].contains(i)), "{route}: calm {:?}, aggressive {:?}", stood[0], stood[1]);
     }
-    assert!(waits > 0, "no learned driver stood at a signal in the demo");
     // The uncertainty draws use each driver's learned stop share (from its model).
     let share = |d: &str| {
         let r = ra.rows.iter().find(|r| r.driver_id == d && r.profile.as_deref() == Some("predicted")).unwrap();

@@ -535,7 +535,8 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
         }
     }
     assert!(text.contains("Drivers by true Wh/km") && text.contains("p95 \\|jerk\\| m/s³"), "{text}");
-    // The stop-input model as calm's: the driver stage draws its input.
+    // The stop-input model as calm's: scored on its pass profile (a
+    // `signal_stop` of 0) with the drives' stops drawn on it.
     let calm_stops = format!("calm={}", stopsm.display());
     let (ok, so, se, md_stops, _) = evaluate("eval_stops", &["--model", &calm_stops]);
     assert!(ok, "evaluate with the stop-input model failed:\n{so}\n{se}");

@@ -34,7 +34,7 @@ fn figures_are_real_images_with_content() {
         let svg = std::fs::read_to_string(figs.join(format!("{name}.svg"))).unwrap();
         assert!(svg.starts_with("<svg") && svg.contains("Speed") && svg.contains("State of charge") && svg.contains("predicted"));
         assert!(svg.contains("SOC P10 (uncertainty draws)"), "{name}: the SOC band is drawn");
-        assert!(svg.contains("ensemble max (3 models)"), "{name}: the model ensemble's range is drawn");
+        assert!(svg.contains("ensemble max (3 models, no stops)"), "{name}: the model ensemble's range is drawn");
     }
     // The drivers compared per route and vehicle, linked from the report.
     for v in ["leaf", "model3"] {
