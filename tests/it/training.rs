@@ -509,6 +509,22 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
         assert!(signal_stop(&model_p, &sm, &t.item).unwrap().unwrap().iter().all(|&y| y == 0.0));
     }
     assert!(stopped_somewhere && passed_somewhere, "the calm driver stops at some signals and passes others");
+    // Its `v_pass_mps` (what an uncertainty stage draws its drives on) is
+    // its prediction with a pass at every signal, not the one for the drawn
+    // stops: the same as with `stops: model`.
+    {
+        use bev_batch::stages::driver::{run_batched, PREDICTED};
+        let items: Vec<&bev_batch::frames::ItemData> = trips.iter().map(|t| &t.item).collect();
+        let drawn = run_batched(&DriverParams::default(), &sm, &items).0;
+        let passed = run_batched(&DriverParams { stops: StopsMode::Model, ..DriverParams::default() }, &sm, &items).0;
+        let mut differs = false;
+        for (a, b) in drawn.iter().zip(&passed) {
+            let (a, b) = (a.as_ref().unwrap(), b.as_ref().unwrap());
+            assert_eq!(a.f64s(PREDICTED, "v_pass_mps").unwrap(), b.f64s(PREDICTED, "v_pred_mps").unwrap());
+            differs |= a.f64s(PREDICTED, "v_pred_mps").unwrap() != b.f64s(PREDICTED, "v_pred_mps").unwrap();
+        }
+        assert!(differs, "the drawn stops changed no profile");
+    }
 
     // Evaluation on the test split: every driver × profile in the report
     // (the aggressive driver on the paper's model: its features and c^D
