@@ -7,6 +7,11 @@
 //! `vehicle` (VT-CPEM parameters), `report` (terminal tables), `driver`
 //! (ONNX driver models: contract, sessions, windows, filtering).
 
+/// This build: the crate version and a digest of the sources it was built
+/// from (`build.rs`). The run journal keys items by it, so a rerun after
+/// the engine changed computes them again; `manifest.json` records it.
+pub const BUILD: &str = concat!(env!("CARGO_PKG_VERSION"), "+", env!("BEV_BATCH_SOURCE_DIGEST"));
+
 pub mod calibrate;
 pub mod config;
 pub mod digest;

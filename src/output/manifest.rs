@@ -18,6 +18,9 @@ use super::{write_atomic, OutputError};
 pub struct Manifest<I> {
     pub tool: &'static str,
     pub version: &'static str,
+    /// The build (version + source digest, [`crate::BUILD`]): which sources
+    /// computed these outputs; the journal's items are keyed by it.
+    pub build: &'static str,
     pub pipeline: String,
     pub pipeline_file: String,
     pub started_unix_s: u64,

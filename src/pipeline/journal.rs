@@ -30,7 +30,8 @@ use crate::output::{self, OutputError};
 
 pub const DIR: &str = "journal";
 
-/// The key of every item of a pipeline: SHA-256 over the tool version, the
+/// The key of every item of a pipeline: SHA-256 over the build
+/// ([`crate::BUILD`]: the tool version and a digest of its sources), the
 /// stages' resolved configuration, the map dataset, the output switches,
 /// and the item's route (spec and source file bytes), driver (spec and model
 /// bytes) and vehicle (resolved parameters). Change any of them and the
@@ -55,10 +56,15 @@ fn file_digest(path: &Path) -> Result<[u8; 32], OutputError> {
 
 impl<'p> ItemKeys<'p> {
     pub fn new(p: &'p Pipeline) -> Result<ItemKeys<'p>, OutputError> {
+        Self::with_build(p, crate::BUILD)
+    }
+
+    /// The keys as the build `build` makes them ([`new`](Self::new): this one).
+    fn with_build(p: &'p Pipeline, build: &str) -> Result<ItemKeys<'p>, OutputError> {
         let common = sha256_hex(
             format!(
                 "{}|{:?}|{:?}|{}{}",
-                env!("CARGO_PKG_VERSION"),
+                build,
                 p.stages,
                 p.valhalla.as_ref().map(|v| &v.dataset),
                 p.output.trajectories as u8,
@@ -432,4 +438,24 @@ pub fn write_batches(
         w.finish().map(|_| ()).map_err(polars)?;
         std::io::Write::flush(&mut buf).map_err(|source| OutputError::Io { path: path.to_path_buf(), source })
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Another build (the same version, other sources: a `git pull`, an
+    /// edit) keys every item anew, so a rerun computes it again; the same
+    /// build keys it the same, so a rerun reuses it.
+    #[test]
+    fn another_build_keys_every_item_anew() {
+        let p = crate::config::load_pipeline(&Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/epa_cycles.yaml")).unwrap();
+        let it = WorkItem { route: 0, driver: 0, vehicle: 0 };
+        let this = ItemKeys::new(&p).unwrap().key(&it);
+        assert_eq!(this, ItemKeys::new(&p).unwrap().key(&it));
+        assert_eq!(this, ItemKeys::with_build(&p, crate::BUILD).unwrap().key(&it));
+        let other = concat!(env!("CARGO_PKG_VERSION"), "+0000000000000000");
+        assert_ne!(this, ItemKeys::with_build(&p, other).unwrap().key(&it));
+        assert!(crate::BUILD.len() == env!("CARGO_PKG_VERSION").len() + 17, "{}", crate::BUILD);
+    }
 }

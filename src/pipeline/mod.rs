@@ -337,6 +337,7 @@ impl<'p> Run<'p> {
         let m = manifest::Manifest {
             tool: "bev-batch",
             version: env!("CARGO_PKG_VERSION"),
+            build: crate::BUILD,
             pipeline: p.name.clone(),
             pipeline_file: p.file.display().to_string(),
             started_unix_s: started_unix,
