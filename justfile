@@ -98,16 +98,23 @@ train RESUME="": drivers
     for d in calm aggressive; do for r in 1 2; do {{bin}} train --data data/drivers/dataset --drivers $d --init models/generic.onnx --out models/sumo_$d.r$r.onnx --driver-id $d --seed $((7 + r)) {{tune_budget}} {{RESUME}}; done; done
     scripts/eval_report.sh {{bin}} reports/driver_eval.md
     RESUME="{{RESUME}}" scripts/ablation.sh {{bin}} reports/driver_eval.md {{ablation_budget}}
-    RESUME="{{RESUME}}" scripts/loo.sh {{bin}} reports/driver_eval.md "{{ loo_held_out }}" "{{ablation_budget}}" "{{tune_budget}}" data/drivers/dataset
+    just --no-deps bin={{bin}} heldout
+    RESUME="{{RESUME}}" HELDOUT=data/drivers/dataset_heldout scripts/loo.sh {{bin}} reports/driver_eval.md "{{ loo_held_out }}" "{{ablation_budget}}" "{{tune_budget}}" data/drivers/dataset
     just --no-deps bin={{bin}} second-region
 
 # The paper's full model ablated (feature set × c^D × rollout) into reports/driver_eval.md.
 ablation: drivers
     scripts/ablation.sh {{bin}} reports/driver_eval.md {{ablation_budget}}
 
-# Leave one persona out (HELD: the personas held out in turn) into reports/driver_eval.md.
-loo HELD=loo_held_out: drivers
-    scripts/loo.sh {{bin}} reports/driver_eval.md "{{HELD}}" "{{ablation_budget}}" "{{tune_budget}}" data/drivers/dataset
+# Leave one persona out (HELD: the personas held out in turn) into reports/driver_eval.md, on the test split and on new routes.
+loo HELD=loo_held_out: drivers heldout
+    HELDOUT=data/drivers/dataset_heldout scripts/loo.sh {{bin}} reports/driver_eval.md "{{HELD}}" "{{ablation_budget}}" "{{tune_budget}}" data/drivers/dataset
+
+# The personas on 240 random routes drawn with another seed (no model trains on them): the leave-one-out test's new routes.
+heldout: setup build tiles
+    scripts/setup.sh sumo
+    "$BEV_BATCH_HOME/sumo-venv/bin/python" scripts/make_drivers.py --out data/drivers/sumo_heldout --trips 240 --seed 11
+    {{bin}} ingest pipelines/driver_data.yaml --out data/drivers/dataset_heldout --trips {{ replace(personas_trips, "sumo/", "sumo_heldout/") }}
 
 # The Helsinki-trained models on the second region (SUMO traces on the Kotka map) into reports/driver_eval.md.
 second-region: setup build tiles

@@ -11,6 +11,9 @@
 # persona with the issue's bar beside it. Models and logs go to out/loo/.
 # With RESUME=--resume, a training with a checkpoint continues from it (one
 # that finished is not run again); one without starts afresh. With
+# HELDOUT=DIR (a dataset `ingest` made of trips on routes no model saw, `just
+# heldout`) adds the same scoring on all of its whole trips, ~170 per persona
+# against the test split's 27-28: the fair test's means to about ±1.5 %.
 # SCORE_ONLY=1 the models already in out/loo/ are scored with their weights
 # as they are, their stop behaviour learned again from the data (`bev-batch
 # stops`, the fine-tuned one with its generic model as the prior: what
@@ -26,7 +29,7 @@ out=out/loo
 mkdir -p "$out"
 # Every persona in the data: its per-driver Parquet files.
 all=$(for d in "${data[@]}"; do ls "$d"/*.parquet; done | xargs -n1 basename | sed 's/\.parquet$//' | sort -u | tr '\n' ' ')
-rows=""
+rows="" new_rows=""
 for p in $held; do
   others=$(echo $all | tr ' ' '\n' | grep -vx "$p" | tr '\n' ' ')
   gen="$out/generic_without_$p.onnx"
@@ -66,6 +69,11 @@ def half(prof):
 print(f"{half('personalized')} / {half('generic')}")
 PY
 )
+  if [ -n "${HELDOUT:-}" ]; then
+    "$bin" evaluate pipelines/drivers_helsinki.yaml --model "$p=$own" --data "$HELDOUT" --generic "$gen" \
+      --all-trips --whole-trips --out "$out/eval_${p}_new.md" --table "$out/eval_${p}_new.parquet" >"$out/eval_${p}_new.log" 2>&1
+    new_rows+="$("$BEV_BATCH_HOME/venv/bin/python" scripts/loo_spread.py "$out/eval_${p}_new.parquet" "$p")"$'\n'
+  fi
   # Columns of evaluate's table: 5 MAE, 8 Wh/km vs true, 10 signals passed below 5 km/h, 13 pooled Wh/km vs true.
   col() { grep "^| $p | $1 |" "$out/eval_$p${3:-}.md" | awk -F'|' -v c="$2" '{gsub(/^ +| +$/, "", $c); print $c}'; }
   rows+="| $p | $(col true 10) | $(col personalized 5) / $(col personalized 8) / $(col personalized 10) | $(col personalized 8 _whole) / $(col generic 8 _whole) / $(col pid 8 _whole) | $(col personalized 13 _whole) / $(col generic 13 _whole) / $(col pid 13 _whole) | $spread | $(col paper 5) / $(col paper 8) | $(col crossfade 5) / $(col crossfade 8) | $(col overlap 5) / $(col overlap 8) | $(col generic 5) / $(col generic 8) | $(col pid 8) |"$'\n'
@@ -103,6 +111,25 @@ for i, l in enumerate(lines):
 print("\n".join(out))
 PY
 )
+new_section=""
+if [ -n "${HELDOUT:-}" ]; then
+  "$bin" evaluate pipelines/drivers_helsinki.yaml --model "${models[@]}" --data "$HELDOUT" --generic models/generic.onnx \
+    --all-trips --whole-trips --out "$out/eval_ranking_new.md" >"$out/eval_ranking_new.log" 2>&1
+  new_ranking=$(grep -E "^- (personalized|pid): ranks|^- (personalized|pid): .*order" "$out/eval_ranking_new.md")
+  new_section="
+**On new routes** (\`$HELDOUT\`: the same SUMO personas on random routes drawn with another seed,
+\`just heldout\`; every whole trip, none in any model's training): the same
+leave-one-out models, their mean whole-trip Wh/km error with its 95 % interval (Student's t over the trips;
+personalized and generic against the trace in its recorded time, the PID against the floored one) and MAE.
+Six times the trips of the test split: the means are known to about ±1.5 % instead of ±4–5 %.
+
+| held out | whole trips | personalized | generic | PID | MAE km/h: personalized / generic |
+|---|---|---|---|---|---|
+$new_rows
+Ranked against each other on these routes (as above):
+$new_ranking
+"
+fi
 section="## Leave one persona out
 
 Made by \`scripts/loo.sh\` (\`just loo\`, run by \`just train\`). Per held-out persona: a generic model trained on
@@ -132,6 +159,6 @@ counts when its 95 % interval excludes 0 and it is at least 1 % of the pair's Wh
 true difference does).
 
 $ranking
-"
+$new_section"
 printf '%s' "$section" | python3 scripts/report_section.py "$report"
 printf '%s' "$section"
