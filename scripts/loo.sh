@@ -72,10 +72,12 @@ PY
   if [ -n "${HELDOUT:-}" ]; then
     "$bin" evaluate pipelines/drivers_helsinki.yaml --model "$p=$own" --data "$HELDOUT" --generic "$gen" \
       --all-trips --whole-trips --out "$out/eval_${p}_new.md" --table "$out/eval_${p}_new.parquet" >"$out/eval_${p}_new.log" 2>&1
-    new_rows+="$("$BEV_BATCH_HOME/venv/bin/python" scripts/loo_spread.py "$out/eval_${p}_new.parquet" "$p")"$'\n'
   fi
   # Columns of evaluate's table: 5 MAE, 8 Wh/km vs true, 10 signals passed below 5 km/h, 13 pooled Wh/km vs true.
   col() { grep "^| $p | $1 |" "$out/eval_$p${3:-}.md" | awk -F'|' -v c="$2" '{gsub(/^ +| +$/, "", $c); print $c}'; }
+  if [ -n "${HELDOUT:-}" ]; then
+    new_rows+="$("$BEV_BATCH_HOME/venv/bin/python" scripts/loo_spread.py "$out/eval_${p}_new.parquet" "$p") $(col personalized 10 _new) / $(col true 10 _new) |"$'\n'
+  fi
   rows+="| $p | $(col true 10) | $(col personalized 5) / $(col personalized 8) / $(col personalized 10) | $(col personalized 8 _whole) / $(col generic 8 _whole) / $(col pid 8 _whole) | $(col personalized 13 _whole) / $(col generic 13 _whole) / $(col pid 13 _whole) | $spread | $(col paper 5) / $(col paper 8) | $(col crossfade 5) / $(col crossfade 8) | $(col overlap 5) / $(col overlap 8) | $(col generic 5) / $(col generic 8) | $(col pid 8) |"$'\n'
 done
 # The held-out personas ranked against each other, each by its own
@@ -123,8 +125,8 @@ leave-one-out models, their mean whole-trip Wh/km error with its 95 % interval (
 personalized and generic against the trace in its recorded time, the PID against the floored one) and MAE.
 Six times the trips of the test split: the means are known to about ±1.5 % instead of ±4–5 %.
 
-| held out | whole trips | personalized | generic | PID | MAE km/h: personalized / generic |
-|---|---|---|---|---|---|
+| held out | whole trips | personalized | generic | PID | MAE km/h: personalized / generic | signals passed below 5 km/h: personalized / true |
+|---|---|---|---|---|---|---|
 $new_rows
 Ranked against each other on these routes (as above):
 $new_ranking
