@@ -227,6 +227,66 @@ pub fn draw(seed: u64, k: u64) -> f64 {
     (z >> 11) as f64 / (1u64 << 53) as f64
 }
 
+/// The model's own slowdown at a signal is looked for within this many
+/// metres of it, against its fastest within [`DIP_REF_M`], m.
+const DIP_NEAR_M: usize = 20;
+const DIP_REF_M: usize = 100;
+/// Every signal keeps at least this weight, so none is never stopped at.
+const DIP_FLOOR: f64 = 0.05;
+
+/// Each signal's probability of a stop on a route whose pass profile is
+/// `v` (the model's, before any stop is drawn), for a driver stopping at
+/// `share` of signals: more where the model itself slows down more.
+///
+/// Why: a least-squares model slows at each signal by how often its
+/// drivers stopped there, so its dip says which lights are often red (a
+/// queue after a turn, a busy crossing) and which it rolls through (a green
+/// wave on an arterial). Drawn at one share everywhere, stops fell as often
+/// on fast arterials, where a stop costs most, as in slow streets: on 240
+/// routes no model saw every leave-one-out driver came out +1.6 to +3.9 %
+/// above the recorded traces, and the model's profile with the traces' own
+/// stops put on it was within ±1.2 % (docs/driver-training.md).
+///
+/// The dip is 1 − (slowest within 20 m) / (fastest within 100 m), at least
+/// [`DIP_FLOOR`]; the probability 1 − (1 − share)^(c·dip), with c such that
+/// the signals' mean probability is `share` (0 and 1 stay 0 and 1).
+pub fn signal_shares(v: &[f64], signals: &[usize], share: f64) -> Vec<f64> {
+    let n = v.len();
+    if !(share > 0.0 && share < 1.0) || n == 0 {
+        return vec![share.clamp(0.0, 1.0); signals.len()];
+    }
+    let dip: Vec<f64> = signals
+        .iter()
+        .map(|&at| {
+            let near = |r: usize| at.saturating_sub(r)..=(at + r).min(n - 1);
+            let slowest = near(DIP_NEAR_M).map(|i| v[i]).fold(f64::INFINITY, f64::min);
+            let fastest = near(DIP_REF_M).map(|i| v[i]).fold(0.0, f64::max);
+            if fastest > 0.0 {
+                (1.0 - slowest / fastest).clamp(DIP_FLOOR, 1.0)
+            } else {
+                1.0
+            }
+        })
+        .collect();
+    let keep = (1.0 - share).ln();
+    let at = |c: f64| -> Vec<f64> { dip.iter().map(|d| 1.0 - (keep * c * d).exp()).collect() };
+    let mean = |p: &[f64]| p.iter().sum::<f64>() / p.len().max(1) as f64;
+    // The mean rises with c from 0 towards 1: bisect for `share`.
+    let (mut lo, mut hi) = (0.0, 1.0);
+    while mean(&at(hi)) < share && hi < 1e6 {
+        hi *= 2.0;
+    }
+    for _ in 0..60 {
+        let mid = 0.5 * (lo + hi);
+        if mean(&at(mid)) < share {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    at(0.5 * (lo + hi))
+}
+
 /// Stop at each signal of `signals` whose draw falls below the driver's
 /// share: the speed is capped by √(2·decel·d) before the signal and
 /// √(2·accel·d) after it (0 at the signal), and the driver's dwell is added
@@ -234,11 +294,17 @@ pub fn draw(seed: u64, k: u64) -> f64 {
 /// and how many signals were stopped at. Signals within the first or last
 /// few metres are left as they are.
 pub fn apply(v: &mut [f64], signals: &[usize], b: &StopBehaviour, seed: u64) -> (Vec<f64>, usize) {
+    apply_shares(v, signals, &vec![b.stop_share; signals.len()], b, seed)
+}
+
+/// [`apply`] with each signal's own probability of a stop (`shares`, one
+/// per signal, [`signal_shares`]) instead of the driver's share at every one.
+pub fn apply_shares(v: &mut [f64], signals: &[usize], shares: &[f64], b: &StopBehaviour, seed: u64) -> (Vec<f64>, usize) {
     let n = v.len();
     let mut standing = vec![0.0; n];
     let mut stopped = 0;
     for (k, &at) in signals.iter().enumerate() {
-        if at == 0 || at + 1 >= n || draw(seed, k as u64) >= b.stop_share {
+        if at == 0 || at + 1 >= n || draw(seed, k as u64) >= shares.get(k).copied().unwrap_or(b.stop_share) {
             continue;
         }
         stopped += 1;
@@ -352,6 +418,42 @@ mod tests {
     }
 
     /// Eight signals say little; fifteen hundred say nearly all.
+    /// The driver's share spread over a route's signals by the model's own
+    /// slowdown: the mean stays the share, a signal the model brakes hard
+    /// for gets more than one it rolls through, a flat profile keeps the
+    /// share everywhere, and 0 and 1 stay 0 and 1.
+    #[test]
+    fn signals_the_model_slows_for_are_stopped_at_more() {
+        // 1 km at 14 m/s; the model slows to 2 m/s at 300, to 10 at 600, not at 900.
+        let mut v = vec![14.0f64; 1000];
+        for (at, low) in [(300usize, 2.0f64), (600, 10.0)] {
+            for (i, x) in v.iter_mut().enumerate() {
+                let d = (i as f64 - at as f64).abs();
+                *x = x.min(low + d * 0.3);
+            }
+        }
+        let signals = [300, 600, 900];
+        let p = signal_shares(&v, &signals, 0.35);
+        assert!((p.iter().sum::<f64>() / 3.0 - 0.35).abs() < 1e-9, "{p:?}");
+        assert!(p[0] > p[1] && p[1] > p[2] && p[2] > 0.0, "{p:?}");
+        assert!(signal_shares(&[14.0; 1000], &signals, 0.35).iter().all(|x| (x - 0.35).abs() < 1e-9));
+        assert_eq!(signal_shares(&v, &signals, 0.0), vec![0.0; 3]);
+        assert_eq!(signal_shares(&v, &signals, 1.0), vec![1.0; 3]);
+        // Drawn with them, over many seeds the deep dip is stopped at most.
+        let b = StopBehaviour { signals: 0, stop_share: 0.35, decel_mps2: 1.5, accel_mps2: 1.2, dwell_s: 20.0 };
+        let mut count = [0usize; 3];
+        for seed in 0..4000u64 {
+            let mut x = v.clone();
+            apply_shares(&mut x, &signals, &p, &b, seed);
+            for (k, &at) in signals.iter().enumerate() {
+                count[k] += (x[at] == 0.0) as usize;
+            }
+        }
+        for k in 0..3 {
+            assert!((count[k] as f64 / 4000.0 - p[k]).abs() < 0.03, "{count:?} vs {p:?}");
+        }
+    }
+
     #[test]
     fn few_signals_lean_on_the_prior() {
         let prior = StopBehaviour { signals: 4600, stop_share: 0.34, decel_mps2: 1.5, accel_mps2: 1.2, dwell_s: 24.0 };

@@ -369,7 +369,10 @@ fn standing(p: &DriverParams, item: &ItemData, v: &mut [f64], model: &DriverMode
             model.contract.driver_id
         ))
     })?;
-    draw_stops(item, v, b)
+    // A model reading `signal_stop` predicted for the stops its input was
+    // drawn with ([`signal_stop`], at the driver's share): the same draws.
+    let by_dip = !model.contract.road_features.iter().any(|f| f == "signal_stop");
+    draw_stops(item, v, b, by_dip)
 }
 
 /// The `signal_stop` input of a model that reads it (`None` for one that
@@ -409,11 +412,15 @@ fn signal_draws(item: &ItemData, n: usize) -> Result<(Vec<usize>, u64), StageErr
 }
 
 /// Draw `b`'s stops at the route's traffic signals on its profile `v` (the
-/// draws seeded by the route's grid, [`signal_draws`]); returns the
-/// standing time per metre, s.
-pub fn draw_stops(item: &ItemData, v: &mut [f64], b: &StopBehaviour) -> Result<Vec<f64>, StageError> {
+/// draws seeded by the route's grid, [`signal_draws`]); with `by_dip`,
+/// each signal's probability follows the profile's own slowdown there
+/// (`stops::signal_shares`), else it is the driver's share at every one.
+/// Returns the standing time per metre, s.
+pub fn draw_stops(item: &ItemData, v: &mut [f64], b: &StopBehaviour, by_dip: bool) -> Result<Vec<f64>, StageError> {
+    use crate::driver::stops;
     let (signals, seed) = signal_draws(item, v.len())?;
-    Ok(crate::driver::stops::apply(v, &signals, b, seed).0)
+    let shares = if by_dip { stops::signal_shares(v, &signals, b.stop_share) } else { vec![b.stop_share; signals.len()] };
+    Ok(stops::apply_shares(v, &signals, &shares, b, seed).0)
 }
 
 /// Acceleration and time base of a per-metre profile (as [`accel_and_time`])

@@ -47,7 +47,7 @@ use super::features::GRID;
 use super::kinematics::Intervals;
 use super::pid::PidStageParams;
 use super::{ColumnSpec, DType, Scope, StageContext, StageError};
-use crate::driver::stops::{apply, draw, signal_metres, StopBehaviour};
+use crate::driver::stops::{apply_shares, draw, signal_metres, signal_shares, StopBehaviour};
 use crate::dynamics::lut::RequiredDistance;
 use crate::frames::EnergySummary;
 use crate::frames::{Insight, ItemData, ENSEMBLE};
@@ -251,7 +251,8 @@ pub fn drive(
     let u = |j: u64| draw(s, 1_000_000 + j);
     let this = StopBehaviour { signals: b.signals.len(), dwell_s: stops.dwell_s * 2.0 * u(0), ..stops.clone() };
     let mut v = b.v_mps[k % b.v_mps.len()].clone();
-    let (standing, _) = apply(&mut v, b.signals, &this, s);
+    let shares = signal_shares(&v, b.signals, this.stop_share);
+    let (standing, _) = apply_shares(&mut v, b.signals, &shares, &this, s);
     let (_, time_s) = time_with_standing(b.distance_m, &v, &standing, v_floor_mps);
     let mut car = veh.clone();
     car.aux_power_w = (car.aux_power_w + p.aux_sd_w * normal(u(1), u(2))).max(0.0);
@@ -520,7 +521,7 @@ mod tests {
         let mut expected = none;
         for &at in &signals {
             let mut one = v.clone();
-            let (standing, n) = apply(&mut one, &[at], &StopBehaviour { stop_share: 1.0, ..b.clone() }, 0);
+            let (standing, n) = crate::driver::stops::apply(&mut one, &[at], &StopBehaviour { stop_share: 1.0, ..b.clone() }, 0);
             assert_eq!(n, 1);
             expected += b.stop_share * (energy(&one, &standing) - none);
         }

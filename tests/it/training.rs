@@ -498,7 +498,7 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
     for t in with_signals {
         let x = signal_stop(&DriverParams::default(), &sm, &t.item).unwrap().unwrap();
         let mut v = vec![10.0; x.len()];
-        draw_stops(&t.item, &mut v, sc.stops.as_ref().unwrap()).unwrap();
+        draw_stops(&t.item, &mut v, sc.stops.as_ref().unwrap(), false).unwrap();
         let signals = bev_batch::driver::stops::signal_metres(&t.item.bools("grid", "traffic_signal").unwrap());
         for at in signals.into_iter().filter(|&at| at > 0 && at + 1 < x.len()) {
             assert_eq!(x[at], if v[at] == 0.0 { 1.0 } else { 0.0 }, "trip {} signal at {at}", t.trip);
