@@ -7,7 +7,8 @@
 //! signals they stop at, how hard they brake into and pull away from a stop,
 //! and how long they stand, in the queue before the line included. A
 //! profile then gets, per signal, a seeded draw (stop with that share,
-//! [`apply`]): at a stop the speed follows the driver's braking and
+//! spread over the route's signals by the model's own slowdown at each,
+//! [`signal_shares`], [`apply_shares`]): at a stop the speed follows the driver's braking and
 //! pulling-away envelopes down to 0 and back to the model's profile, and
 //! the driver's mean standing time goes into the time base (the auxiliaries
 //! run while the car waits).

@@ -18,7 +18,8 @@
 //!        time, not distance: [`on_grid`]).
 //!
 //! Each of `draws` draws: every signal is a stop with probability
-//! `signal_stop_share` (braking at `stop_decel_mps2` into it, pulling away
+//! `signal_stop_share` spread over the route's signals by the profile's own
+//! slowdown at each (`stops::signal_shares`; the mean is the share), braking at `stop_decel_mps2` into it, pulling away
 //! at `stop_accel_mps2`, standing a uniform 0–2× `dwell_s`) — with
 //! `stops: driver` (the default) the item's driver's own share, braking,
 //! pulling away and standing time as learned from their trips (`bev-batch
