@@ -146,6 +146,12 @@ fn json_key<T: serde::de::DeserializeOwned>(
 }
 
 impl Contract {
+    /// Whether the model reads `signal_stop` (whether the driver stops at
+    /// each signal): its input must then be drawn before it predicts.
+    pub fn reads_signal_stop(&self) -> bool {
+        self.road_features.iter().any(|f| f == "signal_stop")
+    }
+
     /// A contract with these windows, road features and scalers and nothing
     /// learned beside them (no stops, cruise ratio, rollout or training
     /// range): what `train` fits before it learns those.

@@ -371,7 +371,7 @@ fn standing(p: &DriverParams, item: &ItemData, v: &mut [f64], model: &DriverMode
     })?;
     // A model reading `signal_stop` predicted for the stops its input was
     // drawn with ([`signal_stop`], at the driver's share): the same draws.
-    let by_dip = !model.contract.road_features.iter().any(|f| f == "signal_stop");
+    let by_dip = !model.contract.reads_signal_stop();
     draw_stops(item, v, b, by_dip)
 }
 
@@ -384,7 +384,7 @@ fn standing(p: &DriverParams, item: &ItemData, v: &mut [f64], model: &DriverMode
 /// drives on, is then a second prediction with 0, [`run_batched`]).
 pub fn signal_stop(p: &DriverParams, model: &DriverModel, item: &ItemData) -> Result<Option<Vec<f64>>, StageError> {
     use crate::driver::stops;
-    if !model.contract.road_features.iter().any(|f| f == "signal_stop") {
+    if !model.contract.reads_signal_stop() {
         return Ok(None);
     }
     let n = item.f64s(GRID, "distance_m")?.len();
@@ -514,14 +514,14 @@ pub fn run_batched(p: &DriverParams, model: &DriverModel, routes: &[&ItemData]) 
     // A model reading `signal_stop` predicts for the drawn stops: its pass
     // profile (`v_pass_mps`, what an uncertainty stage draws its drives on)
     // is a second prediction with a pass at every signal.
-    let reads_stops = model.contract.road_features.iter().any(|f| f == "signal_stop");
-    let mut passes: Vec<Option<Result<Prediction, String>>> = if reads_stops && p.stops.draws(model.contract.stops.is_some()) {
-        let (pass, s) = predict(&DriverParams { stops: StopsMode::Model, ..p.clone() }, model, routes);
-        stats.add(&s);
-        pass.into_iter().map(Some).collect()
-    } else {
-        routes.iter().map(|_| None).collect()
-    };
+    let mut passes: Vec<Option<Result<Prediction, String>>> =
+        if model.contract.reads_signal_stop() && p.stops.draws(model.contract.stops.is_some()) {
+            let (pass, s) = predict(&DriverParams { stops: StopsMode::Model, ..p.clone() }, model, routes);
+            stats.add(&s);
+            pass.into_iter().map(Some).collect()
+        } else {
+            routes.iter().map(|_| None).collect()
+        };
     let out = routes
         .iter()
         .zip(preds)

@@ -236,13 +236,17 @@ pub struct Drive {
 /// stopped at with `stops`' share, braking and pulling away, each stop
 /// standing a uniform 0–2× its dwell) and the vehicle it is driven with
 /// (the auxiliary load and payload drawn); the time base from Δs / v̄
-/// floored at `v_floor_mps` (the driver stage's). `evaluate` scores the
-/// same drives, with `aux_sd_w` and `payload_max_kg` at 0.
+/// floored at `v_floor_mps` (the driver stage's). `shares`: each profile's
+/// per-signal stop probabilities ([`member_shares`], made once for all the
+/// draws). `evaluate` scores the same drives, with `aux_sd_w` and
+/// `payload_max_kg` at 0.
+#[allow(clippy::too_many_arguments)]
 pub fn drive(
     p: &UncertaintyParams,
     stops: &StopBehaviour,
     veh: &Vehicle,
     b: &Base<'_>,
+    shares: &[Vec<f64>],
     seed: u64,
     k: usize,
     v_floor_mps: f64,
@@ -251,14 +255,21 @@ pub fn drive(
     let s = seed ^ (k as u64).wrapping_mul(0xA24B_AED4_963E_E407);
     let u = |j: u64| draw(s, 1_000_000 + j);
     let this = StopBehaviour { signals: b.signals.len(), dwell_s: stops.dwell_s * 2.0 * u(0), ..stops.clone() };
-    let mut v = b.v_mps[k % b.v_mps.len()].clone();
-    let shares = signal_shares(&v, b.signals, this.stop_share);
-    let (standing, _) = apply_shares(&mut v, b.signals, &shares, &this, s);
+    let m = k % b.v_mps.len();
+    let mut v = b.v_mps[m].clone();
+    let (standing, _) = apply_shares(&mut v, b.signals, &shares[m], &this, s);
     let (_, time_s) = time_with_standing(b.distance_m, &v, &standing, v_floor_mps);
     let mut car = veh.clone();
     car.aux_power_w = (car.aux_power_w + p.aux_sd_w * normal(u(1), u(2))).max(0.0);
     car.mass_kg += p.payload_max_kg * u(3);
     (Drive { v_mps: v, time_s }, car)
+}
+
+/// Each of `b`'s profiles' per-signal stop probabilities for a driver
+/// stopping at `share` of signals (`stops::signal_shares`): the same for
+/// every draw on that profile.
+pub fn member_shares(b: &Base<'_>, share: f64) -> Vec<Vec<f64>> {
+    b.v_mps.iter().map(|v| signal_shares(v, b.signals, share)).collect()
 }
 
 /// Energy of a drive on the route's grid: its standing adds time, not
@@ -291,8 +302,9 @@ pub fn draws(
     let len = b.distance_m.last().copied().unwrap_or(0.0);
     let bands = (len / p.band_m).ceil().max(1.0) as usize;
     let mut out = Vec::with_capacity(p.draws);
+    let shares = member_shares(b, stops.stop_share);
     for k in 0..p.draws {
-        let (drive, car) = drive(p, stops, veh, b, seed, k, V_FLOOR_MPS);
+        let (drive, car) = drive(p, stops, veh, b, &shares, seed, k, V_FLOOR_MPS);
         let (_, trace, summary) = on_grid(&car, &drive, b, &energy)?;
         // SOC at the end of each band, by the grid's distance (per-metre rows).
         let soc_at: Vec<f64> = (1..=bands)
@@ -533,7 +545,7 @@ mod tests {
         let (lo, hi) = w.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &x| (a.min(x), b.max(x)));
         assert!(hi - lo > 0.05 * mean, "{lo} {hi}");
         // `drive` is the draws' drive: its Wh/km is the draw's.
-        let (k3, _) = drive(&p, &b, &leaf(), &base, 11, 3, V_FLOOR_MPS);
+        let (k3, _) = drive(&p, &b, &leaf(), &base, &member_shares(&base, b.stop_share), 11, 3, V_FLOOR_MPS);
         let e3 = on_grid(&leaf(), &k3, &base, &soc).unwrap().2;
         assert!((e3.wh_per_km.unwrap() - w[3]).abs() < 1e-9, "{e3:?} vs {}", w[3]);
     }

@@ -180,7 +180,7 @@ pub fn prepare(trips: &[&Trip], contract: &Contract) -> Result<Vec<Prepared>, Da
         .map(|t| {
             // A model reading `signal_stop` learns from the trace whether
             // the driver stopped at each signal.
-            let stop = contract.road_features.iter().any(|f| f == "signal_stop").then(|| {
+            let stop = contract.reads_signal_stop().then(|| {
                 let signals = crate::driver::stops::signal_metres(&t.item.bools(GRID, "traffic_signal").unwrap_or_default());
                 let stopped = crate::driver::stops::stopped_in_trace(&t.v_true_mps, &signals);
                 crate::driver::stops::stop_input(t.v_true_mps.len(), &stopped, 1.0)

@@ -333,8 +333,13 @@ pub fn evaluate(
         let own_ov = run(Seams::Overlap, Rollout::Pid);
         // The pipeline's settings with the model's own signals (a pass at each
         // signal, the driver stage's `v_pass_mps` that the uncertainty stage
-        // reads): the drives below draw the stops on it.
-        let own = run_batched(&own_signals, model, &items).0;
+        // reads): the drives below draw the stops on it. With the stage's
+        // default seams and rollout that is `overlap`'s run, not run again.
+        let own = if own_signals == (DriverParams { seams: Seams::Overlap, rollout: Rollout::Pid, ..own_signals.clone() }) {
+            own_ov.clone()
+        } else {
+            run_batched(&own_signals, model, &items).0
+        };
         let (gen, _) = run_batched(&own_signals, generic, &items);
         let from = model.contract.past_m;
         for (k, t) in test.iter().enumerate() {
@@ -372,9 +377,10 @@ pub fn evaluate(
                 let profiles = [v];
                 let base = Base { distance_m: &d, v_mps: &profiles, signals: &sig, grade: &grade };
                 let seed = route_seed(up.seed, d.len(), first);
+                let shares = uncertainty::member_shares(&base, b.stop_share);
                 let mut all = Vec::with_capacity(draws);
                 for k in 0..draws {
-                    let (drive, _) = uncertainty::drive(&up, b, vehicle, &base, seed, k, params.v_floor_mps);
+                    let (drive, _) = uncertainty::drive(&up, b, vehicle, &base, &shares, seed, k, params.v_floor_mps);
                     let mut m = metrics(&drive.v_mps, &drive.time_s, &t.v_true_mps, from, &sig, period_s);
                     m.wh_per_km = energy_of(p, &t.item, &drive.v_mps, drive.time_s, &ctx).map_err(trip_err)?;
                     all.push(m);
