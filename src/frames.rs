@@ -247,7 +247,7 @@ insights! {
     SocEndP50 = "soc_end_p50", "1", "Median SOC at arrival over the draws.";
     SocEndP90 = "soc_end_p90", "1", "90th percentile of the SOC at arrival over the draws.";
     SocEndMean = "soc_end_mean", "1", "Mean SOC at arrival over the draws.";
-    SignalStopShare = "signal_stop_share", "1", "The share of signals the draws stopped at (the driver's learned share, or the stage's).";
+    SignalStopShare = "signal_stop_share", "1", "The share of the route's signals the draws stop at on average (the driver's learned share, or the stage's; with the model's dip rate, as often as its slowdown on this route says).";
     ModelMembersN = "model_members_n", "1", "Driver models the draws were spread over (the model and its ensemble; 1 without one).";
     WhPerKmModelSd = "wh_per_km_model_sd", "Wh/km", "Standard deviation of Wh/km over the ensemble's members alone (no stops drawn): the model's own uncertainty.";
 }

@@ -195,14 +195,18 @@ fn stops(a: StopsArgs) -> Result<ExitCode, Failure> {
     } else {
         bev_batch::training::export::set_metadata(&a.model, "bev_batch.training_max", &serde_json::to_string(&range).unwrap_or_default())?;
     }
+    // Last: the dip rate is fitted on the model's profile as it now runs
+    // (its cruise ratio and training range decide where it hands over).
+    let b = bev_batch::training::signal_rate::store(&a.model, &train)?.unwrap_or(b);
     let val: Vec<&dataset::Trip> =
         trips.iter().filter(|t| t.split == dataset::Split::Validation && (a.drivers.is_empty() || a.drivers.contains(&t.driver))).collect();
     let rollout = choose_rollout(&a.model, &val)?;
     println!(
-        "{}: stops at {:.0} % of {} signals, brakes {:.2} m/s², pulls away {:.2} m/s², stands {:.1} s; cruises at {} (from {} training trips); {rollout}",
+        "{}: stops at {:.0} % of {} signals ({}), brakes {:.2} m/s², pulls away {:.2} m/s², stands {:.1} s; cruises at {} (from {} training trips); {rollout}",
         a.model.display(),
         b.stop_share * 100.0,
         b.signals,
+        b.dip_rate.map_or("no dip rate".to_string(), |r| format!("dip rate {r:.3}")),
         b.decel_mps2,
         b.accel_mps2,
         b.dwell_s,

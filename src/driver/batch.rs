@@ -72,6 +72,10 @@ pub struct Prediction {
     pub v_stitched_mps: Vec<f64>,
     /// After the zero-phase low-pass, m/s (≥ 0).
     pub v_pred_mps: Vec<f64>,
+    /// The same through the low-pass at [`REFERENCE_CUTOFF_PER_M`] whatever
+    /// the stage's cutoff, m/s (≥ 0): the profile a driver's stop
+    /// probabilities are read off (`stops::signal_shares`).
+    pub v_ref_mps: Vec<f64>,
     /// Per metre: beyond the model's training data (`driver::domain`); set
     /// by the driver stage, empty until then.
     pub beyond_training: Vec<bool>,
@@ -300,9 +304,13 @@ pub fn predict_routes(
         .into_par_iter()
         .map(|s| {
             s.map(|Stitched { v, .. }| {
-                let mut v_pred_mps: Vec<f64> = filtfilt(&v, cutoff_per_m).into_iter().map(|x| x.max(0.0)).collect();
-                keep_standstills(&v, &mut v_pred_mps, standstill_radius_m);
-                Prediction { v_stitched_mps: v, v_pred_mps, beyond_training: Vec::new() }
+                let v_pred_mps = low_pass(&v, cutoff_per_m, standstill_radius_m);
+                let v_ref_mps = if cutoff_per_m == REFERENCE_CUTOFF_PER_M {
+                    v_pred_mps.clone()
+                } else {
+                    low_pass(&v, REFERENCE_CUTOFF_PER_M, standstill_radius_m)
+                };
+                Prediction { v_stitched_mps: v, v_pred_mps, v_ref_mps, beyond_training: Vec::new() }
             })
         })
         .collect();
@@ -375,6 +383,25 @@ pub fn accel_and_time(distance_m: &[f64], v: &[f64], v_floor_mps: f64) -> (Vec<f
         }
     }
     (a, t)
+}
+
+/// The cutoff of the profile stop probabilities are read off, cycles/m
+/// (the driver stage's default). A driver's `dip_rate` is fitted on
+/// profiles at this cutoff. Read off the stage's own, a smoother profile
+/// dipped less at each signal (a sharp minimum rises with the smoothing)
+/// and stopped at fewer, so the stop count followed the smoothing
+/// constant: the personalized Wh/km's swing from `cutoff_per_m` 0.05 to
+/// 0.1 grew from +1.2 / +1.5 / +1.8 % to +1.7 / +2.0 / +2.5 % (calm /
+/// normal / aggressive test trips); read off this profile it is +1.2 /
+/// +1.5 / +1.9 % (docs/driver-training.md).
+pub const REFERENCE_CUTOFF_PER_M: f64 = 0.1;
+
+/// `stitched` through the zero-phase low-pass at `cutoff_per_m`, at least 0,
+/// its standstills kept ([`keep_standstills`]).
+fn low_pass(stitched: &[f64], cutoff_per_m: f64, standstill_radius_m: usize) -> Vec<f64> {
+    let mut v: Vec<f64> = filtfilt(stitched, cutoff_per_m).into_iter().map(|x| x.max(0.0)).collect();
+    keep_standstills(stitched, &mut v, standstill_radius_m);
+    v
 }
 
 #[cfg(test)]

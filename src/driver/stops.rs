@@ -47,6 +47,16 @@ pub struct StopBehaviour {
     /// Mean standing time per stop, s (recorded time beyond what crossing
     /// the metres of the queue and around the stop at 0.5 m/s would take).
     pub dwell_s: f64,
+    /// λ: a signal the model's pass profile dips at by `d` ([`dips`]) is
+    /// stopped at with probability 1 − exp(−λ·d), fitted on the driver's
+    /// training trips so that the mean over their signals is `stop_share`
+    /// (`training::signal_rate`). A route whose signals the model rolls
+    /// through then gets fewer stops than the driver's average, one of deep
+    /// dips more. `None` (a model written before it, or stops from the
+    /// uncertainty stage's parameters): each route's signals get `stop_share`
+    /// on average ([`signal_shares`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub dip_rate: Option<f64>,
 }
 
 impl StopBehaviour {
@@ -63,6 +73,11 @@ impl StopBehaviour {
         }
         if !(0.0..=3600.0).contains(&self.dwell_s) {
             e.push(format!("dwell_s {}: expected 0–3600 s", self.dwell_s));
+        }
+        if let Some(r) = self.dip_rate {
+            if !(r.is_finite() && r >= 0.0) {
+                e.push(format!("dip_rate {r}: expected a finite rate ≥ 0"));
+            }
         }
         e
     }
@@ -188,6 +203,7 @@ pub fn learn(trips: &[Recorded<'_>]) -> Option<StopBehaviour> {
         decel_mps2: median(dec).unwrap_or(1.5),
         accel_mps2: median(acc).unwrap_or(1.5),
         dwell_s: if dwell.is_empty() { 0.0 } else { dwell.iter().sum::<f64>() / dwell.len() as f64 },
+        dip_rate: None,
     })
 }
 
@@ -215,6 +231,9 @@ pub fn with_prior(own: Option<StopBehaviour>, prior: Option<&StopBehaviour>) -> 
         decel_mps2: w(b.decel_mps2, p.decel_mps2),
         accel_mps2: w(b.accel_mps2, p.accel_mps2),
         dwell_s: w(b.dwell_s, p.dwell_s),
+        // Fitted anew on the model it is stored in (`training::signal_rate`):
+        // a rate belongs to the profile it was fitted on.
+        dip_rate: None,
     })
 }
 
@@ -235,9 +254,68 @@ const DIP_REF_M: usize = 100;
 /// Every signal keeps at least this weight, so none is never stopped at.
 const DIP_FLOOR: f64 = 0.05;
 
+/// How far a pass profile `v` (m/s, the model's before any stop is drawn,
+/// at the reference cutoff: `Prediction::v_ref_mps`) slows at each signal
+/// of `signals`: 1 − (its slowest within 20 m) / (its fastest within
+/// 100 m), at least [`DIP_FLOOR`] (1 where it does not move).
+///
+/// The slowest metre, not the mean within 20 m: on 172–174 new routes per
+/// persona it followed the recorded drivers' per-trip Wh/km more closely
+/// (correlation 0.899 / 0.886 / 0.869 for calm / normal / aggressive,
+/// against 0.893 / 0.875 / 0.868). Read off the stage's own profile, a
+/// sharp minimum rises with the smoothing, so the stop count followed
+/// `cutoff_per_m`; read off the reference profile it does not.
+pub fn dips(v: &[f64], signals: &[usize]) -> Vec<f64> {
+    let n = v.len();
+    signals
+        .iter()
+        .map(|&at| {
+            if n == 0 {
+                return 1.0;
+            }
+            let at = at.min(n - 1);
+            let near = |r: usize| at.saturating_sub(r)..=(at + r).min(n - 1);
+            let slowest = near(DIP_NEAR_M).map(|i| v[i]).fold(f64::INFINITY, f64::min);
+            let fastest = near(DIP_REF_M).map(|i| v[i]).fold(0.0, f64::max);
+            if fastest > 0.0 {
+                (1.0 - slowest / fastest).clamp(DIP_FLOOR, 1.0)
+            } else {
+                1.0
+            }
+        })
+        .collect()
+}
+
+/// The rate λ at which signals of dips `dips` ([`dips`]) are stopped at
+/// (probability 1 − exp(−λ·dip)) by a driver stopping at `share` of them:
+/// the mean probability over them is `share`. `None` without a dip or for
+/// a share of 0 or 1 (those stay 0 and 1 at every signal).
+pub fn dip_rate(dips: &[f64], share: f64) -> Option<f64> {
+    if !(share > 0.0 && share < 1.0) || dips.is_empty() {
+        return None;
+    }
+    // λ = −c·ln(1 − share): c = 1 is the share at a full dip.
+    let keep = -(1.0 - share).ln();
+    let mean = |c: f64| dips.iter().map(|d| 1.0 - (-keep * c * d).exp()).sum::<f64>() / dips.len() as f64;
+    // The mean rises with c from 0 towards 1: bisect for `share`.
+    let (mut lo, mut hi) = (0.0, 1.0);
+    while mean(hi) < share && hi < 1e6 {
+        hi *= 2.0;
+    }
+    for _ in 0..60 {
+        let mid = 0.5 * (lo + hi);
+        if mean(mid) < share {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    Some(keep * 0.5 * (lo + hi))
+}
+
 /// Each signal's probability of a stop on a route whose pass profile is
-/// `v` (the model's, before any stop is drawn), for a driver stopping at
-/// `share` of signals: more where the model itself slows down more.
+/// `v` (the model's, before any stop is drawn), for a driver of behaviour
+/// `b`: more where the model itself slows down more.
 ///
 /// Why: a least-squares model slows at each signal by how often its
 /// drivers stopped there, so its dip says which lights are often red (a
@@ -248,44 +326,19 @@ const DIP_FLOOR: f64 = 0.05;
 /// above the recorded traces, and the model's profile with the traces' own
 /// stops put on it was within ±1.2 % (docs/driver-training.md).
 ///
-/// The dip is 1 − (slowest within 20 m) / (fastest within 100 m), at least
-/// [`DIP_FLOOR`]; the probability 1 − (1 − share)^(c·dip), with c such that
-/// the signals' mean probability is `share` (0 and 1 stay 0 and 1).
-pub fn signal_shares(v: &[f64], signals: &[usize], share: f64) -> Vec<f64> {
-    let n = v.len();
-    if !(share > 0.0 && share < 1.0) || n == 0 {
+/// The probability is 1 − exp(−λ·dip) ([`dips`]) with the driver's
+/// `dip_rate` λ, fitted on their training trips: how often a route's lights
+/// are red is then the model's to say, as it was the trips'. Without one,
+/// λ is [`dip_rate`] of the route's own dips, so that their mean is the
+/// driver's share on every route. 0 and 1 stay 0 and 1.
+pub fn signal_shares(v: &[f64], signals: &[usize], b: &StopBehaviour) -> Vec<f64> {
+    let share = b.stop_share;
+    if !(share > 0.0 && share < 1.0) || v.is_empty() {
         return vec![share.clamp(0.0, 1.0); signals.len()];
     }
-    let dip: Vec<f64> = signals
-        .iter()
-        .map(|&at| {
-            let near = |r: usize| at.saturating_sub(r)..=(at + r).min(n - 1);
-            let slowest = near(DIP_NEAR_M).map(|i| v[i]).fold(f64::INFINITY, f64::min);
-            let fastest = near(DIP_REF_M).map(|i| v[i]).fold(0.0, f64::max);
-            if fastest > 0.0 {
-                (1.0 - slowest / fastest).clamp(DIP_FLOOR, 1.0)
-            } else {
-                1.0
-            }
-        })
-        .collect();
-    let keep = (1.0 - share).ln();
-    let at = |c: f64| -> Vec<f64> { dip.iter().map(|d| 1.0 - (keep * c * d).exp()).collect() };
-    let mean = |p: &[f64]| p.iter().sum::<f64>() / p.len().max(1) as f64;
-    // The mean rises with c from 0 towards 1: bisect for `share`.
-    let (mut lo, mut hi) = (0.0, 1.0);
-    while mean(&at(hi)) < share && hi < 1e6 {
-        hi *= 2.0;
-    }
-    for _ in 0..60 {
-        let mid = 0.5 * (lo + hi);
-        if mean(&at(mid)) < share {
-            lo = mid;
-        } else {
-            hi = mid;
-        }
-    }
-    at(0.5 * (lo + hi))
+    let dip = dips(v, signals);
+    let Some(rate) = b.dip_rate.or_else(|| dip_rate(&dip, share)) else { return vec![share; signals.len()] };
+    dip.iter().map(|d| 1.0 - (-rate * d).exp()).collect()
 }
 
 /// Stop at each signal of `signals` whose draw falls below the driver's
@@ -380,7 +433,7 @@ mod tests {
 
     #[test]
     fn a_drawn_stop_brakes_to_zero_waits_and_pulls_away() {
-        let b = StopBehaviour { signals: 10, stop_share: 1.0, decel_mps2: 2.0, accel_mps2: 1.0, dwell_s: 25.0 };
+        let b = StopBehaviour { signals: 10, stop_share: 1.0, decel_mps2: 2.0, accel_mps2: 1.0, dwell_s: 25.0, dip_rate: None };
         let mut v = vec![12.0; 300];
         let (standing, n) = apply(&mut v, &[150], &b, 7);
         assert_eq!(n, 1);
@@ -434,14 +487,15 @@ mod tests {
             }
         }
         let signals = [300, 600, 900];
-        let p = signal_shares(&v, &signals, 0.35);
+        let b = StopBehaviour { signals: 0, stop_share: 0.35, decel_mps2: 1.5, accel_mps2: 1.2, dwell_s: 20.0, dip_rate: None };
+        let at = |share: f64| StopBehaviour { stop_share: share, ..b.clone() };
+        let p = signal_shares(&v, &signals, &b);
         assert!((p.iter().sum::<f64>() / 3.0 - 0.35).abs() < 1e-9, "{p:?}");
         assert!(p[0] > p[1] && p[1] > p[2] && p[2] > 0.0, "{p:?}");
-        assert!(signal_shares(&[14.0; 1000], &signals, 0.35).iter().all(|x| (x - 0.35).abs() < 1e-9));
-        assert_eq!(signal_shares(&v, &signals, 0.0), vec![0.0; 3]);
-        assert_eq!(signal_shares(&v, &signals, 1.0), vec![1.0; 3]);
+        assert!(signal_shares(&[14.0; 1000], &signals, &b).iter().all(|x| (x - 0.35).abs() < 1e-9));
+        assert_eq!(signal_shares(&v, &signals, &at(0.0)), vec![0.0; 3]);
+        assert_eq!(signal_shares(&v, &signals, &at(1.0)), vec![1.0; 3]);
         // Drawn with them, over many seeds the deep dip is stopped at most.
-        let b = StopBehaviour { signals: 0, stop_share: 0.35, decel_mps2: 1.5, accel_mps2: 1.2, dwell_s: 20.0 };
         let mut count = [0usize; 3];
         for seed in 0..4000u64 {
             let mut x = v.clone();
@@ -455,10 +509,40 @@ mod tests {
         }
     }
 
+    /// With the driver's rate fitted on their trips, a route's share is the
+    /// model's to say: the trips' dips give back the driver's share, a route
+    /// the model rolls through gets fewer stops, one it dips deep at more.
+    #[test]
+    fn a_fitted_rate_carries_the_share_from_route_to_route() {
+        let trips: Vec<f64> = (0..200).map(|k| 0.05 + 0.9 * (k as f64 / 199.0)).collect();
+        let rate = dip_rate(&trips, 0.35).unwrap();
+        let mean = trips.iter().map(|d| 1.0 - (-rate * d).exp()).sum::<f64>() / trips.len() as f64;
+        assert!((mean - 0.35).abs() < 1e-9, "{mean}");
+        assert_eq!((dip_rate(&trips, 0.0), dip_rate(&trips, 1.0), dip_rate(&[], 0.35)), (None, None, None));
+        // A route of one shallow (rolled through) and one deep dip.
+        let mut v = vec![14.0f64; 1000];
+        for (at, low) in [(300usize, 12.0f64), (700, 1.0)] {
+            for (i, x) in v.iter_mut().enumerate() {
+                *x = x.min(low + (i as f64 - at as f64).abs() * 0.3);
+            }
+        }
+        let b = StopBehaviour { signals: 200, stop_share: 0.35, decel_mps2: 1.5, accel_mps2: 1.2, dwell_s: 20.0, dip_rate: Some(rate) };
+        let d = dips(&v, &[300, 700]);
+        let p = signal_shares(&v, &[300], &b);
+        assert!((p[0] - (1.0 - (-rate * d[0]).exp())).abs() < 1e-12 && p[0] < 0.35 * 0.5, "{p:?} {d:?}");
+        let q = signal_shares(&v, &[700], &b);
+        assert!(q[0] > 0.35, "{q:?} {d:?}");
+        // Without the rate each of these routes gets the share.
+        let free = StopBehaviour { dip_rate: None, ..b.clone() };
+        assert!((signal_shares(&v, &[300], &free)[0] - 0.35).abs() < 1e-9);
+        assert!(b.check().is_empty());
+        assert!(!StopBehaviour { dip_rate: Some(f64::NAN), ..b.clone() }.check().is_empty());
+    }
+
     #[test]
     fn few_signals_lean_on_the_prior() {
-        let prior = StopBehaviour { signals: 4600, stop_share: 0.34, decel_mps2: 1.5, accel_mps2: 1.2, dwell_s: 24.0 };
-        let few = StopBehaviour { signals: 8, stop_share: 5.0 / 8.0, decel_mps2: 1.6, accel_mps2: 1.2, dwell_s: 31.0 };
+        let prior = StopBehaviour { signals: 4600, stop_share: 0.34, decel_mps2: 1.5, accel_mps2: 1.2, dwell_s: 24.0, dip_rate: None };
+        let few = StopBehaviour { signals: 8, stop_share: 5.0 / 8.0, decel_mps2: 1.6, accel_mps2: 1.2, dwell_s: 31.0, dip_rate: None };
         let b = with_prior(Some(few.clone()), Some(&prior)).unwrap();
         assert!((b.stop_share - (5.0 + 40.0 * 0.34) / 48.0).abs() < 1e-12, "{b:?}");
         assert!(b.dwell_s > 24.0 && b.dwell_s < 31.0 && b.signals == 8, "{b:?}");
@@ -473,7 +557,7 @@ mod tests {
 
     #[test]
     fn draws_are_seeded_and_stop_at_the_share() {
-        let b = StopBehaviour { signals: 10, stop_share: 0.38, decel_mps2: 2.0, accel_mps2: 1.0, dwell_s: 0.0 };
+        let b = StopBehaviour { signals: 10, stop_share: 0.38, decel_mps2: 2.0, accel_mps2: 1.0, dwell_s: 0.0, dip_rate: None };
         let signals: Vec<usize> = (1..2000).map(|k| k * 50).collect();
         let mut v = vec![10.0; 100_001];
         let (_, n) = apply(&mut v, &signals, &b, 42);
@@ -490,7 +574,7 @@ mod tests {
     /// where `apply` brakes to 0), or those the trace stopped at.
     #[test]
     fn the_stop_input_marks_the_drawn_or_recorded_stops() {
-        let b = StopBehaviour { signals: 10, stop_share: 0.4, decel_mps2: 2.0, accel_mps2: 1.0, dwell_s: 0.0 };
+        let b = StopBehaviour { signals: 10, stop_share: 0.4, decel_mps2: 2.0, accel_mps2: 1.0, dwell_s: 0.0, dip_rate: None };
         let mut signals: Vec<usize> = (1..60).map(|k| k * 100).collect();
         signals.extend([0, 6_099]); // never stopped at: the route's ends
         let drawn = drawn_stops(&signals, 6_100, &b, 5);

@@ -8,7 +8,10 @@
 //!        (window predictions before filtering), `predicted.v_pred_mps` and
 //!        `predicted.speed_mps` (filtered, m/s, with the drawn stops),
 //!        `predicted.v_pass_mps` (m/s: the same before the stops were drawn,
-//!        what an uncertainty stage draws its drives on), `predicted.a_pred_mps2`
+//!        what an uncertainty stage draws its drives on),
+//!        `predicted.v_pass_ref_mps` (m/s: that at the reference cutoff
+//!        `REFERENCE_CUTOFF_PER_M` whatever the stage's, which the stop
+//!        probabilities are read off), `predicted.a_pred_mps2`
 //!        (v·dv/ds, m/s²), `predicted.time_s` (s, from Δs/v̄ plus the
 //!        standing time), `predicted.standing_s` (s standing at each metre:
 //!        0 unless the driver's stops are drawn), `predicted.grade` (rise/run),
@@ -21,7 +24,7 @@
 //!        (driver D's `predicted` columns on the same route), and with
 //!        `ensemble: true` frame `ensemble`
 //!        ([`crate::frames::ENSEMBLE`]: `member`, `distance_m` (m),
-//!        `speed_mps` (m/s)), every member model's profile of the route
+//!        `speed_mps`, `speed_ref_mps` (m/s, at the reference cutoff)), every member model's profile of the route
 //!        before any stop is drawn (member 0: `predicted.v_pass_mps`).
 //!
 //! Unlike the other stages it runs on many routes at once (the engine calls
@@ -33,7 +36,7 @@ use serde::Deserialize;
 
 use super::features::GRID;
 use super::{ColumnSpec, DType, StageError};
-use crate::driver::batch::{accel_and_time, predict_routes, BatchStats, Prediction, Rollout, Seams};
+use crate::driver::batch::{accel_and_time, predict_routes, BatchStats, Prediction, Rollout, Seams, REFERENCE_CUTOFF_PER_M};
 use crate::driver::contract::{Contract, Source, DIST_NEXT_STOP_CAP_M, ROAD_CLASSES, ROAD_FEATURES};
 use crate::driver::domain;
 use crate::driver::stops::StopBehaviour;
@@ -221,6 +224,7 @@ impl super::Stage for DriverParams {
                 ColumnSpec::f64(p, "v_stitched_mps", "m/s"),
                 ColumnSpec::f64(p, "v_pred_mps", "m/s"),
                 ColumnSpec::f64(p, "v_pass_mps", "m/s"),
+                ColumnSpec::f64(p, "v_pass_ref_mps", "m/s"),
                 ColumnSpec::f64(p, "a_pred_mps2", "m/s²"),
                 ColumnSpec::f64(p, "time_s", "s"),
                 ColumnSpec::f64(p, "standing_s", "s"),
@@ -239,6 +243,7 @@ impl super::Stage for DriverParams {
                             ColumnSpec::new(ENSEMBLE, "member", DType::I64, "-"),
                             ColumnSpec::f64(ENSEMBLE, "distance_m", "m"),
                             ColumnSpec::f64(ENSEMBLE, "speed_mps", "m/s"),
+                            ColumnSpec::f64(ENSEMBLE, "speed_ref_mps", "m/s"),
                         ]
                     })
                     .into_iter()
@@ -320,20 +325,23 @@ fn road_class_ranks(classes: &[String]) -> Result<Vec<f64>, StageError> {
 /// The `predicted` frame of one route and driver. With `stops: drawn`, the
 /// driver's stops are drawn at the route's signals first (seeded by the
 /// route, [`signal_draws`]), and the standing time goes into `time_s`.
-/// `v_pass`: the model's profile with a pass at every signal where it
+/// `pass`: the model's prediction with a pass at every signal where it
 /// differs from `pred` (a model reading `signal_stop` whose input the draws
-/// set); `None`, `pred`'s before the stops are drawn.
+/// set); `None`, `pred` before the stops are drawn.
 pub fn apply(
     p: &DriverParams,
     item: &mut ItemData,
     mut pred: Prediction,
     model: &DriverModel,
-    v_pass: Option<Vec<f64>>,
+    pass: Option<Prediction>,
 ) -> Result<(), StageError> {
     let d = item.f64s(GRID, "distance_m")?;
     let grade = item.f64s(GRID, "grade")?;
-    let v_pass = v_pass.unwrap_or_else(|| pred.v_pred_mps.clone());
-    let standing = standing(p, item, &mut pred.v_pred_mps, model)?;
+    let (v_pass, v_pass_ref) = match pass {
+        Some(x) => (x.v_pred_mps, x.v_ref_mps),
+        None => (pred.v_pred_mps.clone(), pred.v_ref_mps.clone()),
+    };
+    let standing = standing(p, item, &mut pred.v_pred_mps, &v_pass_ref, model)?;
     let (a, t) = time_with_standing(&d, &pred.v_pred_mps, &standing, p.v_floor_mps);
     let n = d.len();
     let df = DataFrame::new(
@@ -343,6 +351,7 @@ pub fn apply(
             Column::new("v_stitched_mps".into(), pred.v_stitched_mps),
             Column::new("v_pred_mps".into(), pred.v_pred_mps.clone()),
             Column::new("v_pass_mps".into(), v_pass),
+            Column::new("v_pass_ref_mps".into(), v_pass_ref),
             Column::new("a_pred_mps2".into(), a),
             Column::new("time_s".into(), t),
             Column::new("standing_s".into(), standing),
@@ -358,8 +367,9 @@ pub fn apply(
 
 /// Seconds standing at each metre of profile `v`: none, unless the stage
 /// draws `model`'s driver's stops (`stops: drawn`, or `auto` with a
-/// model that holds them), which it first draws into `v`.
-fn standing(p: &DriverParams, item: &ItemData, v: &mut [f64], model: &DriverModel) -> Result<Vec<f64>, StageError> {
+/// model that holds them), which it first draws into `v` (their
+/// probabilities read off `v_ref`, the pass profile at the reference cutoff).
+fn standing(p: &DriverParams, item: &ItemData, v: &mut [f64], v_ref: &[f64], model: &DriverModel) -> Result<Vec<f64>, StageError> {
     if !p.stops.draws(model.contract.stops.is_some()) {
         return Ok(vec![0.0; v.len()]);
     }
@@ -371,7 +381,7 @@ fn standing(p: &DriverParams, item: &ItemData, v: &mut [f64], model: &DriverMode
     })?;
     // A model reading `signal_stop` predicted for the stops its input was
     // drawn with ([`signal_stop`], at the driver's share): the same draws.
-    let by_dip = !model.contract.reads_signal_stop();
+    let by_dip = (!model.contract.reads_signal_stop()).then_some(v_ref);
     draw_stops(item, v, b, by_dip)
 }
 
@@ -412,14 +422,18 @@ fn signal_draws(item: &ItemData, n: usize) -> Result<(Vec<usize>, u64), StageErr
 }
 
 /// Draw `b`'s stops at the route's traffic signals on its profile `v` (the
-/// draws seeded by the route's grid, [`signal_draws`]); with `by_dip`,
-/// each signal's probability follows the profile's own slowdown there
+/// draws seeded by the route's grid, [`signal_draws`]); with `by_dip`, the
+/// pass profile at the reference cutoff (`Prediction::v_ref_mps`), each
+/// signal's probability follows its slowdown there
 /// (`stops::signal_shares`), else it is the driver's share at every one.
 /// Returns the standing time per metre, s.
-pub fn draw_stops(item: &ItemData, v: &mut [f64], b: &StopBehaviour, by_dip: bool) -> Result<Vec<f64>, StageError> {
+pub fn draw_stops(item: &ItemData, v: &mut [f64], b: &StopBehaviour, by_dip: Option<&[f64]>) -> Result<Vec<f64>, StageError> {
     use crate::driver::stops;
     let (signals, seed) = signal_draws(item, v.len())?;
-    let shares = if by_dip { stops::signal_shares(v, &signals, b.stop_share) } else { vec![b.stop_share; signals.len()] };
+    let shares = match by_dip {
+        Some(v_ref) => stops::signal_shares(v_ref, &signals, b),
+        None => vec![b.stop_share; signals.len()],
+    };
     Ok(stops::apply_shares(v, &signals, &shares, b, seed).0)
 }
 
@@ -450,18 +464,19 @@ pub fn run_batched_ensemble(
         return (out, stats);
     }
     // A member's profile only (no copy of the route's data, no frame).
-    let mut profiles: Vec<Vec<Result<Vec<f64>, String>>> = Vec::with_capacity(members.len());
+    let mut profiles: Vec<Vec<Result<Prediction, String>>> = Vec::with_capacity(members.len());
     for (k, m) in members.iter().enumerate() {
         // Before any stop is drawn, as member 0 (`v_pass_mps`): the
         // uncertainty stage draws its drives on each member.
         let (preds, s) = predict(&DriverParams { stops: StopsMode::Model, ..p.clone() }, m, routes);
         stats.add(&s);
-        let speeds = preds.into_iter().map(|pred| pred.map(|x| x.v_pred_mps));
-        profiles.push(speeds.map(|v| v.map_err(|e: String| format!("ensemble member {} ({}): {e}", k + 1, m.path.display()))).collect());
+        profiles.push(
+            preds.into_iter().map(|v| v.map_err(|e: String| format!("ensemble member {} ({}): {e}", k + 1, m.path.display()))).collect(),
+        );
     }
     for (k, slot) in out.iter_mut().enumerate() {
         let Ok(item) = slot else { continue };
-        let member_v: Result<Vec<Vec<f64>>, String> = profiles.iter().map(|p| p[k].clone()).collect();
+        let member_v: Result<Vec<Prediction>, String> = profiles.iter().map(|p| p[k].clone()).collect();
         let frame = member_v.and_then(|mv| ensemble_frame(item, &mv).map_err(|e| e.to_string()));
         match frame {
             Ok(df) => {
@@ -484,25 +499,34 @@ pub fn with_reference(item: &mut ItemData, reference: &DataFrame) -> Result<(), 
     Ok(())
 }
 
-/// Frame `ensemble` of a route: its `predicted.v_pass_mps` (before the
-/// stops were drawn) as member 0, then `members`' profiles (each per metre
-/// of the grid, no stop drawn).
-pub fn ensemble_frame(item: &ItemData, members: &[Vec<f64>]) -> Result<DataFrame, StageError> {
+/// Frame `ensemble` of a route: its `predicted.v_pass_mps` and
+/// `v_pass_ref_mps` (before the stops were drawn) as member 0, then
+/// `members`' predictions (each per metre of the grid, no stop drawn), as
+/// `speed_mps` and `speed_ref_mps` (at the reference cutoff, which the
+/// stop probabilities are read off).
+pub fn ensemble_frame(item: &ItemData, members: &[Prediction]) -> Result<DataFrame, StageError> {
     let d = item.f64s(GRID, "distance_m")?;
-    let primary = item.f64s(PREDICTED, "v_pass_mps")?;
+    let primary = (item.f64s(PREDICTED, "v_pass_mps")?, item.f64s(PREDICTED, "v_pass_ref_mps")?);
     let n = d.len();
-    let (mut member, mut dist, mut speed) = (Vec::new(), Vec::new(), Vec::new());
-    for (k, v) in std::iter::once(&primary).chain(members).enumerate() {
-        if v.len() != n {
+    let (mut member, mut dist, mut speed, mut speed_ref) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let all = std::iter::once((&primary.0, &primary.1)).chain(members.iter().map(|m| (&m.v_pred_mps, &m.v_ref_mps)));
+    for (k, (v, v_ref)) in all.enumerate() {
+        if v.len() != n || v_ref.len() != n {
             return Err(StageError::Invalid(format!("ensemble member {k} has {} metres, the grid {n}", v.len())));
         }
         member.extend(std::iter::repeat_n(k as i64, n));
         dist.extend_from_slice(&d);
         speed.extend_from_slice(v);
+        speed_ref.extend_from_slice(v_ref);
     }
     DataFrame::new(
         member.len(),
-        vec![Column::new("member".into(), member), Column::new("distance_m".into(), dist), Column::new("speed_mps".into(), speed)],
+        vec![
+            Column::new("member".into(), member),
+            Column::new("distance_m".into(), dist),
+            Column::new("speed_mps".into(), speed),
+            Column::new("speed_ref_mps".into(), speed_ref),
+        ],
     )
     .map_err(|e| StageError::Invalid(format!("building `{ENSEMBLE}`: {e}")))
 }
@@ -528,9 +552,9 @@ pub fn run_batched(p: &DriverParams, model: &DriverModel, routes: &[&ItemData]) 
         .zip(passes.iter_mut())
         .map(|((r, pred), pass)| {
             let pred = pred?;
-            let v_pass = pass.take().transpose()?.map(|x| x.v_pred_mps);
+            let pass = pass.take().transpose()?;
             let mut item = (*r).clone();
-            apply(p, &mut item, pred, model, v_pass).map_err(|e| e.to_string())?;
+            apply(p, &mut item, pred, model, pass).map_err(|e| e.to_string())?;
             Ok(item)
         })
         .collect();
@@ -565,6 +589,8 @@ fn predict(p: &DriverParams, model: &DriverModel, routes: &[&ItemData]) -> (Vec<
                 let accel = model.contract.stops.as_ref().map(|s| (s.accel_mps2, s.decel_mps2));
                 let target = domain::fallback_target(&inp.v_mps, ratio, accel, p.cutoff_per_m);
                 domain::fall_back(&mut pred.v_pred_mps, &target, &b.metres);
+                let target = domain::fallback_target(&inp.v_mps, ratio, accel, REFERENCE_CUTOFF_PER_M);
+                domain::fall_back(&mut pred.v_ref_mps, &target, &b.metres);
             }
         }
         pred.beyond_training = b.metres;

@@ -9,7 +9,9 @@
 //!        `v_track_mps` (m/s) and `limit_type` (the PID is rerun without its
 //!        signal stops), otherwise `P.v_pass_mps` (m/s, per metre: the
 //!        driver stage's profile before it drew the driver's stops; the
-//!        draws place them, so `P` itself stays one drive with its own).
+//!        draws place them, so `P` itself stays one drive with its own)
+//!        and `P.v_pass_ref_mps` (m/s: the same at the reference cutoff,
+//!        which the stop probabilities are read off).
 //! Writes frame `soc_band`, one row per `band_m` of the route: `distance_m`
 //!        (m, the end of the stretch), `soc_p10, soc_p50, soc_p90` (0–1);
 //!        and on P's summary `wh_per_km_p10/p50/p90`, `soc_end_p10/p50/p90`
@@ -19,7 +21,8 @@
 //!
 //! Each of `draws` draws: every signal is a stop with probability
 //! `signal_stop_share` spread over the route's signals by the profile's own
-//! slowdown at each (`stops::signal_shares`; the mean is the share), braking at `stop_decel_mps2` into it, pulling away
+//! slowdown at each (`stops::signal_shares`; the mean is the share, or, for a
+//! driver with a fitted `dip_rate`, as often as the model's dips there say), braking at `stop_decel_mps2` into it, pulling away
 //! at `stop_accel_mps2`, standing a uniform 0–2× `dwell_s`) — with
 //! `stops: driver` (the default) the item's driver's own share, braking,
 //! pulling away and standing time as learned from their trips (`bev-batch
@@ -32,7 +35,7 @@
 //!
 //! With `ensemble: true` the model's own uncertainty is drawn too: the
 //! stage reads the driver stage's frame `ensemble` (`member`, `speed_mps`
-//! m/s per metre; the driver stage needs `ensemble: true` and each driver
+//! and `speed_ref_mps` m/s per metre; the driver stage needs `ensemble: true` and each driver
 //! `ensemble:` models, other restarts of its training) and draw k starts
 //! from member k mod M's profile instead of P's, so every member weighs the
 //! same. It also writes `model_members_n` and `wh_per_km_model_sd`, the
@@ -130,6 +133,7 @@ impl UncertaintyParams {
                 decel_mps2: self.stop_decel_mps2,
                 accel_mps2: self.stop_accel_mps2,
                 dwell_s: self.dwell_s,
+                dip_rate: None,
             },
         }
     }
@@ -180,10 +184,12 @@ impl super::Stage for UncertaintyParams {
             r.push(ColumnSpec::new(GRID, "limit_type", DType::I64, "1-3"));
         } else {
             r.push(ColumnSpec::f64(&self.profile, "v_pass_mps", "m/s"));
+            r.push(ColumnSpec::f64(&self.profile, "v_pass_ref_mps", "m/s"));
         }
         if self.ensemble {
             r.push(ColumnSpec::new(ENSEMBLE, "member", DType::I64, "-"));
             r.push(ColumnSpec::f64(ENSEMBLE, "speed_mps", "m/s"));
+            r.push(ColumnSpec::f64(ENSEMBLE, "speed_ref_mps", "m/s"));
         }
         r
     }
@@ -221,6 +227,11 @@ pub fn quantile(v: &[f64], q: f64) -> f64 {
 pub struct Base<'a> {
     pub distance_m: &'a [f64],
     pub v_mps: &'a [Vec<f64>],
+    /// Per profile of `v_mps`, the one its stop probabilities are read off:
+    /// the model's pass profile at the reference cutoff
+    /// (`Prediction::v_ref_mps`), so how often the driver stops does not
+    /// follow the driver stage's `cutoff_per_m`; the PID's is its own.
+    pub v_ref_mps: &'a [Vec<f64>],
     pub signals: &'a [usize],
     pub grade: &'a [f64],
 }
@@ -266,10 +277,10 @@ pub fn drive(
 }
 
 /// Each of `b`'s profiles' per-signal stop probabilities for a driver
-/// stopping at `share` of signals (`stops::signal_shares`): the same for
-/// every draw on that profile.
-pub fn member_shares(b: &Base<'_>, share: f64) -> Vec<Vec<f64>> {
-    b.v_mps.iter().map(|v| signal_shares(v, b.signals, share)).collect()
+/// of behaviour `stops` (`stops::signal_shares`): the same for every draw
+/// on that profile.
+pub fn member_shares(b: &Base<'_>, stops: &StopBehaviour) -> Vec<Vec<f64>> {
+    b.v_ref_mps.iter().map(|v| signal_shares(v, b.signals, stops)).collect()
 }
 
 /// Energy of a drive on the route's grid: its standing adds time, not
@@ -302,7 +313,7 @@ pub fn draws(
     let len = b.distance_m.last().copied().unwrap_or(0.0);
     let bands = (len / p.band_m).ceil().max(1.0) as usize;
     let mut out = Vec::with_capacity(p.draws);
-    let shares = member_shares(b, stops.stop_share);
+    let shares = member_shares(b, stops);
     for k in 0..p.draws {
         let (drive, car) = drive(p, stops, veh, b, &shares, seed, k, V_FLOOR_MPS);
         let (_, trace, summary) = on_grid(&car, &drive, b, &energy)?;
@@ -319,10 +330,10 @@ pub fn draws(
     Ok(out)
 }
 
-/// The members' per-metre profiles from frame `ensemble` (member 0 first),
-/// each checked to cover the grid's `n` metres.
-fn members(item: &ItemData, n: usize) -> Result<Vec<Vec<f64>>, StageError> {
-    let (member, speed) = (item.i64s(ENSEMBLE, "member")?, item.f64s(ENSEMBLE, "speed_mps")?);
+/// The members' per-metre profiles (`column` of frame `ensemble`, member 0
+/// first), each checked to cover the grid's `n` metres.
+fn members(item: &ItemData, column: &str, n: usize) -> Result<Vec<Vec<f64>>, StageError> {
+    let (member, speed) = (item.i64s(ENSEMBLE, "member")?, item.f64s(ENSEMBLE, column)?);
     let mut out: Vec<Vec<f64>> = Vec::new();
     for (&m, &v) in member.iter().zip(&speed) {
         let m = usize::try_from(m).map_err(|_| StageError::Invalid(format!("`{ENSEMBLE}.member` is {m}")))?;
@@ -362,7 +373,7 @@ pub fn run(p: &UncertaintyParams, ctx: &StageContext<'_>, item: &mut ItemData) -
     let grade = item.f64s(GRID, "grade")?;
     let signals = signal_metres(&item.bools(GRID, "traffic_signal")?);
     let (lat, lon) = (item.f64s(GRID, "lat")?, item.f64s(GRID, "lon")?);
-    let v = if p.profile == "pid" {
+    let (v, v_ref) = if p.profile == "pid" {
         let (track, ty) = (item.f64s(GRID, "v_track_mps")?, item.i64s(GRID, "limit_type")?);
         let sig = item.bools(GRID, "traffic_signal")?;
         // The PID without its signal stops: the draws put them back.
@@ -377,11 +388,11 @@ pub fn run(p: &UncertaintyParams, ctx: &StageContext<'_>, item: &mut ItemData) -
             p.pid.sample_dt_s,
         )
         .map_err(|m| StageError::Invalid(format!("PID: {m}")))?;
-        r.v_mps
+        (r.v_mps.clone(), r.v_mps)
     } else {
-        item.f64s(&p.profile, "v_pass_mps")?
+        (item.f64s(&p.profile, "v_pass_mps")?, item.f64s(&p.profile, "v_pass_ref_mps")?)
     };
-    if v.len() != d.len() {
+    if v.len() != d.len() || v_ref.len() != d.len() {
         return Err(StageError::Invalid(format!(
             "profile `{}` has {} rows, the grid {}: the uncertainty stage needs a per-metre profile (`predicted` or `pid`)",
             p.profile,
@@ -395,8 +406,9 @@ pub fn run(p: &UncertaintyParams, ctx: &StageContext<'_>, item: &mut ItemData) -
         .at_ambient(route_temperature(item)?);
     let soc_start = item.summaries.get(&p.profile).map_or(EnergyParams::default().soc_start, |s| s.soc_start);
     let seed = route_seed(p.seed, d.len(), (lat.first().copied().unwrap_or(0.0), lon.first().copied().unwrap_or(0.0)));
-    let profiles = if p.ensemble { members(item, d.len())? } else { vec![v] };
-    let base = Base { distance_m: &d, v_mps: &profiles, signals: &signals, grade: &grade };
+    let (profiles, refs) =
+        if p.ensemble { (members(item, "speed_mps", d.len())?, members(item, "speed_ref_mps", d.len())?) } else { (vec![v], vec![v_ref]) };
+    let base = Base { distance_m: &d, v_mps: &profiles, v_ref_mps: &refs, signals: &signals, grade: &grade };
     let stops = p.behaviour(ctx.driver_stops);
     let out =
         draws(p, &stops, &veh, &base, seed, soc_start).map_err(|m| StageError::Invalid(format!("uncertainty of `{}`: {m}", p.profile)))?;
@@ -440,7 +452,11 @@ pub fn run(p: &UncertaintyParams, ctx: &StageContext<'_>, item: &mut ItemData) -
         let mean = |x: &[f64]| x.iter().sum::<f64>() / x.len() as f64;
         s.insights.insert(Insight::WhPerKmMean, mean(&wpk));
         s.insights.insert(Insight::SocEndMean, mean(&soc));
-        s.insights.insert(Insight::SignalStopShare, stops.stop_share);
+        // The share this route's draws stop at on average: the driver's,
+        // or, with a fitted dip rate, what the model's dips here give.
+        let probs: Vec<f64> = member_shares(&base, &stops).concat();
+        let route_share = if probs.is_empty() { stops.stop_share } else { probs.iter().sum::<f64>() / probs.len() as f64 };
+        s.insights.insert(Insight::SignalStopShare, route_share);
         s.insights.insert(Insight::ModelMembersN, profiles.len() as f64);
         if p.ensemble {
             let sd = model_sd(&veh, &base, soc_start).map_err(|m| StageError::Invalid(format!("ensemble of `{}`: {m}", p.profile)))?;
@@ -471,7 +487,15 @@ mod tests {
         v[0] = 0.0;
         let signals: Vec<usize> = (250..1900).step_by(250).collect();
         let grade = vec![0.0; 2000];
-        draws(p, &p.behaviour(None), &leaf(), &Base { distance_m: &d, v_mps: &[v], signals: &signals, grade: &grade }, seed, 0.95).unwrap()
+        draws(
+            p,
+            &p.behaviour(None),
+            &leaf(),
+            &Base { distance_m: &d, v_mps: &[v.clone()], v_ref_mps: &[v], signals: &signals, grade: &grade },
+            seed,
+            0.95,
+        )
+        .unwrap()
     }
 
     fn wpk(o: &[(f64, f64, Vec<f64>)]) -> Vec<f64> {
@@ -497,7 +521,7 @@ mod tests {
         let always = UncertaintyParams { signal_stop_share: 1.0, ..fixed.clone() };
         assert!(wpk(&run_with(&always, 7))[0] > w0[0] + 1.0);
         // A driver's learned stops are used unless told otherwise.
-        let learned = StopBehaviour { signals: 50, stop_share: 0.9, decel_mps2: 2.0, accel_mps2: 2.0, dwell_s: 5.0 };
+        let learned = StopBehaviour { signals: 50, stop_share: 0.9, decel_mps2: 2.0, accel_mps2: 2.0, dwell_s: 5.0, dip_rate: None };
         assert_eq!(p.behaviour(Some(&learned)), learned);
         assert_eq!(UncertaintyParams { stops: StopSource::Parameters, ..p.clone() }.behaviour(Some(&learned)).stop_share, 0.4);
         // SOC bands end at the arrival SOC, below the start.
@@ -521,7 +545,7 @@ mod tests {
         let grade = vec![0.0; 2000];
         let b = p.behaviour(None);
         let km = 1999.0 / 1000.0;
-        let base = Base { distance_m: &d, v_mps: &[v.clone()], signals: &signals, grade: &grade };
+        let base = Base { distance_m: &d, v_mps: &[v.clone()], v_ref_mps: &[v.clone()], signals: &signals, grade: &grade };
         let soc = EnergyParams { soc_start: 0.95, ..EnergyParams::default() };
         let energy = |v: &[f64], standing: &[f64]| {
             let (_, time_s) = time_with_standing(&d, v, standing, V_FLOOR_MPS);
@@ -545,7 +569,7 @@ mod tests {
         let (lo, hi) = w.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &x| (a.min(x), b.max(x)));
         assert!(hi - lo > 0.05 * mean, "{lo} {hi}");
         // `drive` is the draws' drive: its Wh/km is the draw's.
-        let (k3, _) = drive(&p, &b, &leaf(), &base, &member_shares(&base, b.stop_share), 11, 3, V_FLOOR_MPS);
+        let (k3, _) = drive(&p, &b, &leaf(), &base, &member_shares(&base, &b), 11, 3, V_FLOOR_MPS);
         let e3 = on_grid(&leaf(), &k3, &base, &soc).unwrap().2;
         assert!((e3.wh_per_km.unwrap() - w[3]).abs() < 1e-9, "{e3:?} vs {}", w[3]);
     }
@@ -561,7 +585,7 @@ mod tests {
         };
         let grade = vec![0.0; 2000];
         let run = |vs: &[Vec<f64>]| {
-            let b = Base { distance_m: &d, v_mps: vs, signals: &[], grade: &grade };
+            let b = Base { distance_m: &d, v_mps: vs, v_ref_mps: vs, signals: &[], grade: &grade };
             (draws(&p, &p.behaviour(None), &leaf(), &b, 7, 0.95).unwrap(), model_sd(&leaf(), &b, 0.95).unwrap())
         };
         // One member, nothing drawn: no spread at all.

@@ -366,7 +366,7 @@ pub fn evaluate(
             // driver's behaviour (the model's, else the training trips') and,
             // for the generic model, its own average driver's. Seeded by the
             // route only, so every model on a trip meets the same signals red.
-            let expected = |v: Vec<f64>, b: Option<&stops::StopBehaviour>| -> Result<ProfileMetrics, EvalError> {
+            let expected = |(v, v_ref): (Vec<f64>, Vec<f64>), b: Option<&stops::StopBehaviour>| -> Result<ProfileMetrics, EvalError> {
                 let Some(b) = b else {
                     let base = accel_and_time(&d, &v, params.v_floor_mps).1;
                     let mut m = metrics(&v, &base, &t.v_true_mps, from, &sig, period_s);
@@ -374,10 +374,10 @@ pub fn evaluate(
                     return Ok(m);
                 };
                 let up = UncertaintyParams { draws, aux_sd_w: 0.0, payload_max_kg: 0.0, ..UncertaintyParams::default() };
-                let profiles = [v];
-                let base = Base { distance_m: &d, v_mps: &profiles, signals: &sig, grade: &grade };
+                let (profiles, refs) = ([v], [v_ref]);
+                let base = Base { distance_m: &d, v_mps: &profiles, v_ref_mps: &refs, signals: &sig, grade: &grade };
                 let seed = route_seed(up.seed, d.len(), first);
-                let shares = uncertainty::member_shares(&base, b.stop_share);
+                let shares = uncertainty::member_shares(&base, b);
                 let mut all = Vec::with_capacity(draws);
                 for k in 0..draws {
                     let (drive, _) = uncertainty::drive(&up, b, vehicle, &base, &shares, seed, k, params.v_floor_mps);
@@ -387,8 +387,15 @@ pub fn evaluate(
                 }
                 Ok(ProfileMetrics { recorded_base: true, ..mean_of(all) })
             };
-            let personalized = expected(pred(&own[k])?, behaviour.as_ref())?;
-            let generic_m = expected(pred(&gen[k])?, generic.contract.stops.as_ref())?;
+            // The pass profile and the one its stop probabilities are read
+            // off (at the reference cutoff, whatever the stage's).
+            let pass = |r: &Result<ItemData, String>| -> Result<(Vec<f64>, Vec<f64>), EvalError> {
+                let it = r.as_ref().map_err(|e| EvalError::Invalid(format!("trip {}: {e}", t.trip)))?;
+                let col = |c: &str| it.f64s(PREDICTED, c).map_err(|e| EvalError::Invalid(e.to_string()));
+                Ok((col("speed_mps")?, col("v_pass_ref_mps")?))
+            };
+            let personalized = expected(pass(&own[k])?, behaviour.as_ref())?;
+            let generic_m = expected(pass(&gen[k])?, generic.contract.stops.as_ref())?;
             let series: [(&'static str, Vec<f64>, Option<Vec<f64>>); 7] = [
                 ("true", t.v_true_mps.clone(), None),
                 ("recorded_time", t.v_true_mps.clone(), Some(recorded)),
@@ -608,9 +615,10 @@ pub fn report(rows: &[TripEval], header: &str) -> String {
             Some(b) => {
                 let _ = writeln!(
                     md,
-                    "- {d} (the model's `bev_batch.stops`, or learned from the data's training trips): stops at {:.0} % of {} signals, brakes into a stop at {:.2} m/s², pulls away at {:.2} m/s², stands {:.1} s per stop.",
+                    "- {d} (the model's `bev_batch.stops`, or learned from the data's training trips): stops at {:.0} % of {} signals ({}), brakes into a stop at {:.2} m/s², pulls away at {:.2} m/s², stands {:.1} s per stop.",
                     b.stop_share * 100.0,
                     b.signals,
+                    b.dip_rate.map_or("that share on every route".to_string(), |r| format!("as often as the model slows there, dip rate {r:.3}")),
                     b.decel_mps2,
                     b.accel_mps2,
                     b.dwell_s

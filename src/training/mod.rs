@@ -2,8 +2,9 @@
 //! map-matched training data on the 1 m grid (`recorded`, `ingest`), the
 //! trainer's windows (`dataset`), training with checkpoints and restarts on
 //! the native kernels of `bev-nn` (`train`), ONNX export in the driver-model
-//! contract (`export`), the rollout chosen on validation trips (`rollout`)
-//! and held-out evaluation (`evaluate`).
+//! contract (`export`), the rollout chosen on validation trips (`rollout`),
+//! the rate at which stops follow the model's slowdown (`signal_rate`) and
+//! held-out evaluation (`evaluate`).
 
 pub mod dataset;
 pub mod evaluate;
@@ -11,4 +12,5 @@ pub mod export;
 pub mod ingest;
 pub mod recorded;
 pub mod rollout;
+pub mod signal_rate;
 pub mod train;

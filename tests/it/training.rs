@@ -422,9 +422,22 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
     let (ok, so, se) = run(&["stops", relearned.to_str().unwrap(), "--data", d, "--drivers", "calm", "--prior", out.to_str().unwrap()]);
     assert!(ok, "{so}\n{se}");
     assert!(same(&stops_of(&relearned), &shrunk), "{:?}", stops_of(&relearned));
+    // The dip rate, fitted on calm's training trips with the tuned model's
+    // own pass profile: the mean stop probability over their signals is
+    // the share; `bev-batch stops` fits the same, and `bev-batch model` shows it.
+    let calm_refs: Vec<&dataset::Trip> = calm_train.iter().collect();
+    let dips = bev_batch::training::signal_rate::training_dips(&DriverModel::load(&tuned, 1).unwrap(), &calm_refs);
+    let mean_at = |rate: f64| dips.iter().map(|d| 1.0 - (-rate * d).exp()).sum::<f64>() / dips.len() as f64;
+    let rate = shrunk.dip_rate.expect("train fits the dip rate");
+    assert!(!dips.is_empty() && (mean_at(rate) - shrunk.stop_share).abs() < 1e-6, "{rate} over {} dips: {}", dips.len(), mean_at(rate));
+    let again = stops_of(&relearned).dip_rate.expect("`bev-batch stops` fits the dip rate");
+    assert!((again - rate).abs() <= 1e-9 * rate, "{again} vs {rate}");
+    assert!(so.contains(&format!("dip rate {rate:.3}")), "{so}");
     let (ok, so, se) = run(&["stops", relearned.to_str().unwrap(), "--data", d, "--drivers", "calm"]);
     assert!(ok, "{so}\n{se}");
     assert!(same(&stops_of(&relearned), &own), "{:?}", stops_of(&relearned));
+    let own_rate = stops_of(&relearned).dip_rate.unwrap();
+    assert!((mean_at(own_rate) - own.stop_share).abs() < 1e-6 && own_rate != rate, "{own_rate} vs {rate}");
     // The restart's best is the base model's loss until an epoch beats it.
     let ts: serde_json::Value = serde_json::from_str(&tuned_meta["bev_batch.training"]).unwrap();
     let r0 = ts["restart_val_loss"][0].as_f64().unwrap();
@@ -498,7 +511,7 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
     for t in with_signals {
         let x = signal_stop(&DriverParams::default(), &sm, &t.item).unwrap().unwrap();
         let mut v = vec![10.0; x.len()];
-        draw_stops(&t.item, &mut v, sc.stops.as_ref().unwrap(), false).unwrap();
+        draw_stops(&t.item, &mut v, sc.stops.as_ref().unwrap(), None).unwrap();
         let signals = bev_batch::driver::stops::signal_metres(&t.item.bools("grid", "traffic_signal").unwrap());
         for at in signals.into_iter().filter(|&at| at > 0 && at + 1 < x.len()) {
             assert_eq!(x[at], if v[at] == 0.0 { 1.0 } else { 0.0 }, "trip {} signal at {at}", t.trip);
