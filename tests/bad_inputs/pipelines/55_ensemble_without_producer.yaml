@@ -1,4 +1,4 @@
-# expect: 16:10: stages[6].id: stage `uncertainty` reads columns `ensemble.member` (i64, -), `ensemble.speed_mps` (f64, m/s) but no geojson source or stage before it produces them
+# expect: 16:10: stages[6].id: stage `uncertainty` reads columns `ensemble.member` (i64, -), `ensemble.speed_mps` (f64, m/s), `ensemble.speed_ref_mps` (f64, m/s) but no geojson source or stage before it produces them
 valhalla: {url: "http://127.0.0.1:9", dataset: x}
 sources:
   - {id: r, type: geojson, path: ../../../data/routes/urban_helsinki.geojson}
