@@ -195,11 +195,12 @@ fn stops(a: StopsArgs) -> Result<ExitCode, Failure> {
     } else {
         bev_batch::training::export::set_metadata(&a.model, "bev_batch.training_max", &serde_json::to_string(&range).unwrap_or_default())?;
     }
-    // Last: the dip rate is fitted on the model's profile as it now runs
-    // (its cruise ratio and training range decide where it hands over).
-    let b = bev_batch::training::signal_rate::store(&a.model, &train)?.unwrap_or(b);
     let val: Vec<&dataset::Trip> =
         trips.iter().filter(|t| t.split == dataset::Split::Validation && (a.drivers.is_empty() || a.drivers.contains(&t.driver))).collect();
+    // Last: the dip rate is fitted on the model's profile as it now runs
+    // (its cruise ratio and training range decide where it hands over), on
+    // trips it was not fitted to (`signal_rate::fit`).
+    let b = bev_batch::training::signal_rate::store(&a.model, &train, &val)?.unwrap_or(b);
     let rollout = choose_rollout(&a.model, &val)?;
     println!(
         "{}: stops at {:.0} % of {} signals ({}), brakes {:.2} m/s², pulls away {:.2} m/s², stands {:.1} s; cruises at {} (from {} training trips); {rollout}",

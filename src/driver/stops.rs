@@ -49,7 +49,7 @@ pub struct StopBehaviour {
     pub dwell_s: f64,
     /// λ: a signal the model's pass profile dips at by `d` ([`dips`]) is
     /// stopped at with probability 1 − exp(−λ·d), fitted on the driver's
-    /// training trips so that the mean over their signals is `stop_share`
+    /// validation trips so that the mean over their signals is `stop_share`
     /// (`training::signal_rate`). A route whose signals the model rolls
     /// through then gets fewer stops than the driver's average, one of deep
     /// dips more. `None` (a model written before it, or stops from the
@@ -327,7 +327,7 @@ pub fn dip_rate(dips: &[f64], share: f64) -> Option<f64> {
 /// stops put on it was within ±1.2 % (docs/driver-training.md).
 ///
 /// The probability is 1 − exp(−λ·dip) ([`dips`]) with the driver's
-/// `dip_rate` λ, fitted on their training trips: how often a route's lights
+/// `dip_rate` λ, fitted on their validation trips: how often a route's lights
 /// are red is then the model's to say, as it was the trips'. Without one,
 /// λ is [`dip_rate`] of the route's own dips, so that their mean is the
 /// driver's share on every route. 0 and 1 stay 0 and 1.

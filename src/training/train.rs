@@ -403,9 +403,10 @@ pub fn train(o: &TrainOptions) -> Result<TrainSummary, TrainError> {
     // Rewrite the best model with the final summary (how training ended).
     let net = best.net.ok_or_else(|| TrainError::Invalid("no model was written".into()))?;
     write_model(&net, &data.contract, &summary, o)?;
-    // How often its drivers' stops follow this model's slowdown, on the
-    // trips their behaviour was learned from (`signal_rate`).
-    super::signal_rate::store(&o.out, &train_trips).map_err(|e| TrainError::Invalid(format!("{}: dip rate: {e}", o.out.display())))?;
+    // How often its drivers' stops follow this model's slowdown, on trips
+    // it was not fitted to (`signal_rate::fit`).
+    super::signal_rate::store(&o.out, &train_trips, &val_trips)
+        .map_err(|e| TrainError::Invalid(format!("{}: dip rate: {e}", o.out.display())))?;
     Ok(summary)
 }
 

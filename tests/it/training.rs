@@ -422,11 +422,16 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
     let (ok, so, se) = run(&["stops", relearned.to_str().unwrap(), "--data", d, "--drivers", "calm", "--prior", out.to_str().unwrap()]);
     assert!(ok, "{so}\n{se}");
     assert!(same(&stops_of(&relearned), &shrunk), "{:?}", stops_of(&relearned));
-    // The dip rate, fitted on calm's training trips with the tuned model's
-    // own pass profile: the mean stop probability over their signals is
-    // the share; `bev-batch stops` fits the same, and `bev-batch model` shows it.
-    let calm_refs: Vec<&dataset::Trip> = calm_train.iter().collect();
-    let dips = bev_batch::training::signal_rate::training_dips(&DriverModel::load(&tuned, 1).unwrap(), &calm_refs);
+    // The dip rate, fitted on calm's validation trips (not the training
+    // trips the model was fitted to) with the tuned model's own pass
+    // profile: the mean stop probability over their signals is the share;
+    // `bev-batch stops` fits the same, and `bev-batch model` shows it.
+    let calm_val: Vec<dataset::Trip> =
+        dataset::load(&[data.join("calm.parquet")]).unwrap().into_iter().filter(|t| t.split == dataset::Split::Validation).collect();
+    let tuned_model = DriverModel::load(&tuned, 1).unwrap();
+    let dips = bev_batch::training::signal_rate::dips_of(&tuned_model, &calm_val.iter().collect::<Vec<_>>());
+    let train_dips = bev_batch::training::signal_rate::dips_of(&tuned_model, &calm_train.iter().collect::<Vec<_>>());
+    assert!(!train_dips.is_empty() && train_dips != dips, "{} training dips, {} validation dips", train_dips.len(), dips.len());
     let mean_at = |rate: f64| dips.iter().map(|d| 1.0 - (-rate * d).exp()).sum::<f64>() / dips.len() as f64;
     let rate = shrunk.dip_rate.expect("train fits the dip rate");
     assert!(!dips.is_empty() && (mean_at(rate) - shrunk.stop_share).abs() < 1e-6, "{rate} over {} dips: {}", dips.len(), mean_at(rate));
