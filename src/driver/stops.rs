@@ -161,9 +161,16 @@ pub struct Recorded<'a> {
     pub time_s: &'a [f64],
 }
 
+/// Whether a signal at metre `at` of a trip of `n` metres counts: not
+/// within [`STOP_RADIUS_M`] of its start or end (the car starts or ends its
+/// trip there, whatever the light). The share ([`learn`]) and the dip rate
+/// (`training::signal_rate`) are over the same signals.
+pub fn counts(at: usize, n: usize) -> bool {
+    at >= STOP_RADIUS_M && at + STOP_RADIUS_M < n
+}
+
 /// Learn a driver's stop behaviour from their trips; `None` when they passed
-/// no signal. A signal within [`STOP_RADIUS_M`] of a trip's start or end is
-/// left out (the car starts or ends its trip there, whatever the light).
+/// no signal. A signal near a trip's start or end is left out ([`counts`]).
 pub fn learn(trips: &[Recorded<'_>]) -> Option<StopBehaviour> {
     let (mut signals, mut stops) = (0usize, 0usize);
     let (mut dec, mut acc, mut dwell) = (Vec::new(), Vec::new(), Vec::new());
@@ -171,7 +178,7 @@ pub fn learn(trips: &[Recorded<'_>]) -> Option<StopBehaviour> {
         let n = t.v_mps.len();
         let at_all = signal_metres(t.traffic_signal);
         for (k, &at) in at_all.iter().enumerate() {
-            if at < STOP_RADIUS_M || at + STOP_RADIUS_M >= n {
+            if !counts(at, n) {
                 continue;
             }
             signals += 1;

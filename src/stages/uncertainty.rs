@@ -300,12 +300,13 @@ pub fn route_seed(seed: u64, n: usize, first: (f64, f64)) -> u64 {
 }
 
 /// Per draw: (Wh/km, SOC at arrival, SOC at the end of each band), with
-/// the signals stopped at as `stops` does.
+/// the signals stopped at as `stops` does, at `shares` ([`member_shares`]).
 pub fn draws(
     p: &UncertaintyParams,
     stops: &StopBehaviour,
     veh: &Vehicle,
     b: &Base<'_>,
+    shares: &[Vec<f64>],
     seed: u64,
     soc_start: f64,
 ) -> Result<Vec<(f64, f64, Vec<f64>)>, String> {
@@ -313,9 +314,8 @@ pub fn draws(
     let len = b.distance_m.last().copied().unwrap_or(0.0);
     let bands = (len / p.band_m).ceil().max(1.0) as usize;
     let mut out = Vec::with_capacity(p.draws);
-    let shares = member_shares(b, stops);
     for k in 0..p.draws {
-        let (drive, car) = drive(p, stops, veh, b, &shares, seed, k, V_FLOOR_MPS);
+        let (drive, car) = drive(p, stops, veh, b, shares, seed, k, V_FLOOR_MPS);
         let (_, trace, summary) = on_grid(&car, &drive, b, &energy)?;
         // SOC at the end of each band, by the grid's distance (per-metre rows).
         let soc_at: Vec<f64> = (1..=bands)
@@ -410,8 +410,9 @@ pub fn run(p: &UncertaintyParams, ctx: &StageContext<'_>, item: &mut ItemData) -
         if p.ensemble { (members(item, "speed_mps", d.len())?, members(item, "speed_ref_mps", d.len())?) } else { (vec![v], vec![v_ref]) };
     let base = Base { distance_m: &d, v_mps: &profiles, v_ref_mps: &refs, signals: &signals, grade: &grade };
     let stops = p.behaviour(ctx.driver_stops);
-    let out =
-        draws(p, &stops, &veh, &base, seed, soc_start).map_err(|m| StageError::Invalid(format!("uncertainty of `{}`: {m}", p.profile)))?;
+    let shares = member_shares(&base, &stops);
+    let out = draws(p, &stops, &veh, &base, &shares, seed, soc_start)
+        .map_err(|m| StageError::Invalid(format!("uncertainty of `{}`: {m}", p.profile)))?;
     let sorted = |mut x: Vec<f64>| {
         x.sort_by(f64::total_cmp);
         x
@@ -454,7 +455,7 @@ pub fn run(p: &UncertaintyParams, ctx: &StageContext<'_>, item: &mut ItemData) -
         s.insights.insert(Insight::SocEndMean, mean(&soc));
         // The share this route's draws stop at on average: the driver's,
         // or, with a fitted dip rate, what the model's dips here give.
-        let probs: Vec<f64> = member_shares(&base, &stops).concat();
+        let probs: Vec<f64> = shares.concat();
         let route_share = if probs.is_empty() { stops.stop_share } else { probs.iter().sum::<f64>() / probs.len() as f64 };
         s.insights.insert(Insight::SignalStopShare, route_share);
         s.insights.insert(Insight::ModelMembersN, profiles.len() as f64);
@@ -487,15 +488,9 @@ mod tests {
         v[0] = 0.0;
         let signals: Vec<usize> = (250..1900).step_by(250).collect();
         let grade = vec![0.0; 2000];
-        draws(
-            p,
-            &p.behaviour(None),
-            &leaf(),
-            &Base { distance_m: &d, v_mps: &[v.clone()], v_ref_mps: &[v], signals: &signals, grade: &grade },
-            seed,
-            0.95,
-        )
-        .unwrap()
+        let (b, vs) = (p.behaviour(None), [v]);
+        let base = Base { distance_m: &d, v_mps: &vs, v_ref_mps: &vs, signals: &signals, grade: &grade };
+        draws(p, &b, &leaf(), &base, &member_shares(&base, &b), seed, 0.95).unwrap()
     }
 
     fn wpk(o: &[(f64, f64, Vec<f64>)]) -> Vec<f64> {
@@ -562,7 +557,7 @@ mod tests {
             assert_eq!(n, 1);
             expected += b.stop_share * (energy(&one, &standing) - none);
         }
-        let w: Vec<f64> = draws(&p, &b, &leaf(), &base, 11, 0.95).unwrap().iter().map(|o| o.0).collect();
+        let w: Vec<f64> = draws(&p, &b, &leaf(), &base, &member_shares(&base, &b), 11, 0.95).unwrap().iter().map(|o| o.0).collect();
         let mean = w.iter().sum::<f64>() / w.len() as f64;
         assert!((mean / (expected / km) - 1.0).abs() < 0.005, "mean {mean} vs expected {} Wh/km", expected / km);
         // One drive is not it: the drives spread well beyond that.
@@ -586,7 +581,8 @@ mod tests {
         let grade = vec![0.0; 2000];
         let run = |vs: &[Vec<f64>]| {
             let b = Base { distance_m: &d, v_mps: vs, v_ref_mps: vs, signals: &[], grade: &grade };
-            (draws(&p, &p.behaviour(None), &leaf(), &b, 7, 0.95).unwrap(), model_sd(&leaf(), &b, 0.95).unwrap())
+            let stops = p.behaviour(None);
+            (draws(&p, &stops, &leaf(), &b, &member_shares(&b, &stops), 7, 0.95).unwrap(), model_sd(&leaf(), &b, 0.95).unwrap())
         };
         // One member, nothing drawn: no spread at all.
         let (one, sd1) = run(&[member(13.0)]);

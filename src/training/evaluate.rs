@@ -346,10 +346,11 @@ pub fn evaluate(
             let sig = signals(&t.item);
             let mut profiles = BTreeMap::new();
             let pid = t.item.f64s(GRID, "v_pid_mps").map_err(|e| EvalError::Invalid(e.to_string()))?;
-            let pred = |r: &Result<ItemData, String>| -> Result<Vec<f64>, EvalError> {
+            let column = |r: &Result<ItemData, String>, c: &str| -> Result<Vec<f64>, EvalError> {
                 let it = r.as_ref().map_err(|e| EvalError::Invalid(format!("trip {}: {e}", t.trip)))?;
-                it.f64s(PREDICTED, "speed_mps").map_err(|e| EvalError::Invalid(e.to_string()))
+                it.f64s(PREDICTED, c).map_err(|e| EvalError::Invalid(e.to_string()))
             };
+            let pred = |r: &Result<ItemData, String>| column(r, "speed_mps");
             let recorded = recorded_time(t, params.v_floor_mps)?;
             let period_s = log_period_s(&t.v_true_mps, &recorded).unwrap_or(1.0);
             let d = t.item.f64s(GRID, "distance_m").map_err(|e| EvalError::Invalid(e.to_string()))?;
@@ -389,11 +390,8 @@ pub fn evaluate(
             };
             // The pass profile and the one its stop probabilities are read
             // off (at the reference cutoff, whatever the stage's).
-            let pass = |r: &Result<ItemData, String>| -> Result<(Vec<f64>, Vec<f64>), EvalError> {
-                let it = r.as_ref().map_err(|e| EvalError::Invalid(format!("trip {}: {e}", t.trip)))?;
-                let col = |c: &str| it.f64s(PREDICTED, c).map_err(|e| EvalError::Invalid(e.to_string()));
-                Ok((col("speed_mps")?, col("v_pass_ref_mps")?))
-            };
+            let pass =
+                |r: &Result<ItemData, String>| -> Result<(Vec<f64>, Vec<f64>), EvalError> { Ok((pred(r)?, column(r, "v_pass_ref_mps")?)) };
             let personalized = expected(pass(&own[k])?, behaviour.as_ref())?;
             let generic_m = expected(pass(&gen[k])?, generic.contract.stops.as_ref())?;
             let series: [(&'static str, Vec<f64>, Option<Vec<f64>>); 7] = [

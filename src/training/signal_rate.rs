@@ -33,12 +33,12 @@
 use super::dataset::Trip;
 use super::export;
 use crate::driver::model::DriverModel;
-use crate::driver::stops::{self, StopBehaviour, STOP_RADIUS_M};
+use crate::driver::stops::{self, StopBehaviour};
 use crate::stages::driver::{run_batched, DriverParams, StopsMode, PREDICTED};
 use std::path::Path;
 
 /// The dips ([`stops::dips`]) of `model`'s pass profile at the signals of
-/// `trips` (none within `STOP_RADIUS_M` of a trip's ends); a trip the driver stage fails on is left out (with a warning).
+/// `trips` (those `stops::counts`); a trip the driver stage fails on is left out (with a warning).
 pub fn dips_of(model: &DriverModel, trips: &[&Trip]) -> Vec<f64> {
     let p = DriverParams { stops: StopsMode::Model, ..DriverParams::default() };
     let items: Vec<_> = trips.iter().map(|t| &t.item).collect();
@@ -51,7 +51,7 @@ pub fn dips_of(model: &DriverModel, trips: &[&Trip]) -> Vec<f64> {
         };
         let Ok(signal) = t.item.bools(crate::frames::GRID, "traffic_signal") else { continue };
         let n = v.len();
-        let at: Vec<usize> = stops::signal_metres(&signal).into_iter().filter(|&a| a >= STOP_RADIUS_M && a + STOP_RADIUS_M < n).collect();
+        let at: Vec<usize> = stops::signal_metres(&signal).into_iter().filter(|&a| stops::counts(a, n)).collect();
         dips.extend(stops::dips(&v, &at));
     }
     dips
