@@ -459,12 +459,13 @@ fn model_cmd(files: &[PathBuf]) -> ExitCode {
                 }
                 match &c.stops {
                     Some(b) => println!(
-                        "  stops: at {:.0} % of {} signals ({}), braking {:.2} m/s², pulling away {:.2} m/s², standing {:.1} s (`stops: drawn`)",
+                        "  stops: at {:.0} % of {} signals ({}), braking {:.2} m/s², pulling away {:.2} m/s², {}, standing {:.1} s (`stops: drawn`)",
                         b.stop_share * 100.0,
                         b.signals,
                         b.dip_rate.map_or("the same share on every route".to_string(), |r| format!("by the model's slowdown, rate {r:.3}")),
                         b.decel_mps2,
                         b.accel_mps2,
+                        b.ramps(),
                         b.dwell_s
                     ),
                     None => println!("  stops: none learned (`stops: drawn` refuses it; `bev-batch stops` learns them)"),

@@ -203,13 +203,14 @@ fn stops(a: StopsArgs) -> Result<ExitCode, Failure> {
     let b = bev_batch::training::signal_rate::store(&a.model, &train, &val)?.unwrap_or(b);
     let rollout = choose_rollout(&a.model, &val)?;
     println!(
-        "{}: stops at {:.0} % of {} signals ({}), brakes {:.2} m/s², pulls away {:.2} m/s², stands {:.1} s; cruises at {} (from {} training trips); {rollout}",
+        "{}: stops at {:.0} % of {} signals ({}), brakes {:.2} m/s², pulls away {:.2} m/s² ({}), stands {:.1} s; cruises at {} (from {} training trips); {rollout}",
         a.model.display(),
         b.stop_share * 100.0,
         b.signals,
         b.dip_rate.map_or("no dip rate".to_string(), |r| format!("dip rate {r:.3}")),
         b.decel_mps2,
         b.accel_mps2,
+        b.ramps(),
         b.dwell_s,
         ratio.map_or("no learned ratio".to_string(), |r| format!("{r:.3} × the reference speed")),
         train.len()

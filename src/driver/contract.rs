@@ -305,7 +305,7 @@ impl Contract {
         let stops = json_key(
             meta,
             "bev_batch.stops",
-            r#"{"signals", "stop_share", "decel_mps2", "accel_mps2", "dwell_s"[, "dip_rate"]}"#,
+            r#"{"signals", "stop_share", "decel_mps2", "accel_mps2", "dwell_s"[, "dip_rate", "brake_onset_s", "pull_taper_s"]}"#,
             crate::driver::stops::StopBehaviour::check,
             &mut errs,
         );

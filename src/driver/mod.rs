@@ -9,6 +9,7 @@
 //! - [`rollout`]: where a window's past states come from, and a model's choice of it.
 //! - [`filter`]: first-order Butterworth, zero-phase forward–backward.
 //! - [`stops`]: a driver's stop/pass behaviour at signals, learned and drawn.
+//! - [`ramps`]: how long their braking builds up and their pulling away tapers.
 //! - [`domain`]: where a route leaves a model's training data.
 
 pub mod batch;
@@ -16,6 +17,7 @@ pub mod contract;
 pub mod domain;
 pub mod filter;
 pub mod model;
+pub mod ramps;
 pub mod rollout;
 pub mod stops;
 pub mod windows;

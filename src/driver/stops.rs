@@ -57,9 +57,34 @@ pub struct StopBehaviour {
     /// on average ([`signal_shares`]).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub dip_rate: Option<f64>,
+    /// How long the driver's deceleration takes to build up into a stop,
+    /// and their pulling away to taper back into cruising, s: the time a
+    /// smooth join of the envelopes to the profile turns the acceleration
+    /// over ([`apply_shares`]), learned from the trips' 10–90 % times
+    /// ([`super::ramps`]). `None` (a model written before them, trips with
+    /// no braking to read, stops from the uncertainty stage's parameters):
+    /// 0, the envelopes join the profile at a corner.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub brake_onset_s: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pull_taper_s: Option<f64>,
 }
 
 impl StopBehaviour {
+    /// A behaviour from its learned numbers alone: no dip rate, the
+    /// envelopes joined at a corner (what the uncertainty stage's parameters
+    /// give, and the tests' drivers).
+    pub fn new(signals: usize, stop_share: f64, decel_mps2: f64, accel_mps2: f64, dwell_s: f64) -> Self {
+        StopBehaviour { signals, stop_share, decel_mps2, accel_mps2, dwell_s, dip_rate: None, brake_onset_s: None, pull_taper_s: None }
+    }
+
+    /// How the envelopes join the profile, for reports: "braking builds up
+    /// over 3.1 s, pulling away tapers over 8.8 s".
+    pub fn ramps(&self) -> String {
+        let part = |x: Option<f64>, what: &str| x.map_or(format!("{what} joined at a corner"), |t| format!("{what} over {t:.1} s"));
+        format!("{}, {}", part(self.brake_onset_s, "braking builds up"), part(self.pull_taper_s, "pulling away tapers"))
+    }
+
     /// What is out of range, each as a sentence.
     pub fn check(&self) -> Vec<String> {
         let mut e = Vec::new();
@@ -79,9 +104,19 @@ impl StopBehaviour {
                 e.push(format!("dip_rate {r}: expected a finite rate ≥ 0"));
             }
         }
+        for (name, x) in [("brake_onset_s", self.brake_onset_s), ("pull_taper_s", self.pull_taper_s)] {
+            if let Some(t) = x {
+                if !(0.0..=RAMP_MAX_S).contains(&t) {
+                    e.push(format!("{name} {t}: expected 0–{RAMP_MAX_S} s"));
+                }
+            }
+        }
         e
     }
 }
+
+/// The longest braking onset or pulling-away taper a model may hold, s.
+pub const RAMP_MAX_S: f64 = 60.0;
 
 /// The first metre of each run of `traffic_signal`.
 pub fn signal_metres(signal: &[bool]) -> Vec<usize> {
@@ -174,6 +209,7 @@ pub fn counts(at: usize, n: usize) -> bool {
 pub fn learn(trips: &[Recorded<'_>]) -> Option<StopBehaviour> {
     let (mut signals, mut stops) = (0usize, 0usize);
     let (mut dec, mut acc, mut dwell) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut rise, mut fall) = (Vec::new(), Vec::new());
     for t in trips {
         let n = t.v_mps.len();
         let at_all = signal_metres(t.traffic_signal);
@@ -184,6 +220,8 @@ pub fn learn(trips: &[Recorded<'_>]) -> Option<StopBehaviour> {
             signals += 1;
             let Some(m) = stop_near(t.v_mps, &at_all, k) else { continue };
             stops += 1;
+            rise.extend(super::ramps::brake_rise_s(t.v_mps, t.time_s, m));
+            fall.extend(super::ramps::pull_fall_s(t.v_mps, t.time_s, m));
             for d in ENVELOPE_M {
                 if m >= d {
                     dec.push(t.v_mps[m - d].powi(2) / (2.0 * d as f64));
@@ -211,6 +249,8 @@ pub fn learn(trips: &[Recorded<'_>]) -> Option<StopBehaviour> {
         accel_mps2: median(acc).unwrap_or(1.5),
         dwell_s: if dwell.is_empty() { 0.0 } else { dwell.iter().sum::<f64>() / dwell.len() as f64 },
         dip_rate: None,
+        brake_onset_s: median(rise).map(|r| (r / super::ramps::TEN_TO_NINETY).min(RAMP_MAX_S)),
+        pull_taper_s: median(fall).map(|f| (f / super::ramps::TEN_TO_NINETY).min(RAMP_MAX_S)),
     })
 }
 
@@ -223,8 +263,8 @@ pub const PRIOR_SIGNALS: f64 = 40.0;
 /// A driver's behaviour learned from few trips, shrunk towards `prior` (the
 /// behaviour of the model it is fine-tuned from, the average driver's): the
 /// share as (stops + k·p₀)/(signals + k) with k = [`PRIOR_SIGNALS`], and the
-/// braking, pulling away and standing time as means weighted by the stops
-/// behind them (the driver's own, and the prior's k·p₀). Without a prior the
+/// braking, pulling away, their onset and taper and the standing time as
+/// means weighted by the stops behind them (the driver's own, and the prior's k·p₀). Without a prior the
 /// driver's own; without signals of their own, the prior's.
 pub fn with_prior(own: Option<StopBehaviour>, prior: Option<&StopBehaviour>) -> Option<StopBehaviour> {
     let Some(p) = prior else { return own };
@@ -241,7 +281,18 @@ pub fn with_prior(own: Option<StopBehaviour>, prior: Option<&StopBehaviour>) -> 
         // Fitted anew on the model it is stored in (`training::signal_rate`):
         // a rate belongs to the profile it was fitted on.
         dip_rate: None,
+        brake_onset_s: either(b.brake_onset_s, p.brake_onset_s, &w),
+        pull_taper_s: either(b.pull_taper_s, p.pull_taper_s, &w),
     })
+}
+
+/// `w` of the driver's and the prior's value where both have one, else the
+/// one there is.
+fn either(own: Option<f64>, prior: Option<f64>, w: &dyn Fn(f64, f64) -> f64) -> Option<f64> {
+    match (own, prior) {
+        (Some(x), Some(x0)) => Some(w(x, x0)),
+        (x, x0) => x.or(x0),
+    }
 }
 
 /// A uniform number in [0, 1) from `seed` and `k` (SplitMix64): the same
@@ -349,17 +400,29 @@ pub fn signal_shares(v: &[f64], signals: &[usize], b: &StopBehaviour) -> Vec<f64
 }
 
 /// Stop at each signal of `signals` whose draw falls below the driver's
-/// share: the speed is capped by √(2·decel·d) before the signal and
-/// √(2·accel·d) after it (0 at the signal), and the driver's dwell is added
-/// as standing time at that metre. Returns the standing time per metre (s)
-/// and how many signals were stopped at. Signals within the first or last
-/// few metres are left as they are.
+/// share ([`apply_shares`] at the driver's share at every signal).
 pub fn apply(v: &mut [f64], signals: &[usize], b: &StopBehaviour, seed: u64) -> (Vec<f64>, usize) {
     apply_shares(v, signals, &vec![b.stop_share; signals.len()], b, seed)
 }
 
-/// [`apply`] with each signal's own probability of a stop (`shares`, one
-/// per signal, [`signal_shares`]) instead of the driver's share at every one.
+/// Stop at each signal of `signals` whose draw falls below its own
+/// probability of a stop (`shares`, one per signal, [`signal_shares`]; the
+/// driver's share where it has none): the speed is capped by √(2·decel·d) before the signal and
+/// √(2·accel·d) after it (0 at the signal), and the driver's dwell is added
+/// as standing time at that metre. Returns the standing time per metre (s)
+/// and how many signals were stopped at. Signals within the first or last
+/// few metres are left as they are.
+///
+/// Where an envelope meets the profile, the two join over the driver's
+/// braking onset or pulling-away taper τ ([`StopBehaviour::brake_onset_s`],
+/// [`super::ramps`]) instead of at a corner: the cap is a smooth minimum
+/// ([`smooth_min`]) of width h = a·τ/2 (a: the braking or pulling away),
+/// under which the acceleration turns from a cruising profile's to the
+/// envelope's at a constant jerk over about τ. The width is the driver's,
+/// not the profile's: read off the profile's acceleration where it meets
+/// the envelope (ΔA·τ/2, a join of τ whatever the profile does), it
+/// followed the profile's ripple, and calm's Wh/km moved by +2.1 % from
+/// `cutoff_per_m` 0.05 to 0.1 (+1.2 % at a·τ/2).
 pub fn apply_shares(v: &mut [f64], signals: &[usize], shares: &[f64], b: &StopBehaviour, seed: u64) -> (Vec<f64>, usize) {
     let n = v.len();
     let mut standing = vec![0.0; n];
@@ -369,24 +432,41 @@ pub fn apply_shares(v: &mut [f64], signals: &[usize], shares: &[f64], b: &StopBe
             continue;
         }
         stopped += 1;
+        let brake = |m: usize| (2.0 * b.decel_mps2 * (at - m) as f64).sqrt();
+        let pull = |m: usize| (2.0 * b.accel_mps2 * (m - at) as f64).sqrt();
+        let hb = b.decel_mps2 * b.brake_onset_s.unwrap_or(0.0) / 2.0;
+        let hp = b.accel_mps2 * b.pull_taper_s.unwrap_or(0.0) / 2.0;
         v[at] = 0.0;
         for m in (0..at).rev() {
-            let cap = (2.0 * b.decel_mps2 * (at - m) as f64).sqrt();
-            if v[m] <= cap {
+            let cap = brake(m);
+            if v[m] <= cap - hb {
                 break;
             }
-            v[m] = cap;
+            v[m] = smooth_min(v[m], cap, hb);
         }
         for m in at + 1..n {
-            let cap = (2.0 * b.accel_mps2 * (m - at) as f64).sqrt();
-            if v[m] <= cap {
+            let cap = pull(m);
+            if v[m] <= cap - hp {
                 break;
             }
-            v[m] = cap;
+            v[m] = smooth_min(v[m], cap, hp);
         }
         standing[at] += b.dwell_s;
     }
     (standing, stopped)
+}
+
+/// The smaller of two speeds, rounded over a width `h` (m/s): min(a, c) −
+/// (h − |a − c|)²/(4h) where they are closer than h, never above either and
+/// never below 0; `h` = 0 is the plain minimum. Its slope turns from one
+/// curve's to the other's while their difference crosses ±h, so where two
+/// speed curves meet with accelerations ΔA apart it turns over 2h/ΔA s.
+pub fn smooth_min(a: f64, c: f64, h: f64) -> f64 {
+    if h <= 0.0 {
+        return a.min(c);
+    }
+    let k = (h - (a - c).abs()).max(0.0);
+    (a.min(c) - k * k / (4.0 * h)).max(0.0)
 }
 
 /// A seed from a tag (the driver stage's `"signals"`, the uncertainty
@@ -440,7 +520,7 @@ mod tests {
 
     #[test]
     fn a_drawn_stop_brakes_to_zero_waits_and_pulls_away() {
-        let b = StopBehaviour { signals: 10, stop_share: 1.0, decel_mps2: 2.0, accel_mps2: 1.0, dwell_s: 25.0, dip_rate: None };
+        let b = StopBehaviour::new(10, 1.0, 2.0, 1.0, 25.0);
         let mut v = vec![12.0; 300];
         let (standing, n) = apply(&mut v, &[150], &b, 7);
         assert_eq!(n, 1);
@@ -455,6 +535,43 @@ mod tests {
         let mut w = vec![12.0; 300];
         assert_eq!(apply(&mut w, &[150], &never, 7).1, 0);
         assert!(w.iter().all(|&x| x == 12.0));
+    }
+
+    /// With an onset and a taper the envelopes join the profile at a bounded jerk
+    /// (about the braking or pulling away over τ), never above the corner
+    /// profile, which still holds away from the joins; without one, the
+    /// acceleration turns in a metre.
+    #[test]
+    fn an_onset_rounds_the_envelopes_corners() {
+        let corner = StopBehaviour::new(10, 1.0, 2.0, 1.0, 25.0);
+        let rounded = StopBehaviour { brake_onset_s: Some(2.0), pull_taper_s: Some(2.0), ..corner.clone() };
+        let drive = |b: &StopBehaviour| {
+            let mut v = vec![12.0; 300];
+            assert_eq!(apply(&mut v, &[150], b, 7).1, 1);
+            v
+        };
+        // Peak |jerk| per metre over `range` in the floored time base.
+        let peak_jerk = |v: &[f64], range: std::ops::Range<usize>| {
+            let a: Vec<f64> =
+                (0..v.len()).map(|i| if i == 0 || i + 1 == v.len() { 0.0 } else { v[i] * (v[i + 1] - v[i - 1]) / 2.0 }).collect();
+            let (_, t) = crate::driver::batch::accel_and_time(&(0..v.len()).map(|m| m as f64).collect::<Vec<_>>(), v, 0.1);
+            range.map(|i| ((a[i + 1] - a[i - 1]) / (t[i + 1] - t[i - 1])).abs()).fold(0.0, f64::max)
+        };
+        let (vc, vr) = (drive(&corner), drive(&rounded));
+        assert_eq!(vr[150], 0.0);
+        assert!(vr.iter().zip(&vc).all(|(r, c)| r <= c), "never above the corner profile");
+        assert_eq!(
+            (vr[142], vr[158], vr[100], vr[250]),
+            (vc[142], vc[158], 12.0, 12.0),
+            "the envelopes and the profile away from the joins"
+        );
+        assert!(vr[110] < 12.0 && vr[116] < vc[116], "braking starts before the corner, gently");
+        let (braking, pulling) = (peak_jerk(&vr, 100..140), peak_jerk(&vr, 160..250));
+        assert!(braking < 1.25 * 2.0 / 2.0 && pulling < 1.25 * 1.0 / 2.0, "{braking}, {pulling} m/s³");
+        assert!(peak_jerk(&vc, 100..140) > 5.0 * braking && peak_jerk(&vc, 160..250) > 5.0 * pulling);
+        assert_eq!(smooth_min(3.0, 1.0, 0.0), 1.0);
+        assert_eq!(smooth_min(3.0, 1.0, 1.0), 1.0, "farther apart than h: the minimum");
+        assert!((smooth_min(1.0, 1.0, 1.0) - 0.75).abs() < 1e-12 && smooth_min(0.1, 0.1, 1.0) == 0.0);
     }
 
     /// A car standing in the queue 30 m before the line stopped for that
@@ -494,7 +611,7 @@ mod tests {
             }
         }
         let signals = [300, 600, 900];
-        let b = StopBehaviour { signals: 0, stop_share: 0.35, decel_mps2: 1.5, accel_mps2: 1.2, dwell_s: 20.0, dip_rate: None };
+        let b = StopBehaviour::new(0, 0.35, 1.5, 1.2, 20.0);
         let at = |share: f64| StopBehaviour { stop_share: share, ..b.clone() };
         let p = signal_shares(&v, &signals, &b);
         assert!((p.iter().sum::<f64>() / 3.0 - 0.35).abs() < 1e-9, "{p:?}");
@@ -533,7 +650,16 @@ mod tests {
                 *x = x.min(low + (i as f64 - at as f64).abs() * 0.3);
             }
         }
-        let b = StopBehaviour { signals: 200, stop_share: 0.35, decel_mps2: 1.5, accel_mps2: 1.2, dwell_s: 20.0, dip_rate: Some(rate) };
+        let b = StopBehaviour {
+            signals: 200,
+            stop_share: 0.35,
+            decel_mps2: 1.5,
+            accel_mps2: 1.2,
+            dwell_s: 20.0,
+            dip_rate: Some(rate),
+            brake_onset_s: None,
+            pull_taper_s: None,
+        };
         let d = dips(&v, &[300, 700]);
         let p = signal_shares(&v, &[300], &b);
         assert!((p[0] - (1.0 - (-rate * d[0]).exp())).abs() < 1e-12 && p[0] < 0.35 * 0.5, "{p:?} {d:?}");
@@ -548,8 +674,8 @@ mod tests {
 
     #[test]
     fn few_signals_lean_on_the_prior() {
-        let prior = StopBehaviour { signals: 4600, stop_share: 0.34, decel_mps2: 1.5, accel_mps2: 1.2, dwell_s: 24.0, dip_rate: None };
-        let few = StopBehaviour { signals: 8, stop_share: 5.0 / 8.0, decel_mps2: 1.6, accel_mps2: 1.2, dwell_s: 31.0, dip_rate: None };
+        let prior = StopBehaviour::new(4600, 0.34, 1.5, 1.2, 24.0);
+        let few = StopBehaviour::new(8, 5.0 / 8.0, 1.6, 1.2, 31.0);
         let b = with_prior(Some(few.clone()), Some(&prior)).unwrap();
         assert!((b.stop_share - (5.0 + 40.0 * 0.34) / 48.0).abs() < 1e-12, "{b:?}");
         assert!(b.dwell_s > 24.0 && b.dwell_s < 31.0 && b.signals == 8, "{b:?}");
@@ -564,7 +690,7 @@ mod tests {
 
     #[test]
     fn draws_are_seeded_and_stop_at_the_share() {
-        let b = StopBehaviour { signals: 10, stop_share: 0.38, decel_mps2: 2.0, accel_mps2: 1.0, dwell_s: 0.0, dip_rate: None };
+        let b = StopBehaviour::new(10, 0.38, 2.0, 1.0, 0.0);
         let signals: Vec<usize> = (1..2000).map(|k| k * 50).collect();
         let mut v = vec![10.0; 100_001];
         let (_, n) = apply(&mut v, &signals, &b, 42);
@@ -581,7 +707,7 @@ mod tests {
     /// where `apply` brakes to 0), or those the trace stopped at.
     #[test]
     fn the_stop_input_marks_the_drawn_or_recorded_stops() {
-        let b = StopBehaviour { signals: 10, stop_share: 0.4, decel_mps2: 2.0, accel_mps2: 1.0, dwell_s: 0.0, dip_rate: None };
+        let b = StopBehaviour::new(10, 0.4, 2.0, 1.0, 0.0);
         let mut signals: Vec<usize> = (1..60).map(|k| k * 100).collect();
         signals.extend([0, 6_099]); // never stopped at: the route's ends
         let drawn = drawn_stops(&signals, 6_100, &b, 5);

@@ -595,7 +595,7 @@ mod tests {
         let mut v: Vec<f64> =
             (0..n).map(|i| (track[i]).min((2.0 * 1.5 * i as f64).sqrt()).min((2.0 * 1.5 * (n - 1 - i) as f64).sqrt())).collect();
         let signals = crate::driver::stops::signal_metres(&signal);
-        let b = StopBehaviour { signals: 0, stop_share: 1.0, decel_mps2: 1.5, accel_mps2: 1.2, dwell_s: 20.0, dip_rate: None };
+        let b = StopBehaviour::new(0, 1.0, 1.5, 1.2, 20.0);
         let (standing, stopped) = apply(&mut v, &signals, &b, 1);
         assert_eq!(stopped, signals.len());
         let (_, time_s) = crate::stages::driver::time_with_standing(&grid_m, &v, &standing, 0.1);

@@ -127,14 +127,7 @@ impl UncertaintyParams {
     pub fn behaviour(&self, learned: Option<&StopBehaviour>) -> StopBehaviour {
         match (self.stops, learned) {
             (StopSource::Driver, Some(b)) => b.clone(),
-            _ => StopBehaviour {
-                signals: 0,
-                stop_share: self.signal_stop_share,
-                decel_mps2: self.stop_decel_mps2,
-                accel_mps2: self.stop_accel_mps2,
-                dwell_s: self.dwell_s,
-                dip_rate: None,
-            },
+            _ => StopBehaviour::new(0, self.signal_stop_share, self.stop_decel_mps2, self.stop_accel_mps2, self.dwell_s),
         }
     }
 }
@@ -249,8 +242,8 @@ pub struct Drive {
 /// (the auxiliary load and payload drawn); the time base from Δs / v̄
 /// floored at `v_floor_mps` (the driver stage's). `shares`: each profile's
 /// per-signal stop probabilities ([`member_shares`], made once for all the
-/// draws). `evaluate` scores the same drives, with `aux_sd_w` and
-/// `payload_max_kg` at 0.
+/// draws). `evaluate` scores the same drives, without the vehicle
+/// ([`drive_only`]).
 #[allow(clippy::too_many_arguments)]
 pub fn drive(
     p: &UncertaintyParams,
@@ -262,18 +255,35 @@ pub fn drive(
     k: usize,
     v_floor_mps: f64,
 ) -> (Drive, Vehicle) {
-    // Independent streams per draw: the signals' draws, then 4 more.
+    let (s, u) = streams(seed, k);
+    let mut car = veh.clone();
+    car.aux_power_w = (car.aux_power_w + p.aux_sd_w * normal(u(1), u(2))).max(0.0);
+    car.mass_kg += p.payload_max_kg * u(3);
+    (drive_profile(stops, b, shares, s, u(0), k, v_floor_mps), car)
+}
+
+/// Draw `k`'s seed and its uniform streams: the signals' draws (the seed),
+/// then 4 more (the dwell, the auxiliaries' two normals, the payload).
+fn streams(seed: u64, k: usize) -> (u64, impl Fn(u64) -> f64) {
     let s = seed ^ (k as u64).wrapping_mul(0xA24B_AED4_963E_E407);
-    let u = |j: u64| draw(s, 1_000_000 + j);
-    let this = StopBehaviour { signals: b.signals.len(), dwell_s: stops.dwell_s * 2.0 * u(0), ..stops.clone() };
+    (s, move |j: u64| draw(s, 1_000_000 + j))
+}
+
+/// Draw `k`'s drive alone ([`drive`] without the vehicle): what `evaluate`
+/// scores.
+pub fn drive_only(stops: &StopBehaviour, b: &Base<'_>, shares: &[Vec<f64>], seed: u64, k: usize, v_floor_mps: f64) -> Drive {
+    let (s, u) = streams(seed, k);
+    drive_profile(stops, b, shares, s, u(0), k, v_floor_mps)
+}
+
+/// The drive of draw `k` (signals drawn from `s`, dwell scaled by `u_dwell`).
+fn drive_profile(stops: &StopBehaviour, b: &Base<'_>, shares: &[Vec<f64>], s: u64, u_dwell: f64, k: usize, v_floor_mps: f64) -> Drive {
+    let this = StopBehaviour { signals: b.signals.len(), dwell_s: stops.dwell_s * 2.0 * u_dwell, ..stops.clone() };
     let m = k % b.v_mps.len();
     let mut v = b.v_mps[m].clone();
     let (standing, _) = apply_shares(&mut v, b.signals, &shares[m], &this, s);
     let (_, time_s) = time_with_standing(b.distance_m, &v, &standing, v_floor_mps);
-    let mut car = veh.clone();
-    car.aux_power_w = (car.aux_power_w + p.aux_sd_w * normal(u(1), u(2))).max(0.0);
-    car.mass_kg += p.payload_max_kg * u(3);
-    (Drive { v_mps: v, time_s }, car)
+    Drive { v_mps: v, time_s }
 }
 
 /// Each of `b`'s profiles' per-signal stop probabilities for a driver
@@ -516,7 +526,7 @@ mod tests {
         let always = UncertaintyParams { signal_stop_share: 1.0, ..fixed.clone() };
         assert!(wpk(&run_with(&always, 7))[0] > w0[0] + 1.0);
         // A driver's learned stops are used unless told otherwise.
-        let learned = StopBehaviour { signals: 50, stop_share: 0.9, decel_mps2: 2.0, accel_mps2: 2.0, dwell_s: 5.0, dip_rate: None };
+        let learned = StopBehaviour::new(50, 0.9, 2.0, 2.0, 5.0);
         assert_eq!(p.behaviour(Some(&learned)), learned);
         assert_eq!(UncertaintyParams { stops: StopSource::Parameters, ..p.clone() }.behaviour(Some(&learned)).stop_share, 0.4);
         // SOC bands end at the arrival SOC, below the start.

@@ -30,6 +30,7 @@ use std::fmt::Write as _;
 use polars::prelude::*;
 
 use super::dataset::{self, Split, Trip};
+use super::smoothness::{log_period_s, quantile, sampled};
 use crate::config::Pipeline;
 use crate::driver::batch::accel_and_time;
 use crate::driver::{stops, DriverModel};
@@ -141,96 +142,9 @@ fn energy_of(p: &Pipeline, item: &ItemData, v: &[f64], time_s: Vec<f64>, ctx: &S
     it.summaries.get(PREDICTED).and_then(|s| s.wh_per_km).ok_or_else(|| "no Wh/km (zero distance?)".to_string())
 }
 
-/// Below this speed a sample counts as standing, m/s: standing has no
-/// acceleration, and how long it lasts is the time base's business (drawn
-/// dwell, recorded, or the floor), not the profile's smoothness.
-const MOVING_MPS: f64 = 0.5;
-
-/// |a| (m/s²) and |jerk| (m/s³) at the logs' rate: `v` (on the grid) sampled
-/// every `period_s` of its time base `t` from metre `from` on, linear in time
-/// between metres; a = Δv/period, jerk = Δa/period; an |a| or |jerk| whose
-/// samples all stand ([`MOVING_MPS`]) is left out.
-///
-/// Why not per metre: a true trace is a log put on the metre grid linearly
-/// in distance, so between two samples its acceleration is constant and at
-/// every sample it jumps. Differenced over a metre, that jump is a jerk of
-/// v·Δa/2 m: spikes set by the logger's rate and the speed, not the driver.
-/// A profile compared with a log can only be compared at the log's rate
-/// ([`log_period_s`]).
-pub fn sampled(v: &[f64], t: &[f64], from: usize, period_s: f64) -> (Vec<f64>, Vec<f64>) {
-    let n = v.len().min(t.len());
-    if from + 1 >= n || period_s <= 0.0 {
-        return (Vec::new(), Vec::new());
-    }
-    let mut s = Vec::new();
-    let (mut i, mut k) = (from, 0usize);
-    loop {
-        let x = t[from] + k as f64 * period_s;
-        if x > t[n - 1] {
-            break;
-        }
-        while i + 2 < n && t[i + 1] < x {
-            i += 1;
-        }
-        let span = t[i + 1] - t[i];
-        let w = if span > 0.0 { ((x - t[i]) / span).clamp(0.0, 1.0) } else { 1.0 };
-        s.push(v[i] + w * (v[i + 1] - v[i]));
-        k += 1;
-    }
-    let a: Vec<f64> = s.windows(2).map(|w| (w[1] - w[0]) / period_s).collect();
-    let moving = |k: usize| s[k] >= MOVING_MPS;
-    let abs_a = (0..a.len()).filter(|&k| moving(k) || moving(k + 1)).map(|k| a[k].abs()).collect();
-    let abs_jerk =
-        (1..a.len()).filter(|&k| moving(k - 1) || moving(k) || moving(k + 1)).map(|k| ((a[k] - a[k - 1]) / period_s).abs()).collect();
-    (abs_a, abs_jerk)
-}
-
-/// The sample period of a log put on the grid (`v` linear in distance between
-/// samples, `t` its recorded time), s: the median time between the samples
-/// where v bends (each placed where the lines on either side of it meet),
-/// over metres moving fast enough (7 m/s) that samples of a
-/// log at 2 Hz or slower lie more than 3 m apart, so that the two metres one
-/// sample bends never touch the next one's (a denser log reads as slower
-/// than it is). `None` with fewer than 10 gaps between bends (a log as
-/// dense as the grid: every metre bends).
-pub fn log_period_s(v: &[f64], t: &[f64]) -> Option<f64> {
-    let n = v.len().min(t.len());
-    let bent = |m: usize| m >= 1 && m + 1 < n && v[m] >= 7.0 && (v[m + 1] - 2.0 * v[m] + v[m - 1]).abs() > 1e-9;
-    // Each run of bent metres: one sample (a run of one: at that metre; of
-    // two, m and m+1: where the line through m−1, m meets the one through
-    // m+1, m+2), at the time interpolated there; a longer run (samples
-    // closer than the grid) is no sample to time, and breaks the sequence.
-    let mut bends: Vec<Option<f64>> = Vec::new();
-    let mut m = 1;
-    while m + 1 < n {
-        if !bent(m) {
-            m += 1;
-            continue;
-        }
-        let len = (m..n).take_while(|&k| bent(k)).count();
-        bends.push(match len {
-            1 => Some(t[m]),
-            2 if m >= 2 && m + 2 < n => {
-                let (s1, s2) = (v[m] - v[m - 1], v[m + 2] - v[m + 1]);
-                // v[m] + s1·x = v[m+1] + s2·(x − 1), x metres past m.
-                let x = if (s1 - s2).abs() > 1e-12 { ((v[m + 1] - s2 - v[m]) / (s1 - s2)).clamp(0.0, 1.0) } else { 0.5 };
-                Some(t[m] + x * (t[m + 1] - t[m]))
-            }
-            _ => None,
-        });
-        m += len;
-    }
-    let mut gaps: Vec<f64> = bends.windows(2).filter_map(|w| Some(w[1]? - w[0]?)).filter(|g| *g > 0.0).collect();
-    if gaps.len() < 10 {
-        return None;
-    }
-    gaps.sort_by(f64::total_cmp);
-    gaps.get(gaps.len() / 2).copied()
-}
-
 /// A profile's metrics against the true trace; `t` its time base (s at each
 /// metre), `period_s` the trip's log period ([`sampled`]).
-fn metrics(v: &[f64], t: &[f64], truth: &[f64], from: usize, signals: &[usize], period_s: f64) -> ProfileMetrics {
+fn metrics(v: &[f64], d: &[f64], t: &[f64], truth: &[f64], from: usize, signals: &[usize], period_s: f64) -> ProfileMetrics {
     let (mut ae, mut se, mut n) = (0.0, 0.0, 0usize);
     for i in from..v.len().min(truth.len()) {
         let e = (v[i] - truth[i]) * 3.6;
@@ -242,7 +156,7 @@ fn metrics(v: &[f64], t: &[f64], truth: &[f64], from: usize, signals: &[usize], 
         let (lo, hi) = (i.saturating_sub(SIGNAL_RADIUS_M), (i + SIGNAL_RADIUS_M).min(v.len() - 1));
         v[lo..=hi].iter().cloned().fold(f64::INFINITY, f64::min) * 3.6
     };
-    let (abs_a, abs_jerk) = sampled(v, t, from, period_s);
+    let (abs_a, abs_jerk) = sampled(v, d, t, from, period_s);
     ProfileMetrics {
         abs_a,
         abs_jerk,
@@ -370,19 +284,18 @@ pub fn evaluate(
             let expected = |(v, v_ref): (Vec<f64>, Vec<f64>), b: Option<&stops::StopBehaviour>| -> Result<ProfileMetrics, EvalError> {
                 let Some(b) = b else {
                     let base = accel_and_time(&d, &v, params.v_floor_mps).1;
-                    let mut m = metrics(&v, &base, &t.v_true_mps, from, &sig, period_s);
+                    let mut m = metrics(&v, &d, &base, &t.v_true_mps, from, &sig, period_s);
                     m.wh_per_km = energy_of(p, &t.item, &v, base, &ctx).map_err(trip_err)?;
                     return Ok(m);
                 };
-                let up = UncertaintyParams { draws, aux_sd_w: 0.0, payload_max_kg: 0.0, ..UncertaintyParams::default() };
                 let (profiles, refs) = ([v], [v_ref]);
                 let base = Base { distance_m: &d, v_mps: &profiles, v_ref_mps: &refs, signals: &sig, grade: &grade };
-                let seed = route_seed(up.seed, d.len(), first);
+                let seed = route_seed(UncertaintyParams::default().seed, d.len(), first);
                 let shares = uncertainty::member_shares(&base, b);
                 let mut all = Vec::with_capacity(draws);
                 for k in 0..draws {
-                    let (drive, _) = uncertainty::drive(&up, b, vehicle, &base, &shares, seed, k, params.v_floor_mps);
-                    let mut m = metrics(&drive.v_mps, &drive.time_s, &t.v_true_mps, from, &sig, period_s);
+                    let drive = uncertainty::drive_only(b, &base, &shares, seed, k, params.v_floor_mps);
+                    let mut m = metrics(&drive.v_mps, &d, &drive.time_s, &t.v_true_mps, from, &sig, period_s);
                     m.wh_per_km = energy_of(p, &t.item, &drive.v_mps, drive.time_s, &ctx).map_err(trip_err)?;
                     all.push(m);
                 }
@@ -410,7 +323,7 @@ pub fn evaluate(
                 // its own (standing or recorded) or Δs/v̄ with the stage's floor.
                 let recorded_base = time.is_some() && name != "recorded_time";
                 let base = time.unwrap_or_else(|| accel_and_time(&d, &v, params.v_floor_mps).1);
-                let mut m = metrics(&v, &base, &t.v_true_mps, from, &sig, period_s);
+                let mut m = metrics(&v, &d, &base, &t.v_true_mps, from, &sig, period_s);
                 m.recorded_base = recorded_base;
                 m.wh_per_km = energy_of(p, &t.item, &v, base, &ctx).map_err(|e| EvalError::Invalid(format!("trip {}: {e}", t.trip)))?;
                 profiles.insert(name, m);
@@ -481,15 +394,6 @@ pub fn reference_of(m: &ProfileMetrics) -> &'static str {
     } else {
         "true"
     }
-}
-
-/// The `q` quantile (0–1) of `xs` (nearest rank); NaN when empty.
-fn quantile(mut xs: Vec<f64>, q: f64) -> f64 {
-    if xs.is_empty() {
-        return f64::NAN;
-    }
-    xs.sort_by(f64::total_cmp);
-    xs[((q * xs.len() as f64).ceil() as usize).clamp(1, xs.len()) - 1]
 }
 
 /// Per driver and profile: (MAE, RMSE, Wh/km, Wh/km error %, mean signal
@@ -613,12 +517,13 @@ pub fn report(rows: &[TripEval], header: &str) -> String {
             Some(b) => {
                 let _ = writeln!(
                     md,
-                    "- {d} (the model's `bev_batch.stops`, or learned from the data's training trips): stops at {:.0} % of {} signals ({}), brakes into a stop at {:.2} m/s², pulls away at {:.2} m/s², stands {:.1} s per stop.",
+                    "- {d} (the model's `bev_batch.stops`, or learned from the data's training trips): stops at {:.0} % of {} signals ({}), brakes into a stop at {:.2} m/s², pulls away at {:.2} m/s² ({}), stands {:.1} s per stop.",
                     b.stop_share * 100.0,
                     b.signals,
                     b.dip_rate.map_or("that share on every route".to_string(), |r| format!("as often as the model slows there, dip rate {r:.3}")),
                     b.decel_mps2,
                     b.accel_mps2,
+                    b.ramps(),
                     b.dwell_s
                 );
             }
@@ -908,71 +813,5 @@ mod tests {
         let d = paired(&tiny, "a", "b", "true").unwrap();
         assert!(d.half_width < 0.1 && d.mean > 0.9, "{d:?}");
         assert_eq!(d.sign(), 0);
-    }
-
-    /// A smooth drive logged at 1 Hz and put on the metre grid linearly in
-    /// distance (as `ingest` does) is, sampled at the log's rate, the drive
-    /// it was; on the grid its kinks at every sample are a jerk several times
-    /// the drive's. The log's period is read off the bends. Standing counts
-    /// for neither.
-    #[test]
-    fn a_log_has_the_drive_s_jerk_at_the_log_s_rate() {
-        // v(t) = 15 + 3 sin(2πt/12) m/s, integrated finely, then on the grid.
-        let (mut tt, mut ss, mut vv) = (vec![0.0], vec![0.0], vec![15.0]);
-        let speed = |t: f64| 15.0 + 3.0 * (2.0 * std::f64::consts::PI * t / 12.0).sin();
-        while tt.len() < 300_000 {
-            let t = tt.last().unwrap() + 0.001;
-            ss.push(ss.last().unwrap() + speed(t - 0.0005) * 0.001);
-            tt.push(t);
-            vv.push(speed(t));
-        }
-        let on_grid = |s: &[f64], v: &[f64], t: &[f64]| {
-            let metres = s.last().unwrap().floor() as usize;
-            let (mut vo, mut to, mut k) = (vec![], vec![], 0usize);
-            for m in 0..=metres {
-                let x = m as f64;
-                while k + 2 < s.len() && s[k + 1] < x {
-                    k += 1;
-                }
-                let w = ((x - s[k]) / (s[k + 1] - s[k])).clamp(0.0, 1.0);
-                vo.push(v[k] + w * (v[k + 1] - v[k]));
-                to.push(t[k] + w * (t[k + 1] - t[k]));
-            }
-            (vo, to)
-        };
-        let (v_drive, t_drive) = on_grid(&ss, &vv, &tt);
-        let log = |every: usize| {
-            let pick = |x: &[f64]| (0..tt.len()).step_by(every).map(|k| x[k]).collect::<Vec<_>>();
-            on_grid(&pick(&ss), &pick(&vv), &pick(&tt))
-        };
-        let (v_log, t_log) = log(1000);
-        let period = log_period_s(&v_log, &t_log).unwrap();
-        assert!((period - 1.0).abs() < 0.005, "{period}");
-        let (v2, t2) = log(500);
-        assert!((log_period_s(&v2, &t2).unwrap() - 0.5).abs() < 0.005);
-        assert_eq!(log_period_s(&v_drive[..5], &t_drive[..5]), None);
-        let p95 = |x: Vec<f64>| quantile(x, 0.95);
-        let (drive, logged) = (sampled(&v_drive, &t_drive, 0, period), sampled(&v_log, &t_log, 0, period));
-        // The drive's jerk, d²v/dt², peaks at 3·(2π/12)² = 0.82 m/s³; a
-        // second difference over 1 s, at 3·4·sin²(π/12) = 0.80.
-        let (jd, jl) = (p95(drive.1), p95(logged.1.clone()));
-        assert!((jd - 0.80).abs() < 0.04 && (jl / jd - 1.0).abs() < 0.05, "at the log's rate: drive {jd}, log {jl}");
-        assert!((p95(logged.0) / p95(drive.0) - 1.0).abs() < 0.05);
-        // Per metre, as `evaluate` once took it: a = v·dv/ds, jerk = v·da/ds.
-        let grid = |v: &[f64]| {
-            let d = |x: &[f64], i: usize| v[i] * (x[i + 1] - x[i - 1]) / 2.0;
-            let a: Vec<f64> = (0..v.len()).map(|i| if i == 0 || i + 1 == v.len() { 0.0 } else { d(v, i) }).collect();
-            p95((2..v.len() - 2).map(|i| d(&a, i).abs()).collect())
-        };
-        let (gd, gl) = (grid(&v_drive), grid(&v_log));
-        assert!((gd / 0.82 - 1.0).abs() < 0.05 && gl > 3.0 * gd, "on the grid: drive {gd}, log {gl}");
-        // Standing 30 s on metres 500–502 (a hard stop, then the time base
-        // holds still): a few samples more, not thirty.
-        let mut t_stand = t_log.clone();
-        let mut v_stand = v_log.clone();
-        t_stand.iter_mut().skip(502).for_each(|t| *t += 30.0);
-        v_stand[500..=502].fill(0.0);
-        let n_stand = sampled(&v_stand, &t_stand, 0, period).1.len();
-        assert!(n_stand >= logged.1.len() && n_stand < logged.1.len() + 6, "standing left out: {n_stand} against {}", logged.1.len());
     }
 }

@@ -4,7 +4,7 @@
 //! the native kernels of `bev-nn` (`train`), ONNX export in the driver-model
 //! contract (`export`), the rollout chosen on validation trips (`rollout`),
 //! the rate at which stops follow the model's slowdown (`signal_rate`) and
-//! held-out evaluation (`evaluate`).
+//! held-out evaluation (`evaluate`, measuring smoothness with `smoothness`).
 
 pub mod dataset;
 pub mod evaluate;
@@ -13,4 +13,5 @@ pub mod ingest;
 pub mod recorded;
 pub mod rollout;
 pub mod signal_rate;
+pub mod smoothness;
 pub mod train;

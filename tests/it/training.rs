@@ -406,15 +406,28 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
     let stops_of = |m: &Path| DriverModel::load(m, 1).unwrap().contract.stops.unwrap();
     // Equal but for the last digit the model's JSON keeps.
     let same = |a: &bev_batch::driver::stops::StopBehaviour, b: &bev_batch::driver::stops::StopBehaviour| {
+        let ramp = |x: Option<f64>| x.unwrap_or(-1.0);
         a.signals == b.signals
-            && [(a.stop_share, b.stop_share), (a.decel_mps2, b.decel_mps2), (a.accel_mps2, b.accel_mps2), (a.dwell_s, b.dwell_s)]
-                .iter()
-                .all(|(x, y)| (x - y).abs() <= 1e-12 * x.abs().max(1.0))
+            && [
+                (a.stop_share, b.stop_share),
+                (a.decel_mps2, b.decel_mps2),
+                (a.accel_mps2, b.accel_mps2),
+                (a.dwell_s, b.dwell_s),
+                (ramp(a.brake_onset_s), ramp(b.brake_onset_s)),
+                (ramp(a.pull_taper_s), ramp(b.pull_taper_s)),
+            ]
+            .iter()
+            .all(|(x, y)| (x - y).abs() <= 1e-12 * x.abs().max(1.0))
     };
     let calm_train: Vec<dataset::Trip> =
         dataset::load(&[data.join("calm.parquet")]).unwrap().into_iter().filter(|t| t.split == dataset::Split::Train).collect();
     let own = dataset::learn_stops(&calm_train.iter().collect::<Vec<_>>(), 0.1).unwrap().unwrap();
+    // How long calm's braking builds up and its pulling away tapers, read
+    // off the trips' recorded time (`driver::ramps`); the models hold them.
+    let ramps = |b: &bev_batch::driver::stops::StopBehaviour| (b.brake_onset_s.unwrap_or(0.0), b.pull_taper_s.unwrap_or(0.0));
+    assert!(ramps(&own).0 > 0.5 && ramps(&own).0 < 10.0 && ramps(&own).1 > 0.5 && ramps(&own).1 < 30.0, "{own:?}");
     let (prior, shrunk) = (stops_of(&out), stops_of(&tuned));
+    assert!(ramps(&prior).0 > 0.0 && ramps(&shrunk).0 > 0.0, "{prior:?} {shrunk:?}");
     assert!(same(&shrunk, &bev_batch::driver::stops::with_prior(Some(own.clone()), Some(&prior)).unwrap()), "{shrunk:?}");
     assert!(own.stop_share != prior.stop_share && shrunk.stop_share != own.stop_share, "{own:?} {prior:?}");
     let relearned = dir.join("calm_relearned.onnx");
