@@ -10,9 +10,9 @@
 //! drawn drives' p95 |jerk| was +20 / +23 / +15 % of the true traces'
 //! (calm / normal / aggressive), where the same profile without stops was
 //! at +5 / +2 / −6 %. Drivers do not brake like that: on their training
-//! trips the calm persona's deceleration builds up over a median 2.5 s
-//! from 10 to 90 % of its peak (normal and aggressive 1.5 s), and its
-//! pulling away tapers from 90 to 10 % over 7 s (4 s, 3 s): the
+//! trips the calm persona's deceleration builds up over a median 2.3 s
+//! from 10 to 90 % of its peak (normal 1.7 s, aggressive 1.5 s), and its
+//! pulling away tapers from 90 to 10 % over 7.2 s (4.1 s, 3.0 s): the
 //! car-following model approaches its desired speed gradually.
 //!
 //! The envelopes are joined by a smooth minimum (`stops::smooth_min`) of
@@ -71,7 +71,12 @@ fn accelerations(s: &[f64]) -> Vec<f64> {
 /// metre's own time may be after it.
 fn standing(t: &[f64], m: usize) -> Option<usize> {
     let (lo, hi) = (m.saturating_sub(SEARCH_M), (m + SEARCH_M).min(t.len().checked_sub(2)?));
-    (lo..=hi).max_by(|&i, &j| (t[i + 1] - t[i]).total_cmp(&(t[j + 1] - t[j])))
+    // The first of equal gaps (a crawl with no clear stand), as
+    // `stops::stop_near` takes the first slowest metre.
+    (lo..=hi).fold(None, |best: Option<usize>, i| match best {
+        Some(b) if t[b + 1] - t[b] >= t[i + 1] - t[i] => Some(b),
+        _ => Some(i),
+    })
 }
 
 /// How far from a stop's metre its standing is looked for, m (`stops`'

@@ -66,6 +66,8 @@ pub struct StopBehaviour {
     /// 0, the envelopes join the profile at a corner.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub brake_onset_s: Option<f64>,
+    /// How long pulling away takes to taper into cruising, s (as
+    /// `brake_onset_s`, from the 90–10 % fall of the acceleration).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub pull_taper_s: Option<f64>,
 }
@@ -79,7 +81,7 @@ impl StopBehaviour {
     }
 
     /// How the envelopes join the profile, for reports: "braking builds up
-    /// over 3.1 s, pulling away tapers over 8.8 s".
+    /// over 2.9 s, pulling away tapers over 9.0 s".
     pub fn ramps(&self) -> String {
         let part = |x: Option<f64>, what: &str| x.map_or(format!("{what} joined at a corner"), |t| format!("{what} over {t:.1} s"));
         format!("{}, {}", part(self.brake_onset_s, "braking builds up"), part(self.pull_taper_s, "pulling away tapers"))
@@ -437,19 +439,23 @@ pub fn apply_shares(v: &mut [f64], signals: &[usize], shares: &[f64], b: &StopBe
         let hb = b.decel_mps2 * b.brake_onset_s.unwrap_or(0.0) / 2.0;
         let hp = b.accel_mps2 * b.pull_taper_s.unwrap_or(0.0) / 2.0;
         v[at] = 0.0;
+        // Never wider than the envelope itself: beside the stop (√(2a) at 1
+        // m against a width of up to 3.9 m/s) there is no corner to round,
+        // and a full width took up to h/4 off small speeds there, to 0 at a
+        // metre the floored time base then crosses in 10 s.
         for m in (0..at).rev() {
             let cap = brake(m);
             if v[m] <= cap - hb {
                 break;
             }
-            v[m] = smooth_min(v[m], cap, hb);
+            v[m] = smooth_min(v[m], cap, hb.min(cap));
         }
         for m in at + 1..n {
             let cap = pull(m);
             if v[m] <= cap - hp {
                 break;
             }
-            v[m] = smooth_min(v[m], cap, hp);
+            v[m] = smooth_min(v[m], cap, hp.min(cap));
         }
         standing[at] += b.dwell_s;
     }
@@ -569,6 +575,18 @@ mod tests {
         let (braking, pulling) = (peak_jerk(&vr, 100..140), peak_jerk(&vr, 160..250));
         assert!(braking < 1.25 * 2.0 / 2.0 && pulling < 1.25 * 1.0 / 2.0, "{braking}, {pulling} m/s³");
         assert!(peak_jerk(&vc, 100..140) > 5.0 * braking && peak_jerk(&vc, 160..250) > 5.0 * pulling);
+        // A profile already slow at the signal (a model that reads the
+        // stop): beside it the join is no wider than the envelope, so no
+        // metre but the stop's is brought to a standstill, and none loses
+        // more than a quarter of its speed.
+        let slow: Vec<f64> = (0..300).map(|m| (0.8 + 0.1 * (m as f64 - 150.0).abs()).min(12.0)).collect();
+        let wide = StopBehaviour { pull_taper_s: Some(9.0), brake_onset_s: Some(3.0), ..rounded.clone() };
+        let mut v = slow.clone();
+        apply(&mut v, &[150], &wide, 7);
+        let mut hard = slow.clone();
+        apply(&mut hard, &[150], &corner, 7);
+        assert!(v.iter().enumerate().all(|(m, &x)| m == 150 || x > 0.0), "{:?}", &v[140..160]);
+        assert!(v.iter().zip(&hard).all(|(&x, &c)| x <= c && x >= 0.75 * c), "{:?} against {:?}", &v[140..160], &hard[140..160]);
         assert_eq!(smooth_min(3.0, 1.0, 0.0), 1.0);
         assert_eq!(smooth_min(3.0, 1.0, 1.0), 1.0, "farther apart than h: the minimum");
         assert!((smooth_min(1.0, 1.0, 1.0) - 0.75).abs() < 1e-12 && smooth_min(0.1, 0.1, 1.0) == 0.0);
