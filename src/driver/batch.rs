@@ -385,6 +385,34 @@ pub fn accel_and_time(distance_m: &[f64], v: &[f64], v_floor_mps: f64) -> (Vec<f
     (a, t)
 }
 
+/// A profile in time: `v` at metres whose time is `t` (non-decreasing),
+/// linear in time between metres, every `step_s` from `t0` while at most
+/// `t1`, each speed with the metre whose interval holds it (searched from
+/// metre `start` on). Both the evaluation's smoothness (at a log's rate)
+/// and a trace's braking and pulling away (`driver::ramps`) read it.
+pub fn in_time(v: &[f64], t: &[f64], start: usize, t0: f64, t1: f64, step_s: f64) -> Vec<(usize, f64)> {
+    let n = v.len().min(t.len());
+    let mut out = Vec::new();
+    if start + 1 >= n || step_s <= 0.0 {
+        return out;
+    }
+    let (mut i, mut k) = (start, 0usize);
+    loop {
+        let x = t0 + k as f64 * step_s;
+        if x > t1 {
+            break;
+        }
+        while i + 2 < n && t[i + 1] < x {
+            i += 1;
+        }
+        let span = t[i + 1] - t[i];
+        let w = if span > 0.0 { ((x - t[i]) / span).clamp(0.0, 1.0) } else { 1.0 };
+        out.push((i, v[i] + w * (v[i + 1] - v[i])));
+        k += 1;
+    }
+    out
+}
+
 /// The cutoff of the profile stop probabilities are read off, cycles/m
 /// (the driver stage's default). A driver's `dip_rate` is fitted on
 /// profiles at this cutoff. Read off the stage's own, a smoother profile

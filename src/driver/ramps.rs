@@ -46,19 +46,8 @@ fn series(v: &[f64], t: &[f64], t0: f64, t1: f64) -> Vec<f64> {
     if t1 <= t0 {
         return Vec::new();
     }
-    let steps = ((t1 - t0) / STEP_S).floor() as usize;
-    let mut i = t.partition_point(|&x| x <= t0).saturating_sub(1).min(n - 2);
-    let mut out = Vec::with_capacity(steps + 1);
-    for k in 0..=steps {
-        let x = t0 + k as f64 * STEP_S;
-        while i + 2 < n && t[i + 1] <= x {
-            i += 1;
-        }
-        let span = t[i + 1] - t[i];
-        let w = if span > 0.0 { ((x - t[i]) / span).clamp(0.0, 1.0) } else { 1.0 };
-        out.push(v[i] + w * (v[i + 1] - v[i]));
-    }
-    out
+    let start = t[..n].partition_point(|&x| x <= t0).saturating_sub(1).min(n - 2);
+    super::batch::in_time(&v[..n], &t[..n], start, t0, t1, STEP_S).into_iter().map(|(_, x)| x).collect()
 }
 
 fn accelerations(s: &[f64]) -> Vec<f64> {

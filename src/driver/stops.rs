@@ -266,8 +266,9 @@ pub const PRIOR_SIGNALS: f64 = 40.0;
 /// behaviour of the model it is fine-tuned from, the average driver's): the
 /// share as (stops + k·p₀)/(signals + k) with k = [`PRIOR_SIGNALS`], and the
 /// braking, pulling away, their onset and taper and the standing time as
-/// means weighted by the stops behind them (the driver's own, and the prior's k·p₀). Without a prior the
-/// driver's own; without signals of their own, the prior's.
+/// means weighted by the stops behind them (the driver's own, and the
+/// prior's k·p₀). Without a prior the driver's own; without signals of
+/// their own, the prior's.
 pub fn with_prior(own: Option<StopBehaviour>, prior: Option<&StopBehaviour>) -> Option<StopBehaviour> {
     let Some(p) = prior else { return own };
     let b = own.unwrap_or(StopBehaviour { signals: 0, ..p.clone() });
@@ -429,6 +430,8 @@ pub fn apply_shares(v: &mut [f64], signals: &[usize], shares: &[f64], b: &StopBe
     let n = v.len();
     let mut standing = vec![0.0; n];
     let mut stopped = 0;
+    let hb = b.decel_mps2 * b.brake_onset_s.unwrap_or(0.0) / 2.0;
+    let hp = b.accel_mps2 * b.pull_taper_s.unwrap_or(0.0) / 2.0;
     for (k, &at) in signals.iter().enumerate() {
         if at == 0 || at + 1 >= n || draw(seed, k as u64) >= shares.get(k).copied().unwrap_or(b.stop_share) {
             continue;
@@ -436,8 +439,6 @@ pub fn apply_shares(v: &mut [f64], signals: &[usize], shares: &[f64], b: &StopBe
         stopped += 1;
         let brake = |m: usize| (2.0 * b.decel_mps2 * (at - m) as f64).sqrt();
         let pull = |m: usize| (2.0 * b.accel_mps2 * (m - at) as f64).sqrt();
-        let hb = b.decel_mps2 * b.brake_onset_s.unwrap_or(0.0) / 2.0;
-        let hp = b.accel_mps2 * b.pull_taper_s.unwrap_or(0.0) / 2.0;
         v[at] = 0.0;
         // Never wider than the envelope itself: beside the stop (√(2a) at 1
         // m against a width of up to 3.9 m/s) there is no corner to round,

@@ -589,8 +589,14 @@ fn predict(p: &DriverParams, model: &DriverModel, routes: &[&ItemData]) -> (Vec<
                 let accel = model.contract.stops.as_ref().map(|s| (s.accel_mps2, s.decel_mps2));
                 let target = domain::fallback_target(&inp.v_mps, ratio, accel, p.cutoff_per_m);
                 domain::fall_back(&mut pred.v_pred_mps, &target, &b.metres);
-                let target = domain::fallback_target(&inp.v_mps, ratio, accel, REFERENCE_CUTOFF_PER_M);
-                domain::fall_back(&mut pred.v_ref_mps, &target, &b.metres);
+                // At the reference cutoff the two profiles are one
+                // (`predict_routes`): the same fallback, not made again.
+                if p.cutoff_per_m == REFERENCE_CUTOFF_PER_M {
+                    pred.v_ref_mps.clone_from(&pred.v_pred_mps);
+                } else {
+                    let target = domain::fallback_target(&inp.v_mps, ratio, accel, REFERENCE_CUTOFF_PER_M);
+                    domain::fall_back(&mut pred.v_ref_mps, &target, &b.metres);
+                }
             }
         }
         pred.beyond_training = b.metres;

@@ -255,11 +255,11 @@ pub fn drive(
     k: usize,
     v_floor_mps: f64,
 ) -> (Drive, Vehicle) {
-    let (s, u) = streams(seed, k);
+    let (_, u) = streams(seed, k);
     let mut car = veh.clone();
     car.aux_power_w = (car.aux_power_w + p.aux_sd_w * normal(u(1), u(2))).max(0.0);
     car.mass_kg += p.payload_max_kg * u(3);
-    (drive_profile(stops, b, shares, s, u(0), k, v_floor_mps), car)
+    (drive_only(stops, b, shares, seed, k, v_floor_mps), car)
 }
 
 /// Draw `k`'s seed and its uniform streams: the signals' draws (the seed),
@@ -273,12 +273,7 @@ fn streams(seed: u64, k: usize) -> (u64, impl Fn(u64) -> f64) {
 /// scores.
 pub fn drive_only(stops: &StopBehaviour, b: &Base<'_>, shares: &[Vec<f64>], seed: u64, k: usize, v_floor_mps: f64) -> Drive {
     let (s, u) = streams(seed, k);
-    drive_profile(stops, b, shares, s, u(0), k, v_floor_mps)
-}
-
-/// The drive of draw `k` (signals drawn from `s`, dwell scaled by `u_dwell`).
-fn drive_profile(stops: &StopBehaviour, b: &Base<'_>, shares: &[Vec<f64>], s: u64, u_dwell: f64, k: usize, v_floor_mps: f64) -> Drive {
-    let this = StopBehaviour { signals: b.signals.len(), dwell_s: stops.dwell_s * 2.0 * u_dwell, ..stops.clone() };
+    let this = StopBehaviour { signals: b.signals.len(), dwell_s: stops.dwell_s * 2.0 * u(0), ..stops.clone() };
     let m = k % b.v_mps.len();
     let mut v = b.v_mps[m].clone();
     let (standing, _) = apply_shares(&mut v, b.signals, &shares[m], &this, s);

@@ -33,24 +33,9 @@ pub fn sampled(v: &[f64], d: &[f64], t: &[f64], from: usize, period_s: f64) -> (
     }
     // Each sample's speed, and whether it moves: at 0.5 m/s or more, in a
     // metre crossed at that pace or faster.
-    let mut s = Vec::new();
-    let mut moves = Vec::new();
-    let (mut i, mut k) = (from, 0usize);
-    loop {
-        let x = t[from] + k as f64 * period_s;
-        if x > t[n - 1] {
-            break;
-        }
-        while i + 2 < n && t[i + 1] < x {
-            i += 1;
-        }
-        let span = t[i + 1] - t[i];
-        let w = if span > 0.0 { ((x - t[i]) / span).clamp(0.0, 1.0) } else { 1.0 };
-        let speed = v[i] + w * (v[i + 1] - v[i]);
-        s.push(speed);
-        moves.push(speed >= MOVING_MPS && d[i + 1] - d[i] >= MOVING_MPS * span);
-        k += 1;
-    }
+    let samples = crate::driver::batch::in_time(&v[..n], &t[..n], from, t[from], t[n - 1], period_s);
+    let s: Vec<f64> = samples.iter().map(|&(_, x)| x).collect();
+    let moves: Vec<bool> = samples.iter().map(|&(i, x)| x >= MOVING_MPS && d[i + 1] - d[i] >= MOVING_MPS * (t[i + 1] - t[i])).collect();
     let a: Vec<f64> = s.windows(2).map(|w| (w[1] - w[0]) / period_s).collect();
     let moving = |k: usize| moves[k];
     let abs_a = (0..a.len()).filter(|&k| moving(k) || moving(k + 1)).map(|k| a[k].abs()).collect();
