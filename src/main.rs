@@ -115,7 +115,7 @@ enum Command {
     Train(train_cmd::TrainArgs),
     /// Evaluate driver models on their drivers' held-out test trips.
     Evaluate(train_cmd::EvaluateArgs),
-    /// Learn drivers' stop behaviour at signals and cruise ratio from their training trips, and the model's rollout from their validation trips, into a model.
+    /// Learn drivers' stop behaviour at signals, cruise ratio and hard acceleration from their training trips, and the model's rollout from their validation trips, into a model.
     Stops(train_cmd::StopsArgs),
     /// Fit a vehicle's free parameters to measured energy (least squares over
     /// the VT-CPEM stage) and write the fitted vehicle file.
@@ -474,6 +474,15 @@ fn model_cmd(files: &[PathBuf]) -> ExitCode {
                     Some(r) => println!("  cruise ratio: {r:.3} × the reference speed (beyond the training data: the PID profile × it)"),
                     None => println!(
                         "  cruise ratio: none learned (beyond the training data: the PID profile as it is; `bev-batch stops` learns it)"
+                    ),
+                }
+                match c.hard_accel {
+                    Some(h) => println!(
+                        "  hard acceleration: speeds up ≤ {:.2}, brakes ≤ {:.2} m/s² (the 95th percentiles; beyond the training data: the PID profile's limits)",
+                        h.accel_mps2, h.decel_mps2
+                    ),
+                    None => println!(
+                        "  hard acceleration: none learned (beyond the training data: the PID profile limited to the stops' braking and pulling away; `bev-batch stops` learns it)"
                     ),
                 }
                 if c.training_max.is_empty() {

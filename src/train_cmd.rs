@@ -152,10 +152,11 @@ pub struct StopsArgs {
     prior: Option<PathBuf>,
 }
 
-/// Learn the drivers' behaviour at signals and their cruise ratio from their
-/// training trips, and the range of the speed inputs in them, choose the
-/// model's rollout on their validation trips, and store all four in the
-/// model (what `train` does for the models it writes).
+/// Learn the drivers' behaviour at signals, their cruise ratio and how hard
+/// they speed up and brake from their training trips, and the range of the
+/// speed inputs in them, choose the model's rollout on their validation
+/// trips, and store all five in the model (what `train` does for the models
+/// it writes).
 pub fn stops_cmd(a: StopsArgs) -> ExitCode {
     exit(stops(a))
 }
@@ -188,6 +189,13 @@ fn stops(a: StopsArgs) -> Result<ExitCode, Failure> {
     if let Some(r) = ratio {
         bev_batch::training::export::set_metadata(&a.model, "bev_batch.cruise_ratio", &format!("{r:.4}"))?;
     }
+    let hard = dataset::learn_hard_accel(&train, bev_batch::stages::driver::DriverParams::default().v_floor_mps)?;
+    match hard {
+        Some(h) => {
+            bev_batch::training::export::set_metadata(&a.model, "bev_batch.hard_accel", &serde_json::to_string(&h).unwrap_or_default())?
+        }
+        None => bev_batch::training::export::remove_metadata(&a.model, "bev_batch.hard_accel")?,
+    }
     let features = bev_batch::driver::DriverModel::load(&a.model, 1)?.contract.road_features;
     let range = dataset::learn_training_max(&train, &features)?;
     if range.is_empty() {
@@ -203,7 +211,7 @@ fn stops(a: StopsArgs) -> Result<ExitCode, Failure> {
     let b = bev_batch::training::signal_rate::store(&a.model, &train, &val)?.unwrap_or(b);
     let rollout = choose_rollout(&a.model, &val)?;
     println!(
-        "{}: stops at {:.0} % of {} signals ({}), brakes {:.2} m/s², pulls away {:.2} m/s² ({}), stands {:.1} s; cruises at {} (from {} training trips); {rollout}",
+        "{}: stops at {:.0} % of {} signals ({}), brakes {:.2} m/s², pulls away {:.2} m/s² ({}), stands {:.1} s; cruises at {}{} (from {} training trips); {rollout}",
         a.model.display(),
         b.stop_share * 100.0,
         b.signals,
@@ -213,6 +221,7 @@ fn stops(a: StopsArgs) -> Result<ExitCode, Failure> {
         b.ramps(),
         b.dwell_s,
         ratio.map_or("no learned ratio".to_string(), |r| format!("{r:.3} × the reference speed")),
+        hard.map_or(String::new(), |h| format!(", speeds up ≤ {:.2} and brakes ≤ {:.2} m/s² (p95)", h.accel_mps2, h.decel_mps2)),
         train.len()
     );
     Ok(ExitCode::SUCCESS)

@@ -112,6 +112,10 @@ pub struct Contract {
     /// while cruising, learned from their trips (`driver::domain`); what the
     /// driver stage scales the PID profile by beyond the model's training.
     pub cruise_ratio: Option<f64>,
+    /// `bev_batch.hard_accel`: how hard the driver speeds up and brakes
+    /// (the 95th percentiles, learned from their trips; `driver::domain`),
+    /// what the PID profile is limited to beyond the model's training.
+    pub hard_accel: Option<HardAccel>,
     /// `bev_batch.rollout`: the rollout chosen on the driver's validation
     /// trips, for the driver stage's `rollout: auto`.
     pub rollout: Option<crate::driver::rollout::RolloutChoice>,
@@ -119,6 +123,28 @@ pub struct Contract {
     /// in the model's training trips (`driver::domain`: beyond it, the
     /// driver stage's guard takes over).
     pub training_max: std::collections::BTreeMap<String, f64>,
+}
+
+/// `bev_batch.hard_accel`: how hard the driver speeds up and brakes, the
+/// 95th percentile of each over their moving time in their training trips'
+/// recorded time (`training::smoothness::hard_accel`); what the PID
+/// fallback is limited to (`driver::domain::fallback_limits`).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HardAccel {
+    pub accel_mps2: f64,
+    pub decel_mps2: f64,
+}
+
+impl HardAccel {
+    /// What is wrong with it: each rate must lie in (0, 10] m/s².
+    pub fn check(&self) -> Vec<String> {
+        [("accel_mps2", self.accel_mps2), ("decel_mps2", self.decel_mps2)]
+            .into_iter()
+            .filter(|(_, x)| !(x.is_finite() && *x > 0.0 && *x <= 10.0))
+            .map(|(k, x)| format!("`{k}` must be a rate in (0, 10] m/s², found {x}"))
+            .collect()
+    }
 }
 
 /// Metadata `key` as JSON of a `T` (`expected` names its fields), and what
@@ -175,6 +201,7 @@ impl Contract {
             flops_per_window: None,
             stops: None,
             cruise_ratio: None,
+            hard_accel: None,
             rollout: None,
             training_max: Default::default(),
         }
@@ -317,6 +344,7 @@ impl Contract {
                 None
             }
         };
+        let hard_accel = json_key(meta, "bev_batch.hard_accel", r#"{"accel_mps2", "decel_mps2"}"#, HardAccel::check, &mut errs);
         let rollout = json_key(
             meta,
             "bev_batch.rollout",
@@ -350,6 +378,7 @@ impl Contract {
             flops_per_window,
             stops,
             cruise_ratio,
+            hard_accel,
             rollout,
             training_max,
         })
@@ -449,6 +478,24 @@ mod tests {
             m.insert("bev_batch.cruise_ratio".into(), bad.into());
             let e = Contract::from_metadata(&m).unwrap_err().join("\n");
             assert!(e.contains("`bev_batch.cruise_ratio`: expected a ratio between 0.3 and 2"), "{e}");
+        }
+    }
+
+    #[test]
+    fn reads_the_hard_accel_and_names_a_bad_rate() {
+        let mut m = meta();
+        assert_eq!(Contract::from_metadata(&m).unwrap().hard_accel, None);
+        m.insert("bev_batch.hard_accel".into(), r#"{"accel_mps2":1.05,"decel_mps2":1.32}"#.into());
+        let h = Contract::from_metadata(&m).unwrap().hard_accel.unwrap();
+        assert_eq!((h.accel_mps2, h.decel_mps2), (1.05, 1.32));
+        for (bad, why) in [
+            (r#"{"accel_mps2":1.05,"decel_mps2":0}"#, "`decel_mps2` must be a rate in (0, 10] m/s², found 0"),
+            (r#"{"accel_mps2":1.05}"#, "expected JSON {\"accel_mps2\", \"decel_mps2\"}"),
+            (r#"{"accel_mps2":1,"decel_mps2":1,"jerk":2}"#, "unknown field `jerk`"),
+        ] {
+            m.insert("bev_batch.hard_accel".into(), bad.into());
+            let e = Contract::from_metadata(&m).unwrap_err().join("; ");
+            assert!(e.contains("`bev_batch.hard_accel`") && e.contains(why), "{e}");
         }
     }
 

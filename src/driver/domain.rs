@@ -191,23 +191,93 @@ pub fn limit_accel(v: &mut [f64], accel_mps2: f64, decel_mps2: f64) {
     }
 }
 
+/// What the PID fallback is held to: its acceleration and braking limits
+/// (m/s²; the driver's `bev_batch.hard_accel`, else, for a model from before it,
+/// their pulling away and braking at stops) and the time over which its
+/// corners turn (the driver's braking onset, s, `bev_batch.stops`; without
+/// one the fallback is smoothed in distance as before).
+pub fn fallback_limits(c: &Contract) -> (Option<(f64, f64)>, Option<f64>) {
+    let accel = c.hard_accel.map(|h| (h.accel_mps2, h.decel_mps2)).or_else(|| c.stops.as_ref().map(|s| (s.accel_mps2, s.decel_mps2)));
+    (accel, c.stops.as_ref().and_then(|s| s.brake_onset_s).filter(|&t| t > 0.0))
+}
+
 /// The driver's version of the PID profile, what the marked metres are
-/// driven by: `ratio` × `v_pid`; with `accel` (the driver's pulling away and
-/// braking, m/s², `bev_batch.stops`) no harder than the driver accelerates
-/// and brakes; then the same zero-phase low-pass (`cutoff_per_m`) as the
-/// model's prediction it replaces, so its corners are as smooth. The PID's
-/// own limits are the same for every driver (3.6 m/s² at the 95th
-/// percentile on the Helsinki trips, where the calm persona stays under
-/// 1.2): scaled but not limited, the fallback drove Kotka's calm trips 4 %
-/// over their recorded energy; limited but not filtered, its constant
-/// accelerations left p95 |jerk| 70 % under the true traces'.
-pub fn fallback_target(v_pid: &[f64], ratio: f64, accel: Option<(f64, f64)>, cutoff_per_m: f64) -> Vec<f64> {
+/// driven by: `ratio` × `v_pid`; with `accel` (m/s², [`fallback_limits`])
+/// no harder than the driver accelerates and brakes; then smoothed so that
+/// its corners are as round as the driver's: with `onset_s`, in time, each
+/// change of acceleration spread over the driver's braking onset
+/// ([`in_time_low_pass`]); without it, through the same zero-phase
+/// low-pass (`cutoff_per_m`) as the model's prediction it replaces.
+///
+/// Why limited: the PID's own limits are the same for every driver (3.6
+/// m/s² at the 95th percentile on the Helsinki trips, where the calm
+/// persona stays under 1.2): scaled but not limited, the fallback drove
+/// Kotka's calm trips 4 % over their recorded energy. Why in time: a
+/// cutoff per metre is a cutoff per second times the speed, so at
+/// motorway speeds (25 m/s: 2.5 Hz at 0.1 /m) it left the limited
+/// profile's corners nearly sharp; with limits at the driver's 95th
+/// percentile that put Kotka's p95 |jerk| 27–31 % over the true traces',
+/// turned over the onset it is 3–11 % under (docs/driver-models.md).
+pub fn fallback_target(
+    v_pid: &[f64],
+    ratio: f64,
+    accel: Option<(f64, f64)>,
+    onset_s: Option<f64>,
+    cutoff_per_m: f64,
+    standstill_radius_m: usize,
+) -> Vec<f64> {
     let mut target: Vec<f64> = v_pid.iter().map(|x| ratio * x).collect();
     if let Some((a, d)) = accel {
         limit_accel(&mut target, a, d);
-        target = super::filter::filtfilt(&target, cutoff_per_m).into_iter().map(|x| x.max(0.0)).collect();
+        let mut smooth: Vec<f64> = match onset_s.filter(|&t| t > 0.0) {
+            Some(tau) => in_time_low_pass(&target, tau),
+            None => super::filter::filtfilt(&target, cutoff_per_m),
+        }
+        .into_iter()
+        .map(|x| x.max(0.0))
+        .collect();
+        // A stop sign stays a stop, as in the model's own profile.
+        super::batch::keep_standstills(&target, &mut smooth, standstill_radius_m);
+        target = smooth;
     }
     target
+}
+
+/// The step of the time series [`in_time_low_pass`] filters, s.
+const TIME_STEP_S: f64 = 0.1;
+
+/// The speed a metre's time is floored at in [`in_time_low_pass`], m/s
+/// (the driver stage's `v_floor_mps`): a standstill is crossed in 10 s.
+const TIME_FLOOR_MPS: f64 = 0.1;
+
+/// `v` (m/s per metre) through a zero-phase first-order low-pass in its own
+/// time, sampled every [`TIME_STEP_S`]: a step in acceleration turns from
+/// 10 to 90 % of its new value in 0.8·`tau_s` (how `driver::ramps` measures
+/// a driver's braking onset; forward–backward, the filter's impulse response
+/// is a two-sided exponential of scale T, whose step response rises 10 → 90
+/// % in 2·ln 5·T). Each metre takes the filtered speed at its own time.
+pub fn in_time_low_pass(v: &[f64], tau_s: f64) -> Vec<f64> {
+    let n = v.len();
+    if n < 2 || tau_s <= 0.0 {
+        return v.to_vec();
+    }
+    let d: Vec<f64> = (0..n).map(|m| m as f64).collect();
+    let (_, t) = super::batch::accel_and_time(&d, v, TIME_FLOOR_MPS);
+    let xs: Vec<f64> = super::batch::in_time(v, &t, 0, 0.0, t[n - 1], TIME_STEP_S).into_iter().map(|(_, x)| x).collect();
+    if xs.len() < 2 {
+        return v.to_vec();
+    }
+    let scale_s = super::ramps::TEN_TO_NINETY * tau_s / (2.0 * 5f64.ln());
+    let fc_per_step = TIME_STEP_S / (2.0 * std::f64::consts::PI * scale_s);
+    let ys = super::filter::filtfilt(&xs, fc_per_step.min(0.49));
+    t.iter()
+        .map(|&tm| {
+            let x = tm / TIME_STEP_S;
+            let i = (x.floor() as usize).min(ys.len() - 2);
+            let w = (x - i as f64).clamp(0.0, 1.0);
+            ys[i] + w * (ys[i + 1] - ys[i])
+        })
+        .collect()
 }
 
 /// Replace `v` by `target` on the marked metres, with a linear crossfade
@@ -329,7 +399,7 @@ mod tests {
         let mut u = vec![10.0; n];
         fall_back(&mut u, &vec![20.0; n], &vec![false; n]);
         let mut w = vec![10.0; n];
-        fall_back(&mut w, &fallback_target(&vec![20.0; n], 1.1, None, 0.1), &marked);
+        fall_back(&mut w, &fallback_target(&vec![20.0; n], 1.1, None, None, 0.1, 30), &marked);
         assert!((w[220] - 22.0).abs() < 1e-12, "scaled by the driver's cruise ratio: {}", w[220]);
         assert!(u.iter().all(|&x| x == 10.0));
     }
@@ -349,7 +419,7 @@ mod tests {
         assert!(v.iter().zip(&pid).all(|(a, b)| a <= b), "only lowers");
         // The target: scaled, limited, then low-passed like a prediction
         // (the cruise in the middle stays, the ramps' corners are rounded).
-        let t = fallback_target(&pid, 1.1, Some((1.0, 2.0)), 0.1);
+        let t = fallback_target(&pid, 1.1, Some((1.0, 2.0)), None, 0.1, 30);
         assert!((t[300] - 22.0).abs() < 1e-9, "{}", t[300]);
         assert!((t[50] - 10.0).abs() < 0.2, "on the ramp, near √(2 · 1 · 50): {}", t[50]);
         assert!(t.iter().all(|&x| x >= 0.0));
@@ -361,5 +431,51 @@ mod tests {
         let mut w = vec![5.0; n];
         fall_back(&mut w, &t, &vec![true; n]);
         assert_eq!(w, t);
+    }
+
+    /// Over a braking onset τ, a limited profile's corner turns in time:
+    /// its acceleration, sampled in its own time, rises from 10 to 90 % in
+    /// 0.8·τ (however fast the car goes, where a cutoff per metre turns it
+    /// in a distance), and its jerk stays near a/(0.8·τ) where the corner
+    /// was a step; a cruise stays, a stop stays near rest.
+    #[test]
+    fn an_onset_turns_the_fallback_s_corners_in_time() {
+        // 30 m/s down to 10 at 2 m/s² (200 m), then 10 m/s.
+        let n = 2000;
+        let pid: Vec<f64> = (0..n).map(|m| if m < 1000 { 30.0 } else { 10.0 }).collect();
+        let tau = 2.0;
+        let t = fallback_target(&pid, 1.0, Some((1.0, 2.0)), Some(tau), 0.1, 30);
+        assert_eq!(t, fallback_target(&pid, 1.0, Some((1.0, 2.0)), Some(tau), 0.02, 30), "the cutoff plays no part");
+        assert!((t[300] - 30.0).abs() < 1e-6 && (t[1600] - 10.0).abs() < 1e-6, "{} {}", t[300], t[1600]);
+        let d: Vec<f64> = (0..n).map(|m| m as f64).collect();
+        // In time, every `dt` (a log's rate: finer, the metre grid's kinks
+        // show as jerk).
+        let accel = |v: &[f64], dt: f64| {
+            let (_, time) = super::super::batch::accel_and_time(&d, v, 0.1);
+            let xs: Vec<f64> = super::super::batch::in_time(v, &time, 0, 0.0, time[n - 1], dt).into_iter().map(|(_, x)| x).collect();
+            xs.windows(2).map(|w| (w[1] - w[0]) / dt).collect::<Vec<f64>>()
+        };
+        let peak_jerk = |a: &[f64], dt: f64| a.windows(2).map(|w| ((w[1] - w[0]) / dt).abs()).fold(0.0, f64::max);
+        let a = accel(&t, 0.05);
+        // The braking's onset: from 10 % to 90 % of −2 m/s².
+        let first = |frac: f64| a.iter().position(|&x| x < -2.0 * frac).unwrap() as f64 * 0.05;
+        let rise = first(0.9) - first(0.1);
+        assert!((rise - 0.8 * tau).abs() < 0.15, "10 → 90 % in {rise} s");
+        // The kernel's peak: Δa / (2T), T = 0.8·τ / (2 ln 5).
+        let kernel = 2.0 / (2.0 * 0.8 * tau / (2.0 * 5f64.ln()));
+        let jerk = peak_jerk(&accel(&t, 0.5), 0.5);
+        assert!(jerk < 1.05 * kernel, "peak jerk {jerk} against {kernel}");
+        let mut limited = pid.clone();
+        limit_accel(&mut limited, 1.0, 2.0);
+        let sharp = peak_jerk(&accel(&limited, 0.5), 0.5);
+        assert!(sharp > 1.8 * jerk, "without the onset the corner is a step: {sharp} against {jerk}");
+        // A stop sign in a 20 m/s stretch: the car still comes nearly to rest.
+        let mut stop: Vec<f64> = vec![20.0; n];
+        stop[1000] = 0.0;
+        let s = fallback_target(&stop, 1.0, Some((1.0, 2.0)), Some(tau), 0.1, 30);
+        assert!(s.iter().all(|&x| x >= 0.0));
+        assert_eq!(s[1000], 0.0, "a stop stays a stop");
+        let rolling = fallback_target(&stop, 1.0, Some((1.0, 2.0)), Some(tau), 0.1, 0);
+        assert!(rolling[1000] > 0.5, "without the standstill radius the low-pass rolls through it: {}", rolling[1000]);
     }
 }

@@ -586,16 +586,21 @@ fn predict(p: &DriverParams, model: &DriverModel, routes: &[&ItemData]) -> (Vec<
                 worst = Some(w.clone());
             }
             if p.beyond_training == BeyondTraining::Pid {
-                let accel = model.contract.stops.as_ref().map(|s| (s.accel_mps2, s.decel_mps2));
-                let target = domain::fallback_target(&inp.v_mps, ratio, accel, p.cutoff_per_m);
+                let (accel, onset) = domain::fallback_limits(&model.contract);
+                let target = domain::fallback_target(&inp.v_mps, ratio, accel, onset, p.cutoff_per_m, p.standstill_radius_m);
                 domain::fall_back(&mut pred.v_pred_mps, &target, &b.metres);
                 // At the reference cutoff the two profiles are one
                 // (`predict_routes`): the same fallback, not made again.
                 if p.cutoff_per_m == REFERENCE_CUTOFF_PER_M {
                     pred.v_ref_mps.clone_from(&pred.v_pred_mps);
                 } else {
-                    let target = domain::fallback_target(&inp.v_mps, ratio, accel, REFERENCE_CUTOFF_PER_M);
-                    domain::fall_back(&mut pred.v_ref_mps, &target, &b.metres);
+                    // Turned over the onset, the target is smoothed in time,
+                    // not at a cutoff: the same for both.
+                    let reference = match onset {
+                        Some(_) => target,
+                        None => domain::fallback_target(&inp.v_mps, ratio, accel, None, REFERENCE_CUTOFF_PER_M, p.standstill_radius_m),
+                    };
+                    domain::fall_back(&mut pred.v_ref_mps, &reference, &b.metres);
                 }
             }
         }
@@ -613,10 +618,14 @@ fn predict(p: &DriverParams, model: &DriverModel, routes: &[&ItemData]) -> (Vec<
             match (p.beyond_training, model.contract.cruise_ratio) {
                 (BeyondTraining::Pid, Some(r)) => format!(
                     "the PID profile × the driver's cruise ratio {r:.3}{} drives those stretches (beyond_training: pid)",
-                    model.contract.stops.as_ref().map_or(String::new(), |s| format!(
-                        ", accelerating ≤ {:.2} and braking ≤ {:.2} m/s² as the driver does,",
-                        s.accel_mps2, s.decel_mps2
-                    ))
+                    match domain::fallback_limits(&model.contract) {
+                        (Some((a, d)), onset) => format!(
+                            ", accelerating ≤ {a:.2} and braking ≤ {d:.2} m/s² as the driver does ({}){},",
+                            if model.contract.hard_accel.is_some() { "their 95th percentiles" } else { "at stops" },
+                            onset.map_or(String::new(), |t| format!(", its corners turned over their {t:.1} s braking onset"))
+                        ),
+                        (None, _) => String::new(),
+                    }
                 ),
                 (BeyondTraining::Pid, None) =>
                     "the PID profile drives those stretches (beyond_training: pid; the model has no bev_batch.cruise_ratio)".to_string(),

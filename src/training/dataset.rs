@@ -252,6 +252,7 @@ pub fn contract_metadata(c: &Contract) -> std::collections::BTreeMap<String, Str
     .into_iter()
     .chain(c.stops.as_ref().map(|b| ("stops", serde_json::to_string(b).unwrap_or_default())))
     .chain(c.cruise_ratio.map(|r| ("cruise_ratio", format!("{r:.4}"))))
+    .chain(c.hard_accel.map(|h| ("hard_accel", serde_json::to_string(&h).unwrap_or_default())))
     .chain(c.rollout.as_ref().map(|r| ("rollout", serde_json::to_string(r).unwrap_or_default())))
     .chain((!c.training_max.is_empty()).then(|| ("training_max", serde_json::to_string(&c.training_max).unwrap_or_default())))
     .map(|(k, v)| (format!("bev_batch.{k}"), v))
@@ -317,6 +318,18 @@ pub fn learn_cruise_ratio(trips: &[&Trip]) -> Result<Option<f64>, DataError> {
     }
     let rec: Vec<(&[f64], &[f64], &[i64])> = cols.iter().map(|(v, r, l)| (v.as_slice(), r.as_slice(), l.as_slice())).collect();
     Ok(crate::driver::domain::learn_cruise_ratio(&rec))
+}
+
+/// How hard the drivers of `trips` speed up and brake
+/// (`training::smoothness::hard_accel`, each trip in its recorded time);
+/// `None` with too few moving samples.
+pub fn learn_hard_accel(trips: &[&Trip], v_floor_mps: f64) -> Result<Option<crate::driver::contract::HardAccel>, DataError> {
+    let mut times = Vec::new();
+    for t in trips {
+        times.push(recorded_time(t, v_floor_mps)?);
+    }
+    let rec: Vec<(&[f64], &[f64])> = trips.iter().zip(&times).map(|(t, time)| (t.v_true_mps.as_slice(), time.as_slice())).collect();
+    Ok(super::smoothness::hard_accel(&rec))
 }
 
 /// A window: trip index and start metre.

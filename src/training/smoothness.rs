@@ -27,6 +27,17 @@ pub const MOVING_MPS: f64 = 0.5;
 /// A profile compared with a log can only be compared at the log's rate
 /// ([`log_period_s`]).
 pub fn sampled(v: &[f64], d: &[f64], t: &[f64], from: usize, period_s: f64) -> (Vec<f64>, Vec<f64>) {
+    let (a, moves) = accel_at_rate(v, d, t, from, period_s);
+    let moving = |k: usize| moves[k];
+    let abs_a = (0..a.len()).filter(|&k| moving(k) || moving(k + 1)).map(|k| a[k].abs()).collect();
+    let abs_jerk =
+        (1..a.len()).filter(|&k| moving(k - 1) || moving(k) || moving(k + 1)).map(|k| ((a[k] - a[k - 1]) / period_s).abs()).collect();
+    (abs_a, abs_jerk)
+}
+
+/// The accelerations between the samples of [`sampled`] (m/s², one fewer
+/// than the samples) and whether each sample moves.
+fn accel_at_rate(v: &[f64], d: &[f64], t: &[f64], from: usize, period_s: f64) -> (Vec<f64>, Vec<bool>) {
     let n = v.len().min(t.len()).min(d.len());
     if from + 1 >= n || period_s <= 0.0 {
         return (Vec::new(), Vec::new());
@@ -37,11 +48,40 @@ pub fn sampled(v: &[f64], d: &[f64], t: &[f64], from: usize, period_s: f64) -> (
     let s: Vec<f64> = samples.iter().map(|&(_, x)| x).collect();
     let moves: Vec<bool> = samples.iter().map(|&(i, x)| x >= MOVING_MPS && d[i + 1] - d[i] >= MOVING_MPS * (t[i + 1] - t[i])).collect();
     let a: Vec<f64> = s.windows(2).map(|w| (w[1] - w[0]) / period_s).collect();
-    let moving = |k: usize| moves[k];
-    let abs_a = (0..a.len()).filter(|&k| moving(k) || moving(k + 1)).map(|k| a[k].abs()).collect();
-    let abs_jerk =
-        (1..a.len()).filter(|&k| moving(k - 1) || moving(k) || moving(k + 1)).map(|k| ((a[k] - a[k - 1]) / period_s).abs()).collect();
-    (abs_a, abs_jerk)
+    (a, moves)
+}
+
+/// The quantile the PID fallback's limits are read at ([`hard_accel`]).
+const HARD_Q: f64 = 0.95;
+
+/// How hard a driver speeds up and brakes: the 95th percentile of their
+/// acceleration over the samples that speed up, and of their deceleration
+/// over those that slow down, moving (as [`sampled`]: each trip (`v` on the
+/// metre grid, its recorded time `t`) at its own log's rate). What the
+/// driver stage's PID fallback is limited to (`driver::contract::HardAccel`).
+///
+/// Why not the braking and pulling away at stops (`bev_batch.stops`, what
+/// the fallback was limited to before): those are each stop's mean rate
+/// over its last and first 20–40 m, below what the same driver does at the
+/// 95th percentile (calm 1.05 against 1.32 m/s² braking), so a fallback
+/// held to them never braked as hard as the driver (Kotka's calm trips:
+/// p95 |a| 22 % under the true traces').
+pub fn hard_accel(trips: &[(&[f64], &[f64])]) -> Option<crate::driver::contract::HardAccel> {
+    let (mut up, mut down) = (Vec::new(), Vec::new());
+    for &(v, t) in trips {
+        let d: Vec<f64> = (0..v.len()).map(|m| m as f64).collect();
+        let period_s = log_period_s(v, t).unwrap_or(1.0);
+        let (a, moves) = accel_at_rate(v, &d, t, 0, period_s);
+        for (_, &x) in a.iter().enumerate().filter(|&(k, _)| moves[k] || moves[k + 1]) {
+            if x > 0.0 {
+                up.push(x);
+            } else if x < 0.0 {
+                down.push(-x);
+            }
+        }
+    }
+    (up.len() >= 20 && down.len() >= 20)
+        .then(|| crate::driver::contract::HardAccel { accel_mps2: quantile(up, HARD_Q), decel_mps2: quantile(down, HARD_Q) })
 }
 
 /// The sample period of a log put on the grid (`v` linear in distance between
@@ -105,6 +145,52 @@ mod tests {
     /// it was; on the grid its kinks at every sample are a jerk several times
     /// the drive's. The log's period is read off the bends. Standing counts
     /// for neither.
+    /// A drive at distances `s` with speeds `v` at times `t` put on the
+    /// metre grid linearly in distance (as `ingest` does): speed and time
+    /// per metre.
+    fn on_grid(s: &[f64], v: &[f64], t: &[f64]) -> (Vec<f64>, Vec<f64>) {
+        let metres = s.last().unwrap().floor() as usize;
+        let (mut vo, mut to, mut k) = (vec![], vec![], 0usize);
+        for m in 0..=metres {
+            let x = m as f64;
+            while k + 2 < s.len() && s[k + 1] < x {
+                k += 1;
+            }
+            let w = ((x - s[k]) / (s[k + 1] - s[k])).clamp(0.0, 1.0);
+            vo.push(v[k] + w * (v[k + 1] - v[k]));
+            to.push(t[k] + w * (t[k + 1] - t[k]));
+        }
+        (vo, to)
+    }
+
+    /// A drive that speeds up at 1 m/s² and brakes at 2 m/s², logged at 1
+    /// Hz: its hard acceleration is read back as those two rates; a drive
+    /// that never changes speed has none.
+    #[test]
+    fn hard_accel_is_the_drive_s_own_rates() {
+        let (mut t, mut s, mut v) = (vec![0.0], vec![0.0], vec![5.0]);
+        let mut step = |a: f64, secs: usize| {
+            for _ in 0..secs {
+                let v0 = *v.last().unwrap();
+                s.push(s.last().unwrap() + v0 + 0.5 * a);
+                v.push(v0 + a);
+                t.push(t.last().unwrap() + 1.0);
+            }
+        };
+        for _ in 0..4 {
+            step(1.0, 15); // 5 → 20 m/s
+            step(0.0, 20);
+            step(-2.0, 7); // 20 → 6
+            step(-1.0, 1);
+            step(0.0, 10);
+        }
+        let (vg, tg) = on_grid(&s, &v, &t);
+        let h = hard_accel(&[(&vg, &tg)]).unwrap();
+        assert!((h.accel_mps2 - 1.0).abs() < 0.05 && (h.decel_mps2 - 2.0).abs() < 0.05, "{h:?}");
+        let flat: Vec<f64> = (0..500).map(|m| m as f64 / 10.0).collect();
+        assert_eq!(hard_accel(&[(&[10.0; 500], &flat)]), None);
+    }
+
     #[test]
     fn a_log_has_the_drive_s_jerk_at_the_log_s_rate() {
         // v(t) = 15 + 3 sin(2πt/12) m/s, integrated finely, then on the grid.
@@ -116,20 +202,6 @@ mod tests {
             tt.push(t);
             vv.push(speed(t));
         }
-        let on_grid = |s: &[f64], v: &[f64], t: &[f64]| {
-            let metres = s.last().unwrap().floor() as usize;
-            let (mut vo, mut to, mut k) = (vec![], vec![], 0usize);
-            for m in 0..=metres {
-                let x = m as f64;
-                while k + 2 < s.len() && s[k + 1] < x {
-                    k += 1;
-                }
-                let w = ((x - s[k]) / (s[k + 1] - s[k])).clamp(0.0, 1.0);
-                vo.push(v[k] + w * (v[k + 1] - v[k]));
-                to.push(t[k] + w * (t[k + 1] - t[k]));
-            }
-            (vo, to)
-        };
         let (v_drive, t_drive) = on_grid(&ss, &vv, &tt);
         let log = |every: usize| {
             let pick = |x: &[f64]| (0..tt.len()).step_by(every).map(|k| x[k]).collect::<Vec<_>>();

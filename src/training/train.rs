@@ -306,6 +306,8 @@ pub fn train(o: &TrainOptions) -> Result<TrainSummary, TrainError> {
     // And their speed over the reference while cruising (what the driver
     // stage scales the PID profile by beyond the model's training data).
     contract.cruise_ratio = dataset::learn_cruise_ratio(&train_trips)?;
+    // And how hard they speed up and brake (what that PID profile is held to).
+    contract.hard_accel = dataset::learn_hard_accel(&train_trips, crate::stages::driver::DriverParams::default().v_floor_mps)?;
     contract.training_max = dataset::learn_training_max(&train_trips, &contract.road_features)?;
     let train_w = dataset::windows(&train_p, &contract);
     let mut val_w = dataset::windows(&val_p, &contract);

@@ -368,18 +368,25 @@ fn a_route_beyond_the_models_training_is_marked_and_driven_by_the_pid_there() {
     assert_eq!(col(&kept, "v_pred_mps"), col(&inside, "v_pred_mps"));
     // `pid` drives the marked metres with the PID's speed × the driver's
     // cruise ratio, accelerating and braking no harder than the driver does
-    // at signals, and blends only near them.
+    // at the 95th percentile (harder than their mean into and out of a
+    // stop), and blends only near them.
     let c = DriverModel::load(&Path::new(&root).join("models/sumo_calm.onnx"), 1).unwrap().contract;
-    let (ratio, stops) = (c.cruise_ratio.unwrap(), c.stops.unwrap());
+    let (ratio, stops, hard) = (c.cruise_ratio.unwrap(), c.stops.clone().unwrap(), c.hard_accel.unwrap());
     assert!(ratio > 0.8 && ratio < 1.0, "the calm persona cruises below the limit: {ratio}");
+    assert!(hard.decel_mps2 > stops.decel_mps2 && hard.accel_mps2 > stops.accel_mps2, "{hard:?} against {stops:?}");
+    let (accel, onset) = bev_batch::driver::domain::fallback_limits(&c);
+    assert_eq!((accel, onset), (Some((hard.accel_mps2, hard.decel_mps2)), stops.brake_onset_s));
     let (v, v_pid, v_model) = (col(&guarded, "v_pred_mps"), col(&guarded, "v_pid_mps"), col(&inside, "v_pred_mps"));
     let scaled: Vec<f64> = v_pid.iter().map(|x| x * ratio).collect();
     let mut limited = scaled.clone();
-    bev_batch::driver::domain::limit_accel(&mut limited, stops.accel_mps2, stops.decel_mps2);
+    bev_batch::driver::domain::limit_accel(&mut limited, hard.accel_mps2, hard.decel_mps2);
     assert!(limited.iter().zip(&scaled).filter(|(a, b)| a < b).count() > 50, "the calm driver pulls away more gently than the PID");
-    // … and low-passed like the prediction it replaces (the stage's cutoff, 0.1 /m).
-    let cutoff = bev_batch::stages::driver::DriverParams::default().cutoff_per_m;
-    let v_pid = bev_batch::driver::domain::fallback_target(&v_pid, ratio, Some((stops.accel_mps2, stops.decel_mps2)), cutoff);
+    // … with its corners turned over the driver's braking onset, in time
+    // (not at the stage's cutoff: the same at any).
+    let params = bev_batch::stages::driver::DriverParams::default();
+    let (cutoff, radius) = (params.cutoff_per_m, params.standstill_radius_m);
+    let v_pid = bev_batch::driver::domain::fallback_target(&v_pid, ratio, accel, onset, cutoff, radius);
+    assert_eq!(v_pid, bev_batch::driver::domain::fallback_target(&col(&guarded, "v_pid_mps"), ratio, accel, onset, 0.05, radius));
     let mut replaced = 0;
     for k in 0..v.len() {
         let near = (k.saturating_sub(60)..(k + 60).min(v.len())).any(|j| m[j]);
