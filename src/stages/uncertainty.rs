@@ -79,6 +79,13 @@ pub struct UncertaintyParams {
     pub stop_accel_mps2: f64,
     /// Mean standing time per stop, s.
     pub dwell_s: f64,
+    /// How long braking takes to build up into a stop, and pulling away to
+    /// taper out of it, s (a learned driver's `brake_onset_s` and
+    /// `pull_taper_s`; the defaults are the generic model's, the average
+    /// of the shipped personas'). 0: the envelopes meet the profile at a
+    /// corner, their acceleration turning in one sample.
+    pub stop_onset_s: f64,
+    pub stop_taper_s: f64,
     /// Standard deviation of the auxiliary load, W.
     pub aux_sd_w: f64,
     /// Payload beyond the vehicle's mass, drawn uniformly in 0–this, kg.
@@ -103,6 +110,8 @@ impl Default for UncertaintyParams {
             stop_decel_mps2: 1.5,
             stop_accel_mps2: 1.2,
             dwell_s: 20.0,
+            stop_onset_s: 2.4,
+            stop_taper_s: 5.8,
             aux_sd_w: 150.0,
             payload_max_kg: 300.0,
             band_m: 100.0,
@@ -127,7 +136,11 @@ impl UncertaintyParams {
     pub fn behaviour(&self, learned: Option<&StopBehaviour>) -> StopBehaviour {
         match (self.stops, learned) {
             (StopSource::Driver, Some(b)) => b.clone(),
-            _ => StopBehaviour::new(0, self.signal_stop_share, self.stop_decel_mps2, self.stop_accel_mps2, self.dwell_s),
+            _ => StopBehaviour {
+                brake_onset_s: Some(self.stop_onset_s).filter(|&t| t > 0.0),
+                pull_taper_s: Some(self.stop_taper_s).filter(|&t| t > 0.0),
+                ..StopBehaviour::new(0, self.signal_stop_share, self.stop_decel_mps2, self.stop_accel_mps2, self.dwell_s)
+            },
         }
     }
 }
@@ -150,6 +163,8 @@ impl super::Stage for UncertaintyParams {
             ("stop_decel_mps2", self.stop_decel_mps2, 0.1, 10.0),
             ("stop_accel_mps2", self.stop_accel_mps2, 0.1, 10.0),
             ("dwell_s", self.dwell_s, 0.0, 600.0),
+            ("stop_onset_s", self.stop_onset_s, 0.0, crate::driver::stops::RAMP_MAX_S),
+            ("stop_taper_s", self.stop_taper_s, 0.0, crate::driver::stops::RAMP_MAX_S),
             ("aux_sd_w", self.aux_sd_w, 0.0, 10_000.0),
             ("payload_max_kg", self.payload_max_kg, 0.0, 50_000.0),
             ("band_m", self.band_m, 1.0, 100_000.0),
@@ -523,7 +538,13 @@ mod tests {
         // A driver's learned stops are used unless told otherwise.
         let learned = StopBehaviour::new(50, 0.9, 2.0, 2.0, 5.0);
         assert_eq!(p.behaviour(Some(&learned)), learned);
-        assert_eq!(UncertaintyParams { stops: StopSource::Parameters, ..p.clone() }.behaviour(Some(&learned)).stop_share, 0.4);
+        let own = UncertaintyParams { stops: StopSource::Parameters, ..p.clone() }.behaviour(Some(&learned));
+        assert_eq!((own.stop_share, own.brake_onset_s, own.pull_taper_s), (0.4, Some(2.4), Some(5.8)));
+        let corner = UncertaintyParams { stop_onset_s: 0.0, stop_taper_s: 0.0, ..p.clone() }.behaviour(None);
+        assert_eq!((corner.brake_onset_s, corner.pull_taper_s), (None, None), "0 s: joined at a corner");
+        let bad = crate::stages::Stage::check(&UncertaintyParams { stop_onset_s: -1.0, stop_taper_s: 90.0, ..p.clone() });
+        let bad: Vec<String> = bad.into_iter().map(|(k, e)| format!("{k}: {e}")).collect();
+        assert!(bad.len() == 2 && bad[0].contains("stop_onset_s") && bad[1].contains("expected 0–60, found 90"), "{bad:?}");
         // SOC bands end at the arrival SOC, below the start.
         let o = &a[0];
         assert_eq!(o.2.len(), 20);
