@@ -99,16 +99,16 @@ train RESUME="": drivers
     scripts/eval_report.sh {{bin}} reports/driver_eval.md
     RESUME="{{RESUME}}" scripts/ablation.sh {{bin}} reports/driver_eval.md {{ablation_budget}}
     just --no-deps bin={{bin}} heldout
-    RESUME="{{RESUME}}" HELDOUT=data/drivers/dataset_heldout scripts/loo.sh {{bin}} reports/driver_eval.md "{{ loo_held_out }}" "{{ablation_budget}}" "{{tune_budget}}" data/drivers/dataset
     just --no-deps bin={{bin}} second-region
+    RESUME="{{RESUME}}" HELDOUT=data/drivers/dataset_heldout SECOND=data/drivers/dataset_kotka scripts/loo.sh {{bin}} reports/driver_eval.md "{{ loo_held_out }}" "{{ablation_budget}}" "{{tune_budget}}" data/drivers/dataset
 
 # The paper's full model ablated (feature set × c^D × rollout) into reports/driver_eval.md.
 ablation: drivers
     scripts/ablation.sh {{bin}} reports/driver_eval.md {{ablation_budget}}
 
-# Leave one persona out (HELD: the personas held out in turn) into reports/driver_eval.md, on the test split and on new routes.
-loo HELD=loo_held_out: drivers heldout
-    HELDOUT=data/drivers/dataset_heldout scripts/loo.sh {{bin}} reports/driver_eval.md "{{HELD}}" "{{ablation_budget}}" "{{tune_budget}}" data/drivers/dataset
+# Leave one persona out (HELD: the personas held out in turn) into reports/driver_eval.md, on the test split, on new routes and on the second region.
+loo HELD=loo_held_out: drivers heldout second-region
+    HELDOUT=data/drivers/dataset_heldout SECOND=data/drivers/dataset_kotka scripts/loo.sh {{bin}} reports/driver_eval.md "{{HELD}}" "{{ablation_budget}}" "{{tune_budget}}" data/drivers/dataset
 
 # The personas on 240 random routes drawn with another seed (no model trains on them): the leave-one-out test's new routes.
 heldout: setup build tiles

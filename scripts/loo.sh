@@ -14,6 +14,9 @@
 # HELDOUT=DIR (a dataset `ingest` made of trips on routes no model saw, `just
 # heldout`) adds the same scoring on all of its whole trips, ~170 per persona
 # against the test split's 27-28: the fair test's means to about ±1.5 %.
+# With SECOND=DIR (the second region's dataset, `just second-region`) adds
+# every trip there of each held-out persona it has, scored the same way: the
+# fair test on a map no model saw, by models that never saw the persona.
 # SCORE_ONLY=1 the models already in out/loo/ are scored with their weights
 # as they are, their stop behaviour learned again from the data (`bev-batch
 # stops`, the fine-tuned one with its generic model as the prior: what
@@ -29,7 +32,8 @@ out=out/loo
 mkdir -p "$out"
 # Every persona in the data: its per-driver Parquet files.
 all=$(for d in "${data[@]}"; do ls "$d"/*.parquet; done | xargs -n1 basename | sed 's/\.parquet$//' | sort -u | tr '\n' ' ')
-rows="" new_rows=""
+rows="" new_rows="" second_rows=""
+second_held=()
 for p in $held; do
   others=$(echo $all | tr ' ' '\n' | grep -vx "$p" | tr '\n' ' ')
   gen="$out/generic_without_$p.onnx"
@@ -73,8 +77,14 @@ PY
     "$bin" evaluate pipelines/drivers_helsinki.yaml --model "$p=$own" --data "$HELDOUT" --generic "$gen" \
       --all-trips --whole-trips --out "$out/eval_${p}_new.md" --table "$out/eval_${p}_new.parquet" >"$out/eval_${p}_new.log" 2>&1
   fi
-  # Columns of evaluate's table: 5 MAE, 8 Wh/km vs true, 10 signals passed below 5 km/h, 13 pooled Wh/km vs true.
+  # Columns of evaluate's table: 5 MAE, 8 Wh/km vs true, 10 signals passed below 5 km/h, 11 p95 |a|, 12 p95 |jerk|, 13 pooled Wh/km vs true.
   col() { grep "^| $p | $1 |" "$out/eval_$p${3:-}.md" | awk -F'|' -v c="$2" '{gsub(/^ +| +$/, "", $c); print $c}'; }
+  if [ -n "${SECOND:-}" ] && [ -f "$SECOND/$p.parquet" ]; then
+    "$bin" evaluate pipelines/drivers_helsinki.yaml --model "$p=$own" --data "$SECOND/$p.parquet" --generic "$gen" \
+      --all-trips --out "$out/eval_${p}_second.md" --table "$out/eval_${p}_second.parquet" >"$out/eval_${p}_second.log" 2>&1
+    second_rows+="$("$BEV_BATCH_HOME/venv/bin/python" scripts/loo_spread.py "$out/eval_${p}_second.parquet" "$p") $(col personalized 11 _second) / $(col true 11 _second) | $(col personalized 12 _second) / $(col true 12 _second) |"$'\n'
+    second_held+=("$p=$own")
+  fi
   if [ -n "${HELDOUT:-}" ]; then
     new_rows+="$("$BEV_BATCH_HOME/venv/bin/python" scripts/loo_spread.py "$out/eval_${p}_new.parquet" "$p") $(col personalized 10 _new) / $(col true 10 _new) |"$'\n'
   fi
@@ -132,6 +142,47 @@ Ranked against each other on these routes (as above):
 $new_ranking
 "
 fi
+# Whose error it is: the routes' (every persona's error on a route, averaged)
+# against what is left of each persona's beyond it.
+route_args=("@whole test trips")
+for p in $held; do route_args+=("$p=$out/eval_${p}_whole.parquet"); done
+if [ -n "${HELDOUT:-}" ]; then
+  route_args+=("@new routes")
+  for p in $held; do route_args+=("$p=$out/eval_${p}_new.parquet"); done
+fi
+routes_section=""
+# With fewer than three personas a route's mean is mostly their own error.
+if [ "$(echo $held | wc -w)" -ge 3 ]; then
+routes_table=$("$BEV_BATCH_HOME/venv/bin/python" scripts/loo_routes.py "${route_args[@]}")
+routes_section="
+**Whose error it is** (\`scripts/loo_routes.py\`): every persona drives the same routes, so over the routes all of them
+drove, the mean of their personalized errors on a route is that route's own, shared by every driver (what the map, the
+features, the energy model or every model alike get wrong there); what is left of a persona's mean error beyond it is
+its model's about that driver. r: the correlation of the persona's per-trip errors with the routes'.
+
+$routes_table
+"
+fi
+second_section=""
+if [ ${#second_held[@]} -gt 0 ]; then
+  "$bin" evaluate pipelines/drivers_helsinki.yaml --model "${second_held[@]}" --data "$SECOND" --generic models/generic.onnx \
+    --all-trips --out "$out/eval_ranking_second.md" >"$out/eval_ranking_second.log" 2>&1
+  second_ranking=$(grep -E "^- (personalized|pid): ranks|^- (personalized|pid): .*order" "$out/eval_ranking_second.md")
+  second_section="
+**On the second region** (\`$SECOND\`: the personas of the Kotka map, \`just second-region\`, every trip): the same
+leave-one-out models, trained on Helsinki only and on none of the persona's trips but its Helsinki training trips,
+scored as on the new routes. Most of Kotka's metres are beyond the models' training (its 35–105 km/h limits
+against Helsinki's 10–40), where the driver stage drives the PID profile × the driver's learned cruise ratio, as hard
+as the driver accelerates and brakes, over their braking onset (\`beyond_training: pid\`); the generic model
+without the persona the same way, with its own. No signals: no stops drawn.
+
+| held out | trips | personalized | generic | PID | MAE km/h: personalized / generic | p95 \\|a\\| m/s²: personalized / true | p95 \\|jerk\\| m/s³: personalized / true |
+|---|---|---|---|---|---|---|---|
+$second_rows
+Ranked against each other on the second region (as above):
+$second_ranking
+"
+fi
 section="## Leave one persona out
 
 Made by \`scripts/loo.sh\` (\`just loo\`, run by \`just train\`). Per held-out persona: a generic model trained on
@@ -161,6 +212,6 @@ counts when its 95 % interval excludes 0 and it is at least 1 % of the pair's Wh
 true difference does).
 
 $ranking
-$new_section"
+$new_section$routes_section$second_section"
 printf '%s' "$section" | python3 scripts/report_section.py "$report"
 printf '%s' "$section"

@@ -1,0 +1,62 @@
+"""How much of each held-out persona's Wh/km error is its routes'.
+
+    python scripts/loo_routes.py @LABEL PERSONA=TABLE… [@LABEL PERSONA=TABLE…]
+
+Each TABLE is `bev-batch evaluate --table` of one persona's trips (the
+leave-one-out scoring); @LABEL names a route set, the tables after it are
+its. Every persona drives the same routes (a trip id is its route), so over
+the trips all of them drove, the mean of the personas' errors on a route is
+that route's error, shared by every driver: what the map, the features, the
+energy model or every driver model alike get wrong there, not what one
+driver's model gets wrong about that driver.
+Prints, per route set, the routes' mean error and per persona its mean error,
+what remains of it beyond its routes' and the correlation of its per-trip
+errors with the routes': a markdown table.
+"""
+import math
+import statistics as st
+import sys
+
+import pyarrow.parquet as pq
+
+
+def errors(path):
+    d = pq.read_table(path).to_pydict()
+    rows = {}
+    for trip, prof, w in zip(d["trip_id"], d["profile"], d["wh_per_km"]):
+        rows.setdefault(trip, {})[prof] = w
+    return {t: (r["personalized"] - r["recorded_time"]) / r["recorded_time"] * 100 for t, r in rows.items()}
+
+
+def corr(x, y):
+    mx, my = st.mean(x), st.mean(y)
+    cov = sum((a - mx) * (b - my) for a, b in zip(x, y)) / (len(x) - 1)
+    return cov / (st.stdev(x) * st.stdev(y))
+
+
+sets, label = {}, None
+for arg in sys.argv[1:]:
+    if arg.startswith("@"):
+        label = arg[1:]
+        sets[label] = {}
+        continue
+    name, sep, path = arg.partition("=")
+    if label is None or not sep:
+        sys.exit(f"{arg}: expected @LABEL, then PERSONA=TABLE")
+    sets[label][name] = errors(path)
+cols = []
+for label, err in sets.items():
+    trips = sorted(set.intersection(*(set(e) for e in err.values())))
+    if len(trips) < 3:
+        sys.exit(f"{label}: only {len(trips)} trips driven by every persona")
+    route = [st.mean(e[t] for e in err.values()) for t in trips]
+    cols.append((label, trips, route, err))
+print("| held out | " + " | ".join(f"{l} ({len(t)} routes all drove; the routes' mean error {st.mean(r):+.1f} %): mean / beyond the routes' / r" for l, t, r, _ in cols) + " |")
+print("|---|" + "---|" * len(cols))
+for p in cols[0][3]:
+    cells = []
+    for _, trips, route, err in cols:
+        own = [err[p][t] for t in trips]
+        beyond = [a - b for a, b in zip(own, route)]
+        cells.append(f"{st.mean(own):+.1f} / {st.mean(beyond):+.1f} % / {corr(own, route):.2f}")
+    print(f"| {p} | " + " | ".join(cells) + " |")
