@@ -106,7 +106,7 @@ train RESUME="": drivers
 ablation: drivers
     scripts/ablation.sh {{bin}} reports/driver_eval.md {{ablation_budget}}
 
-# Leave one persona out (HELD: the personas held out in turn) into reports/driver_eval.md, on the test split, on new routes and on the second region.
+# Leave one persona out (HELD: the personas held out in turn) into reports/driver_eval.md, on the test split, on new routes and on the second region (made again first, with its own section).
 loo HELD=loo_held_out: drivers heldout second-region
     HELDOUT=data/drivers/dataset_heldout SECOND=data/drivers/dataset_kotka scripts/loo.sh {{bin}} reports/driver_eval.md "{{HELD}}" "{{ablation_budget}}" "{{tune_budget}}" data/drivers/dataset
 

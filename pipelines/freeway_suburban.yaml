@@ -33,11 +33,12 @@ sources:
         from: [60.5290, 26.9610]     # Kuhantie
         to: [60.5210, 26.9660]       # Otsonkatu
 # The demo's two drivers: trained by `bev-batch train` on SUMO persona traces
-# (docs/driver-training.md) of Helsinki streets at ≤ 50 km/h. Above that
-# they do not follow the road: on the E18 and the 80 km/h arterial the calm
-# model holds ≈37 km/h and the aggressive one ≈46 km/h, oscillating by
-# ±2–3 m/s², so the freeway comparison is the `pid` profile's; the predicted
-# rows show where those models stop being valid.
+# (docs/driver-training.md) of Helsinki streets at 10–40 km/h. Beyond that
+# (the E18, the arterial) the driver stage drives the PID profile × the
+# driver's learned cruise ratio, as hard as the driver accelerates and
+# brakes (`beyond_training: pid`, the default; docs/driver-models.md): the
+# predicted rows carry the drivers' Helsinki habits over, marked by
+# `driver_beyond_training_share`.
 drivers:
   - id: calm
     model: ../models/sumo_calm.onnx

@@ -153,12 +153,15 @@ fi
 routes_section=""
 # With fewer than three personas a route's mean is mostly their own error.
 if [ "$(echo $held | wc -w)" -ge 3 ]; then
-routes_table=$("$BEV_BATCH_HOME/venv/bin/python" scripts/loo_routes.py "${route_args[@]}")
+# A failure here costs the table, not the section the trainings above made.
+routes_table=$("$BEV_BATCH_HOME/venv/bin/python" scripts/loo_routes.py "${route_args[@]}" 2>"$out/loo_routes.err") ||
+  routes_table="(not computed: scripts/loo_routes.py: $(tail -1 "$out/loo_routes.err"))"
 routes_section="
 **Whose error it is** (\`scripts/loo_routes.py\`): every persona drives the same routes, so over the routes all of them
-drove, the mean of their personalized errors on a route is that route's own, shared by every driver (what the map, the
-features, the energy model or every model alike get wrong there); what is left of a persona's mean error beyond it is
-its model's about that driver. r: the correlation of the persona's per-trip errors with the routes'.
+drove, the mean of the *other* personas' personalized errors on a route is that route's own as far as this persona's
+model has no part in it, shared by every driver (what the map, the features, the energy model or every model alike get
+wrong there); what is left of a persona's mean error beyond it is its model's about that driver. r: the correlation of
+the persona's per-trip errors with the others' mean on the same trips.
 
 $routes_table
 "

@@ -195,7 +195,9 @@ pub fn limit_accel(v: &mut [f64], accel_mps2: f64, decel_mps2: f64) {
 /// (m/s²; the driver's `bev_batch.hard_accel`, else, for a model from before it,
 /// their pulling away and braking at stops) and the time over which its
 /// corners turn (the driver's braking onset, s, `bev_batch.stops`; without
-/// one the fallback is smoothed in distance as before).
+/// one the fallback is low-passed per metre, at `cutoff_per_m`). A model
+/// with an onset but no `hard_accel` (stopped after the onset was added,
+/// before the percentiles) is held to its stops' rates, turned in time.
 pub fn fallback_limits(c: &Contract) -> (Option<(f64, f64)>, Option<f64>) {
     let accel = c.hard_accel.map(|h| (h.accel_mps2, h.decel_mps2)).or_else(|| c.stops.as_ref().map(|s| (s.accel_mps2, s.decel_mps2)));
     (accel, c.stops.as_ref().and_then(|s| s.brake_onset_s).filter(|&t| t > 0.0))
@@ -207,13 +209,17 @@ pub fn fallback_limits(c: &Contract) -> (Option<(f64, f64)>, Option<f64>) {
 /// its corners are as round as the driver's: with `onset_s`, in time, each
 /// change of acceleration spread over the driver's braking onset
 /// ([`in_time_low_pass`]); without it, through the same zero-phase
-/// low-pass (`cutoff_per_m`) as the model's prediction it replaces.
+/// low-pass (`cutoff_per_m`) as the model's prediction it replaces. Either
+/// way within `standstill_radius_m` of a standstill (a stop sign, the
+/// destination) the smoothed speed is capped by the limited one, as the
+/// model's own profile is (`batch::keep_standstills`): the low-pass alone
+/// rolled through the unit test's stop at 0.7 m/s.
 ///
 /// Why limited: the PID's own limits are the same for every driver (3.6
 /// m/s² at the 95th percentile on the Helsinki trips, where the calm
 /// persona stays under 1.2): scaled but not limited, the fallback drove
 /// Kotka's calm trips 4 % over their recorded energy. Why in time: a
-/// cutoff per metre is a cutoff per second times the speed, so at
+/// cutoff per second is the cutoff per metre times the speed, so at
 /// motorway speeds (25 m/s: 2.5 Hz at 0.1 /m) it left the limited
 /// profile's corners nearly sharp; with limits at the driver's 95th
 /// percentile that put Kotka's p95 |jerk| 27–31 % over the true traces',
@@ -255,7 +261,11 @@ const TIME_FLOOR_MPS: f64 = 0.1;
 /// 10 to 90 % of its new value in 0.8·`tau_s` (how `driver::ramps` measures
 /// a driver's braking onset; forward–backward, the filter's impulse response
 /// is a two-sided exponential of scale T, whose step response rises 10 → 90
-/// % in 2·ln 5·T). Each metre takes the filtered speed at its own time.
+/// % in 2·ln 5·T). Each metre takes the filtered speed at its time in `v`
+/// (the limited profile's: the filter only rounds its corners, so the two
+/// time bases differ by a fraction of the onset). A cutoff above a quarter
+/// of the step (an onset under 0.26 s) is held there: beyond it the
+/// bilinear pole turns negative and the output rings.
 pub fn in_time_low_pass(v: &[f64], tau_s: f64) -> Vec<f64> {
     let n = v.len();
     if n < 2 || tau_s <= 0.0 {
@@ -269,7 +279,7 @@ pub fn in_time_low_pass(v: &[f64], tau_s: f64) -> Vec<f64> {
     }
     let scale_s = super::ramps::TEN_TO_NINETY * tau_s / (2.0 * 5f64.ln());
     let fc_per_step = TIME_STEP_S / (2.0 * std::f64::consts::PI * scale_s);
-    let ys = super::filter::filtfilt(&xs, fc_per_step.min(0.49));
+    let ys = super::filter::filtfilt(&xs, fc_per_step.min(0.25));
     t.iter()
         .map(|&tm| {
             let x = tm / TIME_STEP_S;

@@ -99,10 +99,10 @@ pub struct DriverParams {
     /// Where a route's speed limits (or edge, reference, tracked speeds)
     /// are beyond the model's training data (see `domain_z`): `pid`
     /// (that stretch is driven by the PID profile scaled by the driver's
-    /// `bev_batch.cruise_ratio` and accelerating and braking no harder than
-    /// the driver does at signals, `bev_batch.stops`, low-passed like a
-    /// prediction, crossfaded in and out
-    /// over 50 m) or `model`
+    /// `bev_batch.cruise_ratio`, accelerating and braking no harder than
+    /// the driver does, `bev_batch.hard_accel`, its corners turned over the
+    /// driver's braking onset and its stops kept, crossfaded in and out
+    /// over 50 m: `driver::domain::fallback_target`) or `model`
     /// (the model's prediction, extrapolated). Either
     /// way the metres are marked in `predicted.beyond_training` and their
     /// share is the aggregates' `driver_beyond_training_share`.

@@ -63,7 +63,7 @@ const HARD_Q: f64 = 0.95;
 /// Why not the braking and pulling away at stops (`bev_batch.stops`, what
 /// the fallback was limited to before): those are each stop's mean rate
 /// over its last and first 20–40 m, below what the same driver does at the
-/// 95th percentile (calm 1.05 against 1.32 m/s² braking), so a fallback
+/// 95th percentile (calm 1.05 against 1.33 m/s² braking), so a fallback
 /// held to them never braked as hard as the driver (Kotka's calm trips:
 /// p95 |a| 22 % under the true traces').
 pub fn hard_accel(trips: &[(&[f64], &[f64])]) -> Option<crate::driver::contract::HardAccel> {
@@ -140,11 +140,6 @@ pub fn quantile(mut xs: Vec<f64>, q: f64) -> f64 {
 mod tests {
     use super::*;
 
-    /// A smooth drive logged at 1 Hz and put on the metre grid linearly in
-    /// distance (as `ingest` does) is, sampled at the log's rate, the drive
-    /// it was; on the grid its kinks at every sample are a jerk several times
-    /// the drive's. The log's period is read off the bends. Standing counts
-    /// for neither.
     /// A drive at distances `s` with speeds `v` at times `t` put on the
     /// metre grid linearly in distance (as `ingest` does): speed and time
     /// per metre.
@@ -163,34 +158,43 @@ mod tests {
         (vo, to)
     }
 
-    /// A drive that speeds up at 1 m/s² and brakes at 2 m/s², logged at 1
-    /// Hz: its hard acceleration is read back as those two rates; a drive
-    /// that never changes speed has none.
+    /// A drive logged at 1 Hz that speeds up at 0.1, 0.2, … 2.0 m/s², 8 s
+    /// each, and brakes at twice the rate, 4 s each: its hard acceleration
+    /// is the 95th percentile of each, 1.9 and 3.8 m/s² (the median would be
+    /// 1.0 and 2.0); a drive that only speeds up at 1 and brakes at 2 m/s²
+    /// has those; one that never changes speed has none.
     #[test]
-    fn hard_accel_is_the_drive_s_own_rates() {
-        let (mut t, mut s, mut v) = (vec![0.0], vec![0.0], vec![5.0]);
-        let mut step = |a: f64, secs: usize| {
-            for _ in 0..secs {
-                let v0 = *v.last().unwrap();
-                s.push(s.last().unwrap() + v0 + 0.5 * a);
-                v.push(v0 + a);
-                t.push(t.last().unwrap() + 1.0);
+    fn hard_accel_is_the_drive_s_95th_percentile() {
+        // Logged at 1 Hz from `v0`: each phase (acceleration m/s², seconds).
+        let logged = |v0: f64, phases: &[(f64, usize)]| {
+            let (mut t, mut s, mut v) = (vec![0.0], vec![0.0], vec![v0]);
+            for &(a, secs) in phases {
+                for _ in 0..secs {
+                    let v0 = *v.last().unwrap();
+                    s.push(s.last().unwrap() + v0 + 0.5 * a);
+                    v.push(v0 + a);
+                    t.push(t.last().unwrap() + 1.0);
+                }
             }
+            on_grid(&s, &v, &t)
         };
-        for _ in 0..4 {
-            step(1.0, 15); // 5 → 20 m/s
-            step(0.0, 20);
-            step(-2.0, 7); // 20 → 6
-            step(-1.0, 1);
-            step(0.0, 10);
-        }
-        let (vg, tg) = on_grid(&s, &v, &t);
+        let spread: Vec<(f64, usize)> = (1..=20).flat_map(|i| [(0.1 * i as f64, 8), (0.0, 3), (-0.2 * i as f64, 4), (0.0, 3)]).collect();
+        let (vg, tg) = logged(10.0, &spread);
+        let h = hard_accel(&[(&vg, &tg)]).unwrap();
+        assert!((h.accel_mps2 - 1.9).abs() < 0.05 && (h.decel_mps2 - 3.8).abs() < 0.1, "{h:?}");
+        // 5 → 20 m/s at 1, down to 6 at 2 and 5 at 1 m/s², four times.
+        let (vg, tg) = logged(5.0, &[(1.0, 15), (0.0, 20), (-2.0, 7), (-1.0, 1), (0.0, 10)].repeat(4));
         let h = hard_accel(&[(&vg, &tg)]).unwrap();
         assert!((h.accel_mps2 - 1.0).abs() < 0.05 && (h.decel_mps2 - 2.0).abs() < 0.05, "{h:?}");
         let flat: Vec<f64> = (0..500).map(|m| m as f64 / 10.0).collect();
         assert_eq!(hard_accel(&[(&[10.0; 500], &flat)]), None);
     }
 
+    /// A smooth drive logged at 1 Hz and put on the metre grid linearly in
+    /// distance (as `ingest` does) is, sampled at the log's rate, the drive
+    /// it was; on the grid its kinks at every sample are a jerk several times
+    /// the drive's. The log's period is read off the bends. Standing counts
+    /// for neither.
     #[test]
     fn a_log_has_the_drive_s_jerk_at_the_log_s_rate() {
         // v(t) = 15 + 3 sin(2πt/12) m/s, integrated finely, then on the grid.
