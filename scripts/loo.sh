@@ -32,6 +32,8 @@ out=out/loo
 mkdir -p "$out"
 # Every persona in the data: its per-driver Parquet files.
 all=$(for d in "${data[@]}"; do ls "$d"/*.parquet; done | xargs -n1 basename | sed 's/\.parquet$//' | sort -u | tr '\n' ' ')
+# The personalized profile's and the PID's order and ranked pairs in an evaluation.
+ranking_lines() { grep -E "^- (personalized|pid): ranks|^- (personalized|pid): .*order" "$1"; }
 rows="" new_rows="" second_rows=""
 second_held=()
 for p in $held; do
@@ -55,24 +57,7 @@ for p in $held; do
   "$bin" evaluate pipelines/drivers_helsinki.yaml --model "$p=$own" --data "${data[@]}" --generic "$gen" \
     --whole-trips --out "$out/eval_${p}_whole.md" --table "$out/eval_${p}_whole.parquet" >"$out/eval_${p}_whole.log" 2>&1
   # The mean per-trip Wh/km error's 95 % interval (Student's t), personalized and generic, whole trips.
-  spread=$("$BEV_BATCH_HOME/venv/bin/python" - "$out/eval_${p}_whole.parquet" <<'PY'
-import sys, math
-import pyarrow.parquet as pq
-t = pq.read_table(sys.argv[1]).to_pydict()
-wh = {}
-for d, trip, prof, w in zip(t["driver_id"], t["trip_id"], t["profile"], t["wh_per_km"]):
-    wh.setdefault(trip, {})[prof] = w
-def half(prof):
-    e = [(r[prof] - r["recorded_time"]) / r["recorded_time"] * 100 for r in wh.values()]
-    n = len(e)
-    m = sum(e) / n
-    sd = math.sqrt(sum((x - m) ** 2 for x in e) / (n - 1))
-    z, df = 1.959964, n - 1
-    tq = z + (z**3 + z) / (4 * df) + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * df**2)
-    return f"{m:+.1f} ± {tq * sd / math.sqrt(n):.1f} %"
-print(f"{half('personalized')} / {half('generic')}")
-PY
-)
+  spread=$("$BEV_BATCH_HOME/venv/bin/python" scripts/eval_table.py "$out/eval_${p}_whole.parquet" personalized generic)
   if [ -n "${HELDOUT:-}" ]; then
     "$bin" evaluate pipelines/drivers_helsinki.yaml --model "$p=$own" --data "$HELDOUT" --generic "$gen" \
       --all-trips --whole-trips --out "$out/eval_${p}_new.md" --table "$out/eval_${p}_new.parquet" >"$out/eval_${p}_new.log" 2>&1
@@ -127,7 +112,7 @@ new_section=""
 if [ -n "${HELDOUT:-}" ]; then
   "$bin" evaluate pipelines/drivers_helsinki.yaml --model "${models[@]}" --data "$HELDOUT" --generic models/generic.onnx \
     --all-trips --whole-trips --out "$out/eval_ranking_new.md" >"$out/eval_ranking_new.log" 2>&1
-  new_ranking=$(grep -E "^- (personalized|pid): ranks|^- (personalized|pid): .*order" "$out/eval_ranking_new.md")
+  new_ranking=$(ranking_lines "$out/eval_ranking_new.md")
   new_section="
 **On new routes** (\`$HELDOUT\`: the same SUMO personas on random routes drawn with another seed,
 \`just heldout\`; every whole trip, none in any model's training): the same
@@ -170,7 +155,7 @@ second_section=""
 if [ ${#second_held[@]} -gt 0 ]; then
   "$bin" evaluate pipelines/drivers_helsinki.yaml --model "${second_held[@]}" --data "$SECOND" --generic models/generic.onnx \
     --all-trips --out "$out/eval_ranking_second.md" >"$out/eval_ranking_second.log" 2>&1
-  second_ranking=$(grep -E "^- (personalized|pid): ranks|^- (personalized|pid): .*order" "$out/eval_ranking_second.md")
+  second_ranking=$(ranking_lines "$out/eval_ranking_second.md")
   second_section="
 **On the second region** (\`$SECOND\`: the personas of the Kotka map, \`just second-region\`, every trip): the same
 leave-one-out models, trained on Helsinki only and on none of the persona's trips but its Helsinki training trips,

@@ -16,25 +16,10 @@ persona its mean error, what remains of it beyond the others' on the same
 routes and the correlation of its per-trip errors with theirs: a markdown
 table.
 """
-import math
 import statistics as st
 import sys
 
-import pyarrow.parquet as pq
-
-
-def errors(path):
-    d = pq.read_table(path).to_pydict()
-    rows = {}
-    for trip, prof, w in zip(d["trip_id"], d["profile"], d["wh_per_km"]):
-        rows.setdefault(trip, {})[prof] = w
-    return {t: (r["personalized"] - r["recorded_time"]) / r["recorded_time"] * 100 for t, r in rows.items()}
-
-
-def corr(x, y):
-    mx, my = st.mean(x), st.mean(y)
-    cov = sum((a - mx) * (b - my) for a, b in zip(x, y)) / (len(x) - 1)
-    return cov / (st.stdev(x) * st.stdev(y))
+from eval_table import errors, per_trip
 
 
 sets, label = {}, None
@@ -46,7 +31,7 @@ for arg in sys.argv[1:]:
     name, sep, path = arg.partition("=")
     if label is None or not sep:
         sys.exit(f"{arg}: expected @LABEL, then PERSONA=TABLE")
-    sets[label][name] = errors(path)
+    sets[label][name] = errors(per_trip(path), "personalized", "recorded_time")
 cols = []
 for label, err in sets.items():
     trips = sorted(set.intersection(*(set(e) for e in err.values())))
@@ -64,5 +49,5 @@ for p in cols[0][3]:
         own = [err[p][t] for t in trips]
         others = [st.mean(e[t] for q, e in err.items() if q != p) for t in trips]
         beyond = [a - b for a, b in zip(own, others)]
-        cells.append(f"{st.mean(own):+.1f} / {st.mean(beyond):+.1f} % / {corr(own, others):.2f}")
+        cells.append(f"{st.mean(own):+.1f} / {st.mean(beyond):+.1f} % / {st.correlation(own, others):.2f}")
     print(f"| {p} | " + " | ".join(cells) + " |")

@@ -575,6 +575,7 @@ fn predict(p: &DriverParams, model: &DriverModel, routes: &[&ItemData]) -> (Vec<
     let (mut routes_beyond, mut metres_beyond, mut metres) = (0usize, 0usize, 0usize);
     let mut worst: Option<domain::Excess> = None;
     let ratio = model.contract.cruise_ratio.unwrap_or(1.0);
+    let (accel, onset) = domain::fallback_limits(&model.contract);
     for (pred, inp) in preds.iter_mut().zip(&inputs) {
         let (Ok(pred), Ok(inp)) = (pred, inp) else { continue };
         let b = domain::beyond_training(inp, &model.contract, p.domain_z, p.seams.kept_m(&model.contract));
@@ -586,20 +587,18 @@ fn predict(p: &DriverParams, model: &DriverModel, routes: &[&ItemData]) -> (Vec<
                 worst = Some(w.clone());
             }
             if p.beyond_training == BeyondTraining::Pid {
-                let (accel, onset) = domain::fallback_limits(&model.contract);
                 let target = domain::fallback_target(&inp.v_mps, ratio, accel, onset, p.cutoff_per_m, p.standstill_radius_m);
                 domain::fall_back(&mut pred.v_pred_mps, &target, &b.metres);
                 // At the reference cutoff the two profiles are one
                 // (`predict_routes`): the same fallback, not made again.
                 if p.cutoff_per_m == REFERENCE_CUTOFF_PER_M {
                     pred.v_ref_mps.clone_from(&pred.v_pred_mps);
-                } else {
+                } else if onset.is_some() {
                     // Turned over the onset, the target is smoothed in time,
                     // not at a cutoff: the same for both.
-                    let reference = match onset {
-                        Some(_) => target,
-                        None => domain::fallback_target(&inp.v_mps, ratio, accel, None, REFERENCE_CUTOFF_PER_M, p.standstill_radius_m),
-                    };
+                    domain::fall_back(&mut pred.v_ref_mps, &target, &b.metres);
+                } else {
+                    let reference = domain::fallback_target(&inp.v_mps, ratio, accel, None, REFERENCE_CUTOFF_PER_M, p.standstill_radius_m);
                     domain::fall_back(&mut pred.v_ref_mps, &reference, &b.metres);
                 }
             }
@@ -618,7 +617,7 @@ fn predict(p: &DriverParams, model: &DriverModel, routes: &[&ItemData]) -> (Vec<
             match (p.beyond_training, model.contract.cruise_ratio) {
                 (BeyondTraining::Pid, Some(r)) => format!(
                     "the PID profile × the driver's cruise ratio {r:.3}{} drives those stretches (beyond_training: pid)",
-                    match domain::fallback_limits(&model.contract) {
+                    match (accel, onset) {
                         (Some((a, d)), onset) => format!(
                             ", accelerating ≤ {a:.2} and braking ≤ {d:.2} m/s² as the driver does ({}){},",
                             if model.contract.hard_accel.is_some() { "their 95th percentiles" } else { "at stops" },

@@ -29,7 +29,7 @@ pub const MOVING_MPS: f64 = 0.5;
 pub fn sampled(v: &[f64], d: &[f64], t: &[f64], from: usize, period_s: f64) -> (Vec<f64>, Vec<f64>) {
     let (a, moves) = accel_at_rate(v, d, t, from, period_s);
     let moving = |k: usize| moves[k];
-    let abs_a = (0..a.len()).filter(|&k| moving(k) || moving(k + 1)).map(|k| a[k].abs()).collect();
+    let abs_a = moving_accels(&a, &moves).map(f64::abs).collect();
     let abs_jerk =
         (1..a.len()).filter(|&k| moving(k - 1) || moving(k) || moving(k + 1)).map(|k| ((a[k] - a[k - 1]) / period_s).abs()).collect();
     (abs_a, abs_jerk)
@@ -49,6 +49,12 @@ fn accel_at_rate(v: &[f64], d: &[f64], t: &[f64], from: usize, period_s: f64) ->
     let moves: Vec<bool> = samples.iter().map(|&(i, x)| x >= MOVING_MPS && d[i + 1] - d[i] >= MOVING_MPS * (t[i + 1] - t[i])).collect();
     let a: Vec<f64> = s.windows(2).map(|w| (w[1] - w[0]) / period_s).collect();
     (a, moves)
+}
+
+/// The accelerations of [`accel_at_rate`] between two samples of which
+/// one moves.
+fn moving_accels<'a>(a: &'a [f64], moves: &'a [bool]) -> impl Iterator<Item = f64> + 'a {
+    a.iter().enumerate().filter(|&(k, _)| moves[k] || moves[k + 1]).map(|(_, &x)| x)
 }
 
 /// The quantile the PID fallback's limits are read at ([`hard_accel`]).
@@ -72,7 +78,7 @@ pub fn hard_accel(trips: &[(&[f64], &[f64])]) -> Option<crate::driver::contract:
         let d: Vec<f64> = (0..v.len()).map(|m| m as f64).collect();
         let period_s = log_period_s(v, t).unwrap_or(1.0);
         let (a, moves) = accel_at_rate(v, &d, t, 0, period_s);
-        for (_, &x) in a.iter().enumerate().filter(|&(k, _)| moves[k] || moves[k + 1]) {
+        for x in moving_accels(&a, &moves) {
             if x > 0.0 {
                 up.push(x);
             } else if x < 0.0 {
