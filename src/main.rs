@@ -465,7 +465,7 @@ fn model_cmd(files: &[PathBuf]) -> ExitCode {
                         b.dip_rate.map_or("the same share on every route".to_string(), |r| format!("by the model's slowdown, rate {r:.3}")),
                         b.decel_mps2,
                         b.accel_mps2,
-                        b.ramps(),
+                        b.envelopes(),
                         b.dwell_s
                     ),
                     None => println!("  stops: none learned (`stops: drawn` refuses it; `bev-batch stops` learns them)"),

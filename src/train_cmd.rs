@@ -218,7 +218,7 @@ fn stops(a: StopsArgs) -> Result<ExitCode, Failure> {
         b.dip_rate.map_or("no dip rate".to_string(), |r| format!("dip rate {r:.3}")),
         b.decel_mps2,
         b.accel_mps2,
-        b.ramps(),
+        b.envelopes(),
         b.dwell_s,
         ratio.map_or("no learned ratio".to_string(), |r| format!("{r:.3} × the reference speed")),
         hard.map_or(String::new(), |h| format!(", speeds up ≤ {:.2} and brakes ≤ {:.2} m/s² (p95)", h.accel_mps2, h.decel_mps2)),

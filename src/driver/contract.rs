@@ -421,6 +421,20 @@ mod tests {
         m.insert("bev_batch.stops".into(), r#"{"signals":40,"stop_share":0.35,"decel_mps2":1.6,"accel_mps2":1.3,"dwell_s":24.0}"#.into());
         let b = Contract::from_metadata(&m).unwrap().stops.unwrap();
         assert_eq!((b.signals, b.stop_share, b.dwell_s), (40, 0.35, 24.0));
+        assert_eq!((b.brake_peak_mps2, b.brake_ease_mps, b.decel_log_sd), (None, None, None), "a model written before them");
+        m.insert(
+            "bev_batch.stops".into(),
+            r#"{"signals":40,"stop_share":0.35,"decel_mps2":1.6,"accel_mps2":1.3,"dwell_s":24.0,"brake_peak_mps2":2.1,"brake_ease_mps":4.0,"decel_log_sd":0.2,"accel_log_sd":0.3}"#.into(),
+        );
+        let b = Contract::from_metadata(&m).unwrap().stops.unwrap();
+        assert_eq!((b.brake_peak_mps2, b.brake_ease_mps, b.decel_log_sd, b.accel_log_sd), (Some(2.1), Some(4.0), Some(0.2), Some(0.3)));
+        m.insert(
+            "bev_batch.stops".into(),
+            r#"{"signals":40,"stop_share":0.35,"decel_mps2":1.6,"accel_mps2":1.3,"dwell_s":24.0,"brake_peak_mps2":-1,"decel_log_sd":3}"#
+                .into(),
+        );
+        let e = Contract::from_metadata(&m).unwrap_err().join("\n");
+        assert!(e.contains("brake_peak_mps2 -1") && e.contains("decel_log_sd 3"), "{e}");
         m.insert("bev_batch.stops".into(), r#"{"signals":40,"stop_share":1.35,"decel_mps2":0,"accel_mps2":1.3,"dwell_s":24.0}"#.into());
         let e = Contract::from_metadata(&m).unwrap_err().join("\n");
         assert!(e.contains("`bev_batch.stops`: stop_share") && e.contains("decel_mps2"), "{e}");

@@ -70,6 +70,74 @@ pub struct StopBehaviour {
     /// `brake_onset_s`, from the 90–10 % fall of the acceleration).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub pull_taper_s: Option<f64>,
+    /// How much the braking differs from stop to stop: the standard
+    /// deviation of ln(rate) over the driver's stops, each stop's rate the
+    /// median of its own v²/2d over 5–30 m before it. A drawn stop's peak
+    /// ([`Envelope::of`]) is the driver's × exp(σ·z), z a seeded standard
+    /// normal ([`rate_factor`]): drivers do not brake alike at every light
+    /// (the personas' stops spread by σ ≈ 0.20–0.24, their 5–95 % ×0.80–1.28
+    /// of the median). Alone it hardly moved the drawn drives' p95 |a|
+    /// (`brake_peak_mps2` did); it is there because the spread is the
+    /// driver's, and the uncertainty stage's draws should have it. `None`
+    /// (a model written before it, fewer than [`SPREAD_MIN_STOPS`] stops,
+    /// the uncertainty stage's parameters): every stop at the driver's.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub decel_log_sd: Option<f64>,
+    /// The same for pulling away (σ ≈ 0.23–0.33 on the personas' trips).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub accel_log_sd: Option<f64>,
+    /// How hard the driver brakes at the height of a stop, m/s²: the
+    /// median over their stops of each one's peak deceleration (over 4 m,
+    /// within 40 m of it). The envelope brakes at it ([`Envelope`]) and
+    /// the join over `brake_onset_s` builds up to it, so the 5–30 m rate
+    /// `decel_mps2` is what the two give, not a rate of its own.
+    ///
+    /// Why: drivers do not brake at one rate down to 0. On the personas'
+    /// training trips each stop peaks at a median 1.3–1.4× its 5–30 m rate,
+    /// 7–11 m before the stop, and eases to a third of the peak in the last
+    /// metre; at one rate the drawn drives' p95 |a| was that rate, −13 to
+    /// −17 % of the true traces' on the Helsinki whole test trips. `None`
+    /// (a model written before it, fewer than [`SPREAD_MIN_STOPS`] stops,
+    /// the uncertainty stage's parameters): `decel_mps2` down to 0.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub brake_peak_mps2: Option<f64>,
+    /// The speed below which the driver eases off the brake into the stop,
+    /// m/s ([`Envelope`]): from there the deceleration falls as v^(2/3),
+    /// to none at the standstill. Fitted to the driver's speeds over the
+    /// last 10 m of their stops ([`learn`]). `None`: no easing.
+    pub brake_ease_mps: Option<f64>,
+}
+
+/// A stop's braking envelope: the highest speed at `d` m before the stop,
+/// √(v_e² + 2·a_p·(d − d_e)) above the easing distance d_e = ¾·v_e²/a_p
+/// (a constant peak deceleration a_p) and v_e·(d/d_e)^¾ below it (a
+/// deceleration falling as √d, as v^(2/3), to 0 at the stop; the two meet
+/// at d_e with the same speed and deceleration). v_e = 0 is √(2·a_p·d).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Envelope {
+    /// The peak deceleration, m/s².
+    pub peak_mps2: f64,
+    /// The speed below which braking eases, m/s.
+    pub ease_mps: f64,
+}
+
+impl Envelope {
+    /// Driver `b`'s envelope at a stop whose braking is drawn `factor`
+    /// times theirs ([`rate_factor`]): the peak, else the 5–30 m rate.
+    pub fn of(b: &StopBehaviour, factor: f64) -> Self {
+        Envelope { peak_mps2: b.brake_peak_mps2.unwrap_or(b.decel_mps2) * factor, ease_mps: b.brake_ease_mps.unwrap_or(0.0) }
+    }
+
+    /// The speed cap `d` m before the stop, m/s.
+    pub fn speed(&self, d: f64) -> f64 {
+        let (a, ve) = (self.peak_mps2, self.ease_mps);
+        let de = 0.75 * ve * ve / a;
+        if d >= de {
+            (ve * ve + 2.0 * a * (d - de)).sqrt()
+        } else {
+            ve * (d / de).powf(0.75)
+        }
+    }
 }
 
 impl StopBehaviour {
@@ -77,7 +145,41 @@ impl StopBehaviour {
     /// envelopes joined at a corner (what the uncertainty stage's parameters
     /// give, and the tests' drivers).
     pub fn new(signals: usize, stop_share: f64, decel_mps2: f64, accel_mps2: f64, dwell_s: f64) -> Self {
-        StopBehaviour { signals, stop_share, decel_mps2, accel_mps2, dwell_s, dip_rate: None, brake_onset_s: None, pull_taper_s: None }
+        StopBehaviour {
+            signals,
+            stop_share,
+            decel_mps2,
+            accel_mps2,
+            dwell_s,
+            dip_rate: None,
+            brake_onset_s: None,
+            pull_taper_s: None,
+            decel_log_sd: None,
+            accel_log_sd: None,
+            brake_peak_mps2: None,
+            brake_ease_mps: None,
+        }
+    }
+
+    /// The envelopes' joins and spreads, for reports ([`Self::ramps`],
+    /// [`Self::spreads`]).
+    pub fn envelopes(&self) -> String {
+        let peak = self.brake_peak_mps2.map_or("braking at one rate".to_string(), |p| format!("braking peaks at {p:.2} m/s²"));
+        let ease = self.brake_ease_mps.map_or("to the standstill".to_string(), |v| format!("and eases below {v:.1} m/s"));
+        format!("{}; {peak} {ease}; {}", self.ramps(), self.spreads())
+    }
+
+    /// How much the rates differ from stop to stop, for reports: "each
+    /// stop's braking ×0.72–1.39, pulling away ×0.67–1.49 of it (5–95 %)".
+    pub fn spreads(&self) -> String {
+        if self.decel_log_sd.is_none() && self.accel_log_sd.is_none() {
+            return "every stop at these rates".to_string();
+        }
+        let part = |sd: Option<f64>, what: &str| match sd {
+            Some(sd) => format!("{what} ×{:.2}–{:.2}", (-Z_95 * sd).exp(), (Z_95 * sd).exp()),
+            None => format!("{what} the same at every stop"),
+        };
+        format!("{}, {} of it (5–95 %)", part(self.decel_log_sd, "each stop's braking"), part(self.accel_log_sd, "pulling away"))
     }
 
     /// How the envelopes join the profile, for reports: "braking builds up
@@ -113,8 +215,63 @@ impl StopBehaviour {
                 }
             }
         }
+        if let Some(v) = self.brake_ease_mps {
+            if !(0.0..=EASE_MAX_MPS).contains(&v) {
+                e.push(format!("brake_ease_mps {v}: expected 0–{EASE_MAX_MPS} m/s"));
+            }
+        }
+        if let Some(a) = self.brake_peak_mps2 {
+            if !(a > 0.0 && a <= 10.0) {
+                e.push(format!("brake_peak_mps2 {a}: expected 0 < a ≤ 10 m/s²"));
+            }
+        }
+        for (name, x) in [("decel_log_sd", self.decel_log_sd), ("accel_log_sd", self.accel_log_sd)] {
+            if let Some(sd) = x {
+                if !(0.0..=LOG_SD_MAX).contains(&sd) {
+                    e.push(format!("{name} {sd}: expected 0–{LOG_SD_MAX} (the spread of ln(rate))"));
+                }
+            }
+        }
         e
     }
+}
+
+/// The highest easing speed a model may hold, m/s (and the highest
+/// [`learn`] tries).
+pub const EASE_MAX_MPS: f64 = 8.0;
+/// The last metres before a stop whose speeds say how the driver eases
+/// off the brake ([`learn`]).
+const EASE_M: std::ops::RangeInclusive<usize> = 1..=10;
+
+/// The widest spread of ln(rate) a model may hold (×0.29–3.4 at 5–95 %).
+pub const LOG_SD_MAX: f64 = 0.75;
+/// A driver's spread is learned from at least this many stops.
+pub const SPREAD_MIN_STOPS: usize = 10;
+/// A stop's rate stays within this many standard deviations of the
+/// median: a seeded normal's tail (1 in 160 beyond) would otherwise give a
+/// calm driver's stop an aggressive one's braking.
+const Z_MAX: f64 = 2.5;
+/// The standard normal's 95th percentile.
+const Z_95: f64 = 1.645;
+/// Where in a seed's stream the rates' draws are (the stop-or-pass draws
+/// are at the signal's index, the uncertainty stage's own at 1 000 000+).
+const RATE_STREAM: u64 = 2_000_000;
+
+/// Signal `k`'s braking and pulling-away factors under `seed`: exp(σ·z),
+/// z a standard normal (Box–Muller of the seed's draws, within ±[`Z_MAX`]);
+/// 1 without a spread. The same signal and seed give every driver the same
+/// z, so two drivers meeting a light red brake relatively alike there, and
+/// their paired difference is how they drive.
+pub fn rate_factor(b: &StopBehaviour, seed: u64, k: usize) -> (f64, f64) {
+    let z =
+        |j: u64| normal(draw(seed, RATE_STREAM + 4 * k as u64 + j), draw(seed, RATE_STREAM + 4 * k as u64 + j + 1)).clamp(-Z_MAX, Z_MAX);
+    let f = |sd: Option<f64>, j: u64| sd.map_or(1.0, |sd| (sd * z(j)).exp());
+    (f(b.decel_log_sd, 0), f(b.accel_log_sd, 2))
+}
+
+/// A standard normal number from two uniforms in [0, 1) (Box–Muller).
+pub fn normal(u1: f64, u2: f64) -> f64 {
+    (-2.0 * (1.0 - u1).ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
 }
 
 /// The longest braking onset or pulling-away taper a model may hold, s.
@@ -182,6 +339,18 @@ fn stop_near(v: &[f64], signals: &[usize], k: usize) -> Option<usize> {
     (v[m] < STOPPED_MPS).then_some(m)
 }
 
+/// The standard deviation of ln of `x` (its positive finite values), from
+/// at least [`SPREAD_MIN_STOPS`] of them.
+fn log_sd(x: &[f64]) -> Option<f64> {
+    let l: Vec<f64> = x.iter().filter(|v| v.is_finite() && **v > 0.0).map(|v| v.ln()).collect();
+    if l.len() < SPREAD_MIN_STOPS {
+        return None;
+    }
+    let mean = l.iter().sum::<f64>() / l.len() as f64;
+    let var = l.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (l.len() - 1) as f64;
+    Some(var.sqrt().min(LOG_SD_MAX))
+}
+
 fn median(mut x: Vec<f64>) -> Option<f64> {
     x.retain(|v| v.is_finite());
     if x.is_empty() {
@@ -212,6 +381,11 @@ pub fn learn(trips: &[Recorded<'_>]) -> Option<StopBehaviour> {
     let (mut signals, mut stops) = (0usize, 0usize);
     let (mut dec, mut acc, mut dwell) = (Vec::new(), Vec::new(), Vec::new());
     let (mut rise, mut fall) = (Vec::new(), Vec::new());
+    // Each stop's own rates (the median over its distances), for their spread.
+    let (mut dec_each, mut acc_each) = (Vec::new(), Vec::new());
+    // Each stop's peak braking, and its speeds over its last metres
+    // against braking at that peak to 0, one list per distance of EASE_M.
+    let (mut peaks, mut ease) = (Vec::new(), vec![Vec::new(); EASE_M.count()]);
     for t in trips {
         let n = t.v_mps.len();
         let at_all = signal_metres(t.traffic_signal);
@@ -224,14 +398,32 @@ pub fn learn(trips: &[Recorded<'_>]) -> Option<StopBehaviour> {
             stops += 1;
             rise.extend(super::ramps::brake_rise_s(t.v_mps, t.time_s, m));
             fall.extend(super::ramps::pull_fall_s(t.v_mps, t.time_s, m));
+            let (mut dec1, mut acc1) = (Vec::new(), Vec::new());
             for d in ENVELOPE_M {
                 if m >= d {
-                    dec.push(t.v_mps[m - d].powi(2) / (2.0 * d as f64));
+                    dec1.push(t.v_mps[m - d].powi(2) / (2.0 * d as f64));
                 }
                 if m + d < n {
-                    acc.push(t.v_mps[m + d].powi(2) / (2.0 * d as f64));
+                    acc1.push(t.v_mps[m + d].powi(2) / (2.0 * d as f64));
                 }
             }
+            // A stop read over most of the envelope's distances (not one
+            // at a trip's end) has a rate of its own.
+            let most = ENVELOPE_M.count() / 2;
+            if dec1.len() > most {
+                dec_each.extend(median(dec1.clone()));
+            }
+            if let Some(p) = peak_braking(t.v_mps, m) {
+                peaks.push(p);
+                for (j, d) in EASE_M.enumerate() {
+                    ease[j].push(t.v_mps[m - d] / (2.0 * p * d as f64).sqrt());
+                }
+            }
+            if acc1.len() > most {
+                acc_each.extend(median(acc1.clone()));
+            }
+            dec.extend(dec1);
+            acc.extend(acc1);
             // The standing in the queue and around the stop (not the
             // previous signal's).
             let (q, _) = approach(n, &at_all, k);
@@ -244,6 +436,7 @@ pub fn learn(trips: &[Recorded<'_>]) -> Option<StopBehaviour> {
     if signals == 0 {
         return None;
     }
+    let peak = (peaks.len() >= SPREAD_MIN_STOPS).then(|| median(peaks)).flatten();
     Some(StopBehaviour {
         signals,
         stop_share: stops as f64 / signals as f64,
@@ -253,7 +446,45 @@ pub fn learn(trips: &[Recorded<'_>]) -> Option<StopBehaviour> {
         dip_rate: None,
         brake_onset_s: median(rise).map(|r| (r / super::ramps::TEN_TO_NINETY).min(RAMP_MAX_S)),
         pull_taper_s: median(fall).map(|f| (f / super::ramps::TEN_TO_NINETY).min(RAMP_MAX_S)),
+        decel_log_sd: log_sd(&dec_each),
+        accel_log_sd: log_sd(&acc_each),
+        brake_peak_mps2: peak,
+        brake_ease_mps: peak.and_then(|p| ease_speed(&ease, p)),
     })
+}
+
+/// Over how many metres a stop's peak braking is read, and how far before
+/// it it is looked for ([`peak_braking`]).
+const PEAK_OVER_M: usize = 4;
+const PEAK_WITHIN_M: usize = 40;
+
+/// The highest deceleration of a trace `v` into its stop at metre `m`,
+/// over [`PEAK_OVER_M`] (Δv²/2Δs) within [`PEAK_WITHIN_M`] before it, m/s²;
+/// `None` for a stop nearer the trip's start than that, or none braked.
+fn peak_braking(v: &[f64], m: usize) -> Option<f64> {
+    let h = PEAK_OVER_M / 2;
+    if m < PEAK_WITHIN_M + h {
+        return None;
+    }
+    let p = (h..=PEAK_WITHIN_M).map(|d| (v[m - d - h].powi(2) - v[m - d + h].powi(2)) / (2.0 * PEAK_OVER_M as f64)).fold(0.0, f64::max);
+    (p > 0.0).then_some(p)
+}
+
+/// The easing speed whose envelope at the driver's `peak` best follows the
+/// median, over the driver's stops, of each stop's speed at the last metres
+/// of [`EASE_M`] against braking at its own peak down to 0 (`ratios`, one
+/// list per metre), least squares on a 0.05 m/s grid; `None` from fewer
+/// than [`SPREAD_MIN_STOPS`] stops.
+fn ease_speed(ratios: &[Vec<f64>], peak: f64) -> Option<f64> {
+    if ratios.iter().any(|r| r.len() < SPREAD_MIN_STOPS) {
+        return None;
+    }
+    let want: Vec<f64> = ratios.iter().map(|r| median(r.clone()).unwrap_or(1.0)).collect();
+    let sse = |ve: f64| {
+        let e = Envelope { peak_mps2: peak, ease_mps: ve };
+        EASE_M.zip(&want).map(|(d, w)| (e.speed(d as f64) / (2.0 * peak * d as f64).sqrt() - w).powi(2)).sum::<f64>()
+    };
+    (0..=(EASE_MAX_MPS / 0.05) as usize).map(|k| k as f64 * 0.05).min_by(|a, b| sse(*a).total_cmp(&sse(*b)))
 }
 
 /// How many signals' worth of evidence the prior behaviour of
@@ -265,7 +496,7 @@ pub const PRIOR_SIGNALS: f64 = 40.0;
 /// A driver's behaviour learned from few trips, shrunk towards `prior` (the
 /// behaviour of the model it is fine-tuned from, the average driver's): the
 /// share as (stops + k·p₀)/(signals + k) with k = [`PRIOR_SIGNALS`], and the
-/// braking, pulling away, their onset and taper and the standing time as
+/// braking, pulling away, their onset, taper and spreads and the standing time as
 /// means weighted by the stops behind them (the driver's own, and the
 /// prior's k·p₀). Without a prior the driver's own; without signals of
 /// their own, the prior's.
@@ -286,6 +517,10 @@ pub fn with_prior(own: Option<StopBehaviour>, prior: Option<&StopBehaviour>) -> 
         dip_rate: None,
         brake_onset_s: either(b.brake_onset_s, p.brake_onset_s, &w),
         pull_taper_s: either(b.pull_taper_s, p.pull_taper_s, &w),
+        decel_log_sd: either(b.decel_log_sd, p.decel_log_sd, &w),
+        accel_log_sd: either(b.accel_log_sd, p.accel_log_sd, &w),
+        brake_peak_mps2: either(b.brake_peak_mps2, p.brake_peak_mps2, &w),
+        brake_ease_mps: either(b.brake_ease_mps, p.brake_ease_mps, &w),
     })
 }
 
@@ -410,8 +645,10 @@ pub fn apply(v: &mut [f64], signals: &[usize], b: &StopBehaviour, seed: u64) -> 
 
 /// Stop at each signal of `signals` whose draw falls below its own
 /// probability of a stop (`shares`, one per signal, [`signal_shares`]; the
-/// driver's share where it has none): the speed is capped by √(2·decel·d) before the signal and
-/// √(2·accel·d) after it (0 at the signal), and the driver's dwell is added
+/// driver's share where it has none): the speed is capped by the braking
+/// [`Envelope`] before the signal (√(2·decel·d) without an easing speed)
+/// and √(2·accel·d) after it (0 at the signal; each stop's rates drawn
+/// about the driver's, [`rate_factor`]), and the driver's dwell is added
 /// as standing time at that metre. Returns the standing time per metre (s)
 /// and how many signals were stopped at. Signals within the first or last
 /// few metres are left as they are.
@@ -430,15 +667,17 @@ pub fn apply_shares(v: &mut [f64], signals: &[usize], shares: &[f64], b: &StopBe
     let n = v.len();
     let mut standing = vec![0.0; n];
     let mut stopped = 0;
-    let hb = b.decel_mps2 * b.brake_onset_s.unwrap_or(0.0) / 2.0;
-    let hp = b.accel_mps2 * b.pull_taper_s.unwrap_or(0.0) / 2.0;
     for (k, &at) in signals.iter().enumerate() {
         if at == 0 || at + 1 >= n || draw(seed, k as u64) >= shares.get(k).copied().unwrap_or(b.stop_share) {
             continue;
         }
         stopped += 1;
-        let brake = |m: usize| (2.0 * b.decel_mps2 * (at - m) as f64).sqrt();
-        let pull = |m: usize| (2.0 * b.accel_mps2 * (m - at) as f64).sqrt();
+        let (fb, fp) = rate_factor(b, seed, k);
+        let (env, accel) = (Envelope::of(b, fb), b.accel_mps2 * fp);
+        let hb = env.peak_mps2 * b.brake_onset_s.unwrap_or(0.0) / 2.0;
+        let hp = accel * b.pull_taper_s.unwrap_or(0.0) / 2.0;
+        let brake = |m: usize| env.speed((at - m) as f64);
+        let pull = |m: usize| (2.0 * accel * (m - at) as f64).sqrt();
         v[at] = 0.0;
         // Never wider than the envelope itself: beside the stop (√(2a) at 1
         // m against a width of up to 3.9 m/s) there is no corner to round,
@@ -523,6 +762,132 @@ mod tests {
         assert!((b.accel_mps2 - 1.0).abs() < 0.05, "{b:?}");
         assert!((b.dwell_s - 30.0).abs() < 0.5, "{b:?}");
         assert!(learn(&[]).is_none());
+    }
+
+    /// Trips braking and pulling away at rates spread about a median: the
+    /// spread learned is that of ln(rate) over the stops; the pooled
+    /// median stays the rates' median; too few stops give none.
+    #[test]
+    fn the_rates_spread_is_learned_from_stop_to_stop() {
+        let rates: Vec<(f64, f64)> =
+            (0..12).map(|k| (2.0 * (0.25 * (k as f64 - 5.5) / 5.5).exp(), 1.0 * (0.4 * (5.5 - k as f64) / 5.5).exp())).collect();
+        let trips: Vec<_> = rates
+            .iter()
+            .map(|&(b, a)| {
+                let n = 300;
+                let v: Vec<f64> = (0..n)
+                    .map(|m| {
+                        if m <= 150 {
+                            (2.0 * b * (150 - m) as f64).sqrt().min(12.0)
+                        } else {
+                            (2.0 * a * (m - 150) as f64).sqrt().min(12.0)
+                        }
+                    })
+                    .collect();
+                let sig: Vec<bool> = (0..n).map(|m| (150..153).contains(&m)).collect();
+                let t: Vec<f64> = (0..n)
+                    .scan(0.0, |t, m| {
+                        *t += if m == 0 { 0.0 } else { 1.0 / (0.5 * (v[m] + v[m - 1])).max(0.5) };
+                        Some(*t)
+                    })
+                    .collect();
+                (v, sig, t)
+            })
+            .collect();
+        let rec: Vec<Recorded> = trips.iter().map(|(v, s, t)| Recorded { v_mps: v, traffic_signal: s, time_s: t }).collect();
+        let sd = |x: Vec<f64>| {
+            let l: Vec<f64> = x.iter().map(|v| v.ln()).collect();
+            let m = l.iter().sum::<f64>() / l.len() as f64;
+            (l.iter().map(|v| (v - m).powi(2)).sum::<f64>() / (l.len() - 1) as f64).sqrt()
+        };
+        let b = learn(&rec).unwrap();
+        let (want_b, want_a) = (sd(rates.iter().map(|r| r.0).collect()), sd(rates.iter().map(|r| r.1).collect()));
+        assert!((b.decel_log_sd.unwrap() - want_b).abs() < 0.01, "{b:?} against {want_b}");
+        assert!((b.accel_log_sd.unwrap() - want_a).abs() < 0.01, "{b:?} against {want_a}");
+        assert!((b.decel_mps2 / 2.0 - 1.0).abs() < 0.1 && (b.accel_mps2 - 1.0).abs() < 0.1, "{b:?}");
+        // One rate for every stop: no spread; nine stops: too few to say.
+        let same: Vec<_> = (0..12).map(|_| trip(true)).collect();
+        let rec1: Vec<Recorded> = same.iter().map(|(v, s, t)| Recorded { v_mps: v, traffic_signal: s, time_s: t }).collect();
+        assert!(learn(&rec1).unwrap().decel_log_sd.unwrap() < 0.01);
+        assert_eq!(learn(&rec[..SPREAD_MIN_STOPS - 1]).unwrap().decel_log_sd, None);
+    }
+
+    /// The easing envelope: continuous in speed and deceleration at d_e,
+    /// at its peak above it, its deceleration falling to 0 at the stop;
+    /// without an easing speed, √(2·a·d). Trips braking by one are
+    /// learned back, and a drawn stop follows it.
+    #[test]
+    fn braking_eases_off_into_the_stop() {
+        let e = Envelope { peak_mps2: 1.4, ease_mps: 4.0 };
+        let de = 0.75 * 16.0 / 1.4;
+        let decel = |d: f64| (e.speed(d + 1e-4).powi(2) - e.speed(d - 1e-4).powi(2)) / 4e-4;
+        assert!((e.speed(de - 1e-9) - e.speed(de + 1e-9)).abs() < 1e-6 && (e.speed(de) - 4.0).abs() < 1e-9);
+        assert!((decel(de - 1e-3) - decel(de + 1e-3)).abs() < 0.01, "{} {}", decel(de - 1e-3), decel(de + 1e-3));
+        assert!((decel(20.0) - 1.4).abs() < 1e-6 && decel(0.5) < 0.4 * 1.4 && e.speed(0.0) == 0.0);
+        assert_eq!(Envelope { ease_mps: 0.0, ..e }.speed(8.0), (2.0f64 * 1.4 * 8.0).sqrt());
+        // Twelve stops braked by it, from 12 m/s.
+        let trips: Vec<_> = (0..12)
+            .map(|_| {
+                let n = 300;
+                let v: Vec<f64> = (0..n)
+                    .map(|m| if m <= 150 { e.speed((150 - m) as f64).min(12.0) } else { (2.0 * (m - 150) as f64).sqrt().min(12.0) })
+                    .collect();
+                let sig: Vec<bool> = (0..n).map(|m| (150..153).contains(&m)).collect();
+                (v, sig, (0..n).map(|m| m as f64).collect::<Vec<f64>>())
+            })
+            .collect();
+        let rec: Vec<Recorded> = trips.iter().map(|(v, s, t)| Recorded { v_mps: v, traffic_signal: s, time_s: t }).collect();
+        let b = learn(&rec).unwrap();
+        assert!((b.brake_peak_mps2.unwrap() - 1.4).abs() < 0.01 && (b.brake_ease_mps.unwrap() - 4.0).abs() < 0.11, "{b:?}");
+        assert!(b.decel_mps2 < 1.35, "the 5–30 m rate is below the peak: {b:?}");
+        assert_eq!(Envelope::of(&b, 1.0), Envelope { peak_mps2: b.brake_peak_mps2.unwrap(), ease_mps: b.brake_ease_mps.unwrap() });
+        // Drawn with it, the stop follows the envelope.
+        let mut v = vec![12.0; 300];
+        apply(
+            &mut v,
+            &[150],
+            &StopBehaviour { brake_peak_mps2: Some(1.4), brake_ease_mps: Some(4.0), ..StopBehaviour::new(10, 1.0, 1.1, 1.0, 0.0) },
+            3,
+        );
+        assert!((v[147] - e.speed(3.0)).abs() < 1e-12 && (v[140] - e.speed(10.0)).abs() < 1e-12);
+        assert!(b.check().is_empty());
+        assert_eq!(StopBehaviour { brake_ease_mps: Some(9.0), brake_peak_mps2: Some(0.0), ..b.clone() }.check().len(), 2);
+        // Braking at one rate to 0: that rate, no easing.
+        let plain: Vec<_> = (0..12).map(|_| trip(true)).collect();
+        let rec1: Vec<Recorded> = plain.iter().map(|(v, s, t)| Recorded { v_mps: v, traffic_signal: s, time_s: t }).collect();
+        let p = learn(&rec1).unwrap();
+        assert!((p.brake_peak_mps2.unwrap() - 2.0).abs() < 0.01 && p.brake_ease_mps.unwrap() < 0.11, "{p:?}");
+        assert_eq!(learn(&rec1[..SPREAD_MIN_STOPS - 1]).unwrap().brake_peak_mps2, None);
+    }
+
+    /// Drawn with a spread, a stop's braking and pulling away are the
+    /// driver's times exp(σ·z): over many seeds ln(rate) has the spread,
+    /// its median is the driver's rate, and none is beyond ±2.5 σ; the same
+    /// seed brakes the same; without a spread every stop is at the rate.
+    #[test]
+    fn each_drawn_stop_brakes_at_its_own_rate() {
+        let b = StopBehaviour { decel_log_sd: Some(0.2), accel_log_sd: Some(0.3), ..StopBehaviour::new(10, 1.0, 2.0, 1.0, 0.0) };
+        let (mut lb, mut la) = (Vec::new(), Vec::new());
+        for seed in 0..3000u64 {
+            let mut v = vec![12.0; 300];
+            apply(&mut v, &[150], &b, seed);
+            // The envelopes' rates back from the speed 8 m either side.
+            lb.push((v[142].powi(2) / 16.0 / 2.0).ln());
+            la.push((v[158].powi(2) / 16.0 / 1.0).ln());
+            assert_eq!(rate_factor(&b, seed, 0), rate_factor(&b, seed, 0));
+        }
+        for (l, sd) in [(&mut lb, 0.2), (&mut la, 0.3)] {
+            let m = l.iter().sum::<f64>() / l.len() as f64;
+            let s = (l.iter().map(|x| (x - m).powi(2)).sum::<f64>() / l.len() as f64).sqrt();
+            assert!(m.abs() < 0.02 && (s - sd).abs() < 0.02, "mean {m}, sd {s} against {sd}");
+            assert!(l.iter().all(|x| x.abs() <= 2.5 * sd + 1e-9));
+        }
+        assert_ne!(rate_factor(&b, 1, 0), rate_factor(&b, 1, 1), "each signal its own");
+        assert_eq!(rate_factor(&StopBehaviour::new(10, 1.0, 2.0, 1.0, 0.0), 1, 0), (1.0, 1.0));
+        assert!(b.check().is_empty());
+        let e = StopBehaviour { decel_log_sd: Some(-0.1), accel_log_sd: Some(2.0), ..b.clone() }.check();
+        assert!(e.len() == 2 && e[0].contains("decel_log_sd") && e[1].contains("accel_log_sd"), "{e:?}");
+        assert!(b.spreads().contains("×0.72–1.39") && b.spreads().contains("×0.61–1.64"), "{}", b.spreads());
     }
 
     #[test]
@@ -678,6 +1043,10 @@ mod tests {
             dip_rate: Some(rate),
             brake_onset_s: None,
             pull_taper_s: None,
+            decel_log_sd: None,
+            accel_log_sd: None,
+            brake_peak_mps2: None,
+            brake_ease_mps: None,
         };
         let d = dips(&v, &[300, 700]);
         let p = signal_shares(&v, &[300], &b);
@@ -701,7 +1070,12 @@ mod tests {
         let many = StopBehaviour { signals: 1500, stop_share: 0.30, ..few.clone() };
         let m = with_prior(Some(many), Some(&prior)).unwrap();
         assert!((m.stop_share - 0.30).abs() < 0.002, "{m:?}");
-        assert_eq!(with_prior(Some(few.clone()), None), Some(few));
+        assert_eq!(with_prior(Some(few.clone()), None), Some(few.clone()));
+        // A spread only the prior has is the prior's; both, a weighted mean.
+        let spread = StopBehaviour { decel_log_sd: Some(0.3), ..prior.clone() };
+        assert_eq!(with_prior(Some(few.clone()), Some(&spread)).unwrap().decel_log_sd, Some(0.3));
+        let both = with_prior(Some(StopBehaviour { decel_log_sd: Some(0.1), ..few.clone() }), Some(&spread)).unwrap();
+        assert!(both.decel_log_sd.unwrap() > 0.1 && both.decel_log_sd.unwrap() < 0.3, "{both:?}");
         let none = with_prior(None, Some(&prior)).unwrap();
         assert_eq!((none.signals, none.stop_share, none.dwell_s), (0, 0.34, 24.0));
         assert!(with_prior(None, None).is_none());

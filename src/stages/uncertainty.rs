@@ -51,7 +51,7 @@ use super::features::GRID;
 use super::kinematics::Intervals;
 use super::pid::PidStageParams;
 use super::{ColumnSpec, DType, Scope, StageContext, StageError};
-use crate::driver::stops::{apply_shares, draw, signal_metres, signal_shares, StopBehaviour};
+use crate::driver::stops::{apply_shares, draw, normal, signal_metres, signal_shares, StopBehaviour};
 use crate::dynamics::lut::RequiredDistance;
 use crate::frames::EnergySummary;
 use crate::frames::{Insight, ItemData, ENSEMBLE};
@@ -211,11 +211,6 @@ impl super::Stage for UncertaintyParams {
     fn run(&self, ctx: &StageContext<'_>, item: &mut ItemData) -> Result<(), StageError> {
         run(self, ctx, item)
     }
-}
-
-/// A standard normal number from two uniforms (Box–Muller).
-fn normal(u1: f64, u2: f64) -> f64 {
-    (-2.0 * (1.0 - u1).ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
 }
 
 /// The `q`-quantile of sorted `v` (linear between order statistics).

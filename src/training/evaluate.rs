@@ -517,13 +517,13 @@ pub fn report(rows: &[TripEval], header: &str) -> String {
             Some(b) => {
                 let _ = writeln!(
                     md,
-                    "- {d} (the model's `bev_batch.stops`, or learned from the data's training trips): stops at {:.0} % of {} signals ({}), brakes into a stop at {:.2} m/s², pulls away at {:.2} m/s² ({}), stands {:.1} s per stop.",
+                    "- {d} (the model's `bev_batch.stops`, or learned from the data's training trips): stops at {:.0} % of {} signals ({}), brakes into a stop at {:.2} m/s² over its last 5–30 m, pulls away at {:.2} m/s² over its first ({}), stands {:.1} s per stop.",
                     b.stop_share * 100.0,
                     b.signals,
                     b.dip_rate.map_or("that share on every route".to_string(), |r| format!("as often as the model slows there, dip rate {r:.3}")),
                     b.decel_mps2,
                     b.accel_mps2,
-                    b.ramps(),
+                    b.envelopes(),
                     b.dwell_s
                 );
             }

@@ -415,6 +415,10 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
                 (a.dwell_s, b.dwell_s),
                 (ramp(a.brake_onset_s), ramp(b.brake_onset_s)),
                 (ramp(a.pull_taper_s), ramp(b.pull_taper_s)),
+                (ramp(a.brake_peak_mps2), ramp(b.brake_peak_mps2)),
+                (ramp(a.brake_ease_mps), ramp(b.brake_ease_mps)),
+                (ramp(a.decel_log_sd), ramp(b.decel_log_sd)),
+                (ramp(a.accel_log_sd), ramp(b.accel_log_sd)),
             ]
             .iter()
             .all(|(x, y)| (x - y).abs() <= 1e-12 * x.abs().max(1.0))
