@@ -22,8 +22,9 @@
 //! Each of `draws` draws: every signal is a stop with probability
 //! `signal_stop_share` spread over the route's signals by the profile's own
 //! slowdown at each (`stops::signal_shares`; the mean is the share, or, for a
-//! driver with a fitted `dip_rate`, as often as the model's dips there say), braking at `stop_decel_mps2` into it, pulling away
-//! at `stop_accel_mps2`, standing a uniform 0–2× `dwell_s`) — with
+//! driver with a fitted `dip_rate`, as often as the model's dips there say), braking into it (at `stop_peak_mps2`, easing off
+//! below `stop_ease_mps`; `stop_decel_mps2` over its last 5–30 m), pulling away
+//! at `stop_accel_mps2`, each stop's rates spread by `stop_decel_log_sd` and `stop_accel_log_sd`, standing a uniform 0–2× `dwell_s`) — with
 //! `stops: driver` (the default) the item's driver's own share, braking,
 //! pulling away and standing time as learned from their trips (`bev-batch
 //! stops`, in the model) where the model holds them — the auxiliary
@@ -86,6 +87,19 @@ pub struct UncertaintyParams {
     /// corner, their acceleration turning in one sample.
     pub stop_onset_s: f64,
     pub stop_taper_s: f64,
+    /// How a parameter stop brakes (a learned driver's `brake_peak_mps2`
+    /// and `brake_ease_mps`, `stops::Envelope`): at this peak, easing off
+    /// below this speed to 0 at the line; the defaults are the generic
+    /// model's, whose 5–30 m rate is `stop_decel_mps2`'s 1.5. 0: braking at
+    /// `stop_decel_mps2` down to 0.
+    pub stop_peak_mps2: f64,
+    pub stop_ease_mps: f64,
+    /// How much a parameter stop's braking and pulling away differ from
+    /// stop to stop, the s.d. of ln(rate) (a learned driver's
+    /// `decel_log_sd`, `accel_log_sd`; the defaults are the three shipped
+    /// personas' mean, one driver's spread). 0: every stop alike.
+    pub stop_decel_log_sd: f64,
+    pub stop_accel_log_sd: f64,
     /// Standard deviation of the auxiliary load, W.
     pub aux_sd_w: f64,
     /// Payload beyond the vehicle's mass, drawn uniformly in 0–this, kg.
@@ -112,6 +126,10 @@ impl Default for UncertaintyParams {
             dwell_s: 20.0,
             stop_onset_s: 2.4,
             stop_taper_s: 5.8,
+            stop_peak_mps2: 2.1,
+            stop_ease_mps: 4.0,
+            stop_decel_log_sd: 0.22,
+            stop_accel_log_sd: 0.29,
             aux_sd_w: 150.0,
             payload_max_kg: 300.0,
             band_m: 100.0,
@@ -139,6 +157,10 @@ impl UncertaintyParams {
             _ => StopBehaviour {
                 brake_onset_s: Some(self.stop_onset_s).filter(|&t| t > 0.0),
                 pull_taper_s: Some(self.stop_taper_s).filter(|&t| t > 0.0),
+                brake_peak_mps2: Some(self.stop_peak_mps2).filter(|&a| a > 0.0),
+                brake_ease_mps: Some(self.stop_ease_mps).filter(|&v| v > 0.0),
+                decel_log_sd: Some(self.stop_decel_log_sd).filter(|&x| x > 0.0),
+                accel_log_sd: Some(self.stop_accel_log_sd).filter(|&x| x > 0.0),
                 ..StopBehaviour::new(0, self.signal_stop_share, self.stop_decel_mps2, self.stop_accel_mps2, self.dwell_s)
             },
         }
@@ -165,6 +187,10 @@ impl super::Stage for UncertaintyParams {
             ("dwell_s", self.dwell_s, 0.0, 600.0),
             ("stop_onset_s", self.stop_onset_s, 0.0, crate::driver::stops::RAMP_MAX_S),
             ("stop_taper_s", self.stop_taper_s, 0.0, crate::driver::stops::RAMP_MAX_S),
+            ("stop_peak_mps2", self.stop_peak_mps2, 0.0, 10.0),
+            ("stop_ease_mps", self.stop_ease_mps, 0.0, crate::driver::stops::EASE_MAX_MPS),
+            ("stop_decel_log_sd", self.stop_decel_log_sd, 0.0, crate::driver::stops::LOG_SD_MAX),
+            ("stop_accel_log_sd", self.stop_accel_log_sd, 0.0, crate::driver::stops::LOG_SD_MAX),
             ("aux_sd_w", self.aux_sd_w, 0.0, 10_000.0),
             ("payload_max_kg", self.payload_max_kg, 0.0, 50_000.0),
             ("band_m", self.band_m, 1.0, 100_000.0),
@@ -535,8 +561,21 @@ mod tests {
         assert_eq!(p.behaviour(Some(&learned)), learned);
         let own = UncertaintyParams { stops: StopSource::Parameters, ..p.clone() }.behaviour(Some(&learned));
         assert_eq!((own.stop_share, own.brake_onset_s, own.pull_taper_s), (0.4, Some(2.4), Some(5.8)));
+        assert_eq!(
+            (own.brake_peak_mps2, own.brake_ease_mps, own.decel_log_sd, own.accel_log_sd),
+            (Some(2.1), Some(4.0), Some(0.22), Some(0.29))
+        );
         let corner = UncertaintyParams { stop_onset_s: 0.0, stop_taper_s: 0.0, ..p.clone() }.behaviour(None);
         assert_eq!((corner.brake_onset_s, corner.pull_taper_s), (None, None), "0 s: joined at a corner");
+        let plain =
+            UncertaintyParams { stop_peak_mps2: 0.0, stop_ease_mps: 0.0, stop_decel_log_sd: 0.0, stop_accel_log_sd: 0.0, ..p.clone() };
+        let b = plain.behaviour(None);
+        assert_eq!((b.brake_peak_mps2, b.brake_ease_mps, b.decel_log_sd, b.accel_log_sd), (None, None, None, None), "0: one rate to 0");
+        let bad = crate::stages::Stage::check(&UncertaintyParams { stop_ease_mps: 9.0, stop_decel_log_sd: -0.1, ..p.clone() });
+        assert!(
+            bad.len() == 2 && bad[0].0.to_string().contains("stop_ease_mps") && bad[1].0.to_string().contains("stop_decel_log_sd"),
+            "{bad:?}"
+        );
         let bad = crate::stages::Stage::check(&UncertaintyParams { stop_onset_s: -1.0, stop_taper_s: 90.0, ..p.clone() });
         let bad: Vec<String> = bad.into_iter().map(|(k, e)| format!("{k}: {e}")).collect();
         assert!(bad.len() == 2 && bad[0].contains("stop_onset_s") && bad[1].contains("expected 0–60, found 90"), "{bad:?}");
