@@ -16,6 +16,7 @@
 //! Pure functions of per-metre columns on the 1 m grid (`v` in m/s).
 
 use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
 
 /// A signal counts as stopped at when the speed within this many metres of
 /// it drops below [`STOPPED_MPS`].
@@ -40,7 +41,10 @@ pub struct StopBehaviour {
     pub signals: usize,
     /// Share of them the driver stopped at.
     pub stop_share: f64,
-    /// Braking into a stop, m/s² (median of v²/2d over 5–30 m before it).
+    /// Braking into a stop, m/s² (median of v²/2d over 5–30 m before it):
+    /// what a stop's braking comes to over those metres. A drawn stop brakes
+    /// at this rate down to 0 only without `brake_peak_mps2`; with it, at
+    /// the peak ([`Envelope::of`]).
     pub decel_mps2: f64,
     /// Pulling away from it, m/s² (the same over 5–30 m after it).
     pub accel_mps2: f64,
@@ -62,7 +66,7 @@ pub struct StopBehaviour {
     /// smooth join of the envelopes to the profile turns the acceleration
     /// over ([`apply_shares`]), learned from the trips' 10–90 % times
     /// ([`super::ramps`]). `None` (a model written before them, trips with
-    /// no braking to read, stops from the uncertainty stage's parameters):
+    /// no braking to read, the uncertainty stage's `stop_onset_s: 0`):
     /// 0, the envelopes join the profile at a corner.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub brake_onset_s: Option<f64>,
@@ -70,25 +74,26 @@ pub struct StopBehaviour {
     /// `brake_onset_s`, from the 90–10 % fall of the acceleration).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub pull_taper_s: Option<f64>,
-    /// How much the braking differs from stop to stop: the standard
-    /// deviation of ln(rate) over the driver's stops, each stop's rate the
-    /// median of its own v²/2d over 5–30 m before it. A drawn stop's peak
-    /// ([`Envelope::of`]) is the driver's × exp(σ·z), z a seeded standard
-    /// normal ([`rate_factor`]): drivers do not brake alike at every light
-    /// (the personas' stops spread by σ ≈ 0.20–0.24, their 5–95 % ×0.80–1.28
-    /// of the median). Alone it hardly moved the drawn drives' p95 |a|
+    /// How much the braking differs from stop to stop: σ of ln(rate) about
+    /// the driver's median, each stop's rate the median of its own v²/2d
+    /// over 5–30 m before it, σ read off the 5–95 % range ([`spread`]). A
+    /// drawn stop's peak ([`Envelope::of`]) is the driver's × exp(σ·z), z a
+    /// seeded standard normal ([`rate_factor`]): drivers do not brake alike
+    /// at every light (the shipped personas' 5–95 % are ×0.73–1.37 of their
+    /// median, σ ≈ 0.19). Alone it hardly moved the drawn drives' p95 |a|
     /// (`brake_peak_mps2` did); it is there because the spread is the
     /// driver's, and the uncertainty stage's draws should have it. `None`
-    /// (a model written before it, fewer than [`SPREAD_MIN_STOPS`] stops,
-    /// the uncertainty stage's parameters): every stop at the driver's.
+    /// (a model written before it, fewer than [`SPREAD_MIN_STOPS`] stops):
+    /// every stop at the driver's.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub decel_log_sd: Option<f64>,
-    /// The same for pulling away (σ ≈ 0.23–0.33 on the personas' trips).
+    /// The same for pulling away (×0.67–1.50, σ ≈ 0.23–0.25, for the shipped
+    /// personas).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub accel_log_sd: Option<f64>,
     /// How hard the driver brakes at the height of a stop, m/s²: the
     /// median over their stops of each one's peak deceleration (over 4 m,
-    /// within 40 m of it). The envelope brakes at it ([`Envelope`]) and
+    /// within 42 m of it, [`peak_braking`]). The envelope brakes at it ([`Envelope`]) and
     /// the join over `brake_onset_s` builds up to it, so the 5–30 m rate
     /// `decel_mps2` is what the two give, not a rate of its own.
     ///
@@ -98,13 +103,16 @@ pub struct StopBehaviour {
     /// metre; at one rate the drawn drives' p95 |a| was that rate, −13 to
     /// −17 % of the true traces' on the Helsinki whole test trips. `None`
     /// (a model written before it, fewer than [`SPREAD_MIN_STOPS`] stops,
-    /// the uncertainty stage's parameters): `decel_mps2` down to 0.
+    /// the uncertainty stage's `stop_peak_ratio: 0`): `decel_mps2` down
+    /// to 0.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub brake_peak_mps2: Option<f64>,
     /// The speed below which the driver eases off the brake into the stop,
     /// m/s ([`Envelope`]): from there the deceleration falls as v^(2/3),
     /// to none at the standstill. Fitted to the driver's speeds over the
-    /// last 10 m of their stops ([`learn`]). `None`: no easing.
+    /// last 10 m of their stops ([`learn`]). `None`, or without a peak:
+    /// no easing.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub brake_ease_mps: Option<f64>,
 }
 
@@ -124,8 +132,13 @@ pub struct Envelope {
 impl Envelope {
     /// Driver `b`'s envelope at a stop whose braking is drawn `factor`
     /// times theirs ([`rate_factor`]): the peak, else the 5–30 m rate.
+    /// Without a peak, `decel_mps2` down to 0 (no easing: an easing speed
+    /// belongs to the peak it was fitted with).
     pub fn of(b: &StopBehaviour, factor: f64) -> Self {
-        Envelope { peak_mps2: b.brake_peak_mps2.unwrap_or(b.decel_mps2) * factor, ease_mps: b.brake_ease_mps.unwrap_or(0.0) }
+        match b.brake_peak_mps2 {
+            Some(p) => Envelope { peak_mps2: p * factor, ease_mps: b.brake_ease_mps.unwrap_or(0.0) },
+            None => Envelope { peak_mps2: b.decel_mps2 * factor, ease_mps: 0.0 },
+        }
     }
 
     /// The speed cap `d` m before the stop, m/s.
@@ -141,9 +154,9 @@ impl Envelope {
 }
 
 impl StopBehaviour {
-    /// A behaviour from its learned numbers alone: no dip rate, the
-    /// envelopes joined at a corner (what the uncertainty stage's parameters
-    /// give, and the tests' drivers).
+    /// A behaviour from its learned numbers alone: no dip rate, one rate to
+    /// 0 at every stop, the envelopes joined at a corner (the tests'
+    /// drivers; the uncertainty stage's parameters set the rest).
     pub fn new(signals: usize, stop_share: f64, decel_mps2: f64, accel_mps2: f64, dwell_s: f64) -> Self {
         StopBehaviour {
             signals,
@@ -339,16 +352,33 @@ fn stop_near(v: &[f64], signals: &[usize], k: usize) -> Option<usize> {
     (v[m] < STOPPED_MPS).then_some(m)
 }
 
-/// The standard deviation of ln of `x` (its positive finite values), from
-/// at least [`SPREAD_MIN_STOPS`] of them.
-fn log_sd(x: &[f64]) -> Option<f64> {
-    let l: Vec<f64> = x.iter().filter(|v| v.is_finite() && **v > 0.0).map(|v| v.ln()).collect();
-    if l.len() < SPREAD_MIN_STOPS {
+/// The spread of ln(rate) of one driver's stops about their own median,
+/// from the 5–95 % range of `each` (rates by driver) pooled over the
+/// drivers with at least [`SPREAD_MIN_STOPS`] stops: (q95 − q5)/(2·1.645),
+/// the σ of a normal of that range. `None` without such a driver.
+///
+/// Why about each driver's median: pooled over the personas, the generic
+/// model's σ was 0.40 (each persona's 0.20–0.22), the drivers' differences
+/// counted as one driver's, and a driver fine-tuned on few trips inherits
+/// it through the prior. Why the range, not the s.d.: a few outlying stops
+/// made calm's s.d. 0.21 where the 5–95 % range of its rates is ×0.80–1.28
+/// (σ 0.14), and drawn at the s.d. the stops spread wider than the driver's.
+fn spread(each: &BTreeMap<&str, Vec<f64>>) -> Option<f64> {
+    let mut dev = Vec::new();
+    for rates in each.values() {
+        let l: Vec<f64> = rates.iter().filter(|v| v.is_finite() && **v > 0.0).map(|v| v.ln()).collect();
+        if l.len() < SPREAD_MIN_STOPS {
+            continue;
+        }
+        let m = median(l.clone())?;
+        dev.extend(l.iter().map(|x| x - m));
+    }
+    if dev.is_empty() {
         return None;
     }
-    let mean = l.iter().sum::<f64>() / l.len() as f64;
-    let var = l.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (l.len() - 1) as f64;
-    Some(var.sqrt().min(LOG_SD_MAX))
+    dev.sort_by(f64::total_cmp);
+    let q = |p: f64| dev[((p * (dev.len() - 1) as f64).round() as usize).min(dev.len() - 1)];
+    Some(((q(0.95) - q(0.05)) / (2.0 * Z_95)).min(LOG_SD_MAX))
 }
 
 fn median(mut x: Vec<f64>) -> Option<f64> {
@@ -360,11 +390,15 @@ fn median(mut x: Vec<f64>) -> Option<f64> {
     Some(x[x.len() / 2])
 }
 
-/// One recorded trip on the grid: speed (m/s), signal flags, recorded time (s).
+/// One recorded trip on the grid: speed (m/s), signal flags, recorded time
+/// (s), and whose it is (a model learned from several drivers' trips
+/// spreads its stops by how much each driver's differ, not by how much
+/// the drivers differ: [`spread`]).
 pub struct Recorded<'a> {
     pub v_mps: &'a [f64],
     pub traffic_signal: &'a [bool],
     pub time_s: &'a [f64],
+    pub driver: &'a str,
 }
 
 /// Whether a signal at metre `at` of a trip of `n` metres counts: not
@@ -382,7 +416,7 @@ pub fn learn(trips: &[Recorded<'_>]) -> Option<StopBehaviour> {
     let (mut dec, mut acc, mut dwell) = (Vec::new(), Vec::new(), Vec::new());
     let (mut rise, mut fall) = (Vec::new(), Vec::new());
     // Each stop's own rates (the median over its distances), for their spread.
-    let (mut dec_each, mut acc_each) = (Vec::new(), Vec::new());
+    let (mut dec_each, mut acc_each) = (BTreeMap::<&str, Vec<f64>>::new(), BTreeMap::<&str, Vec<f64>>::new());
     // Each stop's peak braking, and its speeds over its last metres
     // against braking at that peak to 0, one list per distance of EASE_M.
     let (mut peaks, mut ease) = (Vec::new(), vec![Vec::new(); EASE_M.count()]);
@@ -411,7 +445,7 @@ pub fn learn(trips: &[Recorded<'_>]) -> Option<StopBehaviour> {
             // at a trip's end) has a rate of its own.
             let most = ENVELOPE_M.count() / 2;
             if dec1.len() > most {
-                dec_each.extend(median(dec1.clone()));
+                dec_each.entry(t.driver).or_default().extend(median(dec1.clone()));
             }
             if let Some(p) = peak_braking(t.v_mps, m) {
                 peaks.push(p);
@@ -420,7 +454,7 @@ pub fn learn(trips: &[Recorded<'_>]) -> Option<StopBehaviour> {
                 }
             }
             if acc1.len() > most {
-                acc_each.extend(median(acc1.clone()));
+                acc_each.entry(t.driver).or_default().extend(median(acc1.clone()));
             }
             dec.extend(dec1);
             acc.extend(acc1);
@@ -446,8 +480,8 @@ pub fn learn(trips: &[Recorded<'_>]) -> Option<StopBehaviour> {
         dip_rate: None,
         brake_onset_s: median(rise).map(|r| (r / super::ramps::TEN_TO_NINETY).min(RAMP_MAX_S)),
         pull_taper_s: median(fall).map(|f| (f / super::ramps::TEN_TO_NINETY).min(RAMP_MAX_S)),
-        decel_log_sd: log_sd(&dec_each),
-        accel_log_sd: log_sd(&acc_each),
+        decel_log_sd: spread(&dec_each),
+        accel_log_sd: spread(&acc_each),
         brake_peak_mps2: peak,
         brake_ease_mps: peak.and_then(|p| ease_speed(&ease, p)),
     })
@@ -461,6 +495,10 @@ const PEAK_WITHIN_M: usize = 40;
 /// The highest deceleration of a trace `v` into its stop at metre `m`,
 /// over [`PEAK_OVER_M`] (Δv²/2Δs) within [`PEAK_WITHIN_M`] before it, m/s²;
 /// `None` for a stop nearer the trip's start than that, or none braked.
+/// (The peak of 39 overlapping windows of a noisy log reads a little high;
+/// over 4 m at a 0.5 s log the personas' came to 1.31–1.39× their 5–30 m
+/// rate, where the height of their median deceleration curve is
+/// 1.27–1.33×.)
 fn peak_braking(v: &[f64], m: usize) -> Option<f64> {
     let h = PEAK_OVER_M / 2;
     if m < PEAK_WITHIN_M + h {
@@ -679,8 +717,9 @@ pub fn apply_shares(v: &mut [f64], signals: &[usize], shares: &[f64], b: &StopBe
         let brake = |m: usize| env.speed((at - m) as f64);
         let pull = |m: usize| (2.0 * accel * (m - at) as f64).sqrt();
         v[at] = 0.0;
-        // Never wider than the envelope itself: beside the stop (√(2a) at 1
-        // m against a width of up to 3.9 m/s) there is no corner to round,
+        // Never wider than the envelope itself: beside the stop (the
+        // envelope's speed at 1 m against a width of up to a·τ/2, 3.9 m/s
+        // for a calm driver's pulling away) there is no corner to round,
         // and a full width took up to h/4 off small speeds there, to 0 at a
         // metre the floored time base then crosses in 10 s.
         for m in (0..at).rev() {
@@ -754,7 +793,7 @@ mod tests {
     #[test]
     fn behaviour_is_learned_from_stops_and_passes() {
         let trips: Vec<_> = [true, false, false, true, false].iter().map(|&s| trip(s)).collect();
-        let rec: Vec<Recorded> = trips.iter().map(|(v, s, t)| Recorded { v_mps: v, traffic_signal: s, time_s: t }).collect();
+        let rec: Vec<Recorded> = trips.iter().map(|(v, s, t)| Recorded { v_mps: v, traffic_signal: s, time_s: t, driver: "d" }).collect();
         let b = learn(&rec).unwrap();
         assert_eq!(b.signals, 5);
         assert!((b.stop_share - 0.4).abs() < 1e-12);
@@ -764,52 +803,60 @@ mod tests {
         assert!(learn(&[]).is_none());
     }
 
-    /// Trips braking and pulling away at rates spread about a median: the
-    /// spread learned is that of ln(rate) over the stops; the pooled
-    /// median stays the rates' median; too few stops give none.
+    /// Trips braking and pulling away at rates spread about each driver's
+    /// median by a normal of ln(rate) with σ 0.2 (braking) and 0.3 (pulling
+    /// away): the spread learned is σ, from the 5–95 % range about each
+    /// driver's own median, so a second driver braking 1.6× as hard adds
+    /// nothing to it (pooled, ln 1.6 apart, it would be far wider) and a few
+    /// outlying stops hardly move it; too few stops give none.
     #[test]
     fn the_rates_spread_is_learned_from_stop_to_stop() {
-        let rates: Vec<(f64, f64)> =
-            (0..12).map(|k| (2.0 * (0.25 * (k as f64 - 5.5) / 5.5).exp(), 1.0 * (0.4 * (5.5 - k as f64) / 5.5).exp())).collect();
-        let trips: Vec<_> = rates
-            .iter()
-            .map(|&(b, a)| {
-                let n = 300;
-                let v: Vec<f64> = (0..n)
+        let stop = |b: f64, a: f64| {
+            let n = 300;
+            let v: Vec<f64> =
+                (0..n)
                     .map(|m| {
                         if m <= 150 {
-                            (2.0 * b * (150 - m) as f64).sqrt().min(12.0)
+                            (2.0 * b * (150 - m) as f64).sqrt().min(20.0)
                         } else {
-                            (2.0 * a * (m - 150) as f64).sqrt().min(12.0)
+                            (2.0 * a * (m - 150) as f64).sqrt().min(20.0)
                         }
                     })
                     .collect();
-                let sig: Vec<bool> = (0..n).map(|m| (150..153).contains(&m)).collect();
-                let t: Vec<f64> = (0..n)
-                    .scan(0.0, |t, m| {
-                        *t += if m == 0 { 0.0 } else { 1.0 / (0.5 * (v[m] + v[m - 1])).max(0.5) };
-                        Some(*t)
-                    })
-                    .collect();
-                (v, sig, t)
-            })
-            .collect();
-        let rec: Vec<Recorded> = trips.iter().map(|(v, s, t)| Recorded { v_mps: v, traffic_signal: s, time_s: t }).collect();
-        let sd = |x: Vec<f64>| {
-            let l: Vec<f64> = x.iter().map(|v| v.ln()).collect();
-            let m = l.iter().sum::<f64>() / l.len() as f64;
-            (l.iter().map(|v| (v - m).powi(2)).sum::<f64>() / (l.len() - 1) as f64).sqrt()
+            let sig: Vec<bool> = (0..n).map(|m| (150..153).contains(&m)).collect();
+            let t: Vec<f64> = (0..n)
+                .scan(0.0, |t, m| {
+                    *t += if m == 0 { 0.0 } else { 1.0 / (0.5 * (v[m] + v[m - 1])).max(0.5) };
+                    Some(*t)
+                })
+                .collect();
+            (v, sig, t)
         };
+        let z = |k: u64, j: u64| normal(draw(11, 2 * k + j), draw(12, 2 * k + j));
+        let mut trips = Vec::new();
+        for (who, scale) in [("one", 1.0), ("two", 1.6)] {
+            for k in 0..300u64 {
+                trips.push((who, stop(1.5 * scale * (0.2 * z(k, 0)).exp(), 1.0 * scale * (0.3 * z(k, 1)).exp())));
+            }
+        }
+        // Five outlying stops of the first driver, braking at 5× and 0.2×.
+        for k in 0..5 {
+            trips.push(("one", stop(if k % 2 == 0 { 7.5 } else { 0.3 }, 1.0)));
+        }
+        let rec: Vec<Recorded> =
+            trips.iter().map(|(d, (v, s, t))| Recorded { v_mps: v, traffic_signal: s, time_s: t, driver: d }).collect();
         let b = learn(&rec).unwrap();
-        let (want_b, want_a) = (sd(rates.iter().map(|r| r.0).collect()), sd(rates.iter().map(|r| r.1).collect()));
-        assert!((b.decel_log_sd.unwrap() - want_b).abs() < 0.01, "{b:?} against {want_b}");
-        assert!((b.accel_log_sd.unwrap() - want_a).abs() < 0.01, "{b:?} against {want_a}");
-        assert!((b.decel_mps2 / 2.0 - 1.0).abs() < 0.1 && (b.accel_mps2 - 1.0).abs() < 0.1, "{b:?}");
+        assert!((b.decel_log_sd.unwrap() - 0.2).abs() < 0.03, "{b:?}");
+        assert!((b.accel_log_sd.unwrap() - 0.3).abs() < 0.04, "{b:?}");
+        // The same stops as one driver's: the two drivers' difference counts.
+        let one: Vec<Recorded> =
+            trips.iter().map(|(_, (v, s, t))| Recorded { v_mps: v, traffic_signal: s, time_s: t, driver: "all" }).collect();
+        assert!(learn(&one).unwrap().decel_log_sd.unwrap() > 0.25, "{:?}", learn(&one));
         // One rate for every stop: no spread; nine stops: too few to say.
         let same: Vec<_> = (0..12).map(|_| trip(true)).collect();
-        let rec1: Vec<Recorded> = same.iter().map(|(v, s, t)| Recorded { v_mps: v, traffic_signal: s, time_s: t }).collect();
+        let rec1: Vec<Recorded> = same.iter().map(|(v, s, t)| Recorded { v_mps: v, traffic_signal: s, time_s: t, driver: "d" }).collect();
         assert!(learn(&rec1).unwrap().decel_log_sd.unwrap() < 0.01);
-        assert_eq!(learn(&rec[..SPREAD_MIN_STOPS - 1]).unwrap().decel_log_sd, None);
+        assert_eq!(learn(&rec1[..SPREAD_MIN_STOPS - 1]).unwrap().decel_log_sd, None);
     }
 
     /// The easing envelope: continuous in speed and deceleration at d_e,
@@ -836,7 +883,7 @@ mod tests {
                 (v, sig, (0..n).map(|m| m as f64).collect::<Vec<f64>>())
             })
             .collect();
-        let rec: Vec<Recorded> = trips.iter().map(|(v, s, t)| Recorded { v_mps: v, traffic_signal: s, time_s: t }).collect();
+        let rec: Vec<Recorded> = trips.iter().map(|(v, s, t)| Recorded { v_mps: v, traffic_signal: s, time_s: t, driver: "d" }).collect();
         let b = learn(&rec).unwrap();
         assert!((b.brake_peak_mps2.unwrap() - 1.4).abs() < 0.01 && (b.brake_ease_mps.unwrap() - 4.0).abs() < 0.11, "{b:?}");
         assert!(b.decel_mps2 < 1.35, "the 5–30 m rate is below the peak: {b:?}");
@@ -850,11 +897,29 @@ mod tests {
             3,
         );
         assert!((v[147] - e.speed(3.0)).abs() < 1e-12 && (v[140] - e.speed(10.0)).abs() < 1e-12);
+        // With a spread and an onset too: the stop's own peak, the driver's
+        // × its braking factor, near the line; an easing speed without a
+        // peak eases nothing.
+        let all = StopBehaviour {
+            brake_peak_mps2: Some(1.4),
+            brake_ease_mps: Some(4.0),
+            decel_log_sd: Some(0.3),
+            brake_onset_s: Some(2.0),
+            ..StopBehaviour::new(10, 1.0, 1.1, 1.0, 0.0)
+        };
+        for seed in [3u64, 4, 5] {
+            let mut w = vec![12.0; 300];
+            apply(&mut w, &[150], &all, seed);
+            let own = Envelope { peak_mps2: 1.4 * rate_factor(&all, seed, 0).0, ease_mps: 4.0 };
+            assert!((w[147] - own.speed(3.0)).abs() < 1e-12, "seed {seed}: {} against {}", w[147], own.speed(3.0));
+        }
+        let no_peak = StopBehaviour { brake_ease_mps: Some(4.0), ..StopBehaviour::new(10, 1.0, 1.1, 1.0, 0.0) };
+        assert_eq!(Envelope::of(&no_peak, 1.0), Envelope { peak_mps2: 1.1, ease_mps: 0.0 });
         assert!(b.check().is_empty());
         assert_eq!(StopBehaviour { brake_ease_mps: Some(9.0), brake_peak_mps2: Some(0.0), ..b.clone() }.check().len(), 2);
         // Braking at one rate to 0: that rate, no easing.
         let plain: Vec<_> = (0..12).map(|_| trip(true)).collect();
-        let rec1: Vec<Recorded> = plain.iter().map(|(v, s, t)| Recorded { v_mps: v, traffic_signal: s, time_s: t }).collect();
+        let rec1: Vec<Recorded> = plain.iter().map(|(v, s, t)| Recorded { v_mps: v, traffic_signal: s, time_s: t, driver: "d" }).collect();
         let p = learn(&rec1).unwrap();
         assert!((p.brake_peak_mps2.unwrap() - 2.0).abs() < 0.01 && p.brake_ease_mps.unwrap() < 0.11, "{p:?}");
         assert_eq!(learn(&rec1[..SPREAD_MIN_STOPS - 1]).unwrap().brake_peak_mps2, None);
@@ -883,6 +948,13 @@ mod tests {
             assert!(l.iter().all(|x| x.abs() <= 2.5 * sd + 1e-9));
         }
         assert_ne!(rate_factor(&b, 1, 0), rate_factor(&b, 1, 1), "each signal its own");
+        let r = {
+            let (x, y): (Vec<f64>, Vec<f64>) = (0..3000u64).map(|k| rate_factor(&b, k, 0)).map(|(p, q)| (p.ln(), q.ln())).unzip();
+            let (mx, my) = (x.iter().sum::<f64>() / 3000.0, y.iter().sum::<f64>() / 3000.0);
+            let c: f64 = x.iter().zip(&y).map(|(a, b)| (a - mx) * (b - my)).sum();
+            c / (x.iter().map(|a| (a - mx).powi(2)).sum::<f64>() * y.iter().map(|b| (b - my).powi(2)).sum::<f64>()).sqrt()
+        };
+        assert!(r.abs() < 0.06, "braking and pulling away drawn apart: r = {r}");
         assert_eq!(rate_factor(&StopBehaviour::new(10, 1.0, 2.0, 1.0, 0.0), 1, 0), (1.0, 1.0));
         assert!(b.check().is_empty());
         let e = StopBehaviour { decel_log_sd: Some(-0.1), accel_log_sd: Some(2.0), ..b.clone() }.check();
@@ -972,7 +1044,7 @@ mod tests {
             t[m] = t[m - 1] + 1.0 / (0.5 * (v[m] + v[m - 1])).max(0.5) + if m == 121 { 20.0 } else { 0.0 };
         }
         assert_eq!(stopped_in_trace(&v, &[150]), vec![150]);
-        let b = learn(&[Recorded { v_mps: &v, traffic_signal: &sig, time_s: &t }]).unwrap();
+        let b = learn(&[Recorded { v_mps: &v, traffic_signal: &sig, time_s: &t, driver: "d" }]).unwrap();
         assert_eq!(b.stop_share, 1.0);
         assert!((b.dwell_s - 20.0).abs() < 0.5, "{b:?}");
         // Not before the previous signal: that queue is the previous one's.
@@ -1071,9 +1143,24 @@ mod tests {
         let m = with_prior(Some(many), Some(&prior)).unwrap();
         assert!((m.stop_share - 0.30).abs() < 0.002, "{m:?}");
         assert_eq!(with_prior(Some(few.clone()), None), Some(few.clone()));
-        // A spread only the prior has is the prior's; both, a weighted mean.
-        let spread = StopBehaviour { decel_log_sd: Some(0.3), ..prior.clone() };
-        assert_eq!(with_prior(Some(few.clone()), Some(&spread)).unwrap().decel_log_sd, Some(0.3));
+        // A peak, easing or spread only the prior has is the prior's; both, a weighted mean.
+        let spread = StopBehaviour {
+            decel_log_sd: Some(0.3),
+            accel_log_sd: Some(0.4),
+            brake_peak_mps2: Some(2.0),
+            brake_ease_mps: Some(4.0),
+            ..prior.clone()
+        };
+        let inherited = with_prior(Some(few.clone()), Some(&spread)).unwrap();
+        assert_eq!(
+            (inherited.decel_log_sd, inherited.accel_log_sd, inherited.brake_peak_mps2, inherited.brake_ease_mps),
+            (Some(0.3), Some(0.4), Some(2.0), Some(4.0))
+        );
+        let own_peak =
+            with_prior(Some(StopBehaviour { brake_peak_mps2: Some(3.0), brake_ease_mps: Some(2.0), ..few.clone() }), Some(&spread))
+                .unwrap();
+        assert!(own_peak.brake_peak_mps2.unwrap() > 2.0 && own_peak.brake_peak_mps2.unwrap() < 3.0, "{own_peak:?}");
+        assert!(own_peak.brake_ease_mps.unwrap() > 2.0 && own_peak.brake_ease_mps.unwrap() < 4.0, "{own_peak:?}");
         let both = with_prior(Some(StopBehaviour { decel_log_sd: Some(0.1), ..few.clone() }), Some(&spread)).unwrap();
         assert!(both.decel_log_sd.unwrap() > 0.1 && both.decel_log_sd.unwrap() < 0.3, "{both:?}");
         let none = with_prior(None, Some(&prior)).unwrap();

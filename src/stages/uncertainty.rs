@@ -22,8 +22,8 @@
 //! Each of `draws` draws: every signal is a stop with probability
 //! `signal_stop_share` spread over the route's signals by the profile's own
 //! slowdown at each (`stops::signal_shares`; the mean is the share, or, for a
-//! driver with a fitted `dip_rate`, as often as the model's dips there say), braking into it (at `stop_peak_mps2`, easing off
-//! below `stop_ease_mps`; `stop_decel_mps2` over its last 5–30 m), pulling away
+//! driver with a fitted `dip_rate`, as often as the model's dips there say), braking into it (at `stop_peak_ratio` ×
+//! `stop_decel_mps2` at its height, easing off below `stop_ease_mps`), pulling away
 //! at `stop_accel_mps2`, each stop's rates spread by `stop_decel_log_sd` and `stop_accel_log_sd`, standing a uniform 0–2× `dwell_s`) — with
 //! `stops: driver` (the default) the item's driver's own share, braking,
 //! pulling away and standing time as learned from their trips (`bev-batch
@@ -88,16 +88,17 @@ pub struct UncertaintyParams {
     pub stop_onset_s: f64,
     pub stop_taper_s: f64,
     /// How a parameter stop brakes (a learned driver's `brake_peak_mps2`
-    /// and `brake_ease_mps`, `stops::Envelope`): at this peak, easing off
-    /// below this speed to 0 at the line; the defaults are the generic
-    /// model's, whose 5–30 m rate is `stop_decel_mps2`'s 1.5. 0: braking at
-    /// `stop_decel_mps2` down to 0.
-    pub stop_peak_mps2: f64,
+    /// and `brake_ease_mps`, `stops::Envelope`): at `stop_peak_ratio` ×
+    /// `stop_decel_mps2` at its height, easing off below `stop_ease_mps` to
+    /// 0 at the line (1.35 and 4.0 m/s by default: the shipped personas'
+    /// peaks are 1.34–1.36× their 5–30 m rates, their easing speeds 3.8–4.1
+    /// m/s). 0 (either): braking at `stop_decel_mps2` down to 0.
+    pub stop_peak_ratio: f64,
     pub stop_ease_mps: f64,
     /// How much a parameter stop's braking and pulling away differ from
-    /// stop to stop, the s.d. of ln(rate) (a learned driver's
-    /// `decel_log_sd`, `accel_log_sd`; the defaults are the three shipped
-    /// personas' mean, one driver's spread). 0: every stop alike.
+    /// stop to stop, σ of ln(rate) (a learned driver's `decel_log_sd`,
+    /// `accel_log_sd`; the defaults, 0.19 and 0.24, are the shipped
+    /// personas', one driver's spread). 0: every stop alike.
     pub stop_decel_log_sd: f64,
     pub stop_accel_log_sd: f64,
     /// Standard deviation of the auxiliary load, W.
@@ -126,10 +127,10 @@ impl Default for UncertaintyParams {
             dwell_s: 20.0,
             stop_onset_s: 2.4,
             stop_taper_s: 5.8,
-            stop_peak_mps2: 2.1,
+            stop_peak_ratio: 1.35,
             stop_ease_mps: 4.0,
-            stop_decel_log_sd: 0.22,
-            stop_accel_log_sd: 0.29,
+            stop_decel_log_sd: 0.19,
+            stop_accel_log_sd: 0.24,
             aux_sd_w: 150.0,
             payload_max_kg: 300.0,
             band_m: 100.0,
@@ -157,8 +158,9 @@ impl UncertaintyParams {
             _ => StopBehaviour {
                 brake_onset_s: Some(self.stop_onset_s).filter(|&t| t > 0.0),
                 pull_taper_s: Some(self.stop_taper_s).filter(|&t| t > 0.0),
-                brake_peak_mps2: Some(self.stop_peak_mps2).filter(|&a| a > 0.0),
-                brake_ease_mps: Some(self.stop_ease_mps).filter(|&v| v > 0.0),
+                brake_peak_mps2: Some(self.stop_peak_ratio * self.stop_decel_mps2)
+                    .filter(|_| self.stop_peak_ratio > 0.0 && self.stop_ease_mps > 0.0),
+                brake_ease_mps: Some(self.stop_ease_mps).filter(|&v| v > 0.0 && self.stop_peak_ratio > 0.0),
                 decel_log_sd: Some(self.stop_decel_log_sd).filter(|&x| x > 0.0),
                 accel_log_sd: Some(self.stop_accel_log_sd).filter(|&x| x > 0.0),
                 ..StopBehaviour::new(0, self.signal_stop_share, self.stop_decel_mps2, self.stop_accel_mps2, self.dwell_s)
@@ -187,7 +189,7 @@ impl super::Stage for UncertaintyParams {
             ("dwell_s", self.dwell_s, 0.0, 600.0),
             ("stop_onset_s", self.stop_onset_s, 0.0, crate::driver::stops::RAMP_MAX_S),
             ("stop_taper_s", self.stop_taper_s, 0.0, crate::driver::stops::RAMP_MAX_S),
-            ("stop_peak_mps2", self.stop_peak_mps2, 0.0, 10.0),
+            ("stop_peak_ratio", self.stop_peak_ratio, 0.0, 3.0),
             ("stop_ease_mps", self.stop_ease_mps, 0.0, crate::driver::stops::EASE_MAX_MPS),
             ("stop_decel_log_sd", self.stop_decel_log_sd, 0.0, crate::driver::stops::LOG_SD_MAX),
             ("stop_accel_log_sd", self.stop_accel_log_sd, 0.0, crate::driver::stops::LOG_SD_MAX),
@@ -561,14 +563,13 @@ mod tests {
         assert_eq!(p.behaviour(Some(&learned)), learned);
         let own = UncertaintyParams { stops: StopSource::Parameters, ..p.clone() }.behaviour(Some(&learned));
         assert_eq!((own.stop_share, own.brake_onset_s, own.pull_taper_s), (0.4, Some(2.4), Some(5.8)));
-        assert_eq!(
-            (own.brake_peak_mps2, own.brake_ease_mps, own.decel_log_sd, own.accel_log_sd),
-            (Some(2.1), Some(4.0), Some(0.22), Some(0.29))
-        );
+        assert_eq!((own.brake_ease_mps, own.decel_log_sd, own.accel_log_sd), (Some(4.0), Some(0.19), Some(0.24)));
+        assert!((own.brake_peak_mps2.unwrap() - 1.35 * 1.5).abs() < 1e-12, "the peak follows stop_decel_mps2: {own:?}");
+        let harder = UncertaintyParams { stops: StopSource::Parameters, stop_decel_mps2: 3.0, ..p.clone() }.behaviour(None);
+        assert!((harder.brake_peak_mps2.unwrap() - 1.35 * 3.0).abs() < 1e-12);
         let corner = UncertaintyParams { stop_onset_s: 0.0, stop_taper_s: 0.0, ..p.clone() }.behaviour(None);
         assert_eq!((corner.brake_onset_s, corner.pull_taper_s), (None, None), "0 s: joined at a corner");
-        let plain =
-            UncertaintyParams { stop_peak_mps2: 0.0, stop_ease_mps: 0.0, stop_decel_log_sd: 0.0, stop_accel_log_sd: 0.0, ..p.clone() };
+        let plain = UncertaintyParams { stop_peak_ratio: 0.0, stop_decel_log_sd: 0.0, stop_accel_log_sd: 0.0, ..p.clone() };
         let b = plain.behaviour(None);
         assert_eq!((b.brake_peak_mps2, b.brake_ease_mps, b.decel_log_sd, b.accel_log_sd), (None, None, None, None), "0: one rate to 0");
         let bad = crate::stages::Stage::check(&UncertaintyParams { stop_ease_mps: 9.0, stop_decel_log_sd: -0.1, ..p.clone() });

@@ -280,10 +280,15 @@ pub fn recorded_time(t: &Trip, v_floor_mps: f64) -> Result<Vec<f64>, DataError> 
 pub fn learn_stops(trips: &[&Trip], v_floor_mps: f64) -> Result<Option<crate::driver::stops::StopBehaviour>, DataError> {
     let mut learned = Vec::new();
     for t in trips {
-        learned.push((t.v_true_mps.clone(), t.item.bools(GRID, "traffic_signal").unwrap_or_default(), recorded_time(t, v_floor_mps)?));
+        learned.push((
+            t.v_true_mps.clone(),
+            t.item.bools(GRID, "traffic_signal").unwrap_or_default(),
+            recorded_time(t, v_floor_mps)?,
+            &t.driver,
+        ));
     }
     let rec: Vec<crate::driver::stops::Recorded> =
-        learned.iter().map(|(v, s, t)| crate::driver::stops::Recorded { v_mps: v, traffic_signal: s, time_s: t }).collect();
+        learned.iter().map(|(v, s, t, d)| crate::driver::stops::Recorded { v_mps: v, traffic_signal: s, time_s: t, driver: d }).collect();
     Ok(crate::driver::stops::learn(&rec))
 }
 
