@@ -180,7 +180,7 @@ fn stops(a: StopsArgs) -> Result<ExitCode, Failure> {
         ),
         None => None,
     };
-    let own = dataset::learn_stops(&train, bev_batch::stages::driver::DriverParams::default().v_floor_mps)?;
+    let (own, hard) = dataset::learn_stops_and_hard_accel(&train, bev_batch::stages::driver::DriverParams::default().v_floor_mps)?;
     let b = bev_batch::driver::stops::with_prior(own, prior.as_ref())
         .ok_or_else(|| Failure(format!("the {} training trips pass no traffic signal", train.len())))?;
     let json = serde_json::to_string(&b).unwrap_or_default();
@@ -189,7 +189,6 @@ fn stops(a: StopsArgs) -> Result<ExitCode, Failure> {
     if let Some(r) = ratio {
         bev_batch::training::export::set_metadata(&a.model, "bev_batch.cruise_ratio", &format!("{r:.4}"))?;
     }
-    let hard = dataset::learn_hard_accel(&train, bev_batch::stages::driver::DriverParams::default().v_floor_mps)?;
     match hard {
         Some(h) => {
             bev_batch::training::export::set_metadata(&a.model, "bev_batch.hard_accel", &serde_json::to_string(&h).unwrap_or_default())?

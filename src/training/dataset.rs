@@ -278,18 +278,37 @@ pub fn recorded_time(t: &Trip, v_floor_mps: f64) -> Result<Vec<f64>, DataError> 
 /// The stop behaviour of the drivers of `trips` at signals, learned from
 /// those trips (`None` when they pass no signal).
 pub fn learn_stops(trips: &[&Trip], v_floor_mps: f64) -> Result<Option<crate::driver::stops::StopBehaviour>, DataError> {
-    let mut learned = Vec::new();
-    for t in trips {
-        learned.push((
-            t.v_true_mps.clone(),
-            t.item.bools(GRID, "traffic_signal").unwrap_or_default(),
-            recorded_time(t, v_floor_mps)?,
-            &t.driver,
-        ));
-    }
-    let rec: Vec<crate::driver::stops::Recorded> =
-        learned.iter().map(|(v, s, t, d)| crate::driver::stops::Recorded { v_mps: v, traffic_signal: s, time_s: t, driver: d }).collect();
-    Ok(crate::driver::stops::learn(&rec))
+    Ok(stops_of(trips, &recorded_times(trips, v_floor_mps)?))
+}
+
+/// [`learn_stops`] and [`smoothness::hard_accel`](super::smoothness::hard_accel)
+/// of the same trips, their recorded time computed once for both (what
+/// `train` and `bev-batch stops` store beside each other).
+#[allow(clippy::type_complexity)]
+pub fn learn_stops_and_hard_accel(
+    trips: &[&Trip],
+    v_floor_mps: f64,
+) -> Result<(Option<crate::driver::stops::StopBehaviour>, Option<crate::driver::contract::HardAccel>), DataError> {
+    let times = recorded_times(trips, v_floor_mps)?;
+    let rec: Vec<(&[f64], &[f64])> = trips.iter().zip(&times).map(|(t, time)| (t.v_true_mps.as_slice(), time.as_slice())).collect();
+    Ok((stops_of(trips, &times), super::smoothness::hard_accel(&rec)))
+}
+
+/// Each trip's [`recorded_time`].
+fn recorded_times(trips: &[&Trip], v_floor_mps: f64) -> Result<Vec<Vec<f64>>, DataError> {
+    trips.iter().map(|t| recorded_time(t, v_floor_mps)).collect()
+}
+
+/// `stops::learn` over `trips` at their recorded `times`.
+fn stops_of(trips: &[&Trip], times: &[Vec<f64>]) -> Option<crate::driver::stops::StopBehaviour> {
+    let signals: Vec<Vec<bool>> = trips.iter().map(|t| t.item.bools(GRID, "traffic_signal").unwrap_or_default()).collect();
+    let rec: Vec<crate::driver::stops::Recorded> = trips
+        .iter()
+        .zip(&signals)
+        .zip(times)
+        .map(|((t, s), time)| crate::driver::stops::Recorded { v_mps: &t.v_true_mps, traffic_signal: s, time_s: time, driver: &t.driver })
+        .collect();
+    crate::driver::stops::learn(&rec)
 }
 
 /// The largest value of each of `features` that is a speed-scale input
@@ -323,18 +342,6 @@ pub fn learn_cruise_ratio(trips: &[&Trip]) -> Result<Option<f64>, DataError> {
     }
     let rec: Vec<(&[f64], &[f64], &[i64])> = cols.iter().map(|(v, r, l)| (v.as_slice(), r.as_slice(), l.as_slice())).collect();
     Ok(crate::driver::domain::learn_cruise_ratio(&rec))
-}
-
-/// How hard the drivers of `trips` speed up and brake
-/// (`training::smoothness::hard_accel`, each trip in its recorded time);
-/// `None` with too few moving samples.
-pub fn learn_hard_accel(trips: &[&Trip], v_floor_mps: f64) -> Result<Option<crate::driver::contract::HardAccel>, DataError> {
-    let mut times = Vec::new();
-    for t in trips {
-        times.push(recorded_time(t, v_floor_mps)?);
-    }
-    let rec: Vec<(&[f64], &[f64])> = trips.iter().zip(&times).map(|(t, time)| (t.v_true_mps.as_slice(), time.as_slice())).collect();
-    Ok(super::smoothness::hard_accel(&rec))
 }
 
 /// A window: trip index and start metre.

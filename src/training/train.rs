@@ -300,14 +300,16 @@ pub fn train(o: &TrainOptions) -> Result<TrainSummary, TrainError> {
     // the driver stage's `stops: drawn` draws from); fine-tuned, shrunk
     // towards the behaviour of the model it starts from (few trips give few
     // signals).
-    let prior = contract.stops.take(); // the init model's (none from scratch)
-    let own = dataset::learn_stops(&train_trips, crate::stages::driver::DriverParams::default().v_floor_mps)?;
+    // The init model's (none from scratch). How hard they speed up and
+    // brake (below) is read off the same recorded time.
+    let prior = contract.stops.take();
+    let (own, hard) = dataset::learn_stops_and_hard_accel(&train_trips, crate::stages::driver::DriverParams::default().v_floor_mps)?;
     contract.stops = crate::driver::stops::with_prior(own, prior.as_ref());
     // And their speed over the reference while cruising (what the driver
     // stage scales the PID profile by beyond the model's training data).
     contract.cruise_ratio = dataset::learn_cruise_ratio(&train_trips)?;
     // And how hard they speed up and brake (what that PID profile is held to).
-    contract.hard_accel = dataset::learn_hard_accel(&train_trips, crate::stages::driver::DriverParams::default().v_floor_mps)?;
+    contract.hard_accel = hard;
     contract.training_max = dataset::learn_training_max(&train_trips, &contract.road_features)?;
     let train_w = dataset::windows(&train_p, &contract);
     let mut val_w = dataset::windows(&val_p, &contract);
