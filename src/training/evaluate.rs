@@ -52,6 +52,16 @@ pub struct ProfileMetrics {
     pub mae_kph: f64,
     pub rmse_kph: f64,
     pub wh_per_km: f64,
+    /// The energy's terms per km, in the order of [`TERMS`] (the energy
+    /// stage's attribution over the trip's distance): `wh_per_km` is the
+    /// first five less the last, regeneration's recovered energy.
+    pub terms_wh_per_km: [f64; 6],
+    /// The time on the road, s: what the auxiliaries' energy follows.
+    pub duration_s: f64,
+    /// The part of it beyond the profile's own speeds timed on the floored
+    /// base (Δs/v̄ with the driver stage's floor), s: the standing time,
+    /// at red lights and wherever the trace stood; 0 on the floored base.
+    pub standing_s: f64,
     /// Minimum speed near each signal, km/h.
     pub signal_min_kph: Vec<f64>,
     pub metres: usize,
@@ -106,10 +116,16 @@ pub enum EvalError {
 pub const PROFILES: [&str; 9] =
     ["true", "recorded_time", "paper", "autoregressive", "crossfade", "overlap", "personalized", "generic", "pid"];
 
+/// The terms of [`ProfileMetrics::terms_wh_per_km`]: the energy stage's
+/// attribution (`energy.rs`): aerodynamic drag, rolling resistance, grade,
+/// inertia (accelerating), auxiliaries, and the energy regeneration
+/// recovers (≥ 0, subtracted).
+pub const TERMS: [&str; 6] = ["aero", "rolling", "grade", "inertia", "aux", "regen"];
+
 /// Energy of a speed profile on a trip's grid with its time base `time_s`,
 /// through the pipeline's `kinematics` and `energy` stages with `profile:
-/// predicted`.
-fn energy_of(p: &Pipeline, item: &ItemData, v: &[f64], time_s: Vec<f64>, ctx: &StageContext<'_>) -> Result<f64, String> {
+/// predicted`: Wh/km, its terms per km ([`TERMS`]) and the time on the road (s).
+fn energy_of(p: &Pipeline, item: &ItemData, v: &[f64], time_s: Vec<f64>, ctx: &StageContext<'_>) -> Result<(f64, [f64; 6], f64), String> {
     let mut it = ItemData::default();
     let d = item.f64s(GRID, "distance_m").map_err(|e| e.to_string())?;
     let grade = item.f64s(GRID, "grade").map_err(|e| e.to_string())?;
@@ -139,33 +155,55 @@ fn energy_of(p: &Pipeline, item: &ItemData, v: &[f64], time_s: Vec<f64>, ctx: &S
         .ok_or("the pipeline has no energy stage")?;
     kin.run(ctx, &mut it).map_err(|e| e.to_string())?;
     energy.run(ctx, &mut it).map_err(|e| e.to_string())?;
-    it.summaries.get(PREDICTED).and_then(|s| s.wh_per_km).ok_or_else(|| "no Wh/km (zero distance?)".to_string())
+    let s = it.summaries.get(PREDICTED).ok_or("the energy stage wrote no summary")?;
+    let whk = s.wh_per_km.ok_or("no Wh/km (zero distance?)")?;
+    let km = s.distance_km;
+    Ok((whk, [s.aero_wh, s.rolling_wh, s.grade_wh, s.inertia_wh, s.aux_wh, s.regen_wh].map(|x| x / km), s.duration_s))
 }
 
-/// A profile's metrics against the true trace; `t` its time base (s at each
-/// metre), `period_s` the trip's log period ([`sampled`]).
-fn metrics(v: &[f64], d: &[f64], t: &[f64], truth: &[f64], from: usize, signals: &[usize], period_s: f64) -> ProfileMetrics {
-    let (mut ae, mut se, mut n) = (0.0, 0.0, 0usize);
-    for i in from..v.len().min(truth.len()) {
-        let e = (v[i] - truth[i]) * 3.6;
-        ae += e.abs();
-        se += e * e;
-        n += 1;
-    }
-    let near = |i: usize| {
-        let (lo, hi) = (i.saturating_sub(SIGNAL_RADIUS_M), (i + SIGNAL_RADIUS_M).min(v.len() - 1));
-        v[lo..=hi].iter().cloned().fold(f64::INFINITY, f64::min) * 3.6
-    };
-    let (abs_a, abs_jerk) = sampled(v, d, t, from, period_s);
-    ProfileMetrics {
-        abs_a,
-        abs_jerk,
-        mae_kph: ae / n.max(1) as f64,
-        rmse_kph: (se / n.max(1) as f64).sqrt(),
-        wh_per_km: f64::NAN,
-        signal_min_kph: signals.iter().map(|&i| near(i)).collect(),
-        metres: n,
-        recorded_base: false,
+/// What every profile of a trip is scored against: its grid `d` (m), the
+/// true trace, the first metre a model predicts (s_P), the signals, the
+/// trip's log period ([`sampled`]) and the floor of the base standing time
+/// is read against.
+struct Scoring<'a> {
+    d: &'a [f64],
+    truth: &'a [f64],
+    from: usize,
+    signals: &'a [usize],
+    period_s: f64,
+    v_floor_mps: f64,
+}
+
+impl Scoring<'_> {
+    /// A profile's metrics against the true trace; `t` its time base (s at
+    /// each metre). Its energy is set by the caller ([`energy_of`]).
+    fn metrics(&self, v: &[f64], t: &[f64]) -> ProfileMetrics {
+        let (mut ae, mut se, mut n) = (0.0, 0.0, 0usize);
+        for i in self.from..v.len().min(self.truth.len()) {
+            let e = (v[i] - self.truth[i]) * 3.6;
+            ae += e.abs();
+            se += e * e;
+            n += 1;
+        }
+        let near = |i: usize| {
+            let (lo, hi) = (i.saturating_sub(SIGNAL_RADIUS_M), (i + SIGNAL_RADIUS_M).min(v.len() - 1));
+            v[lo..=hi].iter().cloned().fold(f64::INFINITY, f64::min) * 3.6
+        };
+        let (abs_a, abs_jerk) = sampled(v, self.d, t, self.from, self.period_s);
+        let span = |t: &[f64]| t.last().copied().unwrap_or(0.0) - t.first().copied().unwrap_or(0.0);
+        ProfileMetrics {
+            standing_s: span(t) - span(&accel_and_time(self.d, v, self.v_floor_mps).1),
+            abs_a,
+            abs_jerk,
+            mae_kph: ae / n.max(1) as f64,
+            rmse_kph: (se / n.max(1) as f64).sqrt(),
+            wh_per_km: f64::NAN,
+            terms_wh_per_km: [f64::NAN; 6],
+            duration_s: f64::NAN,
+            signal_min_kph: self.signals.iter().map(|&i| near(i)).collect(),
+            metres: n,
+            recorded_base: false,
+        }
     }
 }
 
@@ -274,6 +312,7 @@ pub fn evaluate(
                 t.item.f64s(GRID, "lon").ok().and_then(|x| x.first().copied()).unwrap_or(0.0),
             );
             let trip_err = |e: String| EvalError::Invalid(format!("trip {}: {e}", t.trip));
+            let score = Scoring { d: &d, truth: &t.v_true_mps, from, signals: &sig, period_s, v_floor_mps: params.v_floor_mps };
             // The engine's estimate: the mean over `draws` drives of the
             // pipeline's profile with the driver's stops drawn per signal and
             // their standing time in the time base (the uncertainty stage's
@@ -284,8 +323,8 @@ pub fn evaluate(
             let expected = |(v, v_ref): (Vec<f64>, Vec<f64>), b: Option<&stops::StopBehaviour>| -> Result<ProfileMetrics, EvalError> {
                 let Some(b) = b else {
                     let base = accel_and_time(&d, &v, params.v_floor_mps).1;
-                    let mut m = metrics(&v, &d, &base, &t.v_true_mps, from, &sig, period_s);
-                    m.wh_per_km = energy_of(p, &t.item, &v, base, &ctx).map_err(trip_err)?;
+                    let mut m = score.metrics(&v, &base);
+                    (m.wh_per_km, m.terms_wh_per_km, m.duration_s) = energy_of(p, &t.item, &v, base, &ctx).map_err(trip_err)?;
                     return Ok(m);
                 };
                 let (profiles, refs) = ([v], [v_ref]);
@@ -295,8 +334,9 @@ pub fn evaluate(
                 let mut all = Vec::with_capacity(draws);
                 for k in 0..draws {
                     let drive = uncertainty::drive_only(b, &base, &shares, seed, k, params.v_floor_mps);
-                    let mut m = metrics(&drive.v_mps, &d, &drive.time_s, &t.v_true_mps, from, &sig, period_s);
-                    m.wh_per_km = energy_of(p, &t.item, &drive.v_mps, drive.time_s, &ctx).map_err(trip_err)?;
+                    let mut m = score.metrics(&drive.v_mps, &drive.time_s);
+                    (m.wh_per_km, m.terms_wh_per_km, m.duration_s) =
+                        energy_of(p, &t.item, &drive.v_mps, drive.time_s, &ctx).map_err(trip_err)?;
                     all.push(m);
                 }
                 Ok(ProfileMetrics { recorded_base: true, ..mean_of(all) })
@@ -323,9 +363,10 @@ pub fn evaluate(
                 // its own (standing or recorded) or Δs/v̄ with the stage's floor.
                 let recorded_base = time.is_some() && name != "recorded_time";
                 let base = time.unwrap_or_else(|| accel_and_time(&d, &v, params.v_floor_mps).1);
-                let mut m = metrics(&v, &d, &base, &t.v_true_mps, from, &sig, period_s);
+                let mut m = score.metrics(&v, &base);
                 m.recorded_base = recorded_base;
-                m.wh_per_km = energy_of(p, &t.item, &v, base, &ctx).map_err(|e| EvalError::Invalid(format!("trip {}: {e}", t.trip)))?;
+                (m.wh_per_km, m.terms_wh_per_km, m.duration_s) =
+                    energy_of(p, &t.item, &v, base, &ctx).map_err(|e| EvalError::Invalid(format!("trip {}: {e}", t.trip)))?;
                 profiles.insert(name, m);
             }
             let distance_km = d.last().copied().unwrap_or(0.0) / 1000.0;
@@ -362,6 +403,11 @@ fn mean_of(drives: Vec<ProfileMetrics>) -> ProfileMetrics {
         m.mae_kph += x.mae_kph / n;
         m.rmse_kph += x.rmse_kph.powi(2) / n;
         m.wh_per_km += x.wh_per_km / n;
+        m.duration_s += x.duration_s / n;
+        m.standing_s += x.standing_s / n;
+        for (a, b) in m.terms_wh_per_km.iter_mut().zip(x.terms_wh_per_km) {
+            *a += b / n;
+        }
         m.metres = x.metres;
         m.signal_min_kph.extend(x.signal_min_kph);
         m.abs_a.extend(x.abs_a);
@@ -371,7 +417,7 @@ fn mean_of(drives: Vec<ProfileMetrics>) -> ProfileMetrics {
     m
 }
 
-fn mean(xs: impl Iterator<Item = f64>) -> f64 {
+pub(crate) fn mean(xs: impl Iterator<Item = f64>) -> f64 {
     let (mut s, mut n) = (0.0, 0usize);
     for x in xs {
         s += x;
@@ -549,6 +595,7 @@ pub fn report(rows: &[TripEval], header: &str) -> String {
         );
     }
     md.push_str(&paired_report(rows));
+    md.push_str(&super::error_terms::report(rows));
     md
 }
 
@@ -669,6 +716,8 @@ fn paired_report(rows: &[TripEval]) -> String {
 pub fn table(rows: &[TripEval]) -> PolarsResult<DataFrame> {
     let (mut d, mut t, mut p, mut mae, mut rmse, mut whk, mut sig) = (vec![], vec![], vec![], vec![], vec![], vec![], vec![]);
     let (mut a95, mut j95, mut km, mut period) = (vec![], vec![], vec![], vec![]);
+    let mut terms: [Vec<f64>; 6] = Default::default();
+    let (mut duration, mut standing) = (vec![], vec![]);
     for r in rows {
         for name in PROFILES {
             let m = &r.profiles[name];
@@ -680,28 +729,34 @@ pub fn table(rows: &[TripEval]) -> PolarsResult<DataFrame> {
             mae.push(m.mae_kph);
             rmse.push(m.rmse_kph);
             whk.push(m.wh_per_km);
+            duration.push(m.duration_s);
+            standing.push(m.standing_s);
+            for (col, x) in terms.iter_mut().zip(m.terms_wh_per_km) {
+                col.push(x);
+            }
             sig.push(mean(m.signal_min_kph.iter().cloned()));
             a95.push(quantile(m.abs_a.clone(), 0.95));
             j95.push(quantile(m.abs_jerk.clone(), 0.95));
         }
     }
     let n = d.len();
-    DataFrame::new(
-        n,
-        vec![
-            Column::new("driver_id".into(), d),
-            Column::new("trip_id".into(), t),
-            Column::new("profile".into(), p),
-            Column::new("distance_km".into(), km),
-            Column::new("speed_mae_kph".into(), mae),
-            Column::new("speed_rmse_kph".into(), rmse),
-            Column::new("wh_per_km".into(), whk),
-            Column::new("signal_min_speed_kph".into(), sig),
-            Column::new("abs_accel_p95_mps2".into(), a95),
-            Column::new("abs_jerk_p95_mps3".into(), j95),
-            Column::new("log_period_s".into(), period),
-        ],
-    )
+    let mut columns = vec![
+        Column::new("driver_id".into(), d),
+        Column::new("trip_id".into(), t),
+        Column::new("profile".into(), p),
+        Column::new("distance_km".into(), km),
+        Column::new("speed_mae_kph".into(), mae),
+        Column::new("speed_rmse_kph".into(), rmse),
+        Column::new("wh_per_km".into(), whk),
+        Column::new("signal_min_speed_kph".into(), sig),
+        Column::new("abs_accel_p95_mps2".into(), a95),
+        Column::new("abs_jerk_p95_mps3".into(), j95),
+        Column::new("log_period_s".into(), period),
+        Column::new("duration_s".into(), duration),
+        Column::new("standing_s".into(), standing),
+    ];
+    columns.extend(TERMS.iter().zip(terms).map(|(t, col)| Column::new(format!("{t}_wh_per_km").into(), col)));
+    DataFrame::new(n, columns)
 }
 
 #[cfg(test)]
@@ -739,6 +794,9 @@ mod tests {
             mae_kph: mae,
             rmse_kph: 2.0 * mae,
             wh_per_km: wh,
+            terms_wh_per_km: [wh, 0.0, 0.0, 0.0, near, 1.0],
+            duration_s: 10.0 * mae,
+            standing_s: near,
             signal_min_kph: vec![near],
             metres: 100,
             abs_a: vec![mae],
@@ -748,10 +806,27 @@ mod tests {
         let m = mean_of(vec![drive(1.0, 150.0, 0.0), drive(3.0, 170.0, 30.0)]);
         // RMSE over both drives' metres: √((2² + 6²)/2), not the mean of 2 and 6.
         assert_eq!((m.mae_kph, m.wh_per_km, m.metres), (2.0, 160.0, 100));
+        assert_eq!((m.terms_wh_per_km, m.duration_s, m.standing_s), ([160.0, 0.0, 0.0, 0.0, 15.0, 1.0], 20.0, 15.0));
         assert!((m.rmse_kph - 20f64.sqrt()).abs() < 1e-12, "{}", m.rmse_kph);
         assert_eq!((m.signal_min_kph, m.abs_a, m.abs_jerk), (vec![0.0, 30.0], vec![1.0, 3.0], vec![150.0, 170.0]));
         let one = mean_of(vec![drive(1.0, 150.0, 0.0)]);
         assert_eq!((one.mae_kph, one.wh_per_km), (1.0, 150.0));
+    }
+
+    /// Standing time is what a time base holds beyond the profile's own
+    /// speeds on the floored base: a stop's dwell, none on that base.
+    #[test]
+    fn standing_is_the_time_beyond_the_floored_base() {
+        let d: Vec<f64> = (0..=100).map(f64::from).collect();
+        let v: Vec<f64> = d.iter().map(|&x| 5.0 + 0.05 * x).collect();
+        let floored = accel_and_time(&d, &v, 0.1).1;
+        let mut stood = floored.clone();
+        for t in &mut stood[40..] {
+            *t += 20.0;
+        }
+        let score = Scoring { d: &d, truth: &v, from: 0, signals: &[], period_s: 1.0, v_floor_mps: 0.1 };
+        assert!(score.metrics(&v, &floored).standing_s.abs() < 1e-9);
+        assert!((score.metrics(&v, &stood).standing_s - 20.0).abs() < 1e-9);
     }
 
     #[test]

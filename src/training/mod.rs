@@ -4,9 +4,11 @@
 //! the native kernels of `bev-nn` (`train`), ONNX export in the driver-model
 //! contract (`export`), the rollout chosen on validation trips (`rollout`),
 //! the rate at which stops follow the model's slowdown (`signal_rate`) and
-//! held-out evaluation (`evaluate`, measuring smoothness with `smoothness`).
+//! held-out evaluation (`evaluate`, measuring smoothness with `smoothness`
+//! and taking the energy error apart by its terms with `error_terms`).
 
 pub mod dataset;
+pub mod error_terms;
 pub mod evaluate;
 pub mod export;
 pub mod ingest;

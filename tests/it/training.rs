@@ -612,6 +612,24 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
         let x = df.column(c).unwrap().f64().unwrap().into_no_null_iter().collect::<Vec<_>>();
         assert!(x.len() == whk.len() && x.iter().all(|v| v.is_finite() && *v >= 0.0), "{c}: {x:?}");
     }
+    // Each profile's energy in its terms: they add up to its Wh/km, and the
+    // recorded trace's standing is what its time holds beyond the floored base.
+    let col = |c: &str| df.column(c).unwrap().f64().unwrap().into_no_null_iter().collect::<Vec<_>>();
+    let terms: Vec<Vec<f64>> =
+        ["aero", "rolling", "grade", "inertia", "aux", "regen"].iter().map(|t| col(&format!("{t}_wh_per_km"))).collect();
+    for (i, w) in whk.iter().enumerate() {
+        let sum = terms[..5].iter().map(|t| t[i]).sum::<f64>() - terms[5][i];
+        assert!((sum - w).abs() < 1e-6 * w, "row {i} ({}): terms {sum} against {w}", prof[i]);
+    }
+    let (duration, standing) = (col("duration_s"), col("standing_s"));
+    for (i, p) in prof.iter().enumerate() {
+        match p.as_str() {
+            "true" | "pid" | "paper" => assert!(standing[i].abs() < 1e-6 && duration[i] > 0.0, "{p}: {}", standing[i]),
+            "recorded_time" => assert!(standing[i] > 0.0 && standing[i] < duration[i], "{p}: {} of {}", standing[i], duration[i]),
+            _ => {}
+        }
+    }
+    assert!(text.contains("Where the Wh/km error comes from") && text.contains("| calm | personalized | "), "{text}");
     // The drawn profiles are the mean over `--draws` drives (32 by default,
     // in the legend): one drive scores differently, none is refused.
     assert!(text.contains("over 32 seeded drives per trip"), "{text}");
