@@ -37,7 +37,7 @@ for variant in base:off base:on paper:off paper:on; do
     --generic "$m" --out "$out/eval_$name.md" >"$out/eval_$name.log" 2>&1
   for profile in paper autoregressive; do
     # Columns of evaluate's table: 5 MAE, 8 Wh/km vs true, 11 p95 |a|, 12 p95 |jerk|.
-    cell() { for d in $drivers; do grep "^| $d | $profile |" "$out/eval_$name.md" | awk -F'|' -v c="$1" '{gsub(/^ +| +$/, "", $c); print $c}'; done | paste -sd/ | sed 's|/| / |g'; }
+    cell() { for d in $drivers; do grep -m1 "^| $d | $profile |" "$out/eval_$name.md" | awk -F'|' -v c="$1" '{gsub(/^ +| +$/, "", $c); print $c}'; done | paste -sd/ | sed 's|/| / |g'; }
     rollout=$([ "$profile" = paper ] && echo pid || echo autoregressive)
     rows+="| $set | $cd | $rollout | $val | $(cell 5) | $(cell 8) | $(cell 11) | $(cell 12) | ${wall:-?} |"$'\n'
   done

@@ -18,8 +18,8 @@ shift 4
 out=out/few_trips
 mkdir -p "$out"
 # Columns of evaluate's table: 5 MAE, 6 RMSE, 8 Wh/km vs true.
-cols() { grep "^| $1 | $2 |" "$3" | awk -F'|' '{gsub(/ /, "", $5); gsub(/ /, "", $6); gsub(/^ +| +$/, "", $8); print $5 " | " $6 " | " $8}'; }
-trips() { grep "^| $1 | personalized |" "$2" | awk -F'|' '{gsub(/ /, "", $4); print $4}'; }
+cols() { grep -m1 "^| $1 | $2 |" "$3" | awk -F'|' '{gsub(/ /, "", $5); gsub(/ /, "", $6); gsub(/^ +| +$/, "", $8); print $5 " | " $6 " | " $8}'; }
+trips() { grep -m1 "^| $1 | personalized |" "$2" | awk -F'|' '{gsub(/ /, "", $4); print $4}'; }
 section="## How many trips beat the generic model
 
 Made by \`scripts/few_trips.sh\` (\`just few-trips\`; not part of \`just train\`): fine-tuned from \`generic.onnx\`

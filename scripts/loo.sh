@@ -63,7 +63,7 @@ for p in $held; do
       --all-trips --whole-trips --out "$out/eval_${p}_new.md" --table "$out/eval_${p}_new.parquet" >"$out/eval_${p}_new.log" 2>&1
   fi
   # Columns of evaluate's table: 5 MAE, 8 Wh/km vs true, 10 signals passed below 5 km/h, 11 p95 |a|, 12 p95 |jerk|, 13 pooled Wh/km vs true.
-  col() { grep "^| $p | $1 |" "$out/eval_$p${3:-}.md" | awk -F'|' -v c="$2" '{gsub(/^ +| +$/, "", $c); print $c}'; }
+  col() { grep -m1 "^| $p | $1 |" "$out/eval_$p${3:-}.md" | awk -F'|' -v c="$2" '{gsub(/^ +| +$/, "", $c); print $c}'; }
   if [ -n "${SECOND:-}" ] && [ -f "$SECOND/$p.parquet" ]; then
     "$bin" evaluate pipelines/drivers_helsinki.yaml --model "$p=$own" --data "$SECOND/$p.parquet" --generic "$gen" \
       --all-trips --out "$out/eval_${p}_second.md" --table "$out/eval_${p}_second.parquet" >"$out/eval_${p}_second.log" 2>&1

@@ -531,33 +531,57 @@ fn ease_speed(ratios: &[Vec<f64>], peak: f64) -> Option<f64> {
 /// fine-tuned on 1 500 signals moves by under 1 % of its share.
 pub const PRIOR_SIGNALS: f64 = 40.0;
 
+/// How many stops' worth of evidence the prior's braking and pulling away
+/// (their rates, peak, onset and taper) count as in [`with_prior`]: the
+/// spread of one stop's rate about its driver's (σ_w ≈ 0.2 in ln, the
+/// `decel_log_sd` and `accel_log_sd` learned) squared over the spread of
+/// the drivers' own rates about each other's (σ_b, 0.41 braking and 0.48
+/// pulling away in ln over the seven personas: calm 1.04 to racer 2.73
+/// m/s² braking), the empirical-Bayes weight of a mean of stops. Weighed as
+/// many stops as the share's [`PRIOR_SIGNALS`] (13.6 at a share of 0.34),
+/// the aggressive driver fine-tuned on one trip (3 stops) braked at 1.67
+/// m/s², the average driver's 1.49 more than its own 2.6; now at 2.43.
+pub const PRIOR_RATE_STOPS: f64 = 0.25;
+
 /// A driver's behaviour learned from few trips, shrunk towards `prior` (the
 /// behaviour of the model it is fine-tuned from, the average driver's): the
-/// share as (stops + k·p₀)/(signals + k) with k = [`PRIOR_SIGNALS`], and the
-/// braking, pulling away, their onset, taper and spreads and the standing time as
-/// means weighted by the stops behind them (the driver's own, and the
-/// prior's k·p₀). Without a prior the driver's own; without signals of
-/// their own, the prior's.
+/// share as (stops + k·p₀)/(signals + k) with k = [`PRIOR_SIGNALS`]; the
+/// braking, pulling away, their peak, onset and taper as means weighted by
+/// the driver's stops and [`PRIOR_RATE_STOPS`] (how a driver brakes shows
+/// within a few stops, how often they meet a red light does not); the
+/// standing time, the easing speed and the spreads, which take many stops
+/// to tell apart, weighted by the stops and the prior's k·p₀. A driver
+/// whose stops are too few for a peak of their own (`SPREAD_MIN_STOPS`)
+/// gets their braking × the prior's peak over its braking, not the prior's
+/// peak: the peak is 1.29–1.47× the braking for every persona. Without a
+/// prior the driver's own; without signals of their own, the prior's.
 pub fn with_prior(own: Option<StopBehaviour>, prior: Option<&StopBehaviour>) -> Option<StopBehaviour> {
     let Some(p) = prior else { return own };
     let b = own.unwrap_or(StopBehaviour { signals: 0, ..p.clone() });
     let (n, k) = (b.signals as f64, PRIOR_SIGNALS);
     let (stops, prior_stops) = (b.stop_share * n, k * p.stop_share);
-    let w = |x: f64, x0: f64| if stops + prior_stops > 0.0 { (stops * x + prior_stops * x0) / (stops + prior_stops) } else { x0 };
+    let weighed = |k0: f64| move |x: f64, x0: f64| if stops + k0 > 0.0 { (stops * x + k0 * x0) / (stops + k0) } else { x0 };
+    // A rate's prior weighs a quarter of a stop, but none without stops of
+    // the driver's own (their rates are then the prior's, not theirs).
+    let (w, r) = (weighed(prior_stops), weighed(if stops > 0.0 { PRIOR_RATE_STOPS } else { 1.0 }));
+    let own_peak = b.brake_peak_mps2.or_else(|| {
+        let ratio = p.brake_peak_mps2? / p.decel_mps2;
+        (stops > 0.0 && ratio.is_finite()).then_some(b.decel_mps2 * ratio)
+    });
     Some(StopBehaviour {
         signals: b.signals,
         stop_share: (stops + prior_stops) / (n + k),
-        decel_mps2: w(b.decel_mps2, p.decel_mps2),
-        accel_mps2: w(b.accel_mps2, p.accel_mps2),
+        decel_mps2: r(b.decel_mps2, p.decel_mps2),
+        accel_mps2: r(b.accel_mps2, p.accel_mps2),
         dwell_s: w(b.dwell_s, p.dwell_s),
         // Fitted anew on the model it is stored in (`training::signal_rate`):
         // a rate belongs to the profile it was fitted on.
         dip_rate: None,
-        brake_onset_s: either(b.brake_onset_s, p.brake_onset_s, &w),
-        pull_taper_s: either(b.pull_taper_s, p.pull_taper_s, &w),
+        brake_onset_s: either(b.brake_onset_s, p.brake_onset_s, &r),
+        pull_taper_s: either(b.pull_taper_s, p.pull_taper_s, &r),
         decel_log_sd: either(b.decel_log_sd, p.decel_log_sd, &w),
         accel_log_sd: either(b.accel_log_sd, p.accel_log_sd, &w),
-        brake_peak_mps2: either(b.brake_peak_mps2, p.brake_peak_mps2, &w),
+        brake_peak_mps2: either(own_peak, p.brake_peak_mps2, &r),
         brake_ease_mps: either(b.brake_ease_mps, p.brake_ease_mps, &w),
     })
 }
@@ -1152,10 +1176,18 @@ mod tests {
             ..prior.clone()
         };
         let inherited = with_prior(Some(few.clone()), Some(&spread)).unwrap();
-        assert_eq!(
-            (inherited.decel_log_sd, inherited.accel_log_sd, inherited.brake_peak_mps2, inherited.brake_ease_mps),
-            (Some(0.3), Some(0.4), Some(2.0), Some(4.0))
-        );
+        assert_eq!((inherited.decel_log_sd, inherited.accel_log_sd, inherited.brake_ease_mps), (Some(0.3), Some(0.4), Some(4.0)));
+        // Too few stops for a peak: the driver's braking × the prior's peak ratio (2.0 / 1.5).
+        let peak = (5.0 * 1.6 * 2.0 / 1.5 + PRIOR_RATE_STOPS * 2.0) / (5.0 + PRIOR_RATE_STOPS);
+        assert!((inherited.brake_peak_mps2.unwrap() - peak).abs() < 1e-9, "{inherited:?}");
+        // Five stops tell the braking and pulling away (the prior a quarter
+        // of a stop), not the standing: that keeps k·p₀ = 13.6 stops of the prior.
+        let own = |x: f64, x0: f64| (5.0 * x + PRIOR_RATE_STOPS * x0) / (5.0 + PRIOR_RATE_STOPS);
+        assert!((b.decel_mps2 - own(1.6, 1.5)).abs() < 1e-12 && (b.accel_mps2 - 1.2).abs() < 1e-12, "{b:?}");
+        assert!((b.dwell_s - (5.0 * 31.0 + 13.6 * 24.0) / 18.6).abs() < 1e-9, "{b:?}");
+        // No stop of their own: every rate is the prior's.
+        let passed = with_prior(Some(StopBehaviour::new(6, 0.0, 1.5, 1.5, 0.0)), Some(&spread)).unwrap();
+        assert_eq!((passed.decel_mps2, passed.accel_mps2, passed.brake_peak_mps2), (1.5, 1.2, Some(2.0)));
         let own_peak =
             with_prior(Some(StopBehaviour { brake_peak_mps2: Some(3.0), brake_ease_mps: Some(2.0), ..few.clone() }), Some(&spread))
                 .unwrap();
