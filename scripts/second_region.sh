@@ -30,7 +30,7 @@ mkdir -p "$out"
   echo "cruise ratio (\`beyond_training: pid\`, docs/driver-models.md); \`generic\` is scaled by the"
   echo "generic model's ratio (all drivers'), \`pid\` is the PID profile as it is."
   echo
-  sed -n '/^| driver | profile |/,/^$/p' "$out/eval.md"
+  sed -n '/^| driver | profile | test trips |/,/^$/p' "$out/eval.md"
   echo "Beyond the training data (the driver stage's warnings, the first per driver: the seams' reach moves the share a little):"
   echo
   grep -o 'driver `[^`]*`: [0-9]* of [0-9]* routes leave.*' "$out/eval.log" | sed 's/\x1b\[[0-9;]*m//g' | awk '!seen[$2]++' | sort | sed 's/^/- /'

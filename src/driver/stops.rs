@@ -532,7 +532,7 @@ fn ease_speed(ratios: &[Vec<f64>], peak: f64) -> Option<f64> {
 pub const PRIOR_SIGNALS: f64 = 40.0;
 
 /// How many stops' worth of evidence the prior's braking and pulling away
-/// (their rates, peak, onset and taper) count as in [`with_prior`]: the
+/// (their rates and the braking's peak) count as in [`with_prior`]: the
 /// spread of one stop's rate about its driver's (σ_w ≈ 0.2 in ln, the
 /// `decel_log_sd` and `accel_log_sd` learned) squared over the spread of
 /// the drivers' own rates about each other's (σ_b, 0.41 braking and 0.48
@@ -540,17 +540,21 @@ pub const PRIOR_SIGNALS: f64 = 40.0;
 /// m/s² braking), the empirical-Bayes weight of a mean of stops. Weighed as
 /// many stops as the share's [`PRIOR_SIGNALS`] (13.6 at a share of 0.34),
 /// the aggressive driver fine-tuned on one trip (3 stops) braked at 1.67
-/// m/s², the average driver's 1.49 more than its own 2.6; now at 2.43.
+/// m/s², the average driver's 1.49 more than its own 2.5; now at 2.43.
+/// Not the onset and taper: one trip's (3.2 and 6.3 s against the same
+/// driver's 1.9 and 3.6 s from all trips) are further from the driver than
+/// the prior's (2.4 and 5.8 s).
 pub const PRIOR_RATE_STOPS: f64 = 0.25;
 
 /// A driver's behaviour learned from few trips, shrunk towards `prior` (the
 /// behaviour of the model it is fine-tuned from, the average driver's): the
 /// share as (stops + k·p₀)/(signals + k) with k = [`PRIOR_SIGNALS`]; the
-/// braking, pulling away, their peak, onset and taper as means weighted by
-/// the driver's stops and [`PRIOR_RATE_STOPS`] (how a driver brakes shows
+/// braking, pulling away and the braking's peak as means weighted by the
+/// driver's stops and [`PRIOR_RATE_STOPS`] (how hard a driver brakes shows
 /// within a few stops, how often they meet a red light does not); the
-/// standing time, the easing speed and the spreads, which take many stops
-/// to tell apart, weighted by the stops and the prior's k·p₀. A driver
+/// standing time, the onset, the taper, the easing speed and the spreads,
+/// which take many stops to tell apart, weighted by the stops and the
+/// prior's k·p₀. A driver
 /// whose stops are too few for a peak of their own (`SPREAD_MIN_STOPS`)
 /// gets their braking × the prior's peak over its braking, not the prior's
 /// peak: the peak is 1.29–1.47× the braking for every persona. Without a
@@ -561,9 +565,8 @@ pub fn with_prior(own: Option<StopBehaviour>, prior: Option<&StopBehaviour>) -> 
     let (n, k) = (b.signals as f64, PRIOR_SIGNALS);
     let (stops, prior_stops) = (b.stop_share * n, k * p.stop_share);
     let weighed = |k0: f64| move |x: f64, x0: f64| if stops + k0 > 0.0 { (stops * x + k0 * x0) / (stops + k0) } else { x0 };
-    // A rate's prior weighs a quarter of a stop, but none without stops of
-    // the driver's own (their rates are then the prior's, not theirs).
-    let (w, r) = (weighed(prior_stops), weighed(if stops > 0.0 { PRIOR_RATE_STOPS } else { 1.0 }));
+    // Without a stop of the driver's own, both are the prior's.
+    let (w, r) = (weighed(prior_stops), weighed(PRIOR_RATE_STOPS));
     let own_peak = b.brake_peak_mps2.or_else(|| {
         let ratio = p.brake_peak_mps2? / p.decel_mps2;
         (stops > 0.0 && ratio.is_finite()).then_some(b.decel_mps2 * ratio)
@@ -577,8 +580,8 @@ pub fn with_prior(own: Option<StopBehaviour>, prior: Option<&StopBehaviour>) -> 
         // Fitted anew on the model it is stored in (`training::signal_rate`):
         // a rate belongs to the profile it was fitted on.
         dip_rate: None,
-        brake_onset_s: either(b.brake_onset_s, p.brake_onset_s, &r),
-        pull_taper_s: either(b.pull_taper_s, p.pull_taper_s, &r),
+        brake_onset_s: either(b.brake_onset_s, p.brake_onset_s, &w),
+        pull_taper_s: either(b.pull_taper_s, p.pull_taper_s, &w),
         decel_log_sd: either(b.decel_log_sd, p.decel_log_sd, &w),
         accel_log_sd: either(b.accel_log_sd, p.accel_log_sd, &w),
         brake_peak_mps2: either(own_peak, p.brake_peak_mps2, &r),
@@ -1158,8 +1161,8 @@ mod tests {
 
     #[test]
     fn few_signals_lean_on_the_prior() {
-        let prior = StopBehaviour::new(4600, 0.34, 1.5, 1.2, 24.0);
-        let few = StopBehaviour::new(8, 5.0 / 8.0, 1.6, 1.2, 31.0);
+        let prior = StopBehaviour { brake_onset_s: Some(2.4), pull_taper_s: Some(6.0), ..StopBehaviour::new(4600, 0.34, 1.5, 1.2, 24.0) };
+        let few = StopBehaviour { brake_onset_s: Some(3.2), pull_taper_s: Some(4.0), ..StopBehaviour::new(8, 5.0 / 8.0, 1.6, 2.0, 31.0) };
         let b = with_prior(Some(few.clone()), Some(&prior)).unwrap();
         assert!((b.stop_share - (5.0 + 40.0 * 0.34) / 48.0).abs() < 1e-12, "{b:?}");
         assert!(b.dwell_s > 24.0 && b.dwell_s < 31.0 && b.signals == 8, "{b:?}");
@@ -1183,10 +1186,15 @@ mod tests {
         // Five stops tell the braking and pulling away (the prior a quarter
         // of a stop), not the standing: that keeps k·p₀ = 13.6 stops of the prior.
         let own = |x: f64, x0: f64| (5.0 * x + PRIOR_RATE_STOPS * x0) / (5.0 + PRIOR_RATE_STOPS);
-        assert!((b.decel_mps2 - own(1.6, 1.5)).abs() < 1e-12 && (b.accel_mps2 - 1.2).abs() < 1e-12, "{b:?}");
-        assert!((b.dwell_s - (5.0 * 31.0 + 13.6 * 24.0) / 18.6).abs() < 1e-9, "{b:?}");
+        assert!((b.decel_mps2 - own(1.6, 1.5)).abs() < 1e-12 && (b.accel_mps2 - own(2.0, 1.2)).abs() < 1e-12, "{b:?}");
+        let slow = |x: f64, x0: f64| (5.0 * x + 13.6 * x0) / 18.6;
+        assert!((b.dwell_s - slow(31.0, 24.0)).abs() < 1e-9, "{b:?}");
+        assert!(
+            (b.brake_onset_s.unwrap() - slow(3.2, 2.4)).abs() < 1e-9 && (b.pull_taper_s.unwrap() - slow(4.0, 6.0)).abs() < 1e-9,
+            "{b:?}"
+        );
         // No stop of their own: every rate is the prior's.
-        let passed = with_prior(Some(StopBehaviour::new(6, 0.0, 1.5, 1.5, 0.0)), Some(&spread)).unwrap();
+        let passed = with_prior(Some(StopBehaviour::new(6, 0.0, 2.5, 2.2, 0.0)), Some(&spread)).unwrap();
         assert_eq!((passed.decel_mps2, passed.accel_mps2, passed.brake_peak_mps2), (1.5, 1.2, Some(2.0)));
         let own_peak =
             with_prior(Some(StopBehaviour { brake_peak_mps2: Some(3.0), brake_ease_mps: Some(2.0), ..few.clone() }), Some(&spread))

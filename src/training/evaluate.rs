@@ -59,8 +59,12 @@ pub struct ProfileMetrics {
     /// The time on the road, s: what the auxiliaries' energy follows.
     pub duration_s: f64,
     /// The part of it beyond the profile's own speeds timed on the floored
-    /// base (Δs/v̄ with the driver stage's floor), s: the standing time,
-    /// at red lights and wherever the trace stood; 0 on the floored base.
+    /// base (Δs/v̄ with the driver stage's floor), s: a drawn drive's dwell
+    /// at its stops exactly; for the recorded trace its waiting at red
+    /// lights and wherever it stood, and with it what its recorded pace
+    /// differs from Δs/v̄ while moving (small: on the Kotka trips, which
+    /// have no signals, the recorded time is 0.2–0.9 % shorter than Δs/v̄);
+    /// 0 on the floored base.
     pub standing_s: f64,
     /// Minimum speed near each signal, km/h.
     pub signal_min_kph: Vec<f64>,

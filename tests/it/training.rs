@@ -580,11 +580,17 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
     let (ok, so, se, md, table) = evaluate("eval", &[]);
     assert!(ok, "evaluate failed:\n{so}\n{se}");
     let text = std::fs::read_to_string(&md).unwrap();
+    // The main table, then the energy error by its terms.
+    let (main, terms) = text.split_once("Where the Wh/km error comes from").expect("no table of the energy's terms");
     for d in ["calm", "aggressive"] {
         for prof in ["true", "recorded_time", "paper", "autoregressive", "crossfade", "overlap", "personalized", "generic", "pid"] {
-            assert!(text.contains(&format!("| {d} | {prof} |")), "{d}/{prof} missing:\n{text}");
+            assert!(main.contains(&format!("| {d} | {prof} |")), "{d}/{prof} missing:\n{text}");
+        }
+        for prof in ["recorded_time", "overlap", "personalized", "generic", "pid"] {
+            assert!(terms.contains(&format!("| {d} | {prof} | ")), "{d}/{prof} missing from the terms:\n{terms}");
         }
     }
+    assert!(terms.contains("| driver | profile | time on the road s/km | standing s/km | Wh/km error | aero |"), "{terms}");
     assert!(text.contains("Drivers by true Wh/km") && text.contains("p95 \\|jerk\\| m/s³"), "{text}");
     // The stop-input model as calm's: scored on its pass profile (a
     // `signal_stop` of 0) with the drives' stops drawn on it.
@@ -629,7 +635,6 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
             _ => {}
         }
     }
-    assert!(text.contains("Where the Wh/km error comes from") && text.contains("| calm | personalized | "), "{text}");
     // The drawn profiles are the mean over `--draws` drives (32 by default,
     // in the legend): one drive scores differently, none is refused.
     assert!(text.contains("over 32 seeded drives per trip"), "{text}");
