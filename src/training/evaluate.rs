@@ -66,6 +66,10 @@ pub struct ProfileMetrics {
     /// have no signals, the recorded time is 0.2–0.9 % shorter than Δs/v̄);
     /// 0 on the floored base.
     pub standing_s: f64,
+    /// Each drive's Wh/km, for a profile with drawn stops (`personalized`,
+    /// `generic`): the spread the uncertainty stage's band is read off
+    /// ([`super::bands`]). Empty otherwise.
+    pub drives_wh_per_km: Vec<f64>,
     /// Minimum speed near each signal, km/h.
     pub signal_min_kph: Vec<f64>,
     pub metres: usize,
@@ -197,6 +201,7 @@ impl Scoring<'_> {
         let span = |t: &[f64]| t.last().copied().unwrap_or(0.0) - t.first().copied().unwrap_or(0.0);
         ProfileMetrics {
             standing_s: span(t) - span(&accel_and_time(self.d, v, self.v_floor_mps).1),
+            drives_wh_per_km: Vec::new(),
             abs_a,
             abs_jerk,
             mae_kph: ae / n.max(1) as f64,
@@ -407,6 +412,7 @@ fn mean_of(drives: Vec<ProfileMetrics>) -> ProfileMetrics {
         m.mae_kph += x.mae_kph / n;
         m.rmse_kph += x.rmse_kph.powi(2) / n;
         m.wh_per_km += x.wh_per_km / n;
+        m.drives_wh_per_km.push(x.wh_per_km);
         m.duration_s += x.duration_s / n;
         m.standing_s += x.standing_s / n;
         for (a, b) in m.terms_wh_per_km.iter_mut().zip(x.terms_wh_per_km) {
@@ -600,6 +606,7 @@ pub fn report(rows: &[TripEval], header: &str) -> String {
     }
     md.push_str(&paired_report(rows));
     md.push_str(&super::error_terms::report(rows));
+    md.push_str(&super::bands::report(rows));
     md
 }
 
@@ -722,6 +729,7 @@ pub fn table(rows: &[TripEval]) -> PolarsResult<DataFrame> {
     let (mut a95, mut j95, mut km, mut period) = (vec![], vec![], vec![], vec![]);
     let mut terms: [Vec<f64>; 6] = Default::default();
     let (mut duration, mut standing) = (vec![], vec![]);
+    let (mut p10, mut p90) = (vec![], vec![]);
     for r in rows {
         for name in PROFILES {
             let m = &r.profiles[name];
@@ -735,6 +743,9 @@ pub fn table(rows: &[TripEval]) -> PolarsResult<DataFrame> {
             whk.push(m.wh_per_km);
             duration.push(m.duration_s);
             standing.push(m.standing_s);
+            let band = super::bands::band(&m.drives_wh_per_km);
+            p10.push(band.map_or(f64::NAN, |b| b[0]));
+            p90.push(band.map_or(f64::NAN, |b| b[2]));
             for (col, x) in terms.iter_mut().zip(m.terms_wh_per_km) {
                 col.push(x);
             }
@@ -758,6 +769,8 @@ pub fn table(rows: &[TripEval]) -> PolarsResult<DataFrame> {
         Column::new("log_period_s".into(), period),
         Column::new("duration_s".into(), duration),
         Column::new("standing_s".into(), standing),
+        Column::new("drives_p10_wh_per_km".into(), p10),
+        Column::new("drives_p90_wh_per_km".into(), p90),
     ];
     columns.extend(TERMS.iter().zip(terms).map(|(t, col)| Column::new(format!("{t}_wh_per_km").into(), col)));
     DataFrame::new(n, columns)
@@ -801,6 +814,7 @@ mod tests {
             terms_wh_per_km: [wh, 0.0, 0.0, 0.0, near, 1.0],
             duration_s: 10.0 * mae,
             standing_s: near,
+            drives_wh_per_km: vec![],
             signal_min_kph: vec![near],
             metres: 100,
             abs_a: vec![mae],
@@ -811,6 +825,7 @@ mod tests {
         // RMSE over both drives' metres: √((2² + 6²)/2), not the mean of 2 and 6.
         assert_eq!((m.mae_kph, m.wh_per_km, m.metres), (2.0, 160.0, 100));
         assert_eq!((m.terms_wh_per_km, m.duration_s, m.standing_s), ([160.0, 0.0, 0.0, 0.0, 15.0, 1.0], 20.0, 15.0));
+        assert_eq!(m.drives_wh_per_km, vec![150.0, 170.0]);
         assert!((m.rmse_kph - 20f64.sqrt()).abs() < 1e-12, "{}", m.rmse_kph);
         assert_eq!((m.signal_min_kph, m.abs_a, m.abs_jerk), (vec![0.0, 30.0], vec![1.0, 3.0], vec![150.0, 170.0]));
         let one = mean_of(vec![drive(1.0, 150.0, 0.0)]);

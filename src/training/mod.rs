@@ -5,8 +5,10 @@
 //! contract (`export`), the rollout chosen on validation trips (`rollout`),
 //! the rate at which stops follow the model's slowdown (`signal_rate`) and
 //! held-out evaluation (`evaluate`, measuring smoothness with `smoothness`
-//! and taking the energy error apart by its terms with `error_terms`).
+//! taking the energy error apart by its terms with `error_terms`, and the
+//! drives' spread against the true trips with `bands`).
 
+pub mod bands;
 pub mod dataset;
 pub mod error_terms;
 pub mod evaluate;

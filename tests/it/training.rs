@@ -627,6 +627,19 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
         let sum = terms[..5].iter().map(|t| t[i]).sum::<f64>() - terms[5][i];
         assert!((sum - w).abs() < 1e-6 * w, "row {i} ({}): terms {sum} against {w}", prof[i]);
     }
+    // The drawn profiles' band over their drives; none for one profile.
+    let (p10, p90) = (df.column("drives_p10_wh_per_km").unwrap().f64().unwrap(), df.column("drives_p90_wh_per_km").unwrap().f64().unwrap());
+    for (i, p) in prof.iter().enumerate() {
+        let (lo, hi) = (p10.get(i).unwrap_or(f64::NAN), p90.get(i).unwrap_or(f64::NAN));
+        match p.as_str() {
+            "personalized" | "generic" => assert!(lo <= hi && lo > 50.0, "{p}: {lo}–{hi}"),
+            _ => assert!(lo.is_nan() && hi.is_nan(), "{p}: {lo}–{hi}"),
+        }
+    }
+    assert!(
+        text.contains("| driver | profile | trips | below P10 | inside P10–P90 |") && text.contains("| calm | personalized | "),
+        "{text}"
+    );
     let (duration, standing) = (col("duration_s"), col("standing_s"));
     for (i, p) in prof.iter().enumerate() {
         match p.as_str() {
