@@ -272,6 +272,8 @@ pub struct Base<'a> {
 pub struct Drive {
     pub v_mps: Vec<f64>,
     pub time_s: Vec<f64>,
+    /// The standing in that time base, s: the draw's dwells at its stops.
+    pub standing_s: f64,
 }
 
 /// Draw `k` of the stage's draws seeded by `seed`: the drive (the signals
@@ -316,7 +318,7 @@ pub fn drive_only(stops: &StopBehaviour, b: &Base<'_>, shares: &[Vec<f64>], seed
     let mut v = b.v_mps[m].clone();
     let (standing, _) = apply_shares(&mut v, b.signals, &shares[m], &this, s);
     let (_, time_s) = time_with_standing(b.distance_m, &v, &standing, v_floor_mps);
-    Drive { v_mps: v, time_s }
+    Drive { v_mps: v, time_s, standing_s: standing.iter().sum() }
 }
 
 /// Each of `b`'s profiles' per-signal stop probabilities for a driver
@@ -400,15 +402,20 @@ pub fn model_sd(veh: &Vehicle, b: &Base<'_>, soc_start: f64) -> Result<f64, Stri
     let mut w = Vec::with_capacity(b.v_mps.len());
     for v in b.v_mps {
         let (_, t) = time_with_standing(b.distance_m, v, &none, V_FLOOR_MPS);
-        let drive = Drive { v_mps: v.clone(), time_s: t };
+        let drive = Drive { v_mps: v.clone(), time_s: t, standing_s: 0.0 };
         w.push(on_grid(veh, &drive, b, &energy)?.2.wh_per_km.unwrap_or(f64::NAN));
     }
-    let n = w.len() as f64;
     if w.len() < 2 {
         return Ok(0.0);
     }
-    let mean = w.iter().sum::<f64>() / n;
-    Ok((w.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt())
+    Ok(mean_sd(&w).1)
+}
+
+/// The mean of `v` and its standard deviation (n − 1; NaN below two).
+pub fn mean_sd(v: &[f64]) -> (f64, f64) {
+    let n = v.len() as f64;
+    let mean = v.iter().sum::<f64>() / n;
+    (mean, (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt())
 }
 
 pub fn run(p: &UncertaintyParams, ctx: &StageContext<'_>, item: &mut ItemData) -> Result<(), StageError> {
@@ -605,7 +612,7 @@ mod tests {
         let soc = EnergyParams { soc_start: 0.95, ..EnergyParams::default() };
         let energy = |v: &[f64], standing: &[f64]| {
             let (_, time_s) = time_with_standing(&d, v, standing, V_FLOOR_MPS);
-            let e = on_grid(&leaf(), &Drive { v_mps: v.to_vec(), time_s }, &base, &soc).unwrap().2;
+            let e = on_grid(&leaf(), &Drive { v_mps: v.to_vec(), time_s, standing_s: standing.iter().sum() }, &base, &soc).unwrap().2;
             // Standing adds time, not distance.
             assert!((e.distance_km - km).abs() < 1e-9, "{}", e.distance_km);
             e.energy_wh

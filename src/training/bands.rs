@@ -12,7 +12,7 @@
 use std::fmt::Write as _;
 
 use super::evaluate::{reference_of, TripEval};
-use crate::stages::uncertainty::quantile;
+use crate::stages::uncertainty::{mean_sd, quantile};
 
 /// The drawn profiles the table scores.
 const DRAWN: [&str; 2] = ["personalized", "generic"];
@@ -53,9 +53,7 @@ pub fn calibration(rows: &[TripEval], driver: &str, profile: &str) -> Option<Cal
         let Some(m) = r.profiles.get(profile) else { continue };
         let Some([p10, _, p90]) = band(&m.drives_wh_per_km) else { continue };
         let truth = r.profiles[reference_of(m)].wh_per_km;
-        let n = m.drives_wh_per_km.len() as f64;
-        let mean = m.drives_wh_per_km.iter().sum::<f64>() / n;
-        let sd = (m.drives_wh_per_km.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt();
+        let (mean, sd) = mean_sd(&m.drives_wh_per_km);
         match truth {
             t if t < p10 => below += 1,
             t if t > p90 => above += 1,
@@ -71,12 +69,7 @@ pub fn calibration(rows: &[TripEval], driver: &str, profile: &str) -> Option<Cal
         return None;
     }
     widths.sort_by(f64::total_cmp);
-    let z_sd = if z.len() > 1 {
-        let m = z.iter().sum::<f64>() / z.len() as f64;
-        (z.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (z.len() - 1) as f64).sqrt()
-    } else {
-        f64::NAN
-    };
+    let z_sd = if z.len() > 1 { mean_sd(&z).1 } else { f64::NAN };
     let share = |k: usize| k as f64 / trips as f64;
     Some(Calibration { trips, below: share(below), inside: share(inside), above: share(above), width_pct: quantile(&widths, 0.5), z_sd })
 }

@@ -183,8 +183,17 @@ struct Scoring<'a> {
 }
 
 impl Scoring<'_> {
+    /// The time base `t` holds beyond the speeds `v` timed on the floored
+    /// base (Δs/v̄ with the driver stage's floor), s.
+    fn standing_s(&self, v: &[f64], t: &[f64]) -> f64 {
+        let span = |t: &[f64]| t.last().copied().unwrap_or(0.0) - t.first().copied().unwrap_or(0.0);
+        span(t) - span(&accel_and_time(self.d, v, self.v_floor_mps).1)
+    }
+
     /// A profile's metrics against the true trace; `t` its time base (s at
-    /// each metre). Its energy is set by the caller ([`energy_of`]).
+    /// each metre). Its energy is set by the caller ([`energy_of`]), and so
+    /// is its standing where its base has any (a drive's own, the recorded
+    /// trace's [`Scoring::standing_s`]): 0 on the floored base.
     fn metrics(&self, v: &[f64], t: &[f64]) -> ProfileMetrics {
         let (mut ae, mut se, mut n) = (0.0, 0.0, 0usize);
         for i in self.from..v.len().min(self.truth.len()) {
@@ -198,9 +207,8 @@ impl Scoring<'_> {
             v[lo..=hi].iter().cloned().fold(f64::INFINITY, f64::min) * 3.6
         };
         let (abs_a, abs_jerk) = sampled(v, self.d, t, self.from, self.period_s);
-        let span = |t: &[f64]| t.last().copied().unwrap_or(0.0) - t.first().copied().unwrap_or(0.0);
         ProfileMetrics {
-            standing_s: span(t) - span(&accel_and_time(self.d, v, self.v_floor_mps).1),
+            standing_s: 0.0,
             drives_wh_per_km: Vec::new(),
             abs_a,
             abs_jerk,
@@ -344,6 +352,7 @@ pub fn evaluate(
                 for k in 0..draws {
                     let drive = uncertainty::drive_only(b, &base, &shares, seed, k, params.v_floor_mps);
                     let mut m = score.metrics(&drive.v_mps, &drive.time_s);
+                    m.standing_s = drive.standing_s;
                     (m.wh_per_km, m.terms_wh_per_km, m.duration_s) =
                         energy_of(p, &t.item, &drive.v_mps, drive.time_s, &ctx).map_err(trip_err)?;
                     all.push(m);
@@ -370,10 +379,13 @@ pub fn evaluate(
             for (name, v, time) in series {
                 // One time base per profile, for its smoothness and its energy:
                 // its own (standing or recorded) or Δs/v̄ with the stage's floor.
-                let recorded_base = time.is_some() && name != "recorded_time";
+                let (own_base, recorded_base) = (time.is_some(), time.is_some() && name != "recorded_time");
                 let base = time.unwrap_or_else(|| accel_and_time(&d, &v, params.v_floor_mps).1);
                 let mut m = score.metrics(&v, &base);
                 m.recorded_base = recorded_base;
+                if own_base {
+                    m.standing_s = score.standing_s(&v, &base);
+                }
                 (m.wh_per_km, m.terms_wh_per_km, m.duration_s) =
                     energy_of(p, &t.item, &v, base, &ctx).map_err(|e| EvalError::Invalid(format!("trip {}: {e}", t.trip)))?;
                 profiles.insert(name, m);
@@ -844,8 +856,8 @@ mod tests {
             *t += 20.0;
         }
         let score = Scoring { d: &d, truth: &v, from: 0, signals: &[], period_s: 1.0, v_floor_mps: 0.1 };
-        assert!(score.metrics(&v, &floored).standing_s.abs() < 1e-9);
-        assert!((score.metrics(&v, &stood).standing_s - 20.0).abs() < 1e-9);
+        assert!(score.standing_s(&v, &floored).abs() < 1e-9);
+        assert!((score.standing_s(&v, &stood) - 20.0).abs() < 1e-9);
     }
 
     #[test]
