@@ -117,6 +117,8 @@ enum Command {
     Evaluate(train_cmd::EvaluateArgs),
     /// Learn drivers' stop behaviour at signals, cruise ratio and hard acceleration from their training trips, and the model's rollout from their validation trips, into a model.
     Stops(train_cmd::StopsArgs),
+    /// Measure a driver model's error on a route on its drivers' validation trips, for the uncertainty stage's band.
+    RouteError(train_cmd::RouteErrorArgs),
     /// Fit a vehicle's free parameters to measured energy (least squares over
     /// the VT-CPEM stage) and write the fitted vehicle file.
     Calibrate {
@@ -263,6 +265,7 @@ fn main() -> ExitCode {
         Command::Train(a) => train_cmd::train_cmd(a),
         Command::Evaluate(a) => train_cmd::evaluate_cmd(a),
         Command::Stops(a) => train_cmd::stops_cmd(a),
+        Command::RouteError(a) => train_cmd::route_error_cmd(a),
         Command::Report { dir } => match bev_batch::output::fleet_report::write(&dir) {
             Ok(()) => {
                 println!("{}", dir.join("report.html").display());
@@ -484,6 +487,14 @@ fn model_cmd(files: &[PathBuf]) -> ExitCode {
                     None => println!(
                         "  hard acceleration: none learned (beyond the training data: the PID profile limited to the stops' braking and pulling away; `bev-batch stops` learns it)"
                     ),
+                }
+                match c.route_error {
+                    Some(r) => println!(
+                        "  route error: {:.1} % of Wh/km (s.d., from {} validation trips; the uncertainty stage draws it into its band)",
+                        r.wh_per_km_rel_sd * 100.0,
+                        r.trips
+                    ),
+                    None => println!("  route error: none measured (the band is the drives' alone; `bev-batch route-error` measures it)"),
                 }
                 if c.training_max.is_empty() {
                     println!(

@@ -70,13 +70,18 @@ impl Resources {
     /// The stages' view of these resources, with the item's vehicle (`None`
     /// in the route phase).
     pub fn context<'a>(&'a self, vehicle: Option<&'a Vehicle>) -> StageContext<'a> {
-        StageContext { vehicle, features: Some(&self.services), pid_tables: &self.pid_tables, driver_stops: None }
+        StageContext { vehicle, features: Some(&self.services), pid_tables: &self.pid_tables, driver_stops: None, driver_route_error: None }
     }
 
-    /// [`Resources::context`] of one item: its vehicle and its driver's learned stops.
+    /// [`Resources::context`] of one item: its vehicle and its driver's
+    /// learned stops and route error.
     pub fn item_context<'a>(&'a self, vehicle: &'a Vehicle, driver: usize) -> StageContext<'a> {
-        let stops = self.models.get(driver).and_then(|m| m.as_ref()).and_then(|m| m.contract.stops.as_ref());
-        StageContext { driver_stops: stops, ..self.context(Some(vehicle)) }
+        let contract = self.models.get(driver).and_then(|m| m.as_ref()).map(|m| &m.contract);
+        StageContext {
+            driver_stops: contract.and_then(|c| c.stops.as_ref()),
+            driver_route_error: contract.and_then(|c| c.route_error.as_ref()),
+            ..self.context(Some(vehicle))
+        }
     }
 }
 

@@ -152,6 +152,70 @@ pub struct StopsArgs {
     prior: Option<PathBuf>,
 }
 
+#[derive(Args)]
+pub struct RouteErrorArgs {
+    /// A model whose stops are learned (`bev-batch train` or `stops`); its
+    /// `bev_batch.route_error` is set.
+    model: PathBuf,
+    /// A pipeline with the vehicle (its first) and the driver / energy stage
+    /// settings, as `evaluate` takes it.
+    #[arg(long)]
+    pipeline: PathBuf,
+    /// Datasets written by `bev-batch ingest` (files, or directories of them).
+    #[arg(long, required = true, num_args = 1..)]
+    data: Vec<PathBuf>,
+    /// The drivers whose validation trips it is measured on, pooled
+    /// (default: every driver in the data).
+    #[arg(long, num_args = 1..)]
+    drivers: Vec<String>,
+    /// Drives per trip, as `evaluate --draws`.
+    #[arg(long, default_value_t = 32, value_parser = clap::value_parser!(u32).range(2..=10_000))]
+    draws: u32,
+}
+
+/// Measure the model's error on a route on its drivers' whole validation
+/// trips (how far they land from the expected drive beyond the drives'
+/// spread, `training::route_error`) and store it in the model, for the
+/// uncertainty stage's band. Run it after `train` or `stops`: it measures
+/// the model as it then draws.
+pub fn route_error_cmd(a: RouteErrorArgs) -> ExitCode {
+    exit(route_error(a))
+}
+
+fn route_error(a: RouteErrorArgs) -> Result<ExitCode, Failure> {
+    let p = load_pipeline(&a.pipeline)?;
+    let (_, trips) = load_trips(&a.data)?;
+    let drivers: std::collections::BTreeSet<String> =
+        if a.drivers.is_empty() { trips.iter().map(|t| t.driver.clone()).collect() } else { a.drivers.iter().cloned().collect() };
+    let sel = evaluate::Selection { all_splits: false, whole_trips: true, validation: true };
+    let whole_val =
+        |d: &str| trips.iter().filter(|t| t.driver == d && t.split == dataset::Split::Validation && !t.trip.contains('#')).count();
+    if let Some(d) = drivers.iter().find(|d| whole_val(d) == 0) {
+        return Err(Failure(format!("driver `{d}` has no whole validation trips in the data (`ingest` splits them 70/15/15)")));
+    }
+    let load = || bev_batch::driver::DriverModel::load(&a.model, 2);
+    let mut models = BTreeMap::new();
+    for d in &drivers {
+        models.insert(d.clone(), load()?);
+    }
+    let params = p.driver_stage().map(|(_, d)| d.clone()).unwrap_or_default();
+    let rows = evaluate::evaluate(&p, &trips, &models, &load()?, &params, sel, a.draws as usize)?;
+    let r = bev_batch::training::route_error::fit(&rows, "personalized")?;
+    bev_batch::training::export::set_metadata(&a.model, "bev_batch.route_error", &serde_json::to_string(&r).unwrap_or_default())?;
+    let names: Vec<&str> = drivers.iter().map(String::as_str).collect();
+    let held = |d: &str, s| bev_batch::training::bands::calibration(&rows, d, "personalized", s).map(|c| c.inside * c.trips as f64);
+    let inside: f64 = names.iter().filter_map(|d| held(d, bev_batch::training::bands::Spread::Drives)).sum();
+    println!(
+        "{}: route error {:.1} % of Wh/km (s.d. beyond the drives', from {} whole validation trips of {}; the drives alone held {:.0} % of them in their P10–P90)",
+        a.model.display(),
+        r.wh_per_km_rel_sd * 100.0,
+        r.trips,
+        names.join(", "),
+        inside / r.trips as f64 * 100.0
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
 /// Learn the drivers' behaviour at signals, their cruise ratio and how hard
 /// they speed up and brake from their training trips, and the range of the
 /// speed inputs in them, choose the model's rollout on their validation
@@ -209,6 +273,11 @@ fn stops(a: StopsArgs) -> Result<ExitCode, Failure> {
     // trips it was not fitted to (`signal_rate::fit`).
     let b = bev_batch::training::signal_rate::store(&a.model, &train, &val)?.unwrap_or(b);
     let rollout = choose_rollout(&a.model, &val)?;
+    // A route error was measured on the drives as they were drawn before.
+    let had_route_error = bev_batch::driver::DriverModel::load(&a.model, 1)?.contract.route_error.is_some();
+    if had_route_error {
+        bev_batch::training::export::remove_metadata(&a.model, "bev_batch.route_error")?;
+    }
     println!(
         "{}: stops at {:.0} % of {} signals ({}), brakes {:.2} m/s², pulls away {:.2} m/s² ({}), stands {:.1} s; cruises at {}{} (from {} training trips); {rollout}",
         a.model.display(),
@@ -223,6 +292,9 @@ fn stops(a: StopsArgs) -> Result<ExitCode, Failure> {
         hard.map_or(String::new(), |h| format!(", speeds up ≤ {:.2} and brakes ≤ {:.2} m/s² (p95)", h.accel_mps2, h.decel_mps2)),
         train.len()
     );
+    if had_route_error {
+        println!("  its route error is removed: measure it again with `bev-batch route-error`");
+    }
     Ok(ExitCode::SUCCESS)
 }
 
@@ -453,7 +525,7 @@ fn evaluate_models(a: EvaluateArgs) -> Result<ExitCode, Failure> {
     }
     let generic = load(&a.generic)?;
     let params = p.driver_stage().map(|(_, d)| d.clone()).unwrap_or_default();
-    let sel = evaluate::Selection { all_splits: a.all_trips, whole_trips: a.whole_trips };
+    let sel = evaluate::Selection { all_splits: a.all_trips, whole_trips: a.whole_trips, validation: false };
     let rows = evaluate::evaluate(&p, &trips, &models, &generic, &params, sel, a.draws as usize)?;
     let vehicle = p.vehicles.first().map(|v| v.id.clone()).unwrap_or_default();
     let header = format!(

@@ -123,6 +123,47 @@ pub struct Contract {
     /// in the model's training trips (`driver::domain`: beyond it, the
     /// driver stage's guard takes over).
     pub training_max: std::collections::BTreeMap<String, f64>,
+    /// `bev_batch.route_error`: how far the driver's trips land from the
+    /// model's expected drive beyond what its drawn drives spread, learned
+    /// on their validation trips (`bev-batch route-error`); what the
+    /// uncertainty stage draws into its band beside the stops.
+    pub route_error: Option<RouteError>,
+}
+
+/// `bev_batch.route_error`: the model's own error on a route, as a
+/// relative s.d. of Wh/km, measured on `trips` validation trips of its
+/// driver(s) (`training::route_error::fit`).
+///
+/// Why: the drawn drives spread by which lights are red and how long they
+/// last, but a recorded trip also lands off the model's expected drive by
+/// what the model gets wrong on that route (the signals it expects red
+/// that are not, its speed between them). Without it the band's P10–P90
+/// held 56–68 % of the learned drivers' whole test trips, not 80 %.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RouteError {
+    /// Validation trips it was measured on.
+    pub trips: usize,
+    /// The s.d. of a trip's Wh/km about the drives' mean beyond their own
+    /// spread, relative to that mean (0.05: 5 %).
+    pub wh_per_km_rel_sd: f64,
+}
+
+impl RouteError {
+    /// The most a model may hold: beyond it the band says nothing.
+    pub const MAX_REL_SD: f64 = 0.5;
+
+    /// What is wrong with it: at least one trip, a spread in [0, 0.5].
+    pub fn check(&self) -> Vec<String> {
+        let mut e = Vec::new();
+        if self.trips == 0 {
+            e.push("`trips` must be at least 1".to_string());
+        }
+        if !(self.wh_per_km_rel_sd.is_finite() && (0.0..=Self::MAX_REL_SD).contains(&self.wh_per_km_rel_sd)) {
+            e.push(format!("`wh_per_km_rel_sd` must be a relative spread in [0, {}], found {}", Self::MAX_REL_SD, self.wh_per_km_rel_sd));
+        }
+        e
+    }
 }
 
 /// `bev_batch.hard_accel`: how hard the driver speeds up and brakes, the
@@ -204,6 +245,7 @@ impl Contract {
             hard_accel: None,
             rollout: None,
             training_max: Default::default(),
+            route_error: None,
         }
     }
 
@@ -362,6 +404,7 @@ impl Contract {
             &mut errs,
         )
         .unwrap_or_default();
+        let route_error = json_key(meta, "bev_batch.route_error", r#"{"trips", "wh_per_km_rel_sd"}"#, RouteError::check, &mut errs);
         if !errs.is_empty() {
             return Err(errs);
         }
@@ -381,6 +424,7 @@ impl Contract {
             hard_accel,
             rollout,
             training_max,
+            route_error,
         })
     }
 }
@@ -412,6 +456,20 @@ mod tests {
         assert_eq!((c.past_m, c.future_m, c.stride_m, c.n_past()), (50, 100, 10, 4));
         assert_eq!(c.past_scales[3], None, "traffic_signal is categorical");
         assert_eq!(c.speed_scale, Scale { mean: 8.0, std: 4.0 });
+    }
+
+    #[test]
+    fn reads_the_route_error_and_refuses_a_bad_one() {
+        let mut m = meta();
+        assert_eq!(Contract::from_metadata(&m).unwrap().route_error, None);
+        m.insert("bev_batch.route_error".into(), r#"{"trips":30,"wh_per_km_rel_sd":0.072}"#.into());
+        assert_eq!(Contract::from_metadata(&m).unwrap().route_error, Some(RouteError { trips: 30, wh_per_km_rel_sd: 0.072 }));
+        m.insert("bev_batch.route_error".into(), r#"{"trips":0,"wh_per_km_rel_sd":0.9}"#.into());
+        let e = Contract::from_metadata(&m).unwrap_err().join("\n");
+        assert!(e.contains("`bev_batch.route_error`: `trips` must be at least 1") && e.contains("found 0.9"), "{e}");
+        m.insert("bev_batch.route_error".into(), r#"{"trips":30,"sd":0.1}"#.into());
+        let e = Contract::from_metadata(&m).unwrap_err().join("\n");
+        assert!(e.contains(r#"`bev_batch.route_error`: expected JSON {"trips", "wh_per_km_rel_sd"}"#), "{e}");
     }
 
     #[test]

@@ -146,6 +146,7 @@ impl Env {
             features: Some(&Fixture),
             pid_tables: &self.tables,
             driver_stops: None,
+            driver_route_error: None,
         }
     }
 }

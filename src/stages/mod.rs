@@ -127,6 +127,10 @@ pub struct StageContext<'a> {
     /// trips (`bev-batch stops`), when the driver has a model that holds it;
     /// `None` in the route phase.
     pub driver_stops: Option<&'a crate::driver::stops::StopBehaviour>,
+    /// The item's driver model's own error on a route, learned on their
+    /// validation trips (`bev-batch route-error`), when its model holds it;
+    /// `None` in the route phase.
+    pub driver_route_error: Option<&'a crate::driver::contract::RouteError>,
 }
 
 /// A stage failed on one item.

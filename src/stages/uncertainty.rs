@@ -34,6 +34,16 @@
 //! depend on `--jobs` or plan order, and every driver and vehicle on a route
 //! meets the same signals red (paired comparisons).
 //!
+//! With `route_error: driver` (the default) each draw also draws the
+//! driver model's own error on a route: its Wh/km (and the energy behind
+//! its SOC) × a log-normal factor of mean 1 and s.d. the model's
+//! `bev_batch.route_error` (`bev-batch route-error`: how far the driver's
+//! validation trips landed from the expected drive beyond the drives' own
+//! spread; none for `profile: pid` or a model without it). The stops alone
+//! say how much which lights are red moves a trip; the route error is what
+//! the model does not know about the route. The summary's
+//! `route_error_rel_sd` says which was drawn.
+//!
 //! With `ensemble: true` the model's own uncertainty is drawn too: the
 //! stage reads the driver stage's frame `ensemble` (`member`, `speed_mps`
 //! and `speed_ref_mps` m/s per metre; the driver stage needs `ensemble: true` and each driver
@@ -109,6 +119,9 @@ pub struct UncertaintyParams {
     pub band_m: f64,
     /// Spread the draws over the driver model's ensemble (frame `ensemble`).
     pub ensemble: bool,
+    /// Draw the driver model's route error too (`driver`: the model's
+    /// `bev_batch.route_error`, none without it) or not (`none`).
+    pub route_error: RouteErrorSource,
     /// The pipeline's `pid` stage (copied in by the config compiler).
     #[serde(skip)]
     pub pid: PidStageParams,
@@ -135,6 +148,7 @@ impl Default for UncertaintyParams {
             payload_max_kg: 300.0,
             band_m: 100.0,
             ensemble: false,
+            route_error: RouteErrorSource::Driver,
             pid: PidStageParams::default(),
         }
     }
@@ -150,7 +164,28 @@ pub enum StopSource {
     Parameters,
 }
 
+/// `route_error:` of the uncertainty stage.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RouteErrorSource {
+    /// The item's driver model's, where it holds one (`bev_batch.route_error`).
+    Driver,
+    /// None: the band is the drives' alone.
+    None,
+}
+
 impl UncertaintyParams {
+    /// The relative s.d. of the route error the draws multiply Wh/km by
+    /// ([`route_error_factors`]): the driver model's `learned` one for a
+    /// model's profile, 0 for the PID's, with `route_error: none` or
+    /// without one.
+    pub fn route_sd(&self, learned: Option<&crate::driver::contract::RouteError>) -> f64 {
+        match (self.route_error, learned) {
+            (RouteErrorSource::Driver, Some(r)) if self.profile != "pid" => r.wh_per_km_rel_sd,
+            _ => 0.0,
+        }
+    }
+
     /// The stop behaviour the draws use for a driver with `learned` stops.
     pub fn behaviour(&self, learned: Option<&StopBehaviour>) -> StopBehaviour {
         match (self.stops, learned) {
@@ -302,8 +337,30 @@ pub fn drive(
     (drive_only(stops, b, shares, seed, k, v_floor_mps), car)
 }
 
+/// The `n` draws' factors on Wh/km for a model whose route error is
+/// `rel_sd` (relative s.d., `bev_batch.route_error`): draw k's exp(σ·z_k),
+/// z_k a standard normal of its streams (within ±4), all divided by their
+/// mean, so that the draws' expected consumption is the drives' whatever
+/// the draws (100 factors' own mean strays by σ/10, which moved a route's
+/// `wh_per_km_mean` by up to a point); all 1 for σ = 0. Log-normal, not
+/// 1 + σ·z: never negative, and a trip's error is relative.
+pub fn route_error_factors(rel_sd: f64, seed: u64, n: usize) -> Vec<f64> {
+    if rel_sd <= 0.0 || n == 0 {
+        return vec![1.0; n];
+    }
+    let f: Vec<f64> = (0..n)
+        .map(|k| {
+            let (_, u) = streams(seed, k);
+            (rel_sd * normal(u(4), u(5)).clamp(-4.0, 4.0)).exp()
+        })
+        .collect();
+    let mean = f.iter().sum::<f64>() / n as f64;
+    f.iter().map(|x| x / mean).collect()
+}
+
 /// Draw `k`'s seed and its uniform streams: the signals' draws (the seed),
-/// then 4 more (the dwell, the auxiliaries' two normals, the payload).
+/// then 6 more (the dwell, the auxiliaries' two normals, the payload, the
+/// route error's two).
 fn streams(seed: u64, k: usize) -> (u64, impl Fn(u64) -> f64) {
     let s = seed ^ (k as u64).wrapping_mul(0xA24B_AED4_963E_E407);
     (s, move |j: u64| draw(s, 1_000_000 + j))
@@ -345,7 +402,11 @@ pub fn route_seed(seed: u64, n: usize, first: (f64, f64)) -> u64 {
 }
 
 /// Per draw: (Wh/km, SOC at arrival, SOC at the end of each band), with
-/// the signals stopped at as `stops` does, at `shares` ([`member_shares`]).
+/// the signals stopped at as `stops` does, at `shares` ([`member_shares`]),
+/// and the model's route error of relative s.d. `route_sd` drawn
+/// ([`route_error_factors`]: the draw's energy, and so the SOC it takes,
+/// × its factor).
+#[allow(clippy::too_many_arguments)]
 pub fn draws(
     p: &UncertaintyParams,
     stops: &StopBehaviour,
@@ -354,23 +415,27 @@ pub fn draws(
     shares: &[Vec<f64>],
     seed: u64,
     soc_start: f64,
+    route_sd: f64,
 ) -> Result<Vec<(f64, f64, Vec<f64>)>, String> {
     let energy = EnergyParams { soc_start, ..EnergyParams::default() };
     let len = b.distance_m.last().copied().unwrap_or(0.0);
     let bands = (len / p.band_m).ceil().max(1.0) as usize;
     let mut out = Vec::with_capacity(p.draws);
-    for k in 0..p.draws {
+    let factors = route_error_factors(route_sd, seed, p.draws);
+    for (k, &f) in factors.iter().enumerate() {
         let (drive, car) = drive(p, stops, veh, b, shares, seed, k, V_FLOOR_MPS);
         let (_, trace, summary) = on_grid(&car, &drive, b, &energy)?;
+        // The SOC the draw's energy takes, × the route error's factor.
+        let soc = |s: f64| soc_start - (soc_start - s) * f;
         // SOC at the end of each band, by the grid's distance (per-metre rows).
         let soc_at: Vec<f64> = (1..=bands)
             .map(|j| {
                 let d = (j as f64 * p.band_m).min(len);
                 let i = b.distance_m.partition_point(|&x| x < d).min(trace.soc.len() - 1);
-                trace.soc[i]
+                soc(trace.soc[i])
             })
             .collect();
-        out.push((summary.wh_per_km.unwrap_or(f64::NAN), summary.soc_end, soc_at));
+        out.push((summary.wh_per_km.unwrap_or(f64::NAN) * f, soc(summary.soc_end), soc_at));
     }
     Ok(out)
 }
@@ -461,7 +526,8 @@ pub fn run(p: &UncertaintyParams, ctx: &StageContext<'_>, item: &mut ItemData) -
     let base = Base { distance_m: &d, v_mps: &profiles, v_ref_mps: &refs, signals: &signals, grade: &grade };
     let stops = p.behaviour(ctx.driver_stops);
     let shares = member_shares(&base, &stops);
-    let out = draws(p, &stops, &veh, &base, &shares, seed, soc_start)
+    let route_sd = p.route_sd(ctx.driver_route_error);
+    let out = draws(p, &stops, &veh, &base, &shares, seed, soc_start, route_sd)
         .map_err(|m| StageError::Invalid(format!("uncertainty of `{}`: {m}", p.profile)))?;
     let sorted = |mut x: Vec<f64>| {
         x.sort_by(f64::total_cmp);
@@ -509,6 +575,7 @@ pub fn run(p: &UncertaintyParams, ctx: &StageContext<'_>, item: &mut ItemData) -
         let route_share = if probs.is_empty() { stops.stop_share } else { probs.iter().sum::<f64>() / probs.len() as f64 };
         s.insights.insert(Insight::SignalStopShare, route_share);
         s.insights.insert(Insight::ModelMembersN, profiles.len() as f64);
+        s.insights.insert(Insight::RouteErrorRelSd, route_sd);
         if p.ensemble {
             let sd = model_sd(&veh, &base, soc_start).map_err(|m| StageError::Invalid(format!("ensemble of `{}`: {m}", p.profile)))?;
             s.insights.insert(Insight::WhPerKmModelSd, sd);
@@ -540,13 +607,44 @@ mod tests {
         let grade = vec![0.0; 2000];
         let (b, vs) = (p.behaviour(None), [v]);
         let base = Base { distance_m: &d, v_mps: &vs, v_ref_mps: &vs, signals: &signals, grade: &grade };
-        draws(p, &b, &leaf(), &base, &member_shares(&base, &b), seed, 0.95).unwrap()
+        draws(p, &b, &leaf(), &base, &member_shares(&base, &b), seed, 0.95, 0.0).unwrap()
     }
 
     fn wpk(o: &[(f64, f64, Vec<f64>)]) -> Vec<f64> {
         let mut w: Vec<f64> = o.iter().map(|x| x.0).collect();
         w.sort_by(f64::total_cmp);
         w
+    }
+
+    #[test]
+    fn the_route_error_widens_the_band_about_the_same_mean() {
+        // Nothing but the route error varies: 2 000 draws of one drive.
+        let fixed = UncertaintyParams { signal_stop_share: 0.0, aux_sd_w: 0.0, payload_max_kg: 0.0, draws: 2000, ..Default::default() };
+        let d: Vec<f64> = (0..2000).map(|i| i as f64).collect();
+        let (vs, grade) = ([vec![13.0; 2000]], vec![0.0; 2000]);
+        let base = Base { distance_m: &d, v_mps: &vs, v_ref_mps: &vs, signals: &[], grade: &grade };
+        let b = fixed.behaviour(None);
+        let at = |sd: f64| draws(&fixed, &b, &leaf(), &base, &member_shares(&base, &b), 3, 0.95, sd).unwrap();
+        let (none, some) = (at(0.0), at(0.08));
+        let w0 = none[0].0;
+        assert!(none.iter().all(|o| (o.0 - w0).abs() < 1e-9), "no route error, no spread");
+        let w: Vec<f64> = some.iter().map(|o| o.0 / w0).collect();
+        let (mean, sd) = mean_sd(&w);
+        assert!((mean - 1.0).abs() < 1e-12, "the factors' mean is 1: {mean}");
+        assert!((sd - 0.08).abs() < 0.01, "their s.d. is the route error's: {sd}");
+        // The SOC a draw takes follows its energy: soc0 − SOC ∝ the factor.
+        for (o, o0) in some.iter().zip(&none).take(50) {
+            let f = o.0 / w0;
+            assert!(((0.95 - o.1) - f * (0.95 - o0.1)).abs() < 1e-9);
+            assert!(((0.95 - o.2[3]) - f * (0.95 - o0.2[3])).abs() < 1e-9);
+        }
+        assert_eq!(at(0.08), some, "seeded");
+        // The PID's profile and `route_error: none` draw none.
+        let r = crate::driver::contract::RouteError { trips: 20, wh_per_km_rel_sd: 0.08 };
+        assert_eq!(fixed.route_sd(Some(&r)), 0.08);
+        assert_eq!(fixed.route_sd(None), 0.0);
+        assert_eq!(UncertaintyParams { profile: "pid".into(), ..fixed.clone() }.route_sd(Some(&r)), 0.0);
+        assert_eq!(UncertaintyParams { route_error: RouteErrorSource::None, ..fixed.clone() }.route_sd(Some(&r)), 0.0);
     }
 
     #[test]
@@ -625,7 +723,7 @@ mod tests {
             assert_eq!(n, 1);
             expected += b.stop_share * (energy(&one, &standing) - none);
         }
-        let w: Vec<f64> = draws(&p, &b, &leaf(), &base, &member_shares(&base, &b), 11, 0.95).unwrap().iter().map(|o| o.0).collect();
+        let w: Vec<f64> = draws(&p, &b, &leaf(), &base, &member_shares(&base, &b), 11, 0.95, 0.0).unwrap().iter().map(|o| o.0).collect();
         let mean = w.iter().sum::<f64>() / w.len() as f64;
         assert!((mean / (expected / km) - 1.0).abs() < 0.005, "mean {mean} vs expected {} Wh/km", expected / km);
         // One drive is not it: the drives spread well beyond that.
@@ -650,7 +748,7 @@ mod tests {
         let run = |vs: &[Vec<f64>]| {
             let b = Base { distance_m: &d, v_mps: vs, v_ref_mps: vs, signals: &[], grade: &grade };
             let stops = p.behaviour(None);
-            (draws(&p, &stops, &leaf(), &b, &member_shares(&b, &stops), 7, 0.95).unwrap(), model_sd(&leaf(), &b, 0.95).unwrap())
+            (draws(&p, &stops, &leaf(), &b, &member_shares(&b, &stops), 7, 0.95, 0.0).unwrap(), model_sd(&leaf(), &b, 0.95).unwrap())
         };
         // One member, nothing drawn: no spread at all.
         let (one, sd1) = run(&[member(13.0)]);

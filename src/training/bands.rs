@@ -5,9 +5,11 @@
 //! 3 says how much of the trip-to-trip spread the drives leave out.
 //!
 //! The drives vary what `evaluate` draws: which lights are red, each
-//! stop's braking and pulling away, the standing. Not the model's error on
-//! the moving profile, and not the auxiliaries or the payload (which the
-//! uncertainty stage draws as well).
+//! stop's braking and pulling away, the standing; the band beside them
+//! draws the model's route error too (`bev_batch.route_error`, learned on
+//! the driver's validation trips), as the uncertainty stage does. Neither
+//! draws the auxiliaries or the payload (which the uncertainty stage draws
+//! as well, and a recorded trip does not vary).
 
 use std::fmt::Write as _;
 
@@ -45,22 +47,37 @@ pub struct Calibration {
     pub z_sd: f64,
 }
 
-/// The calibration of `profile`'s drives for `driver`'s trips; `None`
-/// without a trip of two drives or more.
-pub fn calibration(rows: &[TripEval], driver: &str, profile: &str) -> Option<Calibration> {
+/// Which spread of a trip's drives [`calibration`] reads.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Spread {
+    /// The drives as drawn (`ProfileMetrics::drives_wh_per_km`).
+    Drives,
+    /// The drives with the model's route error (`banded_wh_per_km`).
+    WithRouteError,
+}
+
+/// The calibration of `profile`'s drives (`spread`) for `driver`'s trips;
+/// `None` without a trip of two drives or more.
+pub fn calibration(rows: &[TripEval], driver: &str, profile: &str, spread: Spread) -> Option<Calibration> {
     let (mut below, mut inside, mut above, mut widths, mut z) = (0usize, 0usize, 0usize, Vec::new(), Vec::new());
     for r in rows.iter().filter(|r| r.driver == driver) {
         let Some(m) = r.profiles.get(profile) else { continue };
-        let Some([p10, _, p90]) = band(&m.drives_wh_per_km) else { continue };
+        let drives = match spread {
+            Spread::Drives => &m.drives_wh_per_km,
+            Spread::WithRouteError => &m.banded_wh_per_km,
+        };
+        let Some([p10, _, p90]) = band(drives) else { continue };
         let truth = r.profiles[reference_of(m)].wh_per_km;
-        let (mean, sd) = mean_sd(&m.drives_wh_per_km);
+        let (mean, sd) = mean_sd(drives);
         match truth {
             t if t < p10 => below += 1,
             t if t > p90 => above += 1,
             _ => inside += 1,
         }
         widths.push((p90 - p10) / mean * 100.0);
-        if sd > 0.0 {
+        // Drives that do not differ (no signal on the route) differ by
+        // rounding only: no s.d. to measure the error in.
+        if sd > 1e-9 * mean.abs() {
             z.push((truth - mean) / sd);
         }
     }
@@ -74,53 +91,87 @@ pub fn calibration(rows: &[TripEval], driver: &str, profile: &str) -> Option<Cal
     Some(Calibration { trips, below: share(below), inside: share(inside), above: share(above), width_pct: quantile(&widths, 0.5), z_sd })
 }
 
-/// The table, per driver and drawn profile.
+/// The table, per driver and drawn profile: the drives alone, then with
+/// the model's route error (`ProfileMetrics::route_error`).
 pub fn report(rows: &[TripEval]) -> String {
     let drivers: std::collections::BTreeSet<&str> = rows.iter().map(|r| r.driver.as_str()).collect();
     let mut md = String::from(
         "\nHow wide the drives spread against the true trips: the share of the trips whose recorded Wh/km lies below the P10 of their drives, \
-         inside P10–P90 and above P90 (10 / 80 / 10 % if the drives held all of the trip-to-trip spread), the band's median width \
+         inside P10–P90 and above P90 (10 / 80 / 10 % if the band held all of the trip-to-trip spread), the band's median width \
          (P90 − P10, % of the drives' mean) and the s.d. of (recorded − the drives' mean) / the drives' s.d. (1 when they spread as the trips do). \
-         The drives vary which lights are red, each stop's braking and pulling away, and the standing; not the model's error on the moving profile, \
-         nor the auxiliaries and the payload, which the uncertainty stage draws as well.\n\n",
+         The drives vary which lights are red, each stop's braking and pulling away, and the standing; with the route error, each drive is also \
+         × the model's error on a route drawn as the uncertainty stage draws it (`bev_batch.route_error`, learned on the driver's validation trips \
+         by `bev-batch route-error`). Neither has the auxiliaries and the payload, which the uncertainty stage draws as well.\n\n",
     );
     let _ = writeln!(
         md,
-        "| driver | profile | trips | below P10 | inside P10–P90 | above P90 | band width | s.d. of the error in drives' s.d. |"
+        "| driver | profile | trips | route error | inside P10–P90: drives alone | below / inside / above, with the route error | band width: drives alone / with it | s.d. of the error in the band's s.d.: drives alone / with it |"
     );
     let _ = writeln!(md, "|---|---|---|---|---|---|---|---|");
     for d in &drivers {
         for name in DRAWN {
-            let Some(c) = calibration(rows, d, name) else { continue };
+            let (Some(c), Some(w)) = (calibration(rows, d, name, Spread::Drives), calibration(rows, d, name, Spread::WithRouteError))
+            else {
+                continue;
+            };
+            let sd = rows
+                .iter()
+                .find(|r| r.driver == *d)
+                .and_then(|r| r.profiles.get(name)?.route_error)
+                .map_or("none".to_string(), |r| format!("{:.1} %", r.wh_per_km_rel_sd * 100.0));
             let _ = writeln!(
                 md,
-                "| {d} | {name} | {} | {:.0} % | {:.0} % | {:.0} % | {:.1} % | {:.1} |",
+                "| {d} | {name} | {} | {sd} | {:.0} % | {:.0} / {:.0} / {:.0} % | {:.1} / {:.1} % | {} / {} |",
                 c.trips,
-                c.below * 100.0,
                 c.inside * 100.0,
-                c.above * 100.0,
+                w.below * 100.0,
+                w.inside * 100.0,
+                w.above * 100.0,
                 c.width_pct,
-                c.z_sd
+                w.width_pct,
+                one_place(c.z_sd),
+                one_place(w.z_sd)
             );
         }
     }
     md
 }
 
+/// `x` to one place, "–" for none (drives that do not differ).
+fn one_place(x: f64) -> String {
+    if x.is_nan() {
+        "–".to_string()
+    } else {
+        format!("{x:.1}")
+    }
+}
+
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use std::collections::BTreeMap;
 
     use super::*;
     use crate::training::evaluate::ProfileMetrics;
 
-    fn trip(k: usize, truth: f64, drives: Vec<f64>) -> TripEval {
+    /// Driver `d`'s trip `k`: recorded `truth`, personalized `drives`, and
+    /// those twice as far from their mean with a 5 % route error.
+    pub(crate) fn trip(k: usize, truth: f64, drives: Vec<f64>) -> TripEval {
         let mut profiles = BTreeMap::new();
         profiles.insert("recorded_time", ProfileMetrics { wh_per_km: truth, ..Default::default() });
         let mean = drives.iter().sum::<f64>() / drives.len() as f64;
+        // With the route error: twice as far from the mean.
+        let banded = drives.iter().map(|d| mean + 2.0 * (d - mean)).collect();
+        let route_error = Some(crate::driver::contract::RouteError { trips: 30, wh_per_km_rel_sd: 0.05 });
         profiles.insert(
             "personalized",
-            ProfileMetrics { wh_per_km: mean, drives_wh_per_km: drives, recorded_base: true, ..Default::default() },
+            ProfileMetrics {
+                wh_per_km: mean,
+                drives_wh_per_km: drives,
+                banded_wh_per_km: banded,
+                route_error,
+                recorded_base: true,
+                ..Default::default()
+            },
         );
         TripEval { driver: "d".into(), trip: format!("t{k}"), distance_km: 1.0, log_period_s: 1.0, profiles, draws: 11, stops: None }
     }
@@ -133,7 +184,7 @@ mod tests {
         assert_eq!(band(&drives), Some([142.0, 150.0, 158.0]));
         assert_eq!(band(&[150.0]), None);
         let rows = [trip(0, 150.0, drives.clone()), trip(1, 141.0, drives.clone()), trip(2, 170.0, drives.clone()), trip(3, 155.0, drives)];
-        let c = calibration(&rows, "d", "personalized").unwrap();
+        let c = calibration(&rows, "d", "personalized", Spread::Drives).unwrap();
         assert_eq!((c.trips, c.below, c.inside, c.above), (4, 0.25, 0.5, 0.25));
         assert!((c.width_pct - 16.0 / 150.0 * 100.0).abs() < 1e-9, "{c:?}");
         // The drives' s.d. is √44 (Σ (2k − 10)² / 10); the errors 0, −9, +20, +5 in it spread by their s.d.
@@ -141,7 +192,15 @@ mod tests {
         let m = z.iter().sum::<f64>() / 4.0;
         let sd = (z.iter().map(|x| (x - m).powi(2)).sum::<f64>() / 3.0).sqrt();
         assert!((c.z_sd - sd).abs() < 1e-9, "{c:?}");
-        assert!(calibration(&rows, "d", "generic").is_none());
-        assert!(report(&rows).contains("| d | personalized | 4 | 25 % | 50 % | 25 % | 10.7 % |"), "{}", report(&rows));
+        assert!(calibration(&rows, "d", "generic", Spread::Drives).is_none());
+        // With the route error, P10 134 and P90 166: only the trip at 170 is outside.
+        let w = calibration(&rows, "d", "personalized", Spread::WithRouteError).unwrap();
+        assert_eq!((w.trips, w.below, w.inside, w.above), (4, 0.0, 0.75, 0.25));
+        assert!((w.width_pct - 32.0 / 150.0 * 100.0).abs() < 1e-9 && (w.z_sd - c.z_sd / 2.0).abs() < 1e-9, "{w:?}");
+        // Drives that differ by rounding alone (a route with no signal) have no s.d. to measure in.
+        let flat = [trip(0, 150.0, vec![150.0, 150.0 + 1e-12]), trip(1, 151.0, vec![150.0, 150.0 + 1e-12])];
+        assert!(calibration(&flat, "d", "personalized", Spread::Drives).unwrap().z_sd.is_nan());
+        let md = report(&rows);
+        assert!(md.contains("| d | personalized | 4 | 5.0 % | 50 % | 0 / 75 / 25 % | 10.7 / 21.3 % |"), "{md}");
     }
 }

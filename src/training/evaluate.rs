@@ -33,6 +33,7 @@ use super::dataset::{self, Split, Trip};
 use super::smoothness::{log_period_s, quantile, sampled};
 use crate::config::Pipeline;
 use crate::driver::batch::accel_and_time;
+use crate::driver::contract::RouteError;
 use crate::driver::{stops, DriverModel};
 use crate::features::GRID;
 use crate::frames::ItemData;
@@ -70,6 +71,13 @@ pub struct ProfileMetrics {
     /// `generic`): the spread the uncertainty stage's band is read off
     /// ([`super::bands`]). Empty otherwise.
     pub drives_wh_per_km: Vec<f64>,
+    /// The same drives with the model's route error drawn (each × its
+    /// `uncertainty::route_error_factors`, at the model's
+    /// `bev_batch.route_error`; the drives as they are without one): the
+    /// uncertainty stage's band, as it draws it.
+    pub banded_wh_per_km: Vec<f64>,
+    /// The model's route error those were drawn with (`None`: it holds none).
+    pub route_error: Option<RouteError>,
     /// Minimum speed near each signal, km/h.
     pub signal_min_kph: Vec<f64>,
     pub metres: usize,
@@ -210,6 +218,8 @@ impl Scoring<'_> {
         ProfileMetrics {
             standing_s: 0.0,
             drives_wh_per_km: Vec::new(),
+            banded_wh_per_km: Vec::new(),
+            route_error: None,
             abs_a,
             abs_jerk,
             mae_kph: ae / n.max(1) as f64,
@@ -244,11 +254,16 @@ pub struct Selection {
     /// while every profile but the true one starts from and brakes to a
     /// standstill there, as at a trip's real ends.
     pub whole_trips: bool,
+    /// The validation split instead of the test split (what `bev-batch
+    /// route-error` measures a model's error on; no effect with
+    /// `all_splits`).
+    pub validation: bool,
 }
 
 impl Selection {
     fn takes(&self, t: &Trip) -> bool {
-        (self.all_splits || t.split == Split::Test) && !(self.whole_trips && t.trip.contains('#'))
+        let split = if self.validation { Split::Validation } else { Split::Test };
+        (self.all_splits || t.split == split) && !(self.whole_trips && t.trip.contains('#'))
     }
 }
 
@@ -271,7 +286,7 @@ pub fn evaluate(
     // Only the kinematics and energy stages run here, on recorded and
     // predicted profiles: no features, no PID.
     let no_tables = crate::dynamics::lut::Tables::new();
-    let ctx = StageContext { vehicle: Some(vehicle), features: None, pid_tables: &no_tables, driver_stops: None };
+    let ctx = StageContext { vehicle: Some(vehicle), features: None, pid_tables: &no_tables, driver_stops: None, driver_route_error: None };
     let mut out = Vec::new();
     for (driver, model) in models {
         let test: Vec<&Trip> = trips.iter().filter(|t| &t.driver == driver && sel.takes(t)).collect();
@@ -337,7 +352,10 @@ pub fn evaluate(
             // driver's behaviour (the model's, else the training trips') and,
             // for the generic model, its own average driver's. Seeded by the
             // route only, so every model on a trip meets the same signals red.
-            let expected = |(v, v_ref): (Vec<f64>, Vec<f64>), b: Option<&stops::StopBehaviour>| -> Result<ProfileMetrics, EvalError> {
+            let expected = |(v, v_ref): (Vec<f64>, Vec<f64>),
+                            b: Option<&stops::StopBehaviour>,
+                            route: Option<&RouteError>|
+             -> Result<ProfileMetrics, EvalError> {
                 let Some(b) = b else {
                     let base = accel_and_time(&d, &v, params.v_floor_mps).1;
                     let mut m = score.metrics(&v, &base);
@@ -357,14 +375,18 @@ pub fn evaluate(
                         energy_of(p, &t.item, &drive.v_mps, drive.time_s, &ctx).map_err(trip_err)?;
                     all.push(m);
                 }
-                Ok(ProfileMetrics { recorded_base: true, ..mean_of(all) })
+                let mut m = ProfileMetrics { recorded_base: true, route_error: route.copied(), ..mean_of(all) };
+                let sd = route.map_or(0.0, |r| r.wh_per_km_rel_sd);
+                let f = uncertainty::route_error_factors(sd, seed, m.drives_wh_per_km.len());
+                m.banded_wh_per_km = m.drives_wh_per_km.iter().zip(f).map(|(w, f)| w * f).collect();
+                Ok(m)
             };
             // The pass profile and the one its stop probabilities are read
             // off (at the reference cutoff, whatever the stage's).
             let pass =
                 |r: &Result<ItemData, String>| -> Result<(Vec<f64>, Vec<f64>), EvalError> { Ok((pred(r)?, column(r, "v_pass_ref_mps")?)) };
-            let personalized = expected(pass(&own[k])?, behaviour.as_ref())?;
-            let generic_m = expected(pass(&gen[k])?, generic.contract.stops.as_ref())?;
+            let personalized = expected(pass(&own[k])?, behaviour.as_ref(), model.contract.route_error.as_ref())?;
+            let generic_m = expected(pass(&gen[k])?, generic.contract.stops.as_ref(), generic.contract.route_error.as_ref())?;
             let series: [(&'static str, Vec<f64>, Option<Vec<f64>>); 7] = [
                 ("true", t.v_true_mps.clone(), None),
                 ("recorded_time", t.v_true_mps.clone(), Some(recorded)),
@@ -741,7 +763,7 @@ pub fn table(rows: &[TripEval]) -> PolarsResult<DataFrame> {
     let (mut a95, mut j95, mut km, mut period) = (vec![], vec![], vec![], vec![]);
     let mut terms: [Vec<f64>; 6] = Default::default();
     let (mut duration, mut standing) = (vec![], vec![]);
-    let (mut p10, mut p90) = (vec![], vec![]);
+    let (mut p10, mut p90, mut b10, mut b90) = (vec![], vec![], vec![], vec![]);
     for r in rows {
         for name in PROFILES {
             let m = &r.profiles[name];
@@ -758,6 +780,9 @@ pub fn table(rows: &[TripEval]) -> PolarsResult<DataFrame> {
             let band = super::bands::band(&m.drives_wh_per_km);
             p10.push(band.map_or(f64::NAN, |b| b[0]));
             p90.push(band.map_or(f64::NAN, |b| b[2]));
+            let band = super::bands::band(&m.banded_wh_per_km);
+            b10.push(band.map_or(f64::NAN, |b| b[0]));
+            b90.push(band.map_or(f64::NAN, |b| b[2]));
             for (col, x) in terms.iter_mut().zip(m.terms_wh_per_km) {
                 col.push(x);
             }
@@ -783,6 +808,8 @@ pub fn table(rows: &[TripEval]) -> PolarsResult<DataFrame> {
         Column::new("standing_s".into(), standing),
         Column::new("drives_p10_wh_per_km".into(), p10),
         Column::new("drives_p90_wh_per_km".into(), p90),
+        Column::new("band_p10_wh_per_km".into(), b10),
+        Column::new("band_p90_wh_per_km".into(), b90),
     ];
     columns.extend(TERMS.iter().zip(terms).map(|(t, col)| Column::new(format!("{t}_wh_per_km").into(), col)));
     DataFrame::new(n, columns)
@@ -800,7 +827,7 @@ mod tests {
         assert_eq!(takes(Selection::default()), [true, true, false]);
         assert_eq!(takes(Selection { whole_trips: true, ..Default::default() }), [true, false, false]);
         assert_eq!(takes(Selection { all_splits: true, ..Default::default() }), [true, true, true]);
-        assert_eq!(takes(Selection { all_splits: true, whole_trips: true }), [true, false, true]);
+        assert_eq!(takes(Selection { all_splits: true, whole_trips: true, ..Default::default() }), [true, false, true]);
     }
 
     fn row(driver: &str, trip: &str, true_whk: f64, flat_whk: f64) -> TripEval {
@@ -827,6 +854,8 @@ mod tests {
             duration_s: 10.0 * mae,
             standing_s: near,
             drives_wh_per_km: vec![],
+            banded_wh_per_km: vec![],
+            route_error: None,
             signal_min_kph: vec![near],
             metres: 100,
             abs_a: vec![mae],

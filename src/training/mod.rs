@@ -6,7 +6,8 @@
 //! the rate at which stops follow the model's slowdown (`signal_rate`) and
 //! held-out evaluation (`evaluate`, measuring smoothness with `smoothness`
 //! taking the energy error apart by its terms with `error_terms`, and the
-//! drives' spread against the true trips with `bands`).
+//! drives' spread against the true trips with `bands`), and the model's
+//! own error on a route, measured on validation trips (`route_error`).
 
 pub mod bands;
 pub mod dataset;
@@ -16,6 +17,7 @@ pub mod export;
 pub mod ingest;
 pub mod recorded;
 pub mod rollout;
+pub mod route_error;
 pub mod signal_rate;
 pub mod smoothness;
 pub mod train;

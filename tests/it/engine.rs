@@ -74,6 +74,7 @@ const AGG_COLUMNS: &[&str] = &[
     "soc_end_mean",
     "signal_stop_share",
     "model_members_n",
+    "route_error_rel_sd",
     "wh_per_km_model_sd",
 ];
 
@@ -348,6 +349,9 @@ fn the_demo_pipeline_runs_from_the_committed_cache_and_does_not_depend_on_jobs()
             // Spread over each driver's three models (the shipped one and two restarts), which differ.
             assert_eq!(q(Insight::ModelMembersN), 3.0);
             assert!(q(Insight::WhPerKmModelSd) > 0.0, "{s:?}");
+            // The shipped models' route error, measured on their drivers'
+            // validation trips (`bev-batch route-error`), is drawn into the band.
+            assert!(q(Insight::RouteErrorRelSd) > 0.01 && q(Insight::RouteErrorRelSd) < 0.2, "{s:?}");
         }
     }
     // `predicted` is one drive with the driver's stops drawn, under the

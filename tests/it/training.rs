@@ -637,9 +637,51 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
         }
     }
     assert!(
-        text.contains("| driver | profile | trips | below P10 | inside P10–P90 |") && text.contains("| calm | personalized | "),
+        text.contains("| driver | profile | trips | route error | inside P10–P90: drives alone |")
+            && text.lines().any(|l| l.starts_with("| calm | personalized | ") && l.contains(" | none | ")),
         "{text}"
     );
+    // Without a route error in the model the band is the drives'.
+    let band_of = |df: &polars::prelude::DataFrame, c: &str| {
+        df.column(c).unwrap().f64().unwrap().iter().map(|x| x.unwrap_or(f64::NAN)).collect::<Vec<_>>()
+    };
+    let same_nan = |a: &[f64], b: &[f64]| a.iter().zip(b).all(|(x, y)| x == y || (x.is_nan() && y.is_nan()));
+    assert!(same_nan(&band_of(&df, "band_p10_wh_per_km"), &band_of(&df, "drives_p10_wh_per_km")));
+    assert!(same_nan(&band_of(&df, "band_p90_wh_per_km"), &band_of(&df, "drives_p90_wh_per_km")));
+    // `bev-batch route-error` measures it on whole validation trips: the
+    // fixture has one per driver, too few, and it says so.
+    let routed = dir.join("calm_route_error.onnx");
+    std::fs::copy(&tuned, &routed).unwrap();
+    let (ok, so, se) = run(&["route-error", routed.to_str().unwrap(), "--pipeline", p.to_str().unwrap(), "--data", d, "--drivers", "calm"]);
+    assert!(!ok && se.contains("1 trips") && se.contains("at least 5"), "{so}\n{se}");
+    let (ok, _, se) =
+        run(&["route-error", routed.to_str().unwrap(), "--pipeline", p.to_str().unwrap(), "--data", d, "--drivers", "nobody"]);
+    assert!(!ok && se.contains("`nobody` has no whole validation trips"), "{se}");
+    // A model holding one draws it into the band about the same drives: the
+    // report names it, every trip's band is wider, and `stops` removes it
+    // (it was measured on the drives as they were).
+    bev_batch::training::export::set_metadata(&routed, "bev_batch.route_error", r#"{"trips":30,"wh_per_km_rel_sd":0.08}"#).unwrap();
+    let (ok, so, _) = run(&["model", routed.to_str().unwrap()]);
+    assert!(ok && so.contains("route error: 8.0 % of Wh/km (s.d., from 30 validation trips"), "{so}");
+    let calm_routed = format!("calm={}", routed.display());
+    let (ok, so, se, md_routed, table_routed) = evaluate("eval_routed", &["--model", &calm_routed]);
+    assert!(ok, "{so}\n{se}");
+    let routed_md = std::fs::read_to_string(&md_routed).unwrap();
+    assert!(routed_md.lines().any(|l| l.starts_with("| calm | personalized | ") && l.contains(" | 8.0 % | ")), "{routed_md}");
+    let dfr = bev_batch::output::read_parquet(&table_routed).unwrap();
+    let (lo, hi, dlo, dhi) = (
+        band_of(&dfr, "band_p10_wh_per_km"),
+        band_of(&dfr, "band_p90_wh_per_km"),
+        band_of(&dfr, "drives_p10_wh_per_km"),
+        band_of(&dfr, "drives_p90_wh_per_km"),
+    );
+    let profr: Vec<String> = dfr.column("profile").unwrap().str().unwrap().iter().map(|s| s.unwrap_or("").to_string()).collect();
+    let drivr: Vec<String> = dfr.column("driver_id").unwrap().str().unwrap().iter().map(|s| s.unwrap_or("").to_string()).collect();
+    let rows: Vec<usize> = (0..profr.len()).filter(|&i| profr[i] == "personalized" && drivr[i] == "calm").collect();
+    assert!(!rows.is_empty() && rows.iter().all(|&i| hi[i] - lo[i] > dhi[i] - dlo[i] + 1.0), "{lo:?} {hi:?} {dlo:?} {dhi:?}");
+    let (ok, so, se) = run(&["stops", routed.to_str().unwrap(), "--data", d, "--drivers", "calm"]);
+    assert!(ok && so.contains("its route error is removed"), "{so}\n{se}");
+    assert!(DriverModel::load(&routed, 1).unwrap().contract.route_error.is_none());
     let (duration, standing) = (col("duration_s"), col("standing_s"));
     for (i, p) in prof.iter().enumerate() {
         match p.as_str() {

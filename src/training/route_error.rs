@@ -1,0 +1,86 @@
+//! `bev-batch route-error`: how far a driver's trips land from the model's
+//! expected drive beyond what its drawn drives spread — the model's own
+//! error on a route — measured on their validation trips and stored in the
+//! model (`bev_batch.route_error`), for the uncertainty stage to draw.
+//!
+//! Why: the drives vary which lights are red, how each stop brakes and
+//! pulls away, and how long it stands. A recorded trip also lands off the
+//! drives' mean by what the model gets wrong on that route: which signals
+//! it expects red, its speed between them. On the shipped models the band
+//! from the drives alone held 56–68 % of the whole test trips in its
+//! P10–P90, not 80 %, and the trips spread about the drives' mean 1.3–2.0×
+//! as widely as the drives. Measured on trips the weights never fit (early
+//! stopping picks among epochs, not routes), the spread is what the model
+//! will get wrong on a route it has not seen.
+
+use super::evaluate::{reference_of, TripEval};
+use crate::driver::contract::RouteError;
+use crate::stages::uncertainty::mean_sd;
+
+/// The fewest trips a route error is measured from: the spread of fewer
+/// says little (its own relative error is about 1/√(2n)).
+pub const MIN_TRIPS: usize = 5;
+
+/// The route error of `profile` (the engine's estimate, `personalized`)
+/// over `rows`: σ² = mean(e²) − mean(s²), e a trip's (recorded − the
+/// drives' mean) / that mean and s the drives' s.d. / their mean, so that
+/// a drive's spread with a factor of s.d. σ drawn into it spreads as the
+/// trips do. About 0, not about the mean error: a route set's bias is as
+/// much what the model does not know as the scatter. 0 when the drives
+/// already spread as widely; at most [`RouteError::MAX_REL_SD`].
+pub fn fit(rows: &[TripEval], profile: &str) -> Result<RouteError, String> {
+    let (mut e2, mut s2) = (Vec::new(), Vec::new());
+    for r in rows {
+        let Some(m) = r.profiles.get(profile) else { continue };
+        if m.drives_wh_per_km.len() < 2 {
+            continue;
+        }
+        let (mean, sd) = mean_sd(&m.drives_wh_per_km);
+        let truth = r.profiles.get(reference_of(m)).map(|t| t.wh_per_km);
+        match truth {
+            Some(t) if mean > 0.0 && t.is_finite() && sd.is_finite() => {
+                e2.push(((t - mean) / mean).powi(2));
+                s2.push((sd / mean).powi(2));
+            }
+            _ => {}
+        }
+    }
+    if e2.len() < MIN_TRIPS {
+        return Err(format!(
+            "{} trips with drawn drives of profile `{profile}`: a route error is measured from at least {MIN_TRIPS}",
+            e2.len()
+        ));
+    }
+    let avg = |x: &[f64]| x.iter().sum::<f64>() / x.len() as f64;
+    let sd = (avg(&e2) - avg(&s2)).max(0.0).sqrt().min(RouteError::MAX_REL_SD);
+    Ok(RouteError { trips: e2.len(), wh_per_km_rel_sd: sd })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::training::bands::tests::trip;
+
+    /// Drives at 190 and 210 (mean 200, s.d. √200 = 7.07 %); the trips
+    /// land 10 % above and below: σ² = 0.01 − 0.005.
+    #[test]
+    fn the_route_error_is_the_trips_spread_beyond_the_drives() {
+        let rows: Vec<TripEval> = (0..6).map(|k| trip(k, if k % 2 == 0 { 220.0 } else { 180.0 }, vec![190.0, 210.0])).collect();
+        let r = fit(&rows, "personalized").unwrap();
+        assert_eq!(r.trips, 6);
+        assert!((r.wh_per_km_rel_sd - 0.005f64.sqrt()).abs() < 1e-12, "{r:?}");
+        // A bias counts as much as a scatter: every trip 10 % above.
+        let biased: Vec<TripEval> = (0..6).map(|k| trip(k, 220.0, vec![190.0, 210.0])).collect();
+        assert!((fit(&biased, "personalized").unwrap().wh_per_km_rel_sd - r.wh_per_km_rel_sd).abs() < 1e-12);
+        // Trips inside the drives' own spread: no route error.
+        let close: Vec<TripEval> = (0..6).map(|k| trip(k, 201.0, vec![190.0, 210.0])).collect();
+        assert_eq!(fit(&close, "personalized").unwrap().wh_per_km_rel_sd, 0.0);
+        // Too few trips, or no drawn drives: refused, saying why.
+        let e = fit(&rows[..4], "personalized").unwrap_err();
+        assert!(e.contains("4 trips") && e.contains("at least 5"), "{e}");
+        assert!(fit(&rows, "generic").unwrap_err().contains("0 trips"));
+        // A far-off model is capped where a band says nothing.
+        let far: Vec<TripEval> = (0..6).map(|k| trip(k, 2000.0, vec![190.0, 210.0])).collect();
+        assert_eq!(fit(&far, "personalized").unwrap().wh_per_km_rel_sd, RouteError::MAX_REL_SD);
+    }
+}
