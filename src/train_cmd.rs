@@ -193,6 +193,8 @@ fn route_error(a: RouteErrorArgs) -> Result<ExitCode, Failure> {
     if let Some(d) = drivers.iter().find(|d| whole_val(d) == 0) {
         return Err(Failure(format!("driver `{d}` has no whole validation trips in the data (`ingest` splits them 70/15/15)")));
     }
+    // Measured anew, whatever the model held (an older one's may not load).
+    bev_batch::training::export::remove_metadata(&a.model, "bev_batch.route_error")?;
     let load = || bev_batch::driver::DriverModel::load(&a.model, 2);
     let mut models = BTreeMap::new();
     for d in &drivers {
@@ -206,9 +208,10 @@ fn route_error(a: RouteErrorArgs) -> Result<ExitCode, Failure> {
     let held = |d: &str, s| bev_batch::training::bands::calibration(&rows, d, "personalized", s).map(|c| c.inside * c.trips as f64);
     let inside: f64 = names.iter().filter_map(|d| held(d, bev_batch::training::bands::Spread::Drives)).sum();
     println!(
-        "{}: route error {:.1} % of Wh/km (s.d. beyond the drives', from {} whole validation trips of {}; the drives alone held {:.0} % of them in their P10–P90)",
+        "{}: route error {:.1} % of Wh/km on {:.1} km routes (s.d. beyond the drives', from {} whole validation trips of {}; the drives alone held {:.0} % of them in their P10–P90)",
         a.model.display(),
         r.wh_per_km_rel_sd * 100.0,
+        r.km,
         r.trips,
         names.join(", "),
         inside / r.trips as f64 * 100.0

@@ -131,8 +131,9 @@ pub struct Contract {
 }
 
 /// `bev_batch.route_error`: the model's own error on a route, as a
-/// relative s.d. of Wh/km, measured on `trips` validation trips of its
-/// driver(s) (`training::route_error::fit`).
+/// relative s.d. of Wh/km on routes of `km`, measured on `trips`
+/// validation trips of its driver(s) (`training::route_error::fit`), and
+/// on a route of another length as [`RouteError::rel_sd_at`] says.
 ///
 /// Why: the drawn drives spread by which lights are red and how long they
 /// last, but a recorded trip also lands off the model's expected drive by
@@ -145,13 +146,42 @@ pub struct RouteError {
     /// Validation trips it was measured on.
     pub trips: usize,
     /// The s.d. of a trip's Wh/km about the drives' mean beyond their own
-    /// spread, relative to that mean (0.05: 5 %).
+    /// spread, relative to that mean (0.05: 5 %), on routes of `km`.
     pub wh_per_km_rel_sd: f64,
+    /// The length it holds at: the harmonic mean of the trips' lengths, km
+    /// (with a variance ∝ 1/length, the mean over the trips is the
+    /// variance at their harmonic mean length).
+    pub km: f64,
 }
 
 impl RouteError {
     /// The most a model may hold: beyond it the band says nothing.
     pub const MAX_REL_SD: f64 = 0.5;
+
+    /// The part of the error that no route's length averages away, relative
+    /// s.d.: the spread of the leave-one-out models' mean errors over their
+    /// held-out drivers (rms 1.4 % over the seven personas on 171–174 new
+    /// routes each, 1.6 % on their whole test trips; docs/driver-training.md).
+    pub const SYSTEMATIC_REL_SD: f64 = 0.015;
+
+    /// The relative s.d. on a route of `km`: σ² = σ_s² + (σ² − σ_s²)·km₀/km
+    /// beyond the systematic part σ_s ([`Self::SYSTEMATIC_REL_SD`]; all of
+    /// it when the measured σ is below), at most [`Self::MAX_REL_SD`].
+    ///
+    /// Why ∝ 1/length: what the model gets wrong is mostly per signal (which
+    /// ones are red, how long they last: the inertia and auxiliaries of the
+    /// error) and averages over a route's signals as a route's own stops do.
+    /// On 172–174 new routes per persona (0.6–2.7 km) a fit of the spread
+    /// beyond the drives' as a + b/length gave a ≤ 0 for all three; the
+    /// longest third's was a third to half the shortest third's. Constant,
+    /// a 40 km route's band would be as wide as a 1.4 km trip's.
+    pub fn rel_sd_at(&self, km: f64) -> f64 {
+        let (s, sys) = (self.wh_per_km_rel_sd, Self::SYSTEMATIC_REL_SD);
+        if km.is_nan() || km <= 0.0 || s <= sys {
+            return s;
+        }
+        (sys * sys + (s * s - sys * sys) * self.km / km).sqrt().min(Self::MAX_REL_SD)
+    }
 
     /// What is wrong with it: at least one trip, a spread in [0, 0.5].
     pub fn check(&self) -> Vec<String> {
@@ -161,6 +191,9 @@ impl RouteError {
         }
         if !(self.wh_per_km_rel_sd.is_finite() && (0.0..=Self::MAX_REL_SD).contains(&self.wh_per_km_rel_sd)) {
             e.push(format!("`wh_per_km_rel_sd` must be a relative spread in [0, {}], found {}", Self::MAX_REL_SD, self.wh_per_km_rel_sd));
+        }
+        if !(self.km.is_finite() && self.km > 0.0) {
+            e.push(format!("`km` must be a length > 0 km, found {}", self.km));
         }
         e
     }
@@ -404,7 +437,7 @@ impl Contract {
             &mut errs,
         )
         .unwrap_or_default();
-        let route_error = json_key(meta, "bev_batch.route_error", r#"{"trips", "wh_per_km_rel_sd"}"#, RouteError::check, &mut errs);
+        let route_error = json_key(meta, "bev_batch.route_error", r#"{"trips", "wh_per_km_rel_sd", "km"}"#, RouteError::check, &mut errs);
         if !errs.is_empty() {
             return Err(errs);
         }
@@ -462,14 +495,24 @@ mod tests {
     fn reads_the_route_error_and_refuses_a_bad_one() {
         let mut m = meta();
         assert_eq!(Contract::from_metadata(&m).unwrap().route_error, None);
-        m.insert("bev_batch.route_error".into(), r#"{"trips":30,"wh_per_km_rel_sd":0.072}"#.into());
-        assert_eq!(Contract::from_metadata(&m).unwrap().route_error, Some(RouteError { trips: 30, wh_per_km_rel_sd: 0.072 }));
-        m.insert("bev_batch.route_error".into(), r#"{"trips":0,"wh_per_km_rel_sd":0.9}"#.into());
+        m.insert("bev_batch.route_error".into(), r#"{"trips":30,"wh_per_km_rel_sd":0.072,"km":1.4}"#.into());
+        let r = RouteError { trips: 30, wh_per_km_rel_sd: 0.072, km: 1.4 };
+        assert_eq!(Contract::from_metadata(&m).unwrap().route_error, Some(r));
+        m.insert("bev_batch.route_error".into(), r#"{"trips":0,"wh_per_km_rel_sd":0.9,"km":0}"#.into());
         let e = Contract::from_metadata(&m).unwrap_err().join("\n");
         assert!(e.contains("`bev_batch.route_error`: `trips` must be at least 1") && e.contains("found 0.9"), "{e}");
+        assert!(e.contains("`km` must be a length > 0 km, found 0"), "{e}");
         m.insert("bev_batch.route_error".into(), r#"{"trips":30,"sd":0.1}"#.into());
         let e = Contract::from_metadata(&m).unwrap_err().join("\n");
-        assert!(e.contains(r#"`bev_batch.route_error`: expected JSON {"trips", "wh_per_km_rel_sd"}"#), "{e}");
+        assert!(e.contains(r#"`bev_batch.route_error`: expected JSON {"trips", "wh_per_km_rel_sd", "km"}"#), "{e}");
+        // At its own length the measured spread; 4× as long, the part beyond
+        // the systematic 1.5 % at half its s.d.; shorter, wider.
+        let s = RouteError::SYSTEMATIC_REL_SD;
+        assert!((r.rel_sd_at(1.4) - 0.072).abs() < 1e-12);
+        assert!((r.rel_sd_at(5.6) - (s * s + (0.072f64.powi(2) - s * s) / 4.0).sqrt()).abs() < 1e-12);
+        assert!(r.rel_sd_at(0.7) > 0.072 && r.rel_sd_at(1000.0) > s && r.rel_sd_at(1000.0) < s + 0.002);
+        let small = RouteError { wh_per_km_rel_sd: 0.01, ..r };
+        assert_eq!(small.rel_sd_at(100.0), 0.01, "below the systematic part it does not fall");
     }
 
     #[test]

@@ -176,12 +176,12 @@ pub enum RouteErrorSource {
 
 impl UncertaintyParams {
     /// The relative s.d. of the route error the draws multiply Wh/km by
-    /// ([`route_error_factors`]): the driver model's `learned` one for a
-    /// model's profile, 0 for the PID's, with `route_error: none` or
-    /// without one.
-    pub fn route_sd(&self, learned: Option<&crate::driver::contract::RouteError>) -> f64 {
+    /// ([`route_error_factors`]) on a route of `km`: the driver model's
+    /// `learned` one at that length (`RouteError::rel_sd_at`) for a model's
+    /// profile, 0 for the PID's, with `route_error: none` or without one.
+    pub fn route_sd(&self, learned: Option<&crate::driver::contract::RouteError>, km: f64) -> f64 {
         match (self.route_error, learned) {
-            (RouteErrorSource::Driver, Some(r)) if self.profile != "pid" => r.wh_per_km_rel_sd,
+            (RouteErrorSource::Driver, Some(r)) if self.profile != "pid" => r.rel_sd_at(km),
             _ => 0.0,
         }
     }
@@ -526,7 +526,7 @@ pub fn run(p: &UncertaintyParams, ctx: &StageContext<'_>, item: &mut ItemData) -
     let base = Base { distance_m: &d, v_mps: &profiles, v_ref_mps: &refs, signals: &signals, grade: &grade };
     let stops = p.behaviour(ctx.driver_stops);
     let shares = member_shares(&base, &stops);
-    let route_sd = p.route_sd(ctx.driver_route_error);
+    let route_sd = p.route_sd(ctx.driver_route_error, d.last().copied().unwrap_or(0.0) / 1000.0);
     let out = draws(p, &stops, &veh, &base, &shares, seed, soc_start, route_sd)
         .map_err(|m| StageError::Invalid(format!("uncertainty of `{}`: {m}", p.profile)))?;
     let sorted = |mut x: Vec<f64>| {
@@ -640,11 +640,12 @@ mod tests {
         }
         assert_eq!(at(0.08), some, "seeded");
         // The PID's profile and `route_error: none` draw none.
-        let r = crate::driver::contract::RouteError { trips: 20, wh_per_km_rel_sd: 0.08 };
-        assert_eq!(fixed.route_sd(Some(&r)), 0.08);
-        assert_eq!(fixed.route_sd(None), 0.0);
-        assert_eq!(UncertaintyParams { profile: "pid".into(), ..fixed.clone() }.route_sd(Some(&r)), 0.0);
-        assert_eq!(UncertaintyParams { route_error: RouteErrorSource::None, ..fixed.clone() }.route_sd(Some(&r)), 0.0);
+        let r = crate::driver::contract::RouteError { trips: 20, wh_per_km_rel_sd: 0.08, km: 2.0 };
+        assert_eq!(fixed.route_sd(Some(&r), 2.0), 0.08);
+        assert_eq!(fixed.route_sd(Some(&r), 8.0), r.rel_sd_at(8.0), "at the route's length");
+        assert_eq!(fixed.route_sd(None, 2.0), 0.0);
+        assert_eq!(UncertaintyParams { profile: "pid".into(), ..fixed.clone() }.route_sd(Some(&r), 2.0), 0.0);
+        assert_eq!(UncertaintyParams { route_error: RouteErrorSource::None, ..fixed.clone() }.route_sd(Some(&r), 2.0), 0.0);
     }
 
     #[test]

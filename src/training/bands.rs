@@ -101,7 +101,7 @@ pub fn report(rows: &[TripEval]) -> String {
          (P90 − P10, % of the drives' mean) and the s.d. of (recorded − the drives' mean) / the drives' s.d. (1 when they spread as the trips do). \
          The drives vary which lights are red, each stop's braking and pulling away, and the standing; with the route error, each drive is also \
          × the model's error on a route drawn as the uncertainty stage draws it (`bev_batch.route_error`, learned on the driver's validation trips \
-         by `bev-batch route-error`). Neither has the auxiliaries and the payload, which the uncertainty stage draws as well.\n\n",
+         by `bev-batch route-error`, at the length it was measured on, and on each trip at its own: `RouteError::rel_sd_at`). Neither has the auxiliaries and the payload, which the uncertainty stage draws as well.\n\n",
     );
     let _ = writeln!(
         md,
@@ -118,7 +118,7 @@ pub fn report(rows: &[TripEval]) -> String {
                 .iter()
                 .find(|r| r.driver == *d)
                 .and_then(|r| r.profiles.get(name)?.route_error)
-                .map_or("none".to_string(), |r| format!("{:.1} %", r.wh_per_km_rel_sd * 100.0));
+                .map_or("none".to_string(), |r| format!("{:.1} % at {:.1} km", r.wh_per_km_rel_sd * 100.0, r.km));
             let _ = writeln!(
                 md,
                 "| {d} | {name} | {} | {sd} | {:.0} % | {:.0} / {:.0} / {:.0} % | {:.1} / {:.1} % | {} / {} |",
@@ -161,7 +161,7 @@ pub(crate) mod tests {
         let mean = drives.iter().sum::<f64>() / drives.len() as f64;
         // With the route error: twice as far from the mean.
         let banded = drives.iter().map(|d| mean + 2.0 * (d - mean)).collect();
-        let route_error = Some(crate::driver::contract::RouteError { trips: 30, wh_per_km_rel_sd: 0.05 });
+        let route_error = Some(crate::driver::contract::RouteError { trips: 30, wh_per_km_rel_sd: 0.05, km: 1.0 });
         profiles.insert(
             "personalized",
             ProfileMetrics {
@@ -201,6 +201,6 @@ pub(crate) mod tests {
         let flat = [trip(0, 150.0, vec![150.0, 150.0 + 1e-12]), trip(1, 151.0, vec![150.0, 150.0 + 1e-12])];
         assert!(calibration(&flat, "d", "personalized", Spread::Drives).unwrap().z_sd.is_nan());
         let md = report(&rows);
-        assert!(md.contains("| d | personalized | 4 | 5.0 % | 50 % | 0 / 75 / 25 % | 10.7 / 21.3 % |"), "{md}");
+        assert!(md.contains("| d | personalized | 4 | 5.0 % at 1.0 km | 50 % | 0 / 75 / 25 % | 10.7 / 21.3 % |"), "{md}");
     }
 }

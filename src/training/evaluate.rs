@@ -376,7 +376,7 @@ pub fn evaluate(
                     all.push(m);
                 }
                 let mut m = ProfileMetrics { recorded_base: true, route_error: route.copied(), ..mean_of(all) };
-                let sd = route.map_or(0.0, |r| r.wh_per_km_rel_sd);
+                let sd = route.map_or(0.0, |r| r.rel_sd_at(d.last().copied().unwrap_or(0.0) / 1000.0));
                 let f = uncertainty::route_error_factors(sd, seed, m.drives_wh_per_km.len());
                 m.banded_wh_per_km = m.drives_wh_per_km.iter().zip(f).map(|(w, f)| w * f).collect();
                 Ok(m)

@@ -27,9 +27,12 @@ pub const MIN_TRIPS: usize = 5;
 /// a drive's spread with a factor of s.d. σ drawn into it spreads as the
 /// trips do. About 0, not about the mean error: a route set's bias is as
 /// much what the model does not know as the scatter. 0 when the drives
-/// already spread as widely; at most [`RouteError::MAX_REL_SD`].
+/// already spread as widely; at most [`RouteError::MAX_REL_SD`]. It holds
+/// at the trips' harmonic mean length (`RouteError::km`, where the mean of
+/// a variance ∝ 1/length is), and on other routes as
+/// [`RouteError::rel_sd_at`] scales it.
 pub fn fit(rows: &[TripEval], profile: &str) -> Result<RouteError, String> {
-    let (mut e2, mut s2) = (Vec::new(), Vec::new());
+    let (mut e2, mut s2, mut per_km) = (Vec::new(), Vec::new(), 0.0);
     for r in rows {
         let Some(m) = r.profiles.get(profile) else { continue };
         if m.drives_wh_per_km.len() < 2 {
@@ -38,9 +41,10 @@ pub fn fit(rows: &[TripEval], profile: &str) -> Result<RouteError, String> {
         let (mean, sd) = mean_sd(&m.drives_wh_per_km);
         let truth = r.profiles.get(reference_of(m)).map(|t| t.wh_per_km);
         match truth {
-            Some(t) if mean > 0.0 && t.is_finite() && sd.is_finite() => {
+            Some(t) if mean > 0.0 && t.is_finite() && sd.is_finite() && r.distance_km > 0.0 => {
                 e2.push(((t - mean) / mean).powi(2));
                 s2.push((sd / mean).powi(2));
+                per_km += 1.0 / r.distance_km;
             }
             _ => {}
         }
@@ -53,7 +57,7 @@ pub fn fit(rows: &[TripEval], profile: &str) -> Result<RouteError, String> {
     }
     let avg = |x: &[f64]| x.iter().sum::<f64>() / x.len() as f64;
     let sd = (avg(&e2) - avg(&s2)).max(0.0).sqrt().min(RouteError::MAX_REL_SD);
-    Ok(RouteError { trips: e2.len(), wh_per_km_rel_sd: sd })
+    Ok(RouteError { trips: e2.len(), wh_per_km_rel_sd: sd, km: e2.len() as f64 / per_km })
 }
 
 #[cfg(test)]
@@ -67,7 +71,7 @@ mod tests {
     fn the_route_error_is_the_trips_spread_beyond_the_drives() {
         let rows: Vec<TripEval> = (0..6).map(|k| trip(k, if k % 2 == 0 { 220.0 } else { 180.0 }, vec![190.0, 210.0])).collect();
         let r = fit(&rows, "personalized").unwrap();
-        assert_eq!(r.trips, 6);
+        assert_eq!((r.trips, r.km), (6, 1.0));
         assert!((r.wh_per_km_rel_sd - 0.005f64.sqrt()).abs() < 1e-12, "{r:?}");
         // A bias counts as much as a scatter: every trip 10 % above.
         let biased: Vec<TripEval> = (0..6).map(|k| trip(k, 220.0, vec![190.0, 210.0])).collect();
@@ -79,6 +83,12 @@ mod tests {
         let e = fit(&rows[..4], "personalized").unwrap_err();
         assert!(e.contains("4 trips") && e.contains("at least 5"), "{e}");
         assert!(fit(&rows, "generic").unwrap_err().contains("0 trips"));
+        // The length it holds at: 1 and 3 km trips' harmonic mean, 1.5 km.
+        let mut mixed = rows.clone();
+        for r in mixed.iter_mut().step_by(2) {
+            r.distance_km = 3.0;
+        }
+        assert!((fit(&mixed, "personalized").unwrap().km - 1.5).abs() < 1e-12);
         // A far-off model is capped where a band says nothing.
         let far: Vec<TripEval> = (0..6).map(|k| trip(k, 2000.0, vec![190.0, 210.0])).collect();
         assert_eq!(fit(&far, "personalized").unwrap().wh_per_km_rel_sd, RouteError::MAX_REL_SD);

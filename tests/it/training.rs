@@ -660,14 +660,15 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
     // A model holding one draws it into the band about the same drives: the
     // report names it, every trip's band is wider, and `stops` removes it
     // (it was measured on the drives as they were).
-    bev_batch::training::export::set_metadata(&routed, "bev_batch.route_error", r#"{"trips":30,"wh_per_km_rel_sd":0.08}"#).unwrap();
+    bev_batch::training::export::set_metadata(&routed, "bev_batch.route_error", r#"{"trips":30,"wh_per_km_rel_sd":0.08,"km":1.0}"#)
+        .unwrap();
     let (ok, so, _) = run(&["model", routed.to_str().unwrap()]);
-    assert!(ok && so.contains("route error: 8.0 % of Wh/km (s.d., from 30 validation trips"), "{so}");
+    assert!(ok && so.contains("route error: 8.0 % of Wh/km on 1.0 km routes, 2.9 % on 10 km (s.d., from 30 validation trips"), "{so}");
     let calm_routed = format!("calm={}", routed.display());
     let (ok, so, se, md_routed, table_routed) = evaluate("eval_routed", &["--model", &calm_routed]);
     assert!(ok, "{so}\n{se}");
     let routed_md = std::fs::read_to_string(&md_routed).unwrap();
-    assert!(routed_md.lines().any(|l| l.starts_with("| calm | personalized | ") && l.contains(" | 8.0 % | ")), "{routed_md}");
+    assert!(routed_md.lines().any(|l| l.starts_with("| calm | personalized | ") && l.contains(" | 8.0 % at 1.0 km | ")), "{routed_md}");
     let dfr = bev_batch::output::read_parquet(&table_routed).unwrap();
     let (lo, hi, dlo, dhi) = (
         band_of(&dfr, "band_p10_wh_per_km"),
