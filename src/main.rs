@@ -488,13 +488,15 @@ fn model_cmd(files: &[PathBuf]) -> ExitCode {
                         "  hard acceleration: none learned (beyond the training data: the PID profile limited to the stops' braking and pulling away; `bev-batch stops` learns it)"
                     ),
                 }
-                match c.route_error {
+                match &c.route_error {
                     Some(r) => println!(
-                        "  route error: {:.1} % of Wh/km on {:.1} km routes, {:.1} % on 10 km (s.d., from {} validation trips; the uncertainty stage draws it into its band)",
+                        "  route error: {:.1} % of Wh/km on {:.1} km routes, {:.1} % on 10 km (s.d., from {} validation trips of {} on `{}`; the uncertainty stage draws it into its band)",
                         r.wh_per_km_rel_sd * 100.0,
                         r.km,
                         r.rel_sd_at(10.0) * 100.0,
-                        r.trips
+                        r.trips,
+                        r.drivers.join(", "),
+                        r.vehicle
                     ),
                     None => println!("  route error: none measured (the band is the drives' alone; `bev-batch route-error` measures it)"),
                 }

@@ -164,13 +164,18 @@ pub struct RouteErrorArgs {
     /// Datasets written by `bev-batch ingest` (files, or directories of them).
     #[arg(long, required = true, num_args = 1..)]
     data: Vec<PathBuf>,
-    /// The drivers whose validation trips it is measured on, pooled
-    /// (default: every driver in the data).
-    #[arg(long, num_args = 1..)]
+    /// The drivers whose validation trips it is measured on, pooled: the
+    /// model's own driver for a fine-tuned model, the drivers it was
+    /// trained on for a generic one (another driver's trips would measure
+    /// how far the model is from them).
+    #[arg(long, required = true, num_args = 1..)]
     drivers: Vec<String>,
     /// Drives per trip, as `evaluate --draws`.
     #[arg(long, default_value_t = 32, value_parser = clap::value_parser!(u32).range(2..=10_000))]
     draws: u32,
+    /// The fewest whole validation trips to measure it from.
+    #[arg(long, default_value_t = bev_batch::training::route_error::MIN_TRIPS as u32, value_parser = clap::value_parser!(u32).range(1..))]
+    min_trips: u32,
 }
 
 /// Measure the model's error on a route on its drivers' whole validation
@@ -185,30 +190,43 @@ pub fn route_error_cmd(a: RouteErrorArgs) -> ExitCode {
 fn route_error(a: RouteErrorArgs) -> Result<ExitCode, Failure> {
     let p = load_pipeline(&a.pipeline)?;
     let (_, trips) = load_trips(&a.data)?;
-    let drivers: std::collections::BTreeSet<String> =
-        if a.drivers.is_empty() { trips.iter().map(|t| t.driver.clone()).collect() } else { a.drivers.iter().cloned().collect() };
+    let drivers: std::collections::BTreeSet<String> = a.drivers.iter().cloned().collect();
     let sel = evaluate::Selection { all_splits: false, whole_trips: true, validation: true };
     let whole_val =
         |d: &str| trips.iter().filter(|t| t.driver == d && t.split == dataset::Split::Validation && !t.trip.contains('#')).count();
     if let Some(d) = drivers.iter().find(|d| whole_val(d) == 0) {
         return Err(Failure(format!("driver `{d}` has no whole validation trips in the data (`ingest` splits them 70/15/15)")));
     }
-    // Measured anew, whatever the model held (an older one's may not load).
-    bev_batch::training::export::remove_metadata(&a.model, "bev_batch.route_error")?;
-    let load = || bev_batch::driver::DriverModel::load(&a.model, 2);
+    // Measured on a copy without the route error it may hold (an older
+    // one may not load), so that the model keeps it if this fails.
+    let tmp = Scratch(std::env::temp_dir().join(format!("bev-batch-route-error-{}.onnx", std::process::id())));
+    std::fs::copy(&a.model, &tmp.0).map_err(|e| Failure(format!("{}: {e}", a.model.display())))?;
+    bev_batch::training::export::remove_metadata(&tmp.0, "bev_batch.route_error")?;
+    let load = || bev_batch::driver::DriverModel::load(&tmp.0, 2).map_err(|e| Failure(format!("{}: {e}", a.model.display())));
+    let model = load()?;
+    if model.contract.stops.is_none() {
+        return Err(Failure(format!(
+            "{}: the model holds no `bev_batch.stops`, so the uncertainty stage draws no stops of its own to measure the error beyond (`bev-batch stops` learns them)",
+            a.model.display()
+        )));
+    }
     let mut models = BTreeMap::new();
-    for d in &drivers {
+    models.insert(drivers.iter().next().cloned().unwrap_or_default(), model);
+    for d in drivers.iter().skip(1) {
         models.insert(d.clone(), load()?);
     }
     let params = p.driver_stage().map(|(_, d)| d.clone()).unwrap_or_default();
+    let vehicle = p.vehicles.first().map(|v| v.id.clone()).unwrap_or_default();
     let rows = evaluate::evaluate(&p, &trips, &models, &load()?, &params, sel, a.draws as usize)?;
-    let r = bev_batch::training::route_error::fit(&rows, "personalized")?;
-    bev_batch::training::export::set_metadata(&a.model, "bev_batch.route_error", &serde_json::to_string(&r).unwrap_or_default())?;
     let names: Vec<&str> = drivers.iter().map(String::as_str).collect();
+    let r = bev_batch::training::route_error::fit(&rows, "personalized", &vehicle, a.min_trips as usize).map_err(|e| {
+        Failure(format!("{}: on the whole validation trips of {}: {e} (`--min-trips`)", a.model.display(), names.join(", ")))
+    })?;
+    bev_batch::training::export::set_metadata(&a.model, "bev_batch.route_error", &serde_json::to_string(&r).unwrap_or_default())?;
     let held = |d: &str, s| bev_batch::training::bands::calibration(&rows, d, "personalized", s).map(|c| c.inside * c.trips as f64);
     let inside: f64 = names.iter().filter_map(|d| held(d, bev_batch::training::bands::Spread::Drives)).sum();
     println!(
-        "{}: route error {:.1} % of Wh/km on {:.1} km routes (s.d. beyond the drives', from {} whole validation trips of {}; the drives alone held {:.0} % of them in their P10–P90)",
+        "{}: route error {:.1} % of Wh/km on {:.1} km routes (s.d. beyond the drives', from {} whole validation trips of {}, vehicle `{vehicle}`; the drives alone held {:.0} % of them in their P10–P90)",
         a.model.display(),
         r.wh_per_km_rel_sd * 100.0,
         r.km,
@@ -217,6 +235,15 @@ fn route_error(a: RouteErrorArgs) -> Result<ExitCode, Failure> {
         inside / r.trips as f64 * 100.0
     );
     Ok(ExitCode::SUCCESS)
+}
+
+/// A scratch file, removed when dropped (whether the command succeeds or not).
+struct Scratch(PathBuf);
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.0);
+    }
 }
 
 /// Learn the drivers' behaviour at signals, their cruise ratio and how hard
@@ -229,6 +256,10 @@ pub fn stops_cmd(a: StopsArgs) -> ExitCode {
 }
 
 fn stops(a: StopsArgs) -> Result<ExitCode, Failure> {
+    // A route error was measured on the drives as they were drawn before
+    // (and an older one may not load): removed first.
+    let had_route_error = bev_batch::training::export::metadata(&a.model)?.contains_key("bev_batch.route_error");
+    bev_batch::training::export::remove_metadata(&a.model, "bev_batch.route_error")?;
     let (_, trips) = load_trips(&a.data)?;
     let train: Vec<&dataset::Trip> =
         trips.iter().filter(|t| t.split == dataset::Split::Train && (a.drivers.is_empty() || a.drivers.contains(&t.driver))).collect();
@@ -276,11 +307,6 @@ fn stops(a: StopsArgs) -> Result<ExitCode, Failure> {
     // trips it was not fitted to (`signal_rate::fit`).
     let b = bev_batch::training::signal_rate::store(&a.model, &train, &val)?.unwrap_or(b);
     let rollout = choose_rollout(&a.model, &val)?;
-    // A route error was measured on the drives as they were drawn before.
-    let had_route_error = bev_batch::driver::DriverModel::load(&a.model, 1)?.contract.route_error.is_some();
-    if had_route_error {
-        bev_batch::training::export::remove_metadata(&a.model, "bev_batch.route_error")?;
-    }
     println!(
         "{}: stops at {:.0} % of {} signals ({}), brakes {:.2} m/s², pulls away {:.2} m/s² ({}), stands {:.1} s; cruises at {}{} (from {} training trips); {rollout}",
         a.model.display(),

@@ -140,11 +140,16 @@ pub struct Contract {
 /// what the model gets wrong on that route (the signals it expects red
 /// that are not, its speed between them). Without it the band's P10–P90
 /// held 56–68 % of the learned drivers' whole test trips, not 80 %.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RouteError {
     /// Validation trips it was measured on.
     pub trips: usize,
+    /// Whose trips they were, and the vehicle their energy was taken on
+    /// (`bev-batch model` shows them: a route error is the model's on those
+    /// drivers).
+    pub drivers: Vec<String>,
+    pub vehicle: String,
     /// The s.d. of a trip's Wh/km about the drives' mean beyond their own
     /// spread, relative to that mean (0.05: 5 %), on routes of `km`.
     pub wh_per_km_rel_sd: f64,
@@ -166,7 +171,8 @@ impl RouteError {
 
     /// The relative s.d. on a route of `km`: σ² = σ_s² + (σ² − σ_s²)·km₀/km
     /// beyond the systematic part σ_s ([`Self::SYSTEMATIC_REL_SD`]; all of
-    /// it when the measured σ is below), at most [`Self::MAX_REL_SD`].
+    /// it when the measured σ is below), km₀/km at most
+    /// [`Self::SHORTER_MAX`], σ at most [`Self::MAX_REL_SD`].
     ///
     /// Why ∝ 1/length: what the model gets wrong is mostly per signal (which
     /// ones are red, how long they last: the inertia and auxiliaries of the
@@ -180,14 +186,24 @@ impl RouteError {
         if km.is_nan() || km <= 0.0 || s <= sys {
             return s;
         }
-        (sys * sys + (s * s - sys * sys) * self.km / km).sqrt().min(Self::MAX_REL_SD)
+        let ratio = (self.km / km).min(Self::SHORTER_MAX);
+        (sys * sys + (s * s - sys * sys) * ratio).sqrt().min(Self::MAX_REL_SD)
     }
+
+    /// How far below its length [`Self::rel_sd_at`] follows 1/length: a
+    /// quarter of it (σ about ×2). The trips it was measured on span
+    /// 0.6–2.7 km for the shipped models; on a 100 m route 1/length
+    /// would give a third of the energy as its s.d.
+    pub const SHORTER_MAX: f64 = 4.0;
 
     /// What is wrong with it: at least one trip, a spread in [0, 0.5].
     pub fn check(&self) -> Vec<String> {
         let mut e = Vec::new();
         if self.trips == 0 {
             e.push("`trips` must be at least 1".to_string());
+        }
+        if self.drivers.is_empty() {
+            e.push("`drivers` must name whose trips it was measured on".to_string());
         }
         if !(self.wh_per_km_rel_sd.is_finite() && (0.0..=Self::MAX_REL_SD).contains(&self.wh_per_km_rel_sd)) {
             e.push(format!("`wh_per_km_rel_sd` must be a relative spread in [0, {}], found {}", Self::MAX_REL_SD, self.wh_per_km_rel_sd));
@@ -437,7 +453,13 @@ impl Contract {
             &mut errs,
         )
         .unwrap_or_default();
-        let route_error = json_key(meta, "bev_batch.route_error", r#"{"trips", "wh_per_km_rel_sd", "km"}"#, RouteError::check, &mut errs);
+        let route_error = json_key(
+            meta,
+            "bev_batch.route_error",
+            r#"{"trips", "drivers", "vehicle", "wh_per_km_rel_sd", "km"}"#,
+            RouteError::check,
+            &mut errs,
+        );
         if !errs.is_empty() {
             return Err(errs);
         }
@@ -495,23 +517,28 @@ mod tests {
     fn reads_the_route_error_and_refuses_a_bad_one() {
         let mut m = meta();
         assert_eq!(Contract::from_metadata(&m).unwrap().route_error, None);
-        m.insert("bev_batch.route_error".into(), r#"{"trips":30,"wh_per_km_rel_sd":0.072,"km":1.4}"#.into());
-        let r = RouteError { trips: 30, wh_per_km_rel_sd: 0.072, km: 1.4 };
-        assert_eq!(Contract::from_metadata(&m).unwrap().route_error, Some(r));
-        m.insert("bev_batch.route_error".into(), r#"{"trips":0,"wh_per_km_rel_sd":0.9,"km":0}"#.into());
+        m.insert(
+            "bev_batch.route_error".into(),
+            r#"{"trips":30,"drivers":["calm"],"vehicle":"leaf","wh_per_km_rel_sd":0.072,"km":1.4}"#.into(),
+        );
+        let r = RouteError { trips: 30, drivers: vec!["calm".into()], vehicle: "leaf".into(), wh_per_km_rel_sd: 0.072, km: 1.4 };
+        assert_eq!(Contract::from_metadata(&m).unwrap().route_error, Some(r.clone()));
+        m.insert("bev_batch.route_error".into(), r#"{"trips":0,"drivers":[],"vehicle":"","wh_per_km_rel_sd":0.9,"km":0}"#.into());
         let e = Contract::from_metadata(&m).unwrap_err().join("\n");
         assert!(e.contains("`bev_batch.route_error`: `trips` must be at least 1") && e.contains("found 0.9"), "{e}");
+        assert!(e.contains("`drivers` must name"), "{e}");
         assert!(e.contains("`km` must be a length > 0 km, found 0"), "{e}");
         m.insert("bev_batch.route_error".into(), r#"{"trips":30,"sd":0.1}"#.into());
         let e = Contract::from_metadata(&m).unwrap_err().join("\n");
-        assert!(e.contains(r#"`bev_batch.route_error`: expected JSON {"trips", "wh_per_km_rel_sd", "km"}"#), "{e}");
+        assert!(e.contains(r#"`bev_batch.route_error`: expected JSON {"trips", "drivers", "vehicle", "wh_per_km_rel_sd", "km"}"#), "{e}");
         // At its own length the measured spread; 4× as long, the part beyond
         // the systematic 1.5 % at half its s.d.; shorter, wider.
         let s = RouteError::SYSTEMATIC_REL_SD;
         assert!((r.rel_sd_at(1.4) - 0.072).abs() < 1e-12);
         assert!((r.rel_sd_at(5.6) - (s * s + (0.072f64.powi(2) - s * s) / 4.0).sqrt()).abs() < 1e-12);
         assert!(r.rel_sd_at(0.7) > 0.072 && r.rel_sd_at(1000.0) > s && r.rel_sd_at(1000.0) < s + 0.002);
-        let small = RouteError { wh_per_km_rel_sd: 0.01, ..r };
+        assert_eq!(r.rel_sd_at(0.01), r.rel_sd_at(1.4 / RouteError::SHORTER_MAX), "no further than a quarter of its length");
+        let small = RouteError { wh_per_km_rel_sd: 0.01, ..r.clone() };
         assert_eq!(small.rel_sd_at(100.0), 0.01, "below the systematic part it does not fall");
     }
 

@@ -33,9 +33,19 @@ pub const CAUSES: &[(Insight, &str, &str)] = &[
 ];
 
 /// "± s.d. (members)" of a band row's model ensemble, "–" without one.
-fn model_spread(x: &[f64; 10]) -> String {
+fn model_spread(x: &[f64; 11]) -> String {
     if x[8].is_finite() && x[7] > 1.0 {
         format!("± {:.1} Wh/km ({})", x[8], x[7])
+    } else {
+        "–".into()
+    }
+}
+
+/// "± x.x %" of a band row's drawn route error (the driver model's own
+/// error on a route, `route_error_rel_sd`), "–" without one.
+fn route_error(x: &[f64; 11]) -> String {
+    if x[10].is_finite() && x[10] > 0.0 {
+        format!("± {:.1} %", 100.0 * x[10])
     } else {
         "–".into()
     }
@@ -70,7 +80,7 @@ pub struct Insights {
     route: Option<(String, RouteRows)>,
     /// Sentences per route, the first [`LISTED`] routes with attribution.
     route_notes: Vec<(String, Vec<String>)>,
-    bands: Vec<(String, [f64; 10])>,
+    bands: Vec<(String, [f64; 11])>,
     bands_total: usize,
     /// (vehicle / profile, temperature) → (items, Σ Wh/km, Σ hvac W).
     climate: BTreeMap<(String, i64), (usize, f64, f64)>,
@@ -114,6 +124,7 @@ impl Insights {
                     soc(Insight::ModelMembersN),
                     soc(Insight::WhPerKmModelSd),
                     soc(Insight::WhPerKmMean),
+                    soc(Insight::RouteErrorRelSd),
                 ];
                 self.bands.push((name, row));
             }
@@ -190,14 +201,14 @@ impl Insights {
             s.push_str("</ul>");
         }
         if !self.bands.is_empty() {
-            let _ = write!(s, "<h2>Uncertainty (P10 / P50 / P90 and mean over the draws)</h2><table><tr><th class=\"l\">item / profile</th><th>Wh/km</th><th>P10</th><th>P50</th><th>P90</th><th>mean</th><th class=\"l\">band</th><th>SOC at arrival P10</th><th>P50</th><th>P90</th><th>model s.d. (members)</th></tr>");
+            let _ = write!(s, "<h2>Uncertainty (P10 / P50 / P90 and mean over the draws)</h2><table><tr><th class=\"l\">item / profile</th><th>Wh/km</th><th>P10</th><th>P50</th><th>P90</th><th>mean</th><th class=\"l\">band</th><th>SOC at arrival P10</th><th>P50</th><th>P90</th><th>model s.d. (members)</th><th>route error</th></tr>");
             let (lo, hi) =
                 self.bands.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), (_, x)| (a.min(x[1]).min(x[0]), b.max(x[3]).max(x[0])));
             for (k, x) in &self.bands {
                 let _ = write!(
                     s,
-                    "<tr><td class=\"l\">{}</td><td>{:.1}</td><td>{:.1}</td><td>{:.1}</td><td>{:.1}</td><td>{:.1}</td><td class=\"l\">{}</td><td>{:.1} %</td><td>{:.1} %</td><td>{:.1} %</td><td>{}</td></tr>",
-                    esc(k), x[0], x[1], x[2], x[3], x[9], band_svg(x, lo, hi), 100.0 * x[4], 100.0 * x[5], 100.0 * x[6], model_spread(x)
+                    "<tr><td class=\"l\">{}</td><td>{:.1}</td><td>{:.1}</td><td>{:.1}</td><td>{:.1}</td><td>{:.1}</td><td class=\"l\">{}</td><td>{:.1} %</td><td>{:.1} %</td><td>{:.1} %</td><td>{}</td><td>{}</td></tr>",
+                    esc(k), x[0], x[1], x[2], x[3], x[9], band_svg(x, lo, hi), 100.0 * x[4], 100.0 * x[5], 100.0 * x[6], model_spread(x), route_error(x)
                 );
             }
             s.push_str("</table>");
@@ -253,11 +264,11 @@ impl Insights {
             }
         }
         if !self.bands.is_empty() {
-            s.push_str("\n## Uncertainty (P10 / P50 / P90 and mean over the draws)\n\n| item / profile | Wh/km | P10 | P50 | P90 | mean | SOC at arrival P10 | P50 | P90 | model s.d. (members) |\n|---|---|---|---|---|---|---|---|---|---|\n");
+            s.push_str("\n## Uncertainty (P10 / P50 / P90 and mean over the draws)\n\n| item / profile | Wh/km | P10 | P50 | P90 | mean | SOC at arrival P10 | P50 | P90 | model s.d. (members) | route error |\n|---|---|---|---|---|---|---|---|---|---|---|\n");
             for (k, x) in &self.bands {
                 let _ = writeln!(
                     s,
-                    "| {k} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} % | {:.1} % | {:.1} % | {} |",
+                    "| {k} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} % | {:.1} % | {:.1} % | {} | {} |",
                     x[0],
                     x[1],
                     x[2],
@@ -266,7 +277,8 @@ impl Insights {
                     100.0 * x[4],
                     100.0 * x[5],
                     100.0 * x[6],
-                    model_spread(x)
+                    model_spread(x),
+                    route_error(x)
                 );
             }
         }
@@ -369,7 +381,7 @@ fn bar_svg(wh: &BTreeMap<Insight, f64>, km: f64, hi: f64) -> String {
 }
 
 /// P10–P90 as a bar, P50 as a tick, the point estimate as a dot.
-fn band_svg(x: &[f64; 10], lo: f64, hi: f64) -> String {
+fn band_svg(x: &[f64; 11], lo: f64, hi: f64) -> String {
     let (w, h) = (200.0, 14.0);
     let at = |v: f64| 4.0 + (w - 8.0) * (v - lo) / (hi - lo).max(1e-9);
     format!(

@@ -36,13 +36,21 @@
 //!
 //! With `route_error: driver` (the default) each draw also draws the
 //! driver model's own error on a route: its Wh/km (and the energy behind
-//! its SOC) × a log-normal factor of mean 1 and s.d. the model's
-//! `bev_batch.route_error` (`bev-batch route-error`: how far the driver's
-//! validation trips landed from the expected drive beyond the drives' own
-//! spread; none for `profile: pid` or a model without it). The stops alone
+//! its SOC) × a log-normal factor of s.d. the model's
+//! `bev_batch.route_error` at the route's length (`bev-batch route-error`:
+//! how far the driver's validation trips landed from the expected drive
+//! beyond the drives' own spread; none for `profile: pid` or a model
+//! without it), the factors scaled so that the draws' mean Wh/km is the
+//! drives' (`wh_per_km_mean` does not move). The stops alone
 //! say how much which lights are red moves a trip; the route error is what
 //! the model does not know about the route. The summary's
-//! `route_error_rel_sd` says which was drawn.
+//! `route_error_rel_sd` says which was drawn. Every driver on a route
+//! draws the same z's, as they meet the same lights: the models' per-trip
+//! errors on a route move together (r 0.50–0.87 with the other personas'
+//! mean, docs/driver-training.md, "Whose error it is"). With `ensemble:
+//! true` the route error, measured on the model alone, already holds what
+//! the members disagree on: only the rest of it is drawn, σ² less the
+//! members' (s.d. / mean)².
 //!
 //! With `ensemble: true` the model's own uncertainty is drawn too: the
 //! stage reads the driver stage's frame `ensemble` (`member`, `speed_mps`
@@ -345,7 +353,7 @@ pub fn drive(
 /// `wh_per_km_mean` by up to a point); all 1 for σ = 0. Log-normal, not
 /// 1 + σ·z: never negative, and a trip's error is relative.
 pub fn route_error_factors(rel_sd: f64, seed: u64, n: usize) -> Vec<f64> {
-    if rel_sd <= 0.0 || n == 0 {
+    if rel_sd.is_nan() || rel_sd <= 0.0 || n == 0 {
         return vec![1.0; n];
     }
     let f: Vec<f64> = (0..n)
@@ -404,7 +412,7 @@ pub fn route_seed(seed: u64, n: usize, first: (f64, f64)) -> u64 {
 /// Per draw: (Wh/km, SOC at arrival, SOC at the end of each band), with
 /// the signals stopped at as `stops` does, at `shares` ([`member_shares`]),
 /// and the model's route error of relative s.d. `route_sd` drawn
-/// ([`route_error_factors`]: the draw's energy, and so the SOC it takes,
+/// ([`route_error_scaled`]: the draw's energy, and so the SOC it takes,
 /// × its factor).
 #[allow(clippy::too_many_arguments)]
 pub fn draws(
@@ -421,23 +429,46 @@ pub fn draws(
     let len = b.distance_m.last().copied().unwrap_or(0.0);
     let bands = (len / p.band_m).ceil().max(1.0) as usize;
     let mut out = Vec::with_capacity(p.draws);
-    let factors = route_error_factors(route_sd, seed, p.draws);
-    for (k, &f) in factors.iter().enumerate() {
+    for k in 0..p.draws {
         let (drive, car) = drive(p, stops, veh, b, shares, seed, k, V_FLOOR_MPS);
         let (_, trace, summary) = on_grid(&car, &drive, b, &energy)?;
-        // The SOC the draw's energy takes, × the route error's factor.
-        let soc = |s: f64| soc_start - (soc_start - s) * f;
         // SOC at the end of each band, by the grid's distance (per-metre rows).
         let soc_at: Vec<f64> = (1..=bands)
             .map(|j| {
                 let d = (j as f64 * p.band_m).min(len);
                 let i = b.distance_m.partition_point(|&x| x < d).min(trace.soc.len() - 1);
-                soc(trace.soc[i])
+                trace.soc[i]
             })
             .collect();
-        out.push((summary.wh_per_km.unwrap_or(f64::NAN) * f, soc(summary.soc_end), soc_at));
+        out.push((summary.wh_per_km.unwrap_or(f64::NAN), summary.soc_end, soc_at));
+    }
+    let wh: Vec<f64> = out.iter().map(|o| o.0).collect();
+    let factors = route_error_scaled(&wh, route_sd, seed);
+    for (o, f) in out.iter_mut().zip(factors) {
+        // The SOC the draw's energy takes, × the route error's factor,
+        // within the battery's window as the energy stage keeps it.
+        let soc = |s: f64| (soc_start - (soc_start - s) * f).clamp(energy.soc_min, energy.soc_max);
+        o.0 *= f;
+        o.1 = soc(o.1);
+        o.2.iter_mut().for_each(|s| *s = soc(*s));
     }
     Ok(out)
+}
+
+/// The route error's factors for draws of Wh/km `wh` ([`route_error_factors`]),
+/// scaled so that Σ w·f = Σ w: the draws' expected consumption is the
+/// drives' exactly. With factors of mean 1 alone it moved by how they
+/// happened to pair with the drives (up to 0.23 % on the demo's 0.9 km
+/// urban route, whose drives spread by 12 %).
+pub fn route_error_scaled(wh: &[f64], rel_sd: f64, seed: u64) -> Vec<f64> {
+    let f = route_error_factors(rel_sd, seed, wh.len());
+    let (sum, weighed) = wh.iter().zip(&f).fold((0.0, 0.0), |(s, t), (w, f)| (s + w, t + w * f));
+    let c = sum / weighed;
+    if c.is_finite() && c > 0.0 {
+        f.iter().map(|x| x * c).collect()
+    } else {
+        f
+    }
 }
 
 /// The members' per-metre profiles (`column` of frame `ensemble`, member 0
@@ -462,6 +493,22 @@ fn members(item: &ItemData, column: &str, n: usize) -> Result<Vec<Vec<f64>>, Sta
 /// Standard deviation (n − 1) of the members' Wh/km on the vehicle as it
 /// is, with no stops drawn: the model ensemble's spread alone.
 pub fn model_sd(veh: &Vehicle, b: &Base<'_>, soc_start: f64) -> Result<f64, String> {
+    Ok(model_spread(veh, b, soc_start)?.1)
+}
+
+/// The route error (relative s.d.) left to draw beside an ensemble whose
+/// members' Wh/km have mean and s.d. `spread`: √(σ² − (s.d./mean)²), at
+/// least 0; σ itself without an ensemble. The route error was measured on
+/// the model alone, so it already holds what the members disagree on.
+fn beyond_members(route_sd: f64, spread: Option<(f64, f64)>) -> f64 {
+    match spread {
+        Some((mean, sd)) if mean > 0.0 && sd.is_finite() => (route_sd * route_sd - (sd / mean).powi(2)).max(0.0).sqrt(),
+        _ => route_sd,
+    }
+}
+
+/// The members' mean Wh/km and its s.d. ([`model_sd`]; s.d. 0 for one).
+fn model_spread(veh: &Vehicle, b: &Base<'_>, soc_start: f64) -> Result<(f64, f64), String> {
     let energy = EnergyParams { soc_start, ..EnergyParams::default() };
     let none = vec![0.0; b.distance_m.len()];
     let mut w = Vec::with_capacity(b.v_mps.len());
@@ -471,9 +518,9 @@ pub fn model_sd(veh: &Vehicle, b: &Base<'_>, soc_start: f64) -> Result<f64, Stri
         w.push(on_grid(veh, &drive, b, &energy)?.2.wh_per_km.unwrap_or(f64::NAN));
     }
     if w.len() < 2 {
-        return Ok(0.0);
+        return Ok((w.first().copied().unwrap_or(f64::NAN), 0.0));
     }
-    Ok(mean_sd(&w).1)
+    Ok(mean_sd(&w))
 }
 
 /// The mean of `v` and its standard deviation (n − 1; NaN below two).
@@ -526,7 +573,12 @@ pub fn run(p: &UncertaintyParams, ctx: &StageContext<'_>, item: &mut ItemData) -
     let base = Base { distance_m: &d, v_mps: &profiles, v_ref_mps: &refs, signals: &signals, grade: &grade };
     let stops = p.behaviour(ctx.driver_stops);
     let shares = member_shares(&base, &stops);
-    let route_sd = p.route_sd(ctx.driver_route_error, d.last().copied().unwrap_or(0.0) / 1000.0);
+    let spread = if p.ensemble {
+        Some(model_spread(&veh, &base, soc_start).map_err(|m| StageError::Invalid(format!("ensemble of `{}`: {m}", p.profile)))?)
+    } else {
+        None
+    };
+    let route_sd = beyond_members(p.route_sd(ctx.driver_route_error, d.last().copied().unwrap_or(0.0) / 1000.0), spread);
     let out = draws(p, &stops, &veh, &base, &shares, seed, soc_start, route_sd)
         .map_err(|m| StageError::Invalid(format!("uncertainty of `{}`: {m}", p.profile)))?;
     let sorted = |mut x: Vec<f64>| {
@@ -576,8 +628,7 @@ pub fn run(p: &UncertaintyParams, ctx: &StageContext<'_>, item: &mut ItemData) -
         s.insights.insert(Insight::SignalStopShare, route_share);
         s.insights.insert(Insight::ModelMembersN, profiles.len() as f64);
         s.insights.insert(Insight::RouteErrorRelSd, route_sd);
-        if p.ensemble {
-            let sd = model_sd(&veh, &base, soc_start).map_err(|m| StageError::Invalid(format!("ensemble of `{}`: {m}", p.profile)))?;
+        if let Some((_, sd)) = spread {
             s.insights.insert(Insight::WhPerKmModelSd, sd);
         }
     } else {
@@ -625,11 +676,17 @@ mod tests {
         let base = Base { distance_m: &d, v_mps: &vs, v_ref_mps: &vs, signals: &[], grade: &grade };
         let b = fixed.behaviour(None);
         let at = |sd: f64| draws(&fixed, &b, &leaf(), &base, &member_shares(&base, &b), 3, 0.95, sd).unwrap();
+        let at_soc = |soc: f64| draws(&fixed, &b, &leaf(), &base, &member_shares(&base, &b), 3, soc, 0.3).unwrap();
         let (none, some) = (at(0.0), at(0.08));
         let w0 = none[0].0;
         assert!(none.iter().all(|o| (o.0 - w0).abs() < 1e-9), "no route error, no spread");
         let w: Vec<f64> = some.iter().map(|o| o.0 / w0).collect();
         let (mean, sd) = mean_sd(&w);
+        // Drives that differ: the expected consumption is still theirs exactly.
+        let wh: Vec<f64> = (0..100).map(|k| 150.0 + (k % 7) as f64 * 5.0).collect();
+        let f = route_error_scaled(&wh, 0.08, 3);
+        let (plain, scaled) = (wh.iter().sum::<f64>(), wh.iter().zip(&f).map(|(w, f)| w * f).sum::<f64>());
+        assert!((scaled - plain).abs() < 1e-9 * plain && f != vec![1.0; 100], "{scaled} vs {plain}");
         assert!((mean - 1.0).abs() < 1e-12, "the factors' mean is 1: {mean}");
         assert!((sd - 0.08).abs() < 0.01, "their s.d. is the route error's: {sd}");
         // The SOC a draw takes follows its energy: soc0 − SOC ∝ the factor.
@@ -639,8 +696,21 @@ mod tests {
             assert!(((0.95 - o.2[3]) - f * (0.95 - o0.2[3])).abs() < 1e-9);
         }
         assert_eq!(at(0.08), some, "seeded");
+        // Drawn with an ensemble, only what its members' spread leaves.
+        assert!((beyond_members(0.05, Some((200.0, 6.0))) - 0.04).abs() < 1e-12);
+        assert_eq!(beyond_members(0.05, Some((200.0, 20.0))), 0.0);
+        assert_eq!(beyond_members(0.05, None), 0.05);
+        // A SOC the energy stage held at its floor stays there, whatever the factor.
+        let low = at_soc(0.205);
+        assert!(low.iter().all(|o| o.1 >= 0.2 - 1e-12 && o.2.iter().all(|s| *s >= 0.2 - 1e-12)), "below soc_min");
         // The PID's profile and `route_error: none` draw none.
-        let r = crate::driver::contract::RouteError { trips: 20, wh_per_km_rel_sd: 0.08, km: 2.0 };
+        let r = crate::driver::contract::RouteError {
+            trips: 20,
+            drivers: vec!["d".into()],
+            vehicle: "leaf".into(),
+            wh_per_km_rel_sd: 0.08,
+            km: 2.0,
+        };
         assert_eq!(fixed.route_sd(Some(&r), 2.0), 0.08);
         assert_eq!(fixed.route_sd(Some(&r), 8.0), r.rel_sd_at(8.0), "at the route's length");
         assert_eq!(fixed.route_sd(None, 2.0), 0.0);

@@ -117,7 +117,7 @@ pub fn report(rows: &[TripEval]) -> String {
             let sd = rows
                 .iter()
                 .find(|r| r.driver == *d)
-                .and_then(|r| r.profiles.get(name)?.route_error)
+                .and_then(|r| r.profiles.get(name)?.route_error.as_ref())
                 .map_or("none".to_string(), |r| format!("{:.1} % at {:.1} km", r.wh_per_km_rel_sd * 100.0, r.km));
             let _ = writeln!(
                 md,
@@ -161,7 +161,13 @@ pub(crate) mod tests {
         let mean = drives.iter().sum::<f64>() / drives.len() as f64;
         // With the route error: twice as far from the mean.
         let banded = drives.iter().map(|d| mean + 2.0 * (d - mean)).collect();
-        let route_error = Some(crate::driver::contract::RouteError { trips: 30, wh_per_km_rel_sd: 0.05, km: 1.0 });
+        let route_error = Some(crate::driver::contract::RouteError {
+            trips: 30,
+            drivers: vec!["d".into()],
+            vehicle: "leaf".into(),
+            wh_per_km_rel_sd: 0.05,
+            km: 1.0,
+        });
         profiles.insert(
             "personalized",
             ProfileMetrics {

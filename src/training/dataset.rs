@@ -228,6 +228,9 @@ pub fn fit_contract(driver_id: &str, road: &[String], train: &[Prepared]) -> Con
 }
 
 /// The contract's metadata keys (`bev_batch.*`), as the engine reads them.
+/// Not its `route_error`: that was measured on the model as it was (a
+/// model fine-tuned from it with `train --init` is another model;
+/// `bev-batch route-error` measures it anew).
 pub fn contract_metadata(c: &Contract) -> std::collections::BTreeMap<String, String> {
     let mut scaler: std::collections::BTreeMap<String, [f64; 2]> = Default::default();
     let names = VEHICLE_FEATURES.iter().map(|s| s.to_string()).chain(c.road_features.iter().cloned());

@@ -72,7 +72,7 @@ pub struct ProfileMetrics {
     /// ([`super::bands`]). Empty otherwise.
     pub drives_wh_per_km: Vec<f64>,
     /// The same drives with the model's route error drawn (each × its
-    /// `uncertainty::route_error_factors`, at the model's
+    /// `uncertainty::route_error_scaled`, at the model's
     /// `bev_batch.route_error`; the drives as they are without one): the
     /// uncertainty stage's band, as it draws it.
     pub banded_wh_per_km: Vec<f64>,
@@ -375,9 +375,9 @@ pub fn evaluate(
                         energy_of(p, &t.item, &drive.v_mps, drive.time_s, &ctx).map_err(trip_err)?;
                     all.push(m);
                 }
-                let mut m = ProfileMetrics { recorded_base: true, route_error: route.copied(), ..mean_of(all) };
+                let mut m = ProfileMetrics { recorded_base: true, route_error: route.cloned(), ..mean_of(all) };
                 let sd = route.map_or(0.0, |r| r.rel_sd_at(d.last().copied().unwrap_or(0.0) / 1000.0));
-                let f = uncertainty::route_error_factors(sd, seed, m.drives_wh_per_km.len());
+                let f = uncertainty::route_error_scaled(&m.drives_wh_per_km, sd, seed);
                 m.banded_wh_per_km = m.drives_wh_per_km.iter().zip(f).map(|(w, f)| w * f).collect();
                 Ok(m)
             };
@@ -828,6 +828,10 @@ mod tests {
         assert_eq!(takes(Selection { whole_trips: true, ..Default::default() }), [true, false, false]);
         assert_eq!(takes(Selection { all_splits: true, ..Default::default() }), [true, true, true]);
         assert_eq!(takes(Selection { all_splits: true, whole_trips: true, ..Default::default() }), [true, false, true]);
+        // The validation split instead (what `route-error` measures on): no test trip leaks in.
+        let (val, val_piece) = (trip("v1", Split::Validation), trip("v2#1", Split::Validation));
+        let val_sel = Selection { validation: true, whole_trips: true, ..Default::default() };
+        assert_eq!([&whole, &piece, &train, &val, &val_piece].map(|t| val_sel.takes(t)), [false, false, false, true, false]);
     }
 
     fn row(driver: &str, trip: &str, true_whk: f64, flat_whk: f64) -> TripEval {

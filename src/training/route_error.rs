@@ -11,14 +11,16 @@
 //! P10–P90, not 80 %, and the trips spread about the drives' mean 1.3–2.0×
 //! as widely as the drives. Measured on trips the weights never fit (early
 //! stopping picks among epochs, not routes), the spread is what the model
-//! will get wrong on a route it has not seen.
+//! will get wrong on a route it has not seen — a little optimistic, as the
+//! dip rate (`signal_rate`) and the rollout are chosen on those trips too.
 
 use super::evaluate::{reference_of, TripEval};
 use crate::driver::contract::RouteError;
 use crate::stages::uncertainty::mean_sd;
 
-/// The fewest trips a route error is measured from: the spread of fewer
-/// says little (its own relative error is about 1/√(2n)).
+/// The fewest trips a route error is measured from by default
+/// (`route-error --min-trips`): the spread of fewer says little (its own
+/// relative error is about 1/√(2n)).
 pub const MIN_TRIPS: usize = 5;
 
 /// The route error of `profile` (the engine's estimate, `personalized`)
@@ -31,8 +33,11 @@ pub const MIN_TRIPS: usize = 5;
 /// at the trips' harmonic mean length (`RouteError::km`, where the mean of
 /// a variance ∝ 1/length is), and on other routes as
 /// [`RouteError::rel_sd_at`] scales it.
-pub fn fit(rows: &[TripEval], profile: &str) -> Result<RouteError, String> {
+/// `vehicle` is the one the energy was taken on; `min_trips` the fewest
+/// trips to measure from ([`MIN_TRIPS`]).
+pub fn fit(rows: &[TripEval], profile: &str, vehicle: &str, min_trips: usize) -> Result<RouteError, String> {
     let (mut e2, mut s2, mut per_km) = (Vec::new(), Vec::new(), 0.0);
+    let mut drivers = std::collections::BTreeSet::new();
     for r in rows {
         let Some(m) = r.profiles.get(profile) else { continue };
         if m.drives_wh_per_km.len() < 2 {
@@ -45,19 +50,26 @@ pub fn fit(rows: &[TripEval], profile: &str) -> Result<RouteError, String> {
                 e2.push(((t - mean) / mean).powi(2));
                 s2.push((sd / mean).powi(2));
                 per_km += 1.0 / r.distance_km;
+                drivers.insert(r.driver.clone());
             }
             _ => {}
         }
     }
-    if e2.len() < MIN_TRIPS {
+    if e2.len() < min_trips.max(1) {
         return Err(format!(
-            "{} trips with drawn drives of profile `{profile}`: a route error is measured from at least {MIN_TRIPS}",
+            "{} trips with drawn drives of profile `{profile}`: a route error is measured from at least {min_trips}",
             e2.len()
         ));
     }
     let avg = |x: &[f64]| x.iter().sum::<f64>() / x.len() as f64;
     let sd = (avg(&e2) - avg(&s2)).max(0.0).sqrt().min(RouteError::MAX_REL_SD);
-    Ok(RouteError { trips: e2.len(), wh_per_km_rel_sd: sd, km: e2.len() as f64 / per_km })
+    Ok(RouteError {
+        trips: e2.len(),
+        drivers: drivers.into_iter().collect(),
+        vehicle: vehicle.to_string(),
+        wh_per_km_rel_sd: sd,
+        km: e2.len() as f64 / per_km,
+    })
 }
 
 #[cfg(test)]
@@ -70,27 +82,28 @@ mod tests {
     #[test]
     fn the_route_error_is_the_trips_spread_beyond_the_drives() {
         let rows: Vec<TripEval> = (0..6).map(|k| trip(k, if k % 2 == 0 { 220.0 } else { 180.0 }, vec![190.0, 210.0])).collect();
-        let r = fit(&rows, "personalized").unwrap();
-        assert_eq!((r.trips, r.km), (6, 1.0));
+        let r = fit(&rows, "personalized", "leaf", MIN_TRIPS).unwrap();
+        assert_eq!((r.trips, r.km, r.drivers.clone(), r.vehicle.as_str()), (6, 1.0, vec!["d".to_string()], "leaf"));
+        assert!(fit(&rows[..4], "personalized", "leaf", 4).is_ok(), "--min-trips 4");
         assert!((r.wh_per_km_rel_sd - 0.005f64.sqrt()).abs() < 1e-12, "{r:?}");
         // A bias counts as much as a scatter: every trip 10 % above.
         let biased: Vec<TripEval> = (0..6).map(|k| trip(k, 220.0, vec![190.0, 210.0])).collect();
-        assert!((fit(&biased, "personalized").unwrap().wh_per_km_rel_sd - r.wh_per_km_rel_sd).abs() < 1e-12);
+        assert!((fit(&biased, "personalized", "leaf", MIN_TRIPS).unwrap().wh_per_km_rel_sd - r.wh_per_km_rel_sd).abs() < 1e-12);
         // Trips inside the drives' own spread: no route error.
         let close: Vec<TripEval> = (0..6).map(|k| trip(k, 201.0, vec![190.0, 210.0])).collect();
-        assert_eq!(fit(&close, "personalized").unwrap().wh_per_km_rel_sd, 0.0);
+        assert_eq!(fit(&close, "personalized", "leaf", MIN_TRIPS).unwrap().wh_per_km_rel_sd, 0.0);
         // Too few trips, or no drawn drives: refused, saying why.
-        let e = fit(&rows[..4], "personalized").unwrap_err();
+        let e = fit(&rows[..4], "personalized", "leaf", MIN_TRIPS).unwrap_err();
         assert!(e.contains("4 trips") && e.contains("at least 5"), "{e}");
-        assert!(fit(&rows, "generic").unwrap_err().contains("0 trips"));
+        assert!(fit(&rows, "generic", "leaf", MIN_TRIPS).unwrap_err().contains("0 trips"));
         // The length it holds at: 1 and 3 km trips' harmonic mean, 1.5 km.
         let mut mixed = rows.clone();
         for r in mixed.iter_mut().step_by(2) {
             r.distance_km = 3.0;
         }
-        assert!((fit(&mixed, "personalized").unwrap().km - 1.5).abs() < 1e-12);
+        assert!((fit(&mixed, "personalized", "leaf", MIN_TRIPS).unwrap().km - 1.5).abs() < 1e-12);
         // A far-off model is capped where a band says nothing.
         let far: Vec<TripEval> = (0..6).map(|k| trip(k, 2000.0, vec![190.0, 210.0])).collect();
-        assert_eq!(fit(&far, "personalized").unwrap().wh_per_km_rel_sd, RouteError::MAX_REL_SD);
+        assert_eq!(fit(&far, "personalized", "leaf", MIN_TRIPS).unwrap().wh_per_km_rel_sd, RouteError::MAX_REL_SD);
     }
 }

@@ -649,21 +649,42 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
     assert!(same_nan(&band_of(&df, "band_p10_wh_per_km"), &band_of(&df, "drives_p10_wh_per_km")));
     assert!(same_nan(&band_of(&df, "band_p90_wh_per_km"), &band_of(&df, "drives_p90_wh_per_km")));
     // `bev-batch route-error` measures it on whole validation trips: the
-    // fixture has one per driver, too few, and it says so.
+    // fixture has one per driver, too few by default, and it says so,
+    // keeping what the model held.
     let routed = dir.join("calm_route_error.onnx");
     std::fs::copy(&tuned, &routed).unwrap();
-    let (ok, so, se) = run(&["route-error", routed.to_str().unwrap(), "--pipeline", p.to_str().unwrap(), "--data", d, "--drivers", "calm"]);
-    assert!(!ok && se.contains("1 trips") && se.contains("at least 5"), "{so}\n{se}");
-    let (ok, _, se) =
-        run(&["route-error", routed.to_str().unwrap(), "--pipeline", p.to_str().unwrap(), "--data", d, "--drivers", "nobody"]);
+    let eight = r#"{"trips":30,"drivers":["calm"],"vehicle":"leaf","wh_per_km_rel_sd":0.08,"km":1.0}"#;
+    bev_batch::training::export::set_metadata(&routed, "bev_batch.route_error", eight).unwrap();
+    let route_error = |extra: &[&str]| {
+        let mut args = vec!["route-error", routed.to_str().unwrap(), "--pipeline", p.to_str().unwrap(), "--data", d];
+        args.extend(extra);
+        run(&args)
+    };
+    let (ok, so, se) = route_error(&["--drivers", "calm"]);
+    assert!(!ok && se.contains("calm_route_error.onnx") && se.contains("1 trips") && se.contains("at least 5"), "{so}\n{se}");
+    assert!(se.contains("--min-trips"), "{se}");
+    let kept = DriverModel::load(&routed, 1).unwrap().contract.route_error.unwrap();
+    assert_eq!(kept.wh_per_km_rel_sd, 0.08, "a failed measurement keeps the model's");
+    let (ok, _, se) = route_error(&["--drivers", "nobody"]);
     assert!(!ok && se.contains("`nobody` has no whole validation trips"), "{se}");
+    let (ok, _, se) = route_error(&[]);
+    assert!(!ok && se.contains("--drivers"), "whose trips must be said: {se}");
+    // With one trip allowed it is measured and stored: whose, on which
+    // vehicle, at the trip's length.
+    let (ok, so, se) = route_error(&["--drivers", "calm", "--min-trips", "1"]);
+    assert!(ok && so.contains("from 1 whole validation trips of calm, vehicle `leaf`"), "{so}\n{se}");
+    let measured = DriverModel::load(&routed, 1).unwrap().contract.route_error.unwrap();
+    assert_eq!((measured.trips, measured.drivers.clone(), measured.vehicle.as_str()), (1, vec!["calm".to_string()], "leaf"));
+    assert!(measured.km > 0.7 && measured.km < 0.9 && measured.wh_per_km_rel_sd < 0.5, "{measured:?}");
     // A model holding one draws it into the band about the same drives: the
     // report names it, every trip's band is wider, and `stops` removes it
     // (it was measured on the drives as they were).
-    bev_batch::training::export::set_metadata(&routed, "bev_batch.route_error", r#"{"trips":30,"wh_per_km_rel_sd":0.08,"km":1.0}"#)
-        .unwrap();
+    bev_batch::training::export::set_metadata(&routed, "bev_batch.route_error", eight).unwrap();
     let (ok, so, _) = run(&["model", routed.to_str().unwrap()]);
-    assert!(ok && so.contains("route error: 8.0 % of Wh/km on 1.0 km routes, 2.9 % on 10 km (s.d., from 30 validation trips"), "{so}");
+    assert!(
+        ok && so.contains("route error: 8.0 % of Wh/km on 1.0 km routes, 2.9 % on 10 km (s.d., from 30 validation trips of calm on `leaf`"),
+        "{so}"
+    );
     let calm_routed = format!("calm={}", routed.display());
     let (ok, so, se, md_routed, table_routed) = evaluate("eval_routed", &["--model", &calm_routed]);
     assert!(ok, "{so}\n{se}");

@@ -54,6 +54,12 @@ fn figures_are_real_images_with_content() {
     ] {
         assert!(html.contains(s), "report.html lacks {s}");
     }
+    // The learned drivers' route error is drawn into their bands, and says so.
+    let route_error_cell = |part: &str| part.split_once("</td>").is_some_and(|(v, rest)| v.ends_with(" %") && rest.starts_with("</tr>"));
+    assert!(
+        html.contains("<th>route error</th>") && html.split("<td>± ").any(route_error_cell),
+        "report.html does not show the route error"
+    );
 }
 
 #[test]
