@@ -22,7 +22,10 @@
 # stops`, the fine-tuned one with its generic model as the prior: what
 # `train` would store now), after a change to inference, to how
 # stops are learned or to how the data is ingested; a persona without its
-# two models is still trained.
+# two models is still trained. Either way each fine-tuned model's route
+# error is measured on its persona's validation trips (`bev-batch
+# route-error`), and a table says how the uncertainty band holds the
+# persona's trips with it.
 set -euo pipefail
 resume() { if [ -n "${RESUME:-}" ] && [ -f "$1/r0/state.json" ]; then echo --resume; fi; }
 bin=$1 report=$2 held=$3 gen_flags=$4 tune_flags=$5
@@ -34,7 +37,7 @@ mkdir -p "$out"
 all=$(for d in "${data[@]}"; do ls "$d"/*.parquet; done | xargs -n1 basename | sed 's/\.parquet$//' | sort -u | tr '\n' ' ')
 # The personalized profile's and the PID's order and ranked pairs in an evaluation.
 ranking_lines() { grep -E "^- (personalized|pid): ranks|^- (personalized|pid): .*order" "$1"; }
-rows="" new_rows="" second_rows=""
+rows="" new_rows="" second_rows="" band_rows=""
 second_held=()
 for p in $held; do
   others=$(echo $all | tr ' ' '\n' | grep -vx "$p" | tr '\n' ' ')
@@ -52,6 +55,9 @@ for p in $held; do
     "$bin" stops "$gen" --data "${data[@]}" --drivers $others >"$out/stops_generic_without_$p.log" 2>&1
     "$bin" stops "$own" --data "${data[@]}" --drivers "$p" --prior "$gen" >"$out/stops_$p.log" 2>&1
   fi
+  # Its error on a route, for the band (too few validation trips: none, and the table says so).
+  "$bin" route-error "$own" --pipeline pipelines/drivers_helsinki.yaml --data "${data[@]}" --drivers "$p" >"$out/route_error_$p.log" 2>&1 ||
+    echo "loo.sh: route-error of $own failed (see $out/route_error_$p.log)" >&2
   "$bin" evaluate pipelines/drivers_helsinki.yaml --model "$p=$own" --data "${data[@]}" --generic "$gen" \
     --out "$out/eval_$p.md" >"$out/eval_$p.log" 2>&1
   "$bin" evaluate pipelines/drivers_helsinki.yaml --model "$p=$own" --data "${data[@]}" --generic "$gen" \
@@ -73,6 +79,11 @@ for p in $held; do
   if [ -n "${HELDOUT:-}" ]; then
     new_rows+="$("$BEV_BATCH_HOME/venv/bin/python" scripts/loo_spread.py "$out/eval_${p}_new.parquet" "$p") $(col personalized 10 _new) / $(col true 10 _new) |"$'\n'
   fi
+  # The band table's row of an evaluation (its last `| p | personalized |` row), column $2.
+  band() { { grep "^| $p | personalized |" "$out/eval_$p$1.md" || true; } | tail -1 | awk -F'|' -v c="$2" '{gsub(/^ +| +$/, "", $c); print $c}'; }
+  band_rows+="| $p | $(band _whole 6) | $(band _whole 7) | $(band _whole 9) |"
+  if [ -n "${HELDOUT:-}" ]; then band_rows+=" $(band _new 6) | $(band _new 7) | $(band _new 9) |"; fi
+  band_rows+=" $(band _whole 5) |"$'\n'
   rows+="| $p | $(col true 10) | $(col personalized 5) / $(col personalized 8) / $(col personalized 10) | $(col personalized 8 _whole) / $(col generic 8 _whole) / $(col pid 8 _whole) | $(col personalized 13 _whole) / $(col generic 13 _whole) / $(col pid 13 _whole) | $spread | $(col paper 5) / $(col paper 8) | $(col crossfade 5) / $(col crossfade 8) | $(col overlap 5) / $(col overlap 8) | $(col generic 5) / $(col generic 8) | $(col pid 8) |"$'\n'
 done
 # The held-out personas ranked against each other, each by its own
@@ -151,6 +162,21 @@ the persona's per-trip errors with the others' mean on the same trips.
 $routes_table
 "
 fi
+band_new_head="" band_new_rule=""
+if [ -n "${HELDOUT:-}" ]; then
+  band_new_head=" new routes: inside, drives alone | with the route error: below / inside / above | error s.d. in the band's s.d.: alone / with it |"
+  band_new_rule="---|---|---|"
+fi
+bands_section="
+**Does the band hold the trips** (\`bev-batch route-error\`, each leave-one-out model measured on its persona's whole
+validation trips; \`evaluate\`'s band table): the share of the persona's trips inside the P10–P90 of their drives
+(which lights are red, each stop's braking and pulling away, the standing), and with the model's route error drawn
+into them as the uncertainty stage draws it (10 / 80 / 10 % when the band is calibrated); the error's s.d. in the band's
+(1 when calibrated). None of these models saw the persona's trips but its training ones.
+
+| held out | whole test trips: inside, drives alone | with the route error: below / inside / above | error s.d. in the band's s.d.: alone / with it |$band_new_head route error |
+|---|---|---|---|$band_new_rule---|
+$band_rows"
 second_section=""
 if [ ${#second_held[@]} -gt 0 ]; then
   "$bin" evaluate pipelines/drivers_helsinki.yaml --model "${second_held[@]}" --data "$SECOND" --generic models/generic.onnx \
@@ -200,6 +226,6 @@ counts when its 95 % interval excludes 0 and it is at least 1 % of the pair's Wh
 true difference does).
 
 $ranking
-$new_section$routes_section$second_section"
+$new_section$routes_section$bands_section$second_section"
 printf '%s' "$section" | python3 scripts/report_section.py "$report"
 printf '%s' "$section"
