@@ -192,9 +192,7 @@ fn route_error(a: RouteErrorArgs) -> Result<ExitCode, Failure> {
     let (_, trips) = load_trips(&a.data)?;
     let drivers: std::collections::BTreeSet<String> = a.drivers.iter().cloned().collect();
     let sel = evaluate::Selection { all_splits: false, whole_trips: true, validation: true };
-    let whole_val =
-        |d: &str| trips.iter().filter(|t| t.driver == d && t.split == dataset::Split::Validation && !t.trip.contains('#')).count();
-    if let Some(d) = drivers.iter().find(|d| whole_val(d) == 0) {
+    if let Some(d) = drivers.iter().find(|d| !trips.iter().any(|t| &t.driver == *d && sel.takes(t))) {
         return Err(Failure(format!("driver `{d}` has no whole validation trips in the data (`ingest` splits them 70/15/15)")));
     }
     // Measured on a copy without the route error it may hold (an older

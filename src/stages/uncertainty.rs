@@ -352,7 +352,7 @@ pub fn drive(
 /// the draws (100 factors' own mean strays by σ/10, which moved a route's
 /// `wh_per_km_mean` by up to a point); all 1 for σ = 0. Log-normal, not
 /// 1 + σ·z: never negative, and a trip's error is relative.
-pub fn route_error_factors(rel_sd: f64, seed: u64, n: usize) -> Vec<f64> {
+fn route_error_factors(rel_sd: f64, seed: u64, n: usize) -> Vec<f64> {
     if rel_sd.is_nan() || rel_sd <= 0.0 || n == 0 {
         return vec![1.0; n];
     }
@@ -490,12 +490,6 @@ fn members(item: &ItemData, column: &str, n: usize) -> Result<Vec<Vec<f64>>, Sta
     }
 }
 
-/// Standard deviation (n − 1) of the members' Wh/km on the vehicle as it
-/// is, with no stops drawn: the model ensemble's spread alone.
-pub fn model_sd(veh: &Vehicle, b: &Base<'_>, soc_start: f64) -> Result<f64, String> {
-    Ok(model_spread(veh, b, soc_start)?.1)
-}
-
 /// The route error (relative s.d.) left to draw beside an ensemble whose
 /// members' Wh/km have mean and s.d. `spread`: √(σ² − (s.d./mean)²), at
 /// least 0; σ itself without an ensemble. The route error was measured on
@@ -507,7 +501,9 @@ fn beyond_members(route_sd: f64, spread: Option<(f64, f64)>) -> f64 {
     }
 }
 
-/// The members' mean Wh/km and its s.d. ([`model_sd`]; s.d. 0 for one).
+/// The members' mean Wh/km on the vehicle as it is, with no stops drawn,
+/// and its standard deviation (n − 1; 0 for one member): the model
+/// ensemble's spread alone.
 fn model_spread(veh: &Vehicle, b: &Base<'_>, soc_start: f64) -> Result<(f64, f64), String> {
     let energy = EnergyParams { soc_start, ..EnergyParams::default() };
     let none = vec![0.0; b.distance_m.len()];
@@ -819,7 +815,7 @@ mod tests {
         let run = |vs: &[Vec<f64>]| {
             let b = Base { distance_m: &d, v_mps: vs, v_ref_mps: vs, signals: &[], grade: &grade };
             let stops = p.behaviour(None);
-            (draws(&p, &stops, &leaf(), &b, &member_shares(&b, &stops), 7, 0.95, 0.0).unwrap(), model_sd(&leaf(), &b, 0.95).unwrap())
+            (draws(&p, &stops, &leaf(), &b, &member_shares(&b, &stops), 7, 0.95, 0.0).unwrap(), model_spread(&leaf(), &b, 0.95).unwrap().1)
         };
         // One member, nothing drawn: no spread at all.
         let (one, sd1) = run(&[member(13.0)]);

@@ -261,7 +261,8 @@ pub struct Selection {
 }
 
 impl Selection {
-    fn takes(&self, t: &Trip) -> bool {
+    /// Whether trip `t` is one this selection scores.
+    pub fn takes(&self, t: &Trip) -> bool {
         let split = if self.validation { Split::Validation } else { Split::Test };
         (self.all_splits || t.split == split) && !(self.whole_trips && t.trip.contains('#'))
     }
