@@ -93,11 +93,11 @@ drivers: setup build tiles
 # Resumable (`just train --resume`): generic model, fine-tunes, ensembles, reports/driver_eval.md with its ablation, leave-one-persona-out and second-region sections.
 train RESUME="": drivers
     {{bin}} train --data data/drivers/dataset --drivers calm normal aggressive --out models/generic.onnx {{train_budget}} {{RESUME}}
+    # Each model's error on a route, measured on its drivers' validation trips: the uncertainty stage draws it into its band. The generic model's first: the models fine-tuned from it hold it as their prior (`bev_batch.route_error_prior`).
+    {{bin}} route-error models/generic.onnx --pipeline pipelines/drivers_helsinki.yaml --data data/drivers/dataset --drivers calm normal aggressive
     for d in calm normal aggressive; do {{bin}} train --data data/drivers/dataset --drivers $d --init models/generic.onnx --out models/sumo_$d.onnx --driver-id $d {{tune_budget}} {{RESUME}}; done
     # The demo drivers' model ensembles (the uncertainty stage's model spread): two more restarts each, seeds 8 and 9.
     for d in calm aggressive; do for r in 1 2; do {{bin}} train --data data/drivers/dataset --drivers $d --init models/generic.onnx --out models/sumo_$d.r$r.onnx --driver-id $d --seed $((7 + r)) {{tune_budget}} {{RESUME}}; done; done
-    # Each model's error on a route, measured on its drivers' validation trips: the uncertainty stage draws it into its band.
-    {{bin}} route-error models/generic.onnx --pipeline pipelines/drivers_helsinki.yaml --data data/drivers/dataset --drivers calm normal aggressive
     for d in calm normal aggressive; do {{bin}} route-error models/sumo_$d.onnx --pipeline pipelines/drivers_helsinki.yaml --data data/drivers/dataset --drivers $d; done
     scripts/eval_report.sh {{bin}} reports/driver_eval.md
     RESUME="{{RESUME}}" scripts/ablation.sh {{bin}} reports/driver_eval.md {{ablation_budget}}

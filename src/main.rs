@@ -488,17 +488,32 @@ fn model_cmd(files: &[PathBuf]) -> ExitCode {
                         "  hard acceleration: none learned (beyond the training data: the PID profile limited to the stops' braking and pulling away; `bev-batch stops` learns it)"
                     ),
                 }
-                match &c.route_error {
-                    Some(r) => println!(
-                        "  route error: {:.1} % of Wh/km on {:.1} km routes, {:.1} % on 10 km (s.d., from {} validation trips of {} on `{}`; the uncertainty stage draws it into its band)",
+                let prior = c.route_error_prior.as_ref();
+                match (&c.route_error, prior) {
+                    (Some(r), _) => println!(
+                        "  route error: {:.1} % of Wh/km on {:.1} km routes, {:.1} % on 10 km (s.d., from {} validation trips of {}{} on `{}`; the uncertainty stage draws it into its band)",
                         r.wh_per_km_rel_sd * 100.0,
                         r.km,
                         r.rel_sd_at(10.0) * 100.0,
                         r.trips,
                         r.drivers.join(", "),
+                        match (r.prior_trips, prior) {
+                            (0, _) => String::new(),
+                            (k, Some(p)) => format!(" padded with {k} trips' worth of {}'s", p.model),
+                            (k, None) => format!(" padded with {k} trips' worth of a prior's"),
+                        },
                         r.vehicle
                     ),
-                    None => println!("  route error: none measured (the band is the drives' alone; `bev-batch route-error` measures it)"),
+                    (None, Some(p)) => println!(
+                        "  route error: none measured; the uncertainty stage draws {}'s, the model it was fine-tuned from: {:.1} % of Wh/km on {:.1} km routes, {:.1} % on 10 km (from {} validation trips of {}; `bev-batch route-error` measures this model's)",
+                        p.model,
+                        p.route_error.wh_per_km_rel_sd * 100.0,
+                        p.route_error.km,
+                        p.route_error.rel_sd_at(10.0) * 100.0,
+                        p.route_error.trips,
+                        p.route_error.drivers.join(", ")
+                    ),
+                    (None, None) => println!("  route error: none measured (the band is the drives' alone; `bev-batch route-error` measures it)"),
                 }
                 if c.training_max.is_empty() {
                     println!(

@@ -173,7 +173,10 @@ pub struct RouteErrorArgs {
     /// Drives per trip, as `evaluate --draws`.
     #[arg(long, default_value_t = 32, value_parser = clap::value_parser!(u32).range(2..=10_000))]
     draws: u32,
-    /// The fewest whole validation trips to measure it from.
+    /// The fewest whole validation trips to measure it from; fewer (but at
+    /// least one) are padded with the model's `bev_batch.route_error_prior`
+    /// (the route error of the model `train --init` started from) where it
+    /// holds one.
     #[arg(long, default_value_t = bev_batch::training::route_error::MIN_TRIPS as u32, value_parser = clap::value_parser!(u32).range(1..))]
     min_trips: u32,
 }
@@ -208,6 +211,7 @@ fn route_error(a: RouteErrorArgs) -> Result<ExitCode, Failure> {
             a.model.display()
         )));
     }
+    let prior = model.contract.route_error_prior.clone();
     let mut models = BTreeMap::new();
     models.insert(drivers.iter().next().cloned().unwrap_or_default(), model);
     for d in drivers.iter().skip(1) {
@@ -217,14 +221,28 @@ fn route_error(a: RouteErrorArgs) -> Result<ExitCode, Failure> {
     let vehicle = p.vehicles.first().map(|v| v.id.clone()).unwrap_or_default();
     let rows = evaluate::evaluate(&p, &trips, &models, &load()?, &params, sel, a.draws as usize)?;
     let names: Vec<&str> = drivers.iter().map(String::as_str).collect();
-    let r = bev_batch::training::route_error::fit(&rows, "personalized", &vehicle, a.min_trips as usize).map_err(|e| {
-        Failure(format!("{}: on the whole validation trips of {}: {e} (`--min-trips`)", a.model.display(), names.join(", ")))
-    })?;
+    let r = bev_batch::training::route_error::fit(
+        &rows,
+        "personalized",
+        &vehicle,
+        a.min_trips as usize,
+        prior.as_ref().map(|p| &p.route_error),
+    )
+    .map_err(|e| Failure(format!("{}: on the whole validation trips of {}: {e} (`--min-trips`)", a.model.display(), names.join(", "))))?;
     bev_batch::training::export::set_metadata(&a.model, "bev_batch.route_error", &serde_json::to_string(&r).unwrap_or_default())?;
     let held = |d: &str, s| bev_batch::training::bands::calibration(&rows, d, "personalized", s).map(|c| c.inside * c.trips as f64);
     let inside: f64 = names.iter().filter_map(|d| held(d, bev_batch::training::bands::Spread::Drives)).sum();
+    let padded = match (&prior, r.prior_trips) {
+        (Some(p), k) if k > 0 => format!(
+            ", padded with {k} trips' worth of {}'s {:.1} % (its `bev_batch.route_error_prior`) up to --min-trips {}",
+            p.model,
+            p.route_error.rel_sd_at(r.km) * 100.0,
+            a.min_trips
+        ),
+        _ => String::new(),
+    };
     println!(
-        "{}: route error {:.1} % of Wh/km on {:.1} km routes (s.d. beyond the drives', from {} whole validation trips of {}, vehicle `{vehicle}`; the drives alone held {:.0} % of them in their P10–P90)",
+        "{}: route error {:.1} % of Wh/km on {:.1} km routes (s.d. beyond the drives', from {} whole validation trips of {}, vehicle `{vehicle}`{padded}; the drives alone held {:.0} % of them in their P10–P90)",
         a.model.display(),
         r.wh_per_km_rel_sd * 100.0,
         r.km,

@@ -128,6 +128,29 @@ pub struct Contract {
     /// on their validation trips (`bev-batch route-error`); what the
     /// uncertainty stage draws into its band beside the stops.
     pub route_error: Option<RouteError>,
+    /// `bev_batch.route_error_prior`: the route error of the model this one
+    /// was fine-tuned from (`train --init`), drawn until its own is measured
+    /// ([`Contract::drawn_route_error`]) and padding a measurement from
+    /// fewer than `route-error --min-trips` trips.
+    pub route_error_prior: Option<RouteErrorPrior>,
+}
+
+/// `bev_batch.route_error_prior`: `route_error`, measured on `model` (the
+/// one a fine-tuned model started from).
+///
+/// Why: a model fine-tuned on a new driver's few trips has too few
+/// validation trips to measure its own error on a route (none at all for a
+/// driver with three trips), and without one its band was the drives'
+/// alone: a model fine-tuned on one trip held 48 % (aggressive) and 64 %
+/// (normal) of its driver's whole test trips in its P10–P90. The model it
+/// started from knows at least how far a model of its kind lands off; its
+/// error is the fine-tuned model's until there are trips to measure it on.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RouteErrorPrior {
+    /// The model it was measured on, as `train --init` was given it.
+    pub model: String,
+    pub route_error: RouteError,
 }
 
 /// `bev_batch.route_error`: the model's own error on a route, as a
@@ -157,6 +180,15 @@ pub struct RouteError {
     /// (with a variance ∝ 1/length, the mean over the trips is the
     /// variance at their harmonic mean length).
     pub km: f64,
+    /// How many trips' worth of the prior's route error (the model's
+    /// `bev_batch.route_error_prior`) pad `trips` up to `route-error
+    /// --min-trips` (0: measured on the trips alone).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub prior_trips: usize,
+}
+
+fn is_zero(n: &usize) -> bool {
+    *n == 0
 }
 
 impl RouteError {
@@ -295,6 +327,20 @@ impl Contract {
             rollout: None,
             training_max: Default::default(),
             route_error: None,
+            route_error_prior: None,
+        }
+    }
+
+    /// The route error the uncertainty stage draws for this model: its own
+    /// (`bev_batch.route_error`), else the one of the model it was
+    /// fine-tuned from (`bev_batch.route_error_prior`, with that model's
+    /// name). A fine-tuned model's own error is expected to be smaller, so
+    /// until it is measured its band is rather too wide than too narrow.
+    pub fn drawn_route_error(&self) -> Option<(&RouteError, Option<&str>)> {
+        match (&self.route_error, &self.route_error_prior) {
+            (Some(r), _) => Some((r, None)),
+            (None, Some(p)) => Some((&p.route_error, Some(p.model.as_str()))),
+            (None, None) => None,
         }
     }
 
@@ -456,8 +502,15 @@ impl Contract {
         let route_error = json_key(
             meta,
             "bev_batch.route_error",
-            r#"{"trips", "drivers", "vehicle", "wh_per_km_rel_sd", "km"}"#,
+            r#"{"trips", "drivers", "vehicle", "wh_per_km_rel_sd", "km"[, "prior_trips"]}"#,
             RouteError::check,
+            &mut errs,
+        );
+        let route_error_prior = json_key(
+            meta,
+            "bev_batch.route_error_prior",
+            r#"{"model", "route_error": {"trips", "drivers", "vehicle", "wh_per_km_rel_sd", "km"}}"#,
+            |p: &RouteErrorPrior| p.route_error.check(),
             &mut errs,
         );
         if !errs.is_empty() {
@@ -480,6 +533,7 @@ impl Contract {
             rollout,
             training_max,
             route_error,
+            route_error_prior,
         })
     }
 }
@@ -521,8 +575,40 @@ mod tests {
             "bev_batch.route_error".into(),
             r#"{"trips":30,"drivers":["calm"],"vehicle":"leaf","wh_per_km_rel_sd":0.072,"km":1.4}"#.into(),
         );
-        let r = RouteError { trips: 30, drivers: vec!["calm".into()], vehicle: "leaf".into(), wh_per_km_rel_sd: 0.072, km: 1.4 };
+        let r = RouteError {
+            trips: 30,
+            drivers: vec!["calm".into()],
+            vehicle: "leaf".into(),
+            wh_per_km_rel_sd: 0.072,
+            km: 1.4,
+            prior_trips: 0,
+        };
         assert_eq!(Contract::from_metadata(&m).unwrap().route_error, Some(r.clone()));
+        assert_eq!(Contract::from_metadata(&m).unwrap().drawn_route_error(), Some((&r, None)));
+        assert!(!serde_json::to_string(&r).unwrap().contains("prior_trips"), "measured on the trips alone, written as before");
+        // The fine-tuned model's prior: drawn until its own is measured.
+        let prior =
+            RouteErrorPrior { model: "models/generic.onnx".into(), route_error: RouteError { wh_per_km_rel_sd: 0.113, ..r.clone() } };
+        m.insert("bev_batch.route_error_prior".into(), serde_json::to_string(&prior).unwrap());
+        let c = Contract::from_metadata(&m).unwrap();
+        assert_eq!((c.route_error_prior.as_ref(), c.drawn_route_error()), (Some(&prior), Some((&r, None))));
+        let mut own = m.clone();
+        own.remove("bev_batch.route_error");
+        let c = Contract::from_metadata(&own).unwrap();
+        assert_eq!(c.drawn_route_error(), Some((&prior.route_error, Some("models/generic.onnx"))));
+        own.insert(
+            "bev_batch.route_error_prior".into(),
+            r#"{"model":"g.onnx","route_error":{"trips":0,"drivers":["a"],"vehicle":"leaf","wh_per_km_rel_sd":0.1,"km":1}}"#.into(),
+        );
+        let e = Contract::from_metadata(&own).unwrap_err().join("\n");
+        assert!(e.contains("`bev_batch.route_error_prior`: `trips` must be at least 1"), "{e}");
+        own.insert("bev_batch.route_error_prior".into(), r#"{"trips":30}"#.into());
+        let e = Contract::from_metadata(&own).unwrap_err().join("\n");
+        assert!(e.contains(r#"`bev_batch.route_error_prior`: expected JSON {"model", "route_error""#), "{e}");
+        // Padded with the prior: says how many trips' worth.
+        let padded = RouteError { trips: 2, prior_trips: 3, ..r.clone() };
+        m.insert("bev_batch.route_error".into(), serde_json::to_string(&padded).unwrap());
+        assert_eq!(Contract::from_metadata(&m).unwrap().route_error, Some(padded));
         m.insert("bev_batch.route_error".into(), r#"{"trips":0,"drivers":[],"vehicle":"","wh_per_km_rel_sd":0.9,"km":0}"#.into());
         let e = Contract::from_metadata(&m).unwrap_err().join("\n");
         assert!(e.contains("`bev_batch.route_error`: `trips` must be at least 1") && e.contains("found 0.9"), "{e}");
@@ -530,7 +616,12 @@ mod tests {
         assert!(e.contains("`km` must be a length > 0 km, found 0"), "{e}");
         m.insert("bev_batch.route_error".into(), r#"{"trips":30,"sd":0.1}"#.into());
         let e = Contract::from_metadata(&m).unwrap_err().join("\n");
-        assert!(e.contains(r#"`bev_batch.route_error`: expected JSON {"trips", "drivers", "vehicle", "wh_per_km_rel_sd", "km"}"#), "{e}");
+        assert!(
+            e.contains(
+                r#"`bev_batch.route_error`: expected JSON {"trips", "drivers", "vehicle", "wh_per_km_rel_sd", "km"[, "prior_trips"]}"#
+            ),
+            "{e}"
+        );
         // At its own length the measured spread; 4× as long, the part beyond
         // the systematic 1.5 % at half its s.d.; shorter, wider.
         let s = RouteError::SYSTEMATIC_REL_SD;

@@ -39,8 +39,9 @@
 //! its SOC) × a log-normal factor of s.d. the model's
 //! `bev_batch.route_error` at the route's length (`bev-batch route-error`:
 //! how far the driver's validation trips landed from the expected drive
-//! beyond the drives' own spread; none for `profile: pid` or a model
-//! without it), the factors scaled so that the draws' mean Wh/km is the
+//! beyond the drives' own spread; a fine-tuned model not measured yet
+//! draws the one of the model it started from, `bev_batch.route_error_prior`;
+//! none for `profile: pid` or a model without either), the factors scaled so that the draws' mean Wh/km is the
 //! drives' (`wh_per_km_mean` does not move). The stops alone
 //! say how much which lights are red moves a trip; the route error is what
 //! the model does not know about the route. The summary's
@@ -176,7 +177,8 @@ pub enum StopSource {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum RouteErrorSource {
-    /// The item's driver model's, where it holds one (`bev_batch.route_error`).
+    /// The item's driver model's, where it holds one (`bev_batch.route_error`,
+    /// else the prior it was fine-tuned with: `Contract::drawn_route_error`).
     Driver,
     /// None: the band is the drives' alone.
     None,
@@ -706,6 +708,7 @@ mod tests {
             vehicle: "leaf".into(),
             wh_per_km_rel_sd: 0.08,
             km: 2.0,
+            prior_trips: 0,
         };
         assert_eq!(fixed.route_sd(Some(&r), 2.0), 0.08);
         assert_eq!(fixed.route_sd(Some(&r), 8.0), r.rel_sd_at(8.0), "at the route's length");

@@ -13,7 +13,7 @@
 
 use std::fmt::Write as _;
 
-use super::evaluate::{reference_of, TripEval};
+use super::evaluate::{reference_of, ProfileMetrics, TripEval};
 use crate::stages::uncertainty::{mean_sd, quantile};
 
 /// The drawn profiles the table scores.
@@ -114,11 +114,7 @@ pub fn report(rows: &[TripEval]) -> String {
             else {
                 continue;
             };
-            let sd = rows
-                .iter()
-                .find(|r| r.driver == *d)
-                .and_then(|r| r.profiles.get(name)?.route_error.as_ref())
-                .map_or("none".to_string(), |r| format!("{:.1} % at {:.1} km", r.wh_per_km_rel_sd * 100.0, r.km));
+            let sd = rows.iter().find(|r| r.driver == *d).and_then(|r| r.profiles.get(name)).map_or("none".to_string(), label);
             let _ = writeln!(
                 md,
                 "| {d} | {name} | {} | {sd} | {:.0} % | {:.0} / {:.0} / {:.0} % | {:.1} / {:.1} % | {} / {} |",
@@ -137,6 +133,19 @@ pub fn report(rows: &[TripEval]) -> String {
     md
 }
 
+/// The band table's "route error" cell: the one drawn, at the length it was
+/// measured on, and whose it is when another model's (the prior of a
+/// fine-tuned model not measured yet) or padded with it.
+fn label(m: &ProfileMetrics) -> String {
+    let Some(r) = &m.route_error else { return "none".into() };
+    let at = format!("{:.1} % at {:.1} km", r.wh_per_km_rel_sd * 100.0, r.km);
+    match (&m.route_error_of, r.prior_trips) {
+        (Some(of), _) => format!("{at} ({of}'s)"),
+        (None, 0) => at,
+        (None, k) => format!("{at} ({} trips + {k} of the prior's)", r.trips),
+    }
+}
+
 /// `x` to one place, "–" for none (drives that do not differ).
 fn one_place(x: f64) -> String {
     if x.is_nan() {
@@ -151,7 +160,6 @@ pub(crate) mod tests {
     use std::collections::BTreeMap;
 
     use super::*;
-    use crate::training::evaluate::ProfileMetrics;
 
     /// Driver `d`'s trip `k`: recorded `truth`, personalized `drives`, and
     /// those twice as far from their mean with a 5 % route error.
@@ -167,6 +175,7 @@ pub(crate) mod tests {
             vehicle: "leaf".into(),
             wh_per_km_rel_sd: 0.05,
             km: 1.0,
+            prior_trips: 0,
         });
         profiles.insert(
             "personalized",
@@ -208,5 +217,17 @@ pub(crate) mod tests {
         assert!(calibration(&flat, "d", "personalized", Spread::Drives).unwrap().z_sd.is_nan());
         let md = report(&rows);
         assert!(md.contains("| d | personalized | 4 | 5.0 % at 1.0 km | 50 % | 0 / 75 / 25 % | 10.7 / 21.3 % |"), "{md}");
+        // Another model's (a fine-tuned model's prior), or padded with it: said.
+        let mut of = rows.clone();
+        for r in of.iter_mut() {
+            r.profiles.get_mut("personalized").unwrap().route_error_of = Some("generic.onnx".into());
+        }
+        assert!(report(&of).contains("| d | personalized | 4 | 5.0 % at 1.0 km (generic.onnx's) | 50 % |"), "{}", report(&of));
+        for r in of.iter_mut() {
+            let m = r.profiles.get_mut("personalized").unwrap();
+            m.route_error_of = None;
+            m.route_error.as_mut().unwrap().prior_trips = 25;
+        }
+        assert!(report(&of).contains("| 5.0 % at 1.0 km (30 trips + 25 of the prior's) |"), "{}", report(&of));
     }
 }

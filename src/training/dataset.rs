@@ -229,8 +229,9 @@ pub fn fit_contract(driver_id: &str, road: &[String], train: &[Prepared]) -> Con
 
 /// The contract's metadata keys (`bev_batch.*`), as the engine reads them.
 /// Not its `route_error`: that was measured on the model as it was (a
-/// model fine-tuned from it with `train --init` is another model;
-/// `bev-batch route-error` measures it anew).
+/// model fine-tuned from it with `train --init` is another model, which
+/// holds it as its `route_error_prior`; `bev-batch route-error` measures
+/// its own).
 pub fn contract_metadata(c: &Contract) -> std::collections::BTreeMap<String, String> {
     let mut scaler: std::collections::BTreeMap<String, [f64; 2]> = Default::default();
     let names = VEHICLE_FEATURES.iter().map(|s| s.to_string()).chain(c.road_features.iter().cloned());
@@ -257,6 +258,7 @@ pub fn contract_metadata(c: &Contract) -> std::collections::BTreeMap<String, Str
     .chain(c.cruise_ratio.map(|r| ("cruise_ratio", format!("{r:.4}"))))
     .chain(c.hard_accel.map(|h| ("hard_accel", serde_json::to_string(&h).unwrap_or_default())))
     .chain(c.rollout.as_ref().map(|r| ("rollout", serde_json::to_string(r).unwrap_or_default())))
+    .chain(c.route_error_prior.as_ref().map(|p| ("route_error_prior", serde_json::to_string(p).unwrap_or_default())))
     .chain((!c.training_max.is_empty()).then(|| ("training_max", serde_json::to_string(&c.training_max).unwrap_or_default())))
     .map(|(k, v)| (format!("bev_batch.{k}"), v))
     .collect()

@@ -78,6 +78,9 @@ pub struct ProfileMetrics {
     pub banded_wh_per_km: Vec<f64>,
     /// The model's route error those were drawn with (`None`: it holds none).
     pub route_error: Option<RouteError>,
+    /// The model it was measured on when not this one (the one a fine-tuned
+    /// model started from: `Contract::drawn_route_error`).
+    pub route_error_of: Option<String>,
     /// Minimum speed near each signal, km/h.
     pub signal_min_kph: Vec<f64>,
     pub metres: usize,
@@ -220,6 +223,7 @@ impl Scoring<'_> {
             drives_wh_per_km: Vec::new(),
             banded_wh_per_km: Vec::new(),
             route_error: None,
+            route_error_of: None,
             abs_a,
             abs_jerk,
             mae_kph: ae / n.max(1) as f64,
@@ -355,7 +359,7 @@ pub fn evaluate(
             // route only, so every model on a trip meets the same signals red.
             let expected = |(v, v_ref): (Vec<f64>, Vec<f64>),
                             b: Option<&stops::StopBehaviour>,
-                            route: Option<&RouteError>|
+                            route: Option<(&RouteError, Option<&str>)>|
              -> Result<ProfileMetrics, EvalError> {
                 let Some(b) = b else {
                     let base = accel_and_time(&d, &v, params.v_floor_mps).1;
@@ -376,8 +380,13 @@ pub fn evaluate(
                         energy_of(p, &t.item, &drive.v_mps, drive.time_s, &ctx).map_err(trip_err)?;
                     all.push(m);
                 }
-                let mut m = ProfileMetrics { recorded_base: true, route_error: route.cloned(), ..mean_of(all) };
-                let sd = route.map_or(0.0, |r| r.rel_sd_at(d.last().copied().unwrap_or(0.0) / 1000.0));
+                let mut m = ProfileMetrics {
+                    recorded_base: true,
+                    route_error: route.map(|r| r.0.clone()),
+                    route_error_of: route.and_then(|r| r.1).map(str::to_string),
+                    ..mean_of(all)
+                };
+                let sd = route.map_or(0.0, |r| r.0.rel_sd_at(d.last().copied().unwrap_or(0.0) / 1000.0));
                 let f = uncertainty::route_error_scaled(&m.drives_wh_per_km, sd, seed);
                 m.banded_wh_per_km = m.drives_wh_per_km.iter().zip(f).map(|(w, f)| w * f).collect();
                 Ok(m)
@@ -386,8 +395,8 @@ pub fn evaluate(
             // off (at the reference cutoff, whatever the stage's).
             let pass =
                 |r: &Result<ItemData, String>| -> Result<(Vec<f64>, Vec<f64>), EvalError> { Ok((pred(r)?, column(r, "v_pass_ref_mps")?)) };
-            let personalized = expected(pass(&own[k])?, behaviour.as_ref(), model.contract.route_error.as_ref())?;
-            let generic_m = expected(pass(&gen[k])?, generic.contract.stops.as_ref(), generic.contract.route_error.as_ref())?;
+            let personalized = expected(pass(&own[k])?, behaviour.as_ref(), model.contract.drawn_route_error())?;
+            let generic_m = expected(pass(&gen[k])?, generic.contract.stops.as_ref(), generic.contract.drawn_route_error())?;
             let series: [(&'static str, Vec<f64>, Option<Vec<f64>>); 7] = [
                 ("true", t.v_true_mps.clone(), None),
                 ("recorded_time", t.v_true_mps.clone(), Some(recorded)),
@@ -861,6 +870,7 @@ mod tests {
             drives_wh_per_km: vec![],
             banded_wh_per_km: vec![],
             route_error: None,
+            route_error_of: None,
             signal_min_kph: vec![near],
             metres: 100,
             abs_a: vec![mae],

@@ -35,7 +35,14 @@ pub const MIN_TRIPS: usize = 5;
 /// [`RouteError::rel_sd_at`] scales it.
 /// `vehicle` is the one the energy was taken on; `min_trips` the fewest
 /// trips to measure from ([`MIN_TRIPS`]).
-pub fn fit(rows: &[TripEval], profile: &str, vehicle: &str, min_trips: usize) -> Result<RouteError, String> {
+///
+/// With a `prior` (the route error of the model a fine-tuned one started
+/// from, `bev_batch.route_error_prior`), fewer trips are not refused but
+/// padded: σ² = (n·σ̂² + (min_trips − n)·σ₀²) / min_trips, σ₀ the prior's at
+/// these trips' length — the prior as worth the trips that are missing, so
+/// that one odd trip neither sets the band nor is ignored, and the driver's
+/// own trips take over as they come (from `min_trips` on, theirs alone).
+pub fn fit(rows: &[TripEval], profile: &str, vehicle: &str, min_trips: usize, prior: Option<&RouteError>) -> Result<RouteError, String> {
     let (mut e2, mut s2, mut per_km) = (Vec::new(), Vec::new(), 0.0);
     let mut drivers = std::collections::BTreeSet::new();
     for r in rows {
@@ -55,20 +62,34 @@ pub fn fit(rows: &[TripEval], profile: &str, vehicle: &str, min_trips: usize) ->
             _ => {}
         }
     }
-    if e2.len() < min_trips.max(1) {
+    let n = e2.len();
+    if n == 0 || (n < min_trips && prior.is_none()) {
         return Err(format!(
-            "{} trips with drawn drives of profile `{profile}`: a route error is measured from at least {min_trips}",
-            e2.len()
+            "{n} trips with drawn drives of profile `{profile}`: a route error is measured from at least {min_trips}{}",
+            if n == 0 {
+                ""
+            } else {
+                " (or fewer padded with a prior's: a model fine-tuned with `train --init` from a model holding one has it)"
+            }
         ));
     }
     let avg = |x: &[f64]| x.iter().sum::<f64>() / x.len() as f64;
-    let sd = (avg(&e2) - avg(&s2)).max(0.0).sqrt().min(RouteError::MAX_REL_SD);
+    let own = (avg(&e2) - avg(&s2)).max(0.0);
+    let km = n as f64 / per_km;
+    let (var, prior_trips) = match prior {
+        Some(p) if n < min_trips => {
+            let k = min_trips - n;
+            ((n as f64 * own + k as f64 * p.rel_sd_at(km).powi(2)) / min_trips as f64, k)
+        }
+        _ => (own, 0),
+    };
     Ok(RouteError {
-        trips: e2.len(),
+        trips: n,
         drivers: drivers.into_iter().collect(),
         vehicle: vehicle.to_string(),
-        wh_per_km_rel_sd: sd,
-        km: e2.len() as f64 / per_km,
+        wh_per_km_rel_sd: var.sqrt().min(RouteError::MAX_REL_SD),
+        km,
+        prior_trips,
     })
 }
 
@@ -82,28 +103,49 @@ mod tests {
     #[test]
     fn the_route_error_is_the_trips_spread_beyond_the_drives() {
         let rows: Vec<TripEval> = (0..6).map(|k| trip(k, if k % 2 == 0 { 220.0 } else { 180.0 }, vec![190.0, 210.0])).collect();
-        let r = fit(&rows, "personalized", "leaf", MIN_TRIPS).unwrap();
+        let r = fit(&rows, "personalized", "leaf", MIN_TRIPS, None).unwrap();
         assert_eq!((r.trips, r.km, r.drivers.clone(), r.vehicle.as_str()), (6, 1.0, vec!["d".to_string()], "leaf"));
-        assert!(fit(&rows[..4], "personalized", "leaf", 4).is_ok(), "--min-trips 4");
+        assert!(fit(&rows[..4], "personalized", "leaf", 4, None).is_ok(), "--min-trips 4");
         assert!((r.wh_per_km_rel_sd - 0.005f64.sqrt()).abs() < 1e-12, "{r:?}");
         // A bias counts as much as a scatter: every trip 10 % above.
         let biased: Vec<TripEval> = (0..6).map(|k| trip(k, 220.0, vec![190.0, 210.0])).collect();
-        assert!((fit(&biased, "personalized", "leaf", MIN_TRIPS).unwrap().wh_per_km_rel_sd - r.wh_per_km_rel_sd).abs() < 1e-12);
+        assert!((fit(&biased, "personalized", "leaf", MIN_TRIPS, None).unwrap().wh_per_km_rel_sd - r.wh_per_km_rel_sd).abs() < 1e-12);
         // Trips inside the drives' own spread: no route error.
         let close: Vec<TripEval> = (0..6).map(|k| trip(k, 201.0, vec![190.0, 210.0])).collect();
-        assert_eq!(fit(&close, "personalized", "leaf", MIN_TRIPS).unwrap().wh_per_km_rel_sd, 0.0);
+        assert_eq!(fit(&close, "personalized", "leaf", MIN_TRIPS, None).unwrap().wh_per_km_rel_sd, 0.0);
         // Too few trips, or no drawn drives: refused, saying why.
-        let e = fit(&rows[..4], "personalized", "leaf", MIN_TRIPS).unwrap_err();
+        let e = fit(&rows[..4], "personalized", "leaf", MIN_TRIPS, None).unwrap_err();
         assert!(e.contains("4 trips") && e.contains("at least 5"), "{e}");
-        assert!(fit(&rows, "generic", "leaf", MIN_TRIPS).unwrap_err().contains("0 trips"));
+        assert!(fit(&rows, "generic", "leaf", MIN_TRIPS, None).unwrap_err().contains("0 trips"));
         // The length it holds at: 1 and 3 km trips' harmonic mean, 1.5 km.
         let mut mixed = rows.clone();
         for r in mixed.iter_mut().step_by(2) {
             r.distance_km = 3.0;
         }
-        assert!((fit(&mixed, "personalized", "leaf", MIN_TRIPS).unwrap().km - 1.5).abs() < 1e-12);
+        assert!((fit(&mixed, "personalized", "leaf", MIN_TRIPS, None).unwrap().km - 1.5).abs() < 1e-12);
         // A far-off model is capped where a band says nothing.
         let far: Vec<TripEval> = (0..6).map(|k| trip(k, 2000.0, vec![190.0, 210.0])).collect();
-        assert_eq!(fit(&far, "personalized", "leaf", MIN_TRIPS).unwrap().wh_per_km_rel_sd, RouteError::MAX_REL_SD);
+        assert_eq!(fit(&far, "personalized", "leaf", MIN_TRIPS, None).unwrap().wh_per_km_rel_sd, RouteError::MAX_REL_SD);
+    }
+
+    /// A fine-tuned model's prior pads too few trips up to `min_trips`, at
+    /// their length, and leaves enough trips alone.
+    #[test]
+    fn too_few_trips_are_padded_with_the_prior() {
+        let rows: Vec<TripEval> = (0..6).map(|k| trip(k, if k % 2 == 0 { 220.0 } else { 180.0 }, vec![190.0, 210.0])).collect();
+        let prior =
+            RouteError { trips: 90, drivers: vec!["g".into()], vehicle: "leaf".into(), wh_per_km_rel_sd: 0.12, km: 2.0, prior_trips: 0 };
+        let two = fit(&rows[..2], "personalized", "leaf", MIN_TRIPS, Some(&prior)).unwrap();
+        let want = (2.0 * 0.005 + 3.0 * prior.rel_sd_at(1.0).powi(2)) / 5.0;
+        assert!((two.wh_per_km_rel_sd - want.sqrt()).abs() < 1e-12, "{two:?}");
+        assert!(prior.rel_sd_at(1.0) > 0.12, "taken at the trips' 1 km, not the prior's 2 km");
+        assert_eq!((two.trips, two.prior_trips, two.km), (2, 3, 1.0));
+        let enough = fit(&rows, "personalized", "leaf", MIN_TRIPS, Some(&prior)).unwrap();
+        assert_eq!(enough, fit(&rows, "personalized", "leaf", MIN_TRIPS, None).unwrap(), "from min_trips on, the trips' alone");
+        // No trip at all: nothing to pad (the model draws its prior as it is).
+        let e = fit(&rows[..2], "generic", "leaf", MIN_TRIPS, Some(&prior)).unwrap_err();
+        assert!(e.contains("0 trips") && !e.contains("padded"), "{e}");
+        let e = fit(&rows[..2], "personalized", "leaf", MIN_TRIPS, None).unwrap_err();
+        assert!(e.contains("2 trips") && e.contains("padded with a prior's"), "{e}");
     }
 }

@@ -365,30 +365,15 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
         assert!(!ok && se.contains("--lr-min") && se.contains(want), "{extra:?}: {se}");
     }
     // Fine-tuning from the model: epoch 0's validation loss is the base model's, not a random one's.
+    // One epoch of 16 windows of calm's from `init` into `to`.
+    let fine_tune = |init: &Path, to: &Path, ck: &Path| {
+        let (init, to, ck) = (init.to_str().unwrap(), to.to_str().unwrap(), ck.to_str().unwrap());
+        let mut args = vec!["train", "--data", d, "--drivers", "calm", "--init", init, "--out", to, "--epochs", "1", "--batch", "8"];
+        args.extend(["--windows-per-epoch", "16", "--val-windows", "16", "--quiet", "--checkpoint-dir", ck]);
+        run(&args)
+    };
     let tuned = dir.join("calm_tuned.onnx");
-    let ck2 = dir.join("ck2");
-    let (ok, so, se) = run(&[
-        "train",
-        "--data",
-        d,
-        "--drivers",
-        "calm",
-        "--init",
-        out.to_str().unwrap(),
-        "--out",
-        tuned.to_str().unwrap(),
-        "--epochs",
-        "1",
-        "--batch",
-        "8",
-        "--windows-per-epoch",
-        "16",
-        "--val-windows",
-        "16",
-        "--quiet",
-        "--checkpoint-dir",
-        ck2.to_str().unwrap(),
-    ]);
+    let (ok, so, se) = fine_tune(&out, &tuned, &dir.join("ck2"));
     assert!(ok, "fine-tuning failed:\n{so}\n{se}");
     let tuned_meta = export::metadata(&tuned).unwrap();
     let scaler = |m: &std::collections::BTreeMap<String, String>| -> std::collections::BTreeMap<String, Vec<f64>> {
@@ -701,6 +686,34 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
     let drivr: Vec<String> = dfr.column("driver_id").unwrap().str().unwrap().iter().map(|s| s.unwrap_or("").to_string()).collect();
     let rows: Vec<usize> = (0..profr.len()).filter(|&i| profr[i] == "personalized" && drivr[i] == "calm").collect();
     assert!(!rows.is_empty() && rows.iter().all(|&i| hi[i] - lo[i] > dhi[i] - dlo[i] + 1.0), "{lo:?} {hi:?} {dlo:?} {dhi:?}");
+    // A model fine-tuned from it holds it as its prior: drawn (and named)
+    // until its own is measured, padding a measurement from too few trips,
+    // and kept by `stops` (it is another model's).
+    let heir = dir.join("calm_heir.onnx");
+    let (ok, so, se) = fine_tune(&routed, &heir, &dir.join("ck_heir"));
+    assert!(ok, "fine-tuning from a model with a route error failed:\n{so}\n{se}");
+    let c = DriverModel::load(&heir, 1).unwrap().contract;
+    let prior = c.route_error_prior.clone().expect("the init model's route error, as the prior");
+    assert!(c.route_error.is_none(), "the init model's is not this one's");
+    assert_eq!((prior.model.as_str(), prior.route_error.wh_per_km_rel_sd), (routed.to_str().unwrap(), 0.08));
+    let (ok, so, _) = run(&["model", heir.to_str().unwrap()]);
+    assert!(ok && so.contains(&format!("route error: none measured; the uncertainty stage draws {}'s", routed.display())), "{so}");
+    let calm_heir = format!("calm={}", heir.display());
+    let (ok, so, se, md_heir, _) = evaluate("eval_heir", &["--model", &calm_heir]);
+    assert!(ok, "{so}\n{se}");
+    let heir_md = std::fs::read_to_string(&md_heir).unwrap();
+    let drawn = format!(" | 8.0 % at 1.0 km ({}'s) | ", routed.display());
+    assert!(heir_md.lines().any(|l| l.starts_with("| calm | personalized | ") && l.contains(&drawn)), "{heir_md}");
+    let (ok, so, se) = run(&["route-error", heir.to_str().unwrap(), "--pipeline", p.to_str().unwrap(), "--data", d, "--drivers", "calm"]);
+    assert!(ok && so.contains("from 1 whole validation trips of calm") && so.contains("padded with 4 trips' worth of"), "{so}\n{se}");
+    let r = DriverModel::load(&heir, 1).unwrap().contract.route_error.unwrap();
+    assert_eq!((r.trips, r.prior_trips), (1, 4));
+    let floor = 0.8 * prior.route_error.rel_sd_at(r.km).powi(2);
+    assert!(r.wh_per_km_rel_sd.powi(2) >= floor - 1e-12, "{r:?}: four fifths of the prior's variance at least");
+    let (ok, so, se) = run(&["stops", heir.to_str().unwrap(), "--data", d, "--drivers", "calm"]);
+    assert!(ok, "{so}\n{se}");
+    let c = DriverModel::load(&heir, 1).unwrap().contract;
+    assert!(c.route_error.is_none() && c.route_error_prior == Some(prior), "stops keeps the prior");
     let (ok, so, se) = run(&["stops", routed.to_str().unwrap(), "--data", d, "--drivers", "calm"]);
     assert!(ok && so.contains("its route error is removed"), "{so}\n{se}");
     assert!(DriverModel::load(&routed, 1).unwrap().contract.route_error.is_none());
