@@ -505,7 +505,7 @@ fn model_cmd(files: &[PathBuf]) -> ExitCode {
                         r.vehicle
                     ),
                     (None, Some(p)) => println!(
-                        "  route error: none measured; the uncertainty stage draws {}'s, the model it was fine-tuned from: {:.1} % of Wh/km on {:.1} km routes, {:.1} % on 10 km (from {} validation trips of {}; `bev-batch route-error` measures this model's)",
+                        "  route error: none measured; as a driver's `model:` the uncertainty stage draws {}'s, the model it was fine-tuned from (as an `ensemble:` member, the driver's model's): {:.1} % of Wh/km on {:.1} km routes, {:.1} % on 10 km (from {} validation trips of {}; `bev-batch route-error` measures this model's)",
                         p.model,
                         p.route_error.wh_per_km_rel_sd * 100.0,
                         p.route_error.km,
@@ -514,6 +514,14 @@ fn model_cmd(files: &[PathBuf]) -> ExitCode {
                         p.route_error.drivers.join(", ")
                     ),
                     (None, None) => println!("  route error: none measured (the band is the drives' alone; `bev-batch route-error` measures it)"),
+                }
+                if let (Some(_), Some(p)) = (&c.route_error, prior) {
+                    println!(
+                        "  route error prior: {}'s {:.1} % on {:.1} km routes (the model it was fine-tuned from; drawn if this model's is removed, as `bev-batch stops` does)",
+                        p.model,
+                        p.route_error.wh_per_km_rel_sd * 100.0,
+                        p.route_error.km
+                    );
                 }
                 if c.training_max.is_empty() {
                     println!(

@@ -179,6 +179,12 @@ pub struct RouteErrorArgs {
     /// holds one.
     #[arg(long, default_value_t = bev_batch::training::route_error::MIN_TRIPS as u32, value_parser = clap::value_parser!(u32).range(1..))]
     min_trips: u32,
+    /// A model whose route error becomes MODEL's `bev_batch.route_error_prior`
+    /// (what `train --init` records) before it is measured: it pads too few
+    /// trips and is drawn until MODEL holds its own; stored even when there
+    /// is no trip to measure on.
+    #[arg(long)]
+    prior: Option<PathBuf>,
 }
 
 /// Measure the model's error on a route on its drivers' whole validation
@@ -194,9 +200,26 @@ fn route_error(a: RouteErrorArgs) -> Result<ExitCode, Failure> {
     let p = load_pipeline(&a.pipeline)?;
     let (_, trips) = load_trips(&a.data)?;
     let drivers: std::collections::BTreeSet<String> = a.drivers.iter().cloned().collect();
+    if let Some(p) = &a.prior {
+        let c = bev_batch::driver::DriverModel::load(p, 1)?.contract;
+        let Some((r, _)) = c.drawn_route_error() else {
+            return Err(Failure(format!("--prior {}: the model holds no route error (`bev-batch route-error` measures it)", p.display())));
+        };
+        let prior = bev_batch::driver::contract::RouteErrorPrior { model: p.display().to_string(), route_error: r.clone() };
+        bev_batch::training::export::set_metadata(
+            &a.model,
+            "bev_batch.route_error_prior",
+            &serde_json::to_string(&prior).unwrap_or_default(),
+        )?;
+    }
     let sel = evaluate::Selection { all_splits: false, whole_trips: true, validation: true };
     if let Some(d) = drivers.iter().find(|d| !trips.iter().any(|t| &t.driver == *d && sel.takes(t))) {
-        return Err(Failure(format!("driver `{d}` has no whole validation trips in the data (`ingest` splits them 70/15/15)")));
+        let meanwhile = if bev_batch::training::export::metadata(&a.model)?.contains_key("bev_batch.route_error_prior") {
+            "; until one is measured, the uncertainty stage draws the model's `bev_batch.route_error_prior` (`bev-batch model` shows it)"
+        } else {
+            ""
+        };
+        return Err(Failure(format!("driver `{d}` has no whole validation trips in the data (`ingest` splits them 70/15/15){meanwhile}")));
     }
     // Measured on a copy without the route error it may hold (an older
     // one may not load), so that the model keeps it if this fails.
@@ -234,9 +257,10 @@ fn route_error(a: RouteErrorArgs) -> Result<ExitCode, Failure> {
     let inside: f64 = names.iter().filter_map(|d| held(d, bev_batch::training::bands::Spread::Drives)).sum();
     let padded = match (&prior, r.prior_trips) {
         (Some(p), k) if k > 0 => format!(
-            ", padded with {k} trips' worth of {}'s {:.1} % (its `bev_batch.route_error_prior`) up to --min-trips {}",
+            ", padded with {k} trips' worth of {}'s {:.1} % (its `bev_batch.route_error_prior`{}) up to --min-trips {}",
             p.model,
-            p.route_error.rel_sd_at(r.km) * 100.0,
+            p.route_error.var_at(r.km, f64::INFINITY).sqrt() * 100.0,
+            if p.route_error.vehicle == vehicle { String::new() } else { format!(", measured on `{}`", p.route_error.vehicle) },
             a.min_trips
         ),
         _ => String::new(),

@@ -153,6 +153,18 @@ pub struct RouteErrorPrior {
     pub route_error: RouteError,
 }
 
+impl RouteErrorPrior {
+    /// What is wrong with it: a model named, and its route error's.
+    pub fn check(&self) -> Vec<String> {
+        let mut e = Vec::new();
+        if self.model.trim().is_empty() {
+            e.push("`model` must name the model it was measured on".to_string());
+        }
+        e.extend(self.route_error.check());
+        e
+    }
+}
+
 /// `bev_batch.route_error`: the model's own error on a route, as a
 /// relative s.d. of Wh/km on routes of `km`, measured on `trips`
 /// validation trips of its driver(s) (`training::route_error::fit`), and
@@ -214,12 +226,19 @@ impl RouteError {
     /// longest third's was a third to half the shortest third's. Constant,
     /// a 40 km route's band would be as wide as a 1.4 km trip's.
     pub fn rel_sd_at(&self, km: f64) -> f64 {
+        self.var_at(km, Self::SHORTER_MAX).sqrt().min(Self::MAX_REL_SD)
+    }
+
+    /// σ² on a route of `km` by the law of [`Self::rel_sd_at`], km₀/km at
+    /// most `shorter_max` and σ not capped: what `route-error` pads a
+    /// measurement with (uncapped, as the padded σ is scaled from its own
+    /// length again, and a cap there would be applied twice).
+    pub fn var_at(&self, km: f64, shorter_max: f64) -> f64 {
         let (s, sys) = (self.wh_per_km_rel_sd, Self::SYSTEMATIC_REL_SD);
         if km.is_nan() || km <= 0.0 || s <= sys {
-            return s;
+            return s * s;
         }
-        let ratio = (self.km / km).min(Self::SHORTER_MAX);
-        (sys * sys + (s * s - sys * sys) * ratio).sqrt().min(Self::MAX_REL_SD)
+        sys * sys + (s * s - sys * sys) * (self.km / km).min(shorter_max)
     }
 
     /// How far below its length [`Self::rel_sd_at`] follows 1/length: a
@@ -509,8 +528,8 @@ impl Contract {
         let route_error_prior = json_key(
             meta,
             "bev_batch.route_error_prior",
-            r#"{"model", "route_error": {"trips", "drivers", "vehicle", "wh_per_km_rel_sd", "km"}}"#,
-            |p: &RouteErrorPrior| p.route_error.check(),
+            r#"{"model", "route_error": {"trips", "drivers", "vehicle", "wh_per_km_rel_sd", "km"[, "prior_trips"]}}"#,
+            RouteErrorPrior::check,
             &mut errs,
         );
         if !errs.is_empty() {
@@ -602,6 +621,12 @@ mod tests {
         );
         let e = Contract::from_metadata(&own).unwrap_err().join("\n");
         assert!(e.contains("`bev_batch.route_error_prior`: `trips` must be at least 1"), "{e}");
+        own.insert(
+            "bev_batch.route_error_prior".into(),
+            r#"{"model":" ","route_error":{"trips":3,"drivers":["a"],"vehicle":"leaf","wh_per_km_rel_sd":0.1,"km":1}}"#.into(),
+        );
+        let e = Contract::from_metadata(&own).unwrap_err().join("\n");
+        assert!(e.contains("`bev_batch.route_error_prior`: `model` must name"), "{e}");
         own.insert("bev_batch.route_error_prior".into(), r#"{"trips":30}"#.into());
         let e = Contract::from_metadata(&own).unwrap_err().join("\n");
         assert!(e.contains(r#"`bev_batch.route_error_prior`: expected JSON {"model", "route_error""#), "{e}");

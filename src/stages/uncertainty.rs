@@ -40,8 +40,9 @@
 //! `bev_batch.route_error` at the route's length (`bev-batch route-error`:
 //! how far the driver's validation trips landed from the expected drive
 //! beyond the drives' own spread; a fine-tuned model not measured yet
-//! draws the one of the model it started from, `bev_batch.route_error_prior`;
-//! none for `profile: pid` or a model without either), the factors scaled so that the draws' mean Wh/km is the
+//! draws the one of the model it started from,
+//! `bev_batch.route_error_prior`; none for `profile: pid` or a model
+//! without either), the factors scaled so that the draws' mean Wh/km is the
 //! drives' (`wh_per_km_mean` does not move). The stops alone
 //! say how much which lights are red moves a trip; the route error is what
 //! the model does not know about the route. The summary's
@@ -129,7 +130,8 @@ pub struct UncertaintyParams {
     /// Spread the draws over the driver model's ensemble (frame `ensemble`).
     pub ensemble: bool,
     /// Draw the driver model's route error too (`driver`: the model's
-    /// `bev_batch.route_error`, none without it) or not (`none`).
+    /// `bev_batch.route_error`, else its `bev_batch.route_error_prior`, none
+    /// without either) or not (`none`).
     pub route_error: RouteErrorSource,
     /// The pipeline's `pid` stage (copied in by the config compiler).
     #[serde(skip)]

@@ -7,7 +7,8 @@
 //! The drives vary what `evaluate` draws: which lights are red, each
 //! stop's braking and pulling away, the standing; the band beside them
 //! draws the model's route error too (`bev_batch.route_error`, learned on
-//! the driver's validation trips), as the uncertainty stage does. Neither
+//! the driver's validation trips, else the prior a fine-tuned model holds),
+//! as the uncertainty stage does. Neither
 //! draws the auxiliaries or the payload (which the uncertainty stage draws
 //! as well, and a recorded trip does not vary).
 
@@ -101,7 +102,7 @@ pub fn report(rows: &[TripEval]) -> String {
          (P90 − P10, % of the drives' mean) and the s.d. of (recorded − the drives' mean) / the drives' s.d. (1 when they spread as the trips do). \
          The drives vary which lights are red, each stop's braking and pulling away, and the standing; with the route error, each drive is also \
          × the model's error on a route drawn as the uncertainty stage draws it (`bev_batch.route_error`, learned on the driver's validation trips \
-         by `bev-batch route-error`, at the length it was measured on, and on each trip at its own: `RouteError::rel_sd_at`). Neither has the auxiliaries and the payload, which the uncertainty stage draws as well.\n\n",
+         by `bev-batch route-error`, else the route error of the model a fine-tuned model started from, named; at the length it was measured on, and on each trip at its own: `RouteError::rel_sd_at`). Neither has the auxiliaries and the payload, which the uncertainty stage draws as well.\n\n",
     );
     let _ = writeln!(
         md,
@@ -226,8 +227,9 @@ pub(crate) mod tests {
         for r in of.iter_mut() {
             let m = r.profiles.get_mut("personalized").unwrap();
             m.route_error_of = None;
-            m.route_error.as_mut().unwrap().prior_trips = 25;
+            let r = m.route_error.as_mut().unwrap();
+            (r.trips, r.prior_trips) = (2, 3);
         }
-        assert!(report(&of).contains("| 5.0 % at 1.0 km (30 trips + 25 of the prior's) |"), "{}", report(&of));
+        assert!(report(&of).contains("| 5.0 % at 1.0 km (2 trips + 3 of the prior's) |"), "{}", report(&of));
     }
 }

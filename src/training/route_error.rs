@@ -39,7 +39,8 @@ pub const MIN_TRIPS: usize = 5;
 /// With a `prior` (the route error of the model a fine-tuned one started
 /// from, `bev_batch.route_error_prior`), fewer trips are not refused but
 /// padded: σ² = (n·σ̂² + (min_trips − n)·σ₀²) / min_trips, σ₀ the prior's at
-/// these trips' length — the prior as worth the trips that are missing, so
+/// these trips' length (by `RouteError::rel_sd_at`'s law without its cap
+/// on shorter routes: the result is scaled from that length again) — the prior as worth the trips that are missing, so
 /// that one odd trip neither sets the band nor is ignored, and the driver's
 /// own trips take over as they come (from `min_trips` on, theirs alone).
 pub fn fit(rows: &[TripEval], profile: &str, vehicle: &str, min_trips: usize, prior: Option<&RouteError>) -> Result<RouteError, String> {
@@ -69,7 +70,7 @@ pub fn fit(rows: &[TripEval], profile: &str, vehicle: &str, min_trips: usize, pr
             if n == 0 {
                 ""
             } else {
-                " (or fewer padded with a prior's: a model fine-tuned with `train --init` from a model holding one has it)"
+                " (or fewer padded with a prior's: `--prior MODEL`, or the one a model fine-tuned with `train --init` holds)"
             }
         ));
     }
@@ -79,7 +80,7 @@ pub fn fit(rows: &[TripEval], profile: &str, vehicle: &str, min_trips: usize, pr
     let (var, prior_trips) = match prior {
         Some(p) if n < min_trips => {
             let k = min_trips - n;
-            ((n as f64 * own + k as f64 * p.rel_sd_at(km).powi(2)) / min_trips as f64, k)
+            ((n as f64 * own + k as f64 * p.var_at(km, f64::INFINITY)) / min_trips as f64, k)
         }
         _ => (own, 0),
     };
@@ -146,6 +147,14 @@ mod tests {
         let e = fit(&rows[..2], "generic", "leaf", MIN_TRIPS, Some(&prior)).unwrap_err();
         assert!(e.contains("0 trips") && !e.contains("padded"), "{e}");
         let e = fit(&rows[..2], "personalized", "leaf", MIN_TRIPS, None).unwrap_err();
-        assert!(e.contains("2 trips") && e.contains("padded with a prior's"), "{e}");
+        assert!(e.contains("2 trips") && e.contains("padded with a prior's") && e.contains("--prior MODEL"), "{e}");
+        // Trips far shorter than the prior's: its share at their length is
+        // not capped, so that scaled to a long route it is the prior's there.
+        let mut short = rows[..1].to_vec();
+        short[0].distance_km = 0.1;
+        let one = fit(&short, "personalized", "leaf", MIN_TRIPS, Some(&prior)).unwrap();
+        assert!(one.wh_per_km_rel_sd > prior.rel_sd_at(0.1), "{one:?}");
+        let (padded, of_prior) = (one.var_at(10.0, RouteError::SHORTER_MAX), prior.var_at(10.0, RouteError::SHORTER_MAX));
+        assert!(padded >= 0.8 * of_prior, "at 10 km: {padded} against the prior's {of_prior}");
     }
 }

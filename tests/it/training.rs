@@ -697,13 +697,19 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
     assert!(c.route_error.is_none(), "the init model's is not this one's");
     assert_eq!((prior.model.as_str(), prior.route_error.wh_per_km_rel_sd), (routed.to_str().unwrap(), 0.08));
     let (ok, so, _) = run(&["model", heir.to_str().unwrap()]);
-    assert!(ok && so.contains(&format!("route error: none measured; the uncertainty stage draws {}'s", routed.display())), "{so}");
+    let says = format!("route error: none measured; as a driver's `model:` the uncertainty stage draws {}'s", routed.display());
+    assert!(ok && so.contains(&says), "{so}");
     let calm_heir = format!("calm={}", heir.display());
     let (ok, so, se, md_heir, _) = evaluate("eval_heir", &["--model", &calm_heir]);
     assert!(ok, "{so}\n{se}");
     let heir_md = std::fs::read_to_string(&md_heir).unwrap();
     let drawn = format!(" | 8.0 % at 1.0 km ({}'s) | ", routed.display());
     assert!(heir_md.lines().any(|l| l.starts_with("| calm | personalized | ") && l.contains(&drawn)), "{heir_md}");
+    let (ok, _, se) = run(&["route-error", heir.to_str().unwrap(), "--pipeline", p.to_str().unwrap(), "--data", d, "--drivers", "nobody"]);
+    assert!(
+        !ok && se.contains("`nobody` has no whole validation trips") && se.contains("draws the model's `bev_batch.route_error_prior`"),
+        "{se}"
+    );
     let (ok, so, se) = run(&["route-error", heir.to_str().unwrap(), "--pipeline", p.to_str().unwrap(), "--data", d, "--drivers", "calm"]);
     assert!(ok && so.contains("from 1 whole validation trips of calm") && so.contains("padded with 4 trips' worth of"), "{so}\n{se}");
     let r = DriverModel::load(&heir, 1).unwrap().contract.route_error.unwrap();
@@ -713,7 +719,35 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
     let (ok, so, se) = run(&["stops", heir.to_str().unwrap(), "--data", d, "--drivers", "calm"]);
     assert!(ok, "{so}\n{se}");
     let c = DriverModel::load(&heir, 1).unwrap().contract;
-    assert!(c.route_error.is_none() && c.route_error_prior == Some(prior), "stops keeps the prior");
+    assert!(c.route_error.is_none() && c.route_error_prior.as_ref() == Some(&prior), "stops keeps the prior");
+    // The uncertainty stage draws it at the route's length.
+    let udir = dir.join("heir_run");
+    std::fs::create_dir_all(&udir).unwrap();
+    let up = pipeline(&udir, &format!("drivers:\n  - {{id: calm, model: {}}}", heir.display()));
+    let mut yaml = std::fs::read_to_string(&up).unwrap();
+    yaml.push_str("  - {id: kinematics_predicted, type: kinematics, after: [driver], profile: predicted}\n");
+    yaml.push_str("  - {id: energy_predicted, type: energy, after: [kinematics_predicted], profile: predicted}\n");
+    yaml.push_str("  - {id: uncertainty, type: uncertainty, after: [energy_predicted], profile: predicted, draws: 8}\n");
+    std::fs::write(&up, yaml).unwrap();
+    let (ok, so, se) = run(&["run", up.to_str().unwrap()]);
+    assert!(ok, "{so}\n{se}");
+    let agg = bev_batch::output::read_parquet(&udir.join("out/aggregates.parquet")).unwrap();
+    let profiles: Vec<Option<&str>> = agg.column("profile").unwrap().str().unwrap().iter().collect();
+    let row = profiles.iter().position(|p| *p == Some("predicted")).expect("the driver's row");
+    let f = |c: &str| agg.column(c).unwrap().f64().unwrap().get(row).unwrap_or(f64::NAN);
+    let want = prior.route_error.rel_sd_at(f("distance_km"));
+    assert!((f("route_error_rel_sd") - want).abs() < 1e-3 && want > 0.05, "drawn {} against the prior's {want}", f("route_error_rel_sd"));
+    // `route-error --prior` gives a model one (a model fine-tuned before
+    // `train --init` recorded it), stored even with no trip to measure on.
+    let adopted = dir.join("calm_adopted.onnx");
+    std::fs::copy(&tuned, &adopted).unwrap();
+    let args = ["route-error", adopted.to_str().unwrap(), "--pipeline", p.to_str().unwrap(), "--data", d, "--drivers", "nobody"];
+    let (ok, _, se) = run(&[&args[..], &["--prior", routed.to_str().unwrap()]].concat());
+    assert!(!ok && se.contains("draws the model's `bev_batch.route_error_prior`"), "{se}");
+    let c = DriverModel::load(&adopted, 1).unwrap().contract;
+    assert_eq!(c.route_error_prior.map(|p| (p.model, p.route_error.wh_per_km_rel_sd)), Some((routed.display().to_string(), 0.08)));
+    let (ok, _, se) = run(&[&args[..], &["--prior", tuned.to_str().unwrap()]].concat());
+    assert!(!ok && se.contains("holds no route error"), "{se}");
     let (ok, so, se) = run(&["stops", routed.to_str().unwrap(), "--data", d, "--drivers", "calm"]);
     assert!(ok && so.contains("its route error is removed"), "{so}\n{se}");
     assert!(DriverModel::load(&routed, 1).unwrap().contract.route_error.is_none());
