@@ -250,5 +250,6 @@ insights! {
     SignalStopShare = "signal_stop_share", "1", "The share of the route's signals the draws stop at on average (the driver's learned share, or the stage's; with the model's dip rate, as often as its slowdown on this route says).";
     ModelMembersN = "model_members_n", "1", "Driver models the draws were spread over (the model and its ensemble; 1 without one).";
     RouteErrorRelSd = "route_error_rel_sd", "1", "The driver model's route error drawn into the band (relative s.d. of Wh/km, its `bev_batch.route_error`, learned on its driver's validation trips, else the `bev_batch.route_error_prior` of the model it was fine-tuned from; 0: none drawn).";
+    RouteErrorPrior = "route_error_prior", "1", "1 when the route error drawn is the prior of a fine-tuned model not measured yet (the `bev_batch.route_error_prior` of the model it was fine-tuned from, `bev-batch route-error` measures its own), else 0.";
     WhPerKmModelSd = "wh_per_km_model_sd", "Wh/km", "Standard deviation of Wh/km over the ensemble's members alone (no stops drawn): the model's own uncertainty.";
 }

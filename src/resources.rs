@@ -79,7 +79,7 @@ impl Resources {
         let contract = self.models.get(driver).and_then(|m| m.as_ref()).map(|m| &m.contract);
         StageContext {
             driver_stops: contract.and_then(|c| c.stops.as_ref()),
-            driver_route_error: contract.and_then(|c| c.drawn_route_error()).map(|r| r.0),
+            driver_route_error: contract.and_then(|c| c.drawn_route_error()),
             ..self.context(Some(vehicle))
         }
     }

@@ -33,7 +33,7 @@ pub const CAUSES: &[(Insight, &str, &str)] = &[
 ];
 
 /// "± s.d. (members)" of a band row's model ensemble, "–" without one.
-fn model_spread(x: &[f64; 11]) -> String {
+fn model_spread(x: &[f64; 12]) -> String {
     if x[8].is_finite() && x[7] > 1.0 {
         format!("± {:.1} Wh/km ({})", x[8], x[7])
     } else {
@@ -42,10 +42,12 @@ fn model_spread(x: &[f64; 11]) -> String {
 }
 
 /// "± x.x %" of a band row's drawn route error (the driver model's own
-/// error on a route, `route_error_rel_sd`), "–" without one.
-fn route_error(x: &[f64; 11]) -> String {
+/// error on a route, `route_error_rel_sd`; "(prior)" when it is the one of
+/// the model a fine-tuned model started from, `route_error_prior`), "–"
+/// without one.
+fn route_error(x: &[f64; 12]) -> String {
     if x[10].is_finite() && x[10] > 0.0 {
-        format!("± {:.1} %", 100.0 * x[10])
+        format!("± {:.1} %{}", 100.0 * x[10], if x[11] == 1.0 { " (prior)" } else { "" })
     } else {
         "–".into()
     }
@@ -80,7 +82,7 @@ pub struct Insights {
     route: Option<(String, RouteRows)>,
     /// Sentences per route, the first [`LISTED`] routes with attribution.
     route_notes: Vec<(String, Vec<String>)>,
-    bands: Vec<(String, [f64; 11])>,
+    bands: Vec<(String, [f64; 12])>,
     bands_total: usize,
     /// (vehicle / profile, temperature) → (items, Σ Wh/km, Σ hvac W).
     climate: BTreeMap<(String, i64), (usize, f64, f64)>,
@@ -125,6 +127,7 @@ impl Insights {
                     soc(Insight::WhPerKmModelSd),
                     soc(Insight::WhPerKmMean),
                     soc(Insight::RouteErrorRelSd),
+                    soc(Insight::RouteErrorPrior),
                 ];
                 self.bands.push((name, row));
             }
@@ -381,7 +384,7 @@ fn bar_svg(wh: &BTreeMap<Insight, f64>, km: f64, hi: f64) -> String {
 }
 
 /// P10–P90 as a bar, P50 as a tick, the point estimate as a dot.
-fn band_svg(x: &[f64; 11], lo: f64, hi: f64) -> String {
+fn band_svg(x: &[f64; 12], lo: f64, hi: f64) -> String {
     let (w, h) = (200.0, 14.0);
     let at = |v: f64| 4.0 + (w - 8.0) * (v - lo) / (hi - lo).max(1e-9);
     format!(

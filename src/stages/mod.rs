@@ -129,9 +129,9 @@ pub struct StageContext<'a> {
     pub driver_stops: Option<&'a crate::driver::stops::StopBehaviour>,
     /// The item's driver model's own error on a route, learned on their
     /// validation trips (`bev-batch route-error`), when its model holds it,
-    /// else its prior's (`Contract::drawn_route_error`); `None` in the
-    /// route phase.
-    pub driver_route_error: Option<&'a crate::driver::contract::RouteError>,
+    /// else its prior's (`Contract::drawn_route_error`: then with the name of
+    /// the model it was measured on); `None` in the route phase.
+    pub driver_route_error: Option<(&'a crate::driver::contract::RouteError, Option<&'a str>)>,
 }
 
 /// A stage failed on one item.

@@ -578,7 +578,9 @@ pub fn run(p: &UncertaintyParams, ctx: &StageContext<'_>, item: &mut ItemData) -
     } else {
         None
     };
-    let route_sd = beyond_members(p.route_sd(ctx.driver_route_error, d.last().copied().unwrap_or(0.0) / 1000.0), spread);
+    let learned = ctx.driver_route_error.map(|r| r.0);
+    let route_sd = beyond_members(p.route_sd(learned, d.last().copied().unwrap_or(0.0) / 1000.0), spread);
+    let of_prior = route_sd > 0.0 && ctx.driver_route_error.is_some_and(|r| r.1.is_some());
     let out = draws(p, &stops, &veh, &base, &shares, seed, soc_start, route_sd)
         .map_err(|m| StageError::Invalid(format!("uncertainty of `{}`: {m}", p.profile)))?;
     let sorted = |mut x: Vec<f64>| {
@@ -628,6 +630,7 @@ pub fn run(p: &UncertaintyParams, ctx: &StageContext<'_>, item: &mut ItemData) -
         s.insights.insert(Insight::SignalStopShare, route_share);
         s.insights.insert(Insight::ModelMembersN, profiles.len() as f64);
         s.insights.insert(Insight::RouteErrorRelSd, route_sd);
+        s.insights.insert(Insight::RouteErrorPrior, if of_prior { 1.0 } else { 0.0 });
         if let Some((_, sd)) = spread {
             s.insights.insert(Insight::WhPerKmModelSd, sd);
         }

@@ -75,6 +75,7 @@ const AGG_COLUMNS: &[&str] = &[
     "signal_stop_share",
     "model_members_n",
     "route_error_rel_sd",
+    "route_error_prior",
     "wh_per_km_model_sd",
 ];
 
@@ -352,6 +353,7 @@ fn the_demo_pipeline_runs_from_the_committed_cache_and_does_not_depend_on_jobs()
             // The shipped models' route error, measured on their drivers'
             // validation trips (`bev-batch route-error`), is drawn into the band.
             assert!(q(Insight::RouteErrorRelSd) > 0.01 && q(Insight::RouteErrorRelSd) < 0.2, "{s:?}");
+            assert_eq!(q(Insight::RouteErrorPrior), 0.0, "their own, not the generic model's they hold as a prior");
         }
     }
     // `predicted` is one drive with the driver's stops drawn, under the

@@ -737,6 +737,9 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
     let f = |c: &str| agg.column(c).unwrap().f64().unwrap().get(row).unwrap_or(f64::NAN);
     let want = prior.route_error.rel_sd_at(f("distance_km"));
     assert!((f("route_error_rel_sd") - want).abs() < 1e-3 && want > 0.05, "drawn {} against the prior's {want}", f("route_error_rel_sd"));
+    assert_eq!(f("route_error_prior"), 1.0, "the row says it is the prior");
+    let report = std::fs::read_to_string(udir.join("out/report.md")).unwrap();
+    assert!(report.contains(&format!("| ± {:.1} % (prior) |", 100.0 * f("route_error_rel_sd"))), "{report}");
     // `route-error --prior` gives a model one (a model fine-tuned before
     // `train --init` recorded it), stored even with no trip to measure on.
     let adopted = dir.join("calm_adopted.onnx");
