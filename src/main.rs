@@ -505,7 +505,7 @@ fn model_cmd(files: &[PathBuf]) -> ExitCode {
                         r.vehicle
                     ),
                     (None, Some(p)) => println!(
-                        "  route error: none measured; as a driver's `model:` the uncertainty stage draws {}'s, the model it was fine-tuned from (as an `ensemble:` member, the driver's model's): {:.1} % of Wh/km on {:.1} km routes, {:.1} % on 10 km (from {} validation trips of {}; `bev-batch route-error` measures this model's)",
+                        "  route error: none measured; as a driver's `model:` the uncertainty stage draws its prior, {}'s (as an `ensemble:` member, the driver's model's): {:.1} % of Wh/km on {:.1} km routes, {:.1} % on 10 km (from {} validation trips of {}; `bev-batch route-error` measures this model's)",
                         p.model,
                         p.route_error.wh_per_km_rel_sd * 100.0,
                         p.route_error.km,
@@ -517,7 +517,7 @@ fn model_cmd(files: &[PathBuf]) -> ExitCode {
                 }
                 if let (Some(_), Some(p)) = (&c.route_error, prior) {
                     println!(
-                        "  route error prior: {}'s {:.1} % on {:.1} km routes (the model it was fine-tuned from; drawn if this model's is removed, as `bev-batch stops` does)",
+                        "  route error prior: {}'s {:.1} % on {:.1} km routes (`train --init` or `route-error --prior`; drawn if this model's is removed, as `bev-batch stops` does)",
                         p.model,
                         p.route_error.wh_per_km_rel_sd * 100.0,
                         p.route_error.km

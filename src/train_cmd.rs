@@ -201,11 +201,17 @@ fn route_error(a: RouteErrorArgs) -> Result<ExitCode, Failure> {
     let (_, trips) = load_trips(&a.data)?;
     let drivers: std::collections::BTreeSet<String> = a.drivers.iter().cloned().collect();
     if let Some(p) = &a.prior {
+        if std::fs::canonicalize(p).ok().is_some_and(|c| std::fs::canonicalize(&a.model).ok() == Some(c)) {
+            return Err(Failure(format!("--prior {}: the model itself (a prior is another model's route error)", p.display())));
+        }
         let c = bev_batch::driver::DriverModel::load(p, 1)?.contract;
-        let Some((r, _)) = c.drawn_route_error() else {
+        let Some((r, of)) = c.drawn_route_error() else {
             return Err(Failure(format!("--prior {}: the model holds no route error (`bev-batch route-error` measures it)", p.display())));
         };
-        let prior = bev_batch::driver::contract::RouteErrorPrior { model: p.display().to_string(), route_error: r.clone() };
+        // A base not measured passes on its own prior, under the name of
+        // the model that was measured (as `train --init` does).
+        let model = of.map_or_else(|| p.display().to_string(), str::to_string);
+        let prior = bev_batch::driver::contract::RouteErrorPrior { model, route_error: r.clone() };
         bev_batch::training::export::set_metadata(
             &a.model,
             "bev_batch.route_error_prior",
@@ -214,12 +220,16 @@ fn route_error(a: RouteErrorArgs) -> Result<ExitCode, Failure> {
     }
     let sel = evaluate::Selection { all_splits: false, whole_trips: true, validation: true };
     if let Some(d) = drivers.iter().find(|d| !trips.iter().any(|t| &t.driver == *d && sel.takes(t))) {
-        let meanwhile = if bev_batch::training::export::metadata(&a.model)?.contains_key("bev_batch.route_error_prior") {
+        let meta = bev_batch::training::export::metadata(&a.model)?;
+        let stored = if a.prior.is_some() { "; --prior: stored as its `bev_batch.route_error_prior`" } else { "" };
+        let meanwhile = if meta.contains_key("bev_batch.route_error_prior") && !meta.contains_key("bev_batch.route_error") {
             "; until one is measured, the uncertainty stage draws the model's `bev_batch.route_error_prior` (`bev-batch model` shows it)"
         } else {
             ""
         };
-        return Err(Failure(format!("driver `{d}` has no whole validation trips in the data (`ingest` splits them 70/15/15){meanwhile}")));
+        return Err(Failure(format!(
+            "driver `{d}` has no whole validation trips in the data (`ingest` splits them 70/15/15){stored}{meanwhile}"
+        )));
     }
     // Measured on a copy without the route error it may hold (an older
     // one may not load), so that the model keeps it if this fails.
@@ -259,7 +269,7 @@ fn route_error(a: RouteErrorArgs) -> Result<ExitCode, Failure> {
         (Some(p), k) if k > 0 => format!(
             ", padded with {k} trips' worth of {}'s {:.1} % (its `bev_batch.route_error_prior`{}) up to --min-trips {}",
             p.model,
-            p.route_error.var_at(r.km, f64::INFINITY).sqrt() * 100.0,
+            p.route_error.var_at(r.km, f64::INFINITY).sqrt().min(bev_batch::driver::contract::RouteError::MAX_REL_SD) * 100.0,
             if p.route_error.vehicle == vehicle { String::new() } else { format!(", measured on `{}`", p.route_error.vehicle) },
             a.min_trips
         ),

@@ -226,13 +226,20 @@ impl RouteError {
     /// longest third's was a third to half the shortest third's. Constant,
     /// a 40 km route's band would be as wide as a 1.4 km trip's.
     pub fn rel_sd_at(&self, km: f64) -> f64 {
+        let s = self.wh_per_km_rel_sd;
+        if km.is_nan() || km <= 0.0 || s <= Self::SYSTEMATIC_REL_SD {
+            return s;
+        }
         self.var_at(km, Self::SHORTER_MAX).sqrt().min(Self::MAX_REL_SD)
     }
 
     /// σ² on a route of `km` by the law of [`Self::rel_sd_at`], km₀/km at
     /// most `shorter_max` and σ not capped: what `route-error` pads a
     /// measurement with (uncapped, as the padded σ is scaled from its own
-    /// length again, and a cap there would be applied twice).
+    /// length again, and a cap there would be applied twice). The price: on
+    /// routes shorter than a quarter of the prior's length (0.3 km for the
+    /// generic model's), a model padded from trips that short draws a wider
+    /// band than the prior alone would.
     pub fn var_at(&self, km: f64, shorter_max: f64) -> f64 {
         let (s, sys) = (self.wh_per_km_rel_sd, Self::SYSTEMATIC_REL_SD);
         if km.is_nan() || km <= 0.0 || s <= sys {

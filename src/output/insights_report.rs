@@ -53,6 +53,10 @@ fn route_error(x: &[f64; 12]) -> String {
     }
 }
 
+/// Under the uncertainty table when a row's route error is a prior.
+const PRIOR_NOTE_MD: &str = "\n(prior): the route error of the model a fine-tuned model started from (its `bev_batch.route_error_prior`), drawn until `bev-batch route-error` measures the model's own.\n";
+const PRIOR_NOTE_HTML: &str = "<p>(prior): the route error of the model a fine-tuned model started from (its <code>bev_batch.route_error_prior</code>), drawn until <code>bev-batch route-error</code> measures the model's own.</p>";
+
 /// Routes and items listed (a fleet has too many to list all).
 pub const LISTED: usize = 20;
 
@@ -215,6 +219,9 @@ impl Insights {
                 );
             }
             s.push_str("</table>");
+            if self.bands.iter().any(|(_, x)| x[11] == 1.0) {
+                s.push_str(PRIOR_NOTE_HTML);
+            }
             if self.bands_total > self.bands.len() {
                 let _ = write!(
                     s,
@@ -283,6 +290,9 @@ impl Insights {
                     model_spread(x),
                     route_error(x)
                 );
+            }
+            if self.bands.iter().any(|(_, x)| x[11] == 1.0) {
+                s.push_str(PRIOR_NOTE_MD);
             }
         }
         if !self.climate.is_empty() {

@@ -697,7 +697,7 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
     assert!(c.route_error.is_none(), "the init model's is not this one's");
     assert_eq!((prior.model.as_str(), prior.route_error.wh_per_km_rel_sd), (routed.to_str().unwrap(), 0.08));
     let (ok, so, _) = run(&["model", heir.to_str().unwrap()]);
-    let says = format!("route error: none measured; as a driver's `model:` the uncertainty stage draws {}'s", routed.display());
+    let says = format!("route error: none measured; as a driver's `model:` the uncertainty stage draws its prior, {}'s", routed.display());
     assert!(ok && so.contains(&says), "{so}");
     let calm_heir = format!("calm={}", heir.display());
     let (ok, so, se, md_heir, _) = evaluate("eval_heir", &["--model", &calm_heir]);
@@ -740,6 +740,7 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
     assert_eq!(f("route_error_prior"), 1.0, "the row says it is the prior");
     let report = std::fs::read_to_string(udir.join("out/report.md")).unwrap();
     assert!(report.contains(&format!("| ± {:.1} % (prior) |", 100.0 * f("route_error_rel_sd"))), "{report}");
+    assert!(report.contains("\n(prior): the route error of the model a fine-tuned model started from"), "{report}");
     // `route-error --prior` gives a model one (a model fine-tuned before
     // `train --init` recorded it), stored even with no trip to measure on.
     let adopted = dir.join("calm_adopted.onnx");
@@ -749,8 +750,18 @@ fn tiny_training_exports_a_contract_model_resumes_and_fine_tunes() {
     assert!(!ok && se.contains("draws the model's `bev_batch.route_error_prior`"), "{se}");
     let c = DriverModel::load(&adopted, 1).unwrap().contract;
     assert_eq!(c.route_error_prior.map(|p| (p.model, p.route_error.wh_per_km_rel_sd)), Some((routed.display().to_string(), 0.08)));
+    assert!(se.contains("--prior: stored as its `bev_batch.route_error_prior`"), "{se}");
     let (ok, _, se) = run(&[&args[..], &["--prior", tuned.to_str().unwrap()]].concat());
     assert!(!ok && se.contains("holds no route error"), "{se}");
+    let kept = DriverModel::load(&adopted, 1).unwrap().contract.route_error_prior.map(|p| p.model);
+    assert_eq!(kept, Some(routed.display().to_string()), "a refused --prior leaves the one it held");
+    let (ok, _, se) = run(&[&args[..], &["--prior", adopted.to_str().unwrap()]].concat());
+    assert!(!ok && se.contains("the model itself"), "{se}");
+    // With it, calm's one validation trip is measured, padded with 4 trips' worth.
+    let padded_args = ["route-error", adopted.to_str().unwrap(), "--pipeline", p.to_str().unwrap(), "--data", d, "--drivers", "calm"];
+    let (ok, so, se) = run(&padded_args);
+    assert!(ok && so.contains(&format!("padded with 4 trips' worth of {}'s", routed.display())), "{so}\n{se}");
+    assert_eq!(DriverModel::load(&adopted, 1).unwrap().contract.route_error.map(|r| (r.trips, r.prior_trips)), Some((1, 4)));
     let (ok, so, se) = run(&["stops", routed.to_str().unwrap(), "--data", d, "--drivers", "calm"]);
     assert!(ok && so.contains("its route error is removed"), "{so}\n{se}");
     assert!(DriverModel::load(&routed, 1).unwrap().contract.route_error.is_none());
