@@ -204,14 +204,9 @@ fn route_error(a: RouteErrorArgs) -> Result<ExitCode, Failure> {
         if std::fs::canonicalize(p).ok().is_some_and(|c| std::fs::canonicalize(&a.model).ok() == Some(c)) {
             return Err(Failure(format!("--prior {}: the model itself (a prior is another model's route error)", p.display())));
         }
-        let c = bev_batch::driver::DriverModel::load(p, 1)?.contract;
-        let Some((r, of)) = c.drawn_route_error() else {
+        let Some(prior) = bev_batch::driver::DriverModel::load(p, 1)?.contract.prior_for_fine_tune(&p.display().to_string()) else {
             return Err(Failure(format!("--prior {}: the model holds no route error (`bev-batch route-error` measures it)", p.display())));
         };
-        // A base not measured passes on its own prior, under the name of
-        // the model that was measured (as `train --init` does).
-        let model = of.map_or_else(|| p.display().to_string(), str::to_string);
-        let prior = bev_batch::driver::contract::RouteErrorPrior { model, route_error: r.clone() };
         bev_batch::training::export::set_metadata(
             &a.model,
             "bev_batch.route_error_prior",

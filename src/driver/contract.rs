@@ -370,6 +370,14 @@ impl Contract {
         }
     }
 
+    /// The prior a model fine-tuned from this one (stored at `path`) holds:
+    /// what this one draws, under the name of the model it was measured on
+    /// (this one's own, else the prior it passes on). `train --init` and
+    /// `route-error --prior` both give it.
+    pub fn prior_for_fine_tune(&self, path: &str) -> Option<RouteErrorPrior> {
+        self.drawn_route_error().map(|(r, of)| RouteErrorPrior { model: of.unwrap_or(path).to_string(), route_error: r.clone() })
+    }
+
     /// A contract for unit tests: these window sizes, no road features, unit
     /// scales; tests override the fields they need.
     #[cfg(test)]

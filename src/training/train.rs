@@ -28,7 +28,7 @@ use sha2::{Digest, Sha256};
 
 use super::dataset::{self, Batch, Prepared, Split, Window};
 use super::export;
-use crate::driver::contract::{Contract, RouteErrorPrior};
+use crate::driver::contract::Contract;
 use crate::sources::od::SplitMix64;
 
 /// Windows per parallel forward + backward task (fixed: it sets the order
@@ -300,11 +300,8 @@ pub fn train(o: &TrainOptions) -> Result<TrainSummary, TrainError> {
     // becomes this one's prior (`bev_batch.route_error_prior`), drawn until
     // `route-error` measures its own; an init model not measured passes on
     // its own prior.
-    let init_route_error = contract.route_error.take();
-    contract.route_error_prior = match (init_route_error, &o.init) {
-        (Some(r), Some(base)) => Some(RouteErrorPrior { model: base.display().to_string(), route_error: r }),
-        _ => contract.route_error_prior.take(),
-    };
+    contract.route_error_prior = o.init.as_ref().and_then(|base| contract.prior_for_fine_tune(&base.display().to_string()));
+    contract.route_error = None;
     // The drivers' behaviour at signals, from the same training trips (what
     // the driver stage's `stops: drawn` draws from); fine-tuned, shrunk
     // towards the behaviour of the model it starts from (few trips give few
